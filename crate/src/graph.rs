@@ -1,0 +1,989 @@
+//! The one description of the network family (DESIGN section 2).
+//!
+//! Every other part of the project (the f32 reference, the int8 runtime, the memory planner, the
+//! quantizer and the blob format) walks this graph; the architecture is written down nowhere
+//! else. The graph is built by `const fn`, so firmware can size its arena at compile time.
+//!
+//! A graph is a topologically ordered list of [`Node`]s. Tensor 0 is the network input; node
+//! `i` writes tensor `i + 1`. Batch normalisation and ReLU are attributes of the convolution
+//! they follow (they are folded / fused by every engine), ECA and element-wise additions are
+//! nodes of their own.
+//!
+//! ```
+//! use eca_grasp::graph::{Arch, Graph, NetSpec};
+//! let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224)).unwrap();
+//! assert_eq!(g.macs(), 10_031_988_736);
+//! assert_eq!(g.param_count(), 1_604_914);
+//! ```
+
+use core::fmt;
+
+/// Most nodes any supported graph has (GR-ConvNet3: 25, ECA-GraspNet: 28).
+pub const MAX_NODES: usize = 32;
+/// Most tensors any supported graph has (the input plus one per node).
+pub const MAX_TENSORS: usize = MAX_NODES + 1;
+
+/// Index of a tensor in a [`Graph`]: 0 is the network input, `i + 1` the output of node `i`.
+pub type TensorId = usize;
+
+/// The architecture family.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Arch {
+    /// ECA-GraspNet: encoder with ECA, four residual blocks, FPN-style skip additions.
+    EcaGraspNet,
+    /// GR-ConvNet3 (GenerativeResnet): five residual blocks, 2 x 2 valid heads, no skips.
+    GrConvNet3,
+}
+
+impl Arch {
+    /// The name used on the command line and in blobs (`eca-graspnet`, `grconvnet3`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Arch::EcaGraspNet => "eca-graspnet",
+            Arch::GrConvNet3 => "grconvnet3",
+        }
+    }
+
+    /// Parses [`Arch::name`].
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "eca-graspnet" => Some(Arch::EcaGraspNet),
+            "grconvnet3" => Some(Arch::GrConvNet3),
+            _ => None,
+        }
+    }
+
+    /// Stable numeric code (used in the blob header).
+    pub const fn code(self) -> u8 {
+        match self {
+            Arch::EcaGraspNet => 1,
+            Arch::GrConvNet3 => 2,
+        }
+    }
+
+    /// Inverse of [`Arch::code`].
+    pub const fn from_code(code: u8) -> Option<Self> {
+        match code {
+            1 => Some(Arch::EcaGraspNet),
+            2 => Some(Arch::GrConvNet3),
+            _ => None,
+        }
+    }
+
+    /// Number of residual blocks.
+    pub const fn residual_blocks(self) -> usize {
+        match self {
+            Arch::EcaGraspNet => 4,
+            Arch::GrConvNet3 => 5,
+        }
+    }
+}
+
+impl fmt::Display for Arch {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What fixes a concrete graph: architecture, input channels, channel size C and resolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct NetSpec {
+    /// Architecture family.
+    pub arch: Arch,
+    /// Input channels: 1 (depth), 3 (RGB) or 4 (depth, R, G, B).
+    pub in_channels: usize,
+    /// Channel size C (32 in the paper, 16 for the small variant).
+    pub channels: usize,
+    /// Input height in pixels (a multiple of 4).
+    pub height: usize,
+    /// Input width in pixels (a multiple of 4).
+    pub width: usize,
+}
+
+impl NetSpec {
+    /// Bundles the five numbers; [`Graph::new`] validates them.
+    pub const fn new(
+        arch: Arch,
+        in_channels: usize,
+        channels: usize,
+        height: usize,
+        width: usize,
+    ) -> Self {
+        NetSpec {
+            arch,
+            in_channels,
+            channels,
+            height,
+            width,
+        }
+    }
+}
+
+/// Why a [`NetSpec`] does not describe a supported graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum SpecError {
+    /// Input channels must be 1, 3 or 4.
+    InChannels {
+        /// What was given.
+        found: usize,
+    },
+    /// C must be between 1 and 1024.
+    Channels {
+        /// What was given.
+        found: usize,
+    },
+    /// H and W must be positive multiples of 4 (at most 4096).
+    Resolution {
+        /// Given height.
+        height: usize,
+        /// Given width.
+        width: usize,
+    },
+}
+
+impl fmt::Display for SpecError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SpecError::InChannels { found } => {
+                write!(f, "input channels must be 1, 3 or 4, found {found}")
+            }
+            SpecError::Channels { found } => {
+                write!(f, "channel size must be in 1..=1024, found {found}")
+            }
+            SpecError::Resolution { height, width } => write!(
+                f,
+                "resolution must be positive multiples of 4 up to 4096, found {height} x {width}"
+            ),
+        }
+    }
+}
+
+impl core::error::Error for SpecError {}
+
+/// A tensor shape, channels x height x width (batch 1).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Shape {
+    /// Channels.
+    pub c: usize,
+    /// Height.
+    pub h: usize,
+    /// Width.
+    pub w: usize,
+}
+
+impl Shape {
+    /// A `c x h x w` shape.
+    pub const fn new(c: usize, h: usize, w: usize) -> Self {
+        Shape { c, h, w }
+    }
+    /// Number of elements.
+    pub const fn len(&self) -> usize {
+        self.c * self.h * self.w
+    }
+    /// True when the shape holds no element.
+    pub const fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl fmt::Display for Shape {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{} x {} x {}", self.c, self.h, self.w)
+    }
+}
+
+/// Geometry of a 2-D convolution or transposed convolution (square kernels, equal strides).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ConvSpec {
+    /// `ConvTranspose2d` when true, `Conv2d` otherwise.
+    pub transposed: bool,
+    /// Input channels.
+    pub in_c: usize,
+    /// Output channels.
+    pub out_c: usize,
+    /// Kernel size (k x k).
+    pub k: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub pad: usize,
+    /// Extra rows/columns on the bottom/right of a transposed convolution's output.
+    pub out_pad: usize,
+}
+
+impl ConvSpec {
+    /// Output height/width for an input of `h x w`, or `None` when it would be empty.
+    pub const fn out_hw(&self, h: usize, w: usize) -> Option<(usize, usize)> {
+        match (self.out_len(h), self.out_len(w)) {
+            (Some(a), Some(b)) => Some((a, b)),
+            _ => None,
+        }
+    }
+
+    const fn out_len(&self, n: usize) -> Option<usize> {
+        if n == 0 {
+            return None;
+        }
+        if self.transposed {
+            // (in - 1) * s - 2p + k + output_padding
+            let full = (n - 1) * self.stride + self.k + self.out_pad;
+            if full <= 2 * self.pad {
+                None
+            } else {
+                Some(full - 2 * self.pad)
+            }
+        } else {
+            let padded = n + 2 * self.pad;
+            if padded < self.k {
+                None
+            } else {
+                Some((padded - self.k) / self.stride + 1)
+            }
+        }
+    }
+
+    /// PyTorch weight shape: `[out, in, k, k]`, or `[in, out, k, k]` when transposed.
+    pub const fn weight_shape(&self) -> [usize; 4] {
+        if self.transposed {
+            [self.in_c, self.out_c, self.k, self.k]
+        } else {
+            [self.out_c, self.in_c, self.k, self.k]
+        }
+    }
+
+    /// Number of weights.
+    pub const fn weight_len(&self) -> usize {
+        self.in_c * self.out_c * self.k * self.k
+    }
+
+    /// Multiply-accumulates for an input of `h x w` (transposed: every input pixel times the
+    /// whole kernel, as frameworks count it).
+    pub const fn macs(&self, in_h: usize, in_w: usize, out_h: usize, out_w: usize) -> u64 {
+        let per = (self.in_c * self.out_c * self.k * self.k) as u64;
+        if self.transposed {
+            per * (in_h * in_w) as u64
+        } else {
+            per * (out_h * out_w) as u64
+        }
+    }
+}
+
+/// What a node computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Op {
+    /// A convolution with bias, optionally followed by BatchNorm (folded) and ReLU (fused).
+    Conv {
+        /// State-dict prefix of the convolution (`conv1`, `res2.conv1`, `pos_output`).
+        name: &'static str,
+        /// State-dict prefix of the BatchNorm that follows, if any (`bn1`, `res2.bn1`).
+        bn: Option<&'static str>,
+        /// ReLU after the (folded) BatchNorm.
+        relu: bool,
+        /// Geometry.
+        spec: ConvSpec,
+    },
+    /// Efficient Channel Attention: channel means, Conv1d over channels (no bias), sigmoid,
+    /// per-channel scaling of the input. Shape-preserving.
+    Eca {
+        /// State-dict prefix (`eca2`); the weight is `<name>.conv.weight`, `[1, 1, k]`.
+        name: &'static str,
+        /// Conv1d kernel size.
+        k: usize,
+    },
+    /// Element-wise addition of two same-shaped tensors (residual or skip), no activation.
+    Add,
+}
+
+/// The role of an element-wise addition (for reports and the blob).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Role {
+    /// An ordinary layer.
+    Layer,
+    /// One of the four output heads, in [`Head`] order.
+    Head(Head),
+}
+
+/// The four output maps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Head {
+    /// Grasp quality.
+    Pos,
+    /// cos(2 theta).
+    Cos,
+    /// sin(2 theta).
+    Sin,
+    /// Gripper width / 150.
+    Width,
+}
+
+impl Head {
+    /// The heads in output order.
+    pub const ALL: [Head; 4] = [Head::Pos, Head::Cos, Head::Sin, Head::Width];
+    /// State-dict prefix of the head's convolution.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Head::Pos => "pos_output",
+            Head::Cos => "cos_output",
+            Head::Sin => "sin_output",
+            Head::Width => "width_output",
+        }
+    }
+}
+
+/// One step of the graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Node {
+    /// What it computes.
+    pub op: Op,
+    /// Input tensors; only the first `n_inputs` are meaningful (Add has two, others one).
+    pub inputs: [TensorId; 2],
+    /// How many of `inputs` are used.
+    pub n_inputs: usize,
+    /// Shape of the tensor it writes (tensor `index + 1`).
+    pub out_shape: Shape,
+    /// Name of the tensor it writes, as PyTorch hooks would see it: the BatchNorm name for a
+    /// conv with BN (`bn1`, `res1.bn2`), the conv name otherwise (`conv6`), `ecaN` for ECA,
+    /// `resN` for a residual block's output, `skip5` / `skip6` for the FPN additions.
+    pub label: &'static str,
+    /// Layer or output head.
+    pub role: Role,
+}
+
+impl Node {
+    /// The used inputs.
+    pub fn inputs(&self) -> &[TensorId] {
+        &self.inputs[..self.n_inputs]
+    }
+}
+
+const PLACEHOLDER: Node = Node {
+    op: Op::Add,
+    inputs: [0, 0],
+    n_inputs: 0,
+    out_shape: Shape::new(0, 0, 0),
+    label: "",
+    role: Role::Layer,
+};
+
+const RES_CONV1: [&str; 5] = [
+    "res1.conv1",
+    "res2.conv1",
+    "res3.conv1",
+    "res4.conv1",
+    "res5.conv1",
+];
+const RES_CONV2: [&str; 5] = [
+    "res1.conv2",
+    "res2.conv2",
+    "res3.conv2",
+    "res4.conv2",
+    "res5.conv2",
+];
+const RES_BN1: [&str; 5] = ["res1.bn1", "res2.bn1", "res3.bn1", "res4.bn1", "res5.bn1"];
+const RES_BN2: [&str; 5] = ["res1.bn2", "res2.bn2", "res3.bn2", "res4.bn2", "res5.bn2"];
+const RES_OUT: [&str; 5] = ["res1", "res2", "res3", "res4", "res5"];
+
+/// ECA's Conv1d kernel size for `channels` channels: `t = int(|(log2(C) + 1) / 2|)`, `k = t`
+/// if odd else `t + 1` (3 for 16, 32 and 64 channels, 5 for 128).
+///
+/// `(log2 C + 1) / 2 >= n` exactly when `C >= 2^(2n - 1)`, so `t` is found in integers.
+pub const fn eca_kernel_size(channels: usize) -> usize {
+    let mut t = 0;
+    while 2 * t + 1 < usize::BITS as usize && channels >= (1usize << (2 * t + 1)) {
+        t += 1;
+    }
+    if t % 2 == 1 {
+        t
+    } else {
+        t + 1
+    }
+}
+
+/// A concrete network graph: nodes in execution order plus the shapes of all tensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Graph {
+    spec: NetSpec,
+    nodes: [Node; MAX_NODES],
+    len: usize,
+    outputs: [TensorId; 4],
+}
+
+struct Builder {
+    nodes: [Node; MAX_NODES],
+    len: usize,
+    in_shape: Shape,
+}
+
+impl Builder {
+    const fn shape(&self, t: TensorId) -> Shape {
+        if t == 0 {
+            self.in_shape
+        } else {
+            self.nodes[t - 1].out_shape
+        }
+    }
+
+    const fn push(&mut self, node: Node) -> TensorId {
+        self.nodes[self.len] = node;
+        self.len += 1;
+        self.len
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    const fn conv(
+        &mut self,
+        input: TensorId,
+        name: &'static str,
+        bn: Option<&'static str>,
+        relu: bool,
+        out_c: usize,
+        geom: (usize, usize, usize, usize, bool),
+        label: &'static str,
+        role: Role,
+    ) -> TensorId {
+        let s = self.shape(input);
+        let (k, stride, pad, out_pad, transposed) = geom;
+        let spec = ConvSpec {
+            transposed,
+            in_c: s.c,
+            out_c,
+            k,
+            stride,
+            pad,
+            out_pad,
+        };
+        let (h, w) = match spec.out_hw(s.h, s.w) {
+            Some(hw) => hw,
+            None => (0, 0),
+        };
+        self.push(Node {
+            op: Op::Conv {
+                name,
+                bn,
+                relu,
+                spec,
+            },
+            inputs: [input, 0],
+            n_inputs: 1,
+            out_shape: Shape::new(out_c, h, w),
+            label,
+            role,
+        })
+    }
+
+    const fn eca(&mut self, input: TensorId, name: &'static str) -> TensorId {
+        let s = self.shape(input);
+        self.push(Node {
+            op: Op::Eca {
+                name,
+                k: eca_kernel_size(s.c),
+            },
+            inputs: [input, 0],
+            n_inputs: 1,
+            out_shape: s,
+            label: name,
+            role: Role::Layer,
+        })
+    }
+
+    const fn add(&mut self, a: TensorId, b: TensorId, label: &'static str) -> TensorId {
+        let s = self.shape(a);
+        self.push(Node {
+            op: Op::Add,
+            inputs: [a, b],
+            n_inputs: 2,
+            out_shape: s,
+            label,
+            role: Role::Layer,
+        })
+    }
+}
+
+impl Graph {
+    /// Builds the graph for `spec`, checking that it is supported.
+    pub const fn new(spec: NetSpec) -> Result<Graph, SpecError> {
+        if !(spec.in_channels == 1 || spec.in_channels == 3 || spec.in_channels == 4) {
+            return Err(SpecError::InChannels {
+                found: spec.in_channels,
+            });
+        }
+        if spec.channels == 0 || spec.channels > 1024 {
+            return Err(SpecError::Channels {
+                found: spec.channels,
+            });
+        }
+        if spec.height == 0
+            || spec.width == 0
+            || spec.height % 4 != 0
+            || spec.width % 4 != 0
+            || spec.height > 4096
+            || spec.width > 4096
+        {
+            return Err(SpecError::Resolution {
+                height: spec.height,
+                width: spec.width,
+            });
+        }
+        let c = spec.channels;
+        let eca = matches!(spec.arch, Arch::EcaGraspNet);
+        let mut b = Builder {
+            nodes: [PLACEHOLDER; MAX_NODES],
+            len: 0,
+            in_shape: Shape::new(spec.in_channels, spec.height, spec.width),
+        };
+        let l = Role::Layer;
+        let e1 = b.conv(
+            0,
+            "conv1",
+            Some("bn1"),
+            true,
+            c,
+            (9, 1, 4, 0, false),
+            "bn1",
+            l,
+        );
+        let mut e2 = b.conv(
+            e1,
+            "conv2",
+            Some("bn2"),
+            true,
+            2 * c,
+            (4, 2, 1, 0, false),
+            "bn2",
+            l,
+        );
+        if eca {
+            e2 = b.eca(e2, "eca2");
+        }
+        let mut x = b.conv(
+            e2,
+            "conv3",
+            Some("bn3"),
+            true,
+            4 * c,
+            (4, 2, 1, 0, false),
+            "bn3",
+            l,
+        );
+        if eca {
+            x = b.eca(x, "eca3");
+        }
+        let mut r = 0;
+        while r < spec.arch.residual_blocks() {
+            let t = b.conv(
+                x,
+                RES_CONV1[r],
+                Some(RES_BN1[r]),
+                true,
+                4 * c,
+                (3, 1, 1, 0, false),
+                RES_BN1[r],
+                l,
+            );
+            let t = b.conv(
+                t,
+                RES_CONV2[r],
+                Some(RES_BN2[r]),
+                false,
+                4 * c,
+                (3, 1, 1, 0, false),
+                RES_BN2[r],
+                l,
+            );
+            x = b.add(t, x, RES_OUT[r]);
+            r += 1;
+        }
+        let d6 = if eca {
+            let d4 = b.conv(
+                x,
+                "conv4",
+                Some("bn4"),
+                true,
+                2 * c,
+                (4, 2, 1, 0, true),
+                "bn4",
+                l,
+            );
+            let d4 = b.eca(d4, "eca4");
+            let s5 = b.add(d4, e2, "skip5");
+            let d5 = b.conv(
+                s5,
+                "conv5",
+                Some("bn5"),
+                true,
+                c,
+                (4, 2, 1, 0, true),
+                "bn5",
+                l,
+            );
+            let d5 = b.eca(d5, "eca5");
+            let s6 = b.add(d5, e1, "skip6");
+            b.conv(
+                s6,
+                "conv6",
+                Some("bn6"),
+                true,
+                c,
+                (9, 1, 4, 0, true),
+                "bn6",
+                l,
+            )
+        } else {
+            let d4 = b.conv(
+                x,
+                "conv4",
+                Some("bn4"),
+                true,
+                2 * c,
+                (4, 2, 1, 1, true),
+                "bn4",
+                l,
+            );
+            let d5 = b.conv(
+                d4,
+                "conv5",
+                Some("bn5"),
+                true,
+                c,
+                (4, 2, 2, 1, true),
+                "bn5",
+                l,
+            );
+            b.conv(d5, "conv6", None, false, c, (9, 1, 4, 0, true), "conv6", l)
+        };
+        let head_geom = if eca {
+            (1, 1, 0, 0, false)
+        } else {
+            (2, 1, 0, 0, false)
+        };
+        let mut outputs = [0; 4];
+        let mut h = 0;
+        while h < 4 {
+            let head = Head::ALL[h];
+            outputs[h] = b.conv(
+                d6,
+                head.name(),
+                None,
+                false,
+                1,
+                head_geom,
+                head.name(),
+                Role::Head(head),
+            );
+            h += 1;
+        }
+        Ok(Graph {
+            spec,
+            nodes: b.nodes,
+            len: b.len,
+            outputs,
+        })
+    }
+
+    /// The spec the graph was built from.
+    pub const fn spec(&self) -> NetSpec {
+        self.spec
+    }
+
+    /// The nodes in execution order.
+    pub fn nodes(&self) -> &[Node] {
+        &self.nodes[..self.len]
+    }
+
+    /// Number of nodes.
+    pub const fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True for a graph without nodes (never, for a built graph).
+    pub const fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Node `i` (const-callable; panics when out of range, like indexing).
+    pub const fn node(&self, i: usize) -> &Node {
+        assert!(i < self.len);
+        &self.nodes[i]
+    }
+
+    /// Number of tensors (input plus one per node).
+    pub const fn tensor_count(&self) -> usize {
+        self.len + 1
+    }
+
+    /// Shape of tensor `t`.
+    pub const fn shape(&self, t: TensorId) -> Shape {
+        if t == 0 {
+            Shape::new(self.spec.in_channels, self.spec.height, self.spec.width)
+        } else {
+            self.nodes[t - 1].out_shape
+        }
+    }
+
+    /// The input tensor's shape.
+    pub const fn input_shape(&self) -> Shape {
+        self.shape(0)
+    }
+
+    /// The four output tensors, in [`Head::ALL`] order.
+    pub const fn outputs(&self) -> [TensorId; 4] {
+        self.outputs
+    }
+
+    /// Shape of each output map (all four are `1 x H x W`).
+    pub const fn output_shape(&self) -> Shape {
+        self.shape(self.outputs[0])
+    }
+
+    /// The node that writes tensor `t` (`None` for the input).
+    pub const fn producer(&self, t: TensorId) -> Option<&Node> {
+        if t == 0 || t > self.len {
+            None
+        } else {
+            Some(&self.nodes[t - 1])
+        }
+    }
+
+    /// Index of the last node that reads tensor `t`; `None` when nothing reads it (outputs).
+    pub const fn last_use(&self, t: TensorId) -> Option<usize> {
+        let mut i = self.len;
+        while i > 0 {
+            i -= 1;
+            let n = &self.nodes[i];
+            let mut j = 0;
+            while j < n.n_inputs {
+                if n.inputs[j] == t {
+                    return Some(i);
+                }
+                j += 1;
+            }
+        }
+        None
+    }
+
+    /// The tensor labelled `label` (see [`Node::label`]).
+    pub fn tensor_by_label(&self, label: &str) -> Option<TensorId> {
+        self.nodes()
+            .iter()
+            .position(|n| n.label == label)
+            .map(|i| i + 1)
+    }
+
+    /// Multiply-accumulates of one frame (convolutions only; ECA and additions are negligible).
+    pub const fn macs(&self) -> u64 {
+        let mut total = 0;
+        let mut i = 0;
+        while i < self.len {
+            total += self.node_macs(i);
+            i += 1;
+        }
+        total
+    }
+
+    /// Multiply-accumulates of node `i` (0 for ECA and additions).
+    pub const fn node_macs(&self, i: usize) -> u64 {
+        let n = &self.nodes[i];
+        match n.op {
+            Op::Conv { spec, .. } => {
+                let s = self.shape(n.inputs[0]);
+                spec.macs(s.h, s.w, n.out_shape.h, n.out_shape.w)
+            }
+            _ => 0,
+        }
+    }
+
+    /// Visits every state-dict tensor the graph expects, with its PyTorch shape (scalars as
+    /// an empty shape), in execution order. `num_batches_tracked` (int64) is included.
+    pub fn for_each_param(&self, mut f: impl FnMut(Param<'_>)) {
+        for n in self.nodes() {
+            match n.op {
+                Op::Conv { name, bn, spec, .. } => {
+                    let ws = spec.weight_shape();
+                    f(Param::new(name, "weight", &ws, ParamKind::F32));
+                    f(Param::new(name, "bias", &[spec.out_c], ParamKind::F32));
+                    if let Some(bn) = bn {
+                        for field in ["weight", "bias", "running_mean", "running_var"] {
+                            f(Param::new(bn, field, &[spec.out_c], ParamKind::F32));
+                        }
+                        f(Param::new(
+                            bn,
+                            "num_batches_tracked",
+                            &[],
+                            ParamKind::Counter,
+                        ));
+                    }
+                }
+                Op::Eca { name, k } => {
+                    f(Param::new(name, "conv.weight", &[1, 1, k], ParamKind::F32))
+                }
+                Op::Add => {}
+            }
+        }
+    }
+
+    /// Number of trainable parameters (BatchNorm running statistics excluded), as PyTorch's
+    /// `sum(p.numel() for p in model.parameters())` counts them.
+    pub fn param_count(&self) -> usize {
+        let mut total = 0;
+        self.for_each_param(|p| {
+            if p.trainable() {
+                total += p.numel();
+            }
+        });
+        total
+    }
+}
+
+/// The element type of a state-dict entry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamKind {
+    /// A float32 tensor.
+    F32,
+    /// BatchNorm's `num_batches_tracked` (an int64 scalar, ignored at inference).
+    Counter,
+}
+
+/// One expected state-dict entry: `prefix.field` with its shape.
+#[derive(Clone, Copy, Debug)]
+pub struct Param<'a> {
+    /// Module prefix (`res1.bn2`).
+    pub prefix: &'static str,
+    /// Field (`weight`, `running_var`, `conv.weight`).
+    pub field: &'static str,
+    /// PyTorch shape.
+    pub shape: &'a [usize],
+    /// Element type.
+    pub kind: ParamKind,
+}
+
+impl<'a> Param<'a> {
+    fn new(prefix: &'static str, field: &'static str, shape: &'a [usize], kind: ParamKind) -> Self {
+        Param {
+            prefix,
+            field,
+            shape,
+            kind,
+        }
+    }
+
+    /// Number of elements.
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// True for entries PyTorch counts as parameters (not running statistics or counters).
+    pub fn trainable(&self) -> bool {
+        self.kind == ParamKind::F32 && !self.field.starts_with("running_")
+    }
+
+    /// Writes the full key (`res1.bn2.running_var`) into `out` (host convenience).
+    #[cfg(feature = "std")]
+    pub fn key(&self) -> std::string::String {
+        std::format!("{}.{}", self.prefix, self.field)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eca_kernel_sizes() {
+        assert_eq!(eca_kernel_size(16), 3);
+        assert_eq!(eca_kernel_size(32), 3);
+        assert_eq!(eca_kernel_size(64), 3);
+        assert_eq!(eca_kernel_size(128), 5);
+        assert_eq!(eca_kernel_size(8), 3); // t = int(2) = 2 -> 3
+        assert_eq!(eca_kernel_size(2), 1); // t = int(1) = 1 -> 1
+        assert_eq!(eca_kernel_size(1), 1); // t = int(0.5) = 0 -> 1
+        assert_eq!(eca_kernel_size(512), 5); // t = int(5) = 5 -> 5
+        assert_eq!(eca_kernel_size(2048), 7); // t = int(6) = 6 -> 7
+                                              // against the float formula for every C up to 4096
+        for c in 1..4096usize {
+            let t = (((c as f64).log2() + 1.0) / 2.0).abs() as usize;
+            let k = if t % 2 == 1 { t } else { t + 1 };
+            assert_eq!(eca_kernel_size(c), k, "C = {c}");
+        }
+    }
+
+    #[test]
+    fn sizes_match_design() {
+        let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224)).unwrap();
+        assert_eq!(g.param_count(), 1_604_914);
+        assert_eq!(g.len(), 28);
+        let g16 = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224)).unwrap();
+        assert_eq!(g16.param_count(), 404_896);
+        assert!(
+            (g16.macs() as f64 / 1e9 - 2.64).abs() < 0.01,
+            "{}",
+            g16.macs()
+        );
+        let g112 = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 112, 112)).unwrap();
+        assert!((g112.macs() as f64 / 1e9 - 0.66).abs() < 0.01);
+        assert!((g.macs() as f64 / 1e9 - 10.03).abs() < 0.01);
+        let gr = Graph::new(NetSpec::new(Arch::GrConvNet3, 4, 16, 224, 224)).unwrap();
+        assert_eq!(gr.param_count(), 479_156);
+        assert_eq!(gr.len(), 25);
+        let mut keys = 0;
+        gr.for_each_param(|_| keys += 1);
+        assert_eq!(keys, 115);
+        let mut keys = 0;
+        g.for_each_param(|_| keys += 1);
+        assert_eq!(keys, 110);
+    }
+
+    #[test]
+    fn shapes() {
+        let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224)).unwrap();
+        let at = |l: &str| g.shape(g.tensor_by_label(l).unwrap());
+        assert_eq!(at("bn1"), Shape::new(32, 224, 224));
+        assert_eq!(at("eca2"), Shape::new(64, 112, 112));
+        assert_eq!(at("eca3"), Shape::new(128, 56, 56));
+        assert_eq!(at("res4"), Shape::new(128, 56, 56));
+        assert_eq!(at("eca4"), Shape::new(64, 112, 112));
+        assert_eq!(at("eca5"), Shape::new(32, 224, 224));
+        assert_eq!(at("bn6"), Shape::new(32, 224, 224));
+        assert_eq!(g.output_shape(), Shape::new(1, 224, 224));
+        let gr = Graph::new(NetSpec::new(Arch::GrConvNet3, 4, 16, 224, 224)).unwrap();
+        let at = |l: &str| gr.shape(gr.tensor_by_label(l).unwrap());
+        assert_eq!(at("bn4"), Shape::new(32, 113, 113));
+        assert_eq!(at("bn5"), Shape::new(16, 225, 225));
+        assert_eq!(at("conv6"), Shape::new(16, 225, 225));
+        assert_eq!(gr.output_shape(), Shape::new(1, 224, 224));
+        // skips read e1 / e2
+        let s6 = g.tensor_by_label("skip6").unwrap();
+        assert_eq!(g.producer(s6).unwrap().inputs()[1], 1);
+        assert_eq!(g.last_use(1), Some(s6 - 1));
+    }
+
+    #[test]
+    fn rejects_bad_specs() {
+        assert_eq!(
+            Graph::new(NetSpec::new(Arch::EcaGraspNet, 2, 32, 224, 224)).unwrap_err(),
+            SpecError::InChannels { found: 2 }
+        );
+        assert!(Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 222, 224)).is_err());
+        assert!(Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 0, 224, 224)).is_err());
+        for h in [4usize, 8, 12, 64, 100] {
+            let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 1, 8, h, 2 * h)).unwrap();
+            assert_eq!(g.output_shape(), Shape::new(1, h, 2 * h));
+            let g = Graph::new(NetSpec::new(Arch::GrConvNet3, 3, 8, h, h)).unwrap();
+            assert_eq!(g.output_shape(), Shape::new(1, h, h));
+        }
+    }
+
+    const _CONST_BUILD: Graph = match Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 112, 112)) {
+        Ok(g) => g,
+        Err(_) => panic!("spec"),
+    };
+}

@@ -1,0 +1,14 @@
+//! `eca-grasp`: a `no_std`, heap-free int8 runtime for ECA-GraspNet and GR-ConvNet grasp
+//! detection on microcontrollers, with an f32 reference of the same graph on the host.
+//!
+//! ```
+//! use eca_grasp::graph::{Arch, Graph, NetSpec};
+//! let g = Graph::new(NetSpec::new(Arch::GrConvNet3, 4, 16, 224, 224))?;
+//! assert_eq!(g.output_shape().h, 224);
+//! # Ok::<(), eca_grasp::graph::SpecError>(())
+//! ```
+#![cfg_attr(not(any(test, feature = "std")), no_std)]
+#![deny(missing_docs)]
+#![forbid(unsafe_code)]
+
+pub mod graph;
