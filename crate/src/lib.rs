@@ -11,4 +11,13 @@
 #![deny(missing_docs)]
 #![forbid(unsafe_code)]
 
+pub mod arena;
+pub mod blob;
+#[cfg(feature = "std")]
+pub mod float_ref;
+pub mod grasp;
 pub mod graph;
+pub mod kernels;
+pub mod metric;
+pub mod plan;
+pub mod quant;

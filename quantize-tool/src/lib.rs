@@ -1,1 +1,12 @@
+//! Host side of the project: state-dict loading, Cornell I/O, calibration, quantization,
+//! evaluation and detection. `main.rs` is a thin CLI over this library.
+#![forbid(unsafe_code)]
+#![deny(missing_docs)]
 
+pub mod calibrate;
+pub mod cli;
+pub mod cornell;
+pub mod eval;
+pub mod fsutil;
+pub mod progress;
+pub mod weights;

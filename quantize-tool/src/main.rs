@@ -1,1 +1,16 @@
-fn main() {}
+//! `quantize`: PyTorch safetensors in, int8 blob out; float/int8 evaluation and detection.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let cli = quantize_tool::cli::Cli::parse();
+    match quantize_tool::cli::run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

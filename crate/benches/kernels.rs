@@ -1,0 +1,235 @@
+//! Kernel benchmarks: the optimized backend against the reference and against microflow 0.1
+//! on the same layer, plus graph-shaped layers.
+//!
+//! `cargo bench -p eca-grasp --bench kernels` (criterion). After criterion's report, a short
+//! summary prints median times and ratios measured with the same inputs.
+
+#[path = "../tests/kernels_common/mod.rs"]
+mod kernels_common;
+
+use std::time::{Duration, Instant};
+
+use core::array;
+use criterion::{black_box, criterion_group, Criterion, Throughput};
+use eca_grasp::graph::{ConvSpec, Shape};
+use eca_grasp::kernels::{Backend, Optimized, Reference};
+use kernels_common::{ConvProblem, QuantizedConv, Rng};
+use microflow::activation::FusedActivation;
+use microflow::buffer::Buffer2D;
+use microflow::ops::{conv_2d, Conv2DOptions};
+use microflow::tensor::{Tensor4D, TensorViewPadding};
+
+/// The microflow comparison layer: 3x3, 64 -> 64, stride 1, SAME, at 28 x 28.
+const H: usize = 28;
+const C: usize = 64;
+
+fn layer_3x3() -> QuantizedConv {
+    let spec = ConvSpec {
+        transposed: false,
+        in_c: C,
+        out_c: C,
+        k: 3,
+        stride: 1,
+        pad: 1,
+        out_pad: 0,
+    };
+    QuantizedConv::random(spec, Shape::new(C, H, H), 7, true)
+}
+
+type MfInput = Tensor4D<i8, 1, H, H, C, 1>;
+type MfFilters = Tensor4D<i8, C, 3, 3, C, C>;
+type MfConstants = (Buffer2D<f32, C, 1>, Buffer2D<f32, C, 1>);
+
+/// The layer in microflow's types (as its `model!` macro would emit them).
+fn microflow_layer(q: &QuantizedConv) -> (MfInput, Box<MfFilters>, MfConstants) {
+    let p = &q.problem;
+    let input = Tensor4D::new(
+        [Buffer2D::from_fn(|i, j| array::from_fn(|c| p.input[(i * H + j) * C + c]))],
+        [q.in_q.scale],
+        [q.in_q.zero_point as i8],
+    );
+    let filters = Box::new(Tensor4D::new(
+        array::from_fn(|o| {
+            Buffer2D::from_fn(|ky, kx| array::from_fn(|c| p.weights[((o * 3 + ky) * 3 + kx) * C + c]))
+        }),
+        array::from_fn(|o| q.w_scale[o]),
+        [0; C],
+    ));
+    let constants = (
+        Buffer2D::from_fn(|o, _| (q.in_q.scale * q.w_scale[o]) / q.out_q.scale * q.bias_q[o] as f32),
+        Buffer2D::from_fn(|o, _| q.in_q.scale * q.w_scale[o] / q.out_q.scale),
+    );
+    (input, filters, constants)
+}
+
+fn run_microflow(q: &QuantizedConv, input: &MfInput, filters: &MfFilters, k: &MfConstants) -> i8 {
+    let input = Tensor4D::new(input.buffer, input.scale, input.zero_point);
+    let out: Tensor4D<i8, 1, H, H, C, 1> = conv_2d(
+        input,
+        filters,
+        [q.out_q.scale],
+        [q.out_q.zero_point as i8],
+        Conv2DOptions {
+            fused_activation: FusedActivation::Relu,
+            view_padding: TensorViewPadding::Same,
+            strides: (1, 1),
+        },
+        (k.0, k.1),
+    );
+    out.buffer[0][(0, 0)][0]
+}
+
+/// Graph-shaped layers (ECA-GraspNet C = 32 shapes at a reduced resolution).
+fn graph_layers() -> Vec<(&'static str, ConvProblem)> {
+    let mut rng = Rng::new(3);
+    let mk = |name, transposed, in_c, out_c, k, stride, pad, hw: usize, rng: &mut Rng| {
+        let spec = ConvSpec {
+            transposed,
+            in_c,
+            out_c,
+            k,
+            stride,
+            pad,
+            out_pad: 0,
+        };
+        (
+            name,
+            ConvProblem::random(spec, Shape::new(in_c, hw, hw), rng, 2, true).unwrap(),
+        )
+    };
+    vec![
+        mk("conv1 9x9 4->32 @56", false, 4, 32, 9, 1, 4, 56, &mut rng),
+        mk("conv2 4x4s2 32->64 @56", false, 32, 64, 4, 2, 1, 56, &mut rng),
+        mk("res 3x3 128->128 @28", false, 128, 128, 3, 1, 1, 28, &mut rng),
+        mk("conv4 convT 4x4s2 128->64 @28", true, 128, 64, 4, 2, 1, 28, &mut rng),
+        mk("conv6 convT 9x9 32->32 @56", true, 32, 32, 9, 1, 4, 56, &mut rng),
+    ]
+}
+
+fn macs(p: &ConvProblem) -> u64 {
+    let g = p.geometry;
+    g.spec.macs(g.input.h, g.input.w, g.output.h, g.output.w)
+}
+
+fn single_thread<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
+fn benches(c: &mut Criterion) {
+    let q = layer_3x3();
+    let p = q.problem.params();
+    let mut out = q.problem.output_buffer();
+    let (mf_in, mf_filters, mf_k) = microflow_layer(&q);
+    let mut g = c.benchmark_group("conv3x3_64_28");
+    g.throughput(Throughput::Elements(macs(&q.problem)));
+    g.bench_function("optimized (2 threads)", |b| {
+        b.iter(|| Optimized::conv(&p, black_box(&q.problem.input), &mut out).unwrap())
+    });
+    g.bench_function("optimized (1 thread)", |b| {
+        single_thread(|| b.iter(|| Optimized::conv(&p, black_box(&q.problem.input), &mut out).unwrap()))
+    });
+    g.bench_function("reference", |b| {
+        b.iter(|| Reference::conv(&p, black_box(&q.problem.input), &mut out).unwrap())
+    });
+    g.bench_function("microflow", |b| {
+        b.iter(|| run_microflow(&q, black_box(&mf_in), &mf_filters, &mf_k))
+    });
+    g.finish();
+    let mut g = c.benchmark_group("graph_layers");
+    for (name, prob) in graph_layers() {
+        let p = prob.params();
+        let mut out = prob.output_buffer();
+        g.throughput(Throughput::Elements(macs(&prob)));
+        g.bench_function(name, |b| {
+            b.iter(|| Optimized::conv(&p, black_box(&prob.input), &mut out).unwrap())
+        });
+    }
+    g.finish();
+}
+
+/// Median wall time of `f` over `n` runs after one warm-up.
+fn median(n: usize, mut f: impl FnMut()) -> Duration {
+    f();
+    let mut t: Vec<Duration> = (0..n)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed()
+        })
+        .collect();
+    t.sort();
+    t[n / 2]
+}
+
+fn summary() {
+    let q = layer_3x3();
+    let p = q.problem.params();
+    let mut out = q.problem.output_buffer();
+    let (mf_in, mf_filters, mf_k) = microflow_layer(&q);
+    let n = 21;
+    let opt2 = median(n, || Optimized::conv(&p, &q.problem.input, &mut out).unwrap());
+    let opt1 = single_thread(|| median(n, || Optimized::conv(&p, &q.problem.input, &mut out).unwrap()));
+    let reference = median(5, || Reference::conv(&p, &q.problem.input, &mut out).unwrap());
+    let mf = median(5, || {
+        black_box(run_microflow(&q, &mf_in, &mf_filters, &mf_k));
+    });
+    let gmacs = |d: Duration| macs(&q.problem) as f64 / d.as_secs_f64() / 1e9;
+    println!("\nsummary, conv 3x3 64->64 @28x28 ({} MMAC), median:", macs(&q.problem) / 1_000_000);
+    for (name, d) in [
+        ("optimized, 2 threads", opt2),
+        ("optimized, 1 thread", opt1),
+        ("reference", reference),
+        ("microflow 0.1.3", mf),
+    ] {
+        println!("  {name:<22} {:>9.3} ms  {:>6.2} GMAC/s", d.as_secs_f64() * 1e3, gmacs(d));
+    }
+    println!(
+        "  microflow / optimized: {:.1}x (1 thread), {:.1}x (2 threads); reference / optimized (1 thread): {:.1}x",
+        mf.as_secs_f64() / opt1.as_secs_f64(),
+        mf.as_secs_f64() / opt2.as_secs_f64(),
+        reference.as_secs_f64() / opt1.as_secs_f64()
+    );
+    for (name, prob) in graph_layers() {
+        let p = prob.params();
+        let mut out = prob.output_buffer();
+        let d = median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap());
+        let d1 = single_thread(|| median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap()));
+        println!(
+            "  {name:<32} {:>8.3} ms ({:.2} GMAC/s), 1 thread {:>8.3} ms ({:.2} GMAC/s)",
+            d.as_secs_f64() * 1e3,
+            macs(&prob) as f64 / d.as_secs_f64() / 1e9,
+            d1.as_secs_f64() * 1e3,
+            macs(&prob) as f64 / d1.as_secs_f64() / 1e9
+        );
+    }
+}
+
+criterion_group! {
+    name = group;
+    config = Criterion::default()
+        .sample_size(20)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(2));
+    targets = benches
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; `cargo test --benches` does not: then only check that
+    // the benchmarked kernels agree, quickly.
+    if std::env::args().any(|a| a == "--bench") {
+        group();
+        Criterion::default().configure_from_args().final_summary();
+        summary();
+    } else {
+        let q = layer_3x3();
+        let (mut a, mut b) = (q.problem.output_buffer(), q.problem.output_buffer());
+        Optimized::conv(&q.problem.params(), &q.problem.input, &mut a).unwrap();
+        Reference::conv(&q.problem.params(), &q.problem.input, &mut b).unwrap();
+        assert_eq!(a, b);
+        println!("kernels bench: smoke check passed (run `cargo bench` to measure)");
+    }
+}

@@ -1,0 +1,415 @@
+//! Why a byte slice is not a valid model blob.
+
+use super::LayerOp;
+use crate::graph::SpecError;
+use core::fmt;
+
+/// Why [`Model::from_bytes`](super::Model::from_bytes) (or the writer) rejected a blob.
+///
+/// `node` is a graph node index, `section` a section index inside its record (see the
+/// format tables in [the module docs](super)), `tensor` a graph tensor index, offsets are
+/// absolute byte offsets in the file.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum BlobError {
+    /// The slice ends before the blob does (a short read, not corruption): the header up to
+    /// the field being read, or the whole `total_len` the header declares.
+    Truncated {
+        /// Bytes needed.
+        need: usize,
+        /// Bytes given.
+        have: usize,
+    },
+    /// The slice does not start with [`MAGIC`](super::MAGIC) (fewer than 8 bytes: padded with 0).
+    BadMagic {
+        /// The first eight bytes found.
+        found: [u8; 8],
+    },
+    /// The blob has another format version.
+    UnsupportedVersion {
+        /// Version in the blob.
+        found: u16,
+        /// The version this reader reads.
+        expected: u16,
+    },
+    /// The declared total length cannot hold the header, tables and metadata (plus CRC).
+    DeclaredLengthTooSmall {
+        /// `total_len` from the header.
+        declared: u32,
+        /// The least length the header implies.
+        min: u64,
+    },
+    /// The slice is longer than the declared total length.
+    TrailingBytes {
+        /// `total_len` from the header.
+        declared: usize,
+        /// Bytes given.
+        have: usize,
+    },
+    /// The CRC trailer does not match the bytes before it.
+    CrcMismatch {
+        /// CRC stored in the trailer.
+        stored: u32,
+        /// CRC computed over `bytes[..total_len - 4]`.
+        computed: u32,
+    },
+    /// A reserved, padding or unused byte is not zero.
+    ReservedNonZero {
+        /// Offset of the first such byte (of the field holding it).
+        offset: usize,
+    },
+    /// The architecture code is not one of [`Arch::code`](crate::graph::Arch::code).
+    UnknownArch {
+        /// Code found.
+        code: u8,
+    },
+    /// The header's spec is not a supported graph.
+    Spec(SpecError),
+    /// The header's node count differs from the graph's.
+    NodeCount {
+        /// Count in the header.
+        found: usize,
+        /// Count of the graph built from the header's spec.
+        expected: usize,
+    },
+    /// The metadata is not UTF-8.
+    MetadataNotUtf8 {
+        /// Length of the valid UTF-8 prefix.
+        valid_up_to: usize,
+    },
+    /// A tensor's scale is not finite and positive.
+    BadScale {
+        /// Tensor.
+        tensor: usize,
+        /// Scale found.
+        scale: f32,
+    },
+    /// A tensor's zero point is outside [-128, 127].
+    BadZeroPoint {
+        /// Tensor.
+        tensor: usize,
+        /// Zero point found.
+        found: i32,
+    },
+    /// A record's op code is none of [`LayerOp`]'s.
+    UnknownOp {
+        /// Node.
+        node: usize,
+        /// Code found.
+        code: u8,
+    },
+    /// A record's op differs from the graph node's.
+    OpMismatch {
+        /// Node.
+        node: usize,
+        /// Op in the record.
+        found: LayerOp,
+        /// Op the graph node needs.
+        expected: LayerOp,
+    },
+    /// A record's geometry, inputs or ReLU flag differ from the graph node's.
+    LayerMismatch {
+        /// Node.
+        node: usize,
+        /// The field (`in_c`, `out_c`, `k`, `stride`, `pad`, `out_pad`, `input0`, `input1`, `relu`).
+        field: &'static str,
+        /// Value in the record.
+        found: u32,
+        /// Value the graph implies.
+        expected: u32,
+    },
+    /// A record has too few or too many scalars for its op.
+    ScalarCount {
+        /// Node.
+        node: usize,
+        /// Count found.
+        found: usize,
+        /// Least count allowed.
+        min: usize,
+        /// Largest count allowed.
+        max: usize,
+    },
+    /// A record has another number of sections than its op needs.
+    SectionCount {
+        /// Node.
+        node: usize,
+        /// Count found.
+        found: usize,
+        /// Count the op needs.
+        expected: usize,
+    },
+    /// An Add scalar is out of range (a multiplier < 0 or a shift outside [-31, 31]).
+    BadScalar {
+        /// Node.
+        node: usize,
+        /// Scalar index.
+        index: usize,
+        /// Value found.
+        found: i32,
+    },
+    /// A conv's activation range is not an int8 range with min <= max.
+    ActivationRange {
+        /// Node.
+        node: usize,
+        /// act_min found.
+        min: i32,
+        /// act_max found.
+        max: i32,
+    },
+    /// A conv with fused ReLU clamps below its output zero point (it would pass negatives).
+    ReluFloor {
+        /// Node.
+        node: usize,
+        /// act_min found.
+        act_min: i32,
+        /// The output tensor's zero point.
+        zero_point: i32,
+    },
+    /// A section does not start at a multiple of 16.
+    SectionMisaligned {
+        /// Node.
+        node: usize,
+        /// Section.
+        section: usize,
+        /// Offset found.
+        offset: u32,
+    },
+    /// A section's length differs from what the graph implies.
+    SectionLength {
+        /// Node.
+        node: usize,
+        /// Section.
+        section: usize,
+        /// Length found.
+        found: u32,
+        /// Length the graph implies.
+        expected: u64,
+    },
+    /// A section does not lie inside the data region `[start, end)`.
+    SectionOutOfBounds {
+        /// Node.
+        node: usize,
+        /// Section.
+        section: usize,
+        /// Section offset.
+        offset: u32,
+        /// Section length.
+        len: u32,
+        /// Start of the data region.
+        start: usize,
+        /// End of the data region (the CRC trailer's offset).
+        end: usize,
+    },
+    /// Two sections share bytes.
+    SectionOverlap {
+        /// Node of the later section.
+        node: usize,
+        /// The later section.
+        section: usize,
+        /// Node of the earlier section it overlaps.
+        other_node: usize,
+        /// The earlier section.
+        other_section: usize,
+    },
+    /// A conv requantization multiplier is neither 0 nor in [2^30, 2^31).
+    BadMultiplier {
+        /// Node.
+        node: usize,
+        /// Output channel.
+        channel: usize,
+        /// Value found.
+        found: i32,
+    },
+    /// A conv requantization shift is outside [-31, 30].
+    BadShift {
+        /// Node.
+        node: usize,
+        /// Output channel.
+        channel: usize,
+        /// Value found.
+        found: i32,
+    },
+    /// A conv weight is -128 (weights are symmetric, [-127, 127]).
+    BadWeight {
+        /// Node.
+        node: usize,
+        /// Index in the OHWI weight array.
+        index: usize,
+    },
+    /// The writer was given inconsistent input (only [`write_blob`](super::write_blob)).
+    WriterInput {
+        /// What is inconsistent.
+        what: &'static str,
+        /// Count / size given.
+        found: usize,
+        /// Count / size expected (or the limit).
+        expected: usize,
+    },
+}
+
+impl From<SpecError> for BlobError {
+    fn from(e: SpecError) -> Self {
+        BlobError::Spec(e)
+    }
+}
+
+impl fmt::Display for BlobError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        use BlobError::*;
+        match *self {
+            Truncated { need, have } => {
+                write!(f, "blob truncated: need {need} bytes, have {have}")
+            }
+            BadMagic { found } => write!(f, "not a model blob: magic {found:02x?}, expected \"ECAGRASP\""),
+            UnsupportedVersion { found, expected } => {
+                write!(f, "unsupported blob format version {found}, expected {expected}")
+            }
+            DeclaredLengthTooSmall { declared, min } => write!(
+                f,
+                "declared blob length {declared} too small, the header implies at least {min}"
+            ),
+            TrailingBytes { declared, have } => write!(
+                f,
+                "{} bytes after the blob's declared length {declared} (slice of {have})",
+                have.saturating_sub(declared)
+            ),
+            CrcMismatch { stored, computed } => write!(
+                f,
+                "CRC mismatch: trailer holds {stored:#010x}, bytes give {computed:#010x}"
+            ),
+            ReservedNonZero { offset } => {
+                write!(f, "reserved / padding byte at offset {offset} is not zero")
+            }
+            UnknownArch { code } => write!(f, "unknown architecture code {code}"),
+            Spec(e) => write!(f, "blob header: {e}"),
+            NodeCount { found, expected } => write!(
+                f,
+                "blob has {found} layer records, the graph has {expected} nodes"
+            ),
+            MetadataNotUtf8 { valid_up_to } => write!(
+                f,
+                "metadata is not UTF-8 (valid up to byte {valid_up_to})"
+            ),
+            BadScale { tensor, scale } => write!(
+                f,
+                "tensor {tensor}: scale {scale} is not finite and positive"
+            ),
+            BadZeroPoint { tensor, found } => write!(
+                f,
+                "tensor {tensor}: zero point {found} outside [-128, 127]"
+            ),
+            UnknownOp { node, code } => write!(f, "node {node}: unknown op code {code}"),
+            OpMismatch {
+                node,
+                found,
+                expected,
+            } => write!(f, "node {node}: record is {found}, the graph has {expected}"),
+            LayerMismatch {
+                node,
+                field,
+                found,
+                expected,
+            } => write!(
+                f,
+                "node {node}: record has {field} = {found}, the graph has {expected}"
+            ),
+            ScalarCount {
+                node,
+                found,
+                min,
+                max,
+            } => write!(
+                f,
+                "node {node}: {found} scalars, expected {min} to {max}"
+            ),
+            SectionCount {
+                node,
+                found,
+                expected,
+            } => write!(f, "node {node}: {found} sections, expected {expected}"),
+            BadScalar { node, index, found } => write!(
+                f,
+                "node {node}: scalar {index} = {found} out of range"
+            ),
+            ActivationRange { node, min, max } => write!(
+                f,
+                "node {node}: activation range [{min}, {max}] is not an int8 range"
+            ),
+            ReluFloor {
+                node,
+                act_min,
+                zero_point,
+            } => write!(
+                f,
+                "node {node}: ReLU conv clamps at {act_min}, below its output zero point {zero_point}"
+            ),
+            SectionMisaligned {
+                node,
+                section,
+                offset,
+            } => write!(
+                f,
+                "node {node} section {section}: offset {offset} not a multiple of 16"
+            ),
+            SectionLength {
+                node,
+                section,
+                found,
+                expected,
+            } => write!(
+                f,
+                "node {node} section {section}: {found} bytes, expected {expected}"
+            ),
+            SectionOutOfBounds {
+                node,
+                section,
+                offset,
+                len,
+                start,
+                end,
+            } => write!(
+                f,
+                "node {node} section {section}: bytes {offset}+{len} outside the data region {start}..{end}"
+            ),
+            SectionOverlap {
+                node,
+                section,
+                other_node,
+                other_section,
+            } => write!(
+                f,
+                "node {node} section {section} overlaps node {other_node} section {other_section}"
+            ),
+            BadMultiplier {
+                node,
+                channel,
+                found,
+            } => write!(
+                f,
+                "node {node} channel {channel}: multiplier {found} is neither 0 nor in [2^30, 2^31)"
+            ),
+            BadShift {
+                node,
+                channel,
+                found,
+            } => write!(
+                f,
+                "node {node} channel {channel}: shift {found} outside [-31, 30]"
+            ),
+            BadWeight { node, index } => write!(
+                f,
+                "node {node}: weight {index} is -128, weights must be in [-127, 127]"
+            ),
+            WriterInput {
+                what,
+                found,
+                expected,
+            } => write!(f, "writer input: {what} is {found}, expected {expected}"),
+        }
+    }
+}
+
+/// The [`BlobError::Spec`] message already includes the [`SpecError`]'s, so no `source` is
+/// reported (error-chain printers would repeat it).
+impl core::error::Error for BlobError {}

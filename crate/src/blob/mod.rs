@@ -1,0 +1,352 @@
+//! The versioned model-blob format, read zero-copy (e.g. straight from flash).
+//!
+//! A blob holds everything the int8 runtime needs besides the graph itself: which graph
+//! ([`NetSpec`]), one activation quantization entry per graph tensor, and one layer record
+//! per graph node with its int8 weights and fixed-point parameters. The architecture is *not*
+//! stored; it is rebuilt from the header with [`Graph::new`](crate::graph::Graph::new) and every
+//! record is checked against it.
+//!
+//! [`Model::from_bytes`] validates the whole blob up front (lengths, magic, version, CRC,
+//! spec, every record against the graph, section bounds / overlap / alignment / exact length,
+//! every scalar and per-channel parameter range); after that no accessor can fail or panic.
+//! With the `std` feature, [`write_blob`] produces exactly what the reader accepts.
+//!
+//! ```
+//! use eca_grasp::blob::{write_blob, LayerParams, LayerRecord, Model, TensorQuant};
+//! use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+//!
+//! let spec = NetSpec::new(Arch::GrConvNet3, 1, 4, 16, 16);
+//! let graph = Graph::new(spec)?;
+//! // A do-nothing model: zero weights, unit requantization.
+//! let records: Vec<LayerRecord> = graph.nodes().iter().map(|n| match n.op {
+//!     Op::Conv { spec, .. } => LayerRecord::conv(
+//!         &spec,
+//!         &vec![0; spec.weight_len()],
+//!         &vec![0; spec.out_c],
+//!         &vec![1 << 30; spec.out_c],
+//!         &vec![0; spec.out_c],
+//!         -128,
+//!         127,
+//!     ),
+//!     Op::Eca { k, .. } => LayerRecord::eca(&vec![0; k], &[0; 256], &[]),
+//!     Op::Add => LayerRecord::add(&[20, 1 << 30, 0, 1 << 30, 0, 1 << 30, 0]),
+//! }).collect();
+//! let quants = vec![TensorQuant { scale: 0.05, zero_point: -128 }; graph.tensor_count()];
+//! let bytes = write_blob(spec, &quants, &records, "example")?;
+//!
+//! let model = Model::from_bytes(&bytes)?;
+//! assert_eq!(model.metadata(), "example");
+//! match model.layer(0).unwrap().params() {
+//!     LayerParams::Conv(c) => assert_eq!(c.weights.len(), 4 * 1 * 9 * 9),
+//!     _ => unreachable!(),
+//! }
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
+//! # Format, version 1
+//!
+//! All integers are little-endian; offsets are absolute byte offsets from the start of the
+//! file. `n` is the graph's node count, so there are `n + 1` tensors. `align16(x)` rounds up
+//! to a multiple of 16.
+//!
+//! ## File layout
+//!
+//! | offset | length | content |
+//! |---|---|---|
+//! | 0 | 32 | header (below) |
+//! | 32 | `8 (n + 1)` | tensor-quant table: one entry per tensor, tensor 0 = input, tensor `i + 1` = output of node `i` |
+//! | `align16(32 + 8 (n + 1))` =: `L` | `80 n` | layer table: one record per node, in graph order |
+//! | `L + 80 n` =: `M` | `m` | metadata: free-form UTF-8 (source weights, calibration, ...), `m` may be 0 |
+//! | `align16(M + m)` =: `D` | ... | data region: the layer sections, each at a 16-aligned offset, in any order, not overlapping |
+//! | `total_len - 4` | 4 | CRC trailer |
+//!
+//! The padding bytes between the tensor-quant table and `L`, and between `M + m` and `D`,
+//! must be zero. Gaps between sections are allowed (their content is covered by the CRC but
+//! not otherwise checked).
+//!
+//! ## Header (32 bytes)
+//!
+//! | offset | size | type | field |
+//! |---|---|---|---|
+//! | 0 | 8 | `[u8; 8]` | magic [`MAGIC`] = `b"ECAGRASP"` |
+//! | 8 | 2 | `u16` | format version, [`FORMAT_VERSION`] = 1 |
+//! | 10 | 1 | `u8` | architecture, [`Arch::code`](crate::graph::Arch::code) (1 = eca-graspnet, 2 = grconvnet3) |
+//! | 11 | 1 | `u8` | reserved, 0 |
+//! | 12 | 4 | `u32` | `total_len`: length of the whole file in bytes, CRC trailer included |
+//! | 16 | 2 | `u16` | input channels (1, 3 or 4) |
+//! | 18 | 2 | `u16` | channel size C |
+//! | 20 | 2 | `u16` | input height H |
+//! | 22 | 2 | `u16` | input width W |
+//! | 24 | 2 | `u16` | node count `n` (must equal the graph's) |
+//! | 26 | 2 | `u16` | reserved, 0 |
+//! | 28 | 4 | `u32` | metadata length `m` in bytes |
+//!
+//! ## Tensor-quant entry (8 bytes)
+//!
+//! | offset | size | type | field |
+//! |---|---|---|---|
+//! | 0 | 4 | `f32` | scale, finite and > 0 (real = scale * (q - zero_point)) |
+//! | 4 | 4 | `i32` | zero point, in [-128, 127] |
+//!
+//! ## Layer record (80 bytes)
+//!
+//! | offset | size | type | field |
+//! |---|---|---|---|
+//! | 0 | 1 | `u8` | op code ([`LayerOp`]): 1 Conv2d, 2 ConvTranspose2d, 3 Eca, 4 Add; must match the graph node |
+//! | 1 | 1 | `u8` | flags: bit 0 = ReLU fused (must match the graph), other bits 0 |
+//! | 2 | 1 | `u8` | scalar count (Conv: 2..=8, Eca / Add: 0..=8) |
+//! | 3 | 1 | `u8` | section count (Conv: 4, Eca: 2, Add: 0) |
+//! | 4 | 2 | `u16` | input tensor 0 |
+//! | 6 | 2 | `u16` | input tensor 1 (Add), `0xFFFF` otherwise |
+//! | 8 | 2 | `u16` | input channels (Eca / Add: the channels) |
+//! | 10 | 2 | `u16` | output channels (Eca / Add: the channels) |
+//! | 12 | 1 | `u8` | kernel size k (Eca: the Conv1d k; Add: 0) |
+//! | 13 | 1 | `u8` | stride (Eca / Add: 0) |
+//! | 14 | 1 | `u8` | padding (Eca / Add: 0) |
+//! | 15 | 1 | `u8` | output padding (transposed conv; otherwise 0) |
+//! | 16 | 32 | `[i32; 8]` | scalars; the unused ones 0 |
+//! | 48 | 32 | `[(u32, u32); 4]` | sections: (absolute offset, byte length); the unused ones (0, 0) |
+//!
+//! Geometry fields must equal the graph node's.
+//!
+//! ## Sections and scalars per op
+//!
+//! | op | section | content | exact length | checked |
+//! |---|---|---|---|---|
+//! | Conv2d / ConvTranspose2d | 0 | weights `i8`, OHWI `[out_c][k][k][in_c]`, symmetric | `out_c k k in_c` | no -128 |
+//! | | 1 | bias `i32 [out_c]` (scale = input scale * weight scale) | `4 out_c` | |
+//! | | 2 | requantization multiplier `i32 [out_c]`, Q31 | `4 out_c` | 0 or in [2^30, 2^31) |
+//! | | 3 | requantization shift `i32 [out_c]` (positive = left) | `4 out_c` | in [-31, 30] |
+//! | | scalars | `[0]` act_min, `[1]` act_max, `[2..]` kernel-defined | | int8, min <= max, ReLU: act_min >= output zero point |
+//! | Eca | 0 | Conv1d weights `i8 [k]` | `k` | |
+//! | | 1 | sigmoid table, 256 x `u16` | 512 | |
+//! | | scalars | kernel-defined | | |
+//! | Add | scalars | `[0]` left_shift, `[1]` in1_mult, `[2]` in1_shift, `[3]` in2_mult, `[4]` in2_shift, `[5]` out_mult, `[6]` out_shift, `[7]` kernel-defined | | multipliers >= 0, shifts in [-31, 31] |
+//!
+//! ## CRC trailer
+//!
+//! The last 4 bytes (at `total_len - 4`) hold the CRC-32/ISO-HDLC (the zlib / PNG CRC,
+//! [`crc::CRC_32_ISO_HDLC`]) of **every byte before it**, i.e. `bytes[0 .. total_len - 4]`:
+//! header, tables, metadata, sections and padding.
+//!
+//! ## Validation order
+//!
+//! Length and framing come first, so that a short read is told apart from corruption:
+//! [`BlobError::Truncated`] means "the header is intact but the slice ends early"; then the
+//! CRC; then the contents. A blob embedded with `include_bytes!` has alignment 1; to get the
+//! sections 16-aligned in memory wrap it, e.g.
+//! `#[repr(C, align(16))] struct Aligned<T: ?Sized>(T);`
+//! `static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("model.bin"));`
+//! (the runtime itself never relies on alignment: it reads `i32`s with `from_le_bytes`).
+//! A blob stored in a larger flash partition can be cut to size with [`Model::peek_len`].
+
+mod error;
+mod reader;
+#[cfg(feature = "std")]
+mod writer;
+
+pub use error::BlobError;
+pub use reader::{
+    AddParams, ConvParams, EcaParams, LayerParams, LayerView, LeI32s, LeU16s, Model, Scalars,
+};
+#[cfg(feature = "std")]
+pub use writer::{reseal, write_blob, LayerRecord};
+
+use crate::graph::Op;
+use core::fmt;
+
+/// The eight magic bytes every blob starts with.
+pub const MAGIC: [u8; 8] = *b"ECAGRASP";
+/// The format version this reader reads and the writer writes.
+pub const FORMAT_VERSION: u16 = 1;
+/// Length of the fixed header.
+pub const HEADER_LEN: usize = 32;
+/// Length of one tensor-quant entry.
+pub const TENSOR_QUANT_LEN: usize = 8;
+/// Length of one layer record.
+pub const RECORD_LEN: usize = 80;
+/// Length of the CRC trailer.
+pub const CRC_LEN: usize = 4;
+/// Alignment of the layer table, the data region and every section inside the file.
+pub const SECTION_ALIGN: usize = 16;
+/// Most scalars a layer record holds.
+pub const MAX_SCALARS: usize = 8;
+/// Most sections a layer record holds.
+pub const MAX_SECTIONS: usize = 4;
+/// Length of an ECA sigmoid table section (256 `u16`).
+pub const ECA_TABLE_LEN: usize = 512;
+/// Value of the second input field of a record whose node has one input.
+pub const NO_INPUT: u16 = 0xFFFF;
+
+/// Byte offsets of the header fields (see the module docs).
+pub mod header {
+    /// Magic, 8 bytes.
+    pub const MAGIC: usize = 0;
+    /// Format version, `u16`.
+    pub const VERSION: usize = 8;
+    /// Architecture code, `u8`.
+    pub const ARCH: usize = 10;
+    /// Reserved `u8`.
+    pub const RESERVED0: usize = 11;
+    /// Total length, `u32`.
+    pub const TOTAL_LEN: usize = 12;
+    /// Input channels, `u16`.
+    pub const IN_CHANNELS: usize = 16;
+    /// Channel size C, `u16`.
+    pub const CHANNELS: usize = 18;
+    /// Height, `u16`.
+    pub const HEIGHT: usize = 20;
+    /// Width, `u16`.
+    pub const WIDTH: usize = 22;
+    /// Node count, `u16`.
+    pub const NODE_COUNT: usize = 24;
+    /// Reserved `u16`.
+    pub const RESERVED1: usize = 26;
+    /// Metadata length, `u32`.
+    pub const METADATA_LEN: usize = 28;
+}
+
+/// Byte offsets of the fields inside a layer record (see the module docs).
+pub mod record {
+    /// Op code, `u8`.
+    pub const OP: usize = 0;
+    /// Flags, `u8` (bit 0: ReLU).
+    pub const FLAGS: usize = 1;
+    /// Scalar count, `u8`.
+    pub const N_SCALARS: usize = 2;
+    /// Section count, `u8`.
+    pub const N_SECTIONS: usize = 3;
+    /// Input tensor 0, `u16`.
+    pub const INPUT0: usize = 4;
+    /// Input tensor 1, `u16`.
+    pub const INPUT1: usize = 6;
+    /// Input channels, `u16`.
+    pub const IN_C: usize = 8;
+    /// Output channels, `u16`.
+    pub const OUT_C: usize = 10;
+    /// Kernel size, `u8`.
+    pub const K: usize = 12;
+    /// Stride, `u8`.
+    pub const STRIDE: usize = 13;
+    /// Padding, `u8`.
+    pub const PAD: usize = 14;
+    /// Output padding, `u8`.
+    pub const OUT_PAD: usize = 15;
+    /// Scalars, 8 x `i32`.
+    pub const SCALARS: usize = 16;
+    /// Sections, 4 x (`u32` offset, `u32` length).
+    pub const SECTIONS: usize = 48;
+    /// Flag bit: ReLU fused.
+    pub const FLAG_RELU: u8 = 1;
+}
+
+/// Offset of the layer table for a graph of `nodes` nodes.
+pub const fn layer_table_offset(nodes: usize) -> usize {
+    align16(HEADER_LEN + TENSOR_QUANT_LEN * (nodes + 1))
+}
+
+/// Offset of the metadata for a graph of `nodes` nodes.
+pub const fn metadata_offset(nodes: usize) -> usize {
+    layer_table_offset(nodes) + RECORD_LEN * nodes
+}
+
+/// `x` rounded up to a multiple of [`SECTION_ALIGN`] (saturating).
+pub const fn align16(x: usize) -> usize {
+    x.saturating_add(SECTION_ALIGN - 1) / SECTION_ALIGN * SECTION_ALIGN
+}
+
+/// The CRC the trailer must hold for `payload` (everything before the trailer).
+pub fn crc32(payload: &[u8]) -> u32 {
+    const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    CRC.checksum(payload)
+}
+
+/// What a layer record computes (byte 0 of a record).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum LayerOp {
+    /// `Conv2d`.
+    Conv2d,
+    /// `ConvTranspose2d`.
+    ConvTranspose2d,
+    /// Efficient channel attention.
+    Eca,
+    /// Element-wise addition.
+    Add,
+}
+
+impl LayerOp {
+    /// The op code stored in a record.
+    pub const fn code(self) -> u8 {
+        match self {
+            LayerOp::Conv2d => 1,
+            LayerOp::ConvTranspose2d => 2,
+            LayerOp::Eca => 3,
+            LayerOp::Add => 4,
+        }
+    }
+
+    /// Inverse of [`LayerOp::code`].
+    pub const fn from_code(code: u8) -> Option<Self> {
+        match code {
+            1 => Some(LayerOp::Conv2d),
+            2 => Some(LayerOp::ConvTranspose2d),
+            3 => Some(LayerOp::Eca),
+            4 => Some(LayerOp::Add),
+            _ => None,
+        }
+    }
+
+    /// The record op a graph node needs.
+    pub const fn of(op: &Op) -> Self {
+        match op {
+            Op::Conv { spec, .. } => {
+                if spec.transposed {
+                    LayerOp::ConvTranspose2d
+                } else {
+                    LayerOp::Conv2d
+                }
+            }
+            Op::Eca { .. } => LayerOp::Eca,
+            Op::Add => LayerOp::Add,
+        }
+    }
+
+    /// Number of sections a record of this op has.
+    pub const fn section_count(self) -> usize {
+        match self {
+            LayerOp::Conv2d | LayerOp::ConvTranspose2d => 4,
+            LayerOp::Eca => 2,
+            LayerOp::Add => 0,
+        }
+    }
+
+    /// Least number of scalars a record of this op has.
+    pub const fn min_scalars(self) -> usize {
+        match self {
+            LayerOp::Conv2d | LayerOp::ConvTranspose2d => 2,
+            LayerOp::Eca | LayerOp::Add => 0,
+        }
+    }
+}
+
+impl fmt::Display for LayerOp {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            LayerOp::Conv2d => "Conv2d",
+            LayerOp::ConvTranspose2d => "ConvTranspose2d",
+            LayerOp::Eca => "Eca",
+            LayerOp::Add => "Add",
+        })
+    }
+}
+
+/// Activation quantization of one graph tensor: `real = scale * (q - zero_point)`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct TensorQuant {
+    /// Scale, finite and > 0.
+    pub scale: f32,
+    /// Zero point, in [-128, 127].
+    pub zero_point: i32,
+}

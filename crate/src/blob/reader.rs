@@ -1,0 +1,803 @@
+//! Zero-copy, validate-everything-up-front blob reader.
+
+use super::{
+    align16, crc32, header as h, layer_table_offset, metadata_offset, record as r, BlobError,
+    LayerOp, TensorQuant, CRC_LEN, ECA_TABLE_LEN, FORMAT_VERSION, HEADER_LEN, MAGIC, MAX_SCALARS,
+    MAX_SECTIONS, NO_INPUT, RECORD_LEN, SECTION_ALIGN, TENSOR_QUANT_LEN,
+};
+use crate::graph::{Arch, ConvSpec, Graph, NetSpec, Node, Op, TensorId};
+use core::fmt;
+
+// Panic-free little-endian reads: a range outside `b` reads as 0. Every read the validated
+// accessors do is inside ranges `from_bytes` has checked, so the fallback never shows.
+fn rd<const N: usize>(b: &[u8], off: usize) -> [u8; N] {
+    let mut out = [0u8; N];
+    if let Some(s) = b.get(off..off.saturating_add(N)) {
+        out.copy_from_slice(s);
+    }
+    out
+}
+fn u16_at(b: &[u8], off: usize) -> u16 {
+    u16::from_le_bytes(rd(b, off))
+}
+fn u32_at(b: &[u8], off: usize) -> u32 {
+    u32::from_le_bytes(rd(b, off))
+}
+fn i32_at(b: &[u8], off: usize) -> i32 {
+    i32::from_le_bytes(rd(b, off))
+}
+fn sub(b: &[u8], off: usize, len: usize) -> &[u8] {
+    b.get(off..off.saturating_add(len)).unwrap_or(&[])
+}
+
+/// A little-endian `i32` array inside the blob (no alignment assumed).
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct LeI32s<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> LeI32s<'a> {
+    /// Wraps `bytes` (a trailing partial element is ignored).
+    pub const fn new(bytes: &'a [u8]) -> Self {
+        LeI32s { bytes }
+    }
+    /// Number of elements.
+    pub const fn len(&self) -> usize {
+        self.bytes.len() / 4
+    }
+    /// True when there is no element.
+    pub const fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Element `i`, or `None` past the end.
+    pub fn get(&self, i: usize) -> Option<i32> {
+        let b = self
+            .bytes
+            .get(i.checked_mul(4)?..i.checked_mul(4)?.checked_add(4)?)?;
+        Some(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+    /// The elements in order.
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = i32> + 'a {
+        self.bytes
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+    }
+    /// The raw little-endian bytes.
+    pub const fn as_bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+}
+
+impl fmt::Debug for LeI32s<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_list().entries(self.iter()).finish()
+    }
+}
+
+/// A little-endian `u16` array inside the blob (no alignment assumed).
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct LeU16s<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> LeU16s<'a> {
+    /// Wraps `bytes` (a trailing odd byte is ignored).
+    pub const fn new(bytes: &'a [u8]) -> Self {
+        LeU16s { bytes }
+    }
+    /// Number of elements.
+    pub const fn len(&self) -> usize {
+        self.bytes.len() / 2
+    }
+    /// True when there is no element.
+    pub const fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Element `i`, or `None` past the end.
+    pub fn get(&self, i: usize) -> Option<u16> {
+        let b = self
+            .bytes
+            .get(i.checked_mul(2)?..i.checked_mul(2)?.checked_add(2)?)?;
+        Some(u16::from_le_bytes([b[0], b[1]]))
+    }
+    /// The elements in order.
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = u16> + 'a {
+        self.bytes
+            .chunks_exact(2)
+            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+    }
+    /// The raw little-endian bytes.
+    pub const fn as_bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+}
+
+impl fmt::Debug for LeU16s<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_list().entries(self.iter()).finish()
+    }
+}
+
+/// The scalars of a layer record (at most [`MAX_SCALARS`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Scalars {
+    vals: [i32; MAX_SCALARS],
+    len: usize,
+}
+
+impl Scalars {
+    /// The scalars present.
+    pub fn as_slice(&self) -> &[i32] {
+        &self.vals[..self.len.min(MAX_SCALARS)]
+    }
+    /// Scalar `i`, or 0 when the record has fewer.
+    pub fn get_or_zero(&self, i: usize) -> i32 {
+        self.as_slice().get(i).copied().unwrap_or(0)
+    }
+    /// Number of scalars present.
+    pub const fn len(&self) -> usize {
+        self.len
+    }
+    /// True when the record has none.
+    pub const fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// Parameters of a `Conv2d` or `ConvTranspose2d` layer.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvParams<'a> {
+    /// Geometry (from the graph; equal to the record's).
+    pub spec: ConvSpec,
+    /// ReLU fused (also expressed by `act_min`).
+    pub relu: bool,
+    /// Weights, OHWI `[out_c][k][k][in_c]`, in [-127, 127].
+    pub weights: &'a [i8],
+    /// Bias per output channel.
+    pub bias: LeI32s<'a>,
+    /// Q31 requantization multiplier per output channel (0 or in [2^30, 2^31)).
+    pub multiplier: LeI32s<'a>,
+    /// Requantization shift per output channel, in [-31, 30] (positive = left).
+    pub shift: LeI32s<'a>,
+    /// Output clamp, low end.
+    pub act_min: i8,
+    /// Output clamp, high end (>= `act_min`).
+    pub act_max: i8,
+    /// All scalars of the record (`[0]`, `[1]` are `act_min`, `act_max`).
+    pub scalars: Scalars,
+}
+
+/// Parameters of an ECA layer.
+#[derive(Clone, Copy, Debug)]
+pub struct EcaParams<'a> {
+    /// Conv1d kernel size.
+    pub k: usize,
+    /// Conv1d weights, `k` of them.
+    pub weights: &'a [i8],
+    /// The 256-entry sigmoid table.
+    pub table: LeU16s<'a>,
+    /// Kernel-defined scalars.
+    pub scalars: Scalars,
+}
+
+/// Parameters of an element-wise addition (TFLite ADD recipe; absent scalars read 0).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct AddParams {
+    /// Scalar 0.
+    pub left_shift: i32,
+    /// Scalar 1.
+    pub in1_multiplier: i32,
+    /// Scalar 2.
+    pub in1_shift: i32,
+    /// Scalar 3.
+    pub in2_multiplier: i32,
+    /// Scalar 4.
+    pub in2_shift: i32,
+    /// Scalar 5.
+    pub out_multiplier: i32,
+    /// Scalar 6.
+    pub out_shift: i32,
+    /// All scalars of the record.
+    pub scalars: Scalars,
+}
+
+/// A layer's parameters, by op.
+#[derive(Clone, Copy, Debug)]
+pub enum LayerParams<'a> {
+    /// `Conv2d` or `ConvTranspose2d` (see `spec.transposed`).
+    Conv(ConvParams<'a>),
+    /// ECA.
+    Eca(EcaParams<'a>),
+    /// Addition.
+    Add(AddParams),
+}
+
+/// One validated layer record, borrowing its sections from the blob.
+#[derive(Clone, Copy, Debug)]
+pub struct LayerView<'a> {
+    index: usize,
+    op: LayerOp,
+    node_op: Op,
+    relu: bool,
+    scalars: Scalars,
+    sections: [&'a [u8]; MAX_SECTIONS],
+    n_sections: usize,
+}
+
+impl<'a> LayerView<'a> {
+    /// Node index.
+    pub const fn index(&self) -> usize {
+        self.index
+    }
+    /// The op.
+    pub const fn op(&self) -> LayerOp {
+        self.op
+    }
+    /// ReLU fused (convolutions only).
+    pub const fn relu(&self) -> bool {
+        self.relu
+    }
+    /// The record's scalars.
+    pub fn scalars(&self) -> &[i32] {
+        self.scalars.as_slice()
+    }
+    /// The record's sections, raw.
+    pub fn sections(&self) -> &[&'a [u8]] {
+        &self.sections[..self.n_sections.min(MAX_SECTIONS)]
+    }
+    /// Section `i`, or an empty slice when the record has fewer.
+    pub fn section(&self, i: usize) -> &'a [u8] {
+        self.sections().get(i).copied().unwrap_or(&[])
+    }
+    /// The int8 weights (section 0 of a conv or ECA record; empty for Add).
+    pub fn weights(&self) -> &'a [i8] {
+        match self.op {
+            LayerOp::Add => &[],
+            _ => bytemuck::cast_slice(self.section(0)),
+        }
+    }
+    /// The typed parameters.
+    pub fn params(&self) -> LayerParams<'a> {
+        let s = self.scalars;
+        match self.node_op {
+            Op::Conv { spec, relu, .. } => LayerParams::Conv(ConvParams {
+                spec,
+                relu,
+                weights: self.weights(),
+                bias: LeI32s::new(self.section(1)),
+                multiplier: LeI32s::new(self.section(2)),
+                shift: LeI32s::new(self.section(3)),
+                act_min: s.get_or_zero(0).clamp(-128, 127) as i8,
+                act_max: s.get_or_zero(1).clamp(-128, 127) as i8,
+                scalars: s,
+            }),
+            Op::Eca { k, .. } => LayerParams::Eca(EcaParams {
+                k,
+                weights: self.weights(),
+                table: LeU16s::new(self.section(1)),
+                scalars: s,
+            }),
+            Op::Add => LayerParams::Add(AddParams {
+                left_shift: s.get_or_zero(0),
+                in1_multiplier: s.get_or_zero(1),
+                in1_shift: s.get_or_zero(2),
+                in2_multiplier: s.get_or_zero(3),
+                in2_shift: s.get_or_zero(4),
+                out_multiplier: s.get_or_zero(5),
+                out_shift: s.get_or_zero(6),
+                scalars: s,
+            }),
+        }
+    }
+}
+
+/// A validated model blob: the graph it describes plus zero-copy views of its parameters.
+#[derive(Clone, Copy)]
+pub struct Model<'a> {
+    bytes: &'a [u8],
+    graph: Graph,
+    metadata: &'a str,
+}
+
+impl fmt::Debug for Model<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Model")
+            .field("spec", &self.graph.spec())
+            .field("bytes", &self.bytes.len())
+            .field("metadata", &self.metadata)
+            .finish()
+    }
+}
+
+/// Expected geometry of a record: (field name, value) in record order.
+fn expected_geometry(node: &Node) -> [(&'static str, usize, u32); 6] {
+    let (in_c, out_c, k, stride, pad, out_pad) = match node.op {
+        Op::Conv { spec, .. } => (
+            spec.in_c,
+            spec.out_c,
+            spec.k,
+            spec.stride,
+            spec.pad,
+            spec.out_pad,
+        ),
+        Op::Eca { k, .. } => (node.out_shape.c, node.out_shape.c, k, 0, 0, 0),
+        Op::Add => (node.out_shape.c, node.out_shape.c, 0, 0, 0, 0),
+    };
+    [
+        ("in_c", r::IN_C, in_c as u32),
+        ("out_c", r::OUT_C, out_c as u32),
+        ("k", r::K, k as u32),
+        ("stride", r::STRIDE, stride as u32),
+        ("pad", r::PAD, pad as u32),
+        ("out_pad", r::OUT_PAD, out_pad as u32),
+    ]
+}
+
+/// Exact byte lengths of a node's sections.
+fn expected_section_lens(node: &Node) -> [u64; MAX_SECTIONS] {
+    match node.op {
+        Op::Conv { spec, .. } => {
+            let oc = spec.out_c as u64;
+            [
+                oc * (spec.k as u64) * (spec.k as u64) * (spec.in_c as u64),
+                4 * oc,
+                4 * oc,
+                4 * oc,
+            ]
+        }
+        Op::Eca { k, .. } => [k as u64, ECA_TABLE_LEN as u64, 0, 0],
+        Op::Add => [0; MAX_SECTIONS],
+    }
+}
+
+fn section_entry(bytes: &[u8], rec: usize, j: usize) -> (u32, u32) {
+    let at = rec + r::SECTIONS + 8 * j;
+    (u32_at(bytes, at), u32_at(bytes, at + 4))
+}
+
+impl<'a> Model<'a> {
+    /// The blob length the header at the start of `bytes` declares (checks magic, version
+    /// and that the header is complete), e.g. to cut a blob out of a flash partition.
+    pub fn peek_len(bytes: &[u8]) -> Result<usize, BlobError> {
+        let have = bytes.len();
+        let mut found = [0u8; 8];
+        let n = have.min(8);
+        found[..n].copy_from_slice(&bytes[..n]);
+        if found[..n] != MAGIC[..n] {
+            return Err(BlobError::BadMagic { found });
+        }
+        if have < h::VERSION + 2 {
+            return Err(BlobError::Truncated {
+                need: HEADER_LEN,
+                have,
+            });
+        }
+        let version = u16_at(bytes, h::VERSION);
+        if version != FORMAT_VERSION {
+            return Err(BlobError::UnsupportedVersion {
+                found: version,
+                expected: FORMAT_VERSION,
+            });
+        }
+        if have < HEADER_LEN {
+            return Err(BlobError::Truncated {
+                need: HEADER_LEN,
+                have,
+            });
+        }
+        let declared = u32_at(bytes, h::TOTAL_LEN);
+        let min = (HEADER_LEN + CRC_LEN) as u64;
+        if (declared as u64) < min {
+            return Err(BlobError::DeclaredLengthTooSmall { declared, min });
+        }
+        // usize is at least 32 bits on every target this crate supports.
+        Ok(declared as usize)
+    }
+
+    /// Parses and fully validates a blob, without copying it.
+    pub fn from_bytes(bytes: &'a [u8]) -> Result<Model<'a>, BlobError> {
+        // Framing: magic, version, length, CRC.
+        let total = Self::peek_len(bytes)?;
+        let have = bytes.len();
+        if have < total {
+            return Err(BlobError::Truncated { need: total, have });
+        }
+        if have > total {
+            return Err(BlobError::TrailingBytes {
+                declared: total,
+                have,
+            });
+        }
+        let end = total - CRC_LEN;
+        let stored = u32_at(bytes, end);
+        let computed = crc32(&bytes[..end]);
+        if stored != computed {
+            return Err(BlobError::CrcMismatch { stored, computed });
+        }
+
+        // Header contents.
+        if bytes[h::RESERVED0] != 0 {
+            return Err(BlobError::ReservedNonZero {
+                offset: h::RESERVED0,
+            });
+        }
+        if u16_at(bytes, h::RESERVED1) != 0 {
+            return Err(BlobError::ReservedNonZero {
+                offset: h::RESERVED1,
+            });
+        }
+        let code = bytes[h::ARCH];
+        let arch = Arch::from_code(code).ok_or(BlobError::UnknownArch { code })?;
+        let spec = NetSpec::new(
+            arch,
+            u16_at(bytes, h::IN_CHANNELS) as usize,
+            u16_at(bytes, h::CHANNELS) as usize,
+            u16_at(bytes, h::HEIGHT) as usize,
+            u16_at(bytes, h::WIDTH) as usize,
+        );
+        let graph = Graph::new(spec)?;
+        let n = u16_at(bytes, h::NODE_COUNT) as usize;
+        if n != graph.len() {
+            return Err(BlobError::NodeCount {
+                found: n,
+                expected: graph.len(),
+            });
+        }
+
+        // Fixed layout: tables and metadata must fit before the trailer.
+        let meta_off = metadata_offset(n);
+        let meta_len = u32_at(bytes, h::METADATA_LEN);
+        let min = meta_off as u64 + meta_len as u64 + CRC_LEN as u64;
+        if (total as u64) < min {
+            return Err(BlobError::DeclaredLengthTooSmall {
+                declared: total as u32,
+                min,
+            });
+        }
+        let meta_len = meta_len as usize; // fits: <= total
+        let quant_end = HEADER_LEN + TENSOR_QUANT_LEN * (n + 1);
+        let layer_off = layer_table_offset(n);
+        let meta_end = meta_off + meta_len;
+        let data_start = align16(meta_end);
+        for (lo, hi) in [(quant_end, layer_off), (meta_end, data_start.min(end))] {
+            if let Some(p) = bytes[lo..hi].iter().position(|&b| b != 0) {
+                return Err(BlobError::ReservedNonZero { offset: lo + p });
+            }
+        }
+        let metadata = core::str::from_utf8(&bytes[meta_off..meta_end]).map_err(|e| {
+            BlobError::MetadataNotUtf8 {
+                valid_up_to: e.valid_up_to(),
+            }
+        })?;
+
+        // Tensor quantization.
+        for t in 0..graph.tensor_count() {
+            let q = read_quant(bytes, t);
+            if !(q.scale.is_finite() && q.scale > 0.0) {
+                return Err(BlobError::BadScale {
+                    tensor: t,
+                    scale: q.scale,
+                });
+            }
+            if !(-128..=127).contains(&q.zero_point) {
+                return Err(BlobError::BadZeroPoint {
+                    tensor: t,
+                    found: q.zero_point,
+                });
+            }
+        }
+
+        // Layer records.
+        for (i, node) in graph.nodes().iter().enumerate() {
+            let rec = layer_off + RECORD_LEN * i;
+            validate_record(bytes, &graph, i, node, rec, data_start, end, layer_off)?;
+        }
+
+        Ok(Model {
+            bytes,
+            graph,
+            metadata,
+        })
+    }
+
+    /// The graph the blob describes.
+    pub const fn graph(&self) -> &Graph {
+        &self.graph
+    }
+    /// The spec from the header.
+    pub const fn spec(&self) -> NetSpec {
+        self.graph.spec()
+    }
+    /// The whole blob.
+    pub const fn bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+    /// The free-form metadata string (may be empty).
+    pub const fn metadata(&self) -> &'a str {
+        self.metadata
+    }
+    /// Quantization of tensor `t` (`None` past the last tensor).
+    pub fn tensor_quant(&self, t: TensorId) -> Option<TensorQuant> {
+        (t < self.graph.tensor_count()).then(|| read_quant(self.bytes, t))
+    }
+    /// The record of node `i` (`None` past the last node).
+    pub fn layer(&self, i: usize) -> Option<LayerView<'a>> {
+        let node = self.graph.nodes().get(i)?;
+        let rec = layer_table_offset(self.graph.len()) + RECORD_LEN * i;
+        let b = self.bytes;
+        let op = LayerOp::of(&node.op);
+        let n_scalars = (b.get(rec + r::N_SCALARS).copied().unwrap_or(0) as usize).min(MAX_SCALARS);
+        let n_sections = op.section_count();
+        let mut scalars = Scalars::default();
+        for (j, v) in scalars.vals.iter_mut().enumerate().take(n_scalars) {
+            *v = i32_at(b, rec + r::SCALARS + 4 * j);
+        }
+        scalars.len = n_scalars;
+        let mut sections: [&'a [u8]; MAX_SECTIONS] = [&[]; MAX_SECTIONS];
+        for (j, s) in sections.iter_mut().enumerate().take(n_sections) {
+            let (off, len) = section_entry(b, rec, j);
+            *s = sub(b, off as usize, len as usize);
+        }
+        Some(LayerView {
+            index: i,
+            op,
+            node_op: node.op,
+            relu: matches!(node.op, Op::Conv { relu: true, .. }),
+            scalars,
+            sections,
+            n_sections,
+        })
+    }
+    /// All records in graph order.
+    pub fn layers(&self) -> impl Iterator<Item = LayerView<'a>> + '_ {
+        (0..self.graph.len()).filter_map(move |i| self.layer(i))
+    }
+}
+
+fn read_quant(bytes: &[u8], t: usize) -> TensorQuant {
+    let off = HEADER_LEN + TENSOR_QUANT_LEN * t;
+    TensorQuant {
+        scale: f32::from_le_bytes(rd(bytes, off)),
+        zero_point: i32_at(bytes, off + 4),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn validate_record(
+    bytes: &[u8],
+    graph: &Graph,
+    i: usize,
+    node: &Node,
+    rec: usize,
+    data_start: usize,
+    end: usize,
+    layer_off: usize,
+) -> Result<(), BlobError> {
+    let code = bytes[rec + r::OP];
+    let found = LayerOp::from_code(code).ok_or(BlobError::UnknownOp { node: i, code })?;
+    let expected = LayerOp::of(&node.op);
+    if found != expected {
+        return Err(BlobError::OpMismatch {
+            node: i,
+            found,
+            expected,
+        });
+    }
+    let flags = bytes[rec + r::FLAGS];
+    if flags & !r::FLAG_RELU != 0 {
+        return Err(BlobError::ReservedNonZero {
+            offset: rec + r::FLAGS,
+        });
+    }
+    let relu = matches!(node.op, Op::Conv { relu: true, .. });
+    if (flags & r::FLAG_RELU != 0) != relu {
+        return Err(BlobError::LayerMismatch {
+            node: i,
+            field: "relu",
+            found: (flags & r::FLAG_RELU) as u32,
+            expected: relu as u32,
+        });
+    }
+    let inputs = node.inputs();
+    let in1 = if inputs.len() > 1 {
+        inputs[1] as u32
+    } else {
+        NO_INPUT as u32
+    };
+    for (field, at, want) in [
+        ("input0", r::INPUT0, inputs[0] as u32),
+        ("input1", r::INPUT1, in1),
+    ] {
+        let got = u16_at(bytes, rec + at) as u32;
+        if got != want {
+            return Err(BlobError::LayerMismatch {
+                node: i,
+                field,
+                found: got,
+                expected: want,
+            });
+        }
+    }
+    for (field, at, want) in expected_geometry(node) {
+        let got = if at == r::IN_C || at == r::OUT_C {
+            u16_at(bytes, rec + at) as u32
+        } else {
+            bytes[rec + at] as u32
+        };
+        if got != want {
+            return Err(BlobError::LayerMismatch {
+                node: i,
+                field,
+                found: got,
+                expected: want,
+            });
+        }
+    }
+
+    // Scalars.
+    let n_scalars = bytes[rec + r::N_SCALARS] as usize;
+    let min = expected.min_scalars();
+    if n_scalars < min || n_scalars > MAX_SCALARS {
+        return Err(BlobError::ScalarCount {
+            node: i,
+            found: n_scalars,
+            min,
+            max: MAX_SCALARS,
+        });
+    }
+    let scalar = |j: usize| i32_at(bytes, rec + r::SCALARS + 4 * j);
+    for j in n_scalars..MAX_SCALARS {
+        if scalar(j) != 0 {
+            return Err(BlobError::ReservedNonZero {
+                offset: rec + r::SCALARS + 4 * j,
+            });
+        }
+    }
+    match expected {
+        LayerOp::Conv2d | LayerOp::ConvTranspose2d => {
+            let (lo, hi) = (scalar(0), scalar(1));
+            if !(-128..=127).contains(&lo) || !(-128..=127).contains(&hi) || lo > hi {
+                return Err(BlobError::ActivationRange {
+                    node: i,
+                    min: lo,
+                    max: hi,
+                });
+            }
+            let zp = read_quant(bytes, i + 1).zero_point;
+            if relu && lo < zp {
+                return Err(BlobError::ReluFloor {
+                    node: i,
+                    act_min: lo,
+                    zero_point: zp,
+                });
+            }
+        }
+        LayerOp::Add => {
+            for j in 0..n_scalars.min(7) {
+                let v = scalar(j);
+                let ok = if j % 2 == 1 {
+                    v >= 0
+                } else {
+                    (-31..=31).contains(&v)
+                };
+                if !ok {
+                    return Err(BlobError::BadScalar {
+                        node: i,
+                        index: j,
+                        found: v,
+                    });
+                }
+            }
+        }
+        LayerOp::Eca => {}
+    }
+
+    // Sections.
+    let n_sections = bytes[rec + r::N_SECTIONS] as usize;
+    if n_sections != expected.section_count() {
+        return Err(BlobError::SectionCount {
+            node: i,
+            found: n_sections,
+            expected: expected.section_count(),
+        });
+    }
+    for j in n_sections..MAX_SECTIONS {
+        if section_entry(bytes, rec, j) != (0, 0) {
+            return Err(BlobError::ReservedNonZero {
+                offset: rec + r::SECTIONS + 8 * j,
+            });
+        }
+    }
+    let want_lens = expected_section_lens(node);
+    for (j, &want_len) in want_lens.iter().enumerate().take(n_sections) {
+        let (off, len) = section_entry(bytes, rec, j);
+        if off as usize % SECTION_ALIGN != 0 {
+            return Err(BlobError::SectionMisaligned {
+                node: i,
+                section: j,
+                offset: off,
+            });
+        }
+        if len as u64 != want_len {
+            return Err(BlobError::SectionLength {
+                node: i,
+                section: j,
+                found: len,
+                expected: want_len,
+            });
+        }
+        if (off as usize) < data_start || off as u64 + len as u64 > end as u64 {
+            return Err(BlobError::SectionOutOfBounds {
+                node: i,
+                section: j,
+                offset: off,
+                len,
+                start: data_start,
+                end,
+            });
+        }
+        // Against every earlier section (all already validated to be in bounds).
+        let (a0, a1) = (off as u64, off as u64 + len as u64);
+        for pi in 0..=i {
+            let prec = layer_off + RECORD_LEN * pi;
+            let count = if pi == i {
+                j
+            } else {
+                LayerOp::of(&graph.node(pi).op).section_count()
+            };
+            for pj in 0..count {
+                let (po, pl) = section_entry(bytes, prec, pj);
+                let (b0, b1) = (po as u64, po as u64 + pl as u64);
+                if a0 < b1 && b0 < a1 {
+                    return Err(BlobError::SectionOverlap {
+                        node: i,
+                        section: j,
+                        other_node: pi,
+                        other_section: pj,
+                    });
+                }
+            }
+        }
+    }
+
+    // Section contents.
+    if let Op::Conv { .. } = node.op {
+        let w = sub(
+            bytes,
+            section_entry(bytes, rec, 0).0 as usize,
+            want_lens[0] as usize,
+        );
+        if let Some(index) = w.iter().position(|&b| b as i8 == -128) {
+            return Err(BlobError::BadWeight { node: i, index });
+        }
+        let (mo, ml) = section_entry(bytes, rec, 2);
+        for (channel, found) in LeI32s::new(sub(bytes, mo as usize, ml as usize))
+            .iter()
+            .enumerate()
+        {
+            if found != 0 && found < (1 << 30) {
+                return Err(BlobError::BadMultiplier {
+                    node: i,
+                    channel,
+                    found,
+                });
+            }
+        }
+        let (so, sl) = section_entry(bytes, rec, 3);
+        for (channel, found) in LeI32s::new(sub(bytes, so as usize, sl as usize))
+            .iter()
+            .enumerate()
+        {
+            if !(-31..=30).contains(&found) {
+                return Err(BlobError::BadShift {
+                    node: i,
+                    channel,
+                    found,
+                });
+            }
+        }
+    }
+    Ok(())
+}

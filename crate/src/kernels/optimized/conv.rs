@@ -1,0 +1,345 @@
+//! The optimized Conv2d / ConvTranspose2d row kernel: int16 tiles and dot products.
+//!
+//! Both convolutions are written as one "phase convolution". Along each axis, output
+//! coordinate `o` reads `J` consecutive input coordinates `start(o) .. start(o) + J`:
+//!
+//! * Conv2d: `start = o * s - p`, `J = k`, the `j`-th of them through tap `j`.
+//! * ConvTranspose2d: with phase `f = (o + p) mod s`, the taps `f, f + s, ...` (there are
+//!   `J = ceil((k - f) / s)`) read inputs `(o + p) / s, (o + p) / s - 1, ...`; reversed, that is
+//!   `start = (o + p) / s - (J - 1)` and the `j`-th input goes through tap `f + (J - 1 - j) s`.
+//!   Stride 1 is thus a convolution with flipped taps, stride 2 four small convolutions (one
+//!   per output phase) with a 2 x 2 subset of the 4 x 4 taps each.
+//!
+//! For one output row and a tile of output pixels the kernel widens the input rows it reads
+//! (`x - zp` as int16, zero outside the image, so padding costs nothing in the inner loop) and,
+//! per block of output channels, the taps of this row's phase (int16, phase-major so that the
+//! taps of every pixel are contiguous and in input order). Every output pixel is then a sum,
+//! over its `J` rows, of dot products of two contiguous int16 runs of `J_x * in_c` values:
+//! `pmaddwd` on x86, `SMLAD` on Cortex-M7. Accumulators stay in registers; nothing the size of
+//! the output is ever allocated.
+
+use crate::kernels::ConvParams;
+use crate::quant::Rescale;
+
+/// Output channels per block (they share every loaded input value).
+#[cfg(not(target_arch = "arm"))]
+pub(super) const OC_BLOCK: usize = 4;
+/// Output channels per block: two pairs of `SMLAD` accumulators on Cortex-M.
+#[cfg(target_arch = "arm")]
+pub(super) const OC_BLOCK: usize = 2;
+
+/// One spatial axis of a (transposed) convolution.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Axis {
+    k: usize,
+    s: usize,
+    p: usize,
+    /// Input length along the axis.
+    n: usize,
+    transposed: bool,
+}
+
+/// What output coordinate `o` reads along one axis.
+#[derive(Clone, Copy, Debug)]
+struct Reach {
+    /// Phase (`(o + p) mod s` for transposed convolutions, 0 otherwise).
+    phase: usize,
+    /// First input coordinate read (may be negative or past the end: padding).
+    start: isize,
+    /// Number of consecutive input coordinates read.
+    taps: usize,
+}
+
+impl Axis {
+    pub(super) fn new(k: usize, s: usize, p: usize, n: usize, transposed: bool) -> Self {
+        Axis {
+            k,
+            s,
+            p,
+            n,
+            transposed,
+        }
+    }
+
+    /// Taps of phase `f`.
+    #[inline(always)]
+    fn phase_taps(&self, f: usize) -> usize {
+        if !self.transposed {
+            self.k
+        } else if f < self.k {
+            (self.k - f).div_ceil(self.s)
+        } else {
+            0
+        }
+    }
+
+    #[inline(always)]
+    fn reach(&self, o: usize) -> Reach {
+        if self.transposed {
+            let t = o + self.p;
+            let phase = t % self.s;
+            let taps = self.phase_taps(phase);
+            Reach {
+                phase,
+                start: (t / self.s) as isize - taps as isize + 1,
+                taps,
+            }
+        } else {
+            Reach {
+                phase: 0,
+                start: (o * self.s) as isize - self.p as isize,
+                taps: self.k,
+            }
+        }
+    }
+
+    /// Kernel tap through which the `j`-th input of a phase-`f` coordinate with `taps` inputs
+    /// is read.
+    #[inline(always)]
+    fn tap(&self, f: usize, taps: usize, j: usize) -> usize {
+        if self.transposed {
+            f + (taps - 1 - j) * self.s
+        } else {
+            j
+        }
+    }
+
+    /// Number of phases.
+    #[inline(always)]
+    fn phases(&self) -> usize {
+        if self.transposed {
+            self.s
+        } else {
+            1
+        }
+    }
+
+    /// Sum of the taps of the phases before `f` (offset of phase `f` in phase-major storage).
+    #[inline(always)]
+    fn phase_offset(&self, f: usize) -> usize {
+        (0..f).map(|g| self.phase_taps(g)).sum()
+    }
+
+    /// Most taps any coordinate reads.
+    pub(super) fn max_taps(&self) -> usize {
+        (0..self.phases())
+            .map(|f| self.phase_taps(f))
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// An upper bound on the input coordinates a run of `t` consecutive outputs reads.
+    pub(super) fn span_bound(&self, t: usize) -> usize {
+        if t == 0 {
+            0
+        } else if self.transposed {
+            (t - 1) / self.s + 1 + self.k
+        } else {
+            (t - 1) * self.s + self.k
+        }
+    }
+}
+
+/// The input tile a row kernel needs: `rows x cols x in_c` int16 values for `tile` pixels.
+pub(super) fn tile_len(p: &ConvParams<'_>, tile: usize) -> usize {
+    let g = p.geometry;
+    let (ay, ax) = axes(p);
+    ay.max_taps() * ax.span_bound(tile) * g.input.c
+}
+
+/// The weights a row kernel widens per block of output channels.
+pub(super) fn weights_len(p: &ConvParams<'_>) -> usize {
+    let (ay, _) = axes(p);
+    OC_BLOCK * ay.max_taps() * p.geometry.spec.k * p.geometry.input.c
+}
+
+pub(super) fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
+    let g = p.geometry;
+    let s = g.spec;
+    (
+        Axis::new(s.k, s.stride, s.pad, g.input.h, s.transposed),
+        Axis::new(s.k, s.stride, s.pad, g.input.w, s.transposed),
+    )
+}
+
+/// `acc[j] += sum_i x[i] * w[j][i]` over contiguous int16 runs (`w[j]` at least as long).
+#[inline(always)]
+fn dot<const N: usize>(acc: &mut [i32; N], x: &[i16], w: [&[i16]; N]) {
+    let n = x.len();
+    let w: [&[i16]; N] = core::array::from_fn(|j| &w[j][..n]);
+    let mut a = [0i32; N];
+    for i in 0..n {
+        let xv = i32::from(x[i]);
+        for j in 0..N {
+            a[j] = a[j].wrapping_add(xv * i32::from(w[j][i]));
+        }
+    }
+    for j in 0..N {
+        acc[j] = acc[j].wrapping_add(a[j]);
+    }
+}
+
+/// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`; `xbuf`
+/// holds at least [`tile_len`]`(tile)` and `wbuf` at least [`weights_len`] values.
+pub(super) fn conv_row(
+    p: &ConvParams<'_>,
+    input: &[i8],
+    oy: usize,
+    row: &mut [i8],
+    tile: usize,
+    xbuf: &mut [i16],
+    wbuf: &mut [i16],
+) {
+    let g = p.geometry;
+    let (k, ic, iw) = (g.spec.k, g.input.c, g.input.w);
+    let (ow, oc) = (g.output.w, g.output.c);
+    let (ay, ax) = axes(p);
+    let zp = p.input_zero_point as i16;
+    // Rows of this output row, restricted to those inside the image (the others are zero).
+    let ry = ay.reach(oy);
+    let jy0 = (-ry.start).clamp(0, ry.taps as isize) as usize;
+    let jy1 = (g.input.h as isize - ry.start).clamp(jy0 as isize, ry.taps as isize) as usize;
+    let rows = jy1 - jy0;
+    // Weights of one output channel in `wbuf`: [phase_x][row][tap_x][in_c].
+    let per_oc = rows * k * ic;
+    let mut t0 = 0;
+    while t0 < ow {
+        let t1 = ow.min(t0 + tile);
+        // Columns the tile reads.
+        let mut lo = isize::MAX;
+        let mut hi = isize::MIN;
+        for ox in t0..t1 {
+            let r = ax.reach(ox);
+            if r.taps > 0 {
+                lo = lo.min(r.start);
+                hi = hi.max(r.start + r.taps as isize);
+            }
+        }
+        let cols = if hi > lo { (hi - lo) as usize } else { 0 };
+        let row_stride = cols * ic;
+        // Widen the input tile: x - zp, zero outside the image.
+        for jr in 0..rows {
+            let iy = (ry.start + (jy0 + jr) as isize) as usize;
+            let dst = &mut xbuf[jr * row_stride..(jr + 1) * row_stride];
+            for (c, d) in dst.chunks_exact_mut(ic).enumerate() {
+                let ix = lo + c as isize;
+                if ix >= 0 && (ix as usize) < iw {
+                    let o = (iy * iw + ix as usize) * ic;
+                    for (d, &x) in d.iter_mut().zip(&input[o..o + ic]) {
+                        *d = i16::from(x) - zp;
+                    }
+                } else {
+                    d.fill(0);
+                }
+            }
+        }
+        let mut ob = 0;
+        while ob < oc {
+            let nb = OC_BLOCK.min(oc - ob);
+            widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
+            if nb == OC_BLOCK {
+                block::<OC_BLOCK>(
+                    p, &ax, ob, t0, t1, lo, rows, row_stride, per_oc, xbuf, wbuf, row,
+                );
+            } else {
+                for j in 0..nb {
+                    block::<1>(
+                        p,
+                        &ax,
+                        ob + j,
+                        t0,
+                        t1,
+                        lo,
+                        rows,
+                        row_stride,
+                        per_oc,
+                        xbuf,
+                        &wbuf[j * per_oc..],
+                        row,
+                    );
+                }
+            }
+            ob += nb;
+        }
+        t0 = t1;
+    }
+}
+
+/// Copies the taps of this row's phase for output channels `ob..ob + nb` into `wbuf` as int16,
+/// phase-major along x and in input order.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn widen_weights(
+    p: &ConvParams<'_>,
+    ay: &Axis,
+    ax: &Axis,
+    ry: Reach,
+    jy0: usize,
+    rows: usize,
+    ob: usize,
+    nb: usize,
+    per_oc: usize,
+    wbuf: &mut [i16],
+) {
+    let (k, ic) = (p.geometry.spec.k, p.geometry.input.c);
+    for j in 0..nb {
+        let o = ob + j;
+        let dst = &mut wbuf[j * per_oc..(j + 1) * per_oc];
+        let mut d = 0;
+        for fx in 0..ax.phases() {
+            let tx = ax.phase_taps(fx);
+            for jr in 0..rows {
+                let ky = ay.tap(ry.phase, ry.taps, jy0 + jr);
+                for jx in 0..tx {
+                    let kx = ax.tap(fx, tx, jx);
+                    let src = ((o * k + ky) * k + kx) * ic;
+                    for (d, &w) in dst[d..d + ic].iter_mut().zip(&p.weights[src..src + ic]) {
+                        *d = i16::from(w);
+                    }
+                    d += ic;
+                }
+            }
+        }
+    }
+}
+
+/// Pixels `t0..t1` of output channels `ob..ob + N` from the widened tile and weights.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn block<const N: usize>(
+    p: &ConvParams<'_>,
+    ax: &Axis,
+    ob: usize,
+    t0: usize,
+    t1: usize,
+    lo: isize,
+    rows: usize,
+    row_stride: usize,
+    per_oc: usize,
+    xbuf: &[i16],
+    wbuf: &[i16],
+    row: &mut [i8],
+) {
+    let ic = p.geometry.input.c;
+    let oc = p.geometry.output.c;
+    let bias: [i32; N] = core::array::from_fn(|j| p.bias.get(ob + j));
+    let rescale: [Rescale; N] = core::array::from_fn(|j| p.rescale(ob + j));
+    for ox in t0..t1 {
+        let r = ax.reach(ox);
+        let n = r.taps * ic;
+        let mut acc = bias;
+        if n > 0 {
+            let xo = (r.start - lo) as usize * ic;
+            let wo = rows * ax.phase_offset(r.phase) * ic;
+            for jr in 0..rows {
+                let x = &xbuf[jr * row_stride + xo..jr * row_stride + xo + n];
+                let w0 = wo + jr * n;
+                dot::<N>(&mut acc, x, core::array::from_fn(|j| &wbuf[j * per_oc + w0..]));
+            }
+        }
+        let out = &mut row[ox * oc + ob..ox * oc + ob + N];
+        for j in 0..N {
+            out[j] = p.output.requantize(acc[j], rescale[j]);
+        }
+    }
+}

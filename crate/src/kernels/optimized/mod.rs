@@ -1,0 +1,257 @@
+//! The optimized backend, chosen at compile time; byte-identical to [`super::Reference`].
+//!
+//! * Convolutions are output-stationary: for one output row, a block of four output channels
+//!   and one output pixel, the accumulators stay in registers while the kernel walks the valid
+//!   taps. Each tap row is a dot product of contiguous int8 runs (Conv2d: `kx * in_c` values
+//!   of one input row against the same stretch of the OHWI weights; ConvTranspose2d: the
+//!   `in_c` values of one input pixel), widened to int16 after subtracting the input zero point
+//!   and accumulated in int32: the loop shape LLVM turns into `pmaddwd` on x86 and that maps to
+//!   `SMLAD` pairs on Cortex-M7. Padding is never materialised: only valid taps are visited.
+//! * ConvTranspose2d is evaluated per output pixel through its stride phase: output row `oy`
+//!   only meets the taps `ky = (oy + p) mod s, + s, ...` (k / s of them), each reading input row
+//!   `(oy + p - ky) / s`; stride 1 is the same walk, a convolution with flipped taps. No int32
+//!   buffer the size of the output (TFLite Micro's approach) is needed.
+//! * With the `std` feature, output rows are split across threads with rayon; every row is
+//!   computed by the same code either way, so results are bit-identical.
+//! * The addition precomputes both inputs' rescaled terms for all 256 int8 values (two
+//!   1 KiB tables on the stack), leaving one requantization per element.
+//! * ECA sums channels in blocks of [`ECA_BLOCK`] over contiguous pixels.
+
+use super::reference::check_add;
+use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, ECA_MAX_CHANNELS};
+use crate::graph::{ConvSpec, Shape};
+
+mod conv;
+mod dot;
+
+/// Channels summed / scaled per pass by the ECA kernel.
+pub const ECA_BLOCK: usize = 64;
+
+/// Elements per parallel chunk of the addition.
+#[cfg(feature = "std")]
+const ADD_CHUNK: usize = 1 << 16;
+
+/// The optimized backend.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Optimized;
+
+/// Arena scratch of the optimized Conv2d: none (accumulators live in registers).
+pub const fn conv2d_scratch_bytes(spec: &ConvSpec, input: Shape) -> usize {
+    let _ = (spec, input);
+    0
+}
+
+/// Arena scratch of the optimized ConvTranspose2d: none (per-pixel phase decomposition).
+pub const fn conv_transpose2d_scratch_bytes(spec: &ConvSpec, input: Shape) -> usize {
+    let _ = (spec, input);
+    0
+}
+
+/// Arena scratch of the optimized addition: none (its two 1 KiB tables are on the stack).
+pub const fn add_scratch_bytes(shape: Shape) -> usize {
+    let _ = shape;
+    0
+}
+
+/// Arena scratch of the optimized ECA: none (means of at most
+/// [`super::ECA_MAX_CHANNELS`] channels, 2 bytes each, plus [`ECA_BLOCK`] int32 sums and gates
+/// are on the stack: 2.5 KiB).
+pub const fn eca_scratch_bytes(shape: Shape) -> usize {
+    let _ = shape;
+    0
+}
+
+/// Runs `f(row_index, row)` over `rows` of `row_len` elements, in parallel with `std`.
+#[inline]
+fn for_each_row<F>(out: &mut [i8], row_len: usize, f: F)
+where
+    F: Fn(usize, &mut [i8]) + Sync + Send,
+{
+    if row_len == 0 {
+        return;
+    }
+    #[cfg(feature = "std")]
+    {
+        use rayon::prelude::*;
+        out.par_chunks_mut(row_len)
+            .enumerate()
+            .for_each(|(y, row)| f(y, row));
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        for (y, row) in out.chunks_mut(row_len).enumerate() {
+            f(y, row);
+        }
+    }
+}
+
+impl Backend for Optimized {
+    const NAME: &'static str = "optimized";
+
+    fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+        p.validate(false, input.len(), output.len())?;
+        let row_len = p.geometry.output.w * p.geometry.output.c;
+        for_each_row(output, row_len, |oy, row| conv::conv2d_row(p, input, oy, row));
+        Ok(())
+    }
+
+    fn conv_transpose2d(
+        p: &ConvParams<'_>,
+        input: &[i8],
+        output: &mut [i8],
+    ) -> Result<(), KernelError> {
+        p.validate(true, input.len(), output.len())?;
+        let row_len = p.geometry.output.w * p.geometry.output.c;
+        for_each_row(output, row_len, |oy, row| {
+            conv::conv_transpose2d_row(p, input, oy, row)
+        });
+        Ok(())
+    }
+
+    fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+        check_add(p, a.len(), b.len(), output.len())?;
+        let (ta, tb) = add_tables(p);
+        let run = |a: &[i8], b: &[i8], out: &mut [i8]| {
+            for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+                *o = p.finish(ta[x as u8 as usize], tb[y as u8 as usize]);
+            }
+        };
+        #[cfg(feature = "std")]
+        {
+            use rayon::prelude::*;
+            output
+                .par_chunks_mut(ADD_CHUNK)
+                .zip(a.par_chunks(ADD_CHUNK))
+                .zip(b.par_chunks(ADD_CHUNK))
+                .for_each(|((o, a), b)| run(a, b, o));
+        }
+        #[cfg(not(feature = "std"))]
+        run(a, b, output);
+        Ok(())
+    }
+
+    fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError> {
+        check_add(p, a.len(), b.len(), a.len())?;
+        let (ta, tb) = add_tables(p);
+        let run = |a: &mut [i8], b: &[i8]| {
+            for (x, &y) in a.iter_mut().zip(b) {
+                *x = p.finish(ta[*x as u8 as usize], tb[y as u8 as usize]);
+            }
+        };
+        #[cfg(feature = "std")]
+        {
+            use rayon::prelude::*;
+            a.par_chunks_mut(ADD_CHUNK)
+                .zip(b.par_chunks(ADD_CHUNK))
+                .for_each(|(a, b)| run(a, b));
+        }
+        #[cfg(not(feature = "std"))]
+        run(a, b);
+        Ok(())
+    }
+
+    fn eca(
+        p: &EcaParams<'_>,
+        shape: Shape,
+        input: &[i8],
+        output: &mut [i8],
+    ) -> Result<(), KernelError> {
+        p.validate(shape, input.len(), output.len())?;
+        let mut means = [0i16; ECA_MAX_CHANNELS];
+        eca_means(p, shape, input, &mut means);
+        let c = shape.c;
+        let mut c0 = 0;
+        while c0 < c {
+            let nb = ECA_BLOCK.min(c - c0);
+            let gates = eca_gates(p, c, &means, c0, nb);
+            for (src, dst) in input.chunks_exact(c).zip(output.chunks_exact_mut(c)) {
+                for ((o, &q), &g) in dst[c0..c0 + nb]
+                    .iter_mut()
+                    .zip(&src[c0..c0 + nb])
+                    .zip(&gates[..nb])
+                {
+                    *o = p.scale(q, g);
+                }
+            }
+            c0 += nb;
+        }
+        Ok(())
+    }
+
+    fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError> {
+        p.validate(shape, data.len(), data.len())?;
+        let mut means = [0i16; ECA_MAX_CHANNELS];
+        eca_means(p, shape, data, &mut means);
+        let c = shape.c;
+        let mut c0 = 0;
+        while c0 < c {
+            let nb = ECA_BLOCK.min(c - c0);
+            let gates = eca_gates(p, c, &means, c0, nb);
+            for px in data.chunks_exact_mut(c) {
+                for (q, &g) in px[c0..c0 + nb].iter_mut().zip(&gates[..nb]) {
+                    *q = p.scale(*q, g);
+                }
+            }
+            c0 += nb;
+        }
+        Ok(())
+    }
+}
+
+/// `term_a` / `term_b` for every int8 value, indexed by `q as u8`.
+fn add_tables(p: &AddParams) -> ([i32; 256], [i32; 256]) {
+    let mut ta = [0i32; 256];
+    let mut tb = [0i32; 256];
+    for i in 0..256 {
+        let q = i as u8 as i8;
+        ta[i] = p.term_a(q);
+        tb[i] = p.term_b(q);
+    }
+    (ta, tb)
+}
+
+/// Channel means, summing [`ECA_BLOCK`] channels per pass over the pixels.
+fn eca_means(p: &EcaParams<'_>, shape: Shape, input: &[i8], means: &mut [i16]) {
+    let c = shape.c;
+    let pixels = shape.h * shape.w;
+    let mut c0 = 0;
+    while c0 < c {
+        let nb = ECA_BLOCK.min(c - c0);
+        let mut sums = [0i32; ECA_BLOCK];
+        for px in input.chunks_exact(c) {
+            for (s, &q) in sums[..nb].iter_mut().zip(&px[c0..c0 + nb]) {
+                *s = s.wrapping_add(q as i32);
+            }
+        }
+        for (m, &s) in means[c0..c0 + nb].iter_mut().zip(&sums[..nb]) {
+            // |mean| <= 255 * 2^ECA_MEAN_FRAC_BITS fits an i16
+            *m = p.channel_mean(s, pixels) as i16;
+        }
+        c0 += nb;
+    }
+}
+
+/// Gates of channels `c0..c0 + nb` from the means (Conv1d with zero padding, then the table).
+fn eca_gates(
+    p: &EcaParams<'_>,
+    channels: usize,
+    means: &[i16],
+    c0: usize,
+    nb: usize,
+) -> [i32; ECA_BLOCK] {
+    let k = p.weights.len();
+    let r = (k - 1) / 2;
+    let mut gates = [0i32; ECA_BLOCK];
+    for (j, g) in gates[..nb].iter_mut().enumerate() {
+        let c = c0 + j;
+        // taps t with 0 <= c + t - r < channels
+        let t0 = r.saturating_sub(c);
+        let t1 = k.min(channels + r - c);
+        let mut acc = 0i32;
+        for t in t0..t1 {
+            acc += p.weights[t] as i32 * means[c + t - r] as i32;
+        }
+        *g = p.gate(acc);
+    }
+    gates
+}

@@ -1,0 +1,214 @@
+//! Shared by the blob tests: random but valid models for a graph, and byte-patching helpers.
+#![allow(dead_code)]
+
+use eca_grasp::blob::{
+    layer_table_offset, metadata_offset, record, write_blob, LayerOp, LayerParams, LayerRecord,
+    Model, TensorQuant, RECORD_LEN,
+};
+use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+
+/// SplitMix64: a tiny deterministic generator (no dependency, reproducible blobs).
+pub struct Rng(pub u64);
+
+impl Rng {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in `lo..=hi`.
+    pub fn range(&mut self, lo: i64, hi: i64) -> i64 {
+        lo + (self.next_u64() % ((hi - lo + 1) as u64)) as i64
+    }
+}
+
+/// The two small graphs the brief names.
+pub fn small_specs() -> [NetSpec; 2] {
+    [
+        NetSpec::new(Arch::EcaGraspNet, 4, 4, 16, 16),
+        NetSpec::new(Arch::GrConvNet3, 4, 4, 16, 16),
+    ]
+}
+
+/// A random model that satisfies every reader rule: what the writer is given.
+pub struct RandomModel {
+    pub spec: NetSpec,
+    pub quants: Vec<TensorQuant>,
+    pub records: Vec<LayerRecord>,
+    pub metadata: String,
+}
+
+pub fn random_model(spec: NetSpec, seed: u64) -> RandomModel {
+    let g = Graph::new(spec).expect("spec");
+    let mut rng = Rng(seed);
+    let quants: Vec<TensorQuant> = (0..g.tensor_count())
+        .map(|_| TensorQuant {
+            scale: (rng.range(1, 1000) as f32) * 1e-4,
+            zero_point: rng.range(-128, 127) as i32,
+        })
+        .collect();
+    let records = g
+        .nodes()
+        .iter()
+        .enumerate()
+        .map(|(i, n)| match n.op {
+            Op::Conv { spec: cs, relu, .. } => {
+                let w: Vec<i8> = (0..cs.weight_len())
+                    .map(|_| rng.range(-127, 127) as i8)
+                    .collect();
+                let bias: Vec<i32> = (0..cs.out_c)
+                    .map(|_| rng.range(-100_000, 100_000) as i32)
+                    .collect();
+                let mult: Vec<i32> = (0..cs.out_c)
+                    .map(|_| {
+                        if rng.range(0, 15) == 0 {
+                            0
+                        } else {
+                            rng.range(1 << 30, i32::MAX as i64) as i32
+                        }
+                    })
+                    .collect();
+                let shift: Vec<i32> = (0..cs.out_c).map(|_| rng.range(-31, 30) as i32).collect();
+                let zp = quants[i + 1].zero_point;
+                let lo = if relu { zp } else { rng.range(-128, 0) as i32 };
+                let hi = rng.range(lo.max(0) as i64, 127) as i32;
+                let mut r = LayerRecord::conv(&cs, &w, &bias, &mult, &shift, lo as i8, hi as i8);
+                for _ in 0..rng.range(0, 6) {
+                    r.scalars.push(rng.next_u64() as i32);
+                }
+                r
+            }
+            Op::Eca { k, .. } => {
+                let w: Vec<i8> = (0..k).map(|_| rng.range(-128, 127) as i8).collect();
+                let table: Vec<u16> = (0..256).map(|_| rng.next_u64() as u16).collect();
+                let scalars: Vec<i32> = (0..rng.range(0, 8))
+                    .map(|_| rng.next_u64() as i32)
+                    .collect();
+                LayerRecord::eca(&w, &table, &scalars)
+            }
+            Op::Add => {
+                let mut s = vec![
+                    rng.range(0, 31) as i32,
+                    rng.range(0, i32::MAX as i64) as i32,
+                    rng.range(-31, 31) as i32,
+                    rng.range(0, i32::MAX as i64) as i32,
+                    rng.range(-31, 31) as i32,
+                    rng.range(0, i32::MAX as i64) as i32,
+                    rng.range(-31, 31) as i32,
+                ];
+                if rng.range(0, 1) == 1 {
+                    s.push(rng.next_u64() as i32);
+                }
+                LayerRecord::add(&s)
+            }
+        })
+        .collect();
+    let metadata = format!("random test model, seed {seed}, calibration: none, µ-check");
+    RandomModel {
+        spec,
+        quants,
+        records,
+        metadata,
+    }
+}
+
+pub fn random_blob(spec: NetSpec, seed: u64) -> Vec<u8> {
+    let m = random_model(spec, seed);
+    write_blob(m.spec, &m.quants, &m.records, &m.metadata).expect("valid random model")
+}
+
+/// Offset of node `i`'s record.
+pub fn rec(g: &Graph, i: usize) -> usize {
+    layer_table_offset(g.len()) + RECORD_LEN * i
+}
+
+/// Offset and length of section `j` of node `i`.
+pub fn section(b: &[u8], g: &Graph, i: usize, j: usize) -> (usize, usize) {
+    let at = rec(g, i) + record::SECTIONS + 8 * j;
+    (get_u32(b, at) as usize, get_u32(b, at + 4) as usize)
+}
+
+pub fn get_u32(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+}
+pub fn set_u16(b: &mut [u8], at: usize, v: u16) {
+    b[at..at + 2].copy_from_slice(&v.to_le_bytes());
+}
+pub fn set_u32(b: &mut [u8], at: usize, v: u32) {
+    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+}
+pub fn set_i32(b: &mut [u8], at: usize, v: i32) {
+    b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+}
+
+/// Start of the data region of a blob.
+pub fn data_start(b: &[u8], g: &Graph) -> usize {
+    let m = get_u32(b, eca_grasp::blob::header::METADATA_LEN) as usize;
+    eca_grasp::blob::align16(metadata_offset(g.len()) + m)
+}
+
+/// Exercises every accessor of a model and checks what the reader promises; returns a
+/// checksum of everything read so the work is not optimised away.
+pub fn exercise(model: &Model<'_>) -> u64 {
+    let g = model.graph();
+    assert_eq!(Graph::new(model.spec()).unwrap(), *g);
+    let mut acc = model.metadata().len() as u64;
+    for t in 0..g.tensor_count() {
+        let q = model.tensor_quant(t).expect("tensor in range");
+        assert!(q.scale.is_finite() && q.scale > 0.0);
+        assert!((-128..=127).contains(&q.zero_point));
+        acc = acc.wrapping_add(q.zero_point as u64);
+    }
+    assert!(model.tensor_quant(g.tensor_count()).is_none());
+    assert!(model.layer(g.len()).is_none());
+    assert_eq!(model.layers().count(), g.len());
+    for (i, n) in g.nodes().iter().enumerate() {
+        let l = model.layer(i).expect("layer in range");
+        assert_eq!(l.index(), i);
+        assert_eq!(l.op(), LayerOp::of(&n.op));
+        assert_eq!(l.sections().len(), l.op().section_count());
+        assert!(l.scalars().len() <= 8);
+        match l.params() {
+            LayerParams::Conv(c) => {
+                let Op::Conv { spec, relu, .. } = n.op else {
+                    panic!("node {i} is not a conv")
+                };
+                assert_eq!(c.spec, spec);
+                assert_eq!(c.relu, relu);
+                assert_eq!(c.weights.len(), spec.weight_len());
+                assert!(c.weights.iter().all(|&w| w != -128));
+                assert_eq!(c.bias.len(), spec.out_c);
+                assert_eq!(c.multiplier.len(), spec.out_c);
+                assert_eq!(c.shift.len(), spec.out_c);
+                assert!(c.multiplier.iter().all(|m| m == 0 || m >= 1 << 30));
+                assert!(c.shift.iter().all(|s| (-31..=30).contains(&s)));
+                assert!(c.act_min <= c.act_max);
+                assert!(c.multiplier.get(spec.out_c).is_none());
+                acc = acc
+                    .wrapping_add(
+                        c.weights
+                            .iter()
+                            .fold(0u64, |a, &w| a.wrapping_add(w as u64)),
+                    )
+                    .wrapping_add(c.bias.iter().fold(0u64, |a, b| a.wrapping_add(b as u64)));
+            }
+            LayerParams::Eca(e) => {
+                let Op::Eca { k, .. } = n.op else {
+                    panic!("node {i} is not ECA")
+                };
+                assert_eq!(e.k, k);
+                assert_eq!(e.weights.len(), k);
+                assert_eq!(e.table.len(), 256);
+                acc = acc.wrapping_add(e.table.iter().fold(0u64, |a, v| a.wrapping_add(v as u64)));
+            }
+            LayerParams::Add(a) => {
+                assert!(matches!(n.op, Op::Add));
+                assert!(a.in1_multiplier >= 0 && a.in2_multiplier >= 0 && a.out_multiplier >= 0);
+                acc = acc.wrapping_add(a.left_shift as u64);
+            }
+        }
+    }
+    acc
+}

@@ -1,0 +1,644 @@
+//! One precisely corrupted blob per [`BlobError`] variant (and per distinct check where a
+//! variant covers several): each must give exactly the expected error.
+
+mod blob_common;
+
+use blob_common::*;
+use eca_grasp::blob::{
+    header as h, layer_table_offset, metadata_offset, record as r, reseal, write_blob, BlobError,
+    LayerOp, Model, CRC_LEN, FORMAT_VERSION, HEADER_LEN, TENSOR_QUANT_LEN,
+};
+use eca_grasp::graph::{Graph, Op, SpecError};
+use std::collections::BTreeSet;
+
+struct Case {
+    bytes: Vec<u8>,
+    graph: Graph,
+}
+
+impl Case {
+    fn eca() -> Case {
+        let spec = small_specs()[0];
+        Case {
+            bytes: random_blob(spec, 11),
+            graph: Graph::new(spec).unwrap(),
+        }
+    }
+    fn grconv() -> Case {
+        let spec = small_specs()[1];
+        Case {
+            bytes: random_blob(spec, 12),
+            graph: Graph::new(spec).unwrap(),
+        }
+    }
+    /// Applies `f`, recomputes the CRC and parses.
+    fn sealed(&self, f: impl FnOnce(&mut Vec<u8>, &Graph)) -> BlobError {
+        let mut b = self.bytes.clone();
+        f(&mut b, &self.graph);
+        reseal(&mut b);
+        Model::from_bytes(&b).expect_err("corruption must be detected")
+    }
+    /// Applies `f` without fixing the CRC.
+    fn raw(&self, f: impl FnOnce(&mut Vec<u8>, &Graph)) -> BlobError {
+        let mut b = self.bytes.clone();
+        f(&mut b, &self.graph);
+        Model::from_bytes(&b).expect_err("corruption must be detected")
+    }
+    fn node(&self, label: &str) -> usize {
+        self.graph.tensor_by_label(label).unwrap() - 1
+    }
+    fn first(&self, pred: impl Fn(&Op) -> bool) -> usize {
+        self.graph.nodes().iter().position(|n| pred(&n.op)).unwrap()
+    }
+}
+
+fn variant(e: &BlobError) -> String {
+    let d = format!("{e:?}");
+    d.split(|c: char| !c.is_alphanumeric())
+        .next()
+        .unwrap()
+        .to_string()
+}
+
+/// Every variant of `BlobError`; the test fails when one of them is never produced.
+const ALL_VARIANTS: [&str; 29] = [
+    "Truncated",
+    "BadMagic",
+    "UnsupportedVersion",
+    "DeclaredLengthTooSmall",
+    "TrailingBytes",
+    "CrcMismatch",
+    "ReservedNonZero",
+    "UnknownArch",
+    "Spec",
+    "NodeCount",
+    "MetadataNotUtf8",
+    "BadScale",
+    "BadZeroPoint",
+    "UnknownOp",
+    "OpMismatch",
+    "LayerMismatch",
+    "ScalarCount",
+    "SectionCount",
+    "BadScalar",
+    "ActivationRange",
+    "ReluFloor",
+    "SectionMisaligned",
+    "SectionLength",
+    "SectionOutOfBounds",
+    "SectionOverlap",
+    "BadMultiplier",
+    "BadShift",
+    "BadWeight",
+    "WriterInput",
+];
+
+#[test]
+fn every_variant_is_produced_precisely() {
+    let mut seen: Vec<(BlobError, BlobError)> = Vec::new();
+    let mut check = |got: BlobError, want: BlobError| {
+        // Compared through Debug so that a NaN scale equals itself.
+        assert_eq!(format!("{got:?}"), format!("{want:?}"));
+        assert!(!format!("{got}").is_empty());
+        seen.push((got, want));
+    };
+    let e = Case::eca();
+    let gr = Case::grconv();
+    let len = e.bytes.len();
+    let n = e.graph.len();
+
+    // Framing.
+    check(
+        Model::from_bytes(&e.bytes[..len - 1]).unwrap_err(),
+        BlobError::Truncated {
+            need: len,
+            have: len - 1,
+        },
+    );
+    check(
+        Model::from_bytes(&e.bytes[..20]).unwrap_err(),
+        BlobError::Truncated {
+            need: HEADER_LEN,
+            have: 20,
+        },
+    );
+    check(
+        Model::from_bytes(&e.bytes[..5]).unwrap_err(),
+        BlobError::Truncated {
+            need: HEADER_LEN,
+            have: 5,
+        },
+    );
+    check(
+        Model::from_bytes(&[]).unwrap_err(),
+        BlobError::Truncated {
+            need: HEADER_LEN,
+            have: 0,
+        },
+    );
+    check(
+        e.raw(|b, _| b[3] ^= 0x20),
+        BlobError::BadMagic {
+            found: *b"ECAgRASP",
+        },
+    );
+    check(
+        Model::from_bytes(b"PK\x03").unwrap_err(),
+        BlobError::BadMagic {
+            found: [b'P', b'K', 3, 0, 0, 0, 0, 0],
+        },
+    );
+    check(
+        e.raw(|b, _| set_u16(b, h::VERSION, 2)),
+        BlobError::UnsupportedVersion {
+            found: 2,
+            expected: FORMAT_VERSION,
+        },
+    );
+    check(
+        e.raw(|b, _| set_u32(b, h::TOTAL_LEN, 35)),
+        BlobError::DeclaredLengthTooSmall {
+            declared: 35,
+            min: (HEADER_LEN + CRC_LEN) as u64,
+        },
+    );
+    check(
+        e.sealed(|b, _| set_u32(b, h::METADATA_LEN, u32::MAX)),
+        BlobError::DeclaredLengthTooSmall {
+            declared: len as u32,
+            min: metadata_offset(n) as u64 + u32::MAX as u64 + CRC_LEN as u64,
+        },
+    );
+    check(
+        e.raw(|b, _| b.push(0)),
+        BlobError::TrailingBytes {
+            declared: len,
+            have: len + 1,
+        },
+    );
+    {
+        let mut b = e.bytes.clone();
+        let (off, _) = section(&b, &e.graph, 0, 0);
+        b[off] ^= 1;
+        let stored = get_u32(&b, len - 4);
+        let computed = eca_grasp::blob::crc32(&b[..len - 4]);
+        assert_ne!(stored, computed);
+        check(
+            Model::from_bytes(&b).unwrap_err(),
+            BlobError::CrcMismatch { stored, computed },
+        );
+    }
+
+    // Header contents.
+    check(
+        e.sealed(|b, _| b[h::RESERVED0] = 1),
+        BlobError::ReservedNonZero {
+            offset: h::RESERVED0,
+        },
+    );
+    check(
+        e.sealed(|b, _| set_u16(b, h::RESERVED1, 0x100)),
+        BlobError::ReservedNonZero {
+            offset: h::RESERVED1,
+        },
+    );
+    check(
+        e.sealed(|b, _| b[h::ARCH] = 9),
+        BlobError::UnknownArch { code: 9 },
+    );
+    check(
+        e.sealed(|b, _| set_u16(b, h::IN_CHANNELS, 2)),
+        BlobError::Spec(SpecError::InChannels { found: 2 }),
+    );
+    check(
+        e.sealed(|b, _| set_u16(b, h::HEIGHT, 18)),
+        BlobError::Spec(SpecError::Resolution {
+            height: 18,
+            width: 16,
+        }),
+    );
+    check(
+        e.sealed(|b, _| set_u16(b, h::NODE_COUNT, n as u16 - 1)),
+        BlobError::NodeCount {
+            found: n - 1,
+            expected: n,
+        },
+    );
+    // Arch switched to GR-ConvNet3: another node count.
+    check(
+        e.sealed(|b, _| b[h::ARCH] = 2),
+        BlobError::NodeCount {
+            found: n,
+            expected: gr.graph.len(),
+        },
+    );
+    // Padding between the tensor-quant table and the layer table (ECA: 29 tensors -> 264 ->
+    // 272), and between the metadata and the data region.
+    let quant_end = HEADER_LEN + TENSOR_QUANT_LEN * (n + 1);
+    assert!(
+        quant_end < layer_table_offset(n),
+        "the test needs padding here"
+    );
+    check(
+        e.sealed(|b, _| b[quant_end + 1] = 7),
+        BlobError::ReservedNonZero {
+            offset: quant_end + 1,
+        },
+    );
+    let meta_len = get_u32(&e.bytes, h::METADATA_LEN) as usize;
+    let meta_end = metadata_offset(n) + meta_len;
+    assert!(
+        meta_end < data_start(&e.bytes, &e.graph),
+        "the test needs padding here"
+    );
+    check(
+        e.sealed(|b, _| b[meta_end] = 1),
+        BlobError::ReservedNonZero { offset: meta_end },
+    );
+    check(
+        e.sealed(|b, _| b[metadata_offset(n) + 2] = 0xFF),
+        BlobError::MetadataNotUtf8 { valid_up_to: 2 },
+    );
+
+    // Tensor quantization.
+    let q = |t: usize| HEADER_LEN + TENSOR_QUANT_LEN * t;
+    for bad in [0.0f32, -0.5, f32::INFINITY] {
+        check(
+            e.sealed(|b, _| b[q(3)..q(3) + 4].copy_from_slice(&bad.to_le_bytes())),
+            BlobError::BadScale {
+                tensor: 3,
+                scale: bad,
+            },
+        );
+    }
+    {
+        let got = e.sealed(|b, _| b[q(0)..q(0) + 4].copy_from_slice(&f32::NAN.to_le_bytes()));
+        assert!(matches!(got, BlobError::BadScale { tensor: 0, scale } if scale.is_nan()));
+        check(
+            got,
+            BlobError::BadScale {
+                tensor: 0,
+                scale: f32::NAN,
+            },
+        );
+    }
+    check(
+        e.sealed(|b, _| set_i32(b, q(5) + 4, 128)),
+        BlobError::BadZeroPoint {
+            tensor: 5,
+            found: 128,
+        },
+    );
+    check(
+        e.sealed(|b, _| set_i32(b, q(n) + 4, -129)),
+        BlobError::BadZeroPoint {
+            tensor: n,
+            found: -129,
+        },
+    );
+
+    // Record op, flags, inputs, geometry.
+    let g = &e.graph;
+    check(
+        e.sealed(|b, g| b[rec(g, 1) + r::OP] = 0),
+        BlobError::UnknownOp { node: 1, code: 0 },
+    );
+    check(
+        e.sealed(|b, g| b[rec(g, 0) + r::OP] = LayerOp::Add.code()),
+        BlobError::OpMismatch {
+            node: 0,
+            found: LayerOp::Add,
+            expected: LayerOp::Conv2d,
+        },
+    );
+    let conv4 = e.node("bn4");
+    check(
+        e.sealed(|b, g| b[rec(g, conv4) + r::OP] = LayerOp::Conv2d.code()),
+        BlobError::OpMismatch {
+            node: conv4,
+            found: LayerOp::Conv2d,
+            expected: LayerOp::ConvTranspose2d,
+        },
+    );
+    check(
+        e.sealed(|b, g| b[rec(g, 0) + r::FLAGS] |= 0x80),
+        BlobError::ReservedNonZero {
+            offset: rec(g, 0) + r::FLAGS,
+        },
+    );
+    check(
+        e.sealed(|b, g| b[rec(g, 0) + r::FLAGS] = 0),
+        BlobError::LayerMismatch {
+            node: 0,
+            field: "relu",
+            found: 0,
+            expected: 1,
+        },
+    );
+    let skip5 = e.node("skip5");
+    let e2 = e.graph.tensor_by_label("eca2").unwrap();
+    for (field, at, value, want) in [
+        ("input0", r::INPUT0, 3u16, 0u32),
+        ("in_c", r::IN_C, 5, 4),
+        ("out_c", r::OUT_C, 5, 4),
+        ("k", r::K, 3, 9),
+        ("stride", r::STRIDE, 2, 1),
+        ("pad", r::PAD, 0, 4),
+        ("out_pad", r::OUT_PAD, 1, 0),
+        ("input1", r::INPUT1, 0, 0xFFFF),
+    ] {
+        let got = e.sealed(|b, g| {
+            let at = rec(g, 0) + at;
+            if at - rec(g, 0) >= r::K {
+                b[at] = value as u8;
+            } else {
+                set_u16(b, at, value);
+            }
+        });
+        check(
+            got,
+            BlobError::LayerMismatch {
+                node: 0,
+                field,
+                found: value as u32,
+                expected: want,
+            },
+        );
+    }
+    check(
+        e.sealed(|b, g| set_u16(b, rec(g, skip5) + r::INPUT1, 1)),
+        BlobError::LayerMismatch {
+            node: skip5,
+            field: "input1",
+            found: 1,
+            expected: e2 as u32,
+        },
+    );
+
+    // Scalars.
+    let add = e.first(|op| matches!(op, Op::Add));
+    check(
+        e.sealed(|b, g| b[rec(g, 0) + r::N_SCALARS] = 1),
+        BlobError::ScalarCount {
+            node: 0,
+            found: 1,
+            min: 2,
+            max: 8,
+        },
+    );
+    check(
+        e.sealed(|b, g| b[rec(g, add) + r::N_SCALARS] = 9),
+        BlobError::ScalarCount {
+            node: add,
+            found: 9,
+            min: 0,
+            max: 8,
+        },
+    );
+    check(
+        e.sealed(|b, g| {
+            let at = rec(g, add) + r::N_SCALARS;
+            b[at] = 7;
+            set_i32(b, rec(g, add) + r::SCALARS + 4 * 7, 1);
+        }),
+        BlobError::ReservedNonZero {
+            offset: rec(g, add) + r::SCALARS + 4 * 7,
+        },
+    );
+    for (index, value) in [(0usize, 32i32), (1, -1), (2, -32), (5, i32::MIN), (6, 40)] {
+        check(
+            e.sealed(|b, g| set_i32(b, rec(g, add) + r::SCALARS + 4 * index, value)),
+            BlobError::BadScalar {
+                node: add,
+                index,
+                found: value,
+            },
+        );
+    }
+    let lin = e.node("res1.bn2"); // conv without ReLU
+    for (lo, hi) in [(5, 4), (-129, 0), (0, 128)] {
+        check(
+            e.sealed(|b, g| {
+                set_i32(b, rec(g, lin) + r::SCALARS, lo);
+                set_i32(b, rec(g, lin) + r::SCALARS + 4, hi);
+            }),
+            BlobError::ActivationRange {
+                node: lin,
+                min: lo,
+                max: hi,
+            },
+        );
+    }
+    {
+        // ReLU conv 0 clamps at its output zero point; lower the clamp below it.
+        let zp = Model::from_bytes(&e.bytes)
+            .unwrap()
+            .tensor_quant(1)
+            .unwrap()
+            .zero_point;
+        let (zp, act_min) = if zp > -128 {
+            (zp, zp - 1)
+        } else {
+            (-100, -128)
+        };
+        check(
+            e.sealed(|b, g| {
+                set_i32(b, q(1) + 4, zp);
+                set_i32(b, rec(g, 0) + r::SCALARS, act_min);
+                set_i32(b, rec(g, 0) + r::SCALARS + 4, 127);
+            }),
+            BlobError::ReluFloor {
+                node: 0,
+                act_min,
+                zero_point: zp,
+            },
+        );
+    }
+
+    // Sections.
+    check(
+        e.sealed(|b, g| b[rec(g, 0) + r::N_SECTIONS] = 3),
+        BlobError::SectionCount {
+            node: 0,
+            found: 3,
+            expected: 4,
+        },
+    );
+    check(
+        e.sealed(|b, g| b[rec(g, add) + r::N_SECTIONS] = 1),
+        BlobError::SectionCount {
+            node: add,
+            found: 1,
+            expected: 0,
+        },
+    );
+    check(
+        e.sealed(|b, g| set_u32(b, rec(g, add) + r::SECTIONS + 4, 16)),
+        BlobError::ReservedNonZero {
+            offset: rec(g, add) + r::SECTIONS,
+        },
+    );
+    let eca2 = e.node("eca2");
+    check(
+        e.sealed(|b, g| set_u32(b, rec(g, eca2) + r::SECTIONS + 8 * 3, 64)),
+        BlobError::ReservedNonZero {
+            offset: rec(g, eca2) + r::SECTIONS + 8 * 3,
+        },
+    );
+    let (off01, len01) = section(&e.bytes, g, 0, 1);
+    check(
+        e.sealed(|b, g| set_u32(b, rec(g, 0) + r::SECTIONS + 8, off01 as u32 + 4)),
+        BlobError::SectionMisaligned {
+            node: 0,
+            section: 1,
+            offset: off01 as u32 + 4,
+        },
+    );
+    check(
+        e.sealed(|b, g| set_u32(b, rec(g, 0) + r::SECTIONS + 12, len01 as u32 + 4)),
+        BlobError::SectionLength {
+            node: 0,
+            section: 1,
+            found: len01 as u32 + 4,
+            expected: len01 as u64,
+        },
+    );
+    check(
+        e.sealed(|b, g| set_u32(b, rec(g, eca2) + r::SECTIONS + 12, 256)),
+        BlobError::SectionLength {
+            node: eca2,
+            section: 1,
+            found: 256,
+            expected: 512,
+        },
+    );
+    let start = data_start(&e.bytes, g);
+    let end = len - CRC_LEN;
+    for bad_off in [0u32, (start - 16) as u32, (end & !15) as u32, !15u32] {
+        check(
+            e.sealed(|b, g| set_u32(b, rec(g, 0) + r::SECTIONS + 8, bad_off)),
+            BlobError::SectionOutOfBounds {
+                node: 0,
+                section: 1,
+                offset: bad_off,
+                len: len01 as u32,
+                start,
+                end,
+            },
+        );
+    }
+    {
+        // Node 1's bias placed over node 0's bias (same length).
+        let (off11, len11) = section(&e.bytes, g, 1, 1);
+        let (off13, _) = section(&e.bytes, g, 1, 3);
+        assert_ne!(len11, len01, "overlap only needs a shared byte");
+        check(
+            e.sealed(|b, g| set_u32(b, rec(g, 1) + r::SECTIONS + 8, off01 as u32)),
+            BlobError::SectionOverlap {
+                node: 1,
+                section: 1,
+                other_node: 0,
+                other_section: 1,
+            },
+        );
+        // Node 1's shift over its own bias, shifted by 16 so it only partly overlaps.
+        check(
+            e.sealed(|b, g| set_u32(b, rec(g, 1) + r::SECTIONS + 8 * 3, off11 as u32 + 16)),
+            BlobError::SectionOverlap {
+                node: 1,
+                section: 3,
+                other_node: 1,
+                other_section: 1,
+            },
+        );
+        assert_ne!(off13, off11 + 16);
+    }
+
+    // Section contents.
+    let (w0, _) = section(&e.bytes, g, 0, 0);
+    check(
+        e.sealed(|b, _| b[w0 + 7] = 0x80),
+        BlobError::BadWeight { node: 0, index: 7 },
+    );
+    let (m2, _) = section(&e.bytes, g, 3, 2);
+    for bad in [1i32, (1 << 30) - 1, -1, i32::MIN] {
+        check(
+            e.sealed(|b, _| set_i32(b, m2 + 4, bad)),
+            BlobError::BadMultiplier {
+                node: 3,
+                channel: 1,
+                found: bad,
+            },
+        );
+    }
+    let (s3, _) = section(&gr.bytes, &gr.graph, 2, 3);
+    for bad in [31i32, -32, i32::MAX] {
+        check(
+            gr.sealed(|b, _| set_i32(b, s3, bad)),
+            BlobError::BadShift {
+                node: 2,
+                channel: 0,
+                found: bad,
+            },
+        );
+    }
+
+    // Writer input.
+    let m = random_model(small_specs()[1], 5);
+    check(
+        write_blob(m.spec, &m.quants, &m.records[1..], "").unwrap_err(),
+        BlobError::WriterInput {
+            what: "number of layer records",
+            found: m.records.len() - 1,
+            expected: m.records.len(),
+        },
+    );
+    check(
+        write_blob(m.spec, &m.quants[1..], &m.records, "").unwrap_err(),
+        BlobError::WriterInput {
+            what: "number of tensor quants",
+            found: m.quants.len() - 1,
+            expected: m.quants.len(),
+        },
+    );
+    let mut big = m.records.clone();
+    big[0].scalars.resize(9, 0);
+    check(
+        write_blob(m.spec, &m.quants, &big, "").unwrap_err(),
+        BlobError::WriterInput {
+            what: "scalars in a record",
+            found: 9,
+            expected: 8,
+        },
+    );
+    let mut spec = m.spec;
+    spec.channels = 0;
+    check(
+        write_blob(spec, &m.quants, &m.records, "").unwrap_err(),
+        BlobError::Spec(SpecError::Channels { found: 0 }),
+    );
+
+    // Coverage: every variant came up at least once.
+    let produced: BTreeSet<String> = seen.iter().map(|(g, _)| variant(g)).collect();
+    let expected: BTreeSet<String> = ALL_VARIANTS.iter().map(|s| s.to_string()).collect();
+    assert_eq!(produced, expected);
+    eprintln!("{} precise corruptions checked", seen.len());
+}
+
+#[test]
+fn display_names_the_numbers() {
+    let e = BlobError::Truncated {
+        need: 1234,
+        have: 56,
+    };
+    let s = e.to_string();
+    assert!(s.contains("1234") && s.contains("56"), "{s}");
+    let e = BlobError::UnsupportedVersion {
+        found: 7,
+        expected: FORMAT_VERSION,
+    };
+    assert!(e.to_string().contains('7'));
+    let e: Box<dyn std::error::Error> =
+        Box::new(BlobError::Spec(SpecError::InChannels { found: 2 }));
+    assert!(e.to_string().contains("found 2"), "{e}");
+}

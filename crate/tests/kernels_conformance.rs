@@ -1,0 +1,485 @@
+//! Conformance of every kernel backend against the reference (byte-identical outputs on random
+//! shapes, data and parameters), and of the reference against float arithmetic.
+
+mod kernels_common;
+
+use eca_grasp::graph::{ConvSpec, Shape};
+use eca_grasp::kernels::{
+    AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage,
+    Reference,
+};
+use eca_grasp::quant::{QuantParams, Rescale};
+use kernels_common::{graph_geometries, ConvProblem, QuantizedConv, Rng};
+use proptest::prelude::*;
+use proptest::strategy::ValueTree;
+
+/// Cases per property: the shapes are small, so this keeps each property around a second on
+/// the 2-core CI machine while covering every geometry dozens of times.
+const CASES: u32 = 256;
+
+/// Requantization rounds once per step (Q31 multiply, then power-of-two division), so an int8
+/// result can differ from round(real / scale) by one step: the bound for conv / convT vs float.
+const FLOAT_LSB_TOLERANCE: i32 = 1;
+
+/// ECA vs float: the gate comes from a 256-entry table with step <= 8 / 128, so it is off by at
+/// most sigmoid' * step / 2 <= 1 / 128; times |x| <= 255 steps of the input this is up to 2
+/// output steps when the output scale equals the input's, plus the final rounding.
+const ECA_LSB_TOLERANCE: i32 = 3;
+
+/// `CASES` cases, no failure files (the seeds are printed on failure).
+fn config() -> ProptestConfig {
+    ProptestConfig {
+        cases: CASES,
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    }
+}
+
+/// A random convolution: geometry from the graph, small shape, random data and rescales.
+fn conv_problem(transposed: bool) -> impl Strategy<Value = ConvProblem> {
+    let geoms: Vec<_> = graph_geometries()
+        .into_iter()
+        .filter(|g| g.0 == transposed)
+        .collect();
+    assert!(!geoms.is_empty());
+    (
+        0..geoms.len(),
+        1usize..=24,
+        1usize..=24,
+        1usize..=20,
+        1usize..=20,
+        any::<u64>(),
+        any::<bool>(),
+    )
+        .prop_filter_map(
+            "empty output",
+            move |(gi, in_c, out_c, h, w, seed, relu)| {
+                let (transposed, k, stride, pad, out_pad) = geoms[gi];
+                let spec = ConvSpec {
+                    transposed,
+                    in_c,
+                    out_c,
+                    k,
+                    stride,
+                    pad,
+                    out_pad,
+                };
+                let mut rng = Rng::new(seed);
+                // shifts scattered by 3 octaves around the typical one: mostly in range, with
+                // some saturating and some near-zero cases
+                ConvProblem::random(spec, Shape::new(in_c, h, w), &mut rng, 3, relu)
+            },
+        )
+}
+
+fn run_conv<B: Backend>(p: &ConvProblem) -> Result<Vec<i8>, KernelError> {
+    let mut out = p.output_buffer();
+    B::conv(&p.params(), &p.input, &mut out)?;
+    Ok(out)
+}
+
+/// What a backend must reproduce, byte for byte, on a random problem.
+fn conv_conforms<B: Backend>(p: &ConvProblem) -> Result<(), TestCaseError> {
+    let want = run_conv::<Reference>(p).unwrap();
+    let got = run_conv::<B>(p).unwrap();
+    prop_assert_eq!(got, want, "{} differs on {:?}", B::NAME, p.geometry);
+    Ok(())
+}
+
+#[derive(Clone, Debug)]
+struct AddProblem {
+    params: AddParams,
+    a: Vec<i8>,
+    b: Vec<i8>,
+}
+
+fn add_problem() -> impl Strategy<Value = AddProblem> {
+    (1usize..=3000, any::<u64>(), any::<bool>()).prop_map(|(n, seed, tflite)| {
+        let mut rng = Rng::new(seed);
+        let q = |rng: &mut Rng| {
+            QuantParams::new(
+                (0.001 + rng.unit() * 0.2) as f32,
+                rng.range(-128, 127) as i32,
+            )
+        };
+        let params = if tflite {
+            AddParams::from_quant(q(&mut rng), q(&mut rng), q(&mut rng))
+        } else {
+            // arbitrary rescales, including positive shifts and clamps
+            let r = |rng: &mut Rng| {
+                Rescale::new(
+                    rng.range(1 << 30, i32::MAX as i64) as i32,
+                    rng.range(-31, 3) as i32,
+                )
+            };
+            let lo = rng.range(-128, 127) as i32;
+            AddParams {
+                a_zero_point: rng.range(-128, 127) as i32,
+                a: r(&mut rng),
+                b_zero_point: rng.range(-128, 127) as i32,
+                b: r(&mut rng),
+                left_shift: rng.range(0, 20) as i32,
+                rescale: r(&mut rng),
+                output: OutputStage {
+                    zero_point: rng.range(-128, 127) as i32,
+                    min: lo,
+                    max: rng.range(i64::from(lo), 127) as i32,
+                },
+            }
+        };
+        AddProblem {
+            params,
+            a: rng.i8s(n),
+            b: rng.i8s(n),
+        }
+    })
+}
+
+fn add_conforms<B: Backend>(p: &AddProblem) -> Result<(), TestCaseError> {
+    let mut want = vec![0; p.a.len()];
+    Reference::add(&p.params, &p.a, &p.b, &mut want).unwrap();
+    let mut got = vec![0; p.a.len()];
+    B::add(&p.params, &p.a, &p.b, &mut got).unwrap();
+    prop_assert_eq!(&got, &want, "{} add", B::NAME);
+    let mut in_place = p.a.clone();
+    B::add_in_place(&p.params, &mut in_place, &p.b).unwrap();
+    prop_assert_eq!(&in_place, &want, "{} add_in_place", B::NAME);
+    Ok(())
+}
+
+#[derive(Clone, Debug)]
+struct EcaProblem {
+    quant: EcaQuant,
+    shape: Shape,
+    input: Vec<i8>,
+    in_q: QuantParams,
+    out_q: QuantParams,
+    float_weights: Vec<f32>,
+}
+
+fn eca_problem() -> impl Strategy<Value = EcaProblem> {
+    (
+        1usize..=70,
+        1usize..=20,
+        1usize..=20,
+        prop::sample::select(vec![1usize, 3, 5, 7]),
+        any::<u64>(),
+    )
+        .prop_map(|(c, h, w, k, seed)| {
+            let mut rng = Rng::new(seed);
+            let in_q = QuantParams::new((0.002 + rng.unit() * 0.1) as f32, rng.range(-128, 127) as i32);
+            let out_q = QuantParams::new(
+                in_q.scale * (0.5 + rng.unit()) as f32,
+                rng.range(-128, 127) as i32,
+            );
+            let float_weights: Vec<f32> = (0..k).map(|_| (rng.unit() * 4.0 - 2.0) as f32).collect();
+            let quant = EcaQuant::new(in_q, out_q, &float_weights).unwrap();
+            // a per-channel offset makes the means (and so the gates) differ between channels
+            let offsets: Vec<i64> = (0..c).map(|_| rng.range(-100, 100)).collect();
+            let input = (0..h * w * c)
+                .map(|i| (offsets[i % c] + rng.range(-40, 40)).clamp(-128, 127) as i8)
+                .collect();
+            EcaProblem {
+                quant,
+                shape: Shape::new(c, h, w),
+                input,
+                in_q,
+                out_q,
+                float_weights,
+            }
+        })
+}
+
+fn run_eca<B: Backend>(p: &EcaProblem) -> Vec<i8> {
+    let bytes = p.quant.table_bytes();
+    let params = p.quant.params(&bytes);
+    let mut out = vec![0; p.input.len()];
+    B::eca(&params, p.shape, &p.input, &mut out).unwrap();
+    out
+}
+
+fn eca_conforms<B: Backend>(p: &EcaProblem) -> Result<(), TestCaseError> {
+    let want = run_eca::<Reference>(p);
+    let got = run_eca::<B>(p);
+    prop_assert_eq!(&got, &want, "{} eca", B::NAME);
+    let bytes = p.quant.table_bytes();
+    let params = p.quant.params(&bytes);
+    let mut in_place = p.input.clone();
+    B::eca_in_place(&params, p.shape, &mut in_place).unwrap();
+    prop_assert_eq!(&in_place, &want, "{} eca_in_place", B::NAME);
+    Ok(())
+}
+
+/// Instantiates the whole conformance suite for one backend: every backend must pass it.
+macro_rules! backend_conformance {
+    ($name:ident, $backend:ty) => {
+        mod $name {
+            use super::*;
+            proptest! {
+                #![proptest_config(config())]
+                #[test]
+                fn conv2d(p in conv_problem(false)) { conv_conforms::<$backend>(&p)?; }
+                #[test]
+                fn conv_transpose2d(p in conv_problem(true)) { conv_conforms::<$backend>(&p)?; }
+                #[test]
+                fn add(p in add_problem()) { add_conforms::<$backend>(&p)?; }
+                #[test]
+                fn eca(p in eca_problem()) { eca_conforms::<$backend>(&p)?; }
+            }
+
+            #[test]
+            fn bad_sizes_are_errors_not_panics() {
+                bad_sizes::<$backend>();
+            }
+        }
+    };
+}
+
+backend_conformance!(optimized, Optimized);
+backend_conformance!(reference, Reference);
+
+fn bad_sizes<B: Backend>() {
+    let spec = ConvSpec {
+        transposed: false,
+        in_c: 3,
+        out_c: 5,
+        k: 3,
+        stride: 1,
+        pad: 1,
+        out_pad: 0,
+    };
+    let p = ConvProblem::random(spec, Shape::new(3, 4, 4), &mut Rng::new(1), 1, false)
+        .unwrap();
+    let mut out = p.output_buffer();
+    let params = p.params();
+    assert_eq!(
+        B::conv2d(&params, &p.input[1..], &mut out),
+        Err(KernelError::Length {
+            buffer: Buffer::Input,
+            found: 47,
+            expected: 48
+        })
+    );
+    assert!(matches!(
+        B::conv2d(&params, &p.input, &mut out[1..]),
+        Err(KernelError::Length {
+            buffer: Buffer::Output,
+            ..
+        })
+    ));
+    let short_w = eca_grasp::kernels::ConvParams {
+        weights: &p.weights[..10],
+        ..params
+    };
+    assert!(matches!(
+        B::conv2d(&short_w, &p.input, &mut out),
+        Err(KernelError::Length {
+            buffer: Buffer::Weights,
+            ..
+        })
+    ));
+    let short_bias = eca_grasp::kernels::ConvParams {
+        bias: eca_grasp::quant::I32s::new(&p.bias[..8]).unwrap(),
+        ..params
+    };
+    assert!(matches!(
+        B::conv2d(&short_bias, &p.input, &mut out),
+        Err(KernelError::Length {
+            buffer: Buffer::Bias,
+            ..
+        })
+    ));
+    assert!(matches!(
+        B::conv_transpose2d(&params, &p.input, &mut out),
+        Err(KernelError::Transposed { .. })
+    ));
+    // a geometry edited after validation is re-checked
+    let mut edited = params;
+    edited.geometry.output.h += 1;
+    assert!(B::conv2d(&edited, &p.input, &mut out).is_err());
+    edited = params;
+    edited.geometry.input = Shape::new(3, 1000, 1000);
+    assert!(B::conv2d(&edited, &p.input, &mut out).is_err());
+    // bad shift and zero point
+    let bad_shift = eca_grasp::quant::i32_le_bytes(&[0, 0, 40, 0, 0]);
+    let mut bs = params;
+    bs.shift = eca_grasp::quant::I32s::new(&bad_shift).unwrap();
+    assert_eq!(
+        B::conv2d(&bs, &p.input, &mut out),
+        Err(KernelError::Shift {
+            channel: 2,
+            found: 40
+        })
+    );
+    let mut bz = params;
+    bz.input_zero_point = 200;
+    assert!(matches!(
+        B::conv2d(&bz, &p.input, &mut out),
+        Err(KernelError::ZeroPoint { found: 200 })
+    ));
+    // add
+    let ap = AddParams::from_quant(
+        QuantParams::new(0.1, 0),
+        QuantParams::new(0.1, 0),
+        QuantParams::new(0.2, 0),
+    );
+    let mut o = vec![0i8; 4];
+    assert!(B::add(&ap, &[1, 2, 3, 4], &[1, 2, 3], &mut o).is_err());
+    assert!(B::add(&ap, &[1, 2, 3, 4], &[1, 2, 3, 4], &mut o[..3]).is_err());
+    assert!(B::add_in_place(&ap, &mut o[..3], &[1, 2, 3, 4]).is_err());
+    // eca
+    let q = EcaQuant::new(QuantParams::new(0.1, 0), QuantParams::new(0.1, 0), &[0.5; 3]).unwrap();
+    let bytes = q.table_bytes();
+    let ep = q.params(&bytes);
+    let mut d = vec![0i8; 2 * 3 * 4];
+    assert!(B::eca_in_place(&ep, Shape::new(4, 2, 2), &mut d).is_err());
+    assert!(B::eca(&ep, Shape::new(4, 2, 3), &d[1..], &mut vec![0; 24]).is_err());
+    let short_table = eca_grasp::kernels::EcaParams {
+        table: eca_grasp::quant::U16s::new(&bytes[..100]).unwrap(),
+        ..ep
+    };
+    assert!(matches!(
+        B::eca_in_place(&short_table, Shape::new(4, 2, 3), &mut d),
+        Err(KernelError::Length {
+            buffer: Buffer::Table,
+            ..
+        })
+    ));
+    let even = eca_grasp::kernels::EcaParams {
+        weights: &[1, 2],
+        ..ep
+    };
+    assert_eq!(
+        B::eca_in_place(&even, Shape::new(4, 2, 3), &mut d),
+        Err(KernelError::EcaKernel { found: 2 })
+    );
+    let mut big = vec![0i8; 2000];
+    assert!(matches!(
+        B::eca_in_place(&ep, Shape::new(2000, 1, 1), &mut big),
+        Err(KernelError::TooManyChannels { .. })
+    ));
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reference vs float arithmetic.
+
+/// Runs the reference kernel on a quantized random problem and compares with the float result
+/// quantized; returns how many outputs differ (by at most the tolerance) and how many there are.
+fn reference_vs_float(spec: ConvSpec, input: Shape, seed: u64, relu: bool) -> (usize, usize) {
+    let qp = QuantizedConv::random(spec, input, seed, relu);
+    let mut out = qp.problem.output_buffer();
+    Reference::conv(&qp.problem.params(), &qp.problem.input, &mut out).unwrap();
+    let mut differ = 0;
+    for (&q, &want) in out.iter().zip(&qp.expected()) {
+        let d = (i32::from(q) - want).abs();
+        assert!(
+            d <= FLOAT_LSB_TOLERANCE,
+            "{spec:?} on {input}: int8 {q} vs float {want}"
+        );
+        differ += usize::from(d != 0);
+    }
+    (differ, out.len())
+}
+
+#[test]
+fn reference_matches_float_on_every_graph_geometry() {
+    let mut total = (0, 0);
+    for (gi, &(transposed, k, stride, pad, out_pad)) in graph_geometries().iter().enumerate() {
+        for (case, (in_c, out_c, h, w)) in [(3, 5, 7, 6), (8, 4, 10, 9), (1, 3, 4, 5)]
+            .into_iter()
+            .enumerate()
+        {
+            let spec = ConvSpec {
+                transposed,
+                in_c,
+                out_c,
+                k,
+                stride,
+                pad,
+                out_pad,
+            };
+            let (d, n) = reference_vs_float(
+                spec,
+                Shape::new(in_c, h, w),
+                (gi * 10 + case) as u64,
+                case == 1,
+            );
+            total.0 += d;
+            total.1 += n;
+        }
+    }
+    println!(
+        "reference vs float: {} of {} outputs differ by 1 LSB, none by more",
+        total.0, total.1
+    );
+    // the double rounding should be rare, not systematic
+    assert!(total.0 * 20 < total.1, "{total:?}");
+}
+
+/// Float ECA on dequantized values (quantized Conv1d weights, exact sigmoid).
+fn float_eca(p: &EcaProblem) -> Vec<f64> {
+    let Shape { c, h, w } = p.shape;
+    let n = h * w;
+    let x: Vec<f64> = p.input.iter().map(|&q| f64::from(p.in_q.dequantize(q))).collect();
+    let means: Vec<f64> = (0..c)
+        .map(|ch| (0..n).map(|px| x[px * c + ch]).sum::<f64>() / n as f64)
+        .collect();
+    let k = p.quant.weights.len();
+    let r = (k - 1) / 2;
+    let gates: Vec<f64> = (0..c)
+        .map(|ch| {
+            let mut a = 0.0;
+            for j in 0..k {
+                let src = ch as isize + j as isize - r as isize;
+                if src >= 0 && (src as usize) < c {
+                    a += f64::from(p.quant.weights[j])
+                        * f64::from(p.quant.weight_scale)
+                        * means[src as usize];
+                }
+            }
+            1.0 / (1.0 + (-a).exp())
+        })
+        .collect();
+    x.iter().enumerate().map(|(i, v)| v * gates[i % c]).collect()
+}
+
+proptest! {
+    #![proptest_config(config())]
+    #[test]
+    fn eca_reference_matches_float(p in eca_problem()) {
+        let _ = &p.float_weights;
+        let got = run_eca::<Reference>(&p);
+        let real = float_eca(&p);
+        for (&q, &r) in got.iter().zip(&real) {
+            let want = ((r / f64::from(p.out_q.scale)).round() + f64::from(p.out_q.zero_point))
+                .clamp(-128.0, 127.0) as i32;
+            prop_assert!(
+                (i32::from(q) - want).abs() <= ECA_LSB_TOLERANCE,
+                "int8 {} vs float {} (real {})", q, want, r
+            );
+        }
+    }
+}
+
+/// The random problems must exercise the rounding, not just the clamps: most outputs of the
+/// random conv problems have to land strictly inside the int8 range.
+#[test]
+fn random_problems_are_not_mostly_saturated() {
+    let mut runner = proptest::test_runner::TestRunner::deterministic();
+    let (mut inside, mut total) = (0usize, 0usize);
+    for transposed in [false, true] {
+        let strat = conv_problem(transposed);
+        for _ in 0..64 {
+            let p = strat.new_tree(&mut runner).unwrap().current();
+            let out = run_conv::<Reference>(&p).unwrap();
+            let (lo, hi) = (p.output.min as i8, p.output.max as i8);
+            inside += out.iter().filter(|&&q| q > lo && q < hi).count();
+            total += out.len();
+        }
+    }
+    println!("random conv outputs strictly inside the clamp range: {inside} of {total}");
+    // Half the problems fuse a ReLU (clamping about half of their outputs at the zero point by
+    // design) and the output zero point is uniform over int8, so about 45% is expected; a third
+    // still fails for a degenerate generator (all clamped or all zero).
+    assert!(inside * 3 > total, "{inside} of {total}");
+}

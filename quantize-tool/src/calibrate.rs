@@ -1,0 +1,198 @@
+//! Activation-range calibration: observe every stored tensor of the float reference over a
+//! set of inputs and turn the observed values into int8 (scale, zero point) pairs.
+//!
+//! The observed tensors are exactly the ones the int8 runtime stores: convolution outputs
+//! after folded BatchNorm and fused ReLU (never a pre-ReLU tensor), ECA outputs, sums and
+//! the four heads.
+//!
+//! Methods:
+//! - `minmax`: the full observed range.
+//! - `percentile`: the `p`-th percentile of the upper tail and the `(100 - p)`-th of the
+//!   lower tail, over a deterministic subsample of every tensor of every input.
+//! - `mse`: the clipping range (a fraction of the min-max range, searched on a grid) that
+//!   minimises the mean squared quantization error over the same subsample.
+//!   (grid: 0.93^k of the min-max range, k = 0..=48).
+
+use std::fmt;
+
+use eca_grasp::graph::TensorId;
+
+/// How activation ranges are chosen.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Method {
+    /// Full observed range.
+    MinMax,
+    /// Percentile of the tails (e.g. 99.99).
+    Percentile(f64),
+    /// Clipping range minimising the quantization MSE.
+    Mse,
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Method::MinMax => write!(f, "minmax"),
+            Method::Percentile(p) => write!(f, "percentile {p}"),
+            Method::Mse => write!(f, "mse"),
+        }
+    }
+}
+
+/// Values kept per tensor per input for the percentile / MSE methods.
+const SAMPLES_PER_INPUT: usize = 16_384;
+
+/// Observed statistics of every tensor.
+#[derive(Clone, Debug)]
+pub struct Observer {
+    min: Vec<f32>,
+    max: Vec<f32>,
+    samples: Vec<Vec<f32>>,
+    inputs: usize,
+}
+
+impl Observer {
+    /// An observer for `tensors` tensors.
+    pub fn new(tensors: usize) -> Self {
+        Observer {
+            min: vec![f32::INFINITY; tensors],
+            max: vec![f32::NEG_INFINITY; tensors],
+            samples: vec![Vec::new(); tensors],
+            inputs: 0,
+        }
+    }
+
+    /// Records tensor `t` of one input.
+    pub fn observe(&mut self, t: TensorId, data: &[f32]) {
+        if t == 0 {
+            self.inputs += 1;
+        }
+        let (mut lo, mut hi) = (self.min[t], self.max[t]);
+        for &v in data {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+        self.min[t] = lo;
+        self.max[t] = hi;
+        // Deterministic strided subsample with a per-input phase, so the kept values cover
+        // the whole map.
+        let stride = (data.len() / SAMPLES_PER_INPUT).max(1);
+        let phase = self.inputs % stride;
+        self.samples[t].extend(data.iter().skip(phase).step_by(stride).copied());
+    }
+
+    /// Number of inputs seen.
+    pub fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    /// Observed (min, max) of tensor `t`.
+    pub fn min_max(&self, t: TensorId) -> (f32, f32) {
+        (self.min[t], self.max[t])
+    }
+
+    /// The real range chosen for tensor `t` by `method` (always containing 0).
+    pub fn range(&self, t: TensorId, method: Method) -> (f32, f32) {
+        let (lo, hi) = (self.min[t].min(0.0), self.max[t].max(0.0));
+        match method {
+            Method::MinMax => (lo, hi),
+            Method::Percentile(p) => {
+                let mut v = self.samples[t].clone();
+                if v.is_empty() {
+                    return (lo, hi);
+                }
+                v.sort_by(f32::total_cmp);
+                let q = |frac: f64| v[((v.len() - 1) as f64 * frac).round() as usize];
+                let plo = q(1.0 - p / 100.0).min(0.0);
+                let phi = q(p / 100.0).max(0.0);
+                (plo, phi)
+            }
+            Method::Mse => {
+                let v = &self.samples[t];
+                let mut best = (f64::INFINITY, lo, hi);
+                // Geometric grid of clipping fractions from 1 down to about 0.03.
+                for step in 0..=48 {
+                    let frac = 0.93f32.powi(step);
+                    let (a, b) = (lo * frac, hi * frac);
+                    let q = QParams::from_range(a, b);
+                    let err: f64 = v
+                        .iter()
+                        .map(|&x| {
+                            let d = q.dequantize(q.quantize(x)) - x;
+                            (d as f64) * (d as f64)
+                        })
+                        .sum();
+                    if err < best.0 {
+                        best = (err, a, b);
+                    }
+                }
+                (best.1, best.2)
+            }
+        }
+    }
+}
+
+/// Int8 affine quantization parameters: real = scale * (q - zero_point).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QParams {
+    /// Step size.
+    pub scale: f32,
+    /// The int8 value representing real 0.
+    pub zero_point: i32,
+}
+
+impl QParams {
+    /// Parameters covering `[lo, hi]` (widened to contain 0) with 256 levels, the zero point
+    /// nudged to an integer as TFLite does. A degenerate range gets a tiny positive scale.
+    pub fn from_range(lo: f32, hi: f32) -> Self {
+        let (lo, hi) = (lo.min(0.0) as f64, hi.max(0.0) as f64);
+        let scale = ((hi - lo) / 255.0).max(1e-8);
+        let zp = (-128.0 - lo / scale).round().clamp(-128.0, 127.0) as i32;
+        QParams {
+            scale: scale as f32,
+            zero_point: zp,
+        }
+    }
+
+    /// Nearest int8 value of `x` (saturating).
+    pub fn quantize(&self, x: f32) -> i8 {
+        let q = (x / self.scale).round() as i32 + self.zero_point;
+        q.clamp(-128, 127) as i8
+    }
+
+    /// Real value of `q`.
+    pub fn dequantize(&self, q: i8) -> f32 {
+        self.scale * (q as i32 - self.zero_point) as f32
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn qparams_cover_range_and_zero() {
+        let q = QParams::from_range(0.0, 2.55);
+        assert_eq!(q.zero_point, -128);
+        assert!((q.scale - 0.01).abs() < 1e-7);
+        assert_eq!(q.quantize(0.0), -128);
+        assert_eq!(q.quantize(2.55), 127);
+        let q = QParams::from_range(-1.0, 1.0);
+        assert_eq!(q.dequantize(q.quantize(0.0)), 0.0);
+        let q = QParams::from_range(0.0, 0.0);
+        assert!(q.scale > 0.0);
+    }
+
+    #[test]
+    fn percentile_clips_outliers() {
+        let mut o = Observer::new(1);
+        let mut data: Vec<f32> = (0..100_000).map(|i| (i % 1000) as f32 / 1000.0).collect();
+        data[5] = 100.0;
+        o.observe(0, &data);
+        assert_eq!(o.range(0, Method::MinMax), (0.0, 100.0));
+        let (lo, hi) = o.range(0, Method::Percentile(99.9));
+        assert_eq!(lo, 0.0);
+        assert!(hi < 1.0 && hi > 0.99, "{hi}");
+        let (_, hi) = o.range(0, Method::Mse);
+        assert!(hi < 100.0, "{hi}");
+    }
+}

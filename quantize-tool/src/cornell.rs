@@ -1,0 +1,733 @@
+//! Cornell grasping dataset I/O and evaluation pre-processing (DESIGN sections 3 and 4), as the
+//! reference (GR-ConvNet's `cornell_data.py`, `grasp.py`, `image.py`) does it:
+//!
+//! - a sample is `pcdXXXXr.png` (RGB8), `pcdXXXXd.tiff` (float32 depth) and
+//!   `pcdXXXXcpos.txt` (positive rectangles), with an optional `pcdXXXXcneg.txt`;
+//! - rectangle files hold 4 lines `x y` (column, row) per rectangle; points become
+//!   `[round(y), round(x)]` with Python's round-half-to-even; a rectangle with a NaN is skipped;
+//! - the evaluation crop is centred on the truncated mean of all ground-truth corner points,
+//!   clamped into the image;
+//! - depth: `clip(d - mean(d), -1, 1)` over the crop; RGB: `/ 255` minus the single mean of the
+//!   crop's three channels; the means are NumPy's float32 pairwise sums, so the result is
+//!   bit-identical with the reference input.
+//!
+//! Missing depth: the reference has no handling (the Cornell TIFFs hold none). Here non-finite
+//! depth pixels are left out of the mean and set to 0 (the crop's mean depth) after centring,
+//! so NaN never reaches the network; a crop without any finite depth is an error.
+//!
+//! ```no_run
+//! use quantize_tool::cornell::{discover, load_input};
+//! let samples = discover(std::path::Path::new("../shared/cornell"))?;
+//! let prepared = load_input(&samples[0], 4, 224)?;
+//! assert_eq!(prepared.input.shape.c, 4);
+//! # Ok::<(), quantize_tool::cornell::CornellError>(())
+//! ```
+
+use std::fs;
+use std::io;
+use std::path::{Path, PathBuf};
+
+use eca_grasp::float_ref::Tensor;
+use eca_grasp::graph::Shape;
+use eca_grasp::grasp::GraspRect;
+
+/// A rectangle as read from a Cornell file: four `[row, col]` integer corners (full image).
+pub type RectPoints = [[i32; 2]; 4];
+
+/// Cornell I/O and pre-processing errors; every variant names the file or folder concerned.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CornellError {
+    /// A folder or file could not be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The OS error.
+        source: io::Error,
+    },
+    /// The dataset folder holds no sample.
+    #[error("no Cornell samples (pcdXXXXcpos.txt with pcdXXXXr.png and pcdXXXXd.tiff) under {}", .0.display())]
+    NoSamples(PathBuf),
+    /// A `cpos.txt` exists but its image or depth file does not.
+    #[error("incomplete sample {stem}: {} is missing", missing.display())]
+    MissingFile {
+        /// The sample stem (`pcd0100`).
+        stem: String,
+        /// The missing file.
+        missing: PathBuf,
+    },
+    /// A rectangle file line is not `x y` with two numbers.
+    #[error("{}:{line}: {msg}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What was wrong, with the text found.
+        msg: String,
+    },
+    /// A PNG could not be decoded.
+    #[error("{}: cannot decode PNG: {msg}", path.display())]
+    Png {
+        /// The file.
+        path: PathBuf,
+        /// The decoder's message.
+        msg: String,
+    },
+    /// A TIFF could not be decoded.
+    #[error("{}: cannot decode TIFF: {msg}", path.display())]
+    Tiff {
+        /// The file.
+        path: PathBuf,
+        /// The decoder's message.
+        msg: String,
+    },
+    /// An image decoded, but is not what the dataset format says.
+    #[error("{}: found {found}, expected {expected}", path.display())]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What the file holds.
+        found: String,
+        /// What is accepted.
+        expected: &'static str,
+    },
+    /// RGB and depth images of one sample differ in size.
+    #[error("{stem}: RGB is {rgb:?} (w x h), depth is {depth:?}")]
+    SizeMismatch {
+        /// The sample stem.
+        stem: String,
+        /// RGB width and height.
+        rgb: (usize, usize),
+        /// Depth width and height.
+        depth: (usize, usize),
+    },
+    /// The crop is larger than the image.
+    #[error("{}: crop {size} x {size} does not fit the {width} x {height} image", path.display())]
+    CropTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Crop side.
+        size: usize,
+        /// Image width.
+        width: usize,
+        /// Image height.
+        height: usize,
+    },
+    /// A sample has no usable positive rectangle (the crop centre is undefined).
+    #[error("{}: no ground-truth rectangle", .0.display())]
+    NoRects(PathBuf),
+    /// The depth crop holds no finite value.
+    #[error("{}: no finite depth value in the crop", .0.display())]
+    NoValidDepth(PathBuf),
+    /// Channel count other than 1 (depth), 3 (RGB) or 4 (depth, R, G, B), or a zero crop size.
+    #[error(
+        "unsupported input: {channels} channels at {size} x {size} (channels 1, 3 or 4; size > 0)"
+    )]
+    Unsupported {
+        /// Channels asked for.
+        channels: usize,
+        /// Crop size asked for.
+        size: usize,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> CornellError + '_ {
+    move |source| CornellError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// One Cornell sample: its stem and files.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Sample {
+    /// `pcdXXXX`.
+    pub stem: String,
+    /// `pcdXXXXr.png`.
+    pub rgb: PathBuf,
+    /// `pcdXXXXd.tiff`.
+    pub depth: PathBuf,
+    /// `pcdXXXXcpos.txt`.
+    pub cpos: PathBuf,
+    /// `pcdXXXXcneg.txt`, when present.
+    pub cneg: Option<PathBuf>,
+}
+
+impl Sample {
+    /// The positive rectangles (full-image coordinates).
+    pub fn positives(&self) -> Result<Vec<RectPoints>, CornellError> {
+        read_rects(&self.cpos)
+    }
+
+    /// The negative rectangles (empty when there is no `cneg.txt`).
+    pub fn negatives(&self) -> Result<Vec<RectPoints>, CornellError> {
+        match &self.cneg {
+            Some(p) => read_rects(p),
+            None => Ok(Vec::new()),
+        }
+    }
+}
+
+/// Finds the samples under `root` (recursively), sorted by stem (then path). A missing or
+/// unreadable folder, a folder without samples, and a `cpos.txt` without its `r.png` or
+/// `d.tiff` are errors.
+pub fn discover(root: &Path) -> Result<Vec<Sample>, CornellError> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        let rd = fs::read_dir(&dir).map_err(io_err(&dir))?;
+        for entry in rd {
+            let entry = entry.map_err(io_err(&dir))?;
+            let path = entry.path();
+            let ft = entry.file_type().map_err(io_err(&path))?;
+            if ft.is_dir() || (ft.is_symlink() && path.is_dir()) {
+                stack.push(path);
+                continue;
+            }
+            let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+                continue;
+            };
+            let Some(stem) = name.strip_suffix("cpos.txt") else {
+                continue;
+            };
+            if !stem.starts_with("pcd") {
+                continue;
+            }
+            let sib = |suffix: &str| dir.join(format!("{stem}{suffix}"));
+            let (rgb, depth, cneg) = (sib("r.png"), sib("d.tiff"), sib("cneg.txt"));
+            for f in [&rgb, &depth] {
+                if !f.is_file() {
+                    return Err(CornellError::MissingFile {
+                        stem: stem.to_string(),
+                        missing: f.clone(),
+                    });
+                }
+            }
+            out.push(Sample {
+                stem: stem.to_string(),
+                rgb,
+                depth,
+                cpos: path.clone(),
+                cneg: cneg.is_file().then_some(cneg),
+            });
+        }
+    }
+    if out.is_empty() {
+        return Err(CornellError::NoSamples(root.to_path_buf()));
+    }
+    out.sort_by(|a, b| a.stem.cmp(&b.stem).then_with(|| a.cpos.cmp(&b.cpos)));
+    Ok(out)
+}
+
+/// Parses a rectangle file's text (`path` only names it in errors).
+///
+/// Four lines per rectangle, each `x y` (two whitespace-separated numbers, column then row;
+/// CRLF accepted). A rectangle with a NaN coordinate is skipped whole. Malformed lines
+/// (wrong token count, not a number, an infinity, a coordinate beyond +-1e9), blank lines
+/// before the end, and a trailing partial rectangle are errors with the 1-based line number.
+/// Trailing blank lines are ignored.
+pub fn parse_rects(text: &str, path: &Path) -> Result<Vec<RectPoints>, CornellError> {
+    let lines: Vec<&str> = text.lines().collect();
+    let used = lines
+        .iter()
+        .rposition(|l| !l.trim().is_empty())
+        .map_or(0, |i| i + 1);
+    let err = |line: usize, msg: String| CornellError::Parse {
+        path: path.to_path_buf(),
+        line,
+        msg,
+    };
+    let mut out = Vec::new();
+    let mut rect = [[0i32; 2]; 4];
+    let mut has_nan = false;
+    for (i, raw) in lines[..used].iter().enumerate() {
+        let lineno = i + 1;
+        let toks: Vec<&str> = raw.split_whitespace().collect();
+        if toks.len() != 2 {
+            return Err(err(
+                lineno,
+                format!("expected `x y`, found {:?}", raw.trim_end()),
+            ));
+        }
+        let mut pt = [0i32; 2];
+        // [row, col] = [round(y), round(x)]
+        for (k, tok) in [toks[1], toks[0]].iter().enumerate() {
+            let v: f64 = tok
+                .parse()
+                .map_err(|_| err(lineno, format!("not a number: {tok:?}")))?;
+            if v.is_nan() {
+                has_nan = true;
+                continue;
+            }
+            if v.is_infinite() || v.abs() > 1e9 {
+                return Err(err(lineno, format!("coordinate out of range: {tok:?}")));
+            }
+            pt[k] = v.round_ties_even() as i32;
+        }
+        rect[i % 4] = pt;
+        if i % 4 == 3 {
+            if !has_nan {
+                out.push(rect);
+            }
+            has_nan = false;
+        }
+    }
+    if used % 4 != 0 {
+        return Err(err(
+            used,
+            format!(
+                "file ends inside a rectangle ({} of 4 corner lines)",
+                used % 4
+            ),
+        ));
+    }
+    Ok(out)
+}
+
+/// Reads and parses a rectangle file ([`parse_rects`]).
+pub fn read_rects(path: &Path) -> Result<Vec<RectPoints>, CornellError> {
+    let text = fs::read_to_string(path).map_err(io_err(path))?;
+    parse_rects(&text, path)
+}
+
+/// An 8-bit RGB image, interleaved, row-major.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RgbImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `height * width * 3` bytes.
+    pub data: Vec<u8>,
+}
+
+/// A float32 depth image (metres), row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DepthImage {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `height * width` values.
+    pub data: Vec<f32>,
+}
+
+/// Loads a PNG as RGB8 (RGBA8 is accepted and its alpha dropped; other pixel types are
+/// errors).
+pub fn load_rgb(path: &Path) -> Result<RgbImage, CornellError> {
+    let bytes = fs::read(path).map_err(io_err(path))?;
+    let img =
+        image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
+            CornellError::Png {
+                path: path.to_path_buf(),
+                msg: e.to_string(),
+            }
+        })?;
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    let data = match img {
+        image::DynamicImage::ImageRgb8(b) => b.into_raw(),
+        image::DynamicImage::ImageRgba8(b) => b
+            .into_raw()
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect(),
+        other => {
+            return Err(CornellError::Format {
+                path: path.to_path_buf(),
+                found: format!("{:?} pixels", other.color()),
+                expected: "8-bit RGB (or RGBA) PNG",
+            })
+        }
+    };
+    Ok(RgbImage {
+        width,
+        height,
+        data,
+    })
+}
+
+/// Loads a single-channel float32 TIFF depth image (other sample formats, several channels
+/// or a truncated file are errors).
+pub fn load_depth(path: &Path) -> Result<DepthImage, CornellError> {
+    let file = fs::File::open(path).map_err(io_err(path))?;
+    let terr = |e: tiff::TiffError| CornellError::Tiff {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    };
+    let mut dec = tiff::decoder::Decoder::new(io::BufReader::new(file)).map_err(terr)?;
+    let (w, h) = dec.dimensions().map_err(terr)?;
+    let ct = dec.colortype().map_err(terr)?;
+    let fmt_err = |found: String| CornellError::Format {
+        path: path.to_path_buf(),
+        found,
+        expected: "single-channel float32 TIFF",
+    };
+    if ct != tiff::ColorType::Gray(32) {
+        return Err(fmt_err(format!("{ct:?}")));
+    }
+    let data = match dec.read_image().map_err(terr)? {
+        tiff::decoder::DecodingResult::F32(v) => v,
+        tiff::decoder::DecodingResult::U32(_) => {
+            return Err(fmt_err("32-bit unsigned integer samples".into()))
+        }
+        tiff::decoder::DecodingResult::I32(_) => {
+            return Err(fmt_err("32-bit signed integer samples".into()))
+        }
+        _ => return Err(fmt_err("non-float samples".into())),
+    };
+    let (width, height) = (w as usize, h as usize);
+    if data.len() != width * height {
+        return Err(fmt_err(format!(
+            "{} samples for {width} x {height}",
+            data.len()
+        )));
+    }
+    Ok(DepthImage {
+        width,
+        height,
+        data,
+    })
+}
+
+/// The dataset crop centre `[row, col]`: the mean of all corner points of `rects`, truncated
+/// (NumPy `mean(...).astype(int)`); `None` without rectangles.
+pub fn gt_center(rects: &[RectPoints]) -> Option<[i64; 2]> {
+    if rects.is_empty() {
+        return None;
+    }
+    let n = 4 * rects.len() as i64;
+    let mut s = [0i64; 2];
+    for r in rects {
+        for p in r {
+            s[0] += p[0] as i64;
+            s[1] += p[1] as i64;
+        }
+    }
+    // The float mean of integers is never within rounding of an integer it does not equal
+    // (it is at least 1/n away), so integer division (truncating towards zero) is exact.
+    Some([s[0] / n, s[1] / n])
+}
+
+/// Crop origin `(top, left)` for a `size` crop centred on `center` (`[row, col]`), clamped into
+/// a `width x height` image: `left = max(0, min(cx - size / 2, width - size))`, likewise top.
+pub fn crop_origin(center: [i64; 2], size: usize, width: usize, height: usize) -> (usize, usize) {
+    let half = (size / 2) as i64;
+    let clampv =
+        |c: i64, extent: usize| (c - half).min(extent as i64 - size as i64).max(0) as usize;
+    (clampv(center[0], height), clampv(center[1], width))
+}
+
+/// NumPy's pairwise summation (`np.add.reduce` inner loop) of a contiguous float32 run, with
+/// float32 accumulators.
+fn np_pairwise_f32(a: &[f32]) -> f32 {
+    let n = a.len();
+    if n < 8 {
+        let mut res = 0f32;
+        for &v in a {
+            res += v;
+        }
+        res
+    } else if n <= 128 {
+        let mut r = [0f32; 8];
+        r.copy_from_slice(&a[..8]);
+        let mut i = 8;
+        while i < n - (n % 8) {
+            for j in 0..8 {
+                r[j] += a[i + j];
+            }
+            i += 8;
+        }
+        let mut res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        while i < n {
+            res += a[i];
+            i += 1;
+        }
+        res
+    } else {
+        let mut n2 = n / 2;
+        n2 -= n2 % 8;
+        np_pairwise_f32(&a[..n2]) + np_pairwise_f32(&a[n2..])
+    }
+}
+
+fn check_crop(
+    path: &Path,
+    size: usize,
+    width: usize,
+    height: usize,
+    top: usize,
+    left: usize,
+) -> Result<(), CornellError> {
+    if size == 0 || top + size > height || left + size > width {
+        return Err(CornellError::CropTooLarge {
+            path: path.to_path_buf(),
+            size,
+            width,
+            height,
+        });
+    }
+    Ok(())
+}
+
+/// Elements NumPy's buffered iterator copies per chunk when it reduces a non-contiguous view
+/// (`np.getbufsize()`, 8192 by default).
+const NUMPY_BUFSIZE: usize = 8192;
+
+/// The depth channel of the crop at `(top, left)`: `clip(d - mean(d), -1, 1)`, float32, with
+/// the mean as NumPy computes it on the (non-contiguous) crop view: the buffered reduction
+/// copies the crop in row-major chunks of 8192 elements, each summed pairwise in float32 and
+/// added to a float32 accumulator, then divides by the count in float32 (bit-exact with the
+/// golden inputs). Non-finite pixels are excluded from the mean and become 0.
+pub fn normalise_depth(
+    depth: &DepthImage,
+    path: &Path,
+    top: usize,
+    left: usize,
+    size: usize,
+) -> Result<Vec<f32>, CornellError> {
+    check_crop(path, size, depth.width, depth.height, top, left)?;
+    let row = |r: usize| &depth.data[(top + r) * depth.width + left..][..size];
+    let all_finite = (0..size).all(|r| row(r).iter().all(|v| v.is_finite()));
+    let mean = if all_finite {
+        let crop: Vec<f32> = (0..size).flat_map(|r| row(r).iter().copied()).collect();
+        let mut acc = 0f32;
+        for chunk in crop.chunks(NUMPY_BUFSIZE) {
+            acc += np_pairwise_f32(chunk);
+        }
+        acc / crop.len() as f32
+    } else {
+        let (mut s, mut n) = (0f64, 0usize);
+        for r in 0..size {
+            for &v in row(r).iter().filter(|v| v.is_finite()) {
+                s += v as f64;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return Err(CornellError::NoValidDepth(path.to_path_buf()));
+        }
+        (s / n as f64) as f32
+    };
+    let mut out = Vec::with_capacity(size * size);
+    for r in 0..size {
+        out.extend(row(r).iter().map(|&v| {
+            if v.is_finite() {
+                (v - mean).clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        }));
+    }
+    Ok(out)
+}
+
+/// The RGB channels (CHW: R, G, B planes) of the crop at `(top, left)`: `v / 255` minus the
+/// single mean over the crop's three channels (NumPy: float32 pairwise sum of the contiguous
+/// HWC crop, divided by the count).
+pub fn normalise_rgb(
+    rgb: &RgbImage,
+    path: &Path,
+    top: usize,
+    left: usize,
+    size: usize,
+) -> Result<Vec<f32>, CornellError> {
+    check_crop(path, size, rgb.width, rgb.height, top, left)?;
+    let mut hwc = Vec::with_capacity(size * size * 3);
+    for r in 0..size {
+        let start = ((top + r) * rgb.width + left) * 3;
+        hwc.extend(
+            rgb.data[start..start + size * 3]
+                .iter()
+                .map(|&b| b as f32 / 255.0),
+        );
+    }
+    let mean = np_pairwise_f32(&hwc) / hwc.len() as f32;
+    let plane = size * size;
+    let mut out = vec![0f32; 3 * plane];
+    for (i, px) in hwc.chunks_exact(3).enumerate() {
+        for ch in 0..3 {
+            out[ch * plane + i] = px[ch] - mean;
+        }
+    }
+    Ok(out)
+}
+
+/// A pre-processed sample: the network input and the ground truth in crop coordinates.
+#[derive(Clone, Debug)]
+pub struct Prepared {
+    /// The `channels x size x size` input (depth, R, G, B order; channels present only).
+    pub input: Tensor,
+    /// Crop top row in the full image.
+    pub crop_top: usize,
+    /// Crop left column in the full image.
+    pub crop_left: usize,
+    /// Positive rectangles shifted by `(-top, -left)`.
+    pub gt: Vec<GraspRect>,
+}
+
+/// Rectangles shifted by `(-top, -left)` into crop coordinates.
+pub fn to_crop_coords(rects: &[RectPoints], top: usize, left: usize) -> Vec<GraspRect> {
+    rects
+        .iter()
+        .map(|r| {
+            let mut points = [[0f32; 2]; 4];
+            for (o, p) in points.iter_mut().zip(r) {
+                *o = [
+                    (p[0] as i64 - top as i64) as f32,
+                    (p[1] as i64 - left as i64) as f32,
+                ];
+            }
+            GraspRect { points }
+        })
+        .collect()
+}
+
+/// Loads and pre-processes a sample for evaluation (DESIGN 4): `channels` 1 (depth), 3 (RGB)
+/// or 4 (depth, R, G, B); a `size x size` crop centred on the ground truth.
+pub fn load_input(sample: &Sample, channels: usize, size: usize) -> Result<Prepared, CornellError> {
+    if !matches!(channels, 1 | 3 | 4) || size == 0 {
+        return Err(CornellError::Unsupported { channels, size });
+    }
+    let rects = sample.positives()?;
+    let center = gt_center(&rects).ok_or_else(|| CornellError::NoRects(sample.cpos.clone()))?;
+    let depth = if channels != 3 {
+        Some(load_depth(&sample.depth)?)
+    } else {
+        None
+    };
+    let rgb = if channels != 1 {
+        Some(load_rgb(&sample.rgb)?)
+    } else {
+        None
+    };
+    if let (Some(d), Some(c)) = (&depth, &rgb) {
+        if (d.width, d.height) != (c.width, c.height) {
+            return Err(CornellError::SizeMismatch {
+                stem: sample.stem.clone(),
+                rgb: (c.width, c.height),
+                depth: (d.width, d.height),
+            });
+        }
+    }
+    let (width, height) = match (&depth, &rgb) {
+        (Some(d), _) => (d.width, d.height),
+        (None, Some(c)) => (c.width, c.height),
+        (None, None) => unreachable!("channels is 1, 3 or 4"),
+    };
+    let (top, left) = crop_origin(center, size, width, height);
+    let mut data = Vec::with_capacity(channels * size * size);
+    if let Some(d) = &depth {
+        data.extend(normalise_depth(d, &sample.depth, top, left, size)?);
+    }
+    if let Some(c) = &rgb {
+        data.extend(normalise_rgb(c, &sample.rgb, top, left, size)?);
+    }
+    let input = Tensor {
+        shape: Shape::new(channels, size, size),
+        data,
+    };
+    Ok(Prepared {
+        input,
+        crop_top: top,
+        crop_left: left,
+        gt: to_crop_coords(&rects, top, left),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn p() -> &'static Path {
+        Path::new("t.txt")
+    }
+
+    #[test]
+    fn parses_rounds_half_even_and_skips_nan() {
+        let text = "253 319.7 \r\n309 324 \r\n307 350 \r\n251 345.5\r\n\
+                    NaN 1\r\n2 3\r\n4 5\r\n6 7\r\n\
+                    0.5 1.5\n2.5 -0.5\n-1.5 3\n4 5\n\n\n";
+        let r = parse_rects(text, p()).unwrap();
+        assert_eq!(r.len(), 2);
+        assert_eq!(r[0], [[320, 253], [324, 309], [350, 307], [346, 251]]);
+        assert_eq!(r[1], [[2, 0], [-0, 2], [3, -2], [5, 4]]);
+    }
+
+    #[test]
+    fn malformed_lines_name_the_line() {
+        let e = parse_rects("1 2\n3 4\n5 x\n7 8\n", p()).unwrap_err();
+        assert!(matches!(e, CornellError::Parse { line: 3, .. }), "{e}");
+        assert!(e.to_string().contains("t.txt:3"), "{e}");
+        let e = parse_rects("1 2\n3 4 5\n", p()).unwrap_err();
+        assert!(matches!(e, CornellError::Parse { line: 2, .. }), "{e}");
+        let e = parse_rects("1 2\n3 4\n5 6\n7 8\n1 2\n3 4\n", p()).unwrap_err();
+        assert!(matches!(e, CornellError::Parse { line: 6, .. }), "{e}");
+        let e = parse_rects("1 2\n\n5 6\n7 8\n", p()).unwrap_err();
+        assert!(matches!(e, CornellError::Parse { line: 2, .. }), "{e}");
+        let e = parse_rects("1 inf\n3 4\n5 6\n7 8\n", p()).unwrap_err();
+        assert!(matches!(e, CornellError::Parse { line: 1, .. }), "{e}");
+        assert!(parse_rects("", p()).unwrap().is_empty());
+    }
+
+    #[test]
+    fn centre_and_crop_origin() {
+        let rects = [[[300, 320], [301, 330], [310, 330], [309, 321]]];
+        assert_eq!(gt_center(&rects), Some([305, 325]));
+        assert_eq!(gt_center(&[]), None);
+        assert_eq!(crop_origin([305, 325], 224, 640, 480), (193, 213));
+        assert_eq!(crop_origin([50, 600], 224, 640, 480), (0, 416));
+        assert_eq!(crop_origin([470, 10], 224, 640, 480), (256, 0));
+        assert_eq!(crop_origin([100, 100], 225, 640, 480), (0, 0));
+    }
+
+    #[test]
+    fn pairwise_sum_matches_float_sum_closely() {
+        let v: Vec<f32> = (0..1000).map(|i| (i as f32 * 0.37).sin()).collect();
+        let exact: f64 = v.iter().map(|&x| x as f64).sum();
+        assert!((np_pairwise_f32(&v) as f64 - exact).abs() < 1e-4);
+        assert_eq!(np_pairwise_f32(&[1.0, 2.0, 3.0]), 6.0);
+    }
+
+    #[test]
+    fn depth_nan_is_replaced_and_rgb_is_centred() {
+        let mut d = DepthImage {
+            width: 4,
+            height: 4,
+            data: vec![0.5; 16],
+        };
+        d.data[5] = f32::NAN;
+        d.data[6] = 0.9;
+        let out = normalise_depth(&d, p(), 1, 1, 2).unwrap();
+        // finite values of the crop: 0.9, 0.5, 0.5 -> mean 0.6333
+        assert!(out.iter().all(|v| v.is_finite()));
+        assert_eq!(out[0], 0.0);
+        assert!((out[1] - (0.9 - 1.9 / 3.0)).abs() < 1e-6);
+        let all_nan = DepthImage {
+            width: 2,
+            height: 2,
+            data: vec![f32::NAN; 4],
+        };
+        assert!(matches!(
+            normalise_depth(&all_nan, p(), 0, 0, 2),
+            Err(CornellError::NoValidDepth(_))
+        ));
+        assert!(matches!(
+            normalise_depth(&d, p(), 3, 3, 2),
+            Err(CornellError::CropTooLarge { .. })
+        ));
+        let rgb = RgbImage {
+            width: 2,
+            height: 1,
+            data: vec![255, 0, 0, 0, 0, 255],
+        };
+        let out = normalise_rgb(&rgb, p(), 0, 0, 1).unwrap();
+        let m = 1.0 / 3.0;
+        assert!(
+            (out[0] - (1.0 - m)).abs() < 1e-6
+                && (out[1] + m).abs() < 1e-6
+                && (out[2] + m).abs() < 1e-6
+        );
+    }
+}

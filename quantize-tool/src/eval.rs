@@ -1,0 +1,220 @@
+//! `quantize eval`: the float reference (and, with a blob, the int8 runtime) over a
+//! Cornell-format folder, scored with the rectangle metric (top-1 grasp).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use eca_grasp::float_ref::{FloatModel, Outputs};
+use eca_grasp::graph::{Arch, Graph, NetSpec};
+use eca_grasp::grasp::{decode, decode_scratch_len, DecodeConfig, Grasp, GraspRect};
+use eca_grasp::metric;
+use serde::Serialize;
+
+use crate::cli::EvalArgs;
+use crate::cornell;
+use crate::progress;
+use crate::weights::load_state_dict;
+
+/// Most grasps reported per image (the metric scores the first).
+pub const MAX_GRASPS: usize = 8;
+
+/// Validated configuration of `quantize eval`.
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    /// State-dict file.
+    pub weights: PathBuf,
+    /// Cornell-format folder.
+    pub data: PathBuf,
+    /// Where to write the JSON report.
+    pub json: Option<PathBuf>,
+    /// Architecture, when forced.
+    pub arch: Option<Arch>,
+    /// Input size (square).
+    pub size: usize,
+}
+
+impl EvalConfig {
+    /// Validates the parsed arguments.
+    pub fn from_args(a: EvalArgs) -> Result<Self> {
+        let arch = match a.arch.as_deref() {
+            None => None,
+            Some(s) => Some(Arch::from_name(s).with_context(|| {
+                format!("unknown architecture {s:?} (expected eca-graspnet or grconvnet3)")
+            })?),
+        };
+        if a.size == 0 || a.size % 4 != 0 {
+            bail!("--size must be a positive multiple of 4, got {}", a.size);
+        }
+        Ok(EvalConfig {
+            weights: a.weights,
+            data: a.data,
+            json: a.json,
+            arch,
+            size: a.size,
+        })
+    }
+}
+
+/// Accuracy of one engine over the data set.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct Summary {
+    /// Images whose top-1 grasp is correct.
+    pub correct: usize,
+    /// Images evaluated.
+    pub total: usize,
+    /// `correct / total`.
+    pub accuracy: f64,
+}
+
+impl Summary {
+    fn of(flags: impl Iterator<Item = bool>) -> Self {
+        let (mut correct, mut total) = (0, 0);
+        for f in flags {
+            total += 1;
+            correct += f as usize;
+        }
+        Summary {
+            correct,
+            total,
+            accuracy: if total == 0 {
+                0.0
+            } else {
+                correct as f64 / total as f64
+            },
+        }
+    }
+}
+
+/// One grasp as written to JSON (crop coordinates).
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct GraspJson {
+    /// Centre row.
+    pub row: i64,
+    /// Centre column.
+    pub col: i64,
+    /// Angle (radians).
+    pub angle: f64,
+    /// Opening (pixels).
+    pub length: f64,
+    /// Jaw width (pixels).
+    pub width: f64,
+}
+
+impl From<&Grasp> for GraspJson {
+    fn from(g: &Grasp) -> Self {
+        GraspJson {
+            row: g.row as i64,
+            col: g.col as i64,
+            angle: g.angle as f64,
+            length: g.length as f64,
+            width: g.width as f64,
+        }
+    }
+}
+
+/// What one engine found on one image.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Outcome {
+    /// The top-1 grasp is correct.
+    pub success: bool,
+    /// The grasps found, best first (empty when no peak passed the threshold).
+    pub grasps: Vec<GraspJson>,
+}
+
+/// Per-image results.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ImageReport {
+    /// Sample stem.
+    pub stem: String,
+    /// Float reference.
+    pub float: Outcome,
+}
+
+/// The whole evaluation.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct EvalReport {
+    /// Float reference accuracy.
+    pub float: Summary,
+    /// Per image.
+    pub images: Vec<ImageReport>,
+}
+
+/// Loads the weights and builds the float model for `size x size` inputs.
+pub fn load_float_model(
+    weights: &std::path::Path,
+    arch: Option<Arch>,
+    size: usize,
+) -> Result<FloatModel> {
+    let sd = load_state_dict(weights)?;
+    let mut spec = sd
+        .infer_spec(size, size)
+        .with_context(|| format!("{}", weights.display()))?;
+    if let Some(a) = arch {
+        spec = NetSpec { arch: a, ..spec };
+    }
+    let graph = Graph::new(spec)?;
+    FloatModel::new(graph, &sd).with_context(|| format!("{}", weights.display()))
+}
+
+/// Decodes float head outputs into grasps.
+pub fn decode_float(out: &Outputs) -> Result<Vec<Grasp>> {
+    let s = out.pos.shape;
+    let mut scratch = vec![0f32; decode_scratch_len(s.h, s.w)];
+    let grasps = decode::<MAX_GRASPS>(
+        &out.pos.data,
+        &out.cos.data,
+        &out.sin.data,
+        &out.width.data,
+        s.h,
+        s.w,
+        &mut scratch,
+        &DecodeConfig::DEFAULT,
+    )?;
+    Ok(grasps.into_iter().collect())
+}
+
+/// Scores the top-1 grasp against the ground truth.
+pub fn outcome(grasps: &[Grasp], gt: &[GraspRect]) -> Outcome {
+    Outcome {
+        success: grasps.first().is_some_and(|g| metric::is_correct(g, gt)),
+        grasps: grasps.iter().map(GraspJson::from).collect(),
+    }
+}
+
+/// Runs the evaluation.
+pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
+    let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
+    let samples = cornell::discover(&cfg.data)?;
+    let channels = model.graph().spec().in_channels;
+    let pb = progress::bar(samples.len() as u64, "eval");
+    let mut images = Vec::with_capacity(samples.len());
+    for s in &samples {
+        let prep = cornell::load_input(s, channels, cfg.size)?;
+        let out = model
+            .forward(&prep.input)
+            .with_context(|| format!("float forward on {}", s.stem))?;
+        let grasps = decode_float(&out).with_context(|| format!("decoding {}", s.stem))?;
+        images.push(ImageReport {
+            stem: s.stem.clone(),
+            float: outcome(&grasps, &prep.gt),
+        });
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok(EvalReport {
+        float: Summary::of(images.iter().map(|i| i.float.success)),
+        images,
+    })
+}
+
+/// Prints the summary table.
+pub fn print_summary(r: &EvalReport) {
+    println!("{:<8} {:>8} {:>6} {:>9}", "engine", "correct", "total", "accuracy");
+    println!(
+        "{:<8} {:>8} {:>6} {:>8.1}%",
+        "float",
+        r.float.correct,
+        r.float.total,
+        100.0 * r.float.accuracy
+    );
+}
