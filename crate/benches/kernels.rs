@@ -2,7 +2,8 @@
 //! on the same layer, plus graph-shaped layers.
 //!
 //! `cargo bench -p eca-grasp --bench kernels` (criterion). After criterion's report, a short
-//! summary prints median times and ratios measured with the same inputs.
+//! summary prints median times and ratios measured with the same inputs; `-- --summary` prints
+//! only the summary.
 
 #[path = "../tests/kernels_common/mod.rs"]
 mod kernels_common;
@@ -44,19 +45,25 @@ type MfConstants = (Buffer2D<f32, C, 1>, Buffer2D<f32, C, 1>);
 fn microflow_layer(q: &QuantizedConv) -> (MfInput, Box<MfFilters>, MfConstants) {
     let p = &q.problem;
     let input = Tensor4D::new(
-        [Buffer2D::from_fn(|i, j| array::from_fn(|c| p.input[(i * H + j) * C + c]))],
+        [Buffer2D::from_fn(|i, j| {
+            array::from_fn(|c| p.input[(i * H + j) * C + c])
+        })],
         [q.in_q.scale],
         [q.in_q.zero_point as i8],
     );
     let filters = Box::new(Tensor4D::new(
         array::from_fn(|o| {
-            Buffer2D::from_fn(|ky, kx| array::from_fn(|c| p.weights[((o * 3 + ky) * 3 + kx) * C + c]))
+            Buffer2D::from_fn(|ky, kx| {
+                array::from_fn(|c| p.weights[((o * 3 + ky) * 3 + kx) * C + c])
+            })
         }),
         array::from_fn(|o| q.w_scale[o]),
         [0; C],
     ));
     let constants = (
-        Buffer2D::from_fn(|o, _| (q.in_q.scale * q.w_scale[o]) / q.out_q.scale * q.bias_q[o] as f32),
+        Buffer2D::from_fn(|o, _| {
+            (q.in_q.scale * q.w_scale[o]) / q.out_q.scale * q.bias_q[o] as f32
+        }),
         Buffer2D::from_fn(|o, _| q.in_q.scale * q.w_scale[o] / q.out_q.scale),
     );
     (input, filters, constants)
@@ -99,10 +106,50 @@ fn graph_layers() -> Vec<(&'static str, ConvProblem)> {
     };
     vec![
         mk("conv1 9x9 4->32 @56", false, 4, 32, 9, 1, 4, 56, &mut rng),
-        mk("conv2 4x4s2 32->64 @56", false, 32, 64, 4, 2, 1, 56, &mut rng),
-        mk("res 3x3 128->128 @28", false, 128, 128, 3, 1, 1, 28, &mut rng),
-        mk("conv4 convT 4x4s2 128->64 @28", true, 128, 64, 4, 2, 1, 28, &mut rng),
-        mk("conv6 convT 9x9 32->32 @56", true, 32, 32, 9, 1, 4, 56, &mut rng),
+        mk(
+            "conv2 4x4s2 32->64 @56",
+            false,
+            32,
+            64,
+            4,
+            2,
+            1,
+            56,
+            &mut rng,
+        ),
+        mk(
+            "res 3x3 128->128 @28",
+            false,
+            128,
+            128,
+            3,
+            1,
+            1,
+            28,
+            &mut rng,
+        ),
+        mk(
+            "conv4 convT 4x4s2 128->64 @28",
+            true,
+            128,
+            64,
+            4,
+            2,
+            1,
+            28,
+            &mut rng,
+        ),
+        mk(
+            "conv6 convT 9x9 32->32 @56",
+            true,
+            32,
+            32,
+            9,
+            1,
+            4,
+            56,
+            &mut rng,
+        ),
     ]
 }
 
@@ -130,7 +177,9 @@ fn benches(c: &mut Criterion) {
         b.iter(|| Optimized::conv(&p, black_box(&q.problem.input), &mut out).unwrap())
     });
     g.bench_function("optimized (1 thread)", |b| {
-        single_thread(|| b.iter(|| Optimized::conv(&p, black_box(&q.problem.input), &mut out).unwrap()))
+        single_thread(|| {
+            b.iter(|| Optimized::conv(&p, black_box(&q.problem.input), &mut out).unwrap())
+        })
     });
     g.bench_function("reference", |b| {
         b.iter(|| Reference::conv(&p, black_box(&q.problem.input), &mut out).unwrap())
@@ -171,21 +220,36 @@ fn summary() {
     let mut out = q.problem.output_buffer();
     let (mf_in, mf_filters, mf_k) = microflow_layer(&q);
     let n = 21;
-    let opt2 = median(n, || Optimized::conv(&p, &q.problem.input, &mut out).unwrap());
-    let opt1 = single_thread(|| median(n, || Optimized::conv(&p, &q.problem.input, &mut out).unwrap()));
-    let reference = median(5, || Reference::conv(&p, &q.problem.input, &mut out).unwrap());
+    let opt2 = median(n, || {
+        Optimized::conv(&p, &q.problem.input, &mut out).unwrap()
+    });
+    let opt1 = single_thread(|| {
+        median(n, || {
+            Optimized::conv(&p, &q.problem.input, &mut out).unwrap()
+        })
+    });
+    let reference = median(5, || {
+        Reference::conv(&p, &q.problem.input, &mut out).unwrap()
+    });
     let mf = median(5, || {
         black_box(run_microflow(&q, &mf_in, &mf_filters, &mf_k));
     });
     let gmacs = |d: Duration| macs(&q.problem) as f64 / d.as_secs_f64() / 1e9;
-    println!("\nsummary, conv 3x3 64->64 @28x28 ({} MMAC), median:", macs(&q.problem) / 1_000_000);
+    println!(
+        "\nsummary, conv 3x3 64->64 @28x28 ({} MMAC), median:",
+        macs(&q.problem) / 1_000_000
+    );
     for (name, d) in [
         ("optimized, 2 threads", opt2),
         ("optimized, 1 thread", opt1),
         ("reference", reference),
         ("microflow 0.1.3", mf),
     ] {
-        println!("  {name:<22} {:>9.3} ms  {:>6.2} GMAC/s", d.as_secs_f64() * 1e3, gmacs(d));
+        println!(
+            "  {name:<22} {:>9.3} ms  {:>6.2} GMAC/s",
+            d.as_secs_f64() * 1e3,
+            gmacs(d)
+        );
     }
     println!(
         "  microflow / optimized: {:.1}x (1 thread), {:.1}x (2 threads); reference / optimized (1 thread): {:.1}x",
@@ -197,7 +261,8 @@ fn summary() {
         let p = prob.params();
         let mut out = prob.output_buffer();
         let d = median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap());
-        let d1 = single_thread(|| median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap()));
+        let d1 =
+            single_thread(|| median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap()));
         println!(
             "  {name:<32} {:>8.3} ms ({:.2} GMAC/s), 1 thread {:>8.3} ms ({:.2} GMAC/s)",
             d.as_secs_f64() * 1e3,
@@ -220,7 +285,9 @@ criterion_group! {
 fn main() {
     // `cargo bench` passes `--bench`; `cargo test --benches` does not: then only check that
     // the benchmarked kernels agree, quickly.
-    if std::env::args().any(|a| a == "--bench") {
+    if std::env::args().any(|a| a == "--summary") {
+        summary();
+    } else if std::env::args().any(|a| a == "--bench") {
         group();
         Criterion::default().configure_from_args().final_summary();
         summary();

@@ -10,8 +10,8 @@
 //!   shape, so nothing is clipped at the high end); an empty pixel set gives IoU 0;
 //! - a prediction is correct when its IoU with at least one ground truth exceeds 0.25.
 //!
-//! Everything runs without allocation: pixels are counted by scanning the union of the two
-//! bounding boxes row by row.
+//! Everything runs without allocation: pixels are counted by scanning each polygon's
+//! bounding box, and their intersection, row by row.
 //!
 //! ```
 //! use eca_grasp::grasp::{Grasp, GraspRect};
@@ -141,27 +141,52 @@ impl Raster {
     }
 }
 
-/// Pixel-grid IoU of two polygons (corners `[row, col]`, f64) with `skimage.draw.polygon`
-/// semantics and no angle test; 0 when either pixel set is empty.
-pub fn polygon_iou(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> f64 {
-    let (ra, rb) = (Raster::new(a), Raster::new(b));
-    let (mut inter, mut union, mut na, mut nb) = (0u64, 0u64, 0u64, 0u64);
-    let r0 = ra.r0.min(rb.r0);
-    let r1 = ra.r1.max(rb.r1);
-    let c0 = ra.c0.min(rb.c0);
-    let c1 = ra.c1.max(rb.c1);
-    for r in r0..=r1 {
-        for c in c0..=c1 {
-            let (ia, ib) = (ra.contains(r, c), rb.contains(r, c));
-            na += ia as u64;
-            nb += ib as u64;
-            inter += (ia && ib) as u64;
-            union += (ia || ib) as u64;
+/// Largest polygon bounding box (in pixels) [`polygon_iou`] rasterises: 2^26, a square of
+/// 8192 pixels a side, far beyond any grasp in a camera image. A larger polygon counts as
+/// IoU 0 (the reference would allocate a canvas of that size).
+pub const MAX_RASTER_PIXELS: u64 = 1 << 26;
+
+impl Raster {
+    fn area(&self) -> u64 {
+        if self.r1 < self.r0 || self.c1 < self.c0 {
+            0
+        } else {
+            ((self.r1 - self.r0 + 1) as u64).saturating_mul((self.c1 - self.c0 + 1) as u64)
         }
     }
-    if na == 0 || nb == 0 || union == 0 {
+
+    fn count(&self) -> u64 {
+        let mut n = 0;
+        for r in self.r0..=self.r1 {
+            for c in self.c0..=self.c1 {
+                n += self.contains(r, c) as u64;
+            }
+        }
+        n
+    }
+}
+
+/// Pixel-grid IoU of two polygons (corners `[row, col]`, f64) with `skimage.draw.polygon`
+/// semantics and no angle test; 0 when either pixel set is empty (or larger than
+/// [`MAX_RASTER_PIXELS`]'s bounding box). Pixels are counted in each bounding box and in
+/// their intersection: `|A u B| = |A| + |B| - |A n B|`.
+pub fn polygon_iou(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> f64 {
+    let (ra, rb) = (Raster::new(a), Raster::new(b));
+    let (aa, ab) = (ra.area(), rb.area());
+    if aa == 0 || ab == 0 || aa > MAX_RASTER_PIXELS || ab > MAX_RASTER_PIXELS {
         return 0.0;
     }
+    let (na, nb) = (ra.count(), rb.count());
+    if na == 0 || nb == 0 {
+        return 0.0;
+    }
+    let mut inter = 0u64;
+    for r in ra.r0.max(rb.r0)..=ra.r1.min(rb.r1) {
+        for c in ra.c0.max(rb.c0)..=ra.c1.min(rb.c1) {
+            inter += (ra.contains(r, c) && rb.contains(r, c)) as u64;
+        }
+    }
+    let union = na + nb - inter;
     inter as f64 / union as f64
 }
 
@@ -327,6 +352,18 @@ mod tests {
             points: [p[1], p[0], p[3], p[2]],
         };
         assert!(angle_diff(rev.angle(), gt.angle()) < 1e-6);
+    }
+
+    #[test]
+    fn far_apart_and_huge_polygons() {
+        let a = axis_rect(0.0, 0.0, 9.0, 9.0);
+        let b = axis_rect(500.0, 500.0, 509.0, 509.0);
+        assert_eq!(polygon_iou(&a.points_f64(), &b.points_f64()), 0.0);
+        let huge = grasp(100.0, 100.0, 0.3, 1e9, 5e8);
+        assert_eq!(max_iou(&grasp(0.0, 0.0, 0.3, 1e30, 1e30), &[a]), 0.0);
+        assert_eq!(max_iou(&huge, &[a]), 0.0);
+        let nan = grasp(100.0, 100.0, f32::NAN, 10.0, 5.0);
+        assert_eq!(max_iou(&nan, &[a]), 0.0);
     }
 
     #[test]

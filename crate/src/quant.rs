@@ -360,17 +360,26 @@ mod tests {
             i32::MAX
         );
         // -1 * x = -x exactly (2^31 * x / 2^31).
-        assert_eq!(saturating_rounding_doubling_high_mul(i32::MIN, 12345), -12345);
-        assert_eq!(saturating_rounding_doubling_high_mul(i32::MAX, i32::MAX), i32::MAX - 1);
+        assert_eq!(
+            saturating_rounding_doubling_high_mul(i32::MIN, 12345),
+            -12345
+        );
+        assert_eq!(
+            saturating_rounding_doubling_high_mul(i32::MAX, i32::MAX),
+            i32::MAX - 1
+        );
         // 0.5 * 2^30 = 2^29
-        assert_eq!(saturating_rounding_doubling_high_mul(1 << 30, 1 << 30), 1 << 29);
+        assert_eq!(
+            saturating_rounding_doubling_high_mul(1 << 30, 1 << 30),
+            1 << 29
+        );
         // x * 0.5: ties go up (towards +inf), for both signs.
         assert_eq!(saturating_rounding_doubling_high_mul(1, 1 << 30), 1); // 0.5 -> 1
         assert_eq!(saturating_rounding_doubling_high_mul(-1, 1 << 30), 0); // -0.5 -> 0
         assert_eq!(saturating_rounding_doubling_high_mul(3, 1 << 30), 2); // 1.5 -> 2
         assert_eq!(saturating_rounding_doubling_high_mul(-3, 1 << 30), -1); // -1.5 -> -1
         assert_eq!(saturating_rounding_doubling_high_mul(-5, 1 << 30), -2); // -2.5 -> -2
-        // non-ties round to nearest: -7 * 0.75 = -5.25 -> -5, 7 * 0.75 = 5.25 -> 5
+                                                                            // non-ties round to nearest: -7 * 0.75 = -5.25 -> -5, 7 * 0.75 = 5.25 -> 5
         assert_eq!(saturating_rounding_doubling_high_mul(-7, 3 << 29), -5);
         assert_eq!(saturating_rounding_doubling_high_mul(7, 3 << 29), 5);
         assert_eq!(saturating_rounding_doubling_high_mul(-9, 3 << 29), -7); // -6.75
@@ -469,7 +478,10 @@ mod tests {
         assert_eq!(v.get(2), i32::MIN);
         assert_eq!(v.try_get(3), None);
         assert_eq!(v.get(usize::MAX), 0);
-        assert_eq!(v.iter().collect::<std::vec::Vec<_>>(), std::vec![1, -2, i32::MIN]);
+        assert_eq!(
+            v.iter().collect::<std::vec::Vec<_>>(),
+            std::vec![1, -2, i32::MIN]
+        );
         assert_eq!(
             I32s::new(&bytes[..5]),
             Err(ViewError::Length {

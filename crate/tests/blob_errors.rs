@@ -1,5 +1,6 @@
 //! One precisely corrupted blob per [`BlobError`] variant (and per distinct check where a
 //! variant covers several): each must give exactly the expected error.
+#![cfg(feature = "std")] // the writer builds the test blobs
 
 mod blob_common;
 

@@ -2,6 +2,7 @@
 //! accessors all work and keep the reader's promises.
 //!
 //! `BLOB_MUTATION_CASES` sets the proptest case count (default [`DEFAULT_CASES`]).
+#![cfg(feature = "std")] // the writer builds the test blobs
 
 mod blob_common;
 

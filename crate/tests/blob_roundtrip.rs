@@ -1,4 +1,5 @@
 //! Writer -> reader round trips: every value written is read back unchanged.
+#![cfg(feature = "std")] // the writer builds the test blobs
 
 mod blob_common;
 

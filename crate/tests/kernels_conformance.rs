@@ -5,8 +5,7 @@ mod kernels_common;
 
 use eca_grasp::graph::{ConvSpec, Shape};
 use eca_grasp::kernels::{
-    AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage,
-    Reference,
+    AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage, Reference,
 };
 use eca_grasp::quant::{QuantParams, Rescale};
 use kernels_common::{graph_geometries, ConvProblem, QuantizedConv, Rng};
@@ -167,7 +166,10 @@ fn eca_problem() -> impl Strategy<Value = EcaProblem> {
     )
         .prop_map(|(c, h, w, k, seed)| {
             let mut rng = Rng::new(seed);
-            let in_q = QuantParams::new((0.002 + rng.unit() * 0.1) as f32, rng.range(-128, 127) as i32);
+            let in_q = QuantParams::new(
+                (0.002 + rng.unit() * 0.1) as f32,
+                rng.range(-128, 127) as i32,
+            );
             let out_q = QuantParams::new(
                 in_q.scale * (0.5 + rng.unit()) as f32,
                 rng.range(-128, 127) as i32,
@@ -236,6 +238,11 @@ macro_rules! backend_conformance {
 }
 
 backend_conformance!(optimized, Optimized);
+backend_conformance!(
+    optimized_stack_tiles,
+    eca_grasp::kernels::optimized::StackTiles
+);
+backend_conformance!(optimized_int8_rows, eca_grasp::kernels::optimized::Int8Rows);
 backend_conformance!(reference, Reference);
 
 fn bad_sizes<B: Backend>() {
@@ -248,8 +255,7 @@ fn bad_sizes<B: Backend>() {
         pad: 1,
         out_pad: 0,
     };
-    let p = ConvProblem::random(spec, Shape::new(3, 4, 4), &mut Rng::new(1), 1, false)
-        .unwrap();
+    let p = ConvProblem::random(spec, Shape::new(3, 4, 4), &mut Rng::new(1), 1, false).unwrap();
     let mut out = p.output_buffer();
     let params = p.params();
     assert_eq!(
@@ -328,7 +334,12 @@ fn bad_sizes<B: Backend>() {
     assert!(B::add(&ap, &[1, 2, 3, 4], &[1, 2, 3, 4], &mut o[..3]).is_err());
     assert!(B::add_in_place(&ap, &mut o[..3], &[1, 2, 3, 4]).is_err());
     // eca
-    let q = EcaQuant::new(QuantParams::new(0.1, 0), QuantParams::new(0.1, 0), &[0.5; 3]).unwrap();
+    let q = EcaQuant::new(
+        QuantParams::new(0.1, 0),
+        QuantParams::new(0.1, 0),
+        &[0.5; 3],
+    )
+    .unwrap();
     let bytes = q.table_bytes();
     let ep = q.params(&bytes);
     let mut d = vec![0i8; 2 * 3 * 4];
@@ -420,7 +431,11 @@ fn reference_matches_float_on_every_graph_geometry() {
 fn float_eca(p: &EcaProblem) -> Vec<f64> {
     let Shape { c, h, w } = p.shape;
     let n = h * w;
-    let x: Vec<f64> = p.input.iter().map(|&q| f64::from(p.in_q.dequantize(q))).collect();
+    let x: Vec<f64> = p
+        .input
+        .iter()
+        .map(|&q| f64::from(p.in_q.dequantize(q)))
+        .collect();
     let means: Vec<f64> = (0..c)
         .map(|ch| (0..n).map(|px| x[px * c + ch]).sum::<f64>() / n as f64)
         .collect();
@@ -440,7 +455,10 @@ fn float_eca(p: &EcaProblem) -> Vec<f64> {
             1.0 / (1.0 + (-a).exp())
         })
         .collect();
-    x.iter().enumerate().map(|(i, v)| v * gates[i % c]).collect()
+    x.iter()
+        .enumerate()
+        .map(|(i, v)| v * gates[i % c])
+        .collect()
 }
 
 proptest! {

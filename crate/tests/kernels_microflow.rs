@@ -41,7 +41,10 @@ fn microflow_conv<
 ) -> Vec<i8> {
     let p = &q.problem;
     let spec = p.geometry.spec;
-    assert_eq!((p.geometry.input, spec.out_c, spec.k), (Shape::new(IC, H, W), OC, K));
+    assert_eq!(
+        (p.geometry.input, spec.out_c, spec.k),
+        (Shape::new(IC, H, W), OC, K)
+    );
     assert_eq!((p.geometry.output.h, p.geometry.output.w), (OH, OW));
     let input: Tensor4D<i8, 1, H, W, IC, 1> = Tensor4D::new(
         [Buffer2D::from_fn(|i, j| {
@@ -52,7 +55,9 @@ fn microflow_conv<
     );
     let filters: Tensor4D<i8, OC, K, K, IC, OC> = Tensor4D::new(
         array::from_fn(|o| {
-            Buffer2D::from_fn(|ky, kx| array::from_fn(|c| p.weights[((o * K + ky) * K + kx) * IC + c]))
+            Buffer2D::from_fn(|ky, kx| {
+                array::from_fn(|c| p.weights[((o * K + ky) * K + kx) * IC + c])
+            })
         }),
         array::from_fn(|o| q.w_scale[o]),
         [0; OC],
@@ -67,7 +72,11 @@ fn microflow_conv<
     );
     let same = spec.pad > 0;
     if same {
-        assert_eq!(spec.pad, (K - 1) / 2, "SAME pads (k - 1) / 2 on the top/left");
+        assert_eq!(
+            spec.pad,
+            (K - 1) / 2,
+            "SAME pads (k - 1) / 2 on the top/left"
+        );
     }
     let options = Conv2DOptions {
         fused_activation: if q.relu {
@@ -139,7 +148,8 @@ fn reference_conv2d_matches_microflow() {
             assert_eq!(theirs.len(), ours.len());
             for (&a, &b) in ours.iter().zip(&theirs) {
                 let d = i32::from(a) - i32::from(b);
-                let slot = (d.clamp(-MAX_ABS_DIFF - 1, MAX_ABS_DIFF + 1) + MAX_ABS_DIFF + 1) as usize;
+                let slot =
+                    (d.clamp(-MAX_ABS_DIFF - 1, MAX_ABS_DIFF + 1) + MAX_ABS_DIFF + 1) as usize;
                 hist[slot] += 1;
             }
             total += ours.len();
@@ -156,7 +166,11 @@ fn reference_conv2d_matches_microflow() {
         };
         println!("  {label:>4}: {n}");
     }
-    assert_eq!(hist[0] + hist[hist.len() - 1], 0, "differences beyond {MAX_ABS_DIFF}");
+    assert_eq!(
+        hist[0] + hist[hist.len() - 1],
+        0,
+        "differences beyond {MAX_ABS_DIFF}"
+    );
     assert_eq!(covered.len(), 5, "every Conv2d geometry of the graphs");
     // identical in the vast majority: a systematic offset would show up here
     assert!(hist[MAX_ABS_DIFF as usize + 1] * 10 > total * 9, "{hist:?}");

@@ -327,3 +327,47 @@ fn int8_decode_of_quantized_golden_outputs_finds_the_same_grasp() {
         );
     }
 }
+
+#[test]
+fn metric_reproduces_golden_iou_and_success_for_all_images() {
+    let Some(shared) = shared_dir("metric_reproduces_golden_iou_and_success_for_all_images") else {
+        return;
+    };
+    let samples = cornell::discover(&shared.join("cornell")).unwrap();
+    let text = std::fs::read_to_string(shared.join(GOLDEN).join("golden.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let images = v["images"].as_array().unwrap();
+    let mut correct = 0;
+    for img in images {
+        let stem = img["stem"].as_str().unwrap();
+        let g = &img["grasps"][0];
+        // golden.json holds the reference's float32 values, widened: narrowing is exact.
+        let f = |k: &str| g[k].as_f64().unwrap() as f32;
+        let pred = grasp::Grasp {
+            row: f("row"),
+            col: f("col"),
+            angle: f("angle"),
+            length: f("length"),
+            width: f("width"),
+            quality: 1.0,
+        };
+        let s = samples.iter().find(|s| s.stem == stem).unwrap();
+        let rects = s.positives().unwrap();
+        let (top, left) = cornell::crop_origin(cornell::gt_center(&rects).unwrap(), 224, 640, 480);
+        let gts = cornell::to_crop_coords(&rects, top, left);
+        let iou = metric::max_iou(&pred, &gts);
+        let want = g["max_iou"].as_f64().unwrap();
+        assert!(
+            (iou - want).abs() < IOU_TOL,
+            "{stem}: max IoU {iou} vs golden {want}"
+        );
+        let ok = metric::is_correct(&pred, &gts);
+        assert_eq!(ok, img["success"].as_bool().unwrap(), "{stem}: success");
+        correct += ok as usize;
+    }
+    eprintln!(
+        "metric on golden grasps: {correct}/{} correct",
+        images.len()
+    );
+    assert_eq!(correct as u64, v["correct"].as_u64().unwrap());
+}

@@ -1,10 +1,10 @@
 //! The versioned model-blob format, read zero-copy (e.g. straight from flash).
 //!
 //! A blob holds everything the int8 runtime needs besides the graph itself: which graph
-//! ([`NetSpec`]), one activation quantization entry per graph tensor, and one layer record
-//! per graph node with its int8 weights and fixed-point parameters. The architecture is *not*
-//! stored; it is rebuilt from the header with [`Graph::new`](crate::graph::Graph::new) and every
-//! record is checked against it.
+//! ([`NetSpec`](crate::graph::NetSpec)), one activation quantization entry per graph tensor,
+//! and one layer record per graph node with its int8 weights and fixed-point parameters. The
+//! architecture is *not* stored; it is rebuilt from the header with
+//! [`Graph::new`](crate::graph::Graph::new) and every record is checked against it.
 //!
 //! [`Model::from_bytes`] validates the whole blob up front (lengths, magic, version, CRC,
 //! spec, every record against the graph, section bounds / overlap / alignment / exact length,
@@ -147,7 +147,7 @@ mod writer;
 
 pub use error::BlobError;
 pub use reader::{
-    AddParams, ConvParams, EcaParams, LayerParams, LayerView, LeI32s, LeU16s, Model, Scalars,
+    AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, LeI32s, LeU16s, Model, Scalars,
 };
 #[cfg(feature = "std")]
 pub use writer::{reseal, write_blob, LayerRecord};

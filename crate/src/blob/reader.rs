@@ -147,7 +147,7 @@ impl Scalars {
 
 /// Parameters of a `Conv2d` or `ConvTranspose2d` layer.
 #[derive(Clone, Copy, Debug)]
-pub struct ConvParams<'a> {
+pub struct ConvLayer<'a> {
     /// Geometry (from the graph; equal to the record's).
     pub spec: ConvSpec,
     /// ReLU fused (also expressed by `act_min`).
@@ -170,7 +170,7 @@ pub struct ConvParams<'a> {
 
 /// Parameters of an ECA layer.
 #[derive(Clone, Copy, Debug)]
-pub struct EcaParams<'a> {
+pub struct EcaLayer<'a> {
     /// Conv1d kernel size.
     pub k: usize,
     /// Conv1d weights, `k` of them.
@@ -184,7 +184,7 @@ pub struct EcaParams<'a> {
 /// Parameters of an element-wise addition (TFLite ADD recipe; absent scalars read 0).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
-pub struct AddParams {
+pub struct AddLayer {
     /// Scalar 0.
     pub left_shift: i32,
     /// Scalar 1.
@@ -207,11 +207,11 @@ pub struct AddParams {
 #[derive(Clone, Copy, Debug)]
 pub enum LayerParams<'a> {
     /// `Conv2d` or `ConvTranspose2d` (see `spec.transposed`).
-    Conv(ConvParams<'a>),
+    Conv(ConvLayer<'a>),
     /// ECA.
-    Eca(EcaParams<'a>),
+    Eca(EcaLayer<'a>),
     /// Addition.
-    Add(AddParams),
+    Add(AddLayer),
 }
 
 /// One validated layer record, borrowing its sections from the blob.
@@ -262,7 +262,7 @@ impl<'a> LayerView<'a> {
     pub fn params(&self) -> LayerParams<'a> {
         let s = self.scalars;
         match self.node_op {
-            Op::Conv { spec, relu, .. } => LayerParams::Conv(ConvParams {
+            Op::Conv { spec, relu, .. } => LayerParams::Conv(ConvLayer {
                 spec,
                 relu,
                 weights: self.weights(),
@@ -273,13 +273,13 @@ impl<'a> LayerView<'a> {
                 act_max: s.get_or_zero(1).clamp(-128, 127) as i8,
                 scalars: s,
             }),
-            Op::Eca { k, .. } => LayerParams::Eca(EcaParams {
+            Op::Eca { k, .. } => LayerParams::Eca(EcaLayer {
                 k,
                 weights: self.weights(),
                 table: LeU16s::new(self.section(1)),
                 scalars: s,
             }),
-            Op::Add => LayerParams::Add(AddParams {
+            Op::Add => LayerParams::Add(AddLayer {
                 left_shift: s.get_or_zero(0),
                 in1_multiplier: s.get_or_zero(1),
                 in1_shift: s.get_or_zero(2),

@@ -3,8 +3,11 @@
 //!
 //! BatchNorm (eps `1e-5`) is folded into the convolution it follows when the model is built;
 //! [`FloatModel::conv_params`] exposes exactly the folded weights the quantizer quantizes.
-//! Convolutions run as tiled im2col + sgemm (`matrixmultiply` through `ndarray`), transposed
-//! convolutions as `stride^2` sub-pixel phases of the same kind, all parallel with rayon.
+//! Convolutions run as tiled im2col + sgemm (`matrixmultiply` through `ndarray`'s safe API),
+//! transposed convolutions as `stride^2` sub-pixel phases of the same kind, all parallel with
+//! rayon over row tiles (each tile's buffers are bounded, about 8 MiB per thread). At
+//! 224 x 224 with 2 threads, ECA-GraspNet C = 32 (10 GMAC) costs about 250 ms of CPU time per
+//! frame.
 //!
 //! ```
 //! use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
@@ -308,6 +311,18 @@ impl FloatModel {
             params.push(p);
         }
         Ok(FloatModel { graph, params })
+    }
+
+    /// Infers the network from `sd`'s keys ([`StateDict::infer_spec`]) for a
+    /// `height x width` input, checks it and builds the model.
+    pub fn from_state_dict(
+        sd: &StateDict,
+        height: usize,
+        width: usize,
+    ) -> Result<FloatModel, ParamError> {
+        let spec = sd.infer_spec(height, width)?;
+        let graph = Graph::new(spec).map_err(ParamError::Spec)?;
+        FloatModel::new(graph, sd)
     }
 
     /// The graph the model runs.

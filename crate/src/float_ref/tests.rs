@@ -155,8 +155,8 @@ fn conv_transpose_matches_naive_on_random_shapes() {
 #[test]
 fn network_geometries_in_every_gemm_mode() {
     // The exact layer geometries of both networks (stride 2 with output_padding 0 and 1,
-    // padding 1 and 2, the 9x9 layers, 2x2 and 1x1 heads), with few input channels (one
-    // full-im2col GEMM per residue) and many (one GEMM per kernel row, see `MIN_DEPTH`).
+    // padding 1 and 2, the 9x9 layers, 2x2 and 1x1 heads), with few input channels (the
+    // im2col form) and many (the stacked form, see `STACK_MIN_DEPTH` in ops.rs).
     let mut rng = Rng::new(13);
     let cases = [
         (true, 4, 2, 1, 0),

@@ -46,7 +46,7 @@ pub struct Grasp {
     pub row: f32,
     /// Column of the grasp centre (an integer pixel coordinate).
     pub col: f32,
-    /// Grasp angle in radians, in `(-pi/2, pi/2]`; positive is anticlockwise from the
+    /// Grasp angle in radians, in `[-pi/2, pi/2]`; positive is anticlockwise from the
     /// horizontal (image rows grow downwards).
     pub angle: f32,
     /// Opening along the grasp axis in pixels (the smoothed width map at the centre).
@@ -276,13 +276,13 @@ impl QuantMap<'_> {
 /// Scratch decoding needs for `h x w` maps, in `f32` elements: two maps (the smoothed quality
 /// map, and the axis-0 pass / row-maximum intermediate).
 pub const fn decode_scratch_len(h: usize, w: usize) -> usize {
-    2 * h * w
+    h.saturating_mul(w).saturating_mul(2)
 }
 
 /// Scratch bytes grasp decoding needs for `h x w` output maps ([`decode_scratch_len`] f32
 /// elements; the buffer must be 4-byte aligned to be viewed as `&mut [f32]`).
 pub const fn decode_scratch_bytes(h: usize, w: usize) -> usize {
-    decode_scratch_len(h, w) * core::mem::size_of::<f32>()
+    decode_scratch_len(h, w).saturating_mul(core::mem::size_of::<f32>())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -403,7 +403,7 @@ fn decode_impl<const N: usize, S: MapSource>(
     check_len(MapKind::Cos, cos.len(), n)?;
     check_len(MapKind::Sin, sin.len(), n)?;
     check_len(MapKind::Width, width.len(), n)?;
-    let need = decode_scratch_len(h, w);
+    let need = n.checked_mul(2).ok_or(DecodeError::MapTooLarge { h, w })?;
     if scratch.len() < need {
         return Err(DecodeError::ScratchTooSmall {
             need,

@@ -56,7 +56,9 @@ pub(crate) fn find_peaks_in_place<const N: usize>(
     let d = p.min_distance;
     let thr = p.threshold_abs;
     let eb = p.exclude_border;
-    let in_border = |r: usize, c: usize| r >= eb && r + eb < h && c >= eb && c + eb < w;
+    let in_border = |r: usize, c: usize| {
+        r >= eb && r.saturating_add(eb) < h && c >= eb && c.saturating_add(eb) < w
+    };
     // `label[-eb:] = 0` zeroes rows h-eb.. ; so a candidate needs r < h - eb, i.e. r + eb < h.
 
     if d == 0 || h * w == 1 {
@@ -75,7 +77,7 @@ pub(crate) fn find_peaks_in_place<const N: usize>(
             let srow = &mut s[r * w..(r + 1) * w];
             for (c, out) in srow.iter_mut().enumerate() {
                 let lo = c.saturating_sub(d);
-                let hi = (c + d).min(w - 1);
+                let hi = c.saturating_add(d).min(w - 1);
                 let mut m = row[lo];
                 for &v in &row[lo + 1..=hi] {
                     if v > m {
@@ -89,7 +91,7 @@ pub(crate) fn find_peaks_in_place<const N: usize>(
         let mut trivial = true;
         for r in 0..h {
             let lo = r.saturating_sub(d);
-            let hi = (r + d).min(h - 1);
+            let hi = r.saturating_add(d).min(h - 1);
             for c in 0..w {
                 let mut m = s[lo * w + c];
                 for rr in lo + 1..=hi {
@@ -128,8 +130,8 @@ pub(crate) fn find_peaks_in_place<const N: usize>(
         let (r, c) = (at / w, at % w);
         // h, w <= 65535 (checked by the callers).
         let _ = out.push((r as u16, c as u16, best));
-        for rr in r.saturating_sub(reach)..=(r + reach).min(h - 1) {
-            for cc in c.saturating_sub(reach)..=(c + reach).min(w - 1) {
+        for rr in r.saturating_sub(reach)..=r.saturating_add(reach).min(h - 1) {
+            for cc in c.saturating_sub(reach)..=c.saturating_add(reach).min(w - 1) {
                 a[rr * w + cc] = f32::NEG_INFINITY;
             }
         }
@@ -165,9 +167,10 @@ pub fn peak_local_max<const N: usize>(
     let n = map_len(h, w)?;
     check_len(MapKind::Input, image.len(), n)?;
     check_finite(MapKind::Input, image)?;
-    if scratch.len() < 2 * n {
+    let need = n.checked_mul(2).ok_or(DecodeError::MapTooLarge { h, w })?;
+    if scratch.len() < need {
         return Err(DecodeError::ScratchTooSmall {
-            need: 2 * n,
+            need,
             have: scratch.len(),
         });
     }

@@ -66,8 +66,8 @@
 use core::fmt;
 
 use crate::graph::{ConvSpec, Graph, Op, Shape};
-use crate::quant::{QuantParams, Rescale, U16s};
 pub use crate::quant::I32s;
+use crate::quant::{QuantParams, Rescale, U16s};
 
 pub mod optimized;
 pub mod reference;
@@ -234,10 +234,9 @@ impl fmt::Display for KernelError {
             KernelError::TooManyPixels { found, max } => {
                 write!(f, "{found} pixels, at most {max} supported")
             }
-            KernelError::EcaKernel { found } => write!(
-                f,
-                "ECA kernel length {found} is not odd in 1..={ECA_MAX_K}"
-            ),
+            KernelError::EcaKernel { found } => {
+                write!(f, "ECA kernel length {found} is not odd in 1..={ECA_MAX_K}")
+            }
         }
     }
 }
@@ -714,8 +713,8 @@ impl EcaParams<'_> {
         if n == 0 {
             return 0;
         }
-        let num = (i64::from(sum) - n * i64::from(self.scalars.input_zero_point))
-            << ECA_MEAN_FRAC_BITS;
+        let num =
+            (i64::from(sum) - n * i64::from(self.scalars.input_zero_point)) << ECA_MEAN_FRAC_BITS;
         // round(num / n), ties away from zero
         let q = (2 * num + if num < 0 { -n } else { n }) / (2 * n);
         q as i32
@@ -976,9 +975,18 @@ mod tests {
         assert_eq!(OutputStage::relu(-128).min, -128);
         assert_eq!(OutputStage::none(0).requantize(1000, r), 127);
         assert_eq!(OutputStage::none(0).requantize(i32::MIN, r), -128);
-        assert_eq!(OutputStage::none(127).requantize(i32::MAX, Rescale::new(i32::MAX, 30)), 127);
+        assert_eq!(
+            OutputStage::none(127).requantize(i32::MAX, Rescale::new(i32::MAX, 30)),
+            127
+        );
         assert!(OutputStage::none(128).validate().is_err());
-        assert!(OutputStage { zero_point: 0, min: 5, max: 4 }.validate().is_err());
+        assert!(OutputStage {
+            zero_point: 0,
+            min: 5,
+            max: 4
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]
@@ -994,9 +1002,14 @@ mod tests {
         for qa in i8::MIN..=i8::MAX {
             for qb in (i8::MIN..=i8::MAX).step_by(7) {
                 let real = a.dequantize(qa) + b.dequantize(qb);
-                let want = (real / out.scale + out.zero_point as f32).round().clamp(-128.0, 127.0);
+                let want = (real / out.scale + out.zero_point as f32)
+                    .round()
+                    .clamp(-128.0, 127.0);
                 let got = p.finish(p.term_a(qa), p.term_b(qb));
-                assert!((got as f32 - want).abs() <= 1.0, "{qa} {qb}: {got} vs {want}");
+                assert!(
+                    (got as f32 - want).abs() <= 1.0,
+                    "{qa} {qb}: {got} vs {want}"
+                );
             }
         }
     }
@@ -1015,11 +1028,19 @@ mod tests {
         .unwrap();
         assert_eq!(q.weights.as_slice(), &[48, -127, 79]);
         assert_eq!(EcaScalars::from_words(q.scalars.to_words()), q.scalars);
-        assert!(EcaQuant::new(QuantParams::new(0.1, 0), QuantParams::new(0.1, 0), &[1.0, 2.0])
-            .is_err());
+        assert!(EcaQuant::new(
+            QuantParams::new(0.1, 0),
+            QuantParams::new(0.1, 0),
+            &[1.0, 2.0]
+        )
+        .is_err());
         // zero weights: every gate is sigmoid(0) = 1/2
-        let z = EcaQuant::new(QuantParams::new(0.1, 0), QuantParams::new(0.1, 0), &[0.0; 3])
-            .unwrap();
+        let z = EcaQuant::new(
+            QuantParams::new(0.1, 0),
+            QuantParams::new(0.1, 0),
+            &[0.0; 3],
+        )
+        .unwrap();
         let bytes = z.table_bytes();
         let p = z.params(&bytes);
         assert_eq!(p.gate(0), 32768);

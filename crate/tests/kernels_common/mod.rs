@@ -80,7 +80,11 @@ impl ConvProblem {
     ) -> Option<Self> {
         let geometry = ConvGeometry::new(spec, input).ok()?;
         let oc = spec.out_c;
-        let stride2 = if spec.transposed { spec.stride * spec.stride } else { 1 };
+        let stride2 = if spec.transposed {
+            spec.stride * spec.stride
+        } else {
+            1
+        };
         let taps = (spec.k * spec.k * spec.in_c) as f64 / stride2 as f64;
         let centre = (64.0 / (5461.0 * taps.sqrt())).log2().round() as i64;
         let shifts = (centre - spread, (centre + spread).min(30));
@@ -232,9 +236,15 @@ impl QuantizedConv {
     pub fn random(spec: ConvSpec, input: Shape, seed: u64, relu: bool) -> Self {
         let mut rng = Rng::new(seed);
         let geometry = ConvGeometry::new(spec, input).unwrap();
-        let in_q = QuantParams::new((0.005 + rng.unit() * 0.05) as f32, rng.range(-100, 100) as i32);
+        let in_q = QuantParams::new(
+            (0.005 + rng.unit() * 0.05) as f32,
+            rng.range(-100, 100) as i32,
+        );
         let q_in = rng.i8s(geometry.input_len());
-        let x: Vec<f64> = q_in.iter().map(|&q| f64::from(in_q.dequantize(q))).collect();
+        let x: Vec<f64> = q_in
+            .iter()
+            .map(|&q| f64::from(in_q.dequantize(q)))
+            .collect();
         let per = spec.k * spec.k * spec.in_c;
         let mut wq = vec![0i8; geometry.weight_len()];
         let mut w_deq = vec![0f64; geometry.weight_len()];
@@ -242,7 +252,9 @@ impl QuantizedConv {
         let mut bias_q = vec![0i32; spec.out_c];
         let mut bias_deq = vec![0f64; spec.out_c];
         for o in 0..spec.out_c {
-            let wf: Vec<f32> = (0..per).map(|_| (rng.unit() * 2.0 - 1.0) as f32 * 0.3).collect();
+            let wf: Vec<f32> = (0..per)
+                .map(|_| (rng.unit() * 2.0 - 1.0) as f32 * 0.3)
+                .collect();
             let max = wf.iter().fold(0f32, |m, v| m.max(v.abs()));
             let ws = max / 127.0;
             w_scale[o] = ws;

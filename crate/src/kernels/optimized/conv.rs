@@ -24,9 +24,11 @@ use crate::quant::Rescale;
 /// Output channels per block (they share every loaded input value).
 #[cfg(not(target_arch = "arm"))]
 pub(super) const OC_BLOCK: usize = 4;
-/// Output channels per block: two pairs of `SMLAD` accumulators on Cortex-M.
+/// Output channels per block on Cortex-M: one. LLVM's parallel-DSP pass only pairs int16 loads
+/// with a single use into `SMLAD`, so an input pair shared by two channels would fall back to
+/// `SMLABB`/`SMLABT` (one MAC each); one channel per dot product gets `SMLAD` (two).
 #[cfg(target_arch = "arm")]
-pub(super) const OC_BLOCK: usize = 2;
+pub(super) const OC_BLOCK: usize = 1;
 
 /// One spatial axis of a (transposed) convolution.
 #[derive(Clone, Copy, Debug)]
@@ -34,8 +36,6 @@ pub(super) struct Axis {
     k: usize,
     s: usize,
     p: usize,
-    /// Input length along the axis.
-    n: usize,
     transposed: bool,
 }
 
@@ -51,12 +51,11 @@ struct Reach {
 }
 
 impl Axis {
-    pub(super) fn new(k: usize, s: usize, p: usize, n: usize, transposed: bool) -> Self {
+    pub(super) fn new(k: usize, s: usize, p: usize, transposed: bool) -> Self {
         Axis {
             k,
             s,
             p,
-            n,
             transposed,
         }
     }
@@ -154,29 +153,60 @@ pub(super) fn weights_len(p: &ConvParams<'_>) -> usize {
 }
 
 pub(super) fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
-    let g = p.geometry;
-    let s = g.spec;
+    let s = p.geometry.spec;
     (
-        Axis::new(s.k, s.stride, s.pad, g.input.h, s.transposed),
-        Axis::new(s.k, s.stride, s.pad, g.input.w, s.transposed),
+        Axis::new(s.k, s.stride, s.pad, s.transposed),
+        Axis::new(s.k, s.stride, s.pad, s.transposed),
     )
 }
 
 /// `acc[j] += sum_i x[i] * w[j][i]` over contiguous int16 runs (`w[j]` at least as long).
 #[inline(always)]
 fn dot<const N: usize>(acc: &mut [i32; N], x: &[i16], w: [&[i16]; N]) {
-    let n = x.len();
-    let w: [&[i16]; N] = core::array::from_fn(|j| &w[j][..n]);
-    let mut a = [0i32; N];
-    for i in 0..n {
-        let xv = i32::from(x[i]);
+    let w: &[&[i16]] = &w;
+    if N == 4 {
+        let r = dot4(x, w[0], w[1], w[2], w[3]);
+        for j in 0..4 {
+            acc[j] = acc[j].wrapping_add(r[j]);
+        }
+    } else {
         for j in 0..N {
-            a[j] = a[j].wrapping_add(xv * i32::from(w[j][i]));
+            acc[j] = acc[j].wrapping_add(dot1(x, w[j]));
         }
     }
-    for j in 0..N {
-        acc[j] = acc[j].wrapping_add(a[j]);
+}
+
+/// One dot product as pairs of adjacent int16 products (`SMLAD` on Cortex-M).
+#[inline(always)]
+fn dot1(x: &[i16], w: &[i16]) -> i32 {
+    let n = x.len();
+    let w = &w[..n];
+    let mut a = 0i32;
+    for (x, w) in x.chunks_exact(2).zip(w.chunks_exact(2)) {
+        a = a
+            .wrapping_add(i32::from(x[0]) * i32::from(w[0]))
+            .wrapping_add(i32::from(x[1]) * i32::from(w[1]));
     }
+    if n % 2 == 1 {
+        a = a.wrapping_add(i32::from(x[n - 1]) * i32::from(w[n - 1]));
+    }
+    a
+}
+
+/// Four dot products sharing `x` (the x86 shape: LLVM vectorizes it into `pmaddwd`).
+#[inline(always)]
+fn dot4(x: &[i16], w0: &[i16], w1: &[i16], w2: &[i16], w3: &[i16]) -> [i32; 4] {
+    let n = x.len();
+    let (w0, w1, w2, w3) = (&w0[..n], &w1[..n], &w2[..n], &w3[..n]);
+    let (mut a0, mut a1, mut a2, mut a3) = (0i32, 0i32, 0i32, 0i32);
+    for i in 0..n {
+        let xv = i32::from(x[i]);
+        a0 = a0.wrapping_add(xv * i32::from(w0[i]));
+        a1 = a1.wrapping_add(xv * i32::from(w1[i]));
+        a2 = a2.wrapping_add(xv * i32::from(w2[i]));
+        a3 = a3.wrapping_add(xv * i32::from(w3[i]));
+    }
+    [a0, a1, a2, a3]
 }
 
 /// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`; `xbuf`
@@ -334,7 +364,11 @@ fn block<const N: usize>(
             for jr in 0..rows {
                 let x = &xbuf[jr * row_stride + xo..jr * row_stride + xo + n];
                 let w0 = wo + jr * n;
-                dot::<N>(&mut acc, x, core::array::from_fn(|j| &wbuf[j * per_oc + w0..]));
+                dot::<N>(
+                    &mut acc,
+                    x,
+                    core::array::from_fn(|j| &wbuf[j * per_oc + w0..]),
+                );
             }
         }
         let out = &mut row[ox * oc + ob..ox * oc + ob + N];

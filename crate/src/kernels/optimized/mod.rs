@@ -16,13 +16,26 @@
 //! * The addition precomputes both inputs' rescaled terms for all 256 int8 values (two
 //!   1 KiB tables on the stack), leaving one requantization per element.
 //! * ECA sums channels in blocks of [`ECA_BLOCK`] over contiguous pixels.
+//!
+//! Three configurations of the convolutions exist, all bit-identical and all run through the
+//! conformance suite on the host: [`Optimized`] (with `std`: rows in parallel, int16 buffers
+//! of one output row per worker on the heap; without: the same as [`StackTiles`], falling back
+//! to [`Int8Rows`] for layers whose weight block exceeds [`WEIGHT_CAPACITY`]), [`StackTiles`]
+//! (serial, int16 tiles on the stack, at most [`TILE_CAPACITY`] + [`WEIGHT_CAPACITY`] values:
+//! 20 KiB) and [`Int8Rows`] (serial, no buffers, int8 operands widened in registers).
 
 use super::reference::check_add;
 use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, ECA_MAX_CHANNELS};
 use crate::graph::{ConvSpec, Shape};
 
 mod conv;
+mod conv_i8;
 mod dot;
+
+/// int16 input-tile capacity of [`StackTiles`] (on the stack: 8 KiB).
+pub const TILE_CAPACITY: usize = 4096;
+/// int16 weight-block capacity of [`StackTiles`] (on the stack: 12 KiB).
+pub const WEIGHT_CAPACITY: usize = 6144;
 
 /// Channels summed / scaled per pass by the ECA kernel.
 pub const ECA_BLOCK: usize = 64;
@@ -61,141 +74,224 @@ pub const fn eca_scratch_bytes(shape: Shape) -> usize {
     0
 }
 
-/// Runs `f(row_index, row)` over `rows` of `row_len` elements, in parallel with `std`.
-#[inline]
-fn for_each_row<F>(out: &mut [i8], row_len: usize, f: F)
-where
-    F: Fn(usize, &mut [i8]) + Sync + Send,
-{
+/// How the rows of a convolution are computed.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// `std`: parallel rows with heap row buffers; otherwise [`Mode::Stack`].
+    Best,
+    /// Serial rows, stack tiles (falling back to [`Mode::Int8`] when they cannot fit).
+    Stack,
+    /// Serial rows, no buffers.
+    Int8,
+}
+
+/// A validated (transposed) convolution, row by row, in configuration `mode`.
+fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
+    let g = p.geometry;
+    let row_len = g.output.w * g.output.c;
     if row_len == 0 {
         return;
     }
     #[cfg(feature = "std")]
-    {
+    if mode == Mode::Best {
         use rayon::prelude::*;
-        out.par_chunks_mut(row_len)
-            .enumerate()
-            .for_each(|(y, row)| f(y, row));
+        let tile = g.output.w;
+        let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p));
+        output.par_chunks_mut(row_len).enumerate().for_each_init(
+            || (std::vec![0i16; xl], std::vec![0i16; wl]),
+            |(x, w), (oy, row)| conv::conv_row(p, input, oy, row, tile, x, w),
+        );
+        return;
     }
-    #[cfg(not(feature = "std"))]
-    {
-        for (y, row) in out.chunks_mut(row_len).enumerate() {
-            f(y, row);
+    let tile = largest_tile(p);
+    if mode != Mode::Int8 && tile > 0 && conv::weights_len(p) <= WEIGHT_CAPACITY {
+        let mut x = [0i16; TILE_CAPACITY];
+        let mut w = [0i16; WEIGHT_CAPACITY];
+        for (oy, row) in output.chunks_mut(row_len).enumerate() {
+            conv::conv_row(p, input, oy, row, tile, &mut x, &mut w);
+        }
+    } else {
+        for (oy, row) in output.chunks_mut(row_len).enumerate() {
+            if g.spec.transposed {
+                conv_i8::conv_transpose2d_row(p, input, oy, row);
+            } else {
+                conv_i8::conv2d_row(p, input, oy, row);
+            }
         }
     }
 }
 
-impl Backend for Optimized {
-    const NAME: &'static str = "optimized";
-
-    fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
-        p.validate(false, input.len(), output.len())?;
-        let row_len = p.geometry.output.w * p.geometry.output.c;
-        for_each_row(output, row_len, |oy, row| conv::conv2d_row(p, input, oy, row));
-        Ok(())
-    }
-
-    fn conv_transpose2d(
-        p: &ConvParams<'_>,
-        input: &[i8],
-        output: &mut [i8],
-    ) -> Result<(), KernelError> {
-        p.validate(true, input.len(), output.len())?;
-        let row_len = p.geometry.output.w * p.geometry.output.c;
-        for_each_row(output, row_len, |oy, row| {
-            conv::conv_transpose2d_row(p, input, oy, row)
-        });
-        Ok(())
-    }
-
-    fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
-        check_add(p, a.len(), b.len(), output.len())?;
-        let (ta, tb) = add_tables(p);
-        let run = |a: &[i8], b: &[i8], out: &mut [i8]| {
-            for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
-                *o = p.finish(ta[x as u8 as usize], tb[y as u8 as usize]);
-            }
-        };
-        #[cfg(feature = "std")]
-        {
-            use rayon::prelude::*;
-            output
-                .par_chunks_mut(ADD_CHUNK)
-                .zip(a.par_chunks(ADD_CHUNK))
-                .zip(b.par_chunks(ADD_CHUNK))
-                .for_each(|((o, a), b)| run(a, b, o));
+/// The most output pixels per tile whose input tile fits [`TILE_CAPACITY`] (0: not even one).
+fn largest_tile(p: &ConvParams<'_>) -> usize {
+    let (mut lo, mut hi) = (0usize, p.geometry.output.w);
+    while lo < hi {
+        let mid = (lo + hi).div_ceil(2);
+        if conv::tile_len(p, mid) <= TILE_CAPACITY {
+            lo = mid;
+        } else {
+            hi = mid - 1;
         }
-        #[cfg(not(feature = "std"))]
-        run(a, b, output);
-        Ok(())
     }
+    lo
+}
 
-    fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError> {
-        check_add(p, a.len(), b.len(), a.len())?;
-        let (ta, tb) = add_tables(p);
-        let run = |a: &mut [i8], b: &[i8]| {
-            for (x, &y) in a.iter_mut().zip(b) {
-                *x = p.finish(ta[*x as u8 as usize], tb[y as u8 as usize]);
-            }
-        };
-        #[cfg(feature = "std")]
-        {
-            use rayon::prelude::*;
-            a.par_chunks_mut(ADD_CHUNK)
-                .zip(b.par_chunks(ADD_CHUNK))
-                .for_each(|(a, b)| run(a, b));
-        }
-        #[cfg(not(feature = "std"))]
-        run(a, b);
-        Ok(())
-    }
+/// [`Optimized`] restricted to serial rows and stack tiles (what it does without `std`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StackTiles;
 
-    fn eca(
-        p: &EcaParams<'_>,
-        shape: Shape,
-        input: &[i8],
-        output: &mut [i8],
-    ) -> Result<(), KernelError> {
-        p.validate(shape, input.len(), output.len())?;
-        let mut means = [0i16; ECA_MAX_CHANNELS];
-        eca_means(p, shape, input, &mut means);
-        let c = shape.c;
-        let mut c0 = 0;
-        while c0 < c {
-            let nb = ECA_BLOCK.min(c - c0);
-            let gates = eca_gates(p, c, &means, c0, nb);
-            for (src, dst) in input.chunks_exact(c).zip(output.chunks_exact_mut(c)) {
-                for ((o, &q), &g) in dst[c0..c0 + nb]
-                    .iter_mut()
-                    .zip(&src[c0..c0 + nb])
-                    .zip(&gates[..nb])
-                {
-                    *o = p.scale(q, g);
-                }
-            }
-            c0 += nb;
-        }
-        Ok(())
-    }
+/// [`Optimized`] restricted to serial, buffer-free int8 rows (its fallback without `std`).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Int8Rows;
 
-    fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError> {
-        p.validate(shape, data.len(), data.len())?;
-        let mut means = [0i16; ECA_MAX_CHANNELS];
-        eca_means(p, shape, data, &mut means);
-        let c = shape.c;
-        let mut c0 = 0;
-        while c0 < c {
-            let nb = ECA_BLOCK.min(c - c0);
-            let gates = eca_gates(p, c, &means, c0, nb);
-            for px in data.chunks_exact_mut(c) {
-                for (q, &g) in px[c0..c0 + nb].iter_mut().zip(&gates[..nb]) {
-                    *q = p.scale(*q, g);
-                }
+macro_rules! optimized_backend {
+    ($ty:ty, $name:expr, $mode:expr) => {
+        impl Backend for $ty {
+            const NAME: &'static str = $name;
+
+            fn conv2d(
+                p: &ConvParams<'_>,
+                input: &[i8],
+                output: &mut [i8],
+            ) -> Result<(), KernelError> {
+                p.validate(false, input.len(), output.len())?;
+                run_conv(p, input, output, $mode);
+                Ok(())
             }
-            c0 += nb;
+
+            fn conv_transpose2d(
+                p: &ConvParams<'_>,
+                input: &[i8],
+                output: &mut [i8],
+            ) -> Result<(), KernelError> {
+                p.validate(true, input.len(), output.len())?;
+                run_conv(p, input, output, $mode);
+                Ok(())
+            }
+
+            fn add(
+                p: &AddParams,
+                a: &[i8],
+                b: &[i8],
+                output: &mut [i8],
+            ) -> Result<(), KernelError> {
+                add(p, a, b, output)
+            }
+
+            fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError> {
+                add_in_place(p, a, b)
+            }
+
+            fn eca(
+                p: &EcaParams<'_>,
+                shape: Shape,
+                input: &[i8],
+                output: &mut [i8],
+            ) -> Result<(), KernelError> {
+                eca(p, shape, input, output)
+            }
+
+            fn eca_in_place(
+                p: &EcaParams<'_>,
+                shape: Shape,
+                data: &mut [i8],
+            ) -> Result<(), KernelError> {
+                eca_in_place(p, shape, data)
+            }
         }
-        Ok(())
+    };
+}
+
+optimized_backend!(Optimized, "optimized", Mode::Best);
+optimized_backend!(StackTiles, "optimized (stack tiles)", Mode::Stack);
+optimized_backend!(Int8Rows, "optimized (int8 rows)", Mode::Int8);
+
+fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+    check_add(p, a.len(), b.len(), output.len())?;
+    let (ta, tb) = add_tables(p);
+    let run = |a: &[i8], b: &[i8], out: &mut [i8]| {
+        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+            *o = p.finish(ta[x as u8 as usize], tb[y as u8 as usize]);
+        }
+    };
+    #[cfg(feature = "std")]
+    {
+        use rayon::prelude::*;
+        output
+            .par_chunks_mut(ADD_CHUNK)
+            .zip(a.par_chunks(ADD_CHUNK))
+            .zip(b.par_chunks(ADD_CHUNK))
+            .for_each(|((o, a), b)| run(a, b, o));
     }
+    #[cfg(not(feature = "std"))]
+    run(a, b, output);
+    Ok(())
+}
+
+fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError> {
+    check_add(p, a.len(), b.len(), a.len())?;
+    let (ta, tb) = add_tables(p);
+    let run = |a: &mut [i8], b: &[i8]| {
+        for (x, &y) in a.iter_mut().zip(b) {
+            *x = p.finish(ta[*x as u8 as usize], tb[y as u8 as usize]);
+        }
+    };
+    #[cfg(feature = "std")]
+    {
+        use rayon::prelude::*;
+        a.par_chunks_mut(ADD_CHUNK)
+            .zip(b.par_chunks(ADD_CHUNK))
+            .for_each(|(a, b)| run(a, b));
+    }
+    #[cfg(not(feature = "std"))]
+    run(a, b);
+    Ok(())
+}
+
+fn eca(
+    p: &EcaParams<'_>,
+    shape: Shape,
+    input: &[i8],
+    output: &mut [i8],
+) -> Result<(), KernelError> {
+    p.validate(shape, input.len(), output.len())?;
+    let mut means = [0i16; ECA_MAX_CHANNELS];
+    eca_means(p, shape, input, &mut means);
+    let c = shape.c;
+    let mut c0 = 0;
+    while c0 < c {
+        let nb = ECA_BLOCK.min(c - c0);
+        let gates = eca_gates(p, c, &means, c0, nb);
+        for (src, dst) in input.chunks_exact(c).zip(output.chunks_exact_mut(c)) {
+            for ((o, &q), &g) in dst[c0..c0 + nb]
+                .iter_mut()
+                .zip(&src[c0..c0 + nb])
+                .zip(&gates[..nb])
+            {
+                *o = p.scale(q, g);
+            }
+        }
+        c0 += nb;
+    }
+    Ok(())
+}
+
+fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError> {
+    p.validate(shape, data.len(), data.len())?;
+    let mut means = [0i16; ECA_MAX_CHANNELS];
+    eca_means(p, shape, data, &mut means);
+    let c = shape.c;
+    let mut c0 = 0;
+    while c0 < c {
+        let nb = ECA_BLOCK.min(c - c0);
+        let gates = eca_gates(p, c, &means, c0, nb);
+        for px in data.chunks_exact_mut(c) {
+            for (q, &g) in px[c0..c0 + nb].iter_mut().zip(&gates[..nb]) {
+                *q = p.scale(*q, g);
+            }
+        }
+        c0 += nb;
+    }
+    Ok(())
 }
 
 /// `term_a` / `term_b` for every int8 value, indexed by `q as u8`.

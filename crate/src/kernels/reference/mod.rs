@@ -155,12 +155,7 @@ impl Backend for Reference {
     }
 }
 
-pub(super) fn check_add(
-    p: &AddParams,
-    a: usize,
-    b: usize,
-    out: usize,
-) -> Result<(), KernelError> {
+pub(super) fn check_add(p: &AddParams, a: usize, b: usize, out: usize) -> Result<(), KernelError> {
     p.validate()?;
     if b != a {
         return Err(KernelError::Length {
