@@ -21,3 +21,4 @@ pub mod kernels;
 pub mod metric;
 pub mod plan;
 pub mod quant;
+pub mod runner;

@@ -344,7 +344,7 @@ fn bad_sizes<B: Backend>() {
     let ep = q.params(&bytes);
     let mut d = vec![0i8; 2 * 3 * 4];
     assert!(B::eca_in_place(&ep, Shape::new(4, 2, 2), &mut d).is_err());
-    assert!(B::eca(&ep, Shape::new(4, 2, 3), &d[1..], &mut vec![0; 24]).is_err());
+    assert!(B::eca(&ep, Shape::new(4, 2, 3), &d[1..], &mut [0; 24]).is_err());
     let short_table = eca_grasp::kernels::EcaParams {
         table: eca_grasp::quant::U16s::new(&bytes[..100]).unwrap(),
         ..ep

@@ -16,6 +16,7 @@
 use std::fmt;
 
 use eca_grasp::graph::TensorId;
+use eca_grasp::quant::QuantParams;
 
 /// How activation ranges are chosen.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -90,6 +91,12 @@ impl Observer {
         (self.min[t], self.max[t])
     }
 
+    /// The int8 parameters of tensor `t` under `method`.
+    pub fn qparams(&self, t: TensorId, method: Method) -> QuantParams {
+        let (lo, hi) = self.range(t, method);
+        QuantParams::from_range(lo, hi)
+    }
+
     /// The real range chosen for tensor `t` by `method` (always containing 0).
     pub fn range(&self, t: TensorId, method: Method) -> (f32, f32) {
         let (lo, hi) = (self.min[t].min(0.0), self.max[t].max(0.0));
@@ -113,7 +120,7 @@ impl Observer {
                 for step in 0..=48 {
                     let frac = 0.93f32.powi(step);
                     let (a, b) = (lo * frac, hi * frac);
-                    let q = QParams::from_range(a, b);
+                    let q = QuantParams::from_range(a, b);
                     let err: f64 = v
                         .iter()
                         .map(|&x| {
@@ -131,56 +138,9 @@ impl Observer {
     }
 }
 
-/// Int8 affine quantization parameters: real = scale * (q - zero_point).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct QParams {
-    /// Step size.
-    pub scale: f32,
-    /// The int8 value representing real 0.
-    pub zero_point: i32,
-}
-
-impl QParams {
-    /// Parameters covering `[lo, hi]` (widened to contain 0) with 256 levels, the zero point
-    /// nudged to an integer as TFLite does. A degenerate range gets a tiny positive scale.
-    pub fn from_range(lo: f32, hi: f32) -> Self {
-        let (lo, hi) = (lo.min(0.0) as f64, hi.max(0.0) as f64);
-        let scale = ((hi - lo) / 255.0).max(1e-8);
-        let zp = (-128.0 - lo / scale).round().clamp(-128.0, 127.0) as i32;
-        QParams {
-            scale: scale as f32,
-            zero_point: zp,
-        }
-    }
-
-    /// Nearest int8 value of `x` (saturating).
-    pub fn quantize(&self, x: f32) -> i8 {
-        let q = (x / self.scale).round() as i32 + self.zero_point;
-        q.clamp(-128, 127) as i8
-    }
-
-    /// Real value of `q`.
-    pub fn dequantize(&self, q: i8) -> f32 {
-        self.scale * (q as i32 - self.zero_point) as f32
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn qparams_cover_range_and_zero() {
-        let q = QParams::from_range(0.0, 2.55);
-        assert_eq!(q.zero_point, -128);
-        assert!((q.scale - 0.01).abs() < 1e-7);
-        assert_eq!(q.quantize(0.0), -128);
-        assert_eq!(q.quantize(2.55), 127);
-        let q = QParams::from_range(-1.0, 1.0);
-        assert_eq!(q.dequantize(q.quantize(0.0)), 0.0);
-        let q = QParams::from_range(0.0, 0.0);
-        assert!(q.scale > 0.0);
-    }
 
     #[test]
     fn percentile_clips_outliers() {

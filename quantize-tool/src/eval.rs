@@ -13,6 +13,7 @@ use serde::Serialize;
 use crate::cli::EvalArgs;
 use crate::cornell;
 use crate::progress;
+use crate::quantize::Int8Engine;
 use crate::weights::load_state_dict;
 
 /// Most grasps reported per image (the metric scores the first).
@@ -27,6 +28,8 @@ pub struct EvalConfig {
     pub data: PathBuf,
     /// Where to write the JSON report.
     pub json: Option<PathBuf>,
+    /// Int8 blob to evaluate beside the float reference.
+    pub blob: Option<PathBuf>,
     /// Architecture, when forced.
     pub arch: Option<Arch>,
     /// Input size (square).
@@ -47,6 +50,7 @@ impl EvalConfig {
         }
         Ok(EvalConfig {
             weights: a.weights,
+            blob: a.blob,
             data: a.data,
             json: a.json,
             arch,
@@ -128,6 +132,12 @@ pub struct ImageReport {
     pub stem: String,
     /// Float reference.
     pub float: Outcome,
+    /// Int8 runtime (with a blob).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub int8: Option<Outcome>,
+    /// Int8 top-1 matches float top-1 under the rectangle metric (with a blob).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub agree: Option<bool>,
 }
 
 /// The whole evaluation.
@@ -135,6 +145,13 @@ pub struct ImageReport {
 pub struct EvalReport {
     /// Float reference accuracy.
     pub float: Summary,
+    /// Int8 runtime accuracy (with a blob).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub int8: Option<Summary>,
+    /// Fraction of images whose int8 and float top-1 grasps match under the rectangle
+    /// metric (with a blob).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub agreement: Option<f64>,
     /// Per image.
     pub images: Vec<ImageReport>,
 }
@@ -181,9 +198,37 @@ pub fn outcome(grasps: &[Grasp], gt: &[GraspRect]) -> Outcome {
     }
 }
 
+/// True when two top-1 results agree: both empty, or `b`'s grasp is correct against `a`'s
+/// rectangle (angle within 30 degrees, IoU > 0.25).
+pub fn top1_agree(a: &[Grasp], b: &[Grasp]) -> bool {
+    match (a.first(), b.first()) {
+        (None, None) => true,
+        (Some(x), Some(y)) => metric::is_correct(y, &[x.rect()]),
+        _ => false,
+    }
+}
+
 /// Runs the evaluation.
 pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
+    let blob = match &cfg.blob {
+        Some(p) => Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+        None => None,
+    };
+    let mut engine = match &blob {
+        Some(b) => {
+            let e = Int8Engine::new(b).context("loading the blob")?;
+            if e.model().spec() != model.graph().spec() {
+                bail!(
+                    "the blob is for {:?}, the weights give {:?}",
+                    e.model().spec(),
+                    model.graph().spec()
+                );
+            }
+            Some(e)
+        }
+        None => None,
+    };
     let samples = cornell::discover(&cfg.data)?;
     let channels = model.graph().spec().in_channels;
     let pb = progress::bar(samples.len() as u64, "eval");
@@ -194,15 +239,38 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
             .forward(&prep.input)
             .with_context(|| format!("float forward on {}", s.stem))?;
         let grasps = decode_float(&out).with_context(|| format!("decoding {}", s.stem))?;
+        let (int8, agree) = match engine.as_mut() {
+            Some(e) => {
+                let f = e
+                    .run(&prep.input, |_, _| {})
+                    .with_context(|| format!("int8 run on {}", s.stem))?;
+                (
+                    Some(outcome(&f.grasps, &prep.gt)),
+                    Some(top1_agree(&grasps, &f.grasps)),
+                )
+            }
+            None => (None, None),
+        };
         images.push(ImageReport {
             stem: s.stem.clone(),
             float: outcome(&grasps, &prep.gt),
+            int8,
+            agree,
         });
         pb.inc(1);
     }
     pb.finish_and_clear();
+    let int8 = engine
+        .is_some()
+        .then(|| Summary::of(images.iter().filter_map(|i| i.int8.as_ref().map(|o| o.success))));
+    let agreement = engine.is_some().then(|| {
+        let n = images.iter().filter(|i| i.agree == Some(true)).count();
+        n as f64 / images.len().max(1) as f64
+    });
     Ok(EvalReport {
         float: Summary::of(images.iter().map(|i| i.float.success)),
+        int8,
+        agreement,
         images,
     })
 }
@@ -217,4 +285,16 @@ pub fn print_summary(r: &EvalReport) {
         r.float.total,
         100.0 * r.float.accuracy
     );
+    if let Some(q) = &r.int8 {
+        println!(
+            "{:<8} {:>8} {:>6} {:>8.1}%",
+            "int8",
+            q.correct,
+            q.total,
+            100.0 * q.accuracy
+        );
+    }
+    if let Some(a) = r.agreement {
+        println!("int8/float top-1 agreement: {:.1}%", 100.0 * a);
+    }
 }

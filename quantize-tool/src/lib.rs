@@ -8,5 +8,7 @@ pub mod cli;
 pub mod cornell;
 pub mod eval;
 pub mod fsutil;
+pub mod pipeline;
 pub mod progress;
+pub mod quantize;
 pub mod weights;

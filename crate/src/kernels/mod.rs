@@ -976,8 +976,13 @@ mod tests {
         assert_eq!(OutputStage::none(0).requantize(1000, r), 127);
         assert_eq!(OutputStage::none(0).requantize(i32::MIN, r), -128);
         assert_eq!(
-            OutputStage::none(127).requantize(i32::MAX, Rescale::new(i32::MAX, 30)),
+            OutputStage::none(100).requantize(1000, Rescale::new(i32::MAX, 10)),
             127
+        );
+        // the left shift wraps like TFLite's compiled `x * (1 << shift)`; no panic
+        assert_eq!(
+            OutputStage::none(0).requantize(i32::MAX, Rescale::new(1 << 30, 1)),
+            -1
         );
         assert!(OutputStage::none(128).validate().is_err());
         assert!(OutputStage {

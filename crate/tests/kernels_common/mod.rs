@@ -110,6 +110,7 @@ impl ConvProblem {
 
     /// Parameters from float scales (what the quantizer would produce): per-channel weight
     /// scales `w_scale`, bias quantized with `in.scale * w_scale[c]`.
+    #[allow(clippy::too_many_arguments)]
     pub fn with_scales(
         geometry: ConvGeometry,
         input: Vec<i8>,

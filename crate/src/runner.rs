@@ -1,0 +1,328 @@
+//! The interpreter: a validated [`Model`] plus a caller-owned arena, laid out by the
+//! [`plan`](crate::plan), runs the graph node by node through a kernel [`Backend`].
+//!
+//! No allocation happens here: every tensor, kernel scratch and the grasp-decoding scratch
+//! live in the arena at the offsets the const plan fixed, so firmware can declare the arena as
+//! a `static` of exactly [`Plan::bytes`] bytes.
+//!
+//! ```
+//! # use eca_grasp::{blob::Model, runner::Runner, grasp::DecodeConfig};
+//! # fn demo(blob: &[u8]) -> Result<(), Box<dyn std::error::Error>> {
+//! let model = Model::from_bytes(blob)?;
+//! let mut arena = vec![0u8; eca_grasp::plan::plan(model.graph()).bytes() + 16];
+//! let mut runner = Runner::new(model, eca_grasp::arena::align_arena(&mut arena))?;
+//! runner.input_mut().fill(0); // the quantized NHWC frame
+//! runner.run()?;
+//! let grasps = runner.detect::<4>(&DecodeConfig::DEFAULT)?;
+//! # let _ = grasps; Ok(()) }
+//! ```
+
+use core::fmt;
+
+use crate::arena::{carve, check_arena_aligned, ArenaError};
+use crate::blob::{LayerParams, Model, TensorQuant};
+use crate::graph::{Head, Op, TensorId};
+use crate::grasp::{decode_int8, DecodeConfig, DecodeError, Grasp, QuantMap};
+use crate::kernels::{self, Active, Backend, ConvGeometry, EcaScalars, KernelError, OutputStage};
+use crate::plan::{plan, Plan};
+use crate::quant::{I32s, Rescale, U16s};
+
+/// Why a run failed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum RunError {
+    /// The arena is too small, misaligned, or a planned range does not fit.
+    Arena(ArenaError),
+    /// A kernel refused its arguments at node `node`.
+    Kernel {
+        /// Node index.
+        node: usize,
+        /// What the kernel said.
+        error: KernelError,
+    },
+    /// Grasp decoding failed.
+    Decode(DecodeError),
+}
+
+impl fmt::Display for RunError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RunError::Arena(e) => write!(f, "arena: {e}"),
+            RunError::Kernel { node, error } => write!(f, "node {node}: {error}"),
+            RunError::Decode(e) => write!(f, "grasp decoding: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for RunError {}
+
+impl From<ArenaError> for RunError {
+    fn from(e: ArenaError) -> Self {
+        RunError::Arena(e)
+    }
+}
+
+impl From<DecodeError> for RunError {
+    fn from(e: DecodeError) -> Self {
+        RunError::Decode(e)
+    }
+}
+
+/// A model bound to an arena.
+pub struct Runner<'m, 'a> {
+    model: Model<'m>,
+    plan: Plan,
+    arena: &'a mut [u8],
+}
+
+impl fmt::Debug for Runner<'_, '_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Runner")
+            .field("spec", &self.model.spec())
+            .field("arena_bytes", &self.arena.len())
+            .field("planned_bytes", &self.plan.bytes())
+            .finish()
+    }
+}
+
+impl<'m, 'a> Runner<'m, 'a> {
+    /// Binds `model` to `arena`, which must be 16-aligned and hold at least the plan's bytes
+    /// ([`ArenaError::TooSmall`] otherwise).
+    pub fn new(model: Model<'m>, arena: &'a mut [u8]) -> Result<Self, RunError> {
+        let plan = plan(model.graph());
+        check_arena_aligned(&plan, arena)?;
+        Ok(Runner { model, plan, arena })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Model<'m> {
+        &self.model
+    }
+
+    /// The memory plan in use.
+    pub fn plan(&self) -> &Plan {
+        &self.plan
+    }
+
+    /// Bytes of the arena the plan uses.
+    pub fn arena_used(&self) -> usize {
+        self.plan.bytes()
+    }
+
+    /// Quantization of tensor `t`.
+    pub fn quant(&self, t: TensorId) -> TensorQuant {
+        // Validated at parse time: every tensor has an entry.
+        self.model.tensor_quant(t).unwrap_or(TensorQuant {
+            scale: 1.0,
+            zero_point: 0,
+        })
+    }
+
+    /// The input buffer (NHWC int8, quantized as [`Runner::quant`]`(0)`), to fill before
+    /// [`Runner::run`].
+    pub fn input_mut(&mut self) -> &mut [i8] {
+        let r = self.plan.tensor_range(0);
+        bytemuck::cast_slice_mut(&mut self.arena[r])
+    }
+
+    /// Tensor `t` as the last run left it (meaningful for tensors still live at its end:
+    /// the four outputs).
+    pub fn tensor(&self, t: TensorId) -> &[i8] {
+        bytemuck::cast_slice(&self.arena[self.plan.tensor_range(t)])
+    }
+
+    /// The int8 map of output `head` (`1 x H x W`).
+    pub fn output(&self, head: Head) -> &[i8] {
+        let t = self.model.graph().outputs()[head as usize];
+        self.tensor(t)
+    }
+
+    /// Runs the whole graph with the compile-time [`Active`] backend.
+    pub fn run(&mut self) -> Result<(), RunError> {
+        self.run_with::<Active>(|_, _| {})
+    }
+
+    /// Runs the whole graph with backend `B`, showing each node's output tensor to
+    /// `observer` as soon as it is written (for per-layer reports and determinism tests).
+    pub fn run_with<B: Backend>(
+        &mut self,
+        mut observer: impl FnMut(TensorId, &[i8]),
+    ) -> Result<(), RunError> {
+        let graph = *self.model.graph();
+        for (i, node) in graph.nodes().iter().enumerate() {
+            let out_t = i + 1;
+            let err = |error| RunError::Kernel { node: i, error };
+            let layer = match self.model.layer(i) {
+                Some(l) => l,
+                None => {
+                    return Err(err(KernelError::Length {
+                        buffer: kernels::Buffer::Weights,
+                        found: 0,
+                        expected: 1,
+                    }))
+                }
+            };
+            let q_out = self.quant(out_t);
+            let in_place = self.plan.in_place(i).is_some();
+            let out_r = self.plan.tensor_range(out_t);
+            let a_r = self.plan.tensor_range(node.inputs[0]);
+            match (node.op, layer.params()) {
+                (Op::Conv { spec, .. }, LayerParams::Conv(c)) => {
+                    let in_shape = graph.shape(node.inputs[0]);
+                    let p = kernels::ConvParams {
+                        geometry: ConvGeometry::new(spec, in_shape).map_err(err)?,
+                        weights: c.weights,
+                        bias: i32s(c.bias.as_bytes()),
+                        multiplier: i32s(c.multiplier.as_bytes()),
+                        shift: i32s(c.shift.as_bytes()),
+                        input_zero_point: self.quant(node.inputs[0]).zero_point,
+                        output: OutputStage {
+                            zero_point: q_out.zero_point,
+                            min: c.act_min as i32,
+                            max: c.act_max as i32,
+                        },
+                    };
+                    let [out, inp] = carve(self.arena, [out_r, a_r])?;
+                    B::conv(&p, bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out))
+                        .map_err(err)?;
+                }
+                (Op::Eca { .. }, LayerParams::Eca(e)) => {
+                    let mut words = [0i32; EcaScalars::WORDS];
+                    for (w, s) in words.iter_mut().zip(e.scalars.as_slice()) {
+                        *w = *s;
+                    }
+                    let p = kernels::EcaParams {
+                        scalars: EcaScalars::from_words(words),
+                        weights: e.weights,
+                        table: U16s::new(e.table.as_bytes()).unwrap_or_default(),
+                    };
+                    let shape = node.out_shape;
+                    if in_place {
+                        let [data] = carve(self.arena, [out_r])?;
+                        B::eca_in_place(&p, shape, bytemuck::cast_slice_mut(data)).map_err(err)?;
+                    } else {
+                        let [out, inp] = carve(self.arena, [out_r, a_r])?;
+                        B::eca(
+                            &p,
+                            shape,
+                            bytemuck::cast_slice(inp),
+                            bytemuck::cast_slice_mut(out),
+                        )
+                        .map_err(err)?;
+                    }
+                }
+                (Op::Add, LayerParams::Add(a)) => {
+                    let (ta, tb) = (node.inputs[0], node.inputs[1]);
+                    let p = kernels::AddParams {
+                        a_zero_point: self.quant(ta).zero_point,
+                        a: Rescale::new(a.in1_multiplier, a.in1_shift),
+                        b_zero_point: self.quant(tb).zero_point,
+                        b: Rescale::new(a.in2_multiplier, a.in2_shift),
+                        left_shift: a.left_shift,
+                        rescale: Rescale::new(a.out_multiplier, a.out_shift),
+                        output: OutputStage::none(q_out.zero_point),
+                    };
+                    let b_r = self.plan.tensor_range(tb);
+                    match self.plan.in_place(i) {
+                        Some(t) if t == ta => {
+                            let [acc, other] = carve(self.arena, [out_r, b_r])?;
+                            B::add_in_place(
+                                &p,
+                                bytemuck::cast_slice_mut(acc),
+                                bytemuck::cast_slice(other),
+                            )
+                            .map_err(err)?;
+                        }
+                        Some(_) => {
+                            // Writing into b's buffer: swap the roles (addition commutes
+                            // in the TFLite recipe, both terms are computed alike).
+                            let swapped = kernels::AddParams {
+                                a_zero_point: p.b_zero_point,
+                                a: p.b,
+                                b_zero_point: p.a_zero_point,
+                                b: p.a,
+                                ..p
+                            };
+                            let [acc, other] = carve(self.arena, [out_r, a_r])?;
+                            B::add_in_place(
+                                &swapped,
+                                bytemuck::cast_slice_mut(acc),
+                                bytemuck::cast_slice(other),
+                            )
+                            .map_err(err)?;
+                        }
+                        None => {
+                            let [out, x, y] = carve(self.arena, [out_r, a_r, b_r])?;
+                            B::add(
+                                &p,
+                                bytemuck::cast_slice(x),
+                                bytemuck::cast_slice(y),
+                                bytemuck::cast_slice_mut(out),
+                            )
+                            .map_err(err)?;
+                        }
+                    }
+                }
+                _ => {
+                    // Parse-time validation makes every record's op match its node.
+                    return Err(err(KernelError::Length {
+                        buffer: kernels::Buffer::Weights,
+                        found: 0,
+                        expected: 1,
+                    }));
+                }
+            }
+            observer(out_t, self.tensor(out_t));
+        }
+        Ok(())
+    }
+
+    /// Decodes the outputs of the last run into at most `N` grasps (best first), using the
+    /// arena's planned decoding scratch.
+    pub fn detect<const N: usize>(
+        &mut self,
+        config: &DecodeConfig,
+    ) -> Result<heapless::Vec<Grasp, N>, RunError> {
+        let graph = *self.model.graph();
+        let shape = graph.output_shape();
+        let outs = graph.outputs();
+        let q = |t| self.quant(t);
+        let qs = [q(outs[0]), q(outs[1]), q(outs[2]), q(outs[3])];
+        let ranges = [
+            self.plan.decode_scratch_range(),
+            self.plan.tensor_range(outs[0]),
+            self.plan.tensor_range(outs[1]),
+            self.plan.tensor_range(outs[2]),
+            self.plan.tensor_range(outs[3]),
+        ];
+        let [scratch, p, c, s, w] = carve(self.arena, ranges)?;
+        let address_mod_16 = scratch.as_ptr() as usize % 16;
+        let scratch: &mut [f32] = bytemuck::try_cast_slice_mut(scratch)
+            .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
+        Ok(decode_int8(
+            map(p, qs[0]),
+            map(c, qs[1]),
+            map(s, qs[2]),
+            map(w, qs[3]),
+            shape.h,
+            shape.w,
+            scratch,
+            config,
+        )?)
+    }
+}
+
+/// A per-channel i32 view of a section the blob parser already checked (length a multiple
+/// of 4), so the view cannot fail.
+fn i32s(bytes: &[u8]) -> I32s<'_> {
+    I32s::new(bytes).unwrap_or_default()
+}
+
+fn map(d: &[u8], tq: TensorQuant) -> QuantMap<'_> {
+    QuantMap {
+        data: bytemuck::cast_slice::<u8, i8>(d),
+        scale: tq.scale,
+        zero_point: tq.zero_point,
+    }
+}
