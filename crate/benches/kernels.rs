@@ -2,8 +2,8 @@
 //! on the same layer, plus graph-shaped layers.
 //!
 //! `cargo bench -p eca-grasp --bench kernels` (criterion). After criterion's report, a short
-//! summary prints median times and ratios measured with the same inputs; `-- --summary` prints
-//! only the summary.
+//! summary prints times and ratios measured with the same inputs, then a whole ECA-GraspNet
+//! C = 32 frame; `-- --summary` / `-- --frame` print only those.
 
 #[path = "../tests/kernels_common/mod.rs"]
 mod kernels_common;
@@ -214,29 +214,49 @@ fn median(n: usize, mut f: impl FnMut()) -> Duration {
     t[n / 2]
 }
 
+/// On-CPU nanoseconds of the calling thread (Linux `schedstat`), robust against other load
+/// on the machine; `None` where unavailable.
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
+}
+
+/// CPU time per call of `f` on the calling thread (at least 3 calls and 0.3 s), falling back to
+/// the median wall time.
+fn cpu_per_call(mut f: impl FnMut()) -> Duration {
+    f();
+    let Some(t0) = thread_cpu_ns() else {
+        return median(7, f);
+    };
+    let mut n = 0u64;
+    loop {
+        f();
+        n += 1;
+        let t = thread_cpu_ns().unwrap_or(t0) - t0;
+        if n >= 3 && t >= 300_000_000 {
+            return Duration::from_nanos(t / n);
+        }
+    }
+}
+
 fn summary() {
     let q = layer_3x3();
     let p = q.problem.params();
     let mut out = q.problem.output_buffer();
     let (mf_in, mf_filters, mf_k) = microflow_layer(&q);
-    let n = 21;
-    let opt2 = median(n, || {
+    let opt2 = median(21, || {
         Optimized::conv(&p, &q.problem.input, &mut out).unwrap()
     });
-    let opt1 = single_thread(|| {
-        median(n, || {
-            Optimized::conv(&p, &q.problem.input, &mut out).unwrap()
-        })
-    });
-    let reference = median(5, || {
-        Reference::conv(&p, &q.problem.input, &mut out).unwrap()
-    });
-    let mf = median(5, || {
+    let opt1 =
+        single_thread(|| cpu_per_call(|| Optimized::conv(&p, &q.problem.input, &mut out).unwrap()));
+    let reference = cpu_per_call(|| Reference::conv(&p, &q.problem.input, &mut out).unwrap());
+    let mf = cpu_per_call(|| {
         black_box(run_microflow(&q, &mf_in, &mf_filters, &mf_k));
     });
     let gmacs = |d: Duration| macs(&q.problem) as f64 / d.as_secs_f64() / 1e9;
     println!(
-        "\nsummary, conv 3x3 64->64 @28x28 ({} MMAC), median:",
+        "\nsummary, conv 3x3 64->64 @28x28 ({} MMAC); single-thread figures are on-CPU time \
+         per call, the 2-thread one is median wall time:",
         macs(&q.problem) / 1_000_000
     );
     for (name, d) in [
@@ -252,25 +272,86 @@ fn summary() {
         );
     }
     println!(
-        "  microflow / optimized: {:.1}x (1 thread), {:.1}x (2 threads); reference / optimized (1 thread): {:.1}x",
+        "  microflow / optimized (1 thread): {:.1}x; reference / optimized (1 thread): {:.1}x",
         mf.as_secs_f64() / opt1.as_secs_f64(),
-        mf.as_secs_f64() / opt2.as_secs_f64(),
         reference.as_secs_f64() / opt1.as_secs_f64()
     );
     for (name, prob) in graph_layers() {
         let p = prob.params();
         let mut out = prob.output_buffer();
-        let d = median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap());
         let d1 =
-            single_thread(|| median(7, || Optimized::conv(&p, &prob.input, &mut out).unwrap()));
+            single_thread(|| cpu_per_call(|| Optimized::conv(&p, &prob.input, &mut out).unwrap()));
         println!(
-            "  {name:<32} {:>8.3} ms ({:.2} GMAC/s), 1 thread {:>8.3} ms ({:.2} GMAC/s)",
-            d.as_secs_f64() * 1e3,
-            macs(&prob) as f64 / d.as_secs_f64() / 1e9,
+            "  {name:<32} 1 thread {:>8.3} ms ({:.2} GMAC/s)",
             d1.as_secs_f64() * 1e3,
             macs(&prob) as f64 / d1.as_secs_f64() / 1e9
         );
     }
+}
+
+/// One ECA-GraspNet C = 32 frame at 224 x 224 through the optimized kernels (random weights
+/// and rescales, every node), on one thread, timed by on-CPU time per call (robust to other
+/// load on the machine).
+fn frame() {
+    use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+    use eca_grasp::kernels::{AddParams, EcaQuant};
+    use eca_grasp::quant::QuantParams;
+    let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224)).unwrap();
+    let mut rng = Rng::new(11);
+    let (mut conv, mut other) = (Duration::ZERO, Duration::ZERO);
+    println!("\nECA-GraspNet C=32 @224, optimized backend, one thread, on-CPU time per node:");
+    for (i, n) in g.nodes().iter().enumerate() {
+        let shape = g.shape(n.inputs()[0]);
+        let t = match n.op {
+            Op::Conv { spec, relu, .. } => {
+                let prob = ConvProblem::random(spec, shape, &mut rng, 2, relu).unwrap();
+                let p = prob.params();
+                let mut out = prob.output_buffer();
+                let t = single_thread(|| {
+                    cpu_per_call(|| Optimized::conv(&p, &prob.input, &mut out).unwrap())
+                });
+                conv += t;
+                t
+            }
+            Op::Eca { k, .. } => {
+                let w: Vec<f32> = (0..k).map(|_| rng.unit() as f32 - 0.5).collect();
+                let q = QuantParams::new(0.03, -10);
+                let e = EcaQuant::new(q, q, &w).unwrap();
+                let bytes = e.table_bytes();
+                let mut data = rng.i8s(shape.len());
+                let t = cpu_per_call(|| {
+                    Optimized::eca_in_place(&e.params(&bytes), shape, &mut data).unwrap()
+                });
+                other += t;
+                t
+            }
+            Op::Add => {
+                let q = QuantParams::new(0.03, -10);
+                let p = AddParams::from_quant(q, q, q);
+                let (a, b) = (rng.i8s(shape.len()), rng.i8s(shape.len()));
+                let mut out = vec![0; a.len()];
+                let t = single_thread(|| {
+                    cpu_per_call(|| Optimized::add(&p, &a, &b, &mut out).unwrap())
+                });
+                other += t;
+                t
+            }
+        };
+        println!(
+            "  {i:>2} {:<14} {:>9.2} ms  {:>6.2} GMAC/s",
+            n.label,
+            t.as_secs_f64() * 1e3,
+            g.node_macs(i) as f64 / t.as_secs_f64() / 1e9
+        );
+    }
+    println!(
+        "  total {:.1} ms on one core: convolutions {:.1} ms ({:.2} GMAC/s), ECA + additions \
+         {:.1} ms",
+        (conv + other).as_secs_f64() * 1e3,
+        conv.as_secs_f64() * 1e3,
+        g.macs() as f64 / conv.as_secs_f64() / 1e9,
+        other.as_secs_f64() * 1e3
+    );
 }
 
 criterion_group! {
@@ -285,7 +366,9 @@ criterion_group! {
 fn main() {
     // `cargo bench` passes `--bench`; `cargo test --benches` does not: then only check that
     // the benchmarked kernels agree, quickly.
-    if std::env::args().any(|a| a == "--summary") {
+    if std::env::args().any(|a| a == "--frame") {
+        frame();
+    } else if std::env::args().any(|a| a == "--summary") {
         summary();
     } else if std::env::args().any(|a| a == "--bench") {
         group();

@@ -501,3 +501,53 @@ fn random_problems_are_not_mostly_saturated() {
     // still fails for a degenerate generator (all clamped or all zero).
     assert!(inside * 3 > total, "{inside} of {total}");
 }
+
+/// Every node of both graphs at C = 32 (channel counts up to 128, beyond the random shapes) and
+/// a small resolution: all optimized configurations equal the reference byte for byte.
+#[test]
+fn every_graph_node_conforms() {
+    use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+    use eca_grasp::kernels::optimized::{Int8Rows, StackTiles};
+    for (arch, hw) in [(Arch::EcaGraspNet, 16), (Arch::GrConvNet3, 12)] {
+        let g = Graph::new(NetSpec::new(arch, 4, 32, hw, hw)).unwrap();
+        for (i, n) in g.nodes().iter().enumerate() {
+            let mut rng = Rng::new(i as u64);
+            let in_shape = g.shape(n.inputs()[0]);
+            match n.op {
+                Op::Conv { spec, relu, .. } => {
+                    let p = ConvProblem::random(spec, in_shape, &mut rng, 2, relu).unwrap();
+                    let want = run_conv::<Reference>(&p).unwrap();
+                    assert_eq!(run_conv::<Optimized>(&p).unwrap(), want, "{}", n.label);
+                    assert_eq!(run_conv::<StackTiles>(&p).unwrap(), want, "{}", n.label);
+                    assert_eq!(run_conv::<Int8Rows>(&p).unwrap(), want, "{}", n.label);
+                }
+                Op::Eca { k, .. } => {
+                    let in_q = QuantParams::new(0.03, -10);
+                    let w: Vec<f32> = (0..k).map(|_| (rng.unit() * 2.0 - 1.0) as f32).collect();
+                    let quant = EcaQuant::new(in_q, QuantParams::new(0.025, -20), &w).unwrap();
+                    let p = EcaProblem {
+                        quant,
+                        shape: in_shape,
+                        input: rng.i8s(in_shape.len()),
+                        in_q,
+                        out_q: QuantParams::new(0.025, -20),
+                        float_weights: w,
+                    };
+                    eca_conforms::<Optimized>(&p).unwrap();
+                }
+                Op::Add => {
+                    let p = AddProblem {
+                        params: AddParams::from_quant(
+                            QuantParams::new(0.02, 5),
+                            QuantParams::new(0.07, -3),
+                            QuantParams::new(0.08, 0),
+                        ),
+                        a: rng.i8s(in_shape.len()),
+                        b: rng.i8s(in_shape.len()),
+                    };
+                    add_conforms::<Optimized>(&p).unwrap();
+                }
+            }
+        }
+    }
+}

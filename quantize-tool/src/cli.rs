@@ -1,5 +1,7 @@
 //! Command-line parsing (clap derive) and dispatch. Parsed arguments are turned into the
-//! validated configuration types of each command before any work starts.
+//! validated configuration types of each command before any work starts, and every command
+//! computes all its results before it writes the first file, so a failure leaves nothing
+//! behind.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -8,7 +10,9 @@ use anyhow::{bail, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::calibrate::Method;
+use crate::detect::{self, DetectConfig};
 use crate::eval::{self, EvalConfig};
+use crate::inspect;
 use crate::pipeline::{self, QuantizeConfig};
 
 /// `quantize`: PyTorch safetensors in, a calibrated int8 blob out; evaluation and detection.
@@ -28,6 +32,12 @@ pub struct Cli {
 pub enum Command {
     /// Evaluate the float reference (and, with --blob, the int8 runtime) on a Cornell-format folder.
     Eval(EvalArgs),
+    /// Run the int8 runtime on one camera frame (or a raw quantized input) and print the grasps.
+    Detect(DetectArgs),
+    /// Print a blob's header, per-layer table, sizes and arena plan.
+    Inspect(InspectArgs),
+    /// Write generated Cornell-format scenes (r.png, d.tiff, cpos.txt, cneg.txt) to a folder.
+    Synth(SynthArgs),
 }
 
 /// Calibration range method.
@@ -47,9 +57,15 @@ pub struct QuantizeArgs {
     /// PyTorch state_dict (.safetensors).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Cornell-format calibration folder.
+    /// Cornell-format calibration folder (searched recursively).
     #[arg(long)]
     pub calib: Option<PathBuf>,
+    /// Calibrate on N generated scenes instead of `--calib` (no data needed).
+    #[arg(long, value_name = "N")]
+    pub calib_synthetic: Option<usize>,
+    /// Seed of the generated calibration scenes (`--calib-synthetic`).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
     /// Output blob (.egq); written atomically, with a report `<out>.report.json` beside it.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -60,7 +76,7 @@ pub struct QuantizeArgs {
     #[arg(long, default_value_t = 224)]
     pub size: usize,
     /// Calibration method.
-    #[arg(long, value_enum, default_value_t = MethodArg::Percentile)]
+    #[arg(long, value_enum, default_value_t = MethodArg::Mse)]
     pub method: MethodArg,
     /// Percentile for `--method percentile`.
     #[arg(long, default_value_t = 99.99)]
@@ -90,6 +106,59 @@ pub struct EvalArgs {
     pub size: usize,
 }
 
+/// Arguments of `quantize detect`.
+#[derive(Debug, Args)]
+pub struct DetectArgs {
+    /// The int8 model blob (.egq).
+    #[arg(long)]
+    pub blob: PathBuf,
+    /// Camera RGB image (PNG, RGB8); the crop is centred on the image.
+    #[arg(long, conflicts_with = "input_raw")]
+    pub rgb: Option<PathBuf>,
+    /// Camera depth image (single-channel float32 TIFF, metres).
+    #[arg(long, conflicts_with = "input_raw")]
+    pub depth: Option<PathBuf>,
+    /// The already-quantized network input (HWC int8, the bytes of `Runner::input_mut()`).
+    #[arg(long, value_name = "FRAME.bin")]
+    pub input_raw: Option<PathBuf>,
+    /// Write the quantized network input here (atomically), e.g. to embed it in firmware.
+    #[arg(long, value_name = "FRAME.bin")]
+    pub save_frame: Option<PathBuf>,
+    /// Write the crop with the grasp rectangles drawn over it as a PNG.
+    #[arg(long, value_name = "OUT.png")]
+    pub png: Option<PathBuf>,
+    /// With --png: put the quality map, as a heat map, beside the crop.
+    #[arg(long, requires = "png")]
+    pub heatmap: bool,
+    /// With --png: enlarge the picture this many times (1 to 8).
+    #[arg(long, default_value_t = 2)]
+    pub scale: u32,
+    /// Most grasps to print and draw (1 to 8).
+    #[arg(long, default_value_t = 5)]
+    pub grasps: usize,
+}
+
+/// Arguments of `quantize inspect`.
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// The model blob (.egq).
+    pub blob: PathBuf,
+}
+
+/// Arguments of `quantize synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output folder (created when absent).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of scenes.
+    #[arg(long)]
+    pub count: usize,
+    /// Seed of the scene set.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
 impl MethodArg {
     /// The calibration method.
     pub fn method(self, percentile: f64) -> Result<Method> {
@@ -117,6 +186,32 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                 crate::fsutil::write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
                 eprintln!("wrote {}", path.display());
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Detect(a)) => {
+            let cfg = DetectConfig::from_args(a)?;
+            let result = detect::run(&cfg)?;
+            detect::write_outputs(&cfg, &result)?;
+            detect::print_result(&result);
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Inspect(a)) => {
+            let report = inspect::inspect_file(&a.blob)?;
+            inspect::print_report(&report);
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Synth(a)) => {
+            if a.count == 0 {
+                bail!("--count must be at least 1");
+            }
+            let files = crate::synth::write_dataset(&a.out, a.count, a.seed)?;
+            println!(
+                "wrote {} scenes ({} files, seed {}) to {}",
+                a.count,
+                files.len(),
+                a.seed,
+                a.out.display()
+            );
             Ok(ExitCode::SUCCESS)
         }
         None => {

@@ -121,6 +121,16 @@ pub enum CornellError {
     /// The depth crop holds no finite value.
     #[error("{}: no finite depth value in the crop", .0.display())]
     NoValidDepth(PathBuf),
+    /// [`prepare`] was not given an image its channel count needs.
+    #[error("{stem}: a {channels}-channel input needs the {what} image, none was given")]
+    MissingImage {
+        /// The sample stem.
+        stem: String,
+        /// Channels asked for.
+        channels: usize,
+        /// `"depth"` or `"RGB"`.
+        what: &'static str,
+    },
     /// Channel count other than 1 (depth), 3 (RGB) or 4 (depth, R, G, B), or a zero crop size.
     #[error(
         "unsupported input: {channels} channels at {size} x {size} (channels 1, 3 or 4; size > 0)"
@@ -585,13 +595,16 @@ pub fn to_crop_coords(rects: &[RectPoints], top: usize, left: usize) -> Vec<Gras
 }
 
 /// Loads and pre-processes a sample for evaluation (DESIGN 4): `channels` 1 (depth), 3 (RGB)
-/// or 4 (depth, R, G, B); a `size x size` crop centred on the ground truth.
+/// or 4 (depth, R, G, B); a `size x size` crop centred on the ground truth. Reads the files
+/// the channels need, then runs [`prepare`].
 pub fn load_input(sample: &Sample, channels: usize, size: usize) -> Result<Prepared, CornellError> {
     if !matches!(channels, 1 | 3 | 4) || size == 0 {
         return Err(CornellError::Unsupported { channels, size });
     }
     let rects = sample.positives()?;
-    let center = gt_center(&rects).ok_or_else(|| CornellError::NoRects(sample.cpos.clone()))?;
+    if rects.is_empty() {
+        return Err(CornellError::NoRects(sample.cpos.clone()));
+    }
     let depth = if channels != 3 {
         Some(load_depth(&sample.depth)?)
     } else {
@@ -602,27 +615,60 @@ pub fn load_input(sample: &Sample, channels: usize, size: usize) -> Result<Prepa
     } else {
         None
     };
-    if let (Some(d), Some(c)) = (&depth, &rgb) {
+    prepare(sample, rgb.as_ref(), depth.as_ref(), &rects, channels, size)
+}
+
+/// The pre-processing of [`load_input`] on images already in memory (DESIGN 4): the crop
+/// centred on the ground-truth points `rects`, the depth and RGB normalisation, the
+/// rectangles in crop coordinates. `names` only names the files in errors. The images the
+/// channels need must be given (`depth` for 1 and 4 channels, `rgb` for 3 and 4; a missing
+/// one is [`CornellError::Unsupported`]); the others are ignored.
+pub fn prepare(
+    names: &Sample,
+    rgb: Option<&RgbImage>,
+    depth: Option<&DepthImage>,
+    rects: &[RectPoints],
+    channels: usize,
+    size: usize,
+) -> Result<Prepared, CornellError> {
+    if !matches!(channels, 1 | 3 | 4) || size == 0 {
+        return Err(CornellError::Unsupported { channels, size });
+    }
+    let center = gt_center(rects).ok_or_else(|| CornellError::NoRects(names.cpos.clone()))?;
+    let depth = if channels != 3 { depth } else { None };
+    let rgb = if channels != 1 { rgb } else { None };
+    let missing = |what| CornellError::MissingImage {
+        stem: names.stem.clone(),
+        channels,
+        what,
+    };
+    if channels != 3 && depth.is_none() {
+        return Err(missing("depth"));
+    }
+    if channels != 1 && rgb.is_none() {
+        return Err(missing("RGB"));
+    }
+    if let (Some(d), Some(c)) = (depth, rgb) {
         if (d.width, d.height) != (c.width, c.height) {
             return Err(CornellError::SizeMismatch {
-                stem: sample.stem.clone(),
+                stem: names.stem.clone(),
                 rgb: (c.width, c.height),
                 depth: (d.width, d.height),
             });
         }
     }
-    let (width, height) = match (&depth, &rgb) {
+    let (width, height) = match (depth, rgb) {
         (Some(d), _) => (d.width, d.height),
         (None, Some(c)) => (c.width, c.height),
-        (None, None) => unreachable!("channels is 1, 3 or 4"),
+        (None, None) => return Err(missing("depth")),
     };
     let (top, left) = crop_origin(center, size, width, height);
     let mut data = Vec::with_capacity(channels * size * size);
-    if let Some(d) = &depth {
-        data.extend(normalise_depth(d, &sample.depth, top, left, size)?);
+    if let Some(d) = depth {
+        data.extend(normalise_depth(d, &names.depth, top, left, size)?);
     }
-    if let Some(c) = &rgb {
-        data.extend(normalise_rgb(c, &sample.rgb, top, left, size)?);
+    if let Some(c) = rgb {
+        data.extend(normalise_rgb(c, &names.rgb, top, left, size)?);
     }
     let input = Tensor {
         shape: Shape::new(channels, size, size),
@@ -632,7 +678,7 @@ pub fn load_input(sample: &Sample, channels: usize, size: usize) -> Result<Prepa
         input,
         crop_top: top,
         crop_left: left,
-        gt: to_crop_coords(&rects, top, left),
+        gt: to_crop_coords(rects, top, left),
     })
 }
 

@@ -6,9 +6,13 @@
 pub mod calibrate;
 pub mod cli;
 pub mod cornell;
+pub mod detect;
 pub mod eval;
 pub mod fsutil;
+pub mod inspect;
+pub mod overlay;
 pub mod pipeline;
 pub mod progress;
 pub mod quantize;
+pub mod synth;
 pub mod weights;

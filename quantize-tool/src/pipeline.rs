@@ -14,13 +14,38 @@ use crate::eval::load_float_model;
 use crate::quantize::{build_blob, calibrate, measure_sqnr, tensor_qparams};
 use crate::{cornell, fsutil, progress};
 
+/// Where the calibration inputs come from.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum CalibSource {
+    /// Every Cornell-format sample under a folder (`--calib DIR`).
+    Dir(PathBuf),
+    /// `count` generated scenes of the set `seed` (`--calib-synthetic N --seed S`).
+    Synthetic {
+        /// Number of scenes.
+        count: usize,
+        /// Scene-set seed.
+        seed: u64,
+    },
+}
+
+impl std::fmt::Display for CalibSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CalibSource::Dir(p) => write!(f, "{}", p.display()),
+            CalibSource::Synthetic { count, seed } => {
+                write!(f, "{count} synthetic scenes (seed {seed})")
+            }
+        }
+    }
+}
+
 /// Validated configuration of the quantize command.
 #[derive(Clone, Debug)]
 pub struct QuantizeConfig {
     /// State dict.
     pub weights: PathBuf,
-    /// Calibration folder.
-    pub calib: PathBuf,
+    /// Calibration data.
+    pub calib: CalibSource,
     /// Output blob.
     pub out: PathBuf,
     /// Forced architecture.
@@ -35,7 +60,16 @@ impl QuantizeConfig {
     /// Validates the parsed arguments.
     pub fn from_args(a: QuantizeArgs) -> Result<Self> {
         let weights = a.weights.context("--weights is required (see `quantize --help`)")?;
-        let calib = a.calib.context("--calib DIR is required")?;
+        let calib = match (a.calib, a.calib_synthetic) {
+            (Some(_), Some(_)) => bail!("--calib and --calib-synthetic are mutually exclusive"),
+            (None, None) => bail!("--calib DIR or --calib-synthetic N is required"),
+            (Some(dir), None) => CalibSource::Dir(dir),
+            (None, Some(0)) => bail!("--calib-synthetic must be at least 1"),
+            (None, Some(count)) => CalibSource::Synthetic {
+                count,
+                seed: a.seed,
+            },
+        };
         let out = a.out.context("--out MODEL.egq is required")?;
         let arch = match a.arch.as_deref() {
             None => None,
@@ -161,12 +195,19 @@ pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
     let graph = *model.graph();
     let spec = graph.spec();
-    let inputs = load_inputs(&cfg.calib, spec.in_channels, cfg.size)
-        .with_context(|| format!("calibration folder {}", cfg.calib.display()))?;
+    let inputs = match &cfg.calib {
+        CalibSource::Dir(dir) => load_inputs(dir, spec.in_channels, cfg.size)
+            .with_context(|| format!("calibration folder {}", dir.display()))?,
+        CalibSource::Synthetic { count, seed } => {
+            let scenes = crate::synth::scenes(*count, *seed);
+            crate::synth::scene_inputs(&scenes, spec.in_channels, cfg.size)
+                .context("synthetic calibration scenes")?
+        }
+    };
     let metadata = format!(
         "weights={}; calib={} ({} images); method={}",
         cfg.weights.file_name().unwrap_or_default().to_string_lossy(),
-        cfg.calib.display(),
+        cfg.calib,
         inputs.len(),
         cfg.method
     );
@@ -187,8 +228,13 @@ pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
         out: cfg.out.display().to_string(),
     };
     let report_path = report_path(&cfg.out);
+    let json = serde_json::to_string_pretty(&report)?;
+    // Everything is computed; write the pair so that a failure leaves neither file.
     fsutil::write_atomic(&cfg.out, &blob)?;
-    fsutil::write_atomic(&report_path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    if let Err(e) = fsutil::write_atomic(&report_path, json.as_bytes()) {
+        let _ = std::fs::remove_file(&cfg.out);
+        return Err(e);
+    }
     Ok(report)
 }
 

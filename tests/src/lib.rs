@@ -68,3 +68,120 @@ pub fn max_abs(a: &[f32], b: &[f32]) -> f64 {
         .map(|(&x, &y)| (x as f64 - y as f64).abs())
         .fold(0.0, f64::max)
 }
+
+// ---- int8 against the float reference (helpers of the int8_* tests) ----
+
+use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
+use eca_grasp::graph::{Arch, Graph, NetSpec, TensorId};
+use quantize_tool::cornell::Prepared;
+use quantize_tool::eval::{decode_float, outcome, top1_agree};
+use quantize_tool::quantize::{dequantize_hwc, Int8Engine, Sqnr};
+use quantize_tool::synth;
+
+/// A random-weight model whose BatchNorm statistics come from forward passes over generated
+/// scenes ([`synth::calibrate_batchnorm`]), with generated scenes to calibrate and evaluate it.
+pub struct SyntheticModel {
+    /// The float model (BatchNorm folded).
+    pub model: FloatModel,
+    /// Calibration inputs (generated scenes, pre-processed like Cornell samples).
+    pub calib: Vec<Tensor>,
+    /// Held-out evaluation scenes (other scenes of the same generator), with ground truth.
+    pub eval: Vec<Prepared>,
+}
+
+/// Builds a [`SyntheticModel`]: RGB-D input, `channels` = C, `size x size` crops, weights
+/// `StateDict::random(seed)`; BatchNorm statistics from the first `bn_scenes` calibration
+/// scenes; `calib` calibration scenes (seed `seed`) and `eval` held-out scenes (seed
+/// `seed + 1`).
+pub fn synthetic_model(
+    arch: Arch,
+    channels: usize,
+    size: usize,
+    seed: u64,
+    (bn_scenes, calib, eval): (usize, usize, usize),
+) -> anyhow::Result<SyntheticModel> {
+    let graph = Graph::new(NetSpec::new(arch, 4, channels, size, size))?;
+    let mut sd = StateDict::random(&graph, seed);
+    let calib = synth::scene_inputs(&synth::scenes(calib, seed), 4, size)?;
+    synth::calibrate_batchnorm(&graph, &mut sd, &calib[..bn_scenes.min(calib.len())])?;
+    let model = FloatModel::new(graph, &sd)?;
+    let eval = synth::scenes(eval, seed.wrapping_add(1))
+        .iter()
+        .map(|s| synth::scene_input(s, 4, size))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(SyntheticModel { model, calib, eval })
+}
+
+/// Float reference and int8 runtime side by side on a set of inputs.
+pub struct Comparison {
+    /// SQNR accumulators of every tensor (int8 dequantized against float).
+    pub sqnr: Sqnr,
+    /// Images evaluated.
+    pub images: usize,
+    /// Images whose float top-1 grasp is correct against the ground truth.
+    pub float_correct: usize,
+    /// Images whose int8 top-1 grasp is correct.
+    pub int8_correct: usize,
+    /// Images where int8 and float top-1 agree ([`top1_agree`]).
+    pub agree: usize,
+    /// Images where the float reference found a grasp at all.
+    pub float_found: usize,
+    /// Images where both found a grasp and they agree.
+    pub agree_found: usize,
+}
+
+impl Comparison {
+    /// `agree / images`.
+    pub fn agreement(&self) -> f64 {
+        self.agree as f64 / self.images.max(1) as f64
+    }
+
+    /// SQNR (dB) of tensor `t`.
+    pub fn db(&self, t: TensorId) -> f64 {
+        self.sqnr.db(t)
+    }
+}
+
+/// Runs the float model and the int8 blob on every input (one pass each per image): SQNR of
+/// every tensor, top-1 grasps against the ground truth and against each other.
+pub fn compare_int8(
+    model: &FloatModel,
+    blob: &[u8],
+    inputs: &[Prepared],
+) -> anyhow::Result<Comparison> {
+    let graph = *model.graph();
+    let mut engine = Int8Engine::new(blob)?;
+    let qs: Vec<_> = (0..graph.tensor_count()).map(|t| engine.quant(t)).collect();
+    let mut c = Comparison {
+        sqnr: Sqnr::new(graph.tensor_count()),
+        images: 0,
+        float_correct: 0,
+        int8_correct: 0,
+        agree: 0,
+        float_found: 0,
+        agree_found: 0,
+    };
+    for p in inputs {
+        let mut float = Vec::with_capacity(graph.tensor_count());
+        let out = model.forward_with(&p.input, |_, t| float.push(t.data.clone()))?;
+        let fg = decode_float(&out)?;
+        let frame = engine.quantize_frame(&p.input)?;
+        c.sqnr.add(
+            0,
+            &float[0],
+            &dequantize_hwc(&frame, graph.shape(0), qs[0]),
+        );
+        let sqnr = &mut c.sqnr;
+        let q = engine.run_raw::<eca_grasp::kernels::Active>(&frame, |t, data| {
+            sqnr.add(t, &float[t], &dequantize_hwc(data, graph.shape(t), qs[t]));
+        })?;
+        c.images += 1;
+        c.float_correct += outcome(&fg, &p.gt).success as usize;
+        c.int8_correct += outcome(&q.grasps, &p.gt).success as usize;
+        let agree = top1_agree(&fg, &q.grasps);
+        c.agree += agree as usize;
+        c.float_found += !fg.is_empty() as usize;
+        c.agree_found += (agree && !fg.is_empty()) as usize;
+    }
+    Ok(c)
+}

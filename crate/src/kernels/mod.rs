@@ -1,6 +1,6 @@
 //! Int8 kernels: convolution, transposed convolution, addition and ECA, each in a
-//! [`reference`] backend (scalar, written straight from the definition) and an [`optimized`]
-//! backend with bit-identical outputs, both behind the [`Backend`] trait.
+//! [`reference`](mod@reference) backend (scalar, written straight from the definition) and an
+//! [`optimized`] backend with bit-identical outputs, both behind the [`Backend`] trait.
 //!
 //! # Data
 //!
@@ -10,7 +10,7 @@
 //!   output channel. Transposed weights use the same layout (the quantizer transposes
 //!   PyTorch's `[in][out][k][k]`), and `(ky, kx)` keeps PyTorch's meaning:
 //!   `out[iy * s - p + ky][ix * s - p + kx] += in[iy][ix] * w[ky][kx]`.
-//! * Per output channel: bias `i32`, Q31 multiplier `i32` and shift `i32` ([`quant::Rescale`]),
+//! * Per output channel: bias `i32`, Q31 multiplier `i32` and shift `i32` ([`Rescale`]),
 //!   read zero-copy from the blob through [`I32s`].
 //! * Requantization is data, not code: every kernel ends in the one [`OutputStage`]
 //!   (`clamp(zero_point + multiply_by_quantized_multiplier(acc, m, shift), min, max)`), so the
@@ -31,11 +31,15 @@
 //!
 //! # Memory
 //!
-//! No kernel allocates or needs arena scratch ([`scratch_bytes`] is 0 for every node): the
-//! optimized convolutions keep their accumulators in registers (output-stationary loops; the
-//! transposed convolution is decomposed per output pixel into its stride phase, so it needs no
-//! int32 output-sized buffer as TFLite Micro's does), the addition uses two 256-entry tables on
-//! the stack (2 KiB) and ECA keeps its channel means on the stack ([`ECA_MAX_CHANNELS`]).
+//! No kernel needs arena scratch ([`scratch_bytes`] is 0 for every node) and none needs an
+//! int32 buffer the size of its output (TFLite Micro's transposed convolution does: 6.4 MB for
+//! conv6 at C = 32). The optimized convolutions keep their accumulators in registers and widen
+//! what they read into int16 tiles: with `std`, one output row's worth per worker thread on the
+//! heap (a few hundred KiB at most); without `std`, stack tiles of
+//! [`optimized::TILE_CAPACITY`] + [`optimized::WEIGHT_CAPACITY`] int16 values (20 KiB), falling
+//! back to buffer-free int8 loops for layers whose weight block does not fit. The addition uses
+//! two 256-entry int32 tables (2 KiB of stack), ECA its channel means (2 bytes per channel, at
+//! most [`ECA_MAX_CHANNELS`]) and two 64-entry int32 blocks (2.5 KiB of stack).
 //!
 //! ```
 //! use eca_grasp::graph::{ConvSpec, Shape};
@@ -145,7 +149,7 @@ pub enum KernelError {
         /// What the kernel computes.
         expected: bool,
     },
-    /// A per-channel shift outside [`quant::SHIFT_MIN`]`..=`[`quant::SHIFT_MAX`].
+    /// A per-channel shift outside [`SHIFT_MIN`](crate::quant::SHIFT_MIN)`..=`[`SHIFT_MAX`](crate::quant::SHIFT_MAX).
     Shift {
         /// Output channel (0 for per-tensor rescales).
         channel: usize,

@@ -12,10 +12,10 @@
 //!
 //! For one output row and a tile of output pixels the kernel widens the input rows it reads
 //! (`x - zp` as int16, zero outside the image, so padding costs nothing in the inner loop) and,
-//! per block of output channels, the taps of this row's phase (int16, phase-major so that the
-//! taps of every pixel are contiguous and in input order). Every output pixel is then a sum,
-//! over its `J` rows, of dot products of two contiguous int16 runs of `J_x * in_c` values:
-//! `pmaddwd` on x86, `SMLAD` on Cortex-M7. Accumulators stay in registers; nothing the size of
+//! per block of output channels, the taps of this row's phase (int16, phase-major, in input
+//! order). The tile is stored column-major (`[col][row][in_c]`) and the taps as
+//! `[tap_x][row][in_c]`, so every output pixel is one dot product of two contiguous int16 runs
+//! of `J_x * J_y * in_c` values: `pmaddwd` on x86, `SMLAD` on Cortex-M7. Accumulators stay in registers; nothing the size of
 //! the output is ever allocated.
 
 use crate::kernels::ConvParams;
@@ -193,20 +193,28 @@ fn dot1(x: &[i16], w: &[i16]) -> i32 {
     a
 }
 
-/// Four dot products sharing `x` (the x86 shape: LLVM vectorizes it into `pmaddwd`).
+/// Four dot products over the same `x`, written as four single reductions (re-reading `x` from
+/// L1): LLVM recognises each as a `pmaddwd` reduction, which it does not for one loop feeding
+/// four accumulators (that becomes `pmulld`, several times slower).
 #[inline(always)]
 fn dot4(x: &[i16], w0: &[i16], w1: &[i16], w2: &[i16], w3: &[i16]) -> [i32; 4] {
-    let n = x.len();
-    let (w0, w1, w2, w3) = (&w0[..n], &w1[..n], &w2[..n], &w3[..n]);
-    let (mut a0, mut a1, mut a2, mut a3) = (0i32, 0i32, 0i32, 0i32);
-    for i in 0..n {
-        let xv = i32::from(x[i]);
-        a0 = a0.wrapping_add(xv * i32::from(w0[i]));
-        a1 = a1.wrapping_add(xv * i32::from(w1[i]));
-        a2 = a2.wrapping_add(xv * i32::from(w2[i]));
-        a3 = a3.wrapping_add(xv * i32::from(w3[i]));
+    [
+        dot_x86(x, w0),
+        dot_x86(x, w1),
+        dot_x86(x, w2),
+        dot_x86(x, w3),
+    ]
+}
+
+/// One plain widening reduction (the `pmaddwd` pattern).
+#[inline(always)]
+fn dot_x86(x: &[i16], w: &[i16]) -> i32 {
+    let w = &w[..x.len()];
+    let mut a = 0i32;
+    for (&x, &w) in x.iter().zip(w) {
+        a = a.wrapping_add(i32::from(x) * i32::from(w));
     }
-    [a0, a1, a2, a3]
+    a
 }
 
 /// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`; `xbuf`
@@ -246,21 +254,25 @@ pub(super) fn conv_row(
             }
         }
         let cols = if hi > lo { (hi - lo) as usize } else { 0 };
-        let row_stride = cols * ic;
-        // Widen the input tile: x - zp, zero outside the image.
-        for jr in 0..rows {
-            let iy = (ry.start + (jy0 + jr) as isize) as usize;
-            let dst = &mut xbuf[jr * row_stride..(jr + 1) * row_stride];
-            for (c, d) in dst.chunks_exact_mut(ic).enumerate() {
-                let ix = lo + c as isize;
-                if ix >= 0 && (ix as usize) < iw {
+        // Widen the input tile, column-major: [col][row][in_c], x - zp, zero outside the image.
+        // The `taps_x` columns a pixel reads are then one contiguous run of
+        // `taps_x * rows * in_c` values, matching the weights' [tap_x][row][in_c] order.
+        let col_len = rows * ic;
+        for (c, dst) in xbuf[..cols * col_len]
+            .chunks_exact_mut(col_len.max(1))
+            .enumerate()
+        {
+            let ix = lo + c as isize;
+            if ix >= 0 && (ix as usize) < iw {
+                for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
+                    let iy = (ry.start + (jy0 + jr) as isize) as usize;
                     let o = (iy * iw + ix as usize) * ic;
                     for (d, &x) in d.iter_mut().zip(&input[o..o + ic]) {
                         *d = i16::from(x) - zp;
                     }
-                } else {
-                    d.fill(0);
                 }
+            } else {
+                dst.fill(0);
             }
         }
         let mut ob = 0;
@@ -268,9 +280,7 @@ pub(super) fn conv_row(
             let nb = OC_BLOCK.min(oc - ob);
             widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
             if nb == OC_BLOCK {
-                block::<OC_BLOCK>(
-                    p, &ax, ob, t0, t1, lo, rows, row_stride, per_oc, xbuf, wbuf, row,
-                );
+                block::<OC_BLOCK>(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
             } else {
                 for j in 0..nb {
                     block::<1>(
@@ -280,8 +290,7 @@ pub(super) fn conv_row(
                         t0,
                         t1,
                         lo,
-                        rows,
-                        row_stride,
+                        col_len,
                         per_oc,
                         xbuf,
                         &wbuf[j * per_oc..],
@@ -295,8 +304,8 @@ pub(super) fn conv_row(
     }
 }
 
-/// Copies the taps of this row's phase for output channels `ob..ob + nb` into `wbuf` as int16,
-/// phase-major along x and in input order.
+/// Copies the taps of this row's phase for output channels `ob..ob + nb` into `wbuf` as int16:
+/// per channel `[phase_x][tap_x][row][in_c]`, taps in input order.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn widen_weights(
@@ -318,10 +327,10 @@ fn widen_weights(
         let mut d = 0;
         for fx in 0..ax.phases() {
             let tx = ax.phase_taps(fx);
-            for jr in 0..rows {
-                let ky = ay.tap(ry.phase, ry.taps, jy0 + jr);
-                for jx in 0..tx {
-                    let kx = ax.tap(fx, tx, jx);
+            for jx in 0..tx {
+                let kx = ax.tap(fx, tx, jx);
+                for jr in 0..rows {
+                    let ky = ay.tap(ry.phase, ry.taps, jy0 + jr);
                     let src = ((o * k + ky) * k + kx) * ic;
                     for (d, &w) in dst[d..d + ic].iter_mut().zip(&p.weights[src..src + ic]) {
                         *d = i16::from(w);
@@ -343,33 +352,27 @@ fn block<const N: usize>(
     t0: usize,
     t1: usize,
     lo: isize,
-    rows: usize,
-    row_stride: usize,
+    col_len: usize,
     per_oc: usize,
     xbuf: &[i16],
     wbuf: &[i16],
     row: &mut [i8],
 ) {
-    let ic = p.geometry.input.c;
     let oc = p.geometry.output.c;
     let bias: [i32; N] = core::array::from_fn(|j| p.bias.get(ob + j));
     let rescale: [Rescale; N] = core::array::from_fn(|j| p.rescale(ob + j));
     for ox in t0..t1 {
         let r = ax.reach(ox);
-        let n = r.taps * ic;
+        let n = r.taps * col_len;
         let mut acc = bias;
         if n > 0 {
-            let xo = (r.start - lo) as usize * ic;
-            let wo = rows * ax.phase_offset(r.phase) * ic;
-            for jr in 0..rows {
-                let x = &xbuf[jr * row_stride + xo..jr * row_stride + xo + n];
-                let w0 = wo + jr * n;
-                dot::<N>(
-                    &mut acc,
-                    x,
-                    core::array::from_fn(|j| &wbuf[j * per_oc + w0..]),
-                );
-            }
+            let xo = (r.start - lo) as usize * col_len;
+            let wo = ax.phase_offset(r.phase) * col_len;
+            dot::<N>(
+                &mut acc,
+                &xbuf[xo..xo + n],
+                core::array::from_fn(|j| &wbuf[j * per_oc + wo..]),
+            );
         }
         let out = &mut row[ox * oc + ob..ox * oc + ob + N];
         for j in 0..N {

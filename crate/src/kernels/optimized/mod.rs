@@ -1,12 +1,12 @@
 //! The optimized backend, chosen at compile time; byte-identical to [`super::Reference`].
 //!
-//! * Convolutions are output-stationary: for one output row, a block of four output channels
-//!   and one output pixel, the accumulators stay in registers while the kernel walks the valid
-//!   taps. Each tap row is a dot product of contiguous int8 runs (Conv2d: `kx * in_c` values
-//!   of one input row against the same stretch of the OHWI weights; ConvTranspose2d: the
-//!   `in_c` values of one input pixel), widened to int16 after subtracting the input zero point
-//!   and accumulated in int32: the loop shape LLVM turns into `pmaddwd` on x86 and that maps to
-//!   `SMLAD` pairs on Cortex-M7. Padding is never materialised: only valid taps are visited.
+//! * Convolutions are output-stationary: for one output row, a block of output channels (four
+//!   on x86, one on Cortex-M) and one output pixel, the accumulators stay in registers. The
+//!   input rows the output row reads are widened once into an int16 tile (`x - zp`, zeros for
+//!   padding) and the block's weights into int16, laid out so that each output pixel is a single
+//!   dot product of two contiguous int16 runs (see `conv.rs`): LLVM turns that loop into
+//!   `pmaddwd` on x86 (`vpmaddwd` with AVX2) and into `SMLAD` on Cortex-M7 (checked in the
+//!   thumbv7em assembly).
 //! * ConvTranspose2d is evaluated per output pixel through its stride phase: output row `oy`
 //!   only meets the taps `ky = (oy + p) mod s, + s, ...` (k / s of them), each reading input row
 //!   `(oy + p - ky) / s`; stride 1 is the same walk, a convolution with flipped taps. No int32
@@ -48,13 +48,15 @@ const ADD_CHUNK: usize = 1 << 16;
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Optimized;
 
-/// Arena scratch of the optimized Conv2d: none (accumulators live in registers).
+/// Arena scratch of the optimized Conv2d: none (its int16 tiles are per-thread heap buffers
+/// with `std`, stack arrays without).
 pub const fn conv2d_scratch_bytes(spec: &ConvSpec, input: Shape) -> usize {
     let _ = (spec, input);
     0
 }
 
-/// Arena scratch of the optimized ConvTranspose2d: none (per-pixel phase decomposition).
+/// Arena scratch of the optimized ConvTranspose2d: none (per-pixel phase decomposition; tiles
+/// as for Conv2d).
 pub const fn conv_transpose2d_scratch_bytes(spec: &ConvSpec, input: Shape) -> usize {
     let _ = (spec, input);
     0

@@ -1,0 +1,17 @@
+/* QEMU's MPS2 AN500 FPGA image (Cortex-M7), as QEMU 7.2 models it (hw/arm/mps2.c; check with
+ * `info mtree` in the QEMU monitor):
+ *   0x00000000 .. 0x003fffff  ZBT SSRAM1, 4 MiB    (mirrored at 0x00400000)
+ *   0x20000000 .. 0x203fffff  ZBT SSRAM2&3, 4 MiB  (mirrored at 0x20400000)
+ *   0x60000000 .. 0x60ffffff  PSRAM, 16 MiB
+ * There is no flash: `-kernel` loads the ELF into SSRAM1 and boots from the vector table at 0.
+ * SSRAM1 plays the flash: vectors, code, rodata (the model blob and the input frame).
+ * SSRAM2&3 holds .data, .bss (the activation arena, 501,760 bytes for C = 16 at 112 x 112)
+ * and the stack, which starts at the top of RAM and grows down towards .bss.
+ * PSRAM is unused by this build; it is where a C = 32 224 x 224 arena (4,014,080 bytes) would
+ * go, leaving SSRAM2&3 to the stack. */
+MEMORY
+{
+  FLASH : ORIGIN = 0x00000000, LENGTH = 4M
+  RAM   : ORIGIN = 0x20000000, LENGTH = 4M
+  PSRAM : ORIGIN = 0x60000000, LENGTH = 16M
+}

@@ -1,0 +1,146 @@
+#!/usr/bin/env bash
+# Builds the assets with the host tool, builds the firmware, boots it in QEMU (mps2-an500,
+# Cortex-M7), decodes its defmt log and checks it against the host:
+#   - the firmware must exit 0 (semihosting exit status),
+#   - its `maps-crc32` must equal the one `quantize detect` prints for the same blob and frame.
+# Then reports the instruction count of one frame (QEMU TCG plugin in ../shared/tools/qemu-insn;
+# QEMU has no cycle model, so instructions are the cost figure) and the memory figures.
+#
+# Needs: qemu-system-arm, defmt-print, the thumbv7em-none-eabihf target, a C compiler for the
+# plugin (optional: without one the instruction count is skipped, not failed).
+# .ci/firmware.sh installs what is missing, then runs this.
+#
+# Environment (all optional):
+#   WEIGHTS        safetensors to quantize   (default: models/eca-graspnet-c16.safetensors)
+#   SHARED_DIR     shared data folder        (default: $ECA_GRASP_SHARED, else ../shared)
+#   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
+#   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
+#                  (one more build and QEMU run)
+set -euo pipefail
+
+FW="$(cd "$(dirname "$0")" && pwd)"
+ROOT="$(cd "$FW/.." && pwd)"
+WEIGHTS="${WEIGHTS:-$ROOT/models/eca-graspnet-c16.safetensors}"
+SHARED_DIR="${SHARED_DIR:-${ECA_GRASP_SHARED:-$ROOT/../shared}}"
+QEMU_TIMEOUT="${QEMU_TIMEOUT:-300}"
+SIZE=112              # must match SPEC in src/main.rs (C = 16, 4 input channels, 112 x 112)
+ELF_NAME=eca-grasp-firmware
+FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
+WORK="$FW_TARGET/qemu-run"
+HOST_TARGET="${CARGO_TARGET_DIR:-$ROOT/target}"
+case "$HOST_TARGET" in /*) ;; *) HOST_TARGET="$ROOT/$HOST_TARGET" ;; esac
+
+step() { echo "== $*"; }
+fail() { echo "FAIL: $*" >&2; exit 1; }
+
+for tool in qemu-system-arm defmt-print; do
+    command -v "$tool" >/dev/null || fail "$tool not found (.ci/firmware.sh installs it)"
+done
+[ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
+mkdir -p "$WORK" "$FW/assets"
+
+step "host tool and assets"
+(cd "$ROOT" && cargo build --release -p quantize-tool)
+QUANTIZE="$HOST_TARGET/release/quantize"
+[ -x "$QUANTIZE" ] || fail "$QUANTIZE not built"
+rm -rf "$WORK/synth"
+"$QUANTIZE" synth --out "$WORK/synth" --count 4 --seed 7
+"$QUANTIZE" --weights "$WEIGHTS" --calib "$WORK/synth" --size "$SIZE" \
+    --out "$FW/assets/model.egq"
+"$QUANTIZE" detect --blob "$FW/assets/model.egq" \
+    --rgb "$WORK/synth/pcd0000r.png" --depth "$WORK/synth/pcd0000d.tiff" \
+    --save-frame "$FW/assets/frame.bin" | tee "$WORK/host-detect.txt"
+HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
+[ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
+echo "host maps-crc32: $HOST_CRC"
+
+# The instruction-count plugin (optional).
+PLUGIN="$WORK/libinsn_count.so"
+PLUGIN_SRC="$SHARED_DIR/tools/qemu-insn/insn_count.c"
+if [ -f "$PLUGIN_SRC" ] && command -v cc >/dev/null; then
+    cc -O2 -shared -fPIC -o "$PLUGIN" "$PLUGIN_SRC" || PLUGIN=""
+else
+    echo "note: no $PLUGIN_SRC or no C compiler: instruction counts skipped"
+    PLUGIN=""
+fi
+
+# fw_build FEATURES...: builds the QEMU firmware with extra features, prints the ELF path.
+fw_build() {
+    local features="$1" suffix="${1:-full}"
+    (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" cargo build --release ${features:+--features "$features"}) >&2
+    local elf="$FW_TARGET/thumbv7em-none-eabihf/release/$ELF_NAME"
+    cp "$elf" "$WORK/$ELF_NAME-$suffix.elf"
+    echo "$WORK/$ELF_NAME-$suffix.elf"
+}
+
+# qemu_run NAME FEATURES: builds, boots under QEMU through `cargo run` (the runner in
+# .cargo/config.toml), decodes the defmt log into $WORK/NAME.log, returns QEMU's status;
+# the instruction count (if any) lands in $WORK/NAME.insns.
+qemu_run() {
+    local name="$1" features="$2"
+    fw_build "$features" >/dev/null
+    local plugin_args=()
+    rm -f "$WORK/$name.insns"
+    [ -n "$PLUGIN" ] && plugin_args=(-plugin "$PLUGIN" -d plugin -D "$WORK/$name.insns")
+    local status=0
+    (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" timeout -k 10 "$QEMU_TIMEOUT" \
+        cargo run --release ${features:+--features "$features"} -- "${plugin_args[@]}") \
+        > "$WORK/$name.defmt" || status=$?
+    defmt-print -e "$WORK/$ELF_NAME-${features:-full}.elf" < "$WORK/$name.defmt" > "$WORK/$name.log" || true
+    return "$status"
+}
+
+insns_of() { [ -f "$WORK/$1.insns" ] && grep -oE 'insns: [0-9]+' "$WORK/$1.insns" | tail -n1 | cut -d' ' -f2; }
+
+step "firmware under QEMU (mps2-an500, cortex-m7)"
+START=$(date +%s.%N)
+STATUS=0
+qemu_run full "" || STATUS=$?
+END=$(date +%s.%N)
+cat "$WORK/full.log"
+[ "$STATUS" -ne 124 ] && [ "$STATUS" -ne 137 ] || fail "QEMU ran past ${QEMU_TIMEOUT}s"
+[ "$STATUS" -eq 0 ] || fail "firmware exited with status $STATUS"
+FW_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/full.log" | tail -n1 | cut -d' ' -f2)"
+[ -n "$FW_CRC" ] || fail "the firmware printed no maps-crc32"
+[ "$FW_CRC" = "$HOST_CRC" ] || fail "maps-crc32 differs: firmware $FW_CRC, host $HOST_CRC"
+echo "maps-crc32 matches the host: $FW_CRC (QEMU wall time $(awk -v a="$START" -v b="$END" 'BEGIN { printf "%.1f", b - a }') s)"
+
+step "figures"
+FULL_ELF="$WORK/$ELF_NAME-full.elf"
+# Section sizes (readelf works on any ELF, no ARM binutils needed).
+sz() {
+    local hex
+    hex="$(readelf -S -W "$FULL_ELF" | sed -n 's/^ *\[ *[0-9]*\] *//p' | awk -v s="$1" '$1 == s { print $5 }' | head -n1)"
+    echo $((16#${hex:-0}))
+}
+ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
+VEC=$(sz .vector_table); TEXT=$(sz .text); RODATA=$(sz .rodata); DATA=$(sz .data); BSS=$(sz .bss); UNINIT=$(sz .uninit)
+BLOB=$(stat -c %s "$FW/assets/model.egq"); FRAME=$(stat -c %s "$FW/assets/frame.bin")
+echo "flash: $((VEC + TEXT + RODATA + DATA)) bytes (text $((VEC + TEXT)), rodata $RODATA incl. blob $BLOB and frame $FRAME, data $DATA)"
+echo "ram (static): $((DATA + BSS + UNINIT)) bytes (.data $DATA, .bss $BSS incl. the arena)"
+grep -E 'arena:|ram:' "$WORK/full.log" | sed 's/^/  /' || true
+MACS="$(grep -oE '[0-9]+ MACs per frame' "$WORK/full.log" | head -n1 | cut -d' ' -f1)"
+
+if [ -n "$PLUGIN" ]; then
+    STATUS=0
+    qemu_run skip skip-inference || STATUS=$?
+    [ "$STATUS" -eq 0 ] || { cat "$WORK/skip.log"; fail "skip-inference firmware exited with status $STATUS"; }
+    FULL_I=$(insns_of full); SKIP_I=$(insns_of skip)
+    if [ -n "$FULL_I" ] && [ -n "$SKIP_I" ] && [ -n "$MACS" ]; then
+        FRAME_I=$((FULL_I - SKIP_I))
+        echo "instructions: $FULL_I whole run, $SKIP_I without inference => $FRAME_I per frame (network + grasp decoding)"
+        echo "instructions per MAC: $(ratio "$FRAME_I" "$MACS") ($MACS MACs per frame; QEMU counts instructions exactly and has no cycle model)"
+        if [ "${FIRMWARE_DETAIL:-0}" = 1 ]; then
+            STATUS=0
+            qemu_run nodecode skip-decode || STATUS=$?
+            [ "$STATUS" -eq 0 ] || fail "skip-decode firmware exited with status $STATUS"
+            NET_I=$(( $(insns_of nodecode) - SKIP_I ))
+            echo "  network: $NET_I instructions ($(ratio "$NET_I" "$MACS") per MAC); grasp decoding: $((FRAME_I - NET_I))"
+        fi
+    else
+        echo "note: the plugin printed no instruction count; skipped"
+    fi
+    # Leave the normal build as the last one, so a plain `cargo run --release` needs no rebuild.
+    fw_build "" >/dev/null
+fi
+echo "firmware OK"

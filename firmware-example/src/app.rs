@@ -1,0 +1,200 @@
+//! The board-independent application: one grasp-detection frame, written against
+//! `embedded-hal` 1.0 traits and a small [`FrameSource`] trait, so the same code runs under
+//! QEMU and on a real board (see `qemu.rs` and `stm32h7.rs` for the implementations).
+
+use crc::{Crc, CRC_32_ISO_HDLC};
+use eca_grasp::blob::{BlobError, Model, TensorQuant};
+use eca_grasp::grasp::{DecodeConfig, Grasp};
+use eca_grasp::graph::{Head, NetSpec, Shape};
+use eca_grasp::runner::{RunError, Runner};
+use embedded_hal::delay::DelayNs;
+use embedded_hal::digital::{Error as _, ErrorKind, OutputPin};
+
+/// Most grasps one frame reports (the decoder's `num_peaks` caps it further).
+pub const MAX_GRASPS: usize = 4;
+
+/// Where the network input comes from: a camera pipeline on a real board, an embedded
+/// frame under QEMU.
+pub trait FrameSource {
+    /// Why a frame could not be read.
+    type Error: defmt::Format;
+
+    /// Fills `input` with the next frame: the quantized network input, NHWC int8 of
+    /// `shape` (`shape.len()` bytes), quantized with `quant` (the blob's input tensor).
+    fn read_frame(
+        &mut self,
+        shape: Shape,
+        quant: TensorQuant,
+        input: &mut [i8],
+    ) -> Result<(), Self::Error>;
+}
+
+/// Why a frame failed.
+#[derive(Clone, Copy, Debug, defmt::Format)]
+pub enum AppError<E> {
+    /// The embedded blob does not parse.
+    Blob(BlobError),
+    /// The blob is for another network than the one the firmware's arena was sized for.
+    SpecMismatch {
+        /// What the blob holds.
+        found: NetSpec,
+        /// What the firmware was built for.
+        expected: NetSpec,
+    },
+    /// The runtime failed (arena, kernel or grasp decoding).
+    Run(RunError),
+    /// The frame source failed.
+    Frame(E),
+    /// The busy LED could not be driven.
+    Led(ErrorKind),
+}
+
+impl<E> AppError<E> {
+    /// A non-zero process exit code per error class (for semihosting exits and CI logs).
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            AppError::Blob(_) => 2,
+            AppError::SpecMismatch { .. } => 3,
+            AppError::Run(_) => 4,
+            AppError::Frame(_) => 5,
+            AppError::Led(_) => 6,
+        }
+    }
+}
+
+/// What one frame produced.
+pub struct Report {
+    /// Decoded grasps, best first.
+    pub grasps: heapless::Vec<Grasp, MAX_GRASPS>,
+    /// CRC-32/ISO-HDLC of the four int8 output maps concatenated in `Head::ALL` order (the
+    /// figure the host's `quantize detect` prints as `maps-crc32`).
+    pub maps_crc32: u32,
+}
+
+/// CRC-32/ISO-HDLC (the zlib / PNG CRC) of the four output maps in [`Head::ALL`] order.
+pub fn maps_crc32(runner: &Runner<'_, '_>) -> u32 {
+    let crc = Crc::<u32>::new(&CRC_32_ISO_HDLC);
+    let mut digest = crc.digest();
+    for head in Head::ALL {
+        digest.update(bytemuck::cast_slice::<i8, u8>(runner.output(head)));
+    }
+    digest.finalize()
+}
+
+/// Parses `blob`, checks it is the network `expected` (the one the `arena` was sized for),
+/// binds the arena, logs the model, and returns the runner.
+pub fn load<'m, 'a, E>(
+    blob: &'m [u8],
+    expected: NetSpec,
+    arena: &'a mut [u8],
+) -> Result<Runner<'m, 'a>, AppError<E>> {
+    let model = Model::from_bytes(blob).map_err(AppError::Blob)?;
+    let found = model.spec();
+    if found != expected {
+        return Err(AppError::SpecMismatch { found, expected });
+    }
+    let graph = *model.graph();
+    let input = graph.input_shape();
+    let out = graph.output_shape();
+    defmt::info!(
+        "model: {=str} C={=usize}, {=usize} input channels, {=usize}x{=usize} -> 4 x {=usize}x{=usize}",
+        found.arch.name(),
+        found.channels,
+        found.in_channels,
+        input.h,
+        input.w,
+        out.h,
+        out.w
+    );
+    defmt::info!(
+        "model: {=usize} nodes, {=usize} parameters, {=u64} MACs per frame, blob {=usize} bytes",
+        graph.len(),
+        graph.param_count(),
+        graph.macs(),
+        blob.len()
+    );
+    if !model.metadata().is_empty() {
+        defmt::info!("model metadata: {=str}", model.metadata());
+    }
+    let arena_len = arena.len();
+    let runner = Runner::new(model, arena).map_err(AppError::Run)?;
+    defmt::info!(
+        "arena: {=usize} bytes planned, {=usize} bytes static",
+        runner.arena_used(),
+        arena_len
+    );
+    Ok(runner)
+}
+
+/// Runs one frame: LED on, read the frame, run the network, decode grasps, LED off.
+pub fn run_frame<F, L>(
+    runner: &mut Runner<'_, '_>,
+    source: &mut F,
+    led: &mut L,
+) -> Result<Report, AppError<F::Error>>
+where
+    F: FrameSource,
+    L: OutputPin,
+{
+    let led_err = |e: L::Error| AppError::Led(e.kind());
+    led.set_high().map_err(led_err)?;
+    let shape = runner.model().graph().input_shape();
+    let quant = runner.quant(0);
+    source
+        .read_frame(shape, quant, runner.input_mut())
+        .map_err(AppError::Frame)?;
+    let grasps = if cfg!(feature = "skip-inference") {
+        defmt::warn!("skip-inference: the network and the decoding are not run");
+        heapless::Vec::new()
+    } else {
+        runner.run().map_err(AppError::Run)?;
+        if cfg!(feature = "skip-decode") {
+            defmt::warn!("skip-decode: the grasps are not decoded");
+            heapless::Vec::new()
+        } else {
+            runner
+                .detect::<MAX_GRASPS>(&DecodeConfig::DEFAULT)
+                .map_err(AppError::Run)?
+        }
+    };
+    led.set_low().map_err(led_err)?;
+    Ok(Report {
+        grasps,
+        maps_crc32: maps_crc32(runner),
+    })
+}
+
+/// Logs a frame's result in the format the run script checks.
+pub fn log_report(report: &Report) {
+    defmt::info!("grasps: {=usize}", report.grasps.len());
+    for (i, g) in report.grasps.iter().enumerate() {
+        defmt::info!(
+            "grasp {=usize}: row {=f32} col {=f32} angle {=f32} rad length {=f32} px width {=f32} px quality {=f32}",
+            i,
+            g.row,
+            g.col,
+            g.angle,
+            g.length,
+            g.width,
+            g.quality
+        );
+    }
+    defmt::info!("maps-crc32: {=u32:08x}", report.maps_crc32);
+}
+
+/// Shows a result on the LED: `blinks` short flashes for success, one long one for failure.
+pub fn signal<L: OutputPin, D: DelayNs>(
+    led: &mut L,
+    delay: &mut D,
+    ok: bool,
+    blinks: u32,
+) -> Result<(), ErrorKind> {
+    let (n, on_ms) = if ok { (blinks, 100) } else { (1, 1000) };
+    for _ in 0..n {
+        led.set_high().map_err(|e| e.kind())?;
+        delay.delay_ms(on_ms);
+        led.set_low().map_err(|e| e.kind())?;
+        delay.delay_ms(100);
+    }
+    Ok(())
+}

@@ -1,0 +1,133 @@
+//! The int8 ECA-GraspNet on a Cortex-M7: one frame from static buffers.
+//!
+//! Embeds a model blob (`assets/model.egq`, made by the host `quantize` tool) and one input
+//! frame (`assets/frame.bin`, the quantized network input of a generated scene), sizes the
+//! activation arena at compile time from the runtime's const plan of [`SPEC`], runs detection
+//! and logs through defmt: model info, arena bytes, the grasps and `maps-crc32`, which must
+//! equal what `quantize detect` prints on the host for the same blob and frame.
+//!
+//! Boards (cargo features, exactly one): `qemu` (default, QEMU `mps2-an500`, exits through
+//! semihosting with status 0 on success) and `stm32h7` (an STM32H743 board through probe-rs).
+#![no_std]
+#![no_main]
+
+#[cfg(all(feature = "qemu", feature = "stm32h7"))]
+compile_error!("choose one board: `qemu` (default) or `--no-default-features --features stm32h7`");
+#[cfg(not(any(feature = "qemu", feature = "stm32h7")))]
+compile_error!("choose a board feature: `qemu` or `stm32h7`");
+
+mod app;
+mod frame;
+#[cfg(feature = "qemu")]
+mod qemu;
+mod stack;
+#[cfg(feature = "stm32h7")]
+mod stm32h7;
+
+use eca_grasp::arena::Arena;
+use eca_grasp::graph::{Arch, Graph, NetSpec};
+use eca_grasp::plan::{plan, Plan};
+use static_cell::ConstStaticCell;
+
+/// The network this firmware is built for: ECA-GraspNet, RGB-D input, C = 16 at 112 x 112
+/// (0.66 GMAC, a 501,760-byte arena). The embedded blob must hold exactly this network
+/// (checked at boot); change it together with the blob.
+pub const SPEC: NetSpec = NetSpec::new(Arch::EcaGraspNet, 4, 16, 112, 112);
+
+/// The graph of [`SPEC`], built at compile time.
+const GRAPH: Graph = match Graph::new(SPEC) {
+    Ok(g) => g,
+    Err(_) => panic!("SPEC is not a supported network"),
+};
+
+/// The memory plan of [`GRAPH`]: the arena size is a compile-time constant.
+const PLAN: Plan = plan(&GRAPH);
+
+/// Bytes of the activation arena.
+pub const ARENA_BYTES: usize = PLAN.bytes();
+
+/// The activation arena, zero-initialised in `.bss` (no flash, no stack copy).
+static ARENA: ConstStaticCell<Arena<ARENA_BYTES>> = ConstStaticCell::new(Arena::new());
+
+/// 16-byte alignment for embedded assets (`include_bytes!` gives alignment 1), so the blob's
+/// sections are 16-aligned in memory as they are in the file.
+#[repr(C, align(16))]
+struct Aligned<T: ?Sized>(T);
+
+/// The model blob.
+static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/model.egq"));
+/// The input frame: quantized NHWC int8 network input.
+static FRAME: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/frame.bin"));
+
+/// Runs one frame with whatever LED, delay and frame source the board provides; returns the
+/// process exit code (0 on success).
+fn run<L, D, F>(led: &mut L, delay: &mut D, source: &mut F) -> i32
+where
+    L: embedded_hal::digital::OutputPin,
+    D: embedded_hal::delay::DelayNs,
+    F: app::FrameSource,
+{
+    defmt::info!("eca-grasp firmware {=str}", env!("CARGO_PKG_VERSION"));
+    let arena = ARENA.take().as_mut_slice();
+    let result = app::load(&BLOB.0, SPEC, arena).and_then(|mut runner| {
+        let report = app::run_frame(&mut runner, source, led)?;
+        app::log_report(&report);
+        Ok(())
+    });
+    let code = match result {
+        Ok(()) => 0,
+        Err(e) => {
+            defmt::error!("frame failed: {} (exit code {=i32})", e, e.exit_code());
+            e.exit_code()
+        }
+    };
+    if let Err(kind) = app::signal(led, delay, code == 0, 3) {
+        defmt::error!("LED: {}", kind);
+    }
+    let (stack_used, stack_size) = stack::usage();
+    defmt::info!(
+        "ram: arena {=usize} bytes, stack {=usize} of {=usize} bytes used",
+        ARENA_BYTES,
+        stack_used,
+        stack_size
+    );
+    code
+}
+
+#[cfg(feature = "qemu")]
+#[cortex_m_rt::entry]
+fn main() -> ! {
+    let mut led = qemu::NoLed::default();
+    let mut delay = qemu::NoDelay::default();
+    let mut source = frame::EmbeddedFrame::new(&FRAME.0);
+    let code = run(&mut led, &mut delay, &mut source);
+    defmt::info!(
+        "led switched on {=u32} times; {=u64} ns of delay requested (not waited: QEMU has no cycle model)",
+        led.switched_on,
+        delay.requested_ns
+    );
+    defmt::info!("exit {=i32}", code);
+    qemu::exit(code)
+}
+
+#[cfg(feature = "stm32h7")]
+#[cortex_m_rt::entry]
+fn main() -> ! {
+    let mut board = stm32h7::Board::init();
+    let mut source = frame::EmbeddedFrame::new(&FRAME.0);
+    let start = board.cycles();
+    let code = run(&mut board.led, &mut board.delay, &mut source);
+    let cycles = board.cycles().wrapping_sub(start);
+    defmt::info!(
+        "frame + report: {=u32} cycles at {=u32} Hz",
+        cycles,
+        stm32h7::CORE_HZ
+    );
+    // Keep showing the result: short blinks for success, long ones for failure.
+    loop {
+        if let Err(kind) = app::signal(&mut board.led, &mut board.delay, code == 0, 3) {
+            defmt::error!("LED: {}", kind);
+        }
+        embedded_hal::delay::DelayNs::delay_ms(&mut board.delay, 1000);
+    }
+}

@@ -1,0 +1,79 @@
+//! One full frame of ECA-GraspNet C = 32 at 224 x 224: the int8 runtime against the f32
+//! reference in the same run, with the ratio printed. Random (seeded) weights calibrated on
+//! two random inputs: the cost of a frame does not depend on the weights' values.
+//!
+//! `cargo bench -p quantize-tool --bench frame` (set `FRAME_BENCH_C` / `FRAME_BENCH_SIZE` for
+//! other variants).
+
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
+use eca_grasp::graph::{Arch, Graph, NetSpec};
+use eca_grasp::kernels::{Optimized, Reference};
+use quantize_tool::calibrate::Method;
+use quantize_tool::quantize::{build_blob, calibrate, tensor_qparams, Int8Engine};
+
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn frame(c: &mut Criterion) {
+    let channels = env_usize("FRAME_BENCH_C", 32);
+    let size = env_usize("FRAME_BENCH_SIZE", 224);
+    let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, channels, size, size)).unwrap();
+    let model = FloatModel::new(graph, &StateDict::random(&graph, 7)).unwrap();
+    let inputs: Vec<Tensor> = (0..2)
+        .map(|s| Tensor::random(graph.input_shape(), s, -1.0, 1.0))
+        .collect();
+    let obs = calibrate(&model, &inputs).unwrap();
+    let blob = build_blob(&model, &tensor_qparams(&obs, &graph, Method::MinMax), "bench").unwrap();
+    let mut engine = Int8Engine::new(&blob).unwrap();
+    let frame = engine.quantize_frame(&inputs[0]).unwrap();
+
+    let mut group = c.benchmark_group(format!("eca-graspnet C={channels} {size}x{size}"));
+    group.sample_size(10).measurement_time(Duration::from_secs(20));
+    group.bench_function("f32 reference", |b| {
+        b.iter(|| model.forward(&inputs[0]).unwrap())
+    });
+    group.bench_function("int8 optimized", |b| {
+        b.iter(|| engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap())
+    });
+    group.finish();
+
+    // The ratio, from medians of the same run.
+    let median = |f: &mut dyn FnMut()| {
+        let mut t: Vec<f64> = (0..5)
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64()
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        t[2]
+    };
+    let f32_s = median(&mut || {
+        model.forward(&inputs[0]).unwrap();
+    });
+    let int8_s = median(&mut || {
+        engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap();
+    });
+    let ref_s = median(&mut || {
+        engine.run_raw::<Reference>(&frame, |_, _| {}).unwrap();
+    });
+    println!(
+        "frame C={channels} {size}x{size} ({:.2} GMAC): f32 reference {:.1} ms | int8 optimized {:.1} ms | int8 reference kernels {:.1} ms | f32/int8 = {:.2}x",
+        graph.macs() as f64 / 1e9,
+        f32_s * 1e3,
+        int8_s * 1e3,
+        ref_s * 1e3,
+        f32_s / int8_s
+    );
+}
+
+criterion_group!(benches, frame);
+criterion_main!(benches);

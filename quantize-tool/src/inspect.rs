@@ -1,0 +1,252 @@
+//! `quantize inspect`: what a blob holds, read through the runtime's own validating parser
+//! ([`Model::from_bytes`]): the header, one line per layer record, and the sizes that matter
+//! on a microcontroller (flash bytes of the blob, arena bytes of the static plan, MACs).
+//!
+//! ```no_run
+//! let report = quantize_tool::inspect::inspect_file("model.egq".as_ref())?;
+//! quantize_tool::inspect::print_report(&report);
+//! # Ok::<(), anyhow::Error>(())
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use eca_grasp::blob::{header, BlobError, LayerOp, Model, TensorQuant};
+use eca_grasp::graph::{NetSpec, Op, Shape};
+use eca_grasp::plan::{keep_all_bytes, plan};
+use serde::Serialize;
+
+/// One layer record.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct LayerInfo {
+    /// Node index.
+    pub node: usize,
+    /// Output tensor label (`bn1`, `res2`, `eca4`, `pos_output`, ...).
+    pub label: String,
+    /// Record op (`Conv2d`, `ConvTranspose2d`, `Eca`, `Add`).
+    pub op: String,
+    /// Geometry: channels, kernel, stride, padding (convolutions), kernel (ECA), the two
+    /// input tensors (Add); `+relu` when a ReLU is fused.
+    pub geometry: String,
+    /// Output shape, `C x H x W`.
+    pub out_shape: String,
+    /// Input tensor (the first input of an Add).
+    pub input: usize,
+    /// Its quantization.
+    pub in_scale: f32,
+    /// Its zero point.
+    pub in_zero_point: i32,
+    /// Output quantization scale.
+    pub out_scale: f32,
+    /// Output zero point.
+    pub out_zero_point: i32,
+    /// Bytes of the record's sections in the blob (weights, bias, multipliers, shifts,
+    /// ECA table).
+    pub weight_bytes: usize,
+    /// Multiply-accumulates per frame.
+    pub macs: u64,
+}
+
+/// Everything `inspect` prints.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct InspectReport {
+    /// The file (empty when inspected from memory).
+    pub path: String,
+    /// Blob (flash) bytes.
+    pub blob_bytes: usize,
+    /// Format version from the header.
+    pub format_version: u16,
+    /// CRC-32 trailer (verified).
+    pub crc32: u32,
+    /// The spec from the header.
+    #[serde(skip)]
+    pub spec: NetSpec,
+    /// Architecture name.
+    pub arch: String,
+    /// Channel size C.
+    pub channels: usize,
+    /// Input channels.
+    pub in_channels: usize,
+    /// Input height.
+    pub height: usize,
+    /// Input width.
+    pub width: usize,
+    /// Input tensor scale.
+    pub input_scale: f32,
+    /// Input tensor zero point.
+    pub input_zero_point: i32,
+    /// Free-form metadata.
+    pub metadata: String,
+    /// One per node.
+    pub layers: Vec<LayerInfo>,
+    /// Sum of the layers' section bytes.
+    pub weight_bytes: usize,
+    /// Arena bytes of the static plan.
+    pub arena_bytes: usize,
+    /// Arena bytes if every tensor had its own buffer.
+    pub keep_all_bytes: usize,
+    /// MACs per frame.
+    pub macs: u64,
+}
+
+fn shape_str(s: Shape) -> String {
+    format!("{} x {} x {}", s.c, s.h, s.w)
+}
+
+/// Inspects blob `bytes` (validated first; any defect is the parser's error).
+pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
+    let model = Model::from_bytes(bytes)?;
+    let graph = *model.graph();
+    let spec = graph.spec();
+    let tq = |t: usize| {
+        model.tensor_quant(t).unwrap_or(TensorQuant {
+            scale: 1.0,
+            zero_point: 0,
+        })
+    };
+    let layers: Vec<LayerInfo> = graph
+        .nodes()
+        .iter()
+        .enumerate()
+        .map(|(i, n)| {
+            let weight_bytes = model
+                .layer(i)
+                .map_or(0, |l| l.sections().iter().map(|s| s.len()).sum());
+            let geometry = match n.op {
+                Op::Conv { spec: c, relu, .. } => {
+                    let mut g = format!("{}->{} k{} s{} p{}", c.in_c, c.out_c, c.k, c.stride, c.pad);
+                    if c.out_pad != 0 {
+                        g.push_str(&format!(" op{}", c.out_pad));
+                    }
+                    if relu {
+                        g.push_str(" +relu");
+                    }
+                    g
+                }
+                Op::Eca { k, .. } => format!("k{k} over {} ch", n.out_shape.c),
+                Op::Add => format!("t{} + t{}", n.inputs[0], n.inputs[1]),
+            };
+            let (qi, qo) = (tq(n.inputs[0]), tq(i + 1));
+            LayerInfo {
+                node: i,
+                label: n.label.to_string(),
+                op: LayerOp::of(&n.op).to_string(),
+                geometry,
+                out_shape: shape_str(n.out_shape),
+                input: n.inputs[0],
+                in_scale: qi.scale,
+                in_zero_point: qi.zero_point,
+                out_scale: qo.scale,
+                out_zero_point: qo.zero_point,
+                weight_bytes,
+                macs: graph.node_macs(i),
+            }
+        })
+        .collect();
+    let trailer = &bytes[bytes.len() - 4..];
+    Ok(InspectReport {
+        path: String::new(),
+        blob_bytes: bytes.len(),
+        format_version: u16::from_le_bytes([bytes[header::VERSION], bytes[header::VERSION + 1]]),
+        crc32: u32::from_le_bytes([trailer[0], trailer[1], trailer[2], trailer[3]]),
+        spec,
+        arch: spec.arch.to_string(),
+        channels: spec.channels,
+        in_channels: spec.in_channels,
+        height: spec.height,
+        width: spec.width,
+        input_scale: tq(0).scale,
+        input_zero_point: tq(0).zero_point,
+        metadata: model.metadata().to_string(),
+        weight_bytes: layers.iter().map(|l| l.weight_bytes).sum(),
+        layers,
+        arena_bytes: plan(&graph).bytes(),
+        keep_all_bytes: keep_all_bytes(&graph),
+        macs: graph.macs(),
+    })
+}
+
+/// Reads and inspects a blob file; errors name the file.
+pub fn inspect_file(path: &Path) -> Result<InspectReport> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading blob {}", path.display()))?;
+    let mut r =
+        inspect(&bytes).with_context(|| format!("{} is not a usable model blob", path.display()))?;
+    r.path = PathBuf::from(path).display().to_string();
+    Ok(r)
+}
+
+fn channel_names(c: usize) -> &'static str {
+    match c {
+        1 => "depth",
+        3 => "R, G, B",
+        4 => "depth, R, G, B",
+        _ => "?",
+    }
+}
+
+/// Prints the header, the per-layer table and the totals.
+pub fn print_report(r: &InspectReport) {
+    println!(
+        "blob {}: {} bytes, format version {}, crc32 {:08x} (ok)",
+        r.path, r.blob_bytes, r.format_version, r.crc32
+    );
+    println!(
+        "arch {}  C={}  input {} x {} x {} ({}), HWC int8, scale {:.6} zero point {}",
+        r.arch,
+        r.channels,
+        r.in_channels,
+        r.height,
+        r.width,
+        channel_names(r.in_channels),
+        r.input_scale,
+        r.input_zero_point
+    );
+    println!(
+        "metadata: {}",
+        if r.metadata.is_empty() {
+            "(none)"
+        } else {
+            &r.metadata
+        }
+    );
+    println!(
+        "{:>3} {:<12} {:<15} {:<22} {:<15} {:>10} {:>5} {:>10} {:>5} {:>8} {:>13}",
+        "#",
+        "label",
+        "op",
+        "geometry",
+        "out shape",
+        "in scale",
+        "in zp",
+        "out scale",
+        "zp",
+        "w bytes",
+        "MACs"
+    );
+    for l in &r.layers {
+        println!(
+            "{:>3} {:<12} {:<15} {:<22} {:<15} {:>10.6} {:>5} {:>10.6} {:>5} {:>8} {:>13}",
+            l.node,
+            l.label,
+            l.op,
+            l.geometry,
+            l.out_shape,
+            l.in_scale,
+            l.in_zero_point,
+            l.out_scale,
+            l.out_zero_point,
+            l.weight_bytes,
+            l.macs
+        );
+    }
+    let saved = 100.0 * (1.0 - r.arena_bytes as f64 / r.keep_all_bytes.max(1) as f64);
+    println!(
+        "flash: blob {} bytes ({} in layer sections) | arena: {} bytes planned vs {} keep-all ({saved:.1}% less) | {} MACs/frame ({:.3} GMAC)",
+        r.blob_bytes,
+        r.weight_bytes,
+        r.arena_bytes,
+        r.keep_all_bytes,
+        r.macs,
+        r.macs as f64 / 1e9
+    );
+}
