@@ -107,17 +107,9 @@ echo "maps-crc32 matches the host: $FW_CRC (QEMU wall time $(awk -v a="$START" -
 
 step "figures"
 FULL_ELF="$WORK/$ELF_NAME-full.elf"
-# Section sizes (readelf works on any ELF, no ARM binutils needed).
-sz() {
-    local hex
-    hex="$(readelf -S -W "$FULL_ELF" | sed -n 's/^ *\[ *[0-9]*\] *//p' | awk -v s="$1" '$1 == s { print $5 }' | head -n1)"
-    echo $((16#${hex:-0}))
-}
+"$FW/elf-sizes.sh" "$FULL_ELF"
+echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (rodata)"
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
-VEC=$(sz .vector_table); TEXT=$(sz .text); RODATA=$(sz .rodata); DATA=$(sz .data); BSS=$(sz .bss); UNINIT=$(sz .uninit)
-BLOB=$(stat -c %s "$FW/assets/model.egq"); FRAME=$(stat -c %s "$FW/assets/frame.bin")
-echo "flash: $((VEC + TEXT + RODATA + DATA)) bytes (text $((VEC + TEXT)), rodata $RODATA incl. blob $BLOB and frame $FRAME, data $DATA)"
-echo "ram (static): $((DATA + BSS + UNINIT)) bytes (.data $DATA, .bss $BSS incl. the arena)"
 grep -E 'arena:|ram:' "$WORK/full.log" | sed 's/^/  /' || true
 MACS="$(grep -oE '[0-9]+ MACs per frame' "$WORK/full.log" | head -n1 | cut -d' ' -f1)"
 

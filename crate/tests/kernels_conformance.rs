@@ -243,6 +243,11 @@ backend_conformance!(
     eca_grasp::kernels::optimized::StackTiles
 );
 backend_conformance!(optimized_int8_rows, eca_grasp::kernels::optimized::Int8Rows);
+#[cfg(target_arch = "x86_64")]
+backend_conformance!(
+    optimized_avx512_vnni,
+    eca_grasp::kernels::optimized::Avx512Vnni
+);
 backend_conformance!(reference, Reference);
 
 fn bad_sizes<B: Backend>() {

@@ -30,12 +30,19 @@ fn frame(c: &mut Criterion) {
         .map(|s| Tensor::random(graph.input_shape(), s, -1.0, 1.0))
         .collect();
     let obs = calibrate(&model, &inputs).unwrap();
-    let blob = build_blob(&model, &tensor_qparams(&obs, &graph, Method::MinMax), "bench").unwrap();
+    let blob = build_blob(
+        &model,
+        &tensor_qparams(&obs, &graph, Method::MinMax),
+        "bench",
+    )
+    .unwrap();
     let mut engine = Int8Engine::new(&blob).unwrap();
     let frame = engine.quantize_frame(&inputs[0]).unwrap();
 
     let mut group = c.benchmark_group(format!("eca-graspnet C={channels} {size}x{size}"));
-    group.sample_size(10).measurement_time(Duration::from_secs(20));
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(20));
     group.bench_function("f32 reference", |b| {
         b.iter(|| model.forward(&inputs[0]).unwrap())
     });

@@ -17,7 +17,12 @@ use crate::pipeline::{self, QuantizeConfig};
 
 /// `quantize`: PyTorch safetensors in, a calibrated int8 blob out; evaluation and detection.
 #[derive(Debug, Parser)]
-#[command(name = "quantize", version, about, args_conflicts_with_subcommands = true)]
+#[command(
+    name = "quantize",
+    version,
+    about,
+    args_conflicts_with_subcommands = true
+)]
 pub struct Cli {
     /// Sub-command; without one, `quantize` quantizes `--weights` into `--out`.
     #[command(subcommand)]
@@ -113,10 +118,10 @@ pub struct DetectArgs {
     #[arg(long)]
     pub blob: PathBuf,
     /// Camera RGB image (PNG, RGB8); the crop is centred on the image.
-    #[arg(long, conflicts_with = "input_raw")]
+    #[arg(long)]
     pub rgb: Option<PathBuf>,
     /// Camera depth image (single-channel float32 TIFF, metres).
-    #[arg(long, conflicts_with = "input_raw")]
+    #[arg(long)]
     pub depth: Option<PathBuf>,
     /// The already-quantized network input (HWC int8, the bytes of `Runner::input_mut()`).
     #[arg(long, value_name = "FRAME.bin")]
@@ -128,7 +133,7 @@ pub struct DetectArgs {
     #[arg(long, value_name = "OUT.png")]
     pub png: Option<PathBuf>,
     /// With --png: put the quality map, as a heat map, beside the crop.
-    #[arg(long, requires = "png")]
+    #[arg(long)]
     pub heatmap: bool,
     /// With --png: enlarge the picture this many times (1 to 8).
     #[arg(long, default_value_t = 2)]
@@ -183,7 +188,10 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             let report = eval::run(&cfg)?;
             eval::print_summary(&report);
             if let Some(path) = &cfg.json {
-                crate::fsutil::write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+                crate::fsutil::write_atomic(
+                    path,
+                    serde_json::to_string_pretty(&report)?.as_bytes(),
+                )?;
                 eprintln!("wrote {}", path.display());
             }
             Ok(ExitCode::SUCCESS)

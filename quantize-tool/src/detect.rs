@@ -71,6 +71,9 @@ impl DetectConfig {
             }
             (None, rgb, depth) => FrameSource::Camera { rgb, depth },
         };
+        if a.heatmap && a.png.is_none() {
+            bail!("--heatmap needs --png OUT.png");
+        }
         if !(1..=MAX_SCALE).contains(&a.scale) {
             bail!("--scale must be in 1..={MAX_SCALE}, got {}", a.scale);
         }
@@ -98,7 +101,10 @@ impl DetectConfig {
             }
         }
         if outputs.len() == 2 && same_file(outputs[0], outputs[1]) {
-            bail!("--save-frame and --png name the same file {}", outputs[0].display());
+            bail!(
+                "--save-frame and --png name the same file {}",
+                outputs[0].display()
+            );
         }
         Ok(cfg)
     }
@@ -300,7 +306,12 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
             if spec.height != spec.width {
                 bail!("camera frames need a square model input, the blob has {in_shape}");
             }
-            let f = load_frame(rgb.as_deref(), depth.as_deref(), spec.in_channels, spec.height)?;
+            let f = load_frame(
+                rgb.as_deref(),
+                depth.as_deref(),
+                spec.in_channels,
+                spec.height,
+            )?;
             let frame = engine.quantize_frame(&f.prepared.input)?;
             let (top, left) = (f.prepared.crop_top, f.prepared.crop_left);
             let files: Vec<String> = [depth, rgb]

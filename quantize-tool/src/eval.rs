@@ -217,7 +217,10 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
     };
     let mut engine = match &blob {
         Some(b) => {
-            let e = Int8Engine::new(b).context("loading the blob")?;
+            let e = Int8Engine::new(b).with_context(|| {
+                let p = cfg.blob.as_deref().unwrap_or(std::path::Path::new("?"));
+                format!("{} is not a usable model blob", p.display())
+            })?;
             if e.model().spec() != model.graph().spec() {
                 bail!(
                     "the blob is for {:?}, the weights give {:?}",
@@ -260,9 +263,13 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let int8 = engine
-        .is_some()
-        .then(|| Summary::of(images.iter().filter_map(|i| i.int8.as_ref().map(|o| o.success))));
+    let int8 = engine.is_some().then(|| {
+        Summary::of(
+            images
+                .iter()
+                .filter_map(|i| i.int8.as_ref().map(|o| o.success)),
+        )
+    });
     let agreement = engine.is_some().then(|| {
         let n = images.iter().filter(|i| i.agree == Some(true)).count();
         n as f64 / images.len().max(1) as f64
@@ -277,7 +284,10 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
 
 /// Prints the summary table.
 pub fn print_summary(r: &EvalReport) {
-    println!("{:<8} {:>8} {:>6} {:>9}", "engine", "correct", "total", "accuracy");
+    println!(
+        "{:<8} {:>8} {:>6} {:>9}",
+        "engine", "correct", "total", "accuracy"
+    );
     println!(
         "{:<8} {:>8} {:>6} {:>8.1}%",
         "float",

@@ -25,8 +25,8 @@ pub struct LayerInfo {
     pub label: String,
     /// Record op (`Conv2d`, `ConvTranspose2d`, `Eca`, `Add`).
     pub op: String,
-    /// Geometry: channels, kernel, stride, padding (convolutions), kernel (ECA), the two
-    /// input tensors (Add); `+relu` when a ReLU is fused.
+    /// Geometry: channels, kernel, stride, padding (convolutions), kernel (ECA), the labels
+    /// of the two summed tensors (Add); `+relu` when a ReLU is fused.
     pub geometry: String,
     /// Output shape, `C x H x W`.
     pub out_shape: String,
@@ -104,6 +104,10 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
             zero_point: 0,
         })
     };
+    let label = |t: usize| match t {
+        0 => "input",
+        _ => graph.node(t - 1).label,
+    };
     let layers: Vec<LayerInfo> = graph
         .nodes()
         .iter()
@@ -114,7 +118,8 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
                 .map_or(0, |l| l.sections().iter().map(|s| s.len()).sum());
             let geometry = match n.op {
                 Op::Conv { spec: c, relu, .. } => {
-                    let mut g = format!("{}->{} k{} s{} p{}", c.in_c, c.out_c, c.k, c.stride, c.pad);
+                    let mut g =
+                        format!("{}->{} k{} s{} p{}", c.in_c, c.out_c, c.k, c.stride, c.pad);
                     if c.out_pad != 0 {
                         g.push_str(&format!(" op{}", c.out_pad));
                     }
@@ -124,7 +129,7 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
                     g
                 }
                 Op::Eca { k, .. } => format!("k{k} over {} ch", n.out_shape.c),
-                Op::Add => format!("t{} + t{}", n.inputs[0], n.inputs[1]),
+                Op::Add => format!("{} + {}", label(n.inputs[0]), label(n.inputs[1])),
             };
             let (qi, qo) = (tq(n.inputs[0]), tq(i + 1));
             LayerInfo {
@@ -169,8 +174,8 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
 /// Reads and inspects a blob file; errors name the file.
 pub fn inspect_file(path: &Path) -> Result<InspectReport> {
     let bytes = std::fs::read(path).with_context(|| format!("reading blob {}", path.display()))?;
-    let mut r =
-        inspect(&bytes).with_context(|| format!("{} is not a usable model blob", path.display()))?;
+    let mut r = inspect(&bytes)
+        .with_context(|| format!("{} is not a usable model blob", path.display()))?;
     r.path = PathBuf::from(path).display().to_string();
     Ok(r)
 }
@@ -210,7 +215,7 @@ pub fn print_report(r: &InspectReport) {
         }
     );
     println!(
-        "{:>3} {:<12} {:<15} {:<22} {:<15} {:>10} {:>5} {:>10} {:>5} {:>8} {:>13}",
+        "{:>3} {:<12} {:<15} {:<26} {:<15} {:>10} {:>5} {:>10} {:>5} {:>8} {:>13}",
         "#",
         "label",
         "op",
@@ -225,7 +230,7 @@ pub fn print_report(r: &InspectReport) {
     );
     for l in &r.layers {
         println!(
-            "{:>3} {:<12} {:<15} {:<22} {:<15} {:>10.6} {:>5} {:>10.6} {:>5} {:>8} {:>13}",
+            "{:>3} {:<12} {:<15} {:<26} {:<15} {:>10.6} {:>5} {:>10.6} {:>5} {:>8} {:>13}",
             l.node,
             l.label,
             l.op,

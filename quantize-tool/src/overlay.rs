@@ -63,7 +63,10 @@ pub fn render(o: &Overlay<'_>) -> RgbImage {
             }
         }
         for g in o.grasps {
-            let (cx, cy) = ((x0 as f32 + g.col + 0.5) * s as f32, (g.row + 0.5) * s as f32);
+            let (cx, cy) = (
+                (x0 as f32 + g.col + 0.5) * s as f32,
+                (g.row + 0.5) * s as f32,
+            );
             let arm = 3.0 * s as f32;
             let white = Rgb([255, 255, 255]);
             draw_thick(&mut img, (cx - arm, cy), (cx + arm, cy), 1.0, white);
@@ -81,7 +84,11 @@ fn fill_cell(img: &mut RgbImage, x: u32, y: u32, s: u32, p: Rgb<u8>) {
     if s == 1 {
         img.put_pixel(x, y, p);
     } else {
-        draw_filled_rect_mut(img, Rect::at((x * s) as i32, (y * s) as i32).of_size(s, s), p);
+        draw_filled_rect_mut(
+            img,
+            Rect::at((x * s) as i32, (y * s) as i32).of_size(s, s),
+            p,
+        );
     }
 }
 
@@ -170,7 +177,11 @@ pub fn crop_rgb(rgb: &cornell::RgbImage, top: usize, left: usize, size: usize) -
 /// depth-only input, the depth channel as grey with near (smaller values) bright.
 pub fn input_picture(frame: &[i8], shape: Shape, q: QuantParams) -> Result<RgbImage> {
     if frame.len() != shape.len() || shape.c == 0 {
-        bail!("frame has {} values, shape {shape} needs {}", frame.len(), shape.len());
+        bail!(
+            "frame has {} values, shape {shape} needs {}",
+            frame.len(),
+            shape.len()
+        );
     }
     let (c, h, w) = (shape.c, shape.h, shape.w);
     let channels: Vec<usize> = if c >= 3 {

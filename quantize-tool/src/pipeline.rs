@@ -59,7 +59,9 @@ pub struct QuantizeConfig {
 impl QuantizeConfig {
     /// Validates the parsed arguments.
     pub fn from_args(a: QuantizeArgs) -> Result<Self> {
-        let weights = a.weights.context("--weights is required (see `quantize --help`)")?;
+        let weights = a
+            .weights
+            .context("--weights is required (see `quantize --help`)")?;
         let calib = match (a.calib, a.calib_synthetic) {
             (Some(_), Some(_)) => bail!("--calib and --calib-synthetic are mutually exclusive"),
             (None, None) => bail!("--calib DIR or --calib-synthetic N is required"),
@@ -206,7 +208,10 @@ pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
     };
     let metadata = format!(
         "weights={}; calib={} ({} images); method={}",
-        cfg.weights.file_name().unwrap_or_default().to_string_lossy(),
+        cfg.weights
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy(),
         cfg.calib,
         inputs.len(),
         cfg.method
@@ -247,7 +252,10 @@ pub fn report_path(out: &Path) -> PathBuf {
 
 /// Prints the per-layer table and totals.
 pub fn print_report(r: &QuantizeReport) {
-    println!("{}  ({}, {} calibration images)", r.spec, r.method, r.calibration_images);
+    println!(
+        "{}  ({}, {} calibration images)",
+        r.spec, r.method, r.calibration_images
+    );
     println!(
         "{:>3} {:<12} {:<6} {:>10} {:>5} {:>9} {:>9} {:>14}",
         "#", "tensor", "op", "scale", "zp", "SQNR dB", "w bytes", "MACs"
@@ -265,5 +273,9 @@ pub fn print_report(r: &QuantizeReport) {
         r.keep_all_bytes,
         r.macs as f64 / 1e9
     );
-    println!("wrote {} and {}", r.out, report_path(Path::new(&r.out)).display());
+    println!(
+        "wrote {} and {}",
+        r.out,
+        report_path(Path::new(&r.out)).display()
+    );
 }

@@ -53,7 +53,11 @@ pub fn quantize_conv_weights(
     };
     let (o_n, i_n, k) = (spec.out_c, spec.in_c, spec.k);
     if weight.len() != o_n * i_n * k * k {
-        bail!("node {node}: {} weights, expected {}", weight.len(), o_n * i_n * k * k);
+        bail!(
+            "node {node}: {} weights, expected {}",
+            weight.len(),
+            o_n * i_n * k * k
+        );
     }
     // Index of PyTorch's element for (o, ky, kx, i).
     let src = |o: usize, ky: usize, kx: usize, i: usize| {
@@ -92,14 +96,20 @@ pub fn quantize_conv_weights(
 pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Result<Vec<u8>> {
     let graph = model.graph();
     if qp.len() != graph.tensor_count() {
-        bail!("{} tensor parameters for {} tensors", qp.len(), graph.tensor_count());
+        bail!(
+            "{} tensor parameters for {} tensors",
+            qp.len(),
+            graph.tensor_count()
+        );
     }
     let mut records = Vec::with_capacity(graph.len());
     for (i, node) in graph.nodes().iter().enumerate() {
         let q_in = qp[node.inputs[0]];
         let q_out = qp[i + 1];
         let rec = match node.op {
-            Op::Conv { spec, relu, name, .. } => {
+            Op::Conv {
+                spec, relu, name, ..
+            } => {
                 let (w, b) = model
                     .conv_params(i)
                     .with_context(|| format!("{name}: no parameters"))?;
@@ -115,15 +125,19 @@ pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Res
                     mult.push(r.multiplier);
                     shift.push(r.shift);
                 }
-                let act_min = if relu { q_out.zero_point.max(-128) } else { -128 };
+                let act_min = if relu {
+                    q_out.zero_point.max(-128)
+                } else {
+                    -128
+                };
                 LayerRecord::conv(&spec, &wq, &bias, &mult, &shift, act_min as i8, 127)
             }
             Op::Eca { name, .. } => {
                 let w = model
                     .eca_weight(i)
                     .with_context(|| format!("{name}: no weight"))?;
-                let e = EcaQuant::new(q_in, q_out, w)
-                    .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
+                let e =
+                    EcaQuant::new(q_in, q_out, w).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
                 LayerRecord::eca(&e.weights, &e.table, &e.scalars.to_words())
             }
             Op::Add => {
@@ -155,7 +169,11 @@ pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Res
 pub fn quantize_input(t: &Tensor, q: QuantParams, out: &mut [i8]) -> Result<()> {
     let s = t.shape;
     if out.len() != s.len() {
-        bail!("input buffer holds {} values, the tensor {}", out.len(), s.len());
+        bail!(
+            "input buffer holds {} values, the tensor {}",
+            out.len(),
+            s.len()
+        );
     }
     for c in 0..s.c {
         for y in 0..s.h {
@@ -330,7 +348,11 @@ pub fn measure_sqnr<'a>(
         let qs: Vec<QuantParams> = (0..graph.tensor_count()).map(|t| engine.quant(t)).collect();
         let mut frame_q = vec![0i8; input.shape.len()];
         quantize_input(input, qs[0], &mut frame_q)?;
-        acc.add(0, &float[0].data, &dequantize_hwc(&frame_q, graph.shape(0), qs[0]));
+        acc.add(
+            0,
+            &float[0].data,
+            &dequantize_hwc(&frame_q, graph.shape(0), qs[0]),
+        );
         engine.run_raw::<eca_grasp::kernels::Active>(&frame_q, |t, data| {
             let deq = dequantize_hwc(data, graph.shape(t), qs[t]);
             acc.add(t, &float[t].data, &deq);

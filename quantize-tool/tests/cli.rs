@@ -271,6 +271,8 @@ fn calibration_source_is_required_and_unique() {
         &out,
     ]);
     assert_one_line_error(&o, &["--calib", "--calib-synthetic"]);
+    let o = quantize(&[&"--weights", &w, &"--calib-synthetic", &"0", &"--out", &out]);
+    assert_one_line_error(&o, &["--calib-synthetic"]);
     assert_absent(&[&out, &report_of(&out)]);
 }
 
@@ -298,7 +300,16 @@ fn blob_of_another_version_or_corrupt() {
     std::fs::write(&raw, vec![0u8; 4 * SIZE * SIZE]).unwrap();
     let png = dir.path().join("o.png");
     let saved = dir.path().join("saved.bin");
-    for (bad, what) in [(&v2, "version 2"), (&flipped, "CRC"), (&truncated, "truncated")] {
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[&"synth", &"--out", &scenes, &"--count", &"1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json = dir.path().join("eval.json");
+    let size = SIZE.to_string();
+    for (bad, what) in [
+        (&v2, "version 2"),
+        (&flipped, "CRC"),
+        (&truncated, "truncated"),
+    ] {
         let name = bad.file_name().unwrap().to_str().unwrap();
         let o = quantize(&[&"inspect", bad]);
         assert_one_line_error(&o, &[name, what]);
@@ -315,6 +326,21 @@ fn blob_of_another_version_or_corrupt() {
         ]);
         assert_one_line_error(&o, &[name, what]);
         assert_absent(&[&png, &saved]);
+        let o = quantize(&[
+            &"eval",
+            &"--weights",
+            &dir.path().join("w.safetensors"),
+            &"--blob",
+            bad,
+            &"--data",
+            &scenes,
+            &"--size",
+            &size,
+            &"--json",
+            &json,
+        ]);
+        assert_one_line_error(&o, &[name, what]);
+        assert_absent(&[&json]);
     }
 }
 
@@ -353,20 +379,34 @@ fn missing_camera_images() {
     ]);
     assert_one_line_error(&o, &["absent_"]);
     // A 4-channel model needs both images.
-    let o = quantize(&[&"detect", &"--blob", &blob, &"--depth", &depth, &"--png", &png]);
+    let o = quantize(&[
+        &"detect", &"--blob", &blob, &"--depth", &depth, &"--png", &png,
+    ]);
     assert_one_line_error(&o, &["RGB"]);
-    let o = quantize(&[&"detect", &"--blob", &dir.path().join("none.egq"), &"--input-raw", &rgb]);
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &dir.path().join("none.egq"),
+        &"--input-raw",
+        &rgb,
+    ]);
     assert_one_line_error(&o, &["none.egq"]);
     assert_absent(&[&png]);
 }
 
 fn crc_line(out: &str) -> String {
-    let lines: Vec<&str> = out.lines().filter(|l| l.starts_with("maps-crc32:")).collect();
+    let lines: Vec<&str> = out
+        .lines()
+        .filter(|l| l.starts_with("maps-crc32:"))
+        .collect();
     assert_eq!(lines.len(), 1, "one maps-crc32 line expected in {out:?}");
-    let hex = lines[0].strip_prefix("maps-crc32: ").expect("`maps-crc32: ` prefix");
+    let hex = lines[0]
+        .strip_prefix("maps-crc32: ")
+        .expect("`maps-crc32: ` prefix");
     assert_eq!(hex.len(), 8, "{hex:?}");
     assert!(
-        hex.chars().all(|c| c.is_ascii_digit() || ('a'..='f').contains(&c)),
+        hex.chars()
+            .all(|c| c.is_ascii_digit() || ('a'..='f').contains(&c)),
         "{hex:?} is not 8 lowercase hex digits"
     );
     hex.to_string()
@@ -391,14 +431,21 @@ fn quantize_inspect_detect_round_trip() {
     let o = quantize(&[&"inspect", &blob]);
     assert!(o.status.success(), "inspect failed: {}", stderr(&o));
     let text = stdout(&o);
-    assert!(text.contains("arch eca-graspnet") && text.contains("C=4"), "{text}");
-    assert!(text.contains(&format!("input 4 x {SIZE} x {SIZE}")), "{text}");
+    assert!(
+        text.contains("arch eca-graspnet") && text.contains("C=4"),
+        "{text}"
+    );
+    assert!(
+        text.contains(&format!("input 4 x {SIZE} x {SIZE}")),
+        "{text}"
+    );
     assert!(text.contains("format version 1"), "{text}");
     assert!(text.contains(&format!("{blob_len} bytes")), "{text}");
     assert!(text.contains("calib=2 synthetic scenes"), "{text}");
     for n in graph.nodes() {
         assert!(
-            text.lines().any(|l| l.split_whitespace().nth(1) == Some(n.label)),
+            text.lines()
+                .any(|l| l.split_whitespace().nth(1) == Some(n.label)),
             "no line for {} in {text}",
             n.label
         );
@@ -408,7 +455,9 @@ fn quantize_inspect_detect_round_trip() {
 
     // detect on a generated camera frame, saving the quantized input and a PNG.
     let scenes = dir.path().join("scenes");
-    let o = quantize(&[&"synth", &"--out", &scenes, &"--count", &"1", &"--seed", &"5"]);
+    let o = quantize(&[
+        &"synth", &"--out", &scenes, &"--count", &"1", &"--seed", &"5",
+    ]);
     assert!(o.status.success(), "synth failed: {}", stderr(&o));
     let (rgb, depth) = (scenes.join("pcd0000r.png"), scenes.join("pcd0000d.tiff"));
     let frame = dir.path().join("frame.bin");
@@ -442,12 +491,19 @@ fn quantize_inspect_detect_round_trip() {
     // The saved frame reproduces the run, and runs are deterministic.
     let raw_run = || {
         let o = quantize(&[&"detect", &"--blob", &blob, &"--input-raw", &frame]);
-        assert!(o.status.success(), "detect --input-raw failed: {}", stderr(&o));
+        assert!(
+            o.status.success(),
+            "detect --input-raw failed: {}",
+            stderr(&o)
+        );
         crc_line(&stdout(&o))
     };
     let (a, b) = (raw_run(), raw_run());
     assert_eq!(a, b, "two runs of the same frame differ");
-    assert_eq!(a, crc_camera, "the saved frame does not reproduce the camera run");
+    assert_eq!(
+        a, crc_camera,
+        "the saved frame does not reproduce the camera run"
+    );
 
     // A different frame gives different maps (the CRC is not a constant).
     let other = dir.path().join("other.bin");

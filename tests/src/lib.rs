@@ -166,11 +166,8 @@ pub fn compare_int8(
         let out = model.forward_with(&p.input, |_, t| float.push(t.data.clone()))?;
         let fg = decode_float(&out)?;
         let frame = engine.quantize_frame(&p.input)?;
-        c.sqnr.add(
-            0,
-            &float[0],
-            &dequantize_hwc(&frame, graph.shape(0), qs[0]),
-        );
+        c.sqnr
+            .add(0, &float[0], &dequantize_hwc(&frame, graph.shape(0), qs[0]));
         let sqnr = &mut c.sqnr;
         let q = engine.run_raw::<eca_grasp::kernels::Active>(&frame, |t, data| {
             sqnr.add(t, &float[t], &dequantize_hwc(data, graph.shape(t), qs[t]));

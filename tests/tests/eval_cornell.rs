@@ -59,7 +59,11 @@ fn float_eval_matches_golden_image_by_image() {
             ));
         }
     }
-    assert!(mismatches.is_empty(), "mismatches:\n{}", mismatches.join("\n"));
+    assert!(
+        mismatches.is_empty(),
+        "mismatches:\n{}",
+        mismatches.join("\n")
+    );
     assert_eq!(
         report.float.correct, EXPECTED_CORRECT,
         "float accuracy {}/{} vs published {EXPECTED_CORRECT}",

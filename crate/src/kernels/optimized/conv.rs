@@ -41,13 +41,13 @@ pub(super) struct Axis {
 
 /// What output coordinate `o` reads along one axis.
 #[derive(Clone, Copy, Debug)]
-struct Reach {
+pub(super) struct Reach {
     /// Phase (`(o + p) mod s` for transposed convolutions, 0 otherwise).
-    phase: usize,
+    pub(super) phase: usize,
     /// First input coordinate read (may be negative or past the end: padding).
-    start: isize,
+    pub(super) start: isize,
     /// Number of consecutive input coordinates read.
-    taps: usize,
+    pub(super) taps: usize,
 }
 
 impl Axis {
@@ -62,7 +62,7 @@ impl Axis {
 
     /// Taps of phase `f`.
     #[inline(always)]
-    fn phase_taps(&self, f: usize) -> usize {
+    pub(super) fn phase_taps(&self, f: usize) -> usize {
         if !self.transposed {
             self.k
         } else if f < self.k {
@@ -73,7 +73,7 @@ impl Axis {
     }
 
     #[inline(always)]
-    fn reach(&self, o: usize) -> Reach {
+    pub(super) fn reach(&self, o: usize) -> Reach {
         if self.transposed {
             let t = o + self.p;
             let phase = t % self.s;
@@ -95,7 +95,7 @@ impl Axis {
     /// Kernel tap through which the `j`-th input of a phase-`f` coordinate with `taps` inputs
     /// is read.
     #[inline(always)]
-    fn tap(&self, f: usize, taps: usize, j: usize) -> usize {
+    pub(super) fn tap(&self, f: usize, taps: usize, j: usize) -> usize {
         if self.transposed {
             f + (taps - 1 - j) * self.s
         } else {
@@ -105,7 +105,7 @@ impl Axis {
 
     /// Number of phases.
     #[inline(always)]
-    fn phases(&self) -> usize {
+    pub(super) fn phases(&self) -> usize {
         if self.transposed {
             self.s
         } else {

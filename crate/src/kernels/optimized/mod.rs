@@ -31,6 +31,13 @@ use crate::graph::{ConvSpec, Shape};
 mod conv;
 mod conv_i8;
 mod dot;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod x86;
+
+/// Fewest output channels for which [`Optimized`] uses the AVX-512 VNNI kernel (it computes
+/// output channels in blocks of 16; the one-channel heads run faster on the int16 tiles).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub const VNNI_MIN_OUT_C: usize = 8;
 
 /// int16 input-tile capacity of [`StackTiles`] (on the stack: 8 KiB).
 pub const TILE_CAPACITY: usize = 4096;
@@ -85,6 +92,9 @@ enum Mode {
     Stack,
     /// Serial rows, no buffers.
     Int8,
+    /// Serial rows, AVX-512 VNNI for every layer when the CPU has it (else [`Mode::Best`]).
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    Vnni,
 }
 
 /// A validated (transposed) convolution, row by row, in configuration `mode`.
@@ -94,8 +104,21 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     if row_len == 0 {
         return;
     }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    match mode {
+        Mode::Best if g.output.c >= VNNI_MIN_OUT_C && x86::available() => {
+            x86::conv(p, input, output, true);
+            return;
+        }
+        Mode::Vnni if x86::available() => {
+            x86::conv(p, input, output, false);
+            return;
+        }
+        _ => {}
+    }
     #[cfg(feature = "std")]
-    if mode == Mode::Best {
+    // `Mode::Best`, or `Mode::Vnni` on a CPU without VNNI
+    if mode != Mode::Stack && mode != Mode::Int8 {
         use rayon::prelude::*;
         let tile = g.output.w;
         let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p));
@@ -206,6 +229,24 @@ macro_rules! optimized_backend {
 optimized_backend!(Optimized, "optimized", Mode::Best);
 optimized_backend!(StackTiles, "optimized (stack tiles)", Mode::Stack);
 optimized_backend!(Int8Rows, "optimized (int8 rows)", Mode::Int8);
+
+/// [`Optimized`] restricted to serial rows and the AVX-512 VNNI kernel for every convolution
+/// (any output channel count), so that the conformance suite exercises it on its own; on a CPU
+/// without AVX-512 VNNI it is [`Optimized`].
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Avx512Vnni;
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+impl Avx512Vnni {
+    /// True when this CPU runs the VNNI kernel (AVX-512F and AVX-512 VNNI detected).
+    pub fn available() -> bool {
+        x86::available()
+    }
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+optimized_backend!(Avx512Vnni, "optimized (avx512 vnni)", Mode::Vnni);
 
 fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
     check_add(p, a.len(), b.len(), output.len())?;

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# CI step for firmware-example/: installs what it needs on a clean machine (QEMU, the
+# Cortex-M target, defmt-print), runs the firmware under QEMU and checks it against the host
+# (firmware-example/run-qemu.sh: exit status 0 and maps-crc32 equal to `quantize detect`'s),
+# then checks that the real-board build (STM32H743) still builds and fits.
+# Called from .ci/run; runs from anywhere.
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+FW="$ROOT/firmware-example"
+# defmt-print must speak the wire format of the defmt in firmware-example/Cargo.lock (1.x).
+DEFMT_PRINT_VERSION=1.2.0
+
+echo "== firmware: tools"
+if ! command -v qemu-system-arm >/dev/null; then
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    apt-get install -y -qq --no-install-recommends qemu-system-arm >/dev/null
+fi
+qemu-system-arm --version | head -n1
+rustup target add thumbv7em-none-eabihf
+if ! command -v defmt-print >/dev/null \
+    || ! defmt-print --version 2>/dev/null | grep -q "$DEFMT_PRINT_VERSION"; then
+    # Its own target dir, so the build does not disturb the workspace's.
+    CARGO_TARGET_DIR="$ROOT/target/defmt-print-build" \
+        cargo install defmt-print --locked --version "$DEFMT_PRINT_VERSION"
+fi
+defmt-print --version
+for tool in readelf cc; do
+    command -v "$tool" >/dev/null || { apt-get update -qq && apt-get install -y -qq binutils gcc >/dev/null; break; }
+done
+
+echo "== firmware: QEMU run, checked against the host"
+"$FW/run-qemu.sh"
+
+echo "== firmware: real-board build (STM32H743, defmt over RTT)"
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo build --release --no-default-features --features stm32h7)
+ELF="$FW/target/thumbv7em-none-eabihf/release/eca-grasp-firmware"
+"$FW/elf-sizes.sh" "$ELF"
+# Leave the QEMU build in place for a later `cargo run --release`.
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo build --release -q)
+echo "firmware: 1 passed, 0 failed"

@@ -1,0 +1,358 @@
+//! AVX-512 VNNI Conv2d / ConvTranspose2d for the host (`std` on x86_64 only), bit-identical to
+//! the reference.
+//!
+//! # Arithmetic
+//!
+//! `vpdpbusd` multiplies groups of four unsigned bytes by four signed bytes and adds the four
+//! products to an int32 lane, without saturation (wrapping, like the reference). The input is
+//! offset to unsigned, `u = q + 128` (`q ^ 0x80`), and the offset folded into the bias:
+//!
+//! `sum (q - zp) * w = sum u * w - (zp + 128) * sum w`
+//!
+//! so each output channel starts from `bias - (zp + 128) * sum w` and the inner loop is
+//! `vpdpbusd` alone. Padding is the real value 0, i.e. `q = zp`: the input is copied once per
+//! call into a padded buffer whose border holds `zp + 128`, where it contributes
+//! `(zp + 128) * w - (zp + 128) * w = 0`, so every output pixel uses the full tap set of its
+//! phase and the correction is the same for all of them. Input channels are padded to a
+//! multiple of 4 (any value: their weights are 0), output channels to a multiple of 16 (zero
+//! weights, lanes not stored). All int32 sums are wrapping, so the result equals the reference
+//! accumulator modulo 2^32, i.e. exactly; the shared [`OutputStage`](crate::kernels::OutputStage)
+//! requantizes it.
+//!
+//! # Layout
+//!
+//! Both convolutions use the phase decomposition of [`super::conv`]: an output pixel of phase
+//! `(fy, fx)` reads `Jy x Jx` consecutive input pixels through a fixed set of taps (Conv2d: one
+//! phase, all `k x k` taps; ConvTranspose2d with stride `s`: `s x s` phases, the stride-1 case
+//! being a convolution with flipped taps). The weights of each phase are packed once per call as
+//! `[oc / 16][jy][jx][ic / 4][16][4]` bytes, so that for one input row of the window the `Jx *
+//! ic / 4` groups of four bytes are contiguous both in the padded input (HWC) and in the packed
+//! weights. A register tile is [`PIXELS`] output pixels of one output row and phase times 32
+//! output channels (16 zmm accumulators): per group, two weight vectors are loaded and each
+//! pixel's four input bytes broadcast once. Rows are split across threads with rayon.
+//!
+//! # Safety
+//!
+//! This is the only module of the crate that uses `unsafe` (the crate root denies it): the
+//! `#[target_feature]` functions are only called after [`available`] detected AVX-512F and
+//! AVX-512 VNNI at run time, and the micro-kernel checks, once per tile, that every offset it
+//! reads through raw pointers lies inside the slices it was given.
+#![allow(unsafe_code)]
+
+use core::arch::x86_64::{
+    __m512i, _mm512_dpbusd_epi32, _mm512_loadu_si512, _mm512_set1_epi32, _mm512_storeu_si512,
+};
+
+use super::conv::{axes, Axis};
+use crate::kernels::ConvParams;
+use crate::quant::Rescale;
+
+/// Output channels per zmm register.
+const LANES: usize = 16;
+/// Output pixels per register tile.
+const PIXELS: usize = 8;
+/// Output-channel vectors per register tile.
+const VECTORS: usize = 2;
+
+/// True when the CPU has the instructions this module needs (AVX-512F and AVX-512 VNNI).
+pub(super) fn available() -> bool {
+    std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512vnni")
+}
+
+/// One phase `(fy, fx)`: its window and where its packed weights and biases start.
+struct Phase {
+    /// Window rows.
+    jy: usize,
+    /// Window columns.
+    jx: usize,
+    /// Offset of the phase's packed weights.
+    w_off: usize,
+    /// Bytes of packed weights per block of 16 output channels.
+    block: usize,
+}
+
+/// Everything prepared once per call.
+struct Prepared<'a> {
+    p: &'a ConvParams<'a>,
+    ay: Axis,
+    ax: Axis,
+    /// Padded input, `u = q + 128`, border `zp + 128`.
+    x: Vec<u8>,
+    /// Bytes per padded pixel (`in_c` rounded up to 4).
+    c4: usize,
+    /// Bytes per padded row.
+    rs: usize,
+    /// Padding before the first input row / column.
+    pad_y: isize,
+    pad_x: isize,
+    /// Phases, `fy * phases_x + fx`.
+    phases: Vec<Phase>,
+    /// Packed weights of all phases.
+    w: Vec<i8>,
+    /// Corrected bias per phase and (padded) output channel: `bias - (zp + 128) * sum w`.
+    bias: Vec<i32>,
+    /// Output channels rounded up to 16.
+    ocp: usize,
+    /// Rescale per output channel.
+    rescale: Vec<Rescale>,
+}
+
+/// Input coordinates an axis reads: `(lo, hi)` over all outputs with taps (`lo..hi`).
+fn extent(a: &Axis, n_out: usize) -> (isize, isize) {
+    let (mut lo, mut hi) = (0isize, 0isize);
+    for o in 0..n_out {
+        let r = a.reach(o);
+        if r.taps > 0 {
+            lo = lo.min(r.start);
+            hi = hi.max(r.start + r.taps as isize);
+        }
+    }
+    (lo, hi)
+}
+
+fn prepare<'a>(p: &'a ConvParams<'a>, input: &[i8]) -> Prepared<'a> {
+    let g = p.geometry;
+    let (ay, ax) = axes(p);
+    let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
+    let (ih, iw) = (g.input.h, g.input.w);
+    let (ylo, yhi) = extent(&ay, g.output.h);
+    let (xlo, xhi) = extent(&ax, g.output.w);
+    let (pad_y, pad_x) = (-ylo, -xlo);
+    let ph = (yhi.max(ih as isize) - ylo) as usize;
+    let pw = (xhi.max(iw as isize) - xlo) as usize;
+    let ic4 = ic.div_ceil(4);
+    let c4 = ic4 * 4;
+    let rs = pw * c4;
+    let zp = p.input_zero_point;
+    let border = (zp + 128) as u8;
+    let mut x = vec![border; ph * rs];
+    for iy in 0..ih {
+        for ix in 0..iw {
+            let d = (iy + pad_y as usize) * rs + (ix + pad_x as usize) * c4;
+            let s = (iy * iw + ix) * ic;
+            for (d, &q) in x[d..d + ic].iter_mut().zip(&input[s..s + ic]) {
+                *d = (q as u8) ^ 0x80;
+            }
+        }
+    }
+    let nb = oc.div_ceil(LANES);
+    let ocp = nb * LANES;
+    let (npy, npx) = (ay.phases(), ax.phases());
+    let mut phases = Vec::with_capacity(npy * npx);
+    let mut w = Vec::new();
+    let mut bias = vec![0i32; npy * npx * ocp];
+    for fy in 0..npy {
+        for fx in 0..npx {
+            let (jy, jx) = (ay.phase_taps(fy), ax.phase_taps(fx));
+            let block = jy * jx * ic4 * 4 * LANES;
+            let w_off = w.len();
+            w.resize(w_off + nb * block, 0i8);
+            let bias = &mut bias[(fy * npx + fx) * ocp..][..ocp];
+            for o in 0..oc {
+                let (b, lane) = (o / LANES, o % LANES);
+                let mut sum = 0i32;
+                for ty in 0..jy {
+                    let ky = ay.tap(fy, jy, ty);
+                    for tx in 0..jx {
+                        let kx = ax.tap(fx, jx, tx);
+                        let src = &p.weights[((o * k + ky) * k + kx) * ic..][..ic];
+                        let dst = w_off + b * block + (ty * jx + tx) * ic4 * 4 * LANES;
+                        for (i, &v) in src.iter().enumerate() {
+                            w[dst + (i / 4) * 4 * LANES + lane * 4 + i % 4] = v;
+                            sum = sum.wrapping_add(i32::from(v));
+                        }
+                    }
+                }
+                bias[o] = p.bias.get(o).wrapping_sub((zp + 128).wrapping_mul(sum));
+            }
+            phases.push(Phase {
+                jy,
+                jx,
+                w_off,
+                block,
+            });
+        }
+    }
+    Prepared {
+        p,
+        ay,
+        ax,
+        x,
+        c4,
+        rs,
+        pad_y,
+        pad_x,
+        phases,
+        w,
+        bias,
+        ocp,
+        rescale: (0..oc).map(|o| p.rescale(o)).collect(),
+    }
+}
+
+/// Runs a validated (transposed) convolution; the caller checked [`available`].
+pub(super) fn conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], parallel: bool) {
+    let g = p.geometry;
+    let row_len = g.output.w * g.output.c;
+    if row_len == 0 {
+        return;
+    }
+    assert!(available(), "AVX-512 VNNI kernel called on a CPU without it");
+    let pr = prepare(p, input);
+    let run = |(oy, row): (usize, &mut [i8])| {
+        // SAFETY: `available()` was checked above, so the CPU supports the target features
+        // `conv_row` is compiled for.
+        unsafe { conv_row(&pr, oy, row) }
+    };
+    if parallel {
+        use rayon::prelude::*;
+        output.par_chunks_mut(row_len).enumerate().for_each(run);
+    } else {
+        output.chunks_mut(row_len).enumerate().for_each(run);
+    }
+}
+
+/// Output row `oy` (`out_w * out_c` values).
+#[target_feature(enable = "avx512f,avx512vnni")]
+unsafe fn conv_row(pr: &Prepared<'_>, oy: usize, row: &mut [i8]) {
+    let g = pr.p.geometry;
+    let spec = g.spec;
+    let (ow, oc) = (g.output.w, g.output.c);
+    let ry = pr.ay.reach(oy);
+    let npx = pr.ax.phases();
+    let nb = pr.ocp / LANES;
+    let mut acc = [[[0i32; LANES]; VECTORS]; PIXELS];
+    for fx in 0..npx {
+        let phase = &pr.phases[ry.phase * npx + fx];
+        let bias = &pr.bias[(ry.phase * npx + fx) * pr.ocp..][..pr.ocp];
+        // The outputs of this column phase: ox = ox0 + m * ostep, reading input columns
+        // start(ox0) + m * istep onwards.
+        let (ox0, ostep, istep) = if spec.transposed {
+            let s = spec.stride;
+            ((fx + s - spec.pad % s) % s, s, 1)
+        } else {
+            (0, 1, spec.stride)
+        };
+        if ox0 >= ow {
+            continue;
+        }
+        let count = (ow - ox0).div_ceil(ostep);
+        if phase.jy == 0 || phase.jx == 0 {
+            // No taps: bias only.
+            for m in 0..count {
+                let ox = ox0 + m * ostep;
+                for o in 0..oc {
+                    row[ox * oc + o] = pr.p.output.requantize(pr.p.bias.get(o), pr.rescale[o]);
+                }
+            }
+            continue;
+        }
+        let sy = (ry.start + pr.pad_y) as usize;
+        let sx = (pr.ax.reach(ox0).start + pr.pad_x) as usize;
+        let base = sy * pr.rs + sx * pr.c4;
+        let xs = istep * pr.c4;
+        let l = phase.jx * pr.c4 / 4;
+        let mut b = 0;
+        while b < nb {
+            let nv = VECTORS.min(nb - b);
+            let w = &pr.w[phase.w_off + b * phase.block..];
+            let bias = &bias[b * LANES..];
+            let mut m = 0;
+            while m < count {
+                let np = PIXELS.min(count - m);
+                let x = &pr.x[base + m * xs..];
+                let t = Tile {
+                    xs,
+                    rs: pr.rs,
+                    jy: phase.jy,
+                    l,
+                    block: phase.block,
+                };
+                macro_rules! go {
+                    ($($n:literal)*) => {
+                        match (np, nv) {
+                            $(($n, 2) => tile::<$n, 2>(&t, x, w, bias, &mut acc),
+                              ($n, _) => tile::<$n, 1>(&t, x, w, bias, &mut acc),)*
+                            _ => unreachable!(),
+                        }
+                    };
+                }
+                go!(1 2 3 4 5 6 7 8);
+                for (i, acc) in acc[..np].iter().enumerate() {
+                    let ox = ox0 + (m + i) * ostep;
+                    let o0 = b * LANES;
+                    let o1 = oc.min(o0 + nv * LANES);
+                    let out = &mut row[ox * oc + o0..ox * oc + o1];
+                    for (j, out) in out.iter_mut().enumerate() {
+                        let a = acc[j / LANES][j % LANES];
+                        *out = pr.p.output.requantize(a, pr.rescale[o0 + j]);
+                    }
+                }
+                m += np;
+            }
+            b += nv;
+        }
+    }
+}
+
+/// Geometry of one register tile.
+struct Tile {
+    /// Bytes between consecutive output pixels' windows.
+    xs: usize,
+    /// Bytes per padded input row.
+    rs: usize,
+    /// Window rows.
+    jy: usize,
+    /// Four-byte groups per window row (`jx * in_c / 4`).
+    l: usize,
+    /// Bytes of packed weights per 16 output channels.
+    block: usize,
+}
+
+/// `acc[i][v][lane] = bias + sum u * w` for pixel `i` (window at `x[i * xs..]`) and output
+/// channel `16 v + lane` (weights at `w[v * block..]`).
+#[target_feature(enable = "avx512f,avx512vnni")]
+#[inline]
+unsafe fn tile<const P: usize, const NV: usize>(
+    t: &Tile,
+    x: &[u8],
+    w: &[i8],
+    bias: &[i32],
+    acc_out: &mut [[[i32; LANES]; VECTORS]; PIXELS],
+) {
+    // Every read below is at most these offsets (exclusive).
+    let x_end = (P - 1) * t.xs + (t.jy - 1) * t.rs + t.l * 4;
+    let w_end = (NV - 1) * t.block + t.jy * t.l * 4 * LANES;
+    assert!(x.len() >= x_end && w.len() >= w_end && bias.len() >= NV * LANES);
+    assert!(P <= PIXELS && NV <= VECTORS);
+    let (xp, wp) = (x.as_ptr(), w.as_ptr());
+    // SAFETY: `bias` holds at least NV * 16 values (checked above); unaligned loads.
+    let bv: [__m512i; NV] = core::array::from_fn(|v| unsafe {
+        _mm512_loadu_si512(bias.as_ptr().add(v * LANES).cast())
+    });
+    let mut acc = [bv; P];
+    for ty in 0..t.jy {
+        for q in 0..t.l {
+            let wo = ty * t.l * 4 * LANES + q * 4 * LANES;
+            // SAFETY: wo + (NV - 1) * block + 64 <= w_end <= w.len().
+            let wv: [__m512i; NV] = core::array::from_fn(|v| unsafe {
+                _mm512_loadu_si512(wp.add(v * t.block + wo).cast())
+            });
+            let xo = ty * t.rs + q * 4;
+            for (i, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: i * xs + xo + 4 <= x_end <= x.len(); unaligned 4-byte read.
+                let u = unsafe { core::ptr::read_unaligned(xp.add(i * t.xs + xo).cast::<i32>()) };
+                let u = _mm512_set1_epi32(u);
+                for v in 0..NV {
+                    acc[v] = _mm512_dpbusd_epi32(acc[v], u, wv[v]);
+                }
+            }
+        }
+    }
+    for (dst, acc) in acc_out.iter_mut().zip(&acc) {
+        for v in 0..NV {
+            // SAFETY: `dst[v]` is 16 int32 = 64 bytes; unaligned store.
+            unsafe { _mm512_storeu_si512(dst[v].as_mut_ptr().cast(), acc[v]) };
+        }
+    }
+}
