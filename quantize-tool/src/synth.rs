@@ -717,3 +717,21 @@ mod dump_tmp {
         super::write_dataset(std::path::Path::new("/tmp/synth_dump"), 12, 3).unwrap();
     }
 }
+#[cfg(test)]
+mod timing_tmp {
+    #[test]
+    #[ignore]
+    fn timing() {
+        let t = std::time::Instant::now();
+        let s = super::scenes(8, 1);
+        eprintln!("8 scenes {:?}", t.elapsed());
+        let t = std::time::Instant::now();
+        let i = super::scene_inputs(&s, 4, 64).unwrap();
+        eprintln!("inputs {:?}", t.elapsed());
+        let g = eca_grasp::graph::Graph::new(eca_grasp::graph::NetSpec::new(eca_grasp::graph::Arch::EcaGraspNet, 4, 8, 64, 64)).unwrap();
+        let mut sd = eca_grasp::float_ref::StateDict::random(&g, 1);
+        let t = std::time::Instant::now();
+        super::calibrate_batchnorm(&g, &mut sd, &i[..4]).unwrap();
+        eprintln!("bn {:?}", t.elapsed());
+    }
+}
