@@ -23,6 +23,7 @@ if ! command -v defmt-print >/dev/null \
     # Its own target dir, so the build does not disturb the workspace's.
     CARGO_TARGET_DIR="$ROOT/target/defmt-print-build" \
         cargo install defmt-print --locked --version "$DEFMT_PRINT_VERSION"
+    rm -rf "$ROOT/target/defmt-print-build"
 fi
 defmt-print --version
 for tool in readelf cc; do
@@ -31,6 +32,10 @@ done
 
 echo "== firmware: QEMU run, checked against the host"
 "$FW/run-qemu.sh"
+
+echo "== firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
+(cd "$FW" && cargo fmt --check)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q -- -D warnings)
 
 echo "== firmware: real-board build (STM32H743, defmt over RTT)"
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo build --release --no-default-features --features stm32h7)

@@ -43,13 +43,17 @@ step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
 QUANTIZE="$HOST_TARGET/release/quantize"
 [ -x "$QUANTIZE" ] || fail "$QUANTIZE not built"
-rm -rf "$WORK/synth"
-"$QUANTIZE" synth --out "$WORK/synth" --count 4 --seed 7
-"$QUANTIZE" --weights "$WEIGHTS" --calib "$WORK/synth" --size "$SIZE" \
-    --out "$FW/assets/model.egq"
-"$QUANTIZE" detect --blob "$FW/assets/model.egq" \
-    --rgb "$WORK/synth/pcd0000r.png" --depth "$WORK/synth/pcd0000d.tiff" \
-    --save-frame "$FW/assets/frame.bin" | tee "$WORK/host-detect.txt"
+# Relative paths from $FW, so that the blob's metadata (which names the calibration folder)
+# and hence the blob are the same bytes on every machine.
+REL_WORK="target/qemu-run"
+cd "$FW"
+rm -rf "$REL_WORK/synth"
+"$QUANTIZE" synth --out "$REL_WORK/synth" --count 4 --seed 7
+"$QUANTIZE" --weights "$WEIGHTS" --calib "$REL_WORK/synth" --size "$SIZE" \
+    --out assets/model.egq
+"$QUANTIZE" detect --blob assets/model.egq \
+    --rgb "$REL_WORK/synth/pcd0000r.png" --depth "$REL_WORK/synth/pcd0000d.tiff" \
+    --save-frame assets/frame.bin | tee "$WORK/host-detect.txt"
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
 [ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
 echo "host maps-crc32: $HOST_CRC"

@@ -524,8 +524,8 @@ impl Graph {
         }
         if spec.height == 0
             || spec.width == 0
-            || spec.height % 4 != 0
-            || spec.width % 4 != 0
+            || !spec.height.is_multiple_of(4)
+            || !spec.width.is_multiple_of(4)
             || spec.height > 4096
             || spec.width > 4096
         {

@@ -250,7 +250,7 @@ pub struct I32s<'a>(&'a [u8]);
 impl<'a> I32s<'a> {
     /// Views `bytes` (length a multiple of 4, any alignment).
     pub const fn new(bytes: &'a [u8]) -> Result<Self, ViewError> {
-        if bytes.len() % 4 != 0 {
+        if !bytes.len().is_multiple_of(4) {
             return Err(ViewError::Length {
                 found: bytes.len(),
                 element: 4,
@@ -302,7 +302,7 @@ pub struct U16s<'a>(&'a [u8]);
 impl<'a> U16s<'a> {
     /// Views `bytes` (even length, any alignment).
     pub const fn new(bytes: &'a [u8]) -> Result<Self, ViewError> {
-        if bytes.len() % 2 != 0 {
+        if !bytes.len().is_multiple_of(2) {
             return Err(ViewError::Length {
                 found: bytes.len(),
                 element: 2,

@@ -4,8 +4,8 @@
 
 use crc::{Crc, CRC_32_ISO_HDLC};
 use eca_grasp::blob::{BlobError, Model, TensorQuant};
-use eca_grasp::grasp::{DecodeConfig, Grasp};
 use eca_grasp::graph::{Head, NetSpec, Shape};
+use eca_grasp::grasp::{DecodeConfig, Grasp};
 use eca_grasp::runner::{RunError, Runner};
 use embedded_hal::delay::DelayNs;
 use embedded_hal::digital::{Error as _, ErrorKind, OutputPin};
@@ -169,11 +169,11 @@ pub fn log_report(report: &Report) {
     defmt::info!("grasps: {=usize}", report.grasps.len());
     for (i, g) in report.grasps.iter().enumerate() {
         defmt::info!(
-            "grasp {=usize}: row {=f32} col {=f32} angle {=f32} rad length {=f32} px width {=f32} px quality {=f32}",
-            i,
+            "grasp {=usize}: row {=f32} col {=f32} angle {=f32} deg length {=f32} px width {=f32} px quality {=f32}",
+            i + 1,
             g.row,
             g.col,
-            g.angle,
+            g.angle.to_degrees(),
             g.length,
             g.width,
             g.quality

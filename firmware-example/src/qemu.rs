@@ -47,8 +47,18 @@ impl DelayNs for NoDelay {
     }
 }
 
-/// Ends the QEMU process: status 0 for `code == 0`, non-zero otherwise.
+/// Semihosting `SYS_EXIT_EXTENDED` (semihosting 2.0; QEMU implements it for A32/T32 too).
+const SYS_EXIT_EXTENDED: usize = 0x20;
+/// `ADP_Stopped_ApplicationExit`: a normal exit, whose subcode is the exit status.
+const ADP_STOPPED_APPLICATION_EXIT: usize = 0x2_0026;
+
+/// Ends the QEMU process with exit status `code` (0 = success).
 pub fn exit(code: i32) -> ! {
+    let block = [ADP_STOPPED_APPLICATION_EXIT, code as u32 as usize];
+    // SAFETY: a semihosting call with a valid, live two-word parameter block; QEMU runs
+    // with `-semihosting-config enable=on`, so the BKPT is serviced by the host.
+    unsafe { cortex_m_semihosting::syscall(SYS_EXIT_EXTENDED, &block) };
+    // A host without the extension returns: fall back to the plain exit (status 0 or 1).
     debug::exit(if code == 0 {
         debug::EXIT_SUCCESS
     } else {

@@ -68,7 +68,6 @@ impl Board {
 
     /// The free-running core cycle counter.
     pub fn cycles(&self) -> u32 {
-        let _ = &self.dwt;
-        cortex_m::peripheral::DWT::cycle_count()
+        self.dwt.cyccnt.read()
     }
 }

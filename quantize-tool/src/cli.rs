@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::calibrate::Method;
@@ -180,6 +180,38 @@ impl MethodArg {
     }
 }
 
+/// The one-line form of an error: its context chain joined by `": "`, leaving out a cause
+/// whose text the message already ends with (error types that print their source in their
+/// own message would otherwise repeat it), with any line break turned into a space.
+pub fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.is_empty() {
+            line = text;
+        } else if !line.ends_with(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+    }
+    line.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// Runs `print` on stdout; a closed pipe (`quantize inspect M.egq | head`) ends the output
+/// quietly with success, other write errors are errors.
+fn to_stdout(
+    print: impl FnOnce(&mut std::io::StdoutLock<'static>) -> std::io::Result<()>,
+) -> Result<ExitCode> {
+    let mut out = std::io::stdout().lock();
+    match print(&mut out).and_then(|()| std::io::Write::flush(&mut out)) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(ExitCode::SUCCESS),
+        r => {
+            r.context("writing to stdout")?;
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
@@ -200,13 +232,11 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             let cfg = DetectConfig::from_args(a)?;
             let result = detect::run(&cfg)?;
             detect::write_outputs(&cfg, &result)?;
-            detect::print_result(&result);
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| detect::write_result(w, &result))
         }
         Some(Command::Inspect(a)) => {
             let report = inspect::inspect_file(&a.blob)?;
-            inspect::print_report(&report);
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| inspect::write_report(w, &report))
         }
         Some(Command::Synth(a)) => {
             if a.count == 0 {
@@ -228,5 +258,24 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             pipeline::print_report(&report);
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn error_line_drops_repeated_causes_and_line_breaks() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "gone");
+        #[derive(Debug, thiserror::Error)]
+        #[error("x.bin: {source}")]
+        struct Wrapped {
+            source: std::io::Error,
+        }
+        let e = anyhow::Error::new(Wrapped { source: io }).context("reading\nthe frame");
+        assert_eq!(error_line(&e), "reading the frame: x.bin: gone");
+        let e = anyhow::anyhow!("inner").context("outer");
+        assert_eq!(error_line(&e), "outer: inner");
     }
 }

@@ -401,10 +401,11 @@ pub fn write_all_or_nothing(files: &[(&Path, &[u8])]) -> Result<()> {
     Ok(())
 }
 
-/// Prints the grasps and the `maps-crc32:` line.
-pub fn print_result(r: &DetectResult) {
+/// Writes the grasps and the `maps-crc32:` line (to stdout in the CLI).
+pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::Result<()> {
     let s = r.spec;
-    println!(
+    writeln!(
+        w,
         "model: {} C={} input {} x {} x {} ({})",
         s.arch,
         s.channels,
@@ -412,24 +413,27 @@ pub fn print_result(r: &DetectResult) {
         s.height,
         s.width,
         r.blob.display()
-    );
-    println!("input: {}", r.source);
+    )?;
+    writeln!(w, "input: {}", r.source)?;
     if r.grasps.is_empty() {
-        println!(
+        writeln!(
+            w,
             "no grasp: no quality peak above {}",
             DecodeConfig::DEFAULT.threshold_abs
-        );
+        )?;
     } else {
-        print!(
+        write!(
+            w,
             "{:>2} {:>5} {:>5} {:>9} {:>7} {:>7} {:>8}",
             "#", "row", "col", "angle_deg", "length", "width", "quality"
-        );
+        )?;
         if r.crop.is_some() {
-            print!(" {:>8} {:>8}", "img_row", "img_col");
+            write!(w, " {:>8} {:>8}", "img_row", "img_col")?;
         }
-        println!();
+        writeln!(w)?;
         for (i, g) in r.grasps.iter().enumerate() {
-            print!(
+            write!(
+                w,
                 "{:>2} {:>5} {:>5} {:>9.2} {:>7.2} {:>7.2} {:>8.4}",
                 i + 1,
                 g.row,
@@ -438,12 +442,13 @@ pub fn print_result(r: &DetectResult) {
                 g.length,
                 g.width,
                 g.quality
-            );
+            )?;
             if let Some((top, left)) = r.crop {
-                print!(" {:>8} {:>8}", g.row + top as f32, g.col + left as f32);
+                write!(w, " {:>8} {:>8}", g.row + top as f32, g.col + left as f32)?;
             }
-            println!();
+            writeln!(w)?;
         }
     }
-    println!("maps-crc32: {:08x}", r.maps_crc32());
+    writeln!(w, "maps-crc32: {:08x}", r.maps_crc32())?;
+    Ok(())
 }

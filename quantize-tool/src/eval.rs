@@ -45,7 +45,7 @@ impl EvalConfig {
                 format!("unknown architecture {s:?} (expected eca-graspnet or grconvnet3)")
             })?),
         };
-        if a.size == 0 || a.size % 4 != 0 {
+        if a.size == 0 || !a.size.is_multiple_of(4) {
             bail!("--size must be a positive multiple of 4, got {}", a.size);
         }
         Ok(EvalConfig {

@@ -4,7 +4,7 @@
 //!
 //! ```no_run
 //! let report = quantize_tool::inspect::inspect_file("model.egq".as_ref())?;
-//! quantize_tool::inspect::print_report(&report);
+//! quantize_tool::inspect::write_report(&mut std::io::stdout(), &report)?;
 //! # Ok::<(), anyhow::Error>(())
 //! ```
 
@@ -189,13 +189,15 @@ fn channel_names(c: usize) -> &'static str {
     }
 }
 
-/// Prints the header, the per-layer table and the totals.
-pub fn print_report(r: &InspectReport) {
-    println!(
+/// Writes the header, the per-layer table and the totals (to stdout in the CLI).
+pub fn write_report(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::Result<()> {
+    writeln!(
+        w,
         "blob {}: {} bytes, format version {}, crc32 {:08x} (ok)",
         r.path, r.blob_bytes, r.format_version, r.crc32
-    );
-    println!(
+    )?;
+    writeln!(
+        w,
         "arch {}  C={}  input {} x {} x {} ({}), HWC int8, scale {:.6} zero point {}",
         r.arch,
         r.channels,
@@ -205,16 +207,18 @@ pub fn print_report(r: &InspectReport) {
         channel_names(r.in_channels),
         r.input_scale,
         r.input_zero_point
-    );
-    println!(
+    )?;
+    writeln!(
+        w,
         "metadata: {}",
         if r.metadata.is_empty() {
             "(none)"
         } else {
             &r.metadata
         }
-    );
-    println!(
+    )?;
+    writeln!(
+        w,
         "{:>3} {:<12} {:<15} {:<26} {:<15} {:>10} {:>5} {:>10} {:>5} {:>8} {:>13}",
         "#",
         "label",
@@ -227,9 +231,10 @@ pub fn print_report(r: &InspectReport) {
         "zp",
         "w bytes",
         "MACs"
-    );
+    )?;
     for l in &r.layers {
-        println!(
+        writeln!(
+            w,
             "{:>3} {:<12} {:<15} {:<26} {:<15} {:>10.6} {:>5} {:>10.6} {:>5} {:>8} {:>13}",
             l.node,
             l.label,
@@ -242,10 +247,11 @@ pub fn print_report(r: &InspectReport) {
             l.out_zero_point,
             l.weight_bytes,
             l.macs
-        );
+        )?;
     }
     let saved = 100.0 * (1.0 - r.arena_bytes as f64 / r.keep_all_bytes.max(1) as f64);
-    println!(
+    writeln!(
+        w,
         "flash: blob {} bytes ({} in layer sections) | arena: {} bytes planned vs {} keep-all ({saved:.1}% less) | {} MACs/frame ({:.3} GMAC)",
         r.blob_bytes,
         r.weight_bytes,
@@ -253,5 +259,6 @@ pub fn print_report(r: &InspectReport) {
         r.keep_all_bytes,
         r.macs,
         r.macs as f64 / 1e9
-    );
+    )?;
+    Ok(())
 }

@@ -9,7 +9,7 @@ fn main() -> ExitCode {
     match quantize_tool::cli::run(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", quantize_tool::cli::error_line(&e));
             ExitCode::from(2)
         }
     }

@@ -32,7 +32,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use eca_grasp::float_ref::{conv2d, FloatModel, Rng, StateDict, Tensor};
-use eca_grasp::graph::{Graph, Op};
+use eca_grasp::graph::{Graph, Head, Op};
 
 use crate::cornell::{self, DepthImage, Prepared, RectPoints, RgbImage, Sample};
 use crate::fsutil::write_atomic;
@@ -195,6 +195,39 @@ impl Draw {
     }
 }
 
+/// Fast pixel noise: standard normal values drawn from a table of [`NOISE_TABLE`] Box-Muller
+/// samples, indexed by 12 random bits each (five draws per 64-bit word). Per-pixel
+/// Box-Muller would cost most of a scene's generation time.
+struct Noise {
+    table: Vec<f64>,
+    bits: u64,
+    left: u32,
+}
+
+/// Entries of the [`Noise`] table (12 bits of index).
+const NOISE_TABLE: usize = 4096;
+
+impl Noise {
+    fn new(d: &mut Draw) -> Self {
+        Noise {
+            table: (0..NOISE_TABLE).map(|_| d.gauss()).collect(),
+            bits: 0,
+            left: 0,
+        }
+    }
+
+    fn gauss(&mut self, d: &mut Draw) -> f64 {
+        if self.left == 0 {
+            self.bits = d.0.next_u64();
+            self.left = 5;
+        }
+        let i = (self.bits & (NOISE_TABLE as u64 - 1)) as usize;
+        self.bits >>= 12;
+        self.left -= 1;
+        self.table[i]
+    }
+}
+
 /// Grasp rectangles across `obj`: positives across the narrow side, negatives along the long
 /// axis.
 fn grasps(obj: &Object, d: &mut Draw) -> (Vec<RectPoints>, Vec<RectPoints>) {
@@ -342,6 +375,7 @@ fn generate(d: &mut Draw) -> (Scene, Vec<RectPoints>) {
         negatives.extend(n);
     }
 
+    let mut noise_src = Noise::new(d);
     let mut rgb = vec![0u8; w * h * 3];
     let mut depth = vec![0f32; w * h];
     for r in 0..h {
@@ -379,11 +413,11 @@ fn generate(d: &mut Draw) -> (Scene, Vec<RectPoints>) {
             } else if shadowed {
                 brightness *= 0.78;
             }
-            z += noise * z * z * d.gauss();
+            z += noise * z * z * noise_src.gauss(d);
             depth[r * w + c] = z as f32;
             let i = (r * w + c) * 3;
             for ch in 0..3 {
-                let v = col[ch] * brightness + 3.0 * d.gauss();
+                let v = col[ch] * brightness + 3.0 * noise_src.gauss(d);
                 rgb[i + ch] = v.round().clamp(0.0, 255.0) as u8;
             }
         }
@@ -603,6 +637,53 @@ pub fn calibrate_batchnorm(graph: &Graph, sd: &mut StateDict, inputs: &[Tensor])
             .collect();
         sd.insert(format!("{bn}.running_mean"), vec![c], mean)?;
         sd.insert(format!("{bn}.running_var"), vec![c], var)?;
+    }
+    Ok(())
+}
+
+/// Rescales output head `head` of `sd` (a convolution without BatchNorm) so that its output
+/// over all pixels of `inputs` has mean `mean` and standard deviation `std`: weights times
+/// `std / s`, bias `(b - m) * std / s + mean`, with `m`, `s` the measured mean and deviation.
+/// A random-weight model's width head otherwise spans hundreds of pixels either side of
+/// zero, where a trained one gives openings of tens of pixels (`width * 150`).
+pub fn set_head_range(
+    graph: &Graph,
+    sd: &mut StateDict,
+    inputs: &[Tensor],
+    head: Head,
+    mean: f32,
+    std: f32,
+) -> Result<()> {
+    if inputs.is_empty() {
+        bail!("no input to measure the {} head on", head.name());
+    }
+    let model = FloatModel::new(*graph, sd)?;
+    let (mut s1, mut s2, mut n) = (0f64, 0f64, 0usize);
+    for input in inputs {
+        let out = model.forward(input)?;
+        for &v in &out.get(head).data {
+            s1 += v as f64;
+            s2 += (v as f64) * (v as f64);
+            n += 1;
+        }
+    }
+    let m = s1 / n as f64;
+    let sd_out = (s2 / n as f64 - m * m).max(0.0).sqrt();
+    if sd_out < 1e-12 {
+        bail!("the {} head is constant on these inputs", head.name());
+    }
+    let k = std as f64 / sd_out;
+    let name = head.name();
+    for field in ["weight", "bias"] {
+        let key = format!("{name}.{field}");
+        let e = sd.get_mut(&key).with_context(|| key.clone())?;
+        for v in &mut e.data {
+            *v = if field == "weight" {
+                (*v as f64 * k) as f32
+            } else {
+                ((*v as f64 - m) * k + mean as f64) as f32
+            };
+        }
     }
     Ok(())
 }

@@ -516,3 +516,41 @@ fn quantize_inspect_detect_round_trip() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert_ne!(crc_line(&stdout(&o)), a);
 }
+
+#[test]
+fn a_failed_second_write_removes_the_first() {
+    let (dir, w) = with_weights();
+    // The report cannot be written (a folder has its name): the blob must not stay.
+    let out = dir.path().join("m.egq");
+    std::fs::create_dir(report_of(&out)).unwrap();
+    let o = quantize_synthetic(&w, &out);
+    assert_one_line_error(&o, &["m.egq.report.json"]);
+    assert_absent(&[&out]);
+    std::fs::remove_dir(report_of(&out)).unwrap();
+
+    // Same for detect: the PNG cannot be written, so the saved frame is removed.
+    let o = quantize_synthetic(&w, &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![3u8; 4 * SIZE * SIZE]).unwrap();
+    let png = dir.path().join("o.png");
+    std::fs::create_dir(&png).unwrap();
+    let saved = dir.path().join("saved.bin");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &out,
+        &"--input-raw",
+        &raw,
+        &"--save-frame",
+        &saved,
+        &"--png",
+        &png,
+    ]);
+    assert_one_line_error(&o, &["o.png"]);
+    assert_absent(&[&saved]);
+    assert!(
+        !stdout(&o).contains("maps-crc32"),
+        "printed results of a failed run"
+    );
+}

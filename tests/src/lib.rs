@@ -72,14 +72,20 @@ pub fn max_abs(a: &[f32], b: &[f32]) -> f64 {
 // ---- int8 against the float reference (helpers of the int8_* tests) ----
 
 use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
-use eca_grasp::graph::{Arch, Graph, NetSpec, TensorId};
+use eca_grasp::graph::{Arch, Graph, Head, NetSpec, TensorId};
 use quantize_tool::cornell::Prepared;
 use quantize_tool::eval::{decode_float, outcome, top1_agree};
 use quantize_tool::quantize::{dequantize_hwc, Int8Engine, Sqnr};
 use quantize_tool::synth;
 
+/// Mean of the width head a [`synthetic_model`] gets (times 150: 45 px openings).
+pub const WIDTH_MEAN: f32 = 0.3;
+/// Its standard deviation (15 px).
+pub const WIDTH_STD: f32 = 0.1;
+
 /// A random-weight model whose BatchNorm statistics come from forward passes over generated
-/// scenes ([`synth::calibrate_batchnorm`]), with generated scenes to calibrate and evaluate it.
+/// scenes ([`synth::calibrate_batchnorm`]) and whose width head has a trained model's range
+/// ([`synth::set_head_range`]), with generated scenes to calibrate and evaluate it.
 pub struct SyntheticModel {
     /// The float model (BatchNorm folded).
     pub model: FloatModel,
@@ -103,7 +109,10 @@ pub fn synthetic_model(
     let graph = Graph::new(NetSpec::new(arch, 4, channels, size, size))?;
     let mut sd = StateDict::random(&graph, seed);
     let calib = synth::scene_inputs(&synth::scenes(calib, seed), 4, size)?;
-    synth::calibrate_batchnorm(&graph, &mut sd, &calib[..bn_scenes.min(calib.len())])?;
+    let bn = &calib[..bn_scenes.min(calib.len())];
+    synth::calibrate_batchnorm(&graph, &mut sd, bn)?;
+    // Openings of 45 +- 15 px (width * 150), as a trained model gives on Cornell objects.
+    synth::set_head_range(&graph, &mut sd, bn, Head::Width, WIDTH_MEAN, WIDTH_STD)?;
     let model = FloatModel::new(graph, &sd)?;
     let eval = synth::scenes(eval, seed.wrapping_add(1))
         .iter()

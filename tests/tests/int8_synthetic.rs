@@ -5,70 +5,28 @@ use quantize_tool::calibrate::Method;
 use quantize_tool::pipeline::quantize_model;
 use std::time::Instant;
 
-fn run(arch: Arch, c: usize, size: usize, seed: u64) {
+fn run(arch: Arch, c: usize, size: usize, seed: u64, n: (usize, usize, usize)) {
     let t0 = Instant::now();
-    let m = synthetic_model(arch, c, size, seed, (4, 8, 24)).unwrap();
+    let m = synthetic_model(arch, c, size, seed, n).unwrap();
     let t1 = t0.elapsed();
-    let (blob, layers) =
-        quantize_model(&m.model, &m.calib, Method::Percentile(99.99), "synthetic").unwrap();
+    let (blob, layers) = quantize_model(&m.model, &m.calib, Method::Percentile(99.99), "synthetic").unwrap();
     let t2 = t0.elapsed();
     let cmp = compare_int8(&m.model, &blob, &m.eval).unwrap();
     let t3 = t0.elapsed();
-    eprintln!("{arch} C={c} {size}: model {t1:?} quantize {t2:?} compare {t3:?}");
     let g = m.model.graph();
-    for l in &layers {
-        eprintln!(
-            "  {:<12} calib {:7.2} eval {:7.2} scale {:.5} zp {}",
-            l.label,
-            l.sqnr_db,
-            cmp.db(l.node + 1),
-            l.scale,
-            l.zero_point
-        );
-    }
-    for h in Head::ALL {
-        let t = g.outputs()[h as usize];
-        eprintln!("  head {h:?} {:.2}", cmp.db(t));
-    }
-    eprintln!(
-        "  images {} float_found {} agree {} agree_found {} float_correct {} int8_correct {}",
-        cmp.images,
-        cmp.float_found,
-        cmp.agree,
-        cmp.agree_found,
-        cmp.float_correct,
-        cmp.int8_correct
-    );
-    // pos stats
-    let out = m.model.forward(&m.eval[0].input).unwrap();
-    let mut v = out.pos.data.clone();
-    v.sort_by(f32::total_cmp);
-    let n = v.len();
-    eprintln!(
-        "  pos pct 1/50/99/max {:.3} {:.3} {:.3} {:.3}",
-        v[n / 100],
-        v[n / 2],
-        v[n * 99 / 100],
-        v[n - 1]
-    );
-    let mut v = out.width.data.clone();
-    v.sort_by(f32::total_cmp);
-    eprintln!(
-        "  width pct 1/50/99 {:.3} {:.3} {:.3}",
-        v[n / 100],
-        v[n / 2],
-        v[n * 99 / 100]
-    );
+    let minc = layers.iter().map(|l| l.sqnr_db).fold(f64::INFINITY, f64::min);
+    let mine = layers.iter().map(|l| cmp.db(l.node + 1)).fold(f64::INFINITY, f64::min);
+    let (wl, we) = layers.iter().map(|l| (l.label.clone(), cmp.db(l.node+1))).min_by(|a, b| a.1.total_cmp(&b.1)).unwrap();
+    let heads: Vec<String> = Head::ALL.iter().map(|&h| format!("{:.1}", cmp.db(g.outputs()[h as usize]))).collect();
+    eprintln!("{arch} C={c} {size} seed {seed} {n:?}: t {:.1}/{:.1}/{:.1}s | min layer calib {minc:.2} eval {mine:.2} ({wl} {we:.2}) | heads {heads:?} | agree {}/{} found {}/{} corr f{} q{}",
+        t1.as_secs_f64(), t2.as_secs_f64(), t3.as_secs_f64(), cmp.agree, cmp.images, cmp.agree_found, cmp.float_found, cmp.float_correct, cmp.int8_correct);
 }
 
 #[test]
 fn explore() {
-    for (arch, size) in [
-        (Arch::EcaGraspNet, 64),
-        (Arch::GrConvNet3, 64),
-        (Arch::EcaGraspNet, 96),
-        (Arch::GrConvNet3, 96),
-    ] {
-        run(arch, 8, size, 1);
+    for seed in [1, 2, 3] {
+        for (arch, size) in [(Arch::EcaGraspNet, 64), (Arch::GrConvNet3, 64), (Arch::EcaGraspNet, 96), (Arch::GrConvNet3, 96)] {
+            run(arch, 8, size, seed, (4, 32, 32));
+        }
     }
 }

@@ -713,7 +713,7 @@ fn validate_record(
     let want_lens = expected_section_lens(node);
     for (j, &want_len) in want_lens.iter().enumerate().take(n_sections) {
         let (off, len) = section_entry(bytes, rec, j);
-        if off as usize % SECTION_ALIGN != 0 {
+        if !(off as usize).is_multiple_of(SECTION_ALIGN) {
             return Err(BlobError::SectionMisaligned {
                 node: i,
                 section: j,

@@ -683,7 +683,7 @@ impl EcaParams<'_> {
         output_len: usize,
     ) -> Result<(), KernelError> {
         let k = self.weights.len();
-        if k % 2 == 0 || k > ECA_MAX_K {
+        if k.is_multiple_of(2) || k > ECA_MAX_K {
             return Err(KernelError::EcaKernel { found: k });
         }
         check_len(Buffer::Table, self.table.len(), ECA_TABLE_LEN)?;
@@ -788,7 +788,7 @@ impl EcaQuant {
         weights: &[f32],
     ) -> Result<EcaQuant, KernelError> {
         let k = weights.len();
-        if k % 2 == 0 || k > ECA_MAX_K {
+        if k.is_multiple_of(2) || k > ECA_MAX_K {
             return Err(KernelError::EcaKernel { found: k });
         }
         check_zero_point(input.zero_point)?;

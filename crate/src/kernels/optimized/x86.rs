@@ -40,7 +40,12 @@
 #![allow(unsafe_code)]
 
 use core::arch::x86_64::{
-    __m512i, _mm512_dpbusd_epi32, _mm512_loadu_si512, _mm512_set1_epi32, _mm512_storeu_si512,
+    __m512i, _mm512_add_epi32, _mm512_add_epi64, _mm512_and_si512, _mm512_cmpeq_epi32_mask,
+    _mm512_cmpgt_epi32_mask, _mm512_cmplt_epi32_mask, _mm512_cvtepi32_epi8, _mm512_dpbusd_epi32,
+    _mm512_loadu_si512, _mm512_mask_add_epi32, _mm512_mask_blend_epi32, _mm512_mask_mov_epi32,
+    _mm512_max_epi32, _mm512_min_epi32, _mm512_mul_epi32, _mm512_set1_epi32, _mm512_set1_epi64,
+    _mm512_slli_epi64, _mm512_sllv_epi32, _mm512_srai_epi32, _mm512_srai_epi64, _mm512_srav_epi32,
+    _mm512_srli_epi64, _mm512_sub_epi32, _mm_storeu_si128,
 };
 
 use super::conv::{axes, Axis};
@@ -95,6 +100,10 @@ struct Prepared<'a> {
     ocp: usize,
     /// Rescale per output channel.
     rescale: Vec<Rescale>,
+    /// Per (padded) output channel: Q31 multiplier, left shift, right shift.
+    mult: Vec<i32>,
+    left: Vec<i32>,
+    right: Vec<i32>,
 }
 
 /// Input coordinates an axis reads: `(lo, hi)` over all outputs with taps (`lo..hi`).
@@ -187,6 +196,27 @@ fn prepare<'a>(p: &'a ConvParams<'a>, input: &[i8]) -> Prepared<'a> {
         bias,
         ocp,
         rescale: (0..oc).map(|o| p.rescale(o)).collect(),
+        mult: (0..ocp)
+            .map(|o| if o < oc { p.rescale(o).multiplier } else { 0 })
+            .collect(),
+        left: (0..ocp)
+            .map(|o| {
+                if o < oc {
+                    p.rescale(o).shift.clamp(0, 31)
+                } else {
+                    0
+                }
+            })
+            .collect(),
+        right: (0..ocp)
+            .map(|o| {
+                if o < oc {
+                    (-p.rescale(o).shift).clamp(0, 31)
+                } else {
+                    0
+                }
+            })
+            .collect(),
     }
 }
 
@@ -197,7 +227,10 @@ pub(super) fn conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], parallel
     if row_len == 0 {
         return;
     }
-    assert!(available(), "AVX-512 VNNI kernel called on a CPU without it");
+    assert!(
+        available(),
+        "AVX-512 VNNI kernel called on a CPU without it"
+    );
     let pr = prepare(p, input);
     let run = |(oy, row): (usize, &mut [i8])| {
         // SAFETY: `available()` was checked above, so the CPU supports the target features
@@ -221,7 +254,6 @@ unsafe fn conv_row(pr: &Prepared<'_>, oy: usize, row: &mut [i8]) {
     let ry = pr.ay.reach(oy);
     let npx = pr.ax.phases();
     let nb = pr.ocp / LANES;
-    let mut acc = [[[0i32; LANES]; VECTORS]; PIXELS];
     for fx in 0..npx {
         let phase = &pr.phases[ry.phase * npx + fx];
         let bias = &pr.bias[(ry.phase * npx + fx) * pr.ocp..][..pr.ocp];
@@ -267,27 +299,27 @@ unsafe fn conv_row(pr: &Prepared<'_>, oy: usize, row: &mut [i8]) {
                     jy: phase.jy,
                     l,
                     block: phase.block,
+                    out_step: ostep * oc,
+                    lanes: oc - b * LANES,
+                };
+                let out = &mut row[(ox0 + m * ostep) * oc + b * LANES..];
+                let o0 = b * LANES;
+                let rq = Requant {
+                    mult: &pr.mult[o0..],
+                    left: &pr.left[o0..],
+                    right: &pr.right[o0..],
+                    stage: pr.p.output,
                 };
                 macro_rules! go {
                     ($($n:literal)*) => {
                         match (np, nv) {
-                            $(($n, 2) => tile::<$n, 2>(&t, x, w, bias, &mut acc),
-                              ($n, _) => tile::<$n, 1>(&t, x, w, bias, &mut acc),)*
+                            $(($n, 2) => tile::<$n, 2>(&t, x, w, bias, &rq, out),
+                              ($n, _) => tile::<$n, 1>(&t, x, w, bias, &rq, out),)*
                             _ => unreachable!(),
                         }
                     };
                 }
                 go!(1 2 3 4 5 6 7 8);
-                for (i, acc) in acc[..np].iter().enumerate() {
-                    let ox = ox0 + (m + i) * ostep;
-                    let o0 = b * LANES;
-                    let o1 = oc.min(o0 + nv * LANES);
-                    let out = &mut row[ox * oc + o0..ox * oc + o1];
-                    for (j, out) in out.iter_mut().enumerate() {
-                        let a = acc[j / LANES][j % LANES];
-                        *out = pr.p.output.requantize(a, pr.rescale[o0 + j]);
-                    }
-                }
                 m += np;
             }
             b += nv;
@@ -307,6 +339,19 @@ struct Tile {
     l: usize,
     /// Bytes of packed weights per 16 output channels.
     block: usize,
+    /// Output elements between consecutive pixels.
+    out_step: usize,
+    /// Output channels from the tile's first one to the last of the layer.
+    lanes: usize,
+}
+
+/// The output stage of 16 channels: rescale parameters (from the tile's first channel) and
+/// the clamp.
+struct Requant<'a> {
+    mult: &'a [i32],
+    left: &'a [i32],
+    right: &'a [i32],
+    stage: crate::kernels::OutputStage,
 }
 
 /// `acc[i][v][lane] = bias + sum u * w` for pixel `i` (window at `x[i * xs..]`) and output
@@ -318,12 +363,15 @@ unsafe fn tile<const P: usize, const NV: usize>(
     x: &[u8],
     w: &[i8],
     bias: &[i32],
-    acc_out: &mut [[[i32; LANES]; VECTORS]; PIXELS],
+    rq: &Requant<'_>,
+    out: &mut [i8],
 ) {
     // Every read below is at most these offsets (exclusive).
     let x_end = (P - 1) * t.xs + (t.jy - 1) * t.rs + t.l * 4;
     let w_end = (NV - 1) * t.block + t.jy * t.l * 4 * LANES;
     assert!(x.len() >= x_end && w.len() >= w_end && bias.len() >= NV * LANES);
+    assert!(rq.mult.len() >= NV * LANES && rq.left.len() >= NV * LANES);
+    assert!(rq.right.len() >= NV * LANES);
     assert!(P <= PIXELS && NV <= VECTORS);
     let (xp, wp) = (x.as_ptr(), w.as_ptr());
     // SAFETY: `bias` holds at least NV * 16 values (checked above); unaligned loads.
@@ -349,10 +397,84 @@ unsafe fn tile<const P: usize, const NV: usize>(
             }
         }
     }
-    for (dst, acc) in acc_out.iter_mut().zip(&acc) {
+    // SAFETY (all loads): each of the three slices holds at least NV * 16 values (checked).
+    let mult: [__m512i; NV] = core::array::from_fn(|v| unsafe {
+        _mm512_loadu_si512(rq.mult.as_ptr().add(v * LANES).cast())
+    });
+    let left: [__m512i; NV] = core::array::from_fn(|v| unsafe {
+        _mm512_loadu_si512(rq.left.as_ptr().add(v * LANES).cast())
+    });
+    let right: [__m512i; NV] = core::array::from_fn(|v| unsafe {
+        _mm512_loadu_si512(rq.right.as_ptr().add(v * LANES).cast())
+    });
+    for (i, acc) in acc.iter().enumerate() {
         for v in 0..NV {
-            // SAFETY: `dst[v]` is 16 int32 = 64 bytes; unaligned store.
-            unsafe { _mm512_storeu_si512(dst[v].as_mut_ptr().cast(), acc[v]) };
+            let q = requantize(acc[v], mult[v], left[v], right[v], rq.stage);
+            let mut bytes = [0i8; LANES];
+            // SAFETY: `bytes` is 16 bytes; unaligned store.
+            unsafe { _mm_storeu_si128(bytes.as_mut_ptr().cast(), q) };
+            let n = t.lanes.saturating_sub(v * LANES);
+            let o = i * t.out_step + v * LANES;
+            if n >= LANES {
+                out[o..o + LANES].copy_from_slice(&bytes);
+            } else {
+                out[o..o + n].copy_from_slice(&bytes[..n]);
+            }
         }
     }
+}
+
+/// [`OutputStage::requantize`](crate::kernels::OutputStage::requantize) of 16 accumulators
+/// (`left = clamp(shift, 0, 31)`, `right = clamp(-shift, 0, 31)`), lane for lane the same
+/// integer steps as [`crate::quant::multiply_by_quantized_multiplier`]; the int8 results in
+/// the low 16 bytes.
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn requantize(
+    acc: __m512i,
+    mult: __m512i,
+    left: __m512i,
+    right: __m512i,
+    stage: crate::kernels::OutputStage,
+) -> core::arch::x86_64::__m128i {
+    // x << left, wrapping
+    let x = _mm512_sllv_epi32(acc, left);
+    // SaturatingRoundingDoublingHighMul: trunc((ab + nudge) / 2^31) = (ab + 2^30) >> 31 for
+    // both signs of ab (the nudge is 2^30 for ab >= 0 and 1 - 2^30 for ab < 0, and truncating
+    // a negative value is flooring it after adding 2^31 - 1), except MIN * MIN -> MAX.
+    let half = _mm512_set1_epi64(1 << 30);
+    let even = _mm512_srai_epi64::<31>(_mm512_add_epi64(_mm512_mul_epi32(x, mult), half));
+    let odd = _mm512_mul_epi32(_mm512_srli_epi64::<32>(x), _mm512_srli_epi64::<32>(mult));
+    let odd = _mm512_srai_epi64::<31>(_mm512_add_epi64(odd, half));
+    let high = _mm512_mask_blend_epi32(0xAAAA, even, _mm512_slli_epi64::<32>(odd));
+    let min = _mm512_set1_epi32(i32::MIN);
+    let both_min = _mm512_cmpeq_epi32_mask(x, min) & _mm512_cmpeq_epi32_mask(mult, min);
+    let high = _mm512_mask_mov_epi32(high, both_min, _mm512_set1_epi32(i32::MAX));
+    // RoundingDivideByPOT(high, right)
+    let one = _mm512_set1_epi32(1);
+    let mask = _mm512_sub_epi32(_mm512_sllv_epi32(one, right), one);
+    let remainder = _mm512_and_si512(high, mask);
+    let negative = _mm512_cmplt_epi32_mask(high, _mm512_set1_epi32(0));
+    let threshold = _mm512_mask_add_epi32(
+        _mm512_srai_epi32::<1>(mask),
+        negative,
+        _mm512_srai_epi32::<1>(mask),
+        one,
+    );
+    let up = _mm512_cmpgt_epi32_mask(remainder, threshold);
+    let shifted = _mm512_srav_epi32(high, right);
+    let r = _mm512_mask_add_epi32(shifted, up, shifted, one);
+    // zero_point.saturating_add(r), then the clamp: |zero_point| <= 128 and the clamp is
+    // inside -128..=127, so clamping r to +-2^20 first gives the same result without overflow.
+    let bound = 1 << 20;
+    let r = _mm512_max_epi32(
+        _mm512_min_epi32(r, _mm512_set1_epi32(bound)),
+        _mm512_set1_epi32(-bound),
+    );
+    let v = _mm512_add_epi32(r, _mm512_set1_epi32(stage.zero_point));
+    let v = _mm512_max_epi32(
+        _mm512_min_epi32(v, _mm512_set1_epi32(stage.max)),
+        _mm512_set1_epi32(stage.min),
+    );
+    _mm512_cvtepi32_epi8(v)
 }
