@@ -478,3 +478,77 @@ fn requantize(
     );
     _mm512_cvtepi32_epi8(v)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::OutputStage;
+
+    /// The vector output stage against the scalar one on edge and pseudo-random accumulators,
+    /// multipliers (incl. negative and `i32::MIN`), every accepted shift and random stages.
+    #[test]
+    fn vector_requantize_matches_scalar() {
+        if !available() {
+            return;
+        }
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state as i32
+        };
+        let edges = [
+            i32::MIN,
+            i32::MIN + 1,
+            -1,
+            0,
+            1,
+            i32::MAX - 1,
+            i32::MAX,
+            1 << 30,
+        ];
+        let mut checked = 0usize;
+        for shift in crate::quant::SHIFT_MIN..=crate::quant::SHIFT_MAX {
+            for round in 0..64 {
+                let pick = |r: i32, i: usize| {
+                    if (round + i) % 3 == 0 {
+                        edges[(r as u32 as usize + i) % edges.len()]
+                    } else {
+                        r >> (r as u32 % 24)
+                    }
+                };
+                let acc: [i32; LANES] = core::array::from_fn(|i| pick(next(), i));
+                let mult: [i32; LANES] = core::array::from_fn(|i| pick(next(), i + 1));
+                let zp = next().rem_euclid(256) - 128;
+                let lo = next().rem_euclid(256) - 128;
+                let hi = lo + next().rem_euclid(128 - lo);
+                let stage = OutputStage {
+                    zero_point: zp,
+                    min: lo,
+                    max: hi,
+                };
+                let load = |a: &[i32; LANES]| {
+                    // SAFETY: `a` is 16 int32; unaligned load.
+                    unsafe { _mm512_loadu_si512(a.as_ptr().cast()) }
+                };
+                let (l, r) = ([shift.clamp(0, 31); LANES], [(-shift).clamp(0, 31); LANES]);
+                // SAFETY: `available()` returned true, so AVX-512F is present.
+                let q = unsafe { requantize(load(&acc), load(&mult), load(&l), load(&r), stage) };
+                let mut got = [0i8; LANES];
+                // SAFETY: `got` is 16 bytes; unaligned store.
+                unsafe { _mm_storeu_si128(got.as_mut_ptr().cast(), q) };
+                for j in 0..LANES {
+                    let want = stage.requantize(acc[j], Rescale::new(mult[j], shift));
+                    assert_eq!(
+                        got[j], want,
+                        "acc {} mult {} shift {shift}",
+                        acc[j], mult[j]
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 0);
+    }
+}
