@@ -10,6 +10,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::calibrate::Method;
+use crate::demo::{self, DemoConfig};
 use crate::detect::{self, DetectConfig};
 use crate::eval::{self, EvalConfig};
 use crate::inspect;
@@ -43,6 +44,9 @@ pub enum Command {
     Inspect(InspectArgs),
     /// Write generated Cornell-format scenes (r.png, d.tiff, cpos.txt, cneg.txt) to a folder.
     Synth(SynthArgs),
+    /// Quantize the shipped model on generated scenes, evaluate float and int8, print the
+    /// accuracy / memory / flash table and write the blob and a grasp overlay (no data needed).
+    Demo(DemoArgs),
 }
 
 /// Calibration range method.
@@ -164,6 +168,33 @@ pub struct SynthArgs {
     pub seed: u64,
 }
 
+/// Arguments of `quantize demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// PyTorch state_dict (.safetensors) [default: the shipped models/eca-graspnet-c16.safetensors].
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Generated scenes: the first half calibrate, the others are evaluated.
+    #[arg(long, default_value_t = 16)]
+    pub scenes: usize,
+    /// Seed of the generated scenes.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Real Cornell-format folder to evaluate as well [default: ../shared/cornell beside the
+    /// workspace, when it exists].
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Evaluate generated scenes only, even when ../shared/cornell exists.
+    #[arg(long)]
+    pub no_data: bool,
+    /// Output folder for model.egq, model.egq.report.json and overlay.png.
+    #[arg(long, default_value = "target/demo")]
+    pub out_dir: PathBuf,
+    /// Network input size (square crop), a multiple of 4.
+    #[arg(long, default_value_t = 224)]
+    pub size: usize,
+}
+
 impl MethodArg {
     /// The calibration method.
     pub fn method(self, percentile: f64) -> Result<Method> {
@@ -250,6 +281,12 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                 a.seed,
                 a.out.display()
             );
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Demo(a)) => {
+            let cfg = DemoConfig::from_args(a)?;
+            let report = demo::run(&cfg)?;
+            demo::print(&report, &cfg.weights);
             Ok(ExitCode::SUCCESS)
         }
         None => {

@@ -1,7 +1,7 @@
 //! `quantize eval`: the float reference (and, with a blob, the int8 runtime) over a
 //! Cornell-format folder, scored with the rectangle metric (top-1 grasp).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use eca_grasp::float_ref::{FloatModel, Outputs};
@@ -11,9 +11,9 @@ use eca_grasp::metric;
 use serde::Serialize;
 
 use crate::cli::EvalArgs;
-use crate::cornell;
+use crate::cornell::{self, Prepared};
 use crate::progress;
-use crate::quantize::Int8Engine;
+use crate::quantize::{Int8Engine, Int8Frame};
 use crate::weights::load_state_dict;
 
 /// Most grasps reported per image (the metric scores the first).
@@ -232,54 +232,88 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
         }
         None => None,
     };
-    let samples = cornell::discover(&cfg.data)?;
+    evaluate_dir(&model, engine.as_mut(), &cfg.data, cfg.size)
+}
+
+/// Evaluates every Cornell-format sample under `dir` (searched recursively) with the float
+/// reference and, when `engine` is given, the int8 runtime (which must be for `model`'s
+/// graph): the body of [`run`], shared with the `demo` command.
+pub fn evaluate_dir(
+    model: &FloatModel,
+    mut engine: Option<&mut Int8Engine<'_>>,
+    dir: &Path,
+    size: usize,
+) -> Result<EvalReport> {
+    let with_int8 = engine.is_some();
+    let samples = cornell::discover(dir)?;
     let channels = model.graph().spec().in_channels;
     let pb = progress::bar(samples.len() as u64, "eval");
     let mut images = Vec::with_capacity(samples.len());
     for s in &samples {
-        let prep = cornell::load_input(s, channels, cfg.size)?;
-        let out = model
-            .forward(&prep.input)
-            .with_context(|| format!("float forward on {}", s.stem))?;
-        let grasps = decode_float(&out).with_context(|| format!("decoding {}", s.stem))?;
-        let (int8, agree) = match engine.as_mut() {
-            Some(e) => {
-                let f = e
-                    .run(&prep.input, |_, _| {})
-                    .with_context(|| format!("int8 run on {}", s.stem))?;
-                (
-                    Some(outcome(&f.grasps, &prep.gt)),
-                    Some(top1_agree(&grasps, &f.grasps)),
-                )
-            }
-            None => (None, None),
-        };
-        images.push(ImageReport {
-            stem: s.stem.clone(),
-            float: outcome(&grasps, &prep.gt),
-            int8,
-            agree,
-        });
+        let prep = cornell::load_input(s, channels, size)?;
+        images.push(evaluate_one(model, engine.as_deref_mut(), &s.stem, &prep)?.0);
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let int8 = engine.is_some().then(|| {
+    Ok(summarize(images, with_int8))
+}
+
+/// Evaluates one pre-processed input: the float reference's top-1 outcome and, with
+/// `engine`, the int8 runtime's outcome and the two engines' agreement ([`top1_agree`]).
+/// Also returns the int8 frame (output maps and grasps) for pictures. `stem` names the
+/// sample in errors and in the report.
+pub fn evaluate_one(
+    model: &FloatModel,
+    engine: Option<&mut Int8Engine<'_>>,
+    stem: &str,
+    prep: &Prepared,
+) -> Result<(ImageReport, Option<Int8Frame>)> {
+    let out = model
+        .forward(&prep.input)
+        .with_context(|| format!("float forward on {stem}"))?;
+    let grasps = decode_float(&out).with_context(|| format!("decoding {stem}"))?;
+    let (int8, agree, frame) = match engine {
+        Some(e) => {
+            let f = e
+                .run(&prep.input, |_, _| {})
+                .with_context(|| format!("int8 run on {stem}"))?;
+            (
+                Some(outcome(&f.grasps, &prep.gt)),
+                Some(top1_agree(&grasps, &f.grasps)),
+                Some(f),
+            )
+        }
+        None => (None, None, None),
+    };
+    let report = ImageReport {
+        stem: stem.to_string(),
+        float: outcome(&grasps, &prep.gt),
+        int8,
+        agree,
+    };
+    Ok((report, frame))
+}
+
+/// The accuracy summaries of per-image results; `with_int8` when an int8 engine ran (its
+/// summary and the agreement are then present, also for an empty list).
+pub fn summarize(images: Vec<ImageReport>, with_int8: bool) -> EvalReport {
+    let int8 = with_int8.then(|| {
         Summary::of(
             images
                 .iter()
                 .filter_map(|i| i.int8.as_ref().map(|o| o.success)),
         )
     });
-    let agreement = engine.is_some().then(|| {
+    let agreement = with_int8.then(|| {
         let n = images.iter().filter(|i| i.agree == Some(true)).count();
         n as f64 / images.len().max(1) as f64
     });
-    Ok(EvalReport {
+    EvalReport {
         float: Summary::of(images.iter().map(|i| i.float.success)),
         int8,
         agreement,
         images,
-    })
+    }
 }
 
 /// Prints the summary table.

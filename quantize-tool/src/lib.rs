@@ -6,6 +6,7 @@
 pub mod calibrate;
 pub mod cli;
 pub mod cornell;
+pub mod demo;
 pub mod detect;
 pub mod eval;
 pub mod fsutil;

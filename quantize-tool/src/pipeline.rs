@@ -195,6 +195,26 @@ pub fn quantize_model(
 /// Runs the quantize command.
 pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
+    let (blob, report) = quantize_loaded(cfg, &model)?;
+    let report_path = report_path(&cfg.out);
+    let json = serde_json::to_string_pretty(&report)?;
+    // Everything is computed; write the pair so that a failure leaves neither file.
+    fsutil::write_atomic(&cfg.out, &blob)?;
+    if let Err(e) = fsutil::write_atomic(&report_path, json.as_bytes()) {
+        let _ = std::fs::remove_file(&cfg.out);
+        return Err(e);
+    }
+    Ok(report)
+}
+
+/// The quantize command's work on an already-loaded `model` (the one `cfg.weights` gives):
+/// loads the calibration inputs of `cfg.calib`, quantizes with `cfg.method` and returns the
+/// blob and its report (`out` = `cfg.out`). Nothing is written; [`run`] writes the pair, the
+/// `demo` command writes it together with its other files.
+pub fn quantize_loaded(
+    cfg: &QuantizeConfig,
+    model: &FloatModel,
+) -> Result<(Vec<u8>, QuantizeReport)> {
     let graph = *model.graph();
     let spec = graph.spec();
     let inputs = match &cfg.calib {
@@ -216,7 +236,7 @@ pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
         inputs.len(),
         cfg.method
     );
-    let (blob, layers) = quantize_model(&model, &inputs, cfg.method, &metadata)?;
+    let (blob, layers) = quantize_model(model, &inputs, cfg.method, &metadata)?;
     let report = QuantizeReport {
         weights: cfg.weights.display().to_string(),
         spec: format!(
@@ -232,15 +252,7 @@ pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
         macs: graph.macs(),
         out: cfg.out.display().to_string(),
     };
-    let report_path = report_path(&cfg.out);
-    let json = serde_json::to_string_pretty(&report)?;
-    // Everything is computed; write the pair so that a failure leaves neither file.
-    fsutil::write_atomic(&cfg.out, &blob)?;
-    if let Err(e) = fsutil::write_atomic(&report_path, json.as_bytes()) {
-        let _ = std::fs::remove_file(&cfg.out);
-        return Err(e);
-    }
-    Ok(report)
+    Ok((blob, report))
 }
 
 /// `<out>.report.json`.
