@@ -252,6 +252,10 @@ fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), Kerne
     check_add(p, a.len(), b.len(), output.len())?;
     let (ta, tb) = add_tables(p);
     let run = |a: &[i8], b: &[i8], out: &mut [i8]| {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if x86::available() {
+            return x86::add(p, a, b, out);
+        }
         for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
             *o = p.finish(ta[x as u8 as usize], tb[y as u8 as usize]);
         }
@@ -274,6 +278,10 @@ fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError
     check_add(p, a.len(), b.len(), a.len())?;
     let (ta, tb) = add_tables(p);
     let run = |a: &mut [i8], b: &[i8]| {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if x86::available() {
+            return x86::add_in_place(p, a, b);
+        }
         for (x, &y) in a.iter_mut().zip(b) {
             *x = p.finish(ta[*x as u8 as usize], tb[y as u8 as usize]);
         }

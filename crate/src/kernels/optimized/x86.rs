@@ -48,8 +48,10 @@ use core::arch::x86_64::{
     _mm512_srli_epi64, _mm512_sub_epi32, _mm_storeu_si128,
 };
 
+use core::arch::x86_64::{_mm512_cvtepi8_epi32, _mm_loadu_si128};
+
 use super::conv::{axes, Axis};
-use crate::kernels::ConvParams;
+use crate::kernels::{AddParams, ConvParams};
 use crate::quant::Rescale;
 
 /// Output channels per zmm register.
@@ -157,7 +159,7 @@ fn prepare<'a>(p: &'a ConvParams<'a>, input: &[i8]) -> Prepared<'a> {
             let w_off = w.len();
             w.resize(w_off + nb * block, 0i8);
             let bias = &mut bias[(fy * npx + fx) * ocp..][..ocp];
-            for o in 0..oc {
+            for (o, bias) in bias.iter_mut().enumerate().take(oc) {
                 let (b, lane) = (o / LANES, o % LANES);
                 let mut sum = 0i32;
                 for ty in 0..jy {
@@ -172,7 +174,7 @@ fn prepare<'a>(p: &'a ConvParams<'a>, input: &[i8]) -> Prepared<'a> {
                         }
                     }
                 }
-                bias[o] = p.bias.get(o).wrapping_sub((zp + 128).wrapping_mul(sum));
+                *bias = p.bias.get(o).wrapping_sub((zp + 128).wrapping_mul(sum));
             }
             phases.push(Phase {
                 jy,
@@ -437,6 +439,22 @@ fn requantize(
     right: __m512i,
     stage: crate::kernels::OutputStage,
 ) -> core::arch::x86_64::__m128i {
+    clamp_stage(
+        multiply_by_quantized_multiplier(acc, mult, left, right),
+        stage,
+    )
+}
+
+/// [`crate::quant::multiply_by_quantized_multiplier`] of 16 lanes (`left = clamp(shift, 0,
+/// 31)`, `right = clamp(-shift, 0, 31)`), the same integer steps lane for lane.
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn multiply_by_quantized_multiplier(
+    acc: __m512i,
+    mult: __m512i,
+    left: __m512i,
+    right: __m512i,
+) -> __m512i {
     // x << left, wrapping
     let x = _mm512_sllv_epi32(acc, left);
     // SaturatingRoundingDoublingHighMul: trunc((ab + nudge) / 2^31) = (ab + 2^30) >> 31 for
@@ -463,7 +481,13 @@ fn requantize(
     );
     let up = _mm512_cmpgt_epi32_mask(remainder, threshold);
     let shifted = _mm512_srav_epi32(high, right);
-    let r = _mm512_mask_add_epi32(shifted, up, shifted, one);
+    _mm512_mask_add_epi32(shifted, up, shifted, one)
+}
+
+/// `clamp(zero_point.saturating_add(r), min, max)` of 16 lanes, as int8 in the low 16 bytes.
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn clamp_stage(r: __m512i, stage: crate::kernels::OutputStage) -> core::arch::x86_64::__m128i {
     // zero_point.saturating_add(r), then the clamp: |zero_point| <= 128 and the clamp is
     // inside -128..=127, so clamping r to +-2^20 first gives the same result without overflow.
     let bound = 1 << 20;
@@ -477,6 +501,72 @@ fn requantize(
         _mm512_set1_epi32(stage.min),
     );
     _mm512_cvtepi32_epi8(v)
+}
+
+/// The element-wise addition ([`AddParams`], validated) `out[i] = a[i] + b[i]`, 16 elements
+/// per step; the caller checked [`available`].
+pub(super) fn add(p: &AddParams, a: &[i8], b: &[i8], out: &mut [i8]) {
+    assert!(available(), "AVX-512 kernel called on a CPU without it");
+    let n = out.len().min(a.len()).min(b.len());
+    let mut i = 0;
+    while i + LANES <= n {
+        let (x, y) = (&a[i..i + LANES], &b[i..i + LANES]);
+        // SAFETY: `available()` was checked above; both slices hold 16 values.
+        let z = unsafe { add16(p, x, y) };
+        out[i..i + LANES].copy_from_slice(&z);
+        i += LANES;
+    }
+    for j in i..n {
+        out[j] = p.finish(p.term_a(a[j]), p.term_b(b[j]));
+    }
+}
+
+/// [`add`] in place (`a = a + b`).
+pub(super) fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) {
+    assert!(available(), "AVX-512 kernel called on a CPU without it");
+    let n = a.len().min(b.len());
+    let mut i = 0;
+    while i + LANES <= n {
+        // SAFETY: `available()` was checked above; both slices hold 16 values.
+        let z = unsafe { add16(p, &a[i..i + LANES], &b[i..i + LANES]) };
+        a[i..i + LANES].copy_from_slice(&z);
+        i += LANES;
+    }
+    for j in i..n {
+        a[j] = p.finish(p.term_a(a[j]), p.term_b(b[j]));
+    }
+}
+
+/// 16 outputs of the addition from 16 values of each input.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn add16(p: &AddParams, a: &[i8], b: &[i8]) -> [i8; LANES] {
+    assert!(a.len() >= LANES && b.len() >= LANES);
+    let term = |x: &[i8], zp: i32, r: Rescale| {
+        // SAFETY: `x` holds at least 16 bytes (checked above); unaligned load.
+        let q = _mm512_cvtepi8_epi32(unsafe { _mm_loadu_si128(x.as_ptr().cast()) });
+        let d = _mm512_sub_epi32(q, _mm512_set1_epi32(zp));
+        let d = _mm512_sllv_epi32(d, _mm512_set1_epi32(p.left_shift));
+        multiply_by_quantized_multiplier(
+            d,
+            _mm512_set1_epi32(r.multiplier),
+            _mm512_set1_epi32(r.shift.clamp(0, 31)),
+            _mm512_set1_epi32((-r.shift).clamp(0, 31)),
+        )
+    };
+    let sum = _mm512_add_epi32(term(a, p.a_zero_point, p.a), term(b, p.b_zero_point, p.b));
+    let r = p.rescale;
+    let q = requantize(
+        sum,
+        _mm512_set1_epi32(r.multiplier),
+        _mm512_set1_epi32(r.shift.clamp(0, 31)),
+        _mm512_set1_epi32((-r.shift).clamp(0, 31)),
+        p.output,
+    );
+    let mut out = [0i8; LANES];
+    // SAFETY: `out` is 16 bytes; unaligned store.
+    unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), q) };
+    out
 }
 
 #[cfg(test)]
@@ -511,15 +601,12 @@ mod tests {
         let mut checked = 0usize;
         for shift in crate::quant::SHIFT_MIN..=crate::quant::SHIFT_MAX {
             for round in 0..64 {
-                let pick = |r: i32, i: usize| {
-                    if (round + i) % 3 == 0 {
-                        edges[(r as u32 as usize + i) % edges.len()]
-                    } else {
-                        r >> (r as u32 % 24)
-                    }
+                let pick = |r: i32, i: usize| match (round + i) % 3 {
+                    0 => edges[(r as u32 as usize + i) % edges.len()],
+                    _ => r >> (r as u32 % 24),
                 };
                 let acc: [i32; LANES] = core::array::from_fn(|i| pick(next(), i));
-                let mult: [i32; LANES] = core::array::from_fn(|i| pick(next(), i + 1));
+                let mult: [i32; LANES] = core::array::from_fn(|i| pick(next(), i));
                 let zp = next().rem_euclid(256) - 128;
                 let lo = next().rem_euclid(256) - 128;
                 let hi = lo + next().rem_euclid(128 - lo);
