@@ -15,8 +15,8 @@ pub mod arena;
 pub mod blob;
 #[cfg(feature = "std")]
 pub mod float_ref;
-pub mod grasp;
 pub mod graph;
+pub mod grasp;
 pub mod kernels;
 pub mod metric;
 pub mod plan;
