@@ -7,6 +7,11 @@
 //! assert_eq!(g.output_shape().h, 224);
 //! # Ok::<(), eca_grasp::graph::SpecError>(())
 //! ```
+//!
+//! Unsafe code is denied crate-wide. The one exception is `kernels::optimized::x86` (host
+//! only: feature `std` on x86_64), whose AVX-512 VNNI intrinsics are called after run-time
+//! feature detection; every `unsafe` block there carries a `// SAFETY:` note. The `no_std`
+//! build for Cortex-M contains no unsafe code of this crate.
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 #![deny(missing_docs)]
 #![deny(unsafe_code)]
