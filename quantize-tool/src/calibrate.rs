@@ -39,6 +39,10 @@ impl fmt::Display for Method {
     }
 }
 
+/// The `quantize` command's default method (`--method mse`): on the published GR-ConvNet it
+/// gives the highest SQNR in nearly every layer and int8 41/50 (percentile 99.99: 39/50).
+pub const DEFAULT_METHOD: Method = Method::Mse;
+
 /// Values kept per tensor per input for the percentile / MSE methods.
 const SAMPLES_PER_INPUT: usize = 16_384;
 

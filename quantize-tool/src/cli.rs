@@ -315,4 +315,11 @@ mod tests {
         let e = anyhow::anyhow!("inner").context("outer");
         assert_eq!(error_line(&e), "outer: inner");
     }
+
+    #[test]
+    fn default_method_is_the_documented_one() {
+        let cli = Cli::try_parse_from(["quantize", "--weights", "w"]).unwrap();
+        let m = cli.quantize.method.method(cli.quantize.percentile).unwrap();
+        assert_eq!(m, crate::calibrate::DEFAULT_METHOD);
+    }
 }

@@ -11,10 +11,11 @@
 //! colour, pose and height (1 to 8 cm above the table; capsules have a rounded top), each
 //! casting a soft shadow in the RGB image.
 //!
-//! Ground truth: for each object, 3 to 6 antipodal rectangles across its narrow side at
-//! positions along its long axis (an L-shape gets rectangles across each arm), the opening a
-//! few pixels wider than the object there, the jaw a third to a half of the opening, the angle
-//! jittered by up to 8 degrees. Corners are written in the Cornell order: corners 0 and 1 span
+//! Ground truth: for each object, 2 to 5 antipodal rectangles across its narrow side at
+//! positions along its long axis (an L-shape gets rectangles across each arm), the opening 6 to
+//! 20 pixels wider than the object there, the jaw 0.45 to 0.95 of the opening (12 to 42 px),
+//! the angle jittered by up to 8 degrees: the sizes of the Cornell annotations (openings 18 to
+//! 82 px and jaws 15 to 42 px for 90 % of them, jaw / opening 0.7 at the median). Corners are written in the Cornell order: corners 0 and 1 span
 //! the opening (the first gripper-plate edge), corners 1 and 2 the jaw. Negatives (`cneg.txt`)
 //! are rectangles along the long axis at the centre, which no parallel gripper could close on.
 //!
@@ -61,7 +62,9 @@ enum Kind {
     Capsule,
     /// An L: the main arm along the long axis, a second arm of length `arm2` along the narrow
     /// axis at one end.
-    LShape { arm2: f64 },
+    LShape {
+        arm2: f64,
+    },
 }
 
 /// One object on the table.
@@ -232,7 +235,7 @@ impl Noise {
 /// axis.
 fn grasps(obj: &Object, d: &mut Draw) -> (Vec<RectPoints>, Vec<RectPoints>) {
     let mut pos = Vec::new();
-    let margin = d.range(3.0, 8.0);
+    let margin = d.range(3.0, 10.0);
     // (centre of the arm's graspable part along v, its half length, second arm of an L)
     let mut arms: Vec<(f64, f64, bool)> = vec![(0.0, obj.long / 2.0, false)];
     if let Kind::LShape { arm2 } = obj.kind {
@@ -241,10 +244,9 @@ fn grasps(obj: &Object, d: &mut Draw) -> (Vec<RectPoints>, Vec<RectPoints>) {
         arms.push((0.0, (arm2 - obj.narrow) / 2.0, true));
     }
     for &(offset, half, second) in &arms {
-        let n = 3 + d.below(4);
+        let n = 2 + d.below(4);
         for _ in 0..n {
-            // Keep clear of the arm's ends by a jaw's half-width.
-            let jaw0 = d.range(0.33, 0.5);
+            let jaw0 = d.range(0.45, 0.95);
             let reach = (half * 0.7).max(1.0);
             let t = d.range(-reach, reach);
             let (c, o, j, extent) = if second {
@@ -257,7 +259,7 @@ fn grasps(obj: &Object, d: &mut Draw) -> (Vec<RectPoints>, Vec<RectPoints>) {
                 (obj.at(a, 0.0), obj.u, obj.v, obj.narrow_extent(a))
             };
             let len = (extent + 2.0 * margin).min(140.0);
-            let jaw = (jaw0 * len).clamp(8.0, 30.0);
+            let jaw = (jaw0 * len).clamp(12.0, 42.0);
             let jitter = d.range(-8.0, 8.0).to_radians();
             pos.push(rect(c, rotate(o, jitter), rotate(j, jitter), len, jaw));
         }
@@ -267,7 +269,7 @@ fn grasps(obj: &Object, d: &mut Draw) -> (Vec<RectPoints>, Vec<RectPoints>) {
         obj.v,
         obj.u,
         obj.long + 2.0 * margin,
-        (0.4 * obj.narrow).clamp(8.0, 30.0),
+        (0.7 * obj.narrow).clamp(12.0, 42.0),
     )];
     (pos, neg)
 }
@@ -302,7 +304,11 @@ fn random_object(d: &mut Draw, center: [f64; 2], max_long: f64, max_narrow: f64)
         [g + d.range(-10.0, 10.0), g, g + d.range(-10.0, 10.0)]
     } else {
         // saturated: one strong channel, the others anywhere
-        let mut c = [d.range(0.0, 200.0), d.range(0.0, 200.0), d.range(0.0, 200.0)];
+        let mut c = [
+            d.range(0.0, 200.0),
+            d.range(0.0, 200.0),
+            d.range(0.0, 200.0),
+        ];
         c[d.below(3)] = d.range(150.0, 255.0);
         c
     };
@@ -530,8 +536,14 @@ pub fn write_dataset(dir: &Path, count: usize, seed: u64) -> Result<Vec<PathBuf>
         let files = [
             (format!("{stem}r.png"), png(&scene.rgb)?),
             (format!("{stem}d.tiff"), depth_tiff(&scene.depth)),
-            (format!("{stem}cpos.txt"), rects_text(&scene.rects).into_bytes()),
-            (format!("{stem}cneg.txt"), rects_text(&negatives).into_bytes()),
+            (
+                format!("{stem}cpos.txt"),
+                rects_text(&scene.rects).into_bytes(),
+            ),
+            (
+                format!("{stem}cneg.txt"),
+                rects_text(&negatives).into_bytes(),
+            ),
         ];
         for (name, bytes) in files {
             let path = dir.join(name);
@@ -709,8 +721,12 @@ mod tests {
             assert_eq!((s.rgb.width, s.rgb.height), (WIDTH, HEIGHT));
             assert_eq!(s.rgb.data.len(), WIDTH * HEIGHT * 3);
             assert_eq!(s.depth.data.len(), WIDTH * HEIGHT);
-            assert!(s.depth.data.iter().all(|v| v.is_finite() && *v > 0.5 && *v < 2.5));
-            assert!(s.rects.len() >= 3, "scene {k}: {} rects", s.rects.len());
+            assert!(s
+                .depth
+                .data
+                .iter()
+                .all(|v| v.is_finite() && *v > 0.5 && *v < 2.5));
+            assert!(s.rects.len() >= 2, "scene {k}: {} rects", s.rects.len());
             for r in &s.rects {
                 let gr = GraspRect {
                     points: r.map(|p| [p[0] as f32, p[1] as f32]),
@@ -722,7 +738,7 @@ mod tests {
                 }
                 let g = gr.as_grasp();
                 assert!(g.length > 10.0 && g.length <= 150.0, "scene {k}: {g:?}");
-                assert!(g.width >= 7.0 && g.width <= 31.0, "scene {k}: {g:?}");
+                assert!(g.width >= 11.0 && g.width <= 43.0, "scene {k}: {g:?}");
                 // The grasp centre lies on an object: closer than the table around it.
                 let (row, col) = (g.row as usize, g.col as usize);
                 let at = |r: usize, c: usize| s.depth.data[r * WIDTH + c];
@@ -789,30 +805,59 @@ mod tests {
         assert!(e.to_string().contains("xcpos.txt"), "{e}");
         assert!(cornell::prepare(&names, None, Some(&s.depth), &s.rects, 1, 64).is_ok());
     }
-}
-#[cfg(test)]
-mod dump_tmp {
+
     #[test]
-    #[ignore]
-    fn dump() {
-        super::write_dataset(std::path::Path::new("/tmp/synth_dump"), 12, 3).unwrap();
-    }
-}
-#[cfg(test)]
-mod timing_tmp {
-    #[test]
-    #[ignore]
-    fn timing() {
-        let t = std::time::Instant::now();
-        let s = super::scenes(8, 1);
-        eprintln!("8 scenes {:?}", t.elapsed());
-        let t = std::time::Instant::now();
-        let i = super::scene_inputs(&s, 4, 64).unwrap();
-        eprintln!("inputs {:?}", t.elapsed());
-        let g = eca_grasp::graph::Graph::new(eca_grasp::graph::NetSpec::new(eca_grasp::graph::Arch::EcaGraspNet, 4, 8, 64, 64)).unwrap();
-        let mut sd = eca_grasp::float_ref::StateDict::random(&g, 1);
-        let t = std::time::Instant::now();
-        super::calibrate_batchnorm(&g, &mut sd, &i[..4]).unwrap();
-        eprintln!("bn {:?}", t.elapsed());
+    fn batchnorm_statistics_come_from_the_inputs() {
+        use eca_grasp::graph::{Arch, NetSpec};
+        let g = Graph::new(NetSpec::new(Arch::GrConvNet3, 4, 4, 32, 32)).unwrap();
+        let mut sd = StateDict::random(&g, 3);
+        let inputs = scene_inputs(&scenes(2, 9), 4, 32).unwrap();
+        calibrate_batchnorm(&g, &mut sd, &inputs).unwrap();
+        set_head_range(&g, &mut sd, &inputs, Head::Width, 0.3, 0.1).unwrap();
+        let model = FloatModel::new(g, &sd).unwrap();
+        // res1.bn2 has no ReLU: its output is what BatchNorm made of the measured statistics,
+        // per channel mean beta and deviation gamma over these inputs.
+        let t = g.tensor_by_label("res1.bn2").unwrap();
+        let c = g.shape(t).c;
+        let (mut s1, mut s2, mut n) = (vec![0f64; c], vec![0f64; c], 0usize);
+        let (mut w1, mut w2, mut wn) = (0f64, 0f64, 0usize);
+        for x in &inputs {
+            let all = model.forward_all(x).unwrap();
+            for ch in 0..c {
+                for &v in all[t].plane(ch) {
+                    s1[ch] += v as f64;
+                    s2[ch] += (v as f64).powi(2);
+                }
+            }
+            n += g.shape(t).h * g.shape(t).w;
+            for &v in &all[g.outputs()[3]].data {
+                w1 += v as f64;
+                w2 += (v as f64).powi(2);
+                wn += 1;
+            }
+        }
+        let gamma = &sd.get("res1.bn2.weight").unwrap().data;
+        let beta = &sd.get("res1.bn2.bias").unwrap().data;
+        for ch in 0..c {
+            let m = s1[ch] / n as f64;
+            let sdv = (s2[ch] / n as f64 - m * m).sqrt();
+            assert!(
+                (m - beta[ch] as f64).abs() < 1e-3,
+                "channel {ch}: mean {m} vs {}",
+                beta[ch]
+            );
+            assert!(
+                (sdv - gamma[ch] as f64).abs() < 1e-3,
+                "channel {ch}: deviation {sdv} vs {}",
+                gamma[ch]
+            );
+        }
+        let m = w1 / wn as f64;
+        let sdv = (w2 / wn as f64 - m * m).sqrt();
+        assert!(
+            (m - 0.3).abs() < 1e-4 && (sdv - 0.1).abs() < 1e-4,
+            "width head {m} +- {sdv}"
+        );
+        assert!(calibrate_batchnorm(&g, &mut sd, &[]).is_err());
     }
 }
