@@ -432,34 +432,7 @@ pub fn crop_origin(center: [i64; 2], size: usize, width: usize, height: usize) -
 /// NumPy's pairwise summation (`np.add.reduce` inner loop) of a contiguous float32 run, with
 /// float32 accumulators.
 fn np_pairwise_f32(a: &[f32]) -> f32 {
-    let n = a.len();
-    if n < 8 {
-        let mut res = 0f32;
-        for &v in a {
-            res += v;
-        }
-        res
-    } else if n <= 128 {
-        let mut r = [0f32; 8];
-        r.copy_from_slice(&a[..8]);
-        let mut i = 8;
-        while i < n - (n % 8) {
-            for j in 0..8 {
-                r[j] += a[i + j];
-            }
-            i += 8;
-        }
-        let mut res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        while i < n {
-            res += a[i];
-            i += 1;
-        }
-        res
-    } else {
-        let mut n2 = n / 2;
-        n2 -= n2 % 8;
-        np_pairwise_f32(&a[..n2]) + np_pairwise_f32(&a[n2..])
-    }
+    eca_grasp::grasp::smooth::numpy_pairwise_sum(a)
 }
 
 fn check_crop(

@@ -41,19 +41,23 @@ pub struct GaussKernel {
     w32: [f32; MAX_RADIUS + 1],
 }
 
-/// NumPy's pairwise summation of a contiguous float64 array (`np.add.reduce` with the
-/// identity 0 as initial value), for the lengths a kernel can have (at most 128: the
-/// unrolled-by-8 block; longer arrays are split recursively as NumPy does).
-fn numpy_pairwise_sum(a: &[f64]) -> f64 {
+/// NumPy's pairwise summation of a contiguous array (`np.add.reduce`'s inner loop with the
+/// identity 0 as initial value, accumulating in `T`): blocks of up to 128 summed with eight
+/// accumulators, longer arrays split recursively as NumPy does. Used in f64 for the Gaussian
+/// kernel and in f32 by the host pre-processing, so both reproduce NumPy's rounding.
+pub fn numpy_pairwise_sum<T>(a: &[T]) -> T
+where
+    T: Copy + Default + core::ops::Add<Output = T> + core::ops::AddAssign,
+{
     let n = a.len();
     if n < 8 {
-        let mut res = 0.0;
+        let mut res = T::default();
         for &v in a {
             res += v;
         }
         res
     } else if n <= 128 {
-        let mut r = [0f64; 8];
+        let mut r = [a[0]; 8];
         r.copy_from_slice(&a[..8]);
         let mut i = 8;
         while i < n - (n % 8) {
