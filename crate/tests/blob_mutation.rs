@@ -7,7 +7,7 @@
 mod blob_common;
 
 use blob_common::*;
-use eca_grasp::blob::{reseal, Model};
+use eca_grasp::blob::{reseal, Model, HEADER_LEN};
 use eca_grasp::graph::Graph;
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
@@ -90,7 +90,8 @@ fn apply(b: &mut Vec<u8>, g: &Graph, m: &Mutation) {
             b[i] = value;
         }
         Mutation::Word { pos, value } | Mutation::TableWord { pos, value } => {
-            let span = if matches!(m, Mutation::TableWord { .. }) {
+            // A blob cut shorter than its header (an earlier Truncate) has no data region.
+            let span = if matches!(m, Mutation::TableWord { .. }) && len >= HEADER_LEN {
                 data_start(b, g).min(len)
             } else {
                 len
