@@ -22,8 +22,16 @@ const FLOAT_LSB_TOLERANCE: i32 = 1;
 
 /// ECA vs float: the gate comes from a 256-entry table with step <= 8 / 128, so it is off by at
 /// most sigmoid' * step / 2 <= 1 / 128; times |x| <= 255 steps of the input this is up to 2
-/// output steps when the output scale equals the input's, plus the final rounding.
+/// output steps when the output scale equals the input's, plus the final rounding. With a
+/// finer output scale the gate error grows by `in_scale / out_scale` output steps per input
+/// step, so the bound of a case is `max(3, 1 + ceil(2 * in_scale / out_scale))`.
 const ECA_LSB_TOLERANCE: i32 = 3;
+
+/// The ECA-vs-float bound of one case (see [`ECA_LSB_TOLERANCE`]).
+fn eca_tolerance(in_q: QuantParams, out_q: QuantParams) -> i32 {
+    let ratio = f64::from(in_q.scale) / f64::from(out_q.scale);
+    ECA_LSB_TOLERANCE.max(1 + (2.0 * ratio).ceil() as i32)
+}
 
 /// `CASES` cases, no failure files (the seeds are printed on failure).
 fn config() -> ProptestConfig {
@@ -473,12 +481,13 @@ proptest! {
         let _ = &p.float_weights;
         let got = run_eca::<Reference>(&p);
         let real = float_eca(&p);
+        let tol = eca_tolerance(p.in_q, p.out_q);
         for (&q, &r) in got.iter().zip(&real) {
             let want = ((r / f64::from(p.out_q.scale)).round() + f64::from(p.out_q.zero_point))
                 .clamp(-128.0, 127.0) as i32;
             prop_assert!(
-                (i32::from(q) - want).abs() <= ECA_LSB_TOLERANCE,
-                "int8 {} vs float {} (real {})", q, want, r
+                (i32::from(q) - want).abs() <= tol,
+                "int8 {} vs float {} (real {}), bound {} LSB", q, want, r, tol
             );
         }
     }
