@@ -259,6 +259,13 @@ impl<'a> I32s<'a> {
         Ok(I32s(bytes))
     }
 
+    /// Views the whole `i32`s of `bytes`, ignoring a trailing partial element (for sections
+    /// whose length a validator has already checked).
+    pub const fn truncating(bytes: &'a [u8]) -> Self {
+        let whole = bytes.len() - bytes.len() % 4;
+        I32s(bytes.split_at(whole).0)
+    }
+
     /// Number of `i32`s.
     pub const fn len(&self) -> usize {
         self.0.len() / 4
@@ -283,7 +290,7 @@ impl<'a> I32s<'a> {
     }
 
     /// The elements in order.
-    pub fn iter(&self) -> impl Iterator<Item = i32> + 'a {
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = i32> + 'a {
         self.0
             .chunks_exact(4)
             .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
@@ -311,6 +318,13 @@ impl<'a> U16s<'a> {
         Ok(U16s(bytes))
     }
 
+    /// Views the whole `u16`s of `bytes`, ignoring a trailing odd byte (for sections whose
+    /// length a validator has already checked).
+    pub const fn truncating(bytes: &'a [u8]) -> Self {
+        let whole = bytes.len() - bytes.len() % 2;
+        U16s(bytes.split_at(whole).0)
+    }
+
     /// Number of `u16`s.
     pub const fn len(&self) -> usize {
         self.0.len() / 2
@@ -328,6 +342,13 @@ impl<'a> U16s<'a> {
             Some(b) => u16::from_le_bytes([b[0], b[1]]),
             None => 0,
         }
+    }
+
+    /// The elements in order.
+    pub fn iter(&self) -> impl ExactSizeIterator<Item = u16> + 'a {
+        self.0
+            .chunks_exact(2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
     }
 
     /// The underlying bytes.

@@ -25,7 +25,7 @@ use crate::graph::{Head, Op, TensorId};
 use crate::grasp::{decode_int8, DecodeConfig, DecodeError, Grasp, QuantMap};
 use crate::kernels::{self, Active, Backend, ConvGeometry, EcaScalars, KernelError, OutputStage};
 use crate::plan::{plan, Plan};
-use crate::quant::{I32s, Rescale, U16s};
+use crate::quant::Rescale;
 
 /// Why a run failed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -173,9 +173,9 @@ impl<'m, 'a> Runner<'m, 'a> {
                     let p = kernels::ConvParams {
                         geometry: ConvGeometry::new(spec, in_shape).map_err(err)?,
                         weights: c.weights,
-                        bias: i32s(c.bias.as_bytes()),
-                        multiplier: i32s(c.multiplier.as_bytes()),
-                        shift: i32s(c.shift.as_bytes()),
+                        bias: c.bias,
+                        multiplier: c.multiplier,
+                        shift: c.shift,
                         input_zero_point: self.quant(node.inputs[0]).zero_point,
                         output: OutputStage {
                             zero_point: q_out.zero_point,
@@ -195,7 +195,7 @@ impl<'m, 'a> Runner<'m, 'a> {
                     let p = kernels::EcaParams {
                         scalars: EcaScalars::from_words(words),
                         weights: e.weights,
-                        table: U16s::new(e.table.as_bytes()).unwrap_or_default(),
+                        table: e.table,
                     };
                     let shape = node.out_shape;
                     if in_place {
@@ -311,12 +311,6 @@ impl<'m, 'a> Runner<'m, 'a> {
             config,
         )?)
     }
-}
-
-/// A per-channel i32 view of a section the blob parser already checked (length a multiple
-/// of 4), so the view cannot fail.
-fn i32s(bytes: &[u8]) -> I32s<'_> {
-    I32s::new(bytes).unwrap_or_default()
 }
 
 fn map(d: &[u8], tq: TensorQuant) -> QuantMap<'_> {

@@ -146,9 +146,7 @@ mod reader;
 mod writer;
 
 pub use error::BlobError;
-pub use reader::{
-    AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, LeI32s, LeU16s, Model, Scalars,
-};
+pub use reader::{AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, Model, Scalars};
 #[cfg(feature = "std")]
 pub use writer::{reseal, write_blob, LayerRecord};
 

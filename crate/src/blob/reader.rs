@@ -6,6 +6,7 @@ use super::{
     MAX_SECTIONS, NO_INPUT, RECORD_LEN, SECTION_ALIGN, TENSOR_QUANT_LEN,
 };
 use crate::graph::{Arch, ConvSpec, Graph, NetSpec, Node, Op, TensorId};
+use crate::quant::{I32s, U16s};
 use core::fmt;
 
 // Panic-free little-endian reads: a range outside `b` reads as 0. Every read the validated
@@ -28,94 +29,6 @@ fn i32_at(b: &[u8], off: usize) -> i32 {
 }
 fn sub(b: &[u8], off: usize, len: usize) -> &[u8] {
     b.get(off..off.saturating_add(len)).unwrap_or(&[])
-}
-
-/// A little-endian `i32` array inside the blob (no alignment assumed).
-#[derive(Clone, Copy, PartialEq, Eq)]
-pub struct LeI32s<'a> {
-    bytes: &'a [u8],
-}
-
-impl<'a> LeI32s<'a> {
-    /// Wraps `bytes` (a trailing partial element is ignored).
-    pub const fn new(bytes: &'a [u8]) -> Self {
-        LeI32s { bytes }
-    }
-    /// Number of elements.
-    pub const fn len(&self) -> usize {
-        self.bytes.len() / 4
-    }
-    /// True when there is no element.
-    pub const fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// Element `i`, or `None` past the end.
-    pub fn get(&self, i: usize) -> Option<i32> {
-        let b = self
-            .bytes
-            .get(i.checked_mul(4)?..i.checked_mul(4)?.checked_add(4)?)?;
-        Some(i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-    }
-    /// The elements in order.
-    pub fn iter(&self) -> impl ExactSizeIterator<Item = i32> + 'a {
-        self.bytes
-            .chunks_exact(4)
-            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-    }
-    /// The raw little-endian bytes.
-    pub const fn as_bytes(&self) -> &'a [u8] {
-        self.bytes
-    }
-}
-
-impl fmt::Debug for LeI32s<'_> {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_list().entries(self.iter()).finish()
-    }
-}
-
-/// A little-endian `u16` array inside the blob (no alignment assumed).
-#[derive(Clone, Copy, PartialEq, Eq)]
-pub struct LeU16s<'a> {
-    bytes: &'a [u8],
-}
-
-impl<'a> LeU16s<'a> {
-    /// Wraps `bytes` (a trailing odd byte is ignored).
-    pub const fn new(bytes: &'a [u8]) -> Self {
-        LeU16s { bytes }
-    }
-    /// Number of elements.
-    pub const fn len(&self) -> usize {
-        self.bytes.len() / 2
-    }
-    /// True when there is no element.
-    pub const fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-    /// Element `i`, or `None` past the end.
-    pub fn get(&self, i: usize) -> Option<u16> {
-        let b = self
-            .bytes
-            .get(i.checked_mul(2)?..i.checked_mul(2)?.checked_add(2)?)?;
-        Some(u16::from_le_bytes([b[0], b[1]]))
-    }
-    /// The elements in order.
-    pub fn iter(&self) -> impl ExactSizeIterator<Item = u16> + 'a {
-        self.bytes
-            .chunks_exact(2)
-            .map(|c| u16::from_le_bytes([c[0], c[1]]))
-    }
-    /// The raw little-endian bytes.
-    pub const fn as_bytes(&self) -> &'a [u8] {
-        self.bytes
-    }
-}
-
-impl fmt::Debug for LeU16s<'_> {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_list().entries(self.iter()).finish()
-    }
 }
 
 /// The scalars of a layer record (at most [`MAX_SCALARS`]).
@@ -155,11 +68,11 @@ pub struct ConvLayer<'a> {
     /// Weights, OHWI `[out_c][k][k][in_c]`, in [-127, 127].
     pub weights: &'a [i8],
     /// Bias per output channel.
-    pub bias: LeI32s<'a>,
+    pub bias: I32s<'a>,
     /// Q31 requantization multiplier per output channel (0 or in [2^30, 2^31)).
-    pub multiplier: LeI32s<'a>,
+    pub multiplier: I32s<'a>,
     /// Requantization shift per output channel, in [-31, 30] (positive = left).
-    pub shift: LeI32s<'a>,
+    pub shift: I32s<'a>,
     /// Output clamp, low end.
     pub act_min: i8,
     /// Output clamp, high end (>= `act_min`).
@@ -176,7 +89,7 @@ pub struct EcaLayer<'a> {
     /// Conv1d weights, `k` of them.
     pub weights: &'a [i8],
     /// The 256-entry sigmoid table.
-    pub table: LeU16s<'a>,
+    pub table: U16s<'a>,
     /// Kernel-defined scalars.
     pub scalars: Scalars,
 }
@@ -266,9 +179,9 @@ impl<'a> LayerView<'a> {
                 spec,
                 relu,
                 weights: self.weights(),
-                bias: LeI32s::new(self.section(1)),
-                multiplier: LeI32s::new(self.section(2)),
-                shift: LeI32s::new(self.section(3)),
+                bias: I32s::truncating(self.section(1)),
+                multiplier: I32s::truncating(self.section(2)),
+                shift: I32s::truncating(self.section(3)),
                 act_min: s.get_or_zero(0).clamp(-128, 127) as i8,
                 act_max: s.get_or_zero(1).clamp(-128, 127) as i8,
                 scalars: s,
@@ -276,7 +189,7 @@ impl<'a> LayerView<'a> {
             Op::Eca { k, .. } => LayerParams::Eca(EcaLayer {
                 k,
                 weights: self.weights(),
-                table: LeU16s::new(self.section(1)),
+                table: U16s::truncating(self.section(1)),
                 scalars: s,
             }),
             Op::Add => LayerParams::Add(AddLayer {
@@ -773,7 +686,7 @@ fn validate_record(
             return Err(BlobError::BadWeight { node: i, index });
         }
         let (mo, ml) = section_entry(bytes, rec, 2);
-        for (channel, found) in LeI32s::new(sub(bytes, mo as usize, ml as usize))
+        for (channel, found) in I32s::truncating(sub(bytes, mo as usize, ml as usize))
             .iter()
             .enumerate()
         {
@@ -786,7 +699,7 @@ fn validate_record(
             }
         }
         let (so, sl) = section_entry(bytes, rec, 3);
-        for (channel, found) in LeI32s::new(sub(bytes, so as usize, sl as usize))
+        for (channel, found) in I32s::truncating(sub(bytes, so as usize, sl as usize))
             .iter()
             .enumerate()
         {

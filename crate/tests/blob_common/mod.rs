@@ -185,7 +185,7 @@ pub fn exercise(model: &Model<'_>) -> u64 {
                 assert!(c.multiplier.iter().all(|m| m == 0 || m >= 1 << 30));
                 assert!(c.shift.iter().all(|s| (-31..=30).contains(&s)));
                 assert!(c.act_min <= c.act_max);
-                assert!(c.multiplier.get(spec.out_c).is_none());
+                assert!(c.multiplier.try_get(spec.out_c).is_none());
                 acc = acc
                     .wrapping_add(
                         c.weights
