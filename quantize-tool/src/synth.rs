@@ -462,45 +462,20 @@ pub fn scenes(count: usize, seed: u64) -> Vec<Scene> {
         .collect()
 }
 
-/// A little-endian, uncompressed, single-strip float32 TIFF laid out like the Cornell files:
-/// header, image directory at offset 8, then the strip.
-pub fn depth_tiff(depth: &DepthImage) -> Vec<u8> {
-    let (w, h) = (depth.width as u32, depth.height as u32);
-    // (tag, type, value); type 3 = SHORT, 4 = LONG
-    const N_TAGS: u32 = 10;
-    let strip_at = 8 + 2 + 12 * N_TAGS + 4;
-    let tags: [(u16, u16, u32); N_TAGS as usize] = [
-        (256, 4, w),         // ImageWidth
-        (257, 4, h),         // ImageLength
-        (258, 3, 32),        // BitsPerSample
-        (259, 3, 1),         // Compression: none
-        (262, 3, 1),         // PhotometricInterpretation: BlackIsZero
-        (273, 4, strip_at),  // StripOffsets
-        (277, 3, 1),         // SamplesPerPixel
-        (278, 4, h),         // RowsPerStrip: one strip
-        (279, 4, 4 * w * h), // StripByteCounts
-        (339, 3, 3),         // SampleFormat: IEEE float
-    ];
-    let mut b = Vec::with_capacity(strip_at as usize + 4 * depth.data.len());
-    b.extend_from_slice(b"II*\0");
-    b.extend_from_slice(&8u32.to_le_bytes());
-    b.extend_from_slice(&(N_TAGS as u16).to_le_bytes());
-    for (tag, ty, v) in tags {
-        b.extend_from_slice(&tag.to_le_bytes());
-        b.extend_from_slice(&ty.to_le_bytes());
-        b.extend_from_slice(&1u32.to_le_bytes());
-        if ty == 3 {
-            b.extend_from_slice(&(v as u16).to_le_bytes());
-            b.extend_from_slice(&[0, 0]);
-        } else {
-            b.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    b.extend_from_slice(&0u32.to_le_bytes());
-    for v in &depth.data {
-        b.extend_from_slice(&v.to_le_bytes());
-    }
-    b
+/// `depth` as an uncompressed single-channel float32 TIFF (the `tiff` crate's encoder; Cornell's
+/// own files use the same sample format, so [`cornell::load_depth`] reads both).
+pub fn depth_tiff(depth: &DepthImage) -> Result<Vec<u8>> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    tiff::encoder::TiffEncoder::new(&mut out)
+        .and_then(|mut enc| {
+            enc.write_image::<tiff::encoder::colortype::Gray32Float>(
+                depth.width as u32,
+                depth.height as u32,
+                &depth.data,
+            )
+        })
+        .context("encoding TIFF")?;
+    Ok(out.into_inner())
 }
 
 /// Rectangles as a Cornell rectangle file: four `x y` lines (column, row) per rectangle.
@@ -535,7 +510,7 @@ pub fn write_dataset(dir: &Path, count: usize, seed: u64) -> Result<Vec<PathBuf>
         let stem = format!("pcd{i:04}");
         let files = [
             (format!("{stem}r.png"), png(&scene.rgb)?),
-            (format!("{stem}d.tiff"), depth_tiff(&scene.depth)),
+            (format!("{stem}d.tiff"), depth_tiff(&scene.depth)?),
             (
                 format!("{stem}cpos.txt"),
                 rects_text(&scene.rects).into_bytes(),
@@ -783,7 +758,7 @@ mod tests {
             }
         }
         let tiff = std::fs::read(&samples[0].depth).unwrap();
-        assert_eq!(tiff.len(), 8 + 2 + 12 * 10 + 4 + 4 * WIDTH * HEIGHT);
+        assert!(tiff.len() > 4 * WIDTH * HEIGHT, "{} bytes", tiff.len());
         assert_eq!(&tiff[..4], b"II*\0");
     }
 
