@@ -499,7 +499,7 @@ fn png(rgb: &RgbImage) -> Result<Vec<u8>> {
 }
 
 /// Writes `count` scenes of the set `seed` into `dir` (created when absent) as Cornell samples
-/// `pcd0000`, `pcd0001`, ...: `r.png`, `d.tiff` (float32, one strip, uncompressed),
+/// `pcd0000`, `pcd0001`, ...: `r.png`, `d.tiff` (float32, uncompressed),
 /// `cpos.txt` and `cneg.txt` each. Returns the files written, four per sample in that order.
 /// Existing files of the same names are replaced (each atomically).
 pub fn write_dataset(dir: &Path, count: usize, seed: u64) -> Result<Vec<PathBuf>> {
