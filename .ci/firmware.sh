@@ -2,7 +2,8 @@
 # CI step for firmware-example/: installs what it needs on a clean machine (QEMU, the
 # Cortex-M target, defmt-print), runs the firmware under QEMU and checks it against the host
 # (firmware-example/run-qemu.sh: exit status 0 and maps-crc32 equal to `quantize detect`'s),
-# then checks that the real-board build (STM32H743) still builds and fits.
+# runs the per-layer kernel bench (firmware-example/layer-bench.sh: every shape's output equal
+# to the Reference backend's on the device), then checks that the real-board build (STM32H743) still builds and fits.
 # Called from .ci/run; runs from anywhere.
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
@@ -36,6 +37,10 @@ echo "== firmware: QEMU run, checked against the host"
 echo "== firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
 (cd "$FW" && cargo fmt --check)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --features layer-bench -- -D warnings)
+
+echo "== firmware: per-layer kernels under QEMU (each checked against Reference on the device)"
+"$FW/layer-bench.sh"
 
 echo "== firmware: real-board build (STM32H743, defmt over RTT)"
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo build --release --no-default-features --features stm32h7)

@@ -1,4 +1,5 @@
-//! Picks the linker memory map for the board feature and makes sure the embedded assets exist.
+//! Picks the linker memory map for the board feature and makes sure the embedded assets exist
+//! (the `layer-bench` build embeds none).
 
 use std::{env, fs, path::PathBuf};
 
@@ -16,6 +17,9 @@ fn main() {
     println!("cargo:rerun-if-changed={src}");
     println!("cargo:rerun-if-changed=build.rs");
 
+    if env::var_os("CARGO_FEATURE_LAYER_BENCH").is_some() {
+        return;
+    }
     for asset in ["assets/model.egq", "assets/frame.bin"] {
         println!("cargo:rerun-if-changed={asset}");
         if fs::metadata(asset).is_err() {

@@ -2,12 +2,15 @@
 //!
 //! Embeds a model blob (`assets/model.egq`, made by the host `quantize` tool) and one input
 //! frame (`assets/frame.bin`, the quantized network input of a generated scene), sizes the
-//! activation arena at compile time from the runtime's const plan of [`SPEC`], runs detection
+//! activation arena at compile time from the runtime's const plan of `SPEC`, runs detection
 //! and logs through defmt: model info, arena bytes, the grasps and `maps-crc32`, which must
 //! equal what `quantize detect` prints on the host for the same blob and frame.
 //!
 //! Boards (cargo features, exactly one): `qemu` (default, QEMU `mps2-an500`, exits through
 //! semihosting with status 0 on success) and `stm32h7` (an STM32H743 board through probe-rs).
+//!
+//! With `--features layer-bench` (QEMU only) the entry is instead a per-layer instruction-count
+//! benchmark of the int8 convolution kernels (`src/layer_bench.rs`); it embeds no assets.
 #![no_std]
 #![no_main]
 
@@ -15,52 +18,72 @@
 compile_error!("choose one board: `qemu` (default) or `--no-default-features --features stm32h7`");
 #[cfg(not(any(feature = "qemu", feature = "stm32h7")))]
 compile_error!("choose a board feature: `qemu` or `stm32h7`");
+#[cfg(all(feature = "layer-bench", not(feature = "qemu")))]
+compile_error!("`layer-bench` runs under QEMU: build it with the default `qemu` board feature");
 
+#[cfg(not(feature = "layer-bench"))]
 mod app;
+#[cfg(not(feature = "layer-bench"))]
 mod frame;
+#[cfg(feature = "layer-bench")]
+pub mod layer_bench;
 #[cfg(feature = "qemu")]
+#[cfg_attr(feature = "layer-bench", allow(dead_code))]
 mod qemu;
 mod stack;
 #[cfg(feature = "stm32h7")]
 mod stm32h7;
 
+#[cfg(not(feature = "layer-bench"))]
 use eca_grasp::arena::Arena;
+#[cfg(not(feature = "layer-bench"))]
 use eca_grasp::graph::{Arch, Graph, NetSpec};
+#[cfg(not(feature = "layer-bench"))]
 use eca_grasp::plan::{plan, Plan};
+#[cfg(not(feature = "layer-bench"))]
 use static_cell::ConstStaticCell;
 
 /// The network this firmware is built for: ECA-GraspNet, RGB-D input, C = 16 at 112 x 112
 /// (0.66 GMAC, a 501,760-byte arena). The embedded blob must hold exactly this network
 /// (checked at boot); change it together with the blob.
+#[cfg(not(feature = "layer-bench"))]
 pub const SPEC: NetSpec = NetSpec::new(Arch::EcaGraspNet, 4, 16, 112, 112);
 
 /// The graph of [`SPEC`], built at compile time.
+#[cfg(not(feature = "layer-bench"))]
 const GRAPH: Graph = match Graph::new(SPEC) {
     Ok(g) => g,
     Err(_) => panic!("SPEC is not a supported network"),
 };
 
 /// The memory plan of [`GRAPH`]: the arena size is a compile-time constant.
+#[cfg(not(feature = "layer-bench"))]
 const PLAN: Plan = plan(&GRAPH);
 
 /// Bytes of the activation arena.
+#[cfg(not(feature = "layer-bench"))]
 pub const ARENA_BYTES: usize = PLAN.bytes();
 
 /// The activation arena, zero-initialised in `.bss` (no flash, no stack copy).
+#[cfg(not(feature = "layer-bench"))]
 static ARENA: ConstStaticCell<Arena<ARENA_BYTES>> = ConstStaticCell::new(Arena::new());
 
 /// 16-byte alignment for embedded assets (`include_bytes!` gives alignment 1), so the blob's
 /// sections are 16-aligned in memory as they are in the file.
+#[cfg(not(feature = "layer-bench"))]
 #[repr(C, align(16))]
 struct Aligned<T: ?Sized>(T);
 
 /// The model blob.
+#[cfg(not(feature = "layer-bench"))]
 static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/model.egq"));
 /// The input frame: quantized NHWC int8 network input.
+#[cfg(not(feature = "layer-bench"))]
 static FRAME: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/frame.bin"));
 
 /// Runs one frame with whatever LED, delay and frame source the board provides; returns the
 /// process exit code (0 on success).
+#[cfg(not(feature = "layer-bench"))]
 fn run<L, D, F>(led: &mut L, delay: &mut D, source: &mut F) -> i32
 where
     L: embedded_hal::digital::OutputPin,
@@ -94,7 +117,7 @@ where
     code
 }
 
-#[cfg(feature = "qemu")]
+#[cfg(all(feature = "qemu", not(feature = "layer-bench")))]
 #[cortex_m_rt::entry]
 fn main() -> ! {
     let mut led = qemu::NoLed::default();
@@ -130,4 +153,18 @@ fn main() -> ! {
         }
         embedded_hal::delay::DelayNs::delay_ms(&mut board.delay, 1000);
     }
+}
+
+#[cfg(feature = "layer-bench")]
+#[cortex_m_rt::entry]
+fn main() -> ! {
+    let code = layer_bench::run();
+    let (stack_used, stack_size) = stack::usage();
+    defmt::info!(
+        "ram: stack {=usize} of {=usize} bytes used",
+        stack_used,
+        stack_size
+    );
+    defmt::info!("exit {=i32}", code);
+    qemu::exit(code)
 }

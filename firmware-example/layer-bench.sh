@@ -1,0 +1,133 @@
+#!/usr/bin/env bash
+# Per-layer instruction counts of the int8 convolution kernels (the `Optimized` backend, as the
+# firmware runs it: no `std`, stack tiles) on a Cortex-M7 under QEMU (mps2-an500), on the layer
+# shapes for which ../shared/tools/qemu-insn/README.md gives CMSIS-NN and microflow figures.
+#
+# For each shape it builds the firmware with `--features layer-bench` twice, running the layer
+# N and 2N times (LAYER_BENCH_SHAPE / LAYER_BENCH_REPEAT, see src/layer_bench.rs), boots both
+# in QEMU with the instruction-count plugin, checks that both exited 0, printed the same output
+# checksum and matched the reference backend, and reports
+#   (insns(2N) - insns(N)) / (N * MACs)   instructions per MAC
+# next to the reference figures, as a markdown table.
+#
+# MACs: out_h * out_w * out_c * k * k * in_c for a convolution; for the transposed convolution
+# the dense-equivalent in_h * in_w * in_c * k * k * out_c (every input pixel through every tap).
+#
+# Needs: qemu-system-arm, the thumbv7em-none-eabihf target, a C compiler (for the plugin);
+# defmt-print (optional: without it the logs are not checked, only the exit status).
+# No assets and no host tool are needed.
+#
+# Environment (all optional):
+#   SHARED_DIR          shared data folder (default: $ECA_GRASP_SHARED, else ../shared)
+#   QEMU_TIMEOUT        seconds per QEMU run (default: 120)
+#   LAYER_BENCH_N       N (default: 1)
+#   LAYER_BENCH_SHAPES  shapes to run (default: conv3x3 conv4x4s2 conv9x9 convT4x4s2)
+set -euo pipefail
+
+FW="$(cd "$(dirname "$0")" && pwd)"
+ROOT="$(cd "$FW/.." && pwd)"
+SHARED_DIR="${SHARED_DIR:-${ECA_GRASP_SHARED:-$ROOT/../shared}}"
+QEMU_TIMEOUT="${QEMU_TIMEOUT:-120}"
+N="${LAYER_BENCH_N:-1}"
+SHAPES="${LAYER_BENCH_SHAPES:-conv3x3 conv4x4s2 conv9x9 convT4x4s2}"
+ELF_NAME=eca-grasp-firmware
+FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
+WORK="$FW_TARGET/layer-bench"
+
+fail() { echo "FAIL: $*" >&2; exit 1; }
+commas() { sed ':a;s/\B[0-9]\{3\}\>/,&/;ta' <<<"$1"; }
+
+case "$N" in '' | *[!0-9]* | 0) fail "LAYER_BENCH_N must be a positive number, not '$N'" ;; esac
+command -v qemu-system-arm >/dev/null || fail "qemu-system-arm not found (.ci/firmware.sh installs it)"
+command -v cc >/dev/null || fail "no C compiler (cc) to build the instruction-count plugin"
+DEFMT_PRINT="$(command -v defmt-print || true)"
+[ -n "$DEFMT_PRINT" ] || echo "note: defmt-print not found: logs not decoded, only exit status checked" >&2
+PLUGIN_SRC="$SHARED_DIR/tools/qemu-insn/insn_count.c"
+[ -f "$PLUGIN_SRC" ] || fail "$PLUGIN_SRC not found (set SHARED_DIR or ECA_GRASP_SHARED)"
+mkdir -p "$WORK"
+PLUGIN="$WORK/libinsn_count.so"
+cc -O2 -shared -fPIC -o "$PLUGIN" "$PLUGIN_SRC"
+
+# Reference figures (instructions per MAC) from ../shared/tools/qemu-insn/README.md.
+describe() {
+    case "$1" in
+        conv3x3) echo "conv 3x3, 64 -> 64, 28 x 28, pad 1" ;;
+        conv4x4s2) echo "conv 4x4 stride 2, 32 -> 64, 56 -> 28, pad 1" ;;
+        conv9x9) echo "conv 9x9, 4 -> 16, 56 x 56, pad 4" ;;
+        convT4x4s2) echo "transposed conv 4x4 stride 2, 64 -> 32, 28 -> 56, pad 1" ;;
+        *) fail "unknown shape $1" ;;
+    esac
+}
+cmsis_m7() {
+    case "$1" in conv3x3) echo 1.76 ;; conv4x4s2) echo 1.78 ;; conv9x9) echo 2.54 ;; convT4x4s2) echo 7.09 ;; esac
+}
+microflow() {
+    case "$1" in conv3x3) echo 9.68 ;; convT4x4s2) echo "(no such op)" ;; *) echo "-" ;; esac
+}
+
+# bench SHAPE REPEAT: builds and runs one configuration; sets INSNS, CRC and MACS.
+bench() {
+    local shape="$1" repeat="$2" name="$1-r$2"
+    (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" LAYER_BENCH_SHAPE="$shape" LAYER_BENCH_REPEAT="$repeat" \
+        cargo build --release --features layer-bench) >&2
+    local elf="$WORK/$name.elf"
+    cp "$FW_TARGET/thumbv7em-none-eabihf/release/$ELF_NAME" "$elf"
+    rm -f "$WORK/$name.insns"
+    local status=0
+    timeout -k 10 "$QEMU_TIMEOUT" qemu-system-arm -machine mps2-an500 -cpu cortex-m7 -nographic \
+        -semihosting-config enable=on,target=native -kernel "$elf" \
+        -plugin "$PLUGIN" -d plugin -D "$WORK/$name.insns" > "$WORK/$name.defmt" || status=$?
+    [ "$status" -ne 124 ] && [ "$status" -ne 137 ] || fail "$name: QEMU ran past ${QEMU_TIMEOUT}s"
+    CRC="" MACS=""
+    if [ -n "$DEFMT_PRINT" ]; then
+        "$DEFMT_PRINT" -e "$elf" < "$WORK/$name.defmt" > "$WORK/$name.log" || true
+        sed "s/^/  [$name] /" "$WORK/$name.log" >&2
+    fi
+    [ "$status" -eq 0 ] || fail "$name: firmware exited with status $status (log: $WORK/$name.log)"
+    if [ -n "$DEFMT_PRINT" ]; then
+        grep -q "layer-bench: $shape: " "$WORK/$name.log" || fail "$name: the log names another layer"
+        grep -q "layer-bench: [0-9]* MACs per call, $repeat calls" "$WORK/$name.log" \
+            || fail "$name: the log shows another repeat count"
+        grep -q "output matches the reference backend" "$WORK/$name.log" || fail "$name: no reference match"
+        CRC="$(grep -oE 'output crc32 [0-9a-f]{8}' "$WORK/$name.log" | cut -d' ' -f3)"
+        MACS="$(grep -oE '[0-9]+ MACs per call' "$WORK/$name.log" | cut -d' ' -f1)"
+    fi
+    INSNS="$(grep -oE 'insns: [0-9]+' "$WORK/$name.insns" | tail -n1 | cut -d' ' -f2)"
+    [ -n "$INSNS" ] || fail "$name: the plugin printed no instruction count"
+}
+
+# MACs per call of a shape (the firmware prints the same number; see src/layer_bench.rs).
+macs_of() {
+    case "$1" in
+        conv3x3) echo $((28 * 28 * 64 * 3 * 3 * 64)) ;;
+        conv4x4s2) echo $((28 * 28 * 64 * 4 * 4 * 32)) ;;
+        conv9x9) echo $((56 * 56 * 16 * 9 * 9 * 4)) ;;
+        convT4x4s2) echo $((28 * 28 * 64 * 4 * 4 * 32)) ;;
+    esac
+}
+
+ROWS=()
+for shape in $SHAPES; do
+    describe "$shape" >/dev/null
+    echo "== $shape: N = $N and $((2 * N)) calls" >&2
+    bench "$shape" "$N"; I1="$INSNS" C1="$CRC" M1="$MACS"
+    bench "$shape" $((2 * N)); I2="$INSNS" C2="$CRC"
+    # The difference is one layer call's cost only if both builds run the same code.
+    cmp -s <(readelf -x .text "$WORK/$shape-r$N.elf" | tail -n +3) \
+        <(readelf -x .text "$WORK/$shape-r$((2 * N)).elf" | tail -n +3) \
+        || fail "$shape: the N and 2N builds differ in .text"
+    [ "$C1" = "$C2" ] || fail "$shape: the output checksum differs between N and 2N ($C1, $C2)"
+    MACS="$(macs_of "$shape")"
+    [ -z "$M1" ] || [ "$M1" = "$MACS" ] || fail "$shape: the firmware counts $M1 MACs, the script $MACS"
+    DIFF=$((I2 - I1))
+    [ "$DIFF" -gt 0 ] || fail "$shape: $I2 instructions for 2N calls, not more than $I1 for N"
+    OURS="$(awk -v d="$DIFF" -v n="$N" -v m="$MACS" 'BEGIN { printf "%.2f", d / (n * m) }')"
+    RATIO="$(awk -v a="$OURS" -v b="$(cmsis_m7 "$shape")" 'BEGIN { printf "%.2f", a / b }')"
+    echo "   $I1 instructions for $N call(s), $I2 for $((2 * N)): $((DIFF / N)) per call, $OURS per MAC" >&2
+    ROWS+=("| $(describe "$shape") | $(commas "$MACS") | **$OURS** | $(cmsis_m7 "$shape") | ${RATIO}x | $(microflow "$shape") |")
+done
+
+echo
+echo "| layer | MACs | eca-grasp \`Optimized\`, Cortex-M7 (insn/MAC) | CMSIS-NN, Cortex-M7 DSP | eca-grasp / CMSIS-NN | microflow 0.1.3, Cortex-M7 |"
+echo "|---|---|---|---|---|---|"
+printf '%s\n' "${ROWS[@]}"

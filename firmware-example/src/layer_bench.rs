@@ -1,0 +1,309 @@
+//! Per-layer benchmark (`--features layer-bench`): runs one convolution layer shape
+//! [`REPEAT`] times with the [`Optimized`] backend (through the [`Backend`] trait) on
+//! deterministic pseudo-random int8 data, logs a checksum of the output, checks the output once
+//! against the [`Reference`] backend and returns the exit code.
+//!
+//! The layer and the repeat count are chosen at build time, without editing code, by two
+//! environment variables read with `option_env!` in const context (cargo rebuilds when they
+//! change):
+//!
+//! * `LAYER_BENCH_SHAPE`: `conv3x3` (default), `conv4x4s2`, `conv9x9` or `convT4x4s2` (see
+//!   [`LAYERS`]);
+//! * `LAYER_BENCH_REPEAT`: a decimal count, at least 1 (default 1).
+//!
+//! Anything else fails the build. The instruction cost of one layer call is the difference
+//! between the QEMU instruction counts of a build with `REPEAT = N` and one with `2N`
+//! (`layer-bench.sh` does this): buffer filling, the reference check and the logs run once in
+//! both and cancel. The repeat count is read from a static through [`core::hint::black_box`],
+//! so the two builds compile to the same code and differ in one word of `.rodata`.
+//!
+//! Data: input int8 uniform over `-128..=127` (zero point -3), weights uniform over
+//! `-127..=127`, per output channel a bias in `-1000..=1000`, a Q31 multiplier in
+//! `[2^30, 2^31)` and a shift in `-12..=-10` (for these uniform weights that keeps most outputs
+//! inside the int8 range; the count of clamped outputs is logged), output zero point 5, no
+//! activation. All buffers are statics in `.bss` (at most 290 KB for these shapes, of 4 MiB).
+//!
+//! Exit codes: 0 success, 4 a kernel refused its arguments, 7 the optimized output differs
+//! from the reference.
+
+use core::hint::black_box;
+
+use eca_grasp::graph::{ConvSpec, Shape};
+use eca_grasp::kernels::{
+    Backend, ConvGeometry, ConvParams, I32s, Optimized, OutputStage, Reference,
+};
+use static_cell::ConstStaticCell;
+
+/// One benchmarked layer shape.
+#[derive(Clone, Copy)]
+pub struct Layer {
+    /// The `LAYER_BENCH_SHAPE` value that selects it.
+    pub name: &'static str,
+    /// Kernel, stride, padding, channels.
+    pub spec: ConvSpec,
+    /// Input shape.
+    pub input: Shape,
+}
+
+const fn conv(in_c: usize, out_c: usize, k: usize, stride: usize, pad: usize) -> ConvSpec {
+    ConvSpec {
+        transposed: false,
+        in_c,
+        out_c,
+        k,
+        stride,
+        pad,
+        out_pad: 0,
+    }
+}
+
+/// The layer shapes `../shared/tools/qemu-insn/README.md` gives CMSIS-NN figures for.
+pub const LAYERS: [Layer; 4] = [
+    // conv 3x3, 64 -> 64, 28 x 28, pad 1
+    Layer {
+        name: "conv3x3",
+        spec: conv(64, 64, 3, 1, 1),
+        input: Shape::new(64, 28, 28),
+    },
+    // conv 4x4 stride 2, 32 -> 64, 56 -> 28, pad 1
+    Layer {
+        name: "conv4x4s2",
+        spec: conv(32, 64, 4, 2, 1),
+        input: Shape::new(32, 56, 56),
+    },
+    // conv 9x9, 4 -> 16, 56 x 56, pad 4
+    Layer {
+        name: "conv9x9",
+        spec: conv(4, 16, 9, 1, 4),
+        input: Shape::new(4, 56, 56),
+    },
+    // transposed conv 4x4 stride 2, 64 -> 32, 28 -> 56, pad 1
+    Layer {
+        name: "convT4x4s2",
+        spec: ConvSpec {
+            transposed: true,
+            ..conv(64, 32, 4, 2, 1)
+        },
+        input: Shape::new(64, 28, 28),
+    },
+];
+
+const fn str_eq(a: &str, b: &str) -> bool {
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    if a.len() != b.len() {
+        return false;
+    }
+    let mut i = 0;
+    while i < a.len() {
+        if a[i] != b[i] {
+            return false;
+        }
+        i += 1;
+    }
+    true
+}
+
+const fn select_layer(name: Option<&str>) -> Layer {
+    let Some(name) = name else {
+        return LAYERS[0];
+    };
+    let mut i = 0;
+    while i < LAYERS.len() {
+        if str_eq(LAYERS[i].name, name) {
+            return LAYERS[i];
+        }
+        i += 1;
+    }
+    panic!("LAYER_BENCH_SHAPE must be conv3x3, conv4x4s2, conv9x9 or convT4x4s2")
+}
+
+const fn parse_repeat(value: Option<&str>) -> u32 {
+    let Some(value) = value else {
+        return 1;
+    };
+    let digits = value.as_bytes();
+    let mut n: u32 = 0;
+    let mut i = 0;
+    while i < digits.len() {
+        let d = digits[i];
+        if !d.is_ascii_digit() {
+            panic!("LAYER_BENCH_REPEAT must be a decimal number");
+        }
+        n = match n.checked_mul(10) {
+            Some(m) => match m.checked_add((d - b'0') as u32) {
+                Some(v) => v,
+                None => panic!("LAYER_BENCH_REPEAT is too large"),
+            },
+            None => panic!("LAYER_BENCH_REPEAT is too large"),
+        };
+        i += 1;
+    }
+    if n == 0 {
+        panic!("LAYER_BENCH_REPEAT must be at least 1");
+    }
+    n
+}
+
+/// The layer this build runs (`LAYER_BENCH_SHAPE`).
+pub const LAYER: Layer = select_layer(option_env!("LAYER_BENCH_SHAPE"));
+
+/// How many times this build runs it (`LAYER_BENCH_REPEAT`).
+pub const REPEAT: u32 = parse_repeat(option_env!("LAYER_BENCH_REPEAT"));
+
+/// [`REPEAT`] as data: read through [`black_box`], so the builds for two repeat counts
+/// compile to the same code and differ in this one word of `.rodata`.
+static REPEAT_WORD: u32 = REPEAT;
+
+const GEOMETRY: ConvGeometry = match ConvGeometry::new(LAYER.spec, LAYER.input) {
+    Ok(g) => g,
+    Err(_) => panic!("the benchmark layer's geometry is invalid"),
+};
+const IN_LEN: usize = GEOMETRY.input_len();
+const OUT_LEN: usize = GEOMETRY.output_len();
+const W_LEN: usize = GEOMETRY.weight_len();
+const OC: usize = LAYER.spec.out_c;
+
+/// Multiply-accumulates of one call: `out_h * out_w * out_c * k * k * in_c` for a convolution;
+/// for the transposed one the dense-equivalent `in_h * in_w * in_c * k * k * out_c` (every
+/// input pixel meets every tap; the taps that land in the cropped padding are counted too).
+pub const MACS: u64 = {
+    let s = LAYER.spec;
+    let kk = (s.k * s.k) as u64;
+    if s.transposed {
+        (LAYER.input.h * LAYER.input.w * s.in_c) as u64 * kk * s.out_c as u64
+    } else {
+        (GEOMETRY.output.h * GEOMETRY.output.w * s.out_c) as u64 * kk * s.in_c as u64
+    }
+};
+
+const INPUT_ZERO_POINT: i32 = -3;
+const OUTPUT_ZERO_POINT: i32 = 5;
+
+static INPUT: ConstStaticCell<[i8; IN_LEN]> = ConstStaticCell::new([0; IN_LEN]);
+static OUTPUT: ConstStaticCell<[i8; OUT_LEN]> = ConstStaticCell::new([0; OUT_LEN]);
+static EXPECTED: ConstStaticCell<[i8; OUT_LEN]> = ConstStaticCell::new([0; OUT_LEN]);
+static WEIGHTS: ConstStaticCell<[i8; W_LEN]> = ConstStaticCell::new([0; W_LEN]);
+static BIAS: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
+static MULTIPLIER: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
+static SHIFT: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
+
+/// xorshift32: deterministic, seedable, no dependencies.
+struct Rng(u32);
+
+impl Rng {
+    fn next(&mut self) -> u32 {
+        let mut x = self.0;
+        x ^= x << 13;
+        x ^= x >> 17;
+        x ^= x << 5;
+        self.0 = x;
+        x
+    }
+
+    /// Uniform-ish over `lo..=hi` (modulo bias is irrelevant here).
+    fn range(&mut self, lo: i32, hi: i32) -> i32 {
+        lo + (self.next() % (hi - lo + 1) as u32) as i32
+    }
+}
+
+fn fill_i32(bytes: &mut [u8], mut value: impl FnMut() -> i32) {
+    for b in bytes.chunks_exact_mut(4) {
+        b.copy_from_slice(&value().to_le_bytes());
+    }
+}
+
+/// Runs the benchmark; returns the exit code (0 on success).
+pub fn run() -> i32 {
+    let s = LAYER.spec;
+    let g = GEOMETRY;
+    defmt::info!(
+        "layer-bench: {=str}: {=usize} -> {=usize}, k {=usize}, stride {=usize}, pad {=usize}, {=usize}x{=usize} -> {=usize}x{=usize}",
+        LAYER.name,
+        s.in_c,
+        s.out_c,
+        s.k,
+        s.stride,
+        s.pad,
+        g.input.h,
+        g.input.w,
+        g.output.h,
+        g.output.w
+    );
+    let repeat = *black_box(&REPEAT_WORD);
+    defmt::info!(
+        "layer-bench: {=u64} MACs per call, {=u32} calls, backend {=str}",
+        MACS,
+        repeat,
+        Optimized::NAME
+    );
+
+    let input = INPUT.take();
+    let output = OUTPUT.take();
+    let expected = EXPECTED.take();
+    let weights = WEIGHTS.take();
+    let (bias, multiplier, shift) = (BIAS.take(), MULTIPLIER.take(), SHIFT.take());
+
+    let mut rng = Rng(0x2545_f491);
+    input.iter_mut().for_each(|x| *x = rng.next() as u8 as i8);
+    weights
+        .iter_mut()
+        .for_each(|w| *w = rng.range(-127, 127) as i8);
+    fill_i32(bias, || rng.range(-1000, 1000));
+    fill_i32(multiplier, || (1 << 30) | (rng.next() >> 2) as i32);
+    fill_i32(shift, || rng.range(-12, -10));
+
+    // The lengths are multiples of 4 by construction.
+    let (Ok(bias), Ok(multiplier), Ok(shift)) =
+        (I32s::new(bias), I32s::new(multiplier), I32s::new(shift))
+    else {
+        return 4;
+    };
+    let p = ConvParams {
+        geometry: g,
+        weights,
+        bias,
+        multiplier,
+        shift,
+        input_zero_point: INPUT_ZERO_POINT,
+        output: OutputStage::none(OUTPUT_ZERO_POINT),
+    };
+
+    // The measured part: `repeat` calls (black_box: the compiler may not assume that a call
+    // is redundant).
+    for _ in 0..repeat {
+        if let Err(e) = Optimized::conv(
+            black_box(&p),
+            black_box(&input[..]),
+            black_box(&mut output[..]),
+        ) {
+            defmt::error!("layer-bench: optimized kernel failed: {}", e);
+            return 4;
+        }
+    }
+
+    let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    let out_bytes: &[u8] = bytemuck::cast_slice(&output[..]);
+    let clamped = output.iter().filter(|&&q| q == -128 || q == 127).count();
+    defmt::info!(
+        "layer-bench: output crc32 {=u32:08x}, {=usize} of {=usize} outputs clamped to -128 or 127",
+        crc.checksum(out_bytes),
+        clamped,
+        OUT_LEN
+    );
+
+    // Once, outside the measured difference: the reference backend must agree byte for byte.
+    if let Err(e) = Reference::conv(&p, &input[..], &mut expected[..]) {
+        defmt::error!("layer-bench: reference kernel failed: {}", e);
+        return 4;
+    }
+    if output[..] != expected[..] {
+        let first = output.iter().zip(expected.iter()).position(|(a, b)| a != b);
+        defmt::error!(
+            "layer-bench: optimized output differs from the reference (first at {=usize})",
+            first.unwrap_or(0)
+        );
+        return 7;
+    }
+    defmt::info!("layer-bench: output matches the reference backend");
+    0
+}
