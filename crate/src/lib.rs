@@ -8,10 +8,13 @@
 //! # Ok::<(), eca_grasp::graph::SpecError>(())
 //! ```
 //!
-//! Unsafe code is denied crate-wide. The one exception is `kernels::optimized::x86` (host
-//! only: feature `std` on x86_64), whose AVX-512 VNNI intrinsics are called after run-time
-//! feature detection; every `unsafe` block there carries a `// SAFETY:` note. The `no_std`
-//! build for Cortex-M contains no unsafe code of this crate.
+//! Unsafe code is denied crate-wide, with two exceptions, each one module whose every `unsafe`
+//! block carries a `// SAFETY:` note: `kernels::optimized::x86` (host only: feature `std` on
+//! x86_64), whose AVX-512 VNNI intrinsics are called after run-time feature detection, and
+//! `kernels::optimized::arm` (Cortex-M only), whose `SMLAD` micro-kernel is inline assembly
+//! reading only inside bounds-checked slices. Both are checked byte for byte against the
+//! reference kernels: the first by the host conformance tests, the second on the device under
+//! QEMU (`firmware-example/layer-bench.sh` and the whole-network CRC of `run-qemu.sh`).
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 #![deny(missing_docs)]
 #![deny(unsafe_code)]

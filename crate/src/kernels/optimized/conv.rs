@@ -15,8 +15,9 @@
 //! per block of output channels, the taps of this row's phase (int16, phase-major, in input
 //! order). The tile is stored column-major (`[col][row][in_c]`) and the taps as
 //! `[tap_x][row][in_c]`, so every output pixel is one dot product of two contiguous int16 runs
-//! of `J_x * J_y * in_c` values: `pmaddwd` on x86, `SMLAD` on Cortex-M7. Accumulators stay in registers; nothing the size of
-//! the output is ever allocated.
+//! of `J_x * J_y * in_c` values: `pmaddwd` on x86; on Cortex-M7 the 2-channel x 2-pixel `SMLAD`
+//! micro-kernel of `arm.rs` (pixels `ox` and `ox + s` share a phase, hence their weights).
+//! Accumulators stay in registers; nothing the size of the output is ever allocated.
 
 use crate::kernels::ConvParams;
 use crate::quant::Rescale;
@@ -24,11 +25,10 @@ use crate::quant::Rescale;
 /// Output channels per block (they share every loaded input value).
 #[cfg(not(target_arch = "arm"))]
 pub(super) const OC_BLOCK: usize = 4;
-/// Output channels per block on Cortex-M: one. LLVM's parallel-DSP pass only pairs int16 loads
-/// with a single use into `SMLAD`, so an input pair shared by two channels would fall back to
-/// `SMLABB`/`SMLABT` (one MAC each); one channel per dot product gets `SMLAD` (two).
+/// Output channels per block on Cortex-M: two, computed two pixels at a time by the `SMLAD`
+/// micro-kernel of `arm.rs` (each loaded word of inputs or weights feeds two `SMLAD`s).
 #[cfg(target_arch = "arm")]
-pub(super) const OC_BLOCK: usize = 1;
+pub(super) const OC_BLOCK: usize = 2;
 
 /// One spatial axis of a (transposed) convolution.
 #[derive(Clone, Copy, Debug)]
@@ -115,7 +115,7 @@ impl Axis {
 
     /// Sum of the taps of the phases before `f` (offset of phase `f` in phase-major storage).
     #[inline(always)]
-    fn phase_offset(&self, f: usize) -> usize {
+    pub(super) fn phase_offset(&self, f: usize) -> usize {
         (0..f).map(|g| self.phase_taps(g)).sum()
     }
 
@@ -280,6 +280,9 @@ pub(super) fn conv_row(
             let nb = OC_BLOCK.min(oc - ob);
             widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
             if nb == OC_BLOCK {
+                #[cfg(target_arch = "arm")]
+                super::arm::block2(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
+                #[cfg(not(target_arch = "arm"))]
                 block::<OC_BLOCK>(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
             } else {
                 for j in 0..nb {

@@ -1,12 +1,16 @@
 //! The optimized backend, chosen at compile time; byte-identical to [`super::Reference`].
 //!
 //! * Convolutions are output-stationary: for one output row, a block of output channels (four
-//!   on x86, one on Cortex-M) and one output pixel, the accumulators stay in registers. The
-//!   input rows the output row reads are widened once into an int16 tile (`x - zp`, zeros for
-//!   padding) and the block's weights into int16, laid out so that each output pixel is a single
-//!   dot product of two contiguous int16 runs (see `conv.rs`): LLVM turns that loop into
-//!   `pmaddwd` on x86 (`vpmaddwd` with AVX2) and into `SMLAD` on Cortex-M7 (checked in the
-//!   thumbv7em assembly).
+//!   on x86, two on Cortex-M) and one output pixel (two on Cortex-M), the accumulators stay in
+//!   registers. The input rows the output row reads are widened once into an int16 tile
+//!   (`x - zp`, zeros for padding) and the block's weights into int16, laid out so that each
+//!   output pixel is a single dot product of two contiguous int16 runs (see `conv.rs`): LLVM
+//!   turns that loop into `pmaddwd` on x86 (`vpmaddwd` with AVX2). On Cortex-M7, `arm.rs`
+//!   computes 2 channels x 2 pixels (of the same stride phase) per inner loop with inline-asm
+//!   `SMLAD`s, each loaded word of inputs or weights feeding two of them (18 instructions per
+//!   16 MACs; a tail pixel or channel takes the one-channel path). Tiles of [`StackTiles`]
+//!   are balanced across the row and, where they fit, a multiple of twice the phase count, so
+//!   that pixels pair up.
 //! * ConvTranspose2d is evaluated per output pixel through its stride phase: output row `oy`
 //!   only meets the taps `ky = (oy + p) mod s, + s, ...` (k / s of them), each reading input row
 //!   `(oy + p - ky) / s`; stride 1 is the same walk, a convolution with flipped taps. No int32
@@ -28,6 +32,8 @@ use super::reference::check_add;
 use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, ECA_MAX_CHANNELS};
 use crate::graph::{ConvSpec, Shape};
 
+#[cfg(target_arch = "arm")]
+mod arm;
 mod conv;
 mod conv_i8;
 mod dot;
@@ -128,7 +134,7 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         );
         return;
     }
-    let tile = largest_tile(p);
+    let tile = balanced_tile(p);
     if mode != Mode::Int8 && tile > 0 && conv::weights_len(p) <= WEIGHT_CAPACITY {
         let mut x = [0i16; TILE_CAPACITY];
         let mut w = [0i16; WEIGHT_CAPACITY];
@@ -143,6 +149,26 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
                 conv_i8::conv2d_row(p, input, oy, row);
             }
         }
+    }
+}
+
+/// Output pixels per tile of [`Mode::Stack`] (0: not even one pixel's input tile fits
+/// [`TILE_CAPACITY`]): the fewest tiles per row that fit, of balanced size, rounded up to a
+/// multiple of twice the number of stride phases where that still fits (the Cortex-M
+/// micro-kernel computes pixels in pairs of equal phase; an unpaired pixel costs more).
+fn balanced_tile(p: &ConvParams<'_>) -> usize {
+    let ow = p.geometry.output.w;
+    let most = largest_tile(p);
+    if most == 0 {
+        return 0;
+    }
+    let tile = ow.div_ceil(ow.div_ceil(most));
+    let unit = 2 * conv::axes(p).1.phases();
+    let even = tile.next_multiple_of(unit);
+    if even <= most {
+        even
+    } else {
+        tile
     }
 }
 
