@@ -143,6 +143,8 @@ def main(argv=None):
                    help="Cornell folder to evaluate on (val + all); skipped when absent")
     p.add_argument("--early", action="store_true", help="mark as an early (still training) checkpoint")
     p.add_argument("--no-golden", action="store_true")
+    p.add_argument("--recipe-note", default="",
+                   help="appended to the recipe metadata (e.g. a schedule changed on --resume)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -176,6 +178,8 @@ def main(argv=None):
     meta["recipe"] = RECIPE_FMT.format(lr=targs["lr"], min_lr=targs["min_lr_frac"], epochs=targs["epochs"],
                                        spe=targs["steps_per_epoch"], batch=targs["batch"],
                                        size=targs.get("input_size", 224), distill=distill, seed=targs["seed"])
+    if args.recipe_note:
+        meta["recipe"] += " " + args.recipe_note
     from data import split_description
     meta["data"] = ("Cornell grasping dataset, the 50 images pcd0100-pcd0149 of ../shared/cornell/01 "
                     "(trained on 39 of them; the images are not shipped)")

@@ -48,14 +48,15 @@ const GRCONVNET_FLOORS: Floors = Floors {
     head: 20.0,
 };
 
-/// The project's ECA-GraspNet C = 16, still in training when the test was written (see
-/// `models/README.md`). Measured with percentile 99.99 on two checkpoints (float 17/50 and
-/// 29/50): lowest layer 24.2-24.5 dB (res4), lowest head 12.6-12.7 dB (sin_output;
-/// width_output 18.3-19.2 dB, the other heads 25.5-37.7 dB). Retraining changes these
+/// The project's ECA-GraspNet C = 16 as shipped (epoch 97, float 43/50; see
+/// `models/README.md`), with the default (MSE) calibration: lowest layer 23.4 dB (res4.bn2;
+/// every other stored tensor 24-44 dB), lowest head 16.4 dB (sin_output; width_output 18.4,
+/// pos_output 25.8, cos_output 38.5). Early checkpoints measured 24.2 dB and 12.7 dB (with
+/// percentile calibration). The floors leave 3.4 dB of margin; retraining changes these
 /// figures: re-measure and update the floors with the model.
 const ECA_C16_FLOORS: Floors = Floors {
     layer: 20.0,
-    head: 10.0,
+    head: 13.0,
 };
 
 fn load_prepared(shared: &Path, channels: usize) -> Vec<Prepared> {
