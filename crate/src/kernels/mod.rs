@@ -36,7 +36,7 @@
 //! conv6 at C = 32). The optimized convolutions keep their accumulators in registers and widen
 //! what they read into int16 tiles: with `std`, one output row's worth per worker thread on the
 //! heap (a few hundred KiB at most); without `std`, stack tiles of
-//! [`optimized::TILE_CAPACITY`] + [`optimized::WEIGHT_CAPACITY`] int16 values (20 KiB), falling
+//! [`optimized::TILE_CAPACITY`] + [`optimized::WEIGHT_CAPACITY`] int16 values (28 KiB), falling
 //! back to buffer-free int8 loops for layers whose weight block does not fit. The addition uses
 //! two 256-entry int32 tables (2 KiB of stack), ECA its channel means (2 bytes per channel, at
 //! most [`ECA_MAX_CHANNELS`]) and two 64-entry int32 blocks (2.5 KiB of stack).

@@ -26,7 +26,7 @@
 //! of one output row per worker on the heap; without: the same as [`StackTiles`], falling back
 //! to [`Int8Rows`] for layers whose weight block exceeds [`WEIGHT_CAPACITY`]), [`StackTiles`]
 //! (serial, int16 tiles on the stack, at most [`TILE_CAPACITY`] + [`WEIGHT_CAPACITY`] values:
-//! 20 KiB) and [`Int8Rows`] (serial, no buffers, int8 operands widened in registers).
+//! 28 KiB) and [`Int8Rows`] (serial, no buffers, int8 operands widened in registers).
 
 use super::reference::check_add;
 use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, ECA_MAX_CHANNELS};
@@ -45,8 +45,8 @@ mod x86;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub const VNNI_MIN_OUT_C: usize = 8;
 
-/// int16 input-tile capacity of [`StackTiles`] (on the stack: 8 KiB).
-pub const TILE_CAPACITY: usize = 4096;
+/// int16 input-tile capacity of [`StackTiles`] (on the stack: 16 KiB).
+pub const TILE_CAPACITY: usize = 8192;
 /// int16 weight-block capacity of [`StackTiles`] (on the stack: 12 KiB).
 pub const WEIGHT_CAPACITY: usize = 6144;
 
