@@ -22,6 +22,8 @@
 #   QEMU_TIMEOUT        seconds per QEMU run (default: 120)
 #   LAYER_BENCH_N       N (default: 1)
 #   LAYER_BENCH_SHAPES  shapes to run (default: conv3x3 conv4x4s2 conv9x9 convT4x4s2)
+#   LAYER_BENCH_CHECK_SHAPES  odd shapes run once against the reference, not timed
+#                       (default: tails3x3 tailsT3x3s2; empty: none)
 set -euo pipefail
 
 FW="$(cd "$(dirname "$0")" && pwd)"
@@ -30,6 +32,8 @@ SHARED_DIR="${SHARED_DIR:-${ECA_GRASP_SHARED:-$ROOT/../shared}}"
 QEMU_TIMEOUT="${QEMU_TIMEOUT:-120}"
 N="${LAYER_BENCH_N:-1}"
 SHAPES="${LAYER_BENCH_SHAPES:-conv3x3 conv4x4s2 conv9x9 convT4x4s2}"
+# Small odd shapes run once each, for correctness only (the micro-kernel's tails).
+CHECK_SHAPES="${LAYER_BENCH_CHECK_SHAPES-tails3x3 tailsT3x3s2}"
 ELF_NAME=eca-grasp-firmware
 FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
 WORK="$FW_TARGET/layer-bench"
@@ -105,6 +109,12 @@ macs_of() {
         convT4x4s2) echo $((28 * 28 * 64 * 4 * 4 * 32)) ;;
     esac
 }
+
+for shape in $CHECK_SHAPES; do
+    echo "== $shape: correctness only" >&2
+    bench "$shape" 1
+    echo "   $shape: exit 0${CRC:+, output crc32 $CRC, matches the reference backend}" >&2
+done
 
 ROWS=()
 for shape in $SHAPES; do

@@ -7,8 +7,8 @@
 //! environment variables read with `option_env!` in const context (cargo rebuilds when they
 //! change):
 //!
-//! * `LAYER_BENCH_SHAPE`: `conv3x3` (default), `conv4x4s2`, `conv9x9` or `convT4x4s2` (see
-//!   [`LAYERS`]);
+//! * `LAYER_BENCH_SHAPE`: `conv3x3` (default), `conv4x4s2`, `conv9x9`, `convT4x4s2`, or the
+//!   check-only `tails3x3` and `tailsT3x3s2` (see [`LAYERS`]);
 //! * `LAYER_BENCH_REPEAT`: a decimal count, at least 1 (default 1).
 //!
 //! Anything else fails the build. The instruction cost of one layer call is the difference
@@ -57,8 +57,12 @@ const fn conv(in_c: usize, out_c: usize, k: usize, stride: usize, pad: usize) ->
     }
 }
 
-/// The layer shapes `../shared/tools/qemu-insn/README.md` gives CMSIS-NN figures for.
-pub const LAYERS: [Layer; 4] = [
+/// The layer shapes `../shared/tools/qemu-insn/README.md` gives CMSIS-NN figures for, then two
+/// small odd shapes that only check correctness: they reach every tail of the Cortex-M
+/// micro-kernel (an odd dot-product length, an odd output-channel count, an unpaired pixel, and
+/// for the transposed one phases of different tap counts), which the four even shapes and the
+/// network never do.
+pub const LAYERS: [Layer; 6] = [
     // conv 3x3, 64 -> 64, 28 x 28, pad 1
     Layer {
         name: "conv3x3",
@@ -85,6 +89,22 @@ pub const LAYERS: [Layer; 4] = [
             ..conv(64, 32, 4, 2, 1)
         },
         input: Shape::new(64, 28, 28),
+    },
+    // check only: conv 3x3, 3 -> 5, 15 -> 13, no padding (dot length 27, 5 channels, 13
+    // pixels: the unpaired last pixel reads real inputs, not padding zeros)
+    Layer {
+        name: "tails3x3",
+        spec: conv(3, 5, 3, 1, 0),
+        input: Shape::new(3, 15, 15),
+    },
+    // check only: transposed conv 3x3 stride 2, 3 -> 5, 7 -> 13, pad 1 (phases of 2 and 1 taps)
+    Layer {
+        name: "tailsT3x3s2",
+        spec: ConvSpec {
+            transposed: true,
+            ..conv(3, 5, 3, 2, 1)
+        },
+        input: Shape::new(3, 7, 7),
     },
 ];
 
@@ -114,7 +134,7 @@ const fn select_layer(name: Option<&str>) -> Layer {
         }
         i += 1;
     }
-    panic!("LAYER_BENCH_SHAPE must be conv3x3, conv4x4s2, conv9x9 or convT4x4s2")
+    panic!("LAYER_BENCH_SHAPE must be conv3x3, conv4x4s2, conv9x9, convT4x4s2, tails3x3 or tailsT3x3s2")
 }
 
 const fn parse_repeat(value: Option<&str>) -> u32 {
