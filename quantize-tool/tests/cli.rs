@@ -103,6 +103,21 @@ fn quantize_synthetic(weights: &Path, out: &Path) -> Output {
     ])
 }
 
+/// Runs the quantize command on `weights`, calibrated on the Cornell folder `calib`.
+fn quantize_calib(weights: &Path, calib: &Path, out: &Path) -> Output {
+    let size = SIZE.to_string();
+    quantize(&[
+        &"--weights",
+        &weights,
+        &"--calib",
+        &calib,
+        &"--size",
+        &size,
+        &"--out",
+        &out,
+    ])
+}
+
 /// A temp dir with weights and a valid blob `m.egq`.
 fn with_blob() -> (TempDir, PathBuf) {
     let (dir, w) = with_weights();
@@ -204,17 +219,7 @@ fn empty_calibration_folder() {
     let calib = dir.path().join("calib");
     std::fs::create_dir(&calib).unwrap();
     let out = dir.path().join("m.egq");
-    let size = SIZE.to_string();
-    let o = quantize(&[
-        &"--weights",
-        &w,
-        &"--calib",
-        &calib,
-        &"--size",
-        &size,
-        &"--out",
-        &out,
-    ]);
+    let o = quantize_calib(&w, &calib, &out);
     assert_one_line_error(&o, &["calib"]);
     assert!(stderr(&o).contains("no Cornell samples"), "{}", stderr(&o));
     assert_absent(&[&out, &report_of(&out)]);
@@ -239,17 +244,7 @@ fn unreadable_calibration_sample() {
     // Corrupt the image: the sample is found but cannot be read.
     std::fs::write(calib.join("pcd0000r.png"), b"not a png").unwrap();
     let out = dir.path().join("m.egq");
-    let size = SIZE.to_string();
-    let o = quantize(&[
-        &"--weights",
-        &w,
-        &"--calib",
-        &calib,
-        &"--size",
-        &size,
-        &"--out",
-        &out,
-    ]);
+    let o = quantize_calib(&w, &calib, &out);
     assert_one_line_error(&o, &["pcd0000r.png"]);
     assert_absent(&[&out, &report_of(&out)]);
 }
