@@ -30,3 +30,4 @@ pub mod metric;
 pub mod plan;
 pub mod quant;
 pub mod runner;
+pub mod stream;

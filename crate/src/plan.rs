@@ -70,7 +70,7 @@ pub const ALIGN: usize = 16;
 const MAX_BUFFERS: usize = MAX_TENSORS + MAX_NODES + 1;
 const NONE: usize = usize::MAX;
 
-const fn align_up(x: usize) -> usize {
+pub(crate) const fn align_up(x: usize) -> usize {
     x.saturating_add(ALIGN - 1) / ALIGN * ALIGN
 }
 
@@ -91,16 +91,16 @@ pub struct Plan {
     in_place: [usize; MAX_NODES],
 }
 
-/// A buffer to place: live over steps `first..=last`.
+/// A buffer to place: live over steps `first..=last` (shared with the streamed planner).
 #[derive(Clone, Copy)]
-struct Buf {
-    size: usize,
-    first: usize,
-    last: usize,
-    offset: usize,
+pub(crate) struct Buf {
+    pub(crate) size: usize,
+    pub(crate) first: usize,
+    pub(crate) last: usize,
+    pub(crate) offset: usize,
 }
 
-const EMPTY: Buf = Buf {
+pub(crate) const EMPTY: Buf = Buf {
     size: 0,
     first: 0,
     last: 0,
@@ -133,7 +133,7 @@ const fn lifetime(graph: &Graph, t: TensorId) -> (usize, usize) {
 
 /// Placement orders tried: size descending (TFLite Micro's greedy planner), first use
 /// ascending (a linear allocator), and size x lifetime descending.
-const ORDERS: usize = 3;
+pub(crate) const ORDERS: usize = 3;
 
 /// True when buffer `a` is placed before `b` under order `kind`.
 const fn before(a: &Buf, b: &Buf, kind: usize) -> bool {
@@ -155,8 +155,12 @@ const fn before(a: &Buf, b: &Buf, kind: usize) -> bool {
 }
 
 /// Buffer indices `0..count` in placement order `kind` (stable insertion sort).
-const fn sort_order(bufs: &[Buf; MAX_BUFFERS], count: usize, kind: usize) -> [usize; MAX_BUFFERS] {
-    let mut order = [0usize; MAX_BUFFERS];
+pub(crate) const fn sort_order<const M: usize>(
+    bufs: &[Buf; M],
+    count: usize,
+    kind: usize,
+) -> [usize; M] {
+    let mut order = [0usize; M];
     let mut k = 0;
     while k < count {
         let mut pos = k;
@@ -172,9 +176,13 @@ const fn sort_order(bufs: &[Buf; MAX_BUFFERS], count: usize, kind: usize) -> [us
 
 /// Greedy first fit in `order`: each buffer at the lowest aligned offset clear of every
 /// already placed buffer live at the same time. Sets the offsets; returns the arena size.
-const fn place(bufs: &mut [Buf; MAX_BUFFERS], count: usize, order: &[usize; MAX_BUFFERS]) -> usize {
+pub(crate) const fn place<const M: usize>(
+    bufs: &mut [Buf; M],
+    count: usize,
+    order: &[usize; M],
+) -> usize {
     // Placed buffers, sorted by offset.
-    let mut placed = [0usize; MAX_BUFFERS];
+    let mut placed = [0usize; M];
     let mut n_placed = 0;
     let mut bytes = 0;
     let mut k = 0;

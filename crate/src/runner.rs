@@ -43,6 +43,27 @@ pub enum RunError {
     },
     /// Grasp decoding failed.
     Decode(DecodeError),
+    /// The model has no record for node `node`, or one of another kind.
+    Layer {
+        /// Node index.
+        node: usize,
+    },
+    /// The input frame has the wrong length.
+    Input {
+        /// Values given.
+        found: usize,
+        /// Values the graph's input has.
+        expected: usize,
+    },
+    /// The graph has no streamed schedule.
+    Stream(crate::stream::StreamError),
+    /// The plan was computed for another graph than the model's.
+    PlanMismatch {
+        /// The model's graph.
+        model: crate::graph::NetSpec,
+        /// The plan's graph.
+        plan: crate::graph::NetSpec,
+    },
 }
 
 impl fmt::Display for RunError {
@@ -51,6 +72,28 @@ impl fmt::Display for RunError {
             RunError::Arena(e) => write!(f, "arena: {e}"),
             RunError::Kernel { node, error } => write!(f, "node {node}: {error}"),
             RunError::Decode(e) => write!(f, "grasp decoding: {e}"),
+            RunError::Layer { node } => write!(f, "node {node}: no matching layer record"),
+            RunError::Input { found, expected } => {
+                write!(
+                    f,
+                    "input frame has {found} values, the graph reads {expected}"
+                )
+            }
+            RunError::Stream(e) => write!(f, "streamed schedule: {e}"),
+            RunError::PlanMismatch { model, plan } => write!(
+                f,
+                "the plan is for {} C={} {}x{} ({} inputs), the model is {} C={} {}x{} ({} inputs)",
+                plan.arch,
+                plan.channels,
+                plan.height,
+                plan.width,
+                plan.in_channels,
+                model.arch,
+                model.channels,
+                model.height,
+                model.width,
+                model.in_channels
+            ),
         }
     }
 }
@@ -153,50 +196,19 @@ impl<'m, 'a> Runner<'m, 'a> {
         for (i, node) in graph.nodes().iter().enumerate() {
             let out_t = i + 1;
             let err = |error| RunError::Kernel { node: i, error };
-            let layer = match self.model.layer(i) {
-                Some(l) => l,
-                None => {
-                    return Err(err(KernelError::Length {
-                        buffer: kernels::Buffer::Weights,
-                        found: 0,
-                        expected: 1,
-                    }))
-                }
-            };
-            let q_out = self.quant(out_t);
+            let layer = self.model.layer(i).ok_or(RunError::Layer { node: i })?;
             let in_place = self.plan.in_place(i).is_some();
             let out_r = self.plan.tensor_range(out_t);
             let a_r = self.plan.tensor_range(node.inputs[0]);
             match (node.op, layer.params()) {
-                (Op::Conv { spec, .. }, LayerParams::Conv(c)) => {
-                    let in_shape = graph.shape(node.inputs[0]);
-                    let p = kernels::ConvParams {
-                        geometry: ConvGeometry::new(spec, in_shape).map_err(err)?,
-                        weights: c.weights,
-                        bias: c.bias,
-                        multiplier: c.multiplier,
-                        shift: c.shift,
-                        input_zero_point: self.quant(node.inputs[0]).zero_point,
-                        output: OutputStage {
-                            zero_point: q_out.zero_point,
-                            min: c.act_min as i32,
-                            max: c.act_max as i32,
-                        },
-                    };
+                (Op::Conv { .. }, LayerParams::Conv(c)) => {
+                    let p = conv_params(&self.model, i, &c).map_err(err)?;
                     let [out, inp] = carve(self.arena, [out_r, a_r])?;
                     B::conv(&p, bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out))
                         .map_err(err)?;
                 }
                 (Op::Eca { .. }, LayerParams::Eca(e)) => {
-                    let mut words = [0i32; EcaScalars::WORDS];
-                    for (w, s) in words.iter_mut().zip(e.scalars.as_slice()) {
-                        *w = *s;
-                    }
-                    let p = kernels::EcaParams {
-                        scalars: EcaScalars::from_words(words),
-                        weights: e.weights,
-                        table: e.table,
-                    };
+                    let p = eca_params(&e);
                     let shape = node.out_shape;
                     if in_place {
                         let [data] = carve(self.arena, [out_r])?;
@@ -214,15 +226,7 @@ impl<'m, 'a> Runner<'m, 'a> {
                 }
                 (Op::Add, LayerParams::Add(a)) => {
                     let (ta, tb) = (node.inputs[0], node.inputs[1]);
-                    let p = kernels::AddParams {
-                        a_zero_point: self.quant(ta).zero_point,
-                        a: Rescale::new(a.in1_multiplier, a.in1_shift),
-                        b_zero_point: self.quant(tb).zero_point,
-                        b: Rescale::new(a.in2_multiplier, a.in2_shift),
-                        left_shift: a.left_shift,
-                        rescale: Rescale::new(a.out_multiplier, a.out_shift),
-                        output: OutputStage::none(q_out.zero_point),
-                    };
+                    let p = add_params(&self.model, i, &a);
                     let b_r = self.plan.tensor_range(tb);
                     match self.plan.in_place(i) {
                         Some(t) if t == ta => {
@@ -237,13 +241,7 @@ impl<'m, 'a> Runner<'m, 'a> {
                         Some(_) => {
                             // Writing into b's buffer: swap the roles (addition commutes
                             // in the TFLite recipe, both terms are computed alike).
-                            let swapped = kernels::AddParams {
-                                a_zero_point: p.b_zero_point,
-                                a: p.b,
-                                b_zero_point: p.a_zero_point,
-                                b: p.a,
-                                ..p
-                            };
+                            let swapped = p.swapped();
                             let [acc, other] = carve(self.arena, [out_r, a_r])?;
                             B::add_in_place(
                                 &swapped,
@@ -264,18 +262,22 @@ impl<'m, 'a> Runner<'m, 'a> {
                         }
                     }
                 }
-                _ => {
-                    // Parse-time validation makes every record's op match its node.
-                    return Err(err(KernelError::Length {
-                        buffer: kernels::Buffer::Weights,
-                        found: 0,
-                        expected: 1,
-                    }));
-                }
+                // Parse-time validation makes every record's op match its node.
+                _ => return Err(RunError::Layer { node: i }),
             }
             observer(out_t, self.tensor(out_t));
         }
         Ok(())
+    }
+
+    /// CRC-32/ISO-HDLC (the zlib / PNG CRC) of the four output maps in [`Head::ALL`] order:
+    /// the `maps-crc32` figure the tool and the firmware print.
+    pub fn maps_crc32(&self) -> u32 {
+        let out = self.model.graph().output_shape();
+        maps_crc32_rows(
+            |head, y| &self.output(head)[y * out.w..(y + 1) * out.w],
+            out.h,
+        )
     }
 
     /// Decodes the outputs of the last run into at most `N` grasps (best first), using the
@@ -310,6 +312,84 @@ impl<'m, 'a> Runner<'m, 'a> {
             scratch,
             config,
         )?)
+    }
+}
+
+/// CRC-32/ISO-HDLC of four `h`-row maps given row by row (`row(head, y)`), heads in
+/// [`Head::ALL`] order, each row-major.
+pub fn maps_crc32_rows<'x>(row: impl Fn(Head, usize) -> &'x [i8], h: usize) -> u32 {
+    let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    let mut digest = crc.digest();
+    for head in Head::ALL {
+        for y in 0..h {
+            digest.update(bytemuck::cast_slice::<i8, u8>(row(head, y)));
+        }
+    }
+    digest.finalize()
+}
+
+/// The kernel parameters of convolution node `i` (record `c`).
+pub(crate) fn conv_params<'m>(
+    model: &Model<'m>,
+    i: usize,
+    c: &crate::blob::ConvLayer<'m>,
+) -> Result<kernels::ConvParams<'m>, KernelError> {
+    let graph = model.graph();
+    let node = graph.node(i);
+    let spec = match node.op {
+        Op::Conv { spec, .. } => spec,
+        _ => c.spec,
+    };
+    let q = |t| {
+        model.tensor_quant(t).unwrap_or(TensorQuant {
+            scale: 1.0,
+            zero_point: 0,
+        })
+    };
+    Ok(kernels::ConvParams {
+        geometry: ConvGeometry::new(spec, graph.shape(node.inputs[0]))?,
+        weights: c.weights,
+        bias: c.bias,
+        multiplier: c.multiplier,
+        shift: c.shift,
+        input_zero_point: q(node.inputs[0]).zero_point,
+        output: OutputStage {
+            zero_point: q(i + 1).zero_point,
+            min: c.act_min as i32,
+            max: c.act_max as i32,
+        },
+    })
+}
+
+/// The kernel parameters of an ECA record.
+pub(crate) fn eca_params<'m>(e: &crate::blob::EcaLayer<'m>) -> kernels::EcaParams<'m> {
+    let mut words = [0i32; EcaScalars::WORDS];
+    for (w, s) in words.iter_mut().zip(e.scalars.as_slice()) {
+        *w = *s;
+    }
+    kernels::EcaParams {
+        scalars: EcaScalars::from_words(words),
+        weights: e.weights,
+        table: e.table,
+    }
+}
+
+/// The kernel parameters of addition node `i` (record `a`).
+pub(crate) fn add_params(
+    model: &Model<'_>,
+    i: usize,
+    a: &crate::blob::AddLayer,
+) -> kernels::AddParams {
+    let node = model.graph().node(i);
+    let zp = |t| model.tensor_quant(t).map_or(0, |q| q.zero_point);
+    kernels::AddParams {
+        a_zero_point: zp(node.inputs[0]),
+        a: Rescale::new(a.in1_multiplier, a.in1_shift),
+        b_zero_point: zp(node.inputs[1]),
+        b: Rescale::new(a.in2_multiplier, a.in2_shift),
+        left_shift: a.left_shift,
+        rescale: Rescale::new(a.out_multiplier, a.out_shift),
+        output: OutputStage::none(zp(i + 1)),
     }
 }
 

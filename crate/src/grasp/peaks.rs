@@ -14,7 +14,10 @@
 //!
 //! The implementation needs no candidate list: after each acceptance it clears the
 //! candidates within distance `< d` (which the reference would reject whenever it reached
-//! them), so each step's best remaining candidate is the next accepted peak.
+//! them), so each step's best remaining candidate is the next accepted peak. The window
+//! maximum is separable (row maxima, then their column maxima); the row maxima are kept for
+//! the `min(h, 2 d + 1)` rows the current window spans only, in a ring, so the scratch is the
+//! image plus that many rows ([`peak_scratch_len`]).
 
 use super::{check_finite, check_len, map_len, DecodeError, MapKind};
 
@@ -38,9 +41,60 @@ impl Default for PeakParams {
     }
 }
 
+/// Rows of row maxima peak finding keeps for window half-size `d` on an `h`-row map:
+/// `min(h, 2 d + 1)`, at least 1 (which is all `d = 0` needs: the decoder's one-row smoothing
+/// buffer lives there too). Saturates instead of overflowing.
+pub(crate) const fn ring_rows(h: usize, d: usize) -> usize {
+    let window = d.saturating_mul(2).saturating_add(1);
+    let rows = if h < window { h } else { window };
+    if rows == 0 {
+        1
+    } else {
+        rows
+    }
+}
+
+/// Scratch [`peak_local_max`] needs for an `h x w` image, in `f32` elements: a copy of the
+/// image (`h * w`) and a ring of `min(h, 2 d + 1)` rows (at least one) of row maxima
+/// (`d = params.min_distance`). Saturates instead of overflowing.
+///
+/// ```
+/// use eca_grasp::grasp::{peak_scratch_len, PeakParams};
+/// let p = PeakParams { min_distance: 5, ..PeakParams::default() };
+/// assert_eq!(peak_scratch_len(50, 50, &p), 50 * 50 + 11 * 50);
+/// ```
+pub const fn peak_scratch_len(h: usize, w: usize, params: &PeakParams) -> usize {
+    h.saturating_mul(w)
+        .saturating_add(ring_rows(h, params.min_distance).saturating_mul(w))
+}
+
+/// The row maximum over the clamped window `[c - d, c + d]` of every column of `row`, into
+/// `out` (the same length).
+#[inline(always)]
+fn row_maxima(row: &[f32], d: usize, out: &mut [f32]) {
+    let w = row.len();
+    for (c, out) in out.iter_mut().enumerate() {
+        let lo = c.saturating_sub(d);
+        let hi = c.saturating_add(d).min(w - 1);
+        let mut m = row[lo];
+        for &v in &row[lo + 1..=hi] {
+            if v > m {
+                m = v;
+            }
+        }
+        *out = m;
+    }
+}
+
 /// Finds peaks of `a` (`h x w`, finite), overwriting `a` with the candidate map (non-candidates
-/// become -inf) and using `s` (`h * w`) as the row-maximum scratch. Returns `(row, col,
-/// value)`, best first.
+/// become -inf) and using `s` (at least [`ring_rows`]`(h, min_distance) * w` elements) as a
+/// ring of row-maximum rows. Returns `(row, col, value)`, best first.
+///
+/// Row `rr`'s maxima live in slot `rr % ring_rows`; they are computed lazily, from the
+/// still-unmodified row `rr` of `a`, just before the first row whose window reaches `rr` is
+/// marked (rows `>= r` of `a` are untouched while row `r` is marked). The window maximum of
+/// `(r, c)` is then the maximum of the row maxima of rows `r - d ..= r + d` (clamped), taken in
+/// increasing row order as with a full row-maximum map, so the result is bit-identical to it.
 pub(crate) fn find_peaks_in_place<const N: usize>(
     a: &mut [f32],
     s: &mut [f32],
@@ -71,31 +125,38 @@ pub(crate) fn find_peaks_in_place<const N: usize>(
             }
         }
     } else {
-        // Row maxima over the clamped window [c - d, c + d].
-        for r in 0..h {
-            let row = &a[r * w..(r + 1) * w];
-            let srow = &mut s[r * w..(r + 1) * w];
-            for (c, out) in srow.iter_mut().enumerate() {
-                let lo = c.saturating_sub(d);
-                let hi = c.saturating_add(d).min(w - 1);
-                let mut m = row[lo];
-                for &v in &row[lo + 1..=hi] {
-                    if v > m {
-                        m = v;
-                    }
-                }
-                *out = m;
-            }
-        }
+        // Ring of row maxima over the clamped window [c - d, c + d]: a window of rows lo..=hi
+        // has at most min(h, 2 d + 1) = ring rows, so they all fit at once.
+        let ring_n = ring_rows(h, d);
+        let ring = &mut s[..ring_n * w];
+        // Rows 0..next have their row maxima computed.
+        let mut next = 0;
         // Column maxima of the row maxima = the window maximum; mark candidates in place.
         let mut trivial = true;
         for r in 0..h {
             let lo = r.saturating_sub(d);
             let hi = r.saturating_add(d).min(h - 1);
+            // next >= r here (hi >= r - 1 for the previous row), so rows next..=hi of `a` are
+            // not yet overwritten.
+            while next <= hi {
+                let slot = next % ring_n;
+                row_maxima(
+                    &a[next * w..(next + 1) * w],
+                    d,
+                    &mut ring[slot * w..(slot + 1) * w],
+                );
+                next += 1;
+            }
+            let first = lo % ring_n;
             for c in 0..w {
-                let mut m = s[lo * w + c];
-                for rr in lo + 1..=hi {
-                    let v = s[rr * w + c];
+                let mut slot = first;
+                let mut m = ring[slot * w + c];
+                for _ in lo + 1..=hi {
+                    slot += 1;
+                    if slot == ring_n {
+                        slot = 0;
+                    }
+                    let v = ring[slot * w + c];
                     if v > m {
                         m = v;
                     }
@@ -142,17 +203,20 @@ pub(crate) fn find_peaks_in_place<const N: usize>(
 /// `skimage.feature.peak_local_max` on an `h x w` float32 map (row-major): at most
 /// `min(N, params.num_peaks)` peaks as `(row, col)`, highest first (see the module docs).
 ///
-/// `scratch` needs `2 * h * w` elements. The image must be finite.
+/// `scratch` needs [`peak_scratch_len`]`(h, w, params)` elements: `h * w` plus `min(h, 2 d +
+/// 1)` rows of `w` (at least one), `d = params.min_distance`. The image must be finite.
 ///
 /// ```
-/// use eca_grasp::grasp::{peak_local_max, PeakParams};
+/// use eca_grasp::grasp::{peak_local_max, peak_scratch_len, PeakParams};
 /// let (h, w) = (50, 50);
 /// let mut img = [0f32; 2500];
 /// img[25 * 50 + 22] = 1.0;
 /// img[25 * 50 + 26] = 0.9; // within the 11 x 11 window of a higher value: not a local max
 /// img[10 * 50 + 40] = 0.5; // a second, lower peak
-/// let mut scratch = [0f32; 5000];
 /// let p = PeakParams { min_distance: 5, exclude_border: 5, num_peaks: 10, ..PeakParams::default() };
+/// // The image copy (2500) and a ring of 2 * 5 + 1 = 11 rows of row maxima (550).
+/// let mut scratch = [0f32; 3050];
+/// assert_eq!(peak_scratch_len(h, w, &p), scratch.len());
 /// let peaks = peak_local_max::<4>(&img, h, w, &p, &mut scratch)?;
 /// assert_eq!(&peaks[..], &[(25, 22), (10, 40)]);
 /// # Ok::<(), eca_grasp::grasp::DecodeError>(())
@@ -167,29 +231,234 @@ pub fn peak_local_max<const N: usize>(
     let n = map_len(h, w)?;
     check_len(MapKind::Input, image.len(), n)?;
     check_finite(MapKind::Input, image)?;
-    let need = n.checked_mul(2).ok_or(DecodeError::MapTooLarge { h, w })?;
+    let need = ring_rows(h, params.min_distance)
+        .checked_mul(w)
+        .and_then(|ring| ring.checked_add(n))
+        .ok_or(DecodeError::MapTooLarge { h, w })?;
     if scratch.len() < need {
         return Err(DecodeError::ScratchTooSmall {
             need,
             have: scratch.len(),
         });
     }
-    let (a, rest) = scratch.split_at_mut(n);
+    let (a, ring) = scratch[..need].split_at_mut(n);
     a.copy_from_slice(image);
-    let found = find_peaks_in_place::<N>(a, &mut rest[..n], h, w, params);
+    let found = find_peaks_in_place::<N>(a, ring, h, w, params);
     Ok(found.iter().map(|&(r, c, _)| (r, c)).collect())
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     extern crate std;
     use super::*;
+    use crate::grasp::tests::{random_map, Rng};
     use std::vec;
     use std::vec::Vec;
 
     fn run<const N: usize>(img: &[f32], h: usize, w: usize, p: &PeakParams) -> Vec<(u16, u16)> {
-        let mut s = vec![0f32; 2 * h * w];
+        let mut s = vec![f32::NAN; peak_scratch_len(h, w, p)];
         peak_local_max::<N>(img, h, w, p, &mut s).unwrap().to_vec()
+    }
+
+    /// The peak finder as it was before the row-maximum ring: a full `h * w` row-maximum map
+    /// `s`. Kept verbatim as the reference the ring version must match bit for bit.
+    pub(in crate::grasp) fn old_find_peaks_in_place<const N: usize>(
+        a: &mut [f32],
+        s: &mut [f32],
+        h: usize,
+        w: usize,
+        p: &PeakParams,
+    ) -> heapless::Vec<(u16, u16, f32), N> {
+        let mut out = heapless::Vec::new();
+        let limit = p.num_peaks.min(N);
+        if limit == 0 {
+            return out;
+        }
+        let d = p.min_distance;
+        let thr = p.threshold_abs;
+        let eb = p.exclude_border;
+        let in_border = |r: usize, c: usize| {
+            r >= eb && r.saturating_add(eb) < h && c >= eb && c.saturating_add(eb) < w
+        };
+        if d == 0 || h * w == 1 {
+            for r in 0..h {
+                for c in 0..w {
+                    let v = &mut a[r * w + c];
+                    if !(*v > thr && in_border(r, c)) {
+                        *v = f32::NEG_INFINITY;
+                    }
+                }
+            }
+        } else {
+            for r in 0..h {
+                let row = &a[r * w..(r + 1) * w];
+                let srow = &mut s[r * w..(r + 1) * w];
+                for (c, out) in srow.iter_mut().enumerate() {
+                    let lo = c.saturating_sub(d);
+                    let hi = c.saturating_add(d).min(w - 1);
+                    let mut m = row[lo];
+                    for &v in &row[lo + 1..=hi] {
+                        if v > m {
+                            m = v;
+                        }
+                    }
+                    *out = m;
+                }
+            }
+            let mut trivial = true;
+            for r in 0..h {
+                let lo = r.saturating_sub(d);
+                let hi = r.saturating_add(d).min(h - 1);
+                for c in 0..w {
+                    let mut m = s[lo * w + c];
+                    for rr in lo + 1..=hi {
+                        let v = s[rr * w + c];
+                        if v > m {
+                            m = v;
+                        }
+                    }
+                    let v = &mut a[r * w + c];
+                    let is_max = *v == m;
+                    trivial &= is_max;
+                    if !(is_max && *v > thr && in_border(r, c)) {
+                        *v = f32::NEG_INFINITY;
+                    }
+                }
+            }
+            if trivial {
+                return out;
+            }
+        }
+        let reach = d.saturating_sub(1);
+        while out.len() < limit {
+            let mut best = f32::NEG_INFINITY;
+            let mut at = usize::MAX;
+            for (i, &v) in a.iter().enumerate() {
+                if v > best {
+                    best = v;
+                    at = i;
+                }
+            }
+            if at == usize::MAX {
+                break;
+            }
+            let (r, c) = (at / w, at % w);
+            let _ = out.push((r as u16, c as u16, best));
+            for rr in r.saturating_sub(reach)..=r.saturating_add(reach).min(h - 1) {
+                for cc in c.saturating_sub(reach)..=c.saturating_add(reach).min(w - 1) {
+                    a[rr * w + cc] = f32::NEG_INFINITY;
+                }
+            }
+        }
+        out
+    }
+
+    fn bits(v: &[(u16, u16, f32)]) -> Vec<(u16, u16, u32)> {
+        v.iter().map(|&(r, c, x)| (r, c, x.to_bits())).collect()
+    }
+
+    #[test]
+    fn ring_matches_old_full_map_bit_for_bit() {
+        let mut rng = Rng(0x5eed_0001);
+        let sizes = [
+            (1, 1),
+            (1, 9),
+            (9, 1),
+            (2, 3),
+            (5, 5),
+            (7, 40),
+            (40, 7),
+            (30, 30),
+            (41, 43),
+            (42, 17),
+            (64, 50),
+            (100, 33),
+        ];
+        let mut checked = 0;
+        let mut with_peaks = 0;
+        for &(h, w) in &sizes {
+            for d in [0usize, 1, 2, 3, 5, 20] {
+                for kind in 0..4 {
+                    let img = random_map(&mut rng, h, w, kind);
+                    for (thr, eb, num_peaks) in [
+                        (-2.0f32, 0usize, 1000usize),
+                        (0.2, d, 1),
+                        (0.2, 3, 7),
+                        (0.7, 0, 1000),
+                    ] {
+                        let p = PeakParams {
+                            min_distance: d,
+                            threshold_abs: thr,
+                            exclude_border: eb,
+                            num_peaks,
+                        };
+                        let mut a_old = img.clone();
+                        let mut s_old = vec![0f32; h * w];
+                        let old = old_find_peaks_in_place::<256>(&mut a_old, &mut s_old, h, w, &p);
+                        let mut a_new = img.clone();
+                        // Exactly the ring, poisoned: a stale slot read would show.
+                        let mut ring = vec![f32::NAN; ring_rows(h, d) * w];
+                        let new = find_peaks_in_place::<256>(&mut a_new, &mut ring, h, w, &p);
+                        let ctx = (h, w, d, kind, thr, eb, num_peaks);
+                        assert_eq!(bits(&new), bits(&old), "{ctx:?}");
+                        let am = |a: &[f32]| a.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                        assert_eq!(am(&a_new), am(&a_old), "{ctx:?}: candidate map");
+                        // The public entry point agrees too (exact scratch).
+                        let mut scratch = vec![f32::NAN; peak_scratch_len(h, w, &p)];
+                        let pub_peaks = peak_local_max::<256>(&img, h, w, &p, &mut scratch)
+                            .unwrap()
+                            .to_vec();
+                        let old_rc: Vec<_> = old.iter().map(|&(r, c, _)| (r, c)).collect();
+                        assert_eq!(pub_peaks, old_rc, "{ctx:?}");
+                        checked += 1;
+                        with_peaks += usize::from(!old.is_empty());
+                    }
+                }
+            }
+        }
+        assert_eq!(checked, sizes.len() * 6 * 4 * 4);
+        assert!(with_peaks > checked / 3, "{with_peaks} of {checked}");
+    }
+
+    #[test]
+    fn scratch_is_image_plus_ring() {
+        let p = |min_distance| PeakParams {
+            min_distance,
+            ..PeakParams::default()
+        };
+        assert_eq!(ring_rows(224, 20), 41);
+        assert_eq!(ring_rows(10, 20), 10);
+        assert_eq!(ring_rows(10, 0), 1);
+        assert_eq!(ring_rows(0, 0), 1);
+        assert_eq!(ring_rows(5, usize::MAX), 5);
+        assert_eq!(peak_scratch_len(224, 224, &p(20)), 224 * 224 + 41 * 224);
+        assert_eq!(peak_scratch_len(224, 224, &p(0)), 224 * 224 + 224);
+        assert_eq!(peak_scratch_len(224, 224, &p(1)), 224 * 224 + 3 * 224);
+        assert_eq!(peak_scratch_len(usize::MAX, 2, &p(1)), usize::MAX);
+        // Exactly enough works; one less is an error, for every d.
+        let (h, w) = (30, 12);
+        let mut img = vec![0f32; h * w];
+        img[15 * w + 6] = 1.0;
+        for d in [0, 1, 3, 20] {
+            let q = PeakParams {
+                min_distance: d,
+                exclude_border: 0,
+                ..p(d)
+            };
+            let need = peak_scratch_len(h, w, &q);
+            let mut s = vec![0f32; need];
+            assert_eq!(
+                &peak_local_max::<1>(&img, h, w, &q, &mut s).unwrap()[..],
+                &[(15, 6)]
+            );
+            assert_eq!(
+                peak_local_max::<1>(&img, h, w, &q, &mut s[..need - 1]),
+                Err(DecodeError::ScratchTooSmall {
+                    need,
+                    have: need - 1
+                })
+            );
+        }
     }
 
     const P: PeakParams = PeakParams {

@@ -185,10 +185,13 @@ fn vertical<S: MapSource>(
     c: usize,
 ) -> f32 {
     let r = r as isize;
-    k.apply(p, |d| src.at(clamp(r + d, h) * w + c))
+    k.apply(p, |d| src.at(clamp(r + d, h), c, w))
 }
 
-/// Full-map smoothing of `src` into `out`, with `tmp` (`h * w`) for the axis-0 pass.
+/// Full-map smoothing of `src` into `out` (`h * w`), one row at a time: the axis-0 pass of
+/// row `r` into `row` (at least `w` elements), then the axis-1 pass of that row into row `r`
+/// of `out`. Every output element is computed exactly as with a full intermediate map (the
+/// same `vertical` values, the same axis-1 sums), so the result is bit-identical to it.
 pub(crate) fn smooth_map<S: MapSource>(
     src: &S,
     h: usize,
@@ -196,18 +199,17 @@ pub(crate) fn smooth_map<S: MapSource>(
     k: &GaussKernel,
     p: Precision,
     out: &mut [f32],
-    tmp: &mut [f32],
+    row: &mut [f32],
 ) {
-    for r in 0..h {
-        for c in 0..w {
-            tmp[r * w + c] = vertical(src, h, w, k, p, r, c);
+    let row = &mut row[..w];
+    for (r, orow) in out[..h * w].chunks_exact_mut(w).enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = vertical(src, h, w, k, p, r, c);
         }
-    }
-    for r in 0..h {
-        let row = &tmp[r * w..(r + 1) * w];
-        for c in 0..w {
+        let row = &*row;
+        for (c, o) in orow.iter_mut().enumerate() {
             let ci = c as isize;
-            out[r * w + c] = k.apply(p, |d| row[clamp(ci + d, w)]);
+            *o = k.apply(p, |d| row[clamp(ci + d, w)]);
         }
     }
 }
@@ -234,13 +236,14 @@ pub(crate) fn smooth_at<S: MapSource>(
 
 /// Gaussian smoothing of an `h x w` float32 map (row-major) with scipy's
 /// `gaussian_filter(img, sigma, mode='nearest', truncate=truncate)` semantics (see the module
-/// docs). `tmp` holds the axis-0 pass and needs `h * w` elements.
+/// docs). `tmp` holds the axis-0 pass of one row at a time and needs `w` elements (a longer
+/// buffer is fine; only its first `w` elements are used).
 ///
 /// ```
 /// use eca_grasp::grasp::smooth::{gaussian_filter, Precision};
 /// let mut img = [0f32; 9 * 9];
 /// img[4 * 9 + 4] = 1.0;
-/// let (mut out, mut tmp) = ([0f32; 81], [0f32; 81]);
+/// let (mut out, mut tmp) = ([0f32; 81], [0f32; 9]);
 /// gaussian_filter(&img, 9, 9, 1.0, 4.0, Precision::F64, &mut out, &mut tmp)?;
 /// assert!((out.iter().sum::<f32>() - 1.0).abs() < 1e-6);
 /// assert_eq!(out[4 * 9 + 3], out[4 * 9 + 5]); // symmetric kernel
@@ -261,28 +264,90 @@ pub fn gaussian_filter(
     let n = super::map_len(h, w)?;
     super::check_len(super::MapKind::Input, input.len(), n)?;
     super::check_len(super::MapKind::Output, out.len(), n)?;
-    if tmp.len() < n {
+    if tmp.len() < w {
         return Err(DecodeError::ScratchTooSmall {
-            need: n,
+            need: w,
             have: tmp.len(),
         });
     }
     let k = GaussKernel::new(sigma, truncate)?;
-    smooth_map(
-        &super::F32Map(input),
-        h,
-        w,
-        &k,
-        precision,
-        out,
-        &mut tmp[..n],
-    );
+    smooth_map(&super::F32Map(input), h, w, &k, precision, out, tmp);
     Ok(())
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
+    extern crate std;
     use super::*;
+    use crate::grasp::tests::{random_map, Rng};
+    use std::vec;
+    use std::vec::Vec;
+
+    /// The smoothing as it was before the one-row buffer: the axis-0 pass of the whole map
+    /// into `tmp` (`h * w`), then the axis-1 pass. Kept verbatim (on an f32 map) as the
+    /// reference the row-by-row version must match bit for bit.
+    pub(in crate::grasp) fn old_smooth_map(
+        src: &[f32],
+        h: usize,
+        w: usize,
+        k: &GaussKernel,
+        p: Precision,
+        out: &mut [f32],
+        tmp: &mut [f32],
+    ) {
+        for r in 0..h {
+            for c in 0..w {
+                let ri = r as isize;
+                tmp[r * w + c] = k.apply(p, |d| src[clamp(ri + d, h) * w + c]);
+            }
+        }
+        for r in 0..h {
+            let row = &tmp[r * w..(r + 1) * w];
+            for c in 0..w {
+                let ci = c as isize;
+                out[r * w + c] = k.apply(p, |d| row[clamp(ci + d, w)]);
+            }
+        }
+    }
+
+    #[test]
+    fn row_buffer_matches_old_full_map_bit_for_bit() {
+        let mut rng = Rng(0x5eed_0002);
+        let sizes = [
+            (1, 1),
+            (1, 13),
+            (13, 1),
+            (3, 2),
+            (8, 8),
+            (17, 40),
+            (40, 17),
+            (57, 61),
+        ];
+        for &(h, w) in &sizes {
+            for kind in 0..4 {
+                let img = random_map(&mut rng, h, w, kind);
+                for (sigma, truncate) in
+                    [(0.0, 4.0), (0.6, 4.0), (1.0, 4.0), (2.0, 4.0), (3.3, 2.5)]
+                {
+                    let k = GaussKernel::new(sigma, truncate).unwrap();
+                    for p in [Precision::F64, Precision::F32] {
+                        let mut old = vec![0f32; h * w];
+                        let mut tmp = vec![0f32; h * w];
+                        old_smooth_map(&img, h, w, &k, p, &mut old, &mut tmp);
+                        let mut new = vec![f32::NAN; h * w];
+                        let mut row = vec![f32::NAN; w];
+                        smooth_map(&super::super::F32Map(&img), h, w, &k, p, &mut new, &mut row);
+                        let b = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                        assert_eq!(b(&new), b(&old), "{h}x{w} kind {kind} sigma {sigma} {p:?}");
+                        let mut pub_out = vec![f32::NAN; h * w];
+                        gaussian_filter(&img, h, w, sigma, truncate, p, &mut pub_out, &mut row)
+                            .unwrap();
+                        assert_eq!(b(&pub_out), b(&old));
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn kernel_radius_and_normalisation() {

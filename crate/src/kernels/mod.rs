@@ -75,6 +75,9 @@ use crate::quant::{QuantParams, Rescale, U16s};
 
 pub mod optimized;
 pub mod reference;
+mod rows;
+
+pub use rows::Rows;
 
 pub use optimized::Optimized;
 pub use reference::Reference;
@@ -192,6 +195,20 @@ pub enum KernelError {
         /// Length given.
         found: usize,
     },
+    /// An output row past the tensor's last.
+    Row {
+        /// Row asked for.
+        row: usize,
+        /// Rows the output has.
+        rows: usize,
+    },
+    /// A ring of input rows holds fewer rows than one output row reads.
+    RingTooShort {
+        /// Rows the ring holds.
+        slots: usize,
+        /// Rows one output row reads.
+        need: usize,
+    },
 }
 
 impl fmt::Display for KernelError {
@@ -241,6 +258,13 @@ impl fmt::Display for KernelError {
             KernelError::EcaKernel { found } => {
                 write!(f, "ECA kernel length {found} is not odd in 1..={ECA_MAX_K}")
             }
+            KernelError::Row { row, rows } => {
+                write!(f, "output row {row} of a tensor of {rows} rows")
+            }
+            KernelError::RingTooShort { slots, need } => write!(
+                f,
+                "a ring of {slots} input rows, one output row reads {need}"
+            ),
         }
     }
 }
@@ -506,6 +530,47 @@ impl ConvParams<'_> {
     }
 }
 
+impl ConvParams<'_> {
+    /// Checks every parameter for computing output row `oy` (`row_len` values) from the input
+    /// rows in `input`: what [`Backend::conv_row`] runs first. The view must hold whole input
+    /// rows and at least as many rows as one output row reads (or the whole input).
+    pub fn validate_row(
+        &self,
+        input: &Rows<'_>,
+        oy: usize,
+        row_len: usize,
+    ) -> Result<(), KernelError> {
+        let g = &self.geometry;
+        self.validate(g.spec.transposed, g.input_len(), g.output_len())?;
+        check_len(Buffer::Input, input.row_len(), g.input.w * g.input.c)?;
+        check_len(Buffer::Output, row_len, g.output.w * g.output.c)?;
+        if oy >= g.output.h {
+            return Err(KernelError::Row {
+                row: oy,
+                rows: g.output.h,
+            });
+        }
+        let need = row_span(g.spec).min(g.input.h);
+        if input.slots() < need {
+            return Err(KernelError::RingTooShort {
+                slots: input.slots(),
+                need,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Most input rows one output row of a (transposed) convolution reads: `k` for a
+/// convolution, `ceil(k / s)` for a transposed one (the taps of its largest stride phase).
+pub const fn row_span(spec: ConvSpec) -> usize {
+    if spec.transposed {
+        spec.k.div_ceil(spec.stride)
+    } else {
+        spec.k
+    }
+}
+
 /// Left shift applied to both addition inputs before rescaling (TFLite's ADD uses 20).
 pub const ADD_LEFT_SHIFT: i32 = 20;
 
@@ -545,6 +610,18 @@ impl AddParams {
                 twice_max / (f64::from(1u32 << ADD_LEFT_SHIFT) * f64::from(out.scale)),
             ),
             output: OutputStage::none(out.zero_point),
+        }
+    }
+
+    /// The same addition with the roles of `a` and `b` exchanged (the recipe computes both
+    /// terms alike, so `b + a` gives the same bytes): for writing in place over `b`.
+    pub const fn swapped(&self) -> Self {
+        AddParams {
+            a_zero_point: self.b_zero_point,
+            a: self.b,
+            b_zero_point: self.a_zero_point,
+            b: self.a,
+            ..*self
         }
     }
 
@@ -743,6 +820,64 @@ impl EcaParams<'_> {
     }
 }
 
+impl EcaParams<'_> {
+    /// Steps 1 to 3 of the recipe from the channel sums `sums[c] = sum_p q[p][c]` (wrapping
+    /// int32) over `pixels` pixels, in place: each sum becomes its channel's Q16 gate (at
+    /// most [`ECA_MAX_CHANNELS`] channels). The streamed schedule accumulates the sums row by
+    /// row; the gates equal the whole-tensor kernels'.
+    pub fn sums_to_gates(&self, buf: &mut [i32], pixels: usize) -> Result<(), KernelError> {
+        let c = buf.len();
+        if c > ECA_MAX_CHANNELS {
+            return Err(KernelError::TooManyChannels {
+                found: c,
+                max: ECA_MAX_CHANNELS,
+            });
+        }
+        let k = self.weights.len();
+        if k.is_multiple_of(2) || k > ECA_MAX_K {
+            return Err(KernelError::EcaKernel { found: k });
+        }
+        // |mean| <= 255 * 2^ECA_MEAN_FRAC_BITS fits an i16.
+        let mut means = [0i16; ECA_MAX_CHANNELS];
+        for (m, &s) in means.iter_mut().zip(buf.iter()) {
+            *m = self.channel_mean(s, pixels) as i16;
+        }
+        let r = (k - 1) / 2;
+        for (ch, g) in buf.iter_mut().enumerate() {
+            let mut acc = 0i32;
+            for (j, &w) in self.weights.iter().enumerate() {
+                let src = ch as isize + j as isize - r as isize;
+                if src >= 0 && (src as usize) < c {
+                    acc += w as i32 * means[src as usize] as i32;
+                }
+            }
+            *g = self.gate(acc);
+        }
+        Ok(())
+    }
+
+    /// Step 4 over whole pixels: `out[px][c] = scale(input[px][c], gates[c])` for an HWC run
+    /// of pixels with `gates.len()` channels (`input` and `out` of equal length).
+    pub fn scale_pixels(&self, gates: &[i32], input: &[i8], out: &mut [i8]) {
+        let c = gates.len().max(1);
+        for (src, dst) in input.chunks_exact(c).zip(out.chunks_exact_mut(c)) {
+            for ((o, &q), &g) in dst.iter_mut().zip(src).zip(gates) {
+                *o = self.scale(q, g);
+            }
+        }
+    }
+
+    /// [`EcaParams::scale_pixels`] in place.
+    pub fn scale_pixels_in_place(&self, gates: &[i32], data: &mut [i8]) {
+        let c = gates.len().max(1);
+        for px in data.chunks_exact_mut(c) {
+            for (q, &g) in px.iter_mut().zip(gates) {
+                *q = self.scale(*q, g);
+            }
+        }
+    }
+}
+
 /// The Q16 sigmoid table for an index step of `step` (real Conv1d output per table index):
 /// `table[i] = min(65535, round(65536 * sigmoid((i - 128) * step)))`. Host and device read the
 /// same bytes from the blob, so nothing here runs on the device.
@@ -881,6 +1016,17 @@ pub trait Backend {
             Self::conv2d(p, input, output)
         }
     }
+
+    /// Output row `oy` of [`Backend::conv`] (`row` holds `out_w * out_c` values), its input
+    /// rows read from `input` (a ring or the whole tensor): the same bytes as row `oy` of the
+    /// whole-tensor call, provided the rows it reads are in the view (the caller's duty; the
+    /// kernel checks the view's row length and that it holds enough rows).
+    fn conv_row(
+        p: &ConvParams<'_>,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [i8],
+    ) -> Result<(), KernelError>;
 
     /// Element-wise `a + b` ([`AddParams`]).
     fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError>;

@@ -19,7 +19,7 @@
 //! micro-kernel of `arm.rs` (pixels `ox` and `ox + s` share a phase, hence their weights).
 //! Accumulators stay in registers; nothing the size of the output is ever allocated.
 
-use crate::kernels::ConvParams;
+use crate::kernels::{ConvParams, Rows};
 use crate::quant::Rescale;
 
 /// Output channels per block (they share every loaded input value).
@@ -221,7 +221,7 @@ fn dot_x86(x: &[i16], w: &[i16]) -> i32 {
 /// holds at least [`tile_len`]`(tile)` and `wbuf` at least [`weights_len`] values.
 pub(super) fn conv_row(
     p: &ConvParams<'_>,
-    input: &[i8],
+    input: &Rows<'_>,
     oy: usize,
     row: &mut [i8],
     tile: usize,
@@ -230,6 +230,7 @@ pub(super) fn conv_row(
 ) {
     let g = p.geometry;
     let (k, ic, iw) = (g.spec.k, g.input.c, g.input.w);
+    let data = input.data();
     let (ow, oc) = (g.output.w, g.output.c);
     let (ay, ax) = axes(p);
     let zp = p.input_zero_point as i16;
@@ -266,8 +267,8 @@ pub(super) fn conv_row(
             if ix >= 0 && (ix as usize) < iw {
                 for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
                     let iy = (ry.start + (jy0 + jr) as isize) as usize;
-                    let o = (iy * iw + ix as usize) * ic;
-                    for (d, &x) in d.iter_mut().zip(&input[o..o + ic]) {
+                    let o = input.start(iy) + ix as usize * ic;
+                    for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
                         *d = i16::from(x) - zp;
                     }
                 }

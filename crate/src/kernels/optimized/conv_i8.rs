@@ -3,7 +3,7 @@
 //! layer is too large for the stack tiles of [`super::conv`].
 
 use super::dot::{dot1, dot4};
-use crate::kernels::ConvParams;
+use crate::kernels::{ConvParams, Rows};
 use crate::quant::Rescale;
 
 /// Output channels computed together (sharing each loaded input value).
@@ -30,7 +30,8 @@ fn block_params(p: &ConvParams<'_>, ob: usize) -> ([i32; OC_BLOCK], [Rescale; OC
 }
 
 /// Output row `oy` of a Conv2d (`row` is `out_w * out_c` values).
-pub(super) fn conv2d_row(p: &ConvParams<'_>, input: &[i8], oy: usize, row: &mut [i8]) {
+pub(super) fn conv2d_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8]) {
+    let input = rows.data();
     let g = p.geometry;
     let (k, s, pad) = (g.spec.k, g.spec.stride, g.spec.pad);
     let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
@@ -51,7 +52,7 @@ pub(super) fn conv2d_row(p: &ConvParams<'_>, input: &[i8], oy: usize, row: &mut 
                 let ix0 = ox * s + kx0 - pad;
                 for ky in ky0..ky1 {
                     let iy = oy * s + ky - pad;
-                    let xo = (iy * iw + ix0) * ic;
+                    let xo = rows.start(iy) + ix0 * ic;
                     let wo = ob * per_oc + ky * per_ky + kx0 * ic;
                     dot4(
                         &mut acc,
@@ -83,7 +84,7 @@ pub(super) fn conv2d_row(p: &ConvParams<'_>, input: &[i8], oy: usize, row: &mut 
                 let ix0 = ox * s + kx0 - pad;
                 for ky in ky0..ky1 {
                     let iy = oy * s + ky - pad;
-                    let xo = (iy * iw + ix0) * ic;
+                    let xo = rows.start(iy) + ix0 * ic;
                     let wo = o * per_oc + ky * per_ky + kx0 * ic;
                     acc = acc.wrapping_add(dot1(&input[xo..xo + n], zp, &w[wo..]));
                 }
@@ -102,7 +103,8 @@ fn phase(o: usize, pad: usize, s: usize) -> (usize, usize) {
 }
 
 /// Output row `oy` of a ConvTranspose2d (`row` is `out_w * out_c` values).
-pub(super) fn conv_transpose2d_row(p: &ConvParams<'_>, input: &[i8], oy: usize, row: &mut [i8]) {
+pub(super) fn conv_transpose2d_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8]) {
+    let input = rows.data();
     let g = p.geometry;
     let (k, s, pad) = (g.spec.k, g.spec.stride, g.spec.pad);
     let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
@@ -125,7 +127,7 @@ pub(super) fn conv_transpose2d_row(p: &ConvParams<'_>, input: &[i8], oy: usize, 
                     let (mut kx, mut ix) = (kx0, ix0 as isize);
                     while kx < k && ix >= 0 {
                         if (ix as usize) < iw {
-                            let xo = (iy as usize * iw + ix as usize) * ic;
+                            let xo = rows.start(iy as usize) + ix as usize * ic;
                             let wo = ob * per_oc + (ky * k + kx) * ic;
                             dot4(
                                 &mut acc,
@@ -164,7 +166,7 @@ pub(super) fn conv_transpose2d_row(p: &ConvParams<'_>, input: &[i8], oy: usize, 
                     let (mut kx, mut ix) = (kx0, ix0 as isize);
                     while kx < k && ix >= 0 {
                         if (ix as usize) < iw {
-                            let xo = (iy as usize * iw + ix as usize) * ic;
+                            let xo = rows.start(iy as usize) + ix as usize * ic;
                             let wo = o * per_oc + (ky * k + kx) * ic;
                             acc = acc.wrapping_add(dot1(&input[xo..xo + ic], zp, &w[wo..]));
                         }

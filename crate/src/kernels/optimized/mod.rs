@@ -29,7 +29,7 @@
 //! 28 KiB) and [`Int8Rows`] (serial, no buffers, int8 operands widened in registers).
 
 use super::reference::check_add;
-use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, ECA_MAX_CHANNELS};
+use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, Rows, ECA_MAX_CHANNELS};
 use crate::graph::{ConvSpec, Shape};
 
 #[cfg(target_arch = "arm")]
@@ -122,6 +122,10 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         }
         _ => {}
     }
+    // Validated: the input holds `h` rows of `w * c` values.
+    let Ok(rows) = Rows::whole(input, g.input.w * g.input.c, g.input.h) else {
+        return;
+    };
     #[cfg(feature = "std")]
     // `Mode::Best`, or `Mode::Vnni` on a CPU without VNNI
     if mode != Mode::Stack && mode != Mode::Int8 {
@@ -130,26 +134,42 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p));
         output.par_chunks_mut(row_len).enumerate().for_each_init(
             || (std::vec![0i16; xl], std::vec![0i16; wl]),
-            |(x, w), (oy, row)| conv::conv_row(p, input, oy, row, tile, x, w),
+            |(x, w), (oy, row)| conv::conv_row(p, &rows, oy, row, tile, x, w),
         );
         return;
     }
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        serial_row(p, &rows, oy, row, mode);
+    }
+}
+
+/// One output row from input rows `rows`, serially: stack tiles where they fit (unless
+/// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops.
+fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     let tile = balanced_tile(p);
     if mode != Mode::Int8 && tile > 0 && conv::weights_len(p) <= WEIGHT_CAPACITY {
         let mut x = [0i16; TILE_CAPACITY];
         let mut w = [0i16; WEIGHT_CAPACITY];
-        for (oy, row) in output.chunks_mut(row_len).enumerate() {
-            conv::conv_row(p, input, oy, row, tile, &mut x, &mut w);
-        }
+        conv::conv_row(p, rows, oy, row, tile, &mut x, &mut w);
+    } else if p.geometry.spec.transposed {
+        conv_i8::conv_transpose2d_row(p, rows, oy, row);
     } else {
-        for (oy, row) in output.chunks_mut(row_len).enumerate() {
-            if g.spec.transposed {
-                conv_i8::conv_transpose2d_row(p, input, oy, row);
-            } else {
-                conv_i8::conv2d_row(p, input, oy, row);
-            }
-        }
+        conv_i8::conv2d_row(p, rows, oy, row);
     }
+}
+
+/// One output row for [`Backend::conv_row`]: serial; with `std` (unless `mode` asks for the
+/// stack or int8 forms) the int16 buffers are on the heap, sized for the whole row.
+fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
+    #[cfg(feature = "std")]
+    if mode != Mode::Stack && mode != Mode::Int8 {
+        let tile = p.geometry.output.w;
+        let mut x = std::vec![0i16; conv::tile_len(p, tile)];
+        let mut w = std::vec![0i16; conv::weights_len(p)];
+        conv::conv_row(p, rows, oy, row, tile, &mut x, &mut w);
+        return;
+    }
+    serial_row(p, rows, oy, row, mode);
 }
 
 /// Output pixels per tile of [`Mode::Stack`] (0: not even one pixel's input tile fits
@@ -216,6 +236,17 @@ macro_rules! optimized_backend {
             ) -> Result<(), KernelError> {
                 p.validate(true, input.len(), output.len())?;
                 run_conv(p, input, output, $mode);
+                Ok(())
+            }
+
+            fn conv_row(
+                p: &ConvParams<'_>,
+                input: Rows<'_>,
+                oy: usize,
+                row: &mut [i8],
+            ) -> Result<(), KernelError> {
+                p.validate_row(&input, oy, row.len())?;
+                one_row(p, &input, oy, row, $mode);
                 Ok(())
             }
 

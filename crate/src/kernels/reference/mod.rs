@@ -6,7 +6,7 @@
 //! graph of the supported sizes comes near overflow, and wrapping keeps the sum independent
 //! of the order of terms, so an optimized backend can reorder it freely.
 
-use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, ECA_MAX_CHANNELS};
+use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, Rows, ECA_MAX_CHANNELS};
 use crate::graph::Shape;
 
 /// The scalar reference backend.
@@ -27,35 +27,7 @@ impl Backend for Reference {
 
     fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
         p.validate(false, input.len(), output.len())?;
-        let g = p.geometry;
-        let (k, s, pad) = (g.spec.k, g.spec.stride, g.spec.pad as isize);
-        let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
-        let (oh, ow, oc) = (g.output.h, g.output.w, g.output.c);
-        let zp = p.input_zero_point;
-        for oy in 0..oh {
-            for ox in 0..ow {
-                for o in 0..oc {
-                    let mut acc = p.bias.get(o);
-                    for ky in 0..k {
-                        let Some(iy) = coord((oy * s + ky) as isize - pad, ih) else {
-                            continue;
-                        };
-                        for kx in 0..k {
-                            let Some(ix) = coord((ox * s + kx) as isize - pad, iw) else {
-                                continue;
-                            };
-                            for i in 0..ic {
-                                let x = input[(iy * iw + ix) * ic + i] as i32 - zp;
-                                let w = p.weights[((o * k + ky) * k + kx) * ic + i] as i32;
-                                acc = acc.wrapping_add(x * w);
-                            }
-                        }
-                    }
-                    output[(oy * ow + ox) * oc + o] = p.output.requantize(acc, p.rescale(o));
-                }
-            }
-        }
-        Ok(())
+        whole_rows(p, input, output, conv2d_row)
     }
 
     fn conv_transpose2d(
@@ -64,42 +36,20 @@ impl Backend for Reference {
         output: &mut [i8],
     ) -> Result<(), KernelError> {
         p.validate(true, input.len(), output.len())?;
-        let g = p.geometry;
-        let (k, s, pad) = (g.spec.k, g.spec.stride as isize, g.spec.pad as isize);
-        let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
-        let (oh, ow, oc) = (g.output.h, g.output.w, g.output.c);
-        let zp = p.input_zero_point;
-        // Output pixel (oy, ox) receives input pixel (iy, ix) through tap (ky, kx) exactly when
-        // oy = iy * s - p + ky, i.e. iy = (oy + p - ky) / s with no remainder.
-        let source = |o: usize, kk: usize, n: usize| -> Option<usize> {
-            let t = o as isize + pad - kk as isize;
-            if t % s != 0 {
-                return None;
-            }
-            coord(t / s, n)
-        };
-        for oy in 0..oh {
-            for ox in 0..ow {
-                for o in 0..oc {
-                    let mut acc = p.bias.get(o);
-                    for ky in 0..k {
-                        let Some(iy) = source(oy, ky, ih) else {
-                            continue;
-                        };
-                        for kx in 0..k {
-                            let Some(ix) = source(ox, kx, iw) else {
-                                continue;
-                            };
-                            for i in 0..ic {
-                                let x = input[(iy * iw + ix) * ic + i] as i32 - zp;
-                                let w = p.weights[((o * k + ky) * k + kx) * ic + i] as i32;
-                                acc = acc.wrapping_add(x * w);
-                            }
-                        }
-                    }
-                    output[(oy * ow + ox) * oc + o] = p.output.requantize(acc, p.rescale(o));
-                }
-            }
+        whole_rows(p, input, output, conv_transpose2d_row)
+    }
+
+    fn conv_row(
+        p: &ConvParams<'_>,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [i8],
+    ) -> Result<(), KernelError> {
+        p.validate_row(&input, oy, row.len())?;
+        if p.geometry.spec.transposed {
+            conv_transpose2d_row(p, &input, oy, row);
+        } else {
+            conv2d_row(p, &input, oy, row);
         }
         Ok(())
     }
@@ -152,6 +102,97 @@ impl Backend for Reference {
             }
         }
         Ok(())
+    }
+}
+
+/// Runs a row kernel over every output row of a validated whole-tensor convolution.
+fn whole_rows(
+    p: &ConvParams<'_>,
+    input: &[i8],
+    output: &mut [i8],
+    kernel: fn(&ConvParams<'_>, &Rows<'_>, usize, &mut [i8]),
+) -> Result<(), KernelError> {
+    let g = p.geometry;
+    let rows = Rows::whole(input, g.input.w * g.input.c, g.input.h)?;
+    let row_len = g.output.w * g.output.c;
+    if row_len == 0 {
+        return Ok(());
+    }
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        kernel(p, &rows, oy, row);
+    }
+    Ok(())
+}
+
+/// Output row `oy` of a Conv2d: `out[ox][o] = stage(bias[o] + sum (in[oy*s-p+ky][ox*s-p+kx][i]
+/// - in_zp) * w[o][ky][kx][i])`, padded taps contributing nothing.
+fn conv2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
+    let g = p.geometry;
+    let (k, s, pad) = (g.spec.k, g.spec.stride, g.spec.pad as isize);
+    let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
+    let (ow, oc) = (g.output.w, g.output.c);
+    let zp = p.input_zero_point;
+    for ox in 0..ow {
+        for o in 0..oc {
+            let mut acc = p.bias.get(o);
+            for ky in 0..k {
+                let Some(iy) = coord((oy * s + ky) as isize - pad, ih) else {
+                    continue;
+                };
+                let in_row = input.row(iy);
+                for kx in 0..k {
+                    let Some(ix) = coord((ox * s + kx) as isize - pad, iw) else {
+                        continue;
+                    };
+                    for i in 0..ic {
+                        let x = in_row[ix * ic + i] as i32 - zp;
+                        let w = p.weights[((o * k + ky) * k + kx) * ic + i] as i32;
+                        acc = acc.wrapping_add(x * w);
+                    }
+                }
+            }
+            row[ox * oc + o] = p.output.requantize(acc, p.rescale(o));
+        }
+    }
+}
+
+/// Output row `oy` of a ConvTranspose2d: output pixel `(oy, ox)` receives input pixel
+/// `(iy, ix)` through tap `(ky, kx)` exactly when `oy = iy * s - p + ky`, i.e.
+/// `iy = (oy + p - ky) / s` with no remainder.
+fn conv_transpose2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
+    let g = p.geometry;
+    let (k, s, pad) = (g.spec.k, g.spec.stride as isize, g.spec.pad as isize);
+    let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
+    let (ow, oc) = (g.output.w, g.output.c);
+    let zp = p.input_zero_point;
+    let source = |o: usize, kk: usize, n: usize| -> Option<usize> {
+        let t = o as isize + pad - kk as isize;
+        if t % s != 0 {
+            return None;
+        }
+        coord(t / s, n)
+    };
+    for ox in 0..ow {
+        for o in 0..oc {
+            let mut acc = p.bias.get(o);
+            for ky in 0..k {
+                let Some(iy) = source(oy, ky, ih) else {
+                    continue;
+                };
+                let in_row = input.row(iy);
+                for kx in 0..k {
+                    let Some(ix) = source(ox, kx, iw) else {
+                        continue;
+                    };
+                    for i in 0..ic {
+                        let x = in_row[ix * ic + i] as i32 - zp;
+                        let w = p.weights[((o * k + ky) * k + kx) * ic + i] as i32;
+                        acc = acc.wrapping_add(x * w);
+                    }
+                }
+            }
+            row[ox * oc + o] = p.output.requantize(acc, p.rescale(o));
+        }
     }
 }
 

@@ -1,0 +1,944 @@
+//! The const planner of the streamed schedule: steps, ring sizes (by simulating the pull
+//! order of [`super::cursor`]), buffer placement and the executed-MAC count.
+
+use super::cursor::{reads, Cursor};
+use crate::graph::{Graph, NetSpec, Op, TensorId, MAX_NODES, MAX_TENSORS};
+use crate::plan::{align_up, place, sort_order, Buf, EMPTY, ORDERS};
+use core::fmt;
+use core::ops::Range;
+
+/// Most steps a streamed plan may have (ECA-GraspNet: 11, GR-ConvNet3: 7).
+pub const MAX_STEPS: usize = 24;
+const NONE: usize = usize::MAX;
+/// Buffers the placer sees: rings of every step, whole tensors, gates, staging, decoding.
+const MAX_BUFS: usize = MAX_STEPS * MAX_TENSORS + 2 * MAX_TENSORS + 4;
+
+/// What one step of the streamed schedule does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum StepKind {
+    /// A streamed pass that sums the channels of ECA node `eca`'s input, row by row, and
+    /// turns the sums into the node's gates (kept until the last step that applies them).
+    Sums {
+        /// The ECA node.
+        eca: usize,
+    },
+    /// A streamed pass that writes tensor `tensor` whole (a tensor kept across steps).
+    Store {
+        /// The kept tensor.
+        tensor: TensorId,
+    },
+    /// ECA node `node` over a whole kept tensor, with the whole-tensor kernel.
+    WholeEca {
+        /// The ECA node.
+        node: usize,
+    },
+    /// The streamed pass that writes the four output maps (row-interleaved staging).
+    Outputs,
+}
+
+/// Why a graph has no streamed plan (the tensor schedule still runs it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum StreamError {
+    /// More steps than [`MAX_STEPS`].
+    TooManySteps,
+    /// Node `node` reads input rows that move backwards as its output row grows.
+    NotMonotone {
+        /// The node.
+        node: usize,
+    },
+    /// The four output maps differ in shape.
+    Outputs,
+}
+
+impl fmt::Display for StreamError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StreamError::TooManySteps => write!(f, "more than {MAX_STEPS} streamed steps"),
+            StreamError::NotMonotone { node } => {
+                write!(f, "node {node} reads rows out of order")
+            }
+            StreamError::Outputs => write!(f, "the output maps differ in shape"),
+        }
+    }
+}
+
+impl core::error::Error for StreamError {}
+
+/// One step: its kind, the nodes it computes row by row, and where their rows live.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Step {
+    kind: StepKind,
+    /// Bit `n`: node `n` computes rows in this step.
+    members: u64,
+    /// Per tensor produced by a member: the tensor whose ring holds its rows (`NONE` when it
+    /// is written whole or to the staging).
+    ring_root: [usize; MAX_TENSORS],
+    /// Per ring root: rows in the ring.
+    ring_slots: [usize; MAX_TENSORS],
+    /// Per ring root: arena offset.
+    ring_offset: [usize; MAX_TENSORS],
+    /// Per node: rows computed in this step.
+    rows: [usize; MAX_NODES],
+}
+
+const EMPTY_STEP: Step = Step {
+    kind: StepKind::Outputs,
+    members: 0,
+    ring_root: [NONE; MAX_TENSORS],
+    ring_slots: [0; MAX_TENSORS],
+    ring_offset: [0; MAX_TENSORS],
+    rows: [0; MAX_NODES],
+};
+
+impl Step {
+    /// What the step does.
+    pub const fn kind(&self) -> StepKind {
+        self.kind
+    }
+    /// True when node `n` computes rows in this step.
+    pub const fn is_member(&self, n: usize) -> bool {
+        n < 64 && self.members & (1u64 << n) != 0
+    }
+    /// The ring holding the rows of tensor `t` in this step: `(offset, slots)` with the ring
+    /// of `slots` rows at `offset`, or `None` when `t` is not kept in a ring here.
+    pub const fn ring(&self, t: TensorId) -> Option<(usize, usize)> {
+        if t >= MAX_TENSORS || self.ring_root[t] == NONE {
+            return None;
+        }
+        let r = self.ring_root[t];
+        Some((self.ring_offset[r], self.ring_slots[r]))
+    }
+    /// Rows node `n` computes in this step.
+    pub const fn rows_of(&self, n: usize) -> usize {
+        if n < MAX_NODES {
+            self.rows[n]
+        } else {
+            0
+        }
+    }
+}
+
+/// The streamed schedule of a graph (see the [module docs](super)).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StreamPlan {
+    spec: NetSpec,
+    nodes: usize,
+    steps: [Step; MAX_STEPS],
+    n_steps: usize,
+    /// Per tensor: kept whole across steps.
+    kept: [bool; MAX_TENSORS],
+    /// Per kept tensor: arena offset (aliased tensors share their root's).
+    whole_offset: [usize; MAX_TENSORS],
+    /// Per kept tensor: the tensor whose buffer holds it.
+    whole_root: [usize; MAX_TENSORS],
+    /// Per ECA node: arena offset of its int32 sums / gates.
+    gates_offset: [usize; MAX_NODES],
+    staging_offset: usize,
+    staging_pinned: bool,
+    decode_offset: usize,
+    decode_bytes: usize,
+    bytes: usize,
+    graph_macs: u64,
+    executed_macs: u64,
+    /// Per node: output rows.
+    node_h: [usize; MAX_NODES],
+}
+
+/// Pixels of tensor `t`.
+const fn pixels(g: &Graph, t: TensorId) -> usize {
+    let s = g.shape(t);
+    s.h * s.w
+}
+
+const fn row_bytes(g: &Graph, t: TensorId) -> usize {
+    let s = g.shape(t);
+    s.w * s.c
+}
+
+const fn is_output(g: &Graph, t: TensorId) -> bool {
+    let o = g.outputs();
+    o[0] == t || o[1] == t || o[2] == t || o[3] == t
+}
+
+const fn head_index(g: &Graph, t: TensorId) -> usize {
+    let o = g.outputs();
+    let mut m = 0;
+    while m < 4 {
+        if o[m] == t {
+            return m;
+        }
+        m += 1;
+    }
+    NONE
+}
+
+const fn reads_tensor(g: &Graph, n: usize, t: TensorId) -> bool {
+    let node = g.node(n);
+    let mut j = 0;
+    while j < node.n_inputs {
+        if node.inputs[j] == t {
+            return true;
+        }
+        j += 1;
+    }
+    false
+}
+
+const fn is_elementwise(g: &Graph, n: usize) -> bool {
+    matches!(g.node(n).op, Op::Eca { .. } | Op::Add)
+}
+
+const fn is_eca(g: &Graph, n: usize) -> bool {
+    matches!(g.node(n).op, Op::Eca { .. })
+}
+
+/// The tensors kept whole across steps: those at the graph's lowest resolution (its
+/// bottleneck) that outlive the next node: read by a later node too, read by an ECA (which
+/// needs the whole tensor), written by an ECA, or read at another resolution.
+const fn kept_tensors(g: &Graph) -> [bool; MAX_TENSORS] {
+    let mut kept = [false; MAX_TENSORS];
+    let mut p_min = usize::MAX;
+    let mut t = 1;
+    while t <= g.len() {
+        if pixels(g, t) < p_min {
+            p_min = pixels(g, t);
+        }
+        t += 1;
+    }
+    t = 1;
+    while t <= g.len() {
+        if pixels(g, t) == p_min && !is_output(g, t) {
+            let mut keep = is_eca(g, t - 1);
+            let mut c = 0;
+            while c < g.len() {
+                if reads_tensor(g, c, t) && (c != t || is_eca(g, c) || pixels(g, c + 1) != p_min) {
+                    keep = true;
+                }
+                c += 1;
+            }
+            kept[t] = keep;
+        }
+        t += 1;
+    }
+    kept
+}
+
+/// Nodes needed to compute tensor `t` from the tensors marked available.
+const fn cone(g: &Graph, t: TensorId, avail: &[bool; MAX_TENSORS]) -> u64 {
+    let mut members = 0u64;
+    let mut stack = [0usize; MAX_TENSORS * 2];
+    let mut sp = 0;
+    stack[sp] = t;
+    sp += 1;
+    while sp > 0 {
+        sp -= 1;
+        let x = stack[sp];
+        if x == 0 || avail[x] || members & (1u64 << (x - 1)) != 0 {
+            continue;
+        }
+        members |= 1u64 << (x - 1);
+        let node = g.node(x - 1);
+        let mut j = 0;
+        while j < node.n_inputs {
+            stack[sp] = node.inputs[j];
+            sp += 1;
+            j += 1;
+        }
+    }
+    members
+}
+
+struct Steps {
+    steps: [Step; MAX_STEPS],
+    n: usize,
+    overflow: bool,
+}
+
+impl Steps {
+    const fn push(&mut self, kind: StepKind, members: u64) {
+        if self.n == MAX_STEPS {
+            self.overflow = true;
+            return;
+        }
+        self.steps[self.n] = Step {
+            kind,
+            members,
+            ..EMPTY_STEP
+        };
+        self.n += 1;
+    }
+}
+
+/// Sums steps for every ECA node in `members` whose gates are not known yet, in order.
+const fn ensure_gates(
+    g: &Graph,
+    members: u64,
+    avail: &[bool; MAX_TENSORS],
+    known: &mut [bool; MAX_NODES],
+    steps: &mut Steps,
+) {
+    let mut e = 0;
+    while e < g.len() {
+        if members & (1u64 << e) != 0 && is_eca(g, e) && !known[e] {
+            let input = g.node(e).inputs[0];
+            steps.push(StepKind::Sums { eca: e }, cone(g, input, avail));
+            known[e] = true;
+        }
+        e += 1;
+    }
+}
+
+/// The step list: stores of the kept tensors in order (after the sums steps their cones
+/// need), whole-tensor ECA where an ECA reads a kept tensor, then the outputs.
+const fn build_steps(g: &Graph, kept: &[bool; MAX_TENSORS]) -> Steps {
+    let mut steps = Steps {
+        steps: [EMPTY_STEP; MAX_STEPS],
+        n: 0,
+        overflow: false,
+    };
+    let mut avail = [false; MAX_TENSORS];
+    avail[0] = true;
+    let mut known = [false; MAX_NODES];
+    let mut n = 0;
+    while n < g.len() {
+        let t = n + 1;
+        if kept[t] {
+            let input = g.node(n).inputs[0];
+            if is_eca(g, n) && kept[input] {
+                steps.push(StepKind::WholeEca { node: n }, 0);
+                known[n] = true;
+            } else {
+                let members = cone(g, t, &avail);
+                ensure_gates(g, members, &avail, &mut known, &mut steps);
+                steps.push(StepKind::Store { tensor: t }, members);
+            }
+            avail[t] = true;
+        }
+        n += 1;
+    }
+    let o = g.outputs();
+    let mut members = 0u64;
+    let mut m = 0;
+    while m < 4 {
+        members |= cone(g, o[m], &avail);
+        m += 1;
+    }
+    ensure_gates(g, members, &avail, &mut known, &mut steps);
+    steps.push(StepKind::Outputs, members);
+    steps
+}
+
+/// Whether tensor `t` is written straight into its final place in step `s` (a stored kept
+/// tensor or an output map), not into a ring.
+const fn is_sink_write(g: &Graph, s: &Step, t: TensorId) -> bool {
+    match s.kind {
+        StepKind::Store { tensor } => tensor == t,
+        StepKind::Outputs => is_output(g, t),
+        _ => false,
+    }
+}
+
+/// Ring groups of step `s`: every member output has its own ring, except that an ECA or
+/// addition writes over the ring of an input that nothing else in the step reads.
+const fn assign_rings(g: &Graph, s: &mut Step) {
+    let mut n = 0;
+    while n < g.len() {
+        let t = n + 1;
+        if s.is_member(n) && !is_sink_write(g, s, t) {
+            s.ring_root[t] = t;
+            if is_elementwise(g, n) {
+                let node = g.node(n);
+                let mut j = 0;
+                while j < node.n_inputs {
+                    let u = node.inputs[j];
+                    if u > 0 && s.is_member(u - 1) && s.ring_root[u] != NONE {
+                        let mut readers = 0;
+                        let mut c = 0;
+                        while c < g.len() {
+                            if s.is_member(c) && reads_tensor(g, c, u) {
+                                readers += 1;
+                            }
+                            c += 1;
+                        }
+                        if readers == 1 {
+                            s.ring_root[t] = s.ring_root[u];
+                            break;
+                        }
+                    }
+                    j += 1;
+                }
+            }
+        }
+        n += 1;
+    }
+}
+
+/// The lowest row of `x` that member consumers of `x` still need, given how many rows each
+/// has computed (`usize::MAX` when none needs any more).
+const fn tail(g: &Graph, s: &Step, c: &Cursor, x: TensorId, except: usize) -> usize {
+    let mut tail = usize::MAX;
+    let h_x = g.shape(x).h;
+    let mut k = 0;
+    while k < g.len() {
+        if k != except && s.is_member(k) && reads_tensor(g, k, x) {
+            let y = c.done(k + 1);
+            if y < g.shape(k + 1).h {
+                let (lo, hi) = reads(g, k, y);
+                let row = if hi < 0 {
+                    0
+                } else if lo >= h_x as isize {
+                    usize::MAX
+                } else if lo < 0 {
+                    0
+                } else {
+                    lo as usize
+                };
+                if row < tail {
+                    tail = row;
+                }
+            }
+        }
+        k += 1;
+    }
+    tail
+}
+
+/// What simulating one step found.
+struct Sim {
+    alias_ok: bool,
+    pin_ok: bool,
+}
+
+/// Runs step `s`'s pull order without data: sizes its rings, counts rows, and checks that an
+/// in-place store (into `alias_src`) and the staging pinned over `host` overwrite only rows
+/// nobody reads any more.
+const fn simulate(g: &Graph, s: &mut Step, alias_src: usize, host: usize) -> Sim {
+    let mut sim = Sim {
+        alias_ok: true,
+        pin_ok: true,
+    };
+    let mut c = Cursor::new(g, s);
+    while let Some((n, r)) = c.next(g, s) {
+        let t = n + 1;
+        s.rows[n] += 1;
+        if s.ring_root[t] != NONE {
+            let root = s.ring_root[t];
+            let mut low = r;
+            let mut x = 1;
+            while x <= g.len() {
+                if s.ring_root[x] == root {
+                    let tl = tail(g, s, &c, x, NONE);
+                    if tl < low {
+                        low = tl;
+                    }
+                }
+                x += 1;
+            }
+            let need = r - low + 1;
+            if need > s.ring_slots[root] {
+                s.ring_slots[root] = need;
+            }
+        } else if let StepKind::Store { tensor } = s.kind {
+            if tensor == t && alias_src != NONE {
+                let tl = tail(g, s, &c, alias_src, n);
+                if tl != usize::MAX && tl <= r {
+                    sim.alias_ok = false;
+                }
+            }
+        } else if host != NONE && is_output(g, t) {
+            // This output row lands on host rows `..= last / row_bytes`: they must be dead.
+            let w = g.shape(t).w;
+            let last = (4 * r + head_index(g, t)) * w + w - 1;
+            let tl = tail(g, s, &c, host, NONE);
+            if tl != usize::MAX && tl <= last / row_bytes(g, host) {
+                sim.pin_ok = false;
+            }
+        }
+    }
+    // The row kernels want a ring at least as deep as one output row reads.
+    let mut n = 0;
+    while n < g.len() {
+        if s.is_member(n) {
+            if let Op::Conv { spec, .. } = g.node(n).op {
+                let u = g.node(n).inputs[0];
+                if u > 0 && s.ring_root[u] != NONE {
+                    let span = crate::kernels::row_span(spec);
+                    let h = g.shape(u).h;
+                    let need = if span < h { span } else { h };
+                    let root = s.ring_root[u];
+                    if s.ring_slots[root] < need {
+                        s.ring_slots[root] = need;
+                    }
+                }
+            }
+        }
+        n += 1;
+    }
+    sim
+}
+
+const fn check_monotone(g: &Graph) -> Result<(), StreamError> {
+    let mut n = 0;
+    while n < g.len() {
+        let h = g.node(n).out_shape.h;
+        let mut y = 1;
+        while y < h {
+            let (a0, b0) = reads(g, n, y - 1);
+            let (a1, b1) = reads(g, n, y);
+            if a1 < a0 || b1 < b0 {
+                return Err(StreamError::NotMonotone { node: n });
+            }
+            y += 1;
+        }
+        n += 1;
+    }
+    let o = g.outputs();
+    let s0 = g.shape(o[0]);
+    let mut m = 1;
+    while m < 4 {
+        let s = g.shape(o[m]);
+        if s.h != s0.h || s.w != s0.w || s.c != 1 {
+            return Err(StreamError::Outputs);
+        }
+        m += 1;
+    }
+    Ok(())
+}
+
+/// The kept tensor whose buffer kept tensor `t` shares (in-place ECA or addition into an
+/// input that dies there), or `t` itself.
+const fn alias_input(g: &Graph, kept: &[bool; MAX_TENSORS], t: TensorId) -> usize {
+    let n = t - 1;
+    if !is_elementwise(g, n) {
+        return NONE;
+    }
+    let node = g.node(n);
+    let mut j = 0;
+    while j < node.n_inputs {
+        let u = node.inputs[j];
+        if u > 0 && kept[u] {
+            let su = g.shape(u);
+            let st = g.shape(t);
+            if su.c == st.c && su.h == st.h && su.w == st.w {
+                if let Some(last) = g.last_use(u) {
+                    if last == n {
+                        return u;
+                    }
+                }
+            }
+        }
+        j += 1;
+    }
+    NONE
+}
+
+/// Computes the streamed plan of `graph`; const-evaluable, so firmware sizes its arena at
+/// compile time with [`StreamPlan::bytes`].
+pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
+    let g = graph;
+    if let Err(e) = check_monotone(g) {
+        return Err(e);
+    }
+    let kept = kept_tensors(g);
+    let built = build_steps(g, &kept);
+    if built.overflow {
+        return Err(StreamError::TooManySteps);
+    }
+    let mut steps = built.steps;
+    let n_steps = built.n;
+
+    // Whole buffers: aliasing decided by simulation (an alias that would overwrite a row
+    // still read falls back to a buffer of its own).
+    let mut whole_root = [NONE; MAX_TENSORS];
+    let mut t = 0;
+    while t <= g.len() {
+        if kept[t] {
+            whole_root[t] = t;
+        }
+        t += 1;
+    }
+    let final_step = n_steps - 1;
+    // Host of the staging: the largest kept buffer the final step reads.
+    let mut host = NONE;
+    t = 1;
+    while t <= g.len() {
+        if kept[t] {
+            let mut c = 0;
+            while c < g.len() {
+                if steps[final_step].is_member(c) && reads_tensor(g, c, t) {
+                    let better = host == NONE || g.shape(t).len() > g.shape(host).len();
+                    if better {
+                        host = t;
+                    }
+                }
+                c += 1;
+            }
+        }
+        t += 1;
+    }
+    let out = g.output_shape();
+    let staging_bytes = 4 * out.h * out.w;
+    if host != NONE && g.shape(host).len() < staging_bytes {
+        host = NONE;
+    }
+    let mut pin = host != NONE;
+
+    let mut s = 0;
+    while s < n_steps {
+        let st = &mut steps[s];
+        match st.kind {
+            StepKind::WholeEca { node } => {
+                let t = node + 1;
+                let u = alias_input(g, &kept, t);
+                if u != NONE {
+                    whole_root[t] = whole_root[u];
+                }
+            }
+            _ => {
+                assign_rings(g, st);
+                let alias = match st.kind {
+                    StepKind::Store { tensor } => alias_input(g, &kept, tensor),
+                    _ => NONE,
+                };
+                let h = if s == final_step && pin { host } else { NONE };
+                let sim = simulate(g, st, alias, h);
+                if let StepKind::Store { tensor } = st.kind {
+                    if alias != NONE && sim.alias_ok {
+                        whole_root[tensor] = whole_root[alias];
+                    }
+                }
+                if s == final_step && !sim.pin_ok {
+                    pin = false;
+                }
+            }
+        }
+        s += 1;
+    }
+
+    // Lifetimes of the whole buffers and the gates, in steps.
+    let mut bufs = [EMPTY; MAX_BUFS];
+    let mut count = 0;
+    let mut first = [NONE; MAX_TENSORS];
+    let mut last = [0usize; MAX_TENSORS];
+    s = 0;
+    while s < n_steps {
+        let st = &steps[s];
+        t = 1;
+        while t <= g.len() {
+            if kept[t] {
+                let r = whole_root[t];
+                let mut used = false;
+                match st.kind {
+                    StepKind::Store { tensor } => used = tensor == t,
+                    StepKind::WholeEca { node } => {
+                        used = node + 1 == t || g.node(node).inputs[0] == t
+                    }
+                    _ => {}
+                }
+                let mut c = 0;
+                while c < g.len() {
+                    if st.is_member(c) && reads_tensor(g, c, t) {
+                        used = true;
+                    }
+                    c += 1;
+                }
+                if used {
+                    if first[r] == NONE {
+                        first[r] = s;
+                    }
+                    last[r] = s;
+                }
+            }
+            t += 1;
+        }
+        s += 1;
+    }
+    let mut whole_buf = [NONE; MAX_TENSORS];
+    t = 1;
+    while t <= g.len() {
+        if kept[t] && whole_root[t] == t && first[t] != NONE {
+            let mut size = g.shape(t).len();
+            let mut tt = t + 1;
+            while tt <= g.len() {
+                if kept[tt] && whole_root[tt] == t && g.shape(tt).len() > size {
+                    size = g.shape(tt).len();
+                }
+                tt += 1;
+            }
+            bufs[count] = Buf {
+                size,
+                first: first[t],
+                last: last[t],
+                offset: 0,
+            };
+            whole_buf[t] = count;
+            count += 1;
+        }
+        t += 1;
+    }
+    // Gates: from the sums step to the last step applying them.
+    let mut gates_buf = [NONE; MAX_NODES];
+    let mut e = 0;
+    while e < g.len() {
+        if is_eca(g, e) {
+            let mut f = NONE;
+            let mut l = 0;
+            s = 0;
+            while s < n_steps {
+                let st = &steps[s];
+                let here = match st.kind {
+                    StepKind::Sums { eca } => eca == e,
+                    _ => false,
+                } || st.is_member(e);
+                if here {
+                    if f == NONE {
+                        f = s;
+                    }
+                    l = s;
+                }
+                s += 1;
+            }
+            if f != NONE {
+                bufs[count] = Buf {
+                    size: 4 * g.node(e).out_shape.c,
+                    first: f,
+                    last: l,
+                    offset: 0,
+                };
+                gates_buf[e] = count;
+                count += 1;
+            }
+        }
+        e += 1;
+    }
+    // Rings: live during their step.
+    let mut ring_buf = [[NONE; MAX_TENSORS]; MAX_STEPS];
+    s = 0;
+    while s < n_steps {
+        t = 1;
+        while t <= g.len() {
+            if steps[s].ring_root[t] == t {
+                bufs[count] = Buf {
+                    size: steps[s].ring_slots[t] * row_bytes(g, t),
+                    first: s,
+                    last: s,
+                    offset: 0,
+                };
+                ring_buf[s][t] = count;
+                count += 1;
+            }
+            t += 1;
+        }
+        s += 1;
+    }
+    // The staging: inside its host when the simulation allowed it, else a buffer of its own
+    // from the final step to decoding.
+    let decode_step = n_steps;
+    let staging_buf = if pin {
+        NONE
+    } else {
+        bufs[count] = Buf {
+            size: staging_bytes,
+            first: final_step,
+            last: decode_step,
+            offset: 0,
+        };
+        count += 1;
+        count - 1
+    };
+
+    let mut best = [EMPTY; MAX_BUFS];
+    let mut best_bytes = usize::MAX;
+    let mut kind = 0;
+    while kind < ORDERS {
+        let order = sort_order(&bufs, count, kind);
+        let mut trial = bufs;
+        let bytes = place(&mut trial, count, &order);
+        if bytes < best_bytes {
+            best_bytes = bytes;
+            best = trial;
+        }
+        kind += 1;
+    }
+    let bufs = best;
+
+    let mut plan = StreamPlan {
+        spec: g.spec(),
+        nodes: g.len(),
+        steps,
+        n_steps,
+        kept,
+        whole_offset: [0; MAX_TENSORS],
+        whole_root,
+        gates_offset: [0; MAX_NODES],
+        staging_offset: 0,
+        staging_pinned: pin,
+        decode_offset: 0,
+        decode_bytes: crate::grasp::decode_scratch_bytes(out.h, out.w),
+        bytes: best_bytes,
+        graph_macs: g.macs(),
+        executed_macs: 0,
+        node_h: [0; MAX_NODES],
+    };
+    let mut n = 0;
+    while n < g.len() {
+        plan.node_h[n] = g.node(n).out_shape.h;
+        n += 1;
+    }
+    t = 1;
+    while t <= g.len() {
+        if kept[t] {
+            let r = whole_root[t];
+            if whole_buf[r] != NONE {
+                plan.whole_offset[t] = bufs[whole_buf[r]].offset;
+            }
+        }
+        t += 1;
+    }
+    e = 0;
+    while e < g.len() {
+        if gates_buf[e] != NONE {
+            plan.gates_offset[e] = bufs[gates_buf[e]].offset;
+        }
+        e += 1;
+    }
+    s = 0;
+    while s < n_steps {
+        t = 1;
+        while t <= g.len() {
+            if ring_buf[s][t] != NONE {
+                plan.steps[s].ring_offset[t] = bufs[ring_buf[s][t]].offset;
+            }
+            t += 1;
+        }
+        s += 1;
+    }
+    plan.staging_offset = if pin {
+        plan.whole_offset[host]
+    } else {
+        bufs[staging_buf].offset
+    };
+    // Decoding runs with only the staging live: below it if it fits, else above it.
+    let dec = plan.decode_bytes;
+    plan.decode_offset = if dec <= plan.staging_offset {
+        0
+    } else {
+        align_up(plan.staging_offset + staging_bytes)
+    };
+    if plan.decode_offset + dec > plan.bytes {
+        plan.bytes = plan.decode_offset + dec;
+    }
+    if plan.staging_offset + staging_bytes > plan.bytes {
+        plan.bytes = plan.staging_offset + staging_bytes;
+    }
+    // Executed MACs: each node's MACs times the fraction of its rows each step computes.
+    let mut macs = 0u64;
+    n = 0;
+    while n < g.len() {
+        let h = g.node(n).out_shape.h as u64;
+        let mut rows = 0u64;
+        s = 0;
+        while s < n_steps {
+            rows += plan.steps[s].rows[n] as u64;
+            s += 1;
+        }
+        if let Some(m) = (g.node_macs(n) * rows).checked_div(h) {
+            macs += m;
+        }
+        n += 1;
+    }
+    plan.executed_macs = macs;
+    Ok(plan)
+}
+
+impl StreamPlan {
+    /// The spec of the graph the plan was computed for.
+    pub const fn spec(&self) -> NetSpec {
+        self.spec
+    }
+    /// Arena bytes (the input frame is not in the arena: the caller passes it to the run).
+    pub const fn bytes(&self) -> usize {
+        self.bytes
+    }
+    /// Number of steps.
+    pub const fn step_count(&self) -> usize {
+        self.n_steps
+    }
+    /// Step `i` (panics when out of range, like indexing).
+    pub const fn step(&self, i: usize) -> &Step {
+        assert!(i < self.n_steps);
+        &self.steps[i]
+    }
+    /// The steps in order.
+    pub fn steps(&self) -> &[Step] {
+        &self.steps[..self.n_steps]
+    }
+    /// True when tensor `t` is kept whole across steps.
+    pub const fn is_kept(&self, t: TensorId) -> bool {
+        t < MAX_TENSORS && self.kept[t]
+    }
+    /// Arena range of kept tensor `t` (empty for other tensors).
+    pub const fn whole_range(&self, t: TensorId, len: usize) -> Range<usize> {
+        if !self.is_kept(t) {
+            return 0..0;
+        }
+        self.whole_offset[t]..self.whole_offset[t] + len
+    }
+    /// The kept tensor whose buffer holds kept tensor `t` (itself unless written in place).
+    pub const fn whole_root(&self, t: TensorId) -> Option<TensorId> {
+        if self.is_kept(t) {
+            Some(self.whole_root[t])
+        } else {
+            None
+        }
+    }
+    /// Arena offset of ECA node `n`'s int32 channel sums, then gates (one per channel).
+    pub const fn gates_offset(&self, n: usize) -> usize {
+        if n < MAX_NODES {
+            self.gates_offset[n]
+        } else {
+            0
+        }
+    }
+    /// Arena offset of the output staging: row `y` of head `m` at `offset + (4 y + m) * w`.
+    pub const fn staging_offset(&self) -> usize {
+        self.staging_offset
+    }
+    /// True when the staging lies in rows of the bottleneck that the final step no longer
+    /// reads (proved by the planner's simulation).
+    pub const fn staging_pinned(&self) -> bool {
+        self.staging_pinned
+    }
+    /// Arena range of the grasp-decoding scratch.
+    pub const fn decode_scratch_range(&self) -> Range<usize> {
+        self.decode_offset..self.decode_offset + self.decode_bytes
+    }
+    /// The graph's MACs per frame.
+    pub const fn graph_macs(&self) -> u64 {
+        self.graph_macs
+    }
+    /// MACs the schedule executes per frame, recomputation included.
+    pub const fn executed_macs(&self) -> u64 {
+        self.executed_macs
+    }
+    /// How many times node `n`'s rows are computed per frame, in hundredths (100: once).
+    pub const fn node_runs_percent(&self, n: usize) -> usize {
+        if n >= self.nodes {
+            return 0;
+        }
+        let mut rows = 0;
+        let mut s = 0;
+        while s < self.n_steps {
+            rows += self.steps[s].rows[n];
+            s += 1;
+        }
+        let h = self.node_h[n];
+        match (rows * 100).checked_div(h) {
+            Some(v) => v,
+            None => 0,
+        }
+    }
+}

@@ -1,0 +1,124 @@
+//! Figures and start-up errors of the streamed schedule (`eca_grasp::stream`).
+//!
+//! `cargo test -p eca-grasp --test stream_plan -- --nocapture` prints the memory table.
+
+use eca_grasp::graph::{Arch, Graph, NetSpec};
+use eca_grasp::plan::plan;
+use eca_grasp::stream::{stream_plan, StepKind, StreamPlan};
+
+const PAPER: Graph = match Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224)) {
+    Ok(g) => g,
+    Err(_) => panic!("spec"),
+};
+/// Const-evaluated, as firmware does it.
+const PAPER_PLAN: StreamPlan = match stream_plan(&PAPER) {
+    Ok(p) => p,
+    Err(_) => panic!("no streamed plan"),
+};
+static PAPER_ARENA: [u8; PAPER_PLAN.bytes()] = [0; PAPER_PLAN.bytes()];
+
+fn ratio(p: &StreamPlan) -> f64 {
+    p.executed_macs() as f64 / p.graph_macs() as f64
+}
+
+#[test]
+fn paper_network_fits_512_kib_at_under_1_5x_macs() {
+    let p = &PAPER_PLAN;
+    println!(
+        "eca-graspnet C=32 224x224 streamed: arena {} bytes, executed {} MACs ({:.2}x the graph's {})",
+        p.bytes(),
+        p.executed_macs(),
+        ratio(p),
+        p.graph_macs()
+    );
+    assert!(p.bytes() <= 524_288, "arena {} > 512 KiB", p.bytes());
+    assert_eq!(PAPER_ARENA.len(), p.bytes());
+    assert!(
+        p.executed_macs() * 2 <= p.graph_macs() * 3,
+        "{:.3}x > 1.5x",
+        ratio(p)
+    );
+    assert_eq!(p.graph_macs(), 10_031_988_736);
+    // The tensor schedule's figure, from its own planner.
+    assert_eq!(plan(&PAPER).bytes(), 4_014_080);
+    // Where the extra MACs go: the skips and the ECA sums passes recompute the encoder.
+    for (label, runs) in [
+        ("bn1", 400),
+        ("bn2", 400),
+        ("bn3", 100),
+        ("res1.bn1", 100),
+        ("bn4", 300),
+        ("bn5", 200),
+        ("bn6", 100),
+        ("pos_output", 100),
+    ] {
+        let n = PAPER.tensor_by_label(label).unwrap() - 1;
+        assert_eq!(p.node_runs_percent(n), runs, "{label}");
+    }
+    assert!(
+        p.staging_pinned(),
+        "the output maps reuse dead bottleneck rows"
+    );
+}
+
+#[test]
+fn steps_follow_the_graph() {
+    let kinds: Vec<StepKind> = PAPER_PLAN.steps().iter().map(|s| s.kind()).collect();
+    let t = |l: &str| PAPER.tensor_by_label(l).unwrap();
+    let n = |l: &str| t(l) - 1;
+    assert_eq!(
+        kinds,
+        vec![
+            StepKind::Sums { eca: n("eca2") },
+            StepKind::Store { tensor: t("bn3") },
+            StepKind::WholeEca { node: n("eca3") },
+            StepKind::Store { tensor: t("res1") },
+            StepKind::Store { tensor: t("res2") },
+            StepKind::Store { tensor: t("res3") },
+            StepKind::Store { tensor: t("res4") },
+            StepKind::Sums { eca: n("eca4") },
+            StepKind::Sums { eca: n("eca5") },
+            StepKind::Outputs,
+        ]
+    );
+    // The trunk through the residual blocks is one buffer, written in place.
+    let root = PAPER_PLAN.whole_root(t("bn3")).unwrap();
+    for l in ["eca3", "res1", "res2", "res3", "res4"] {
+        assert_eq!(PAPER_PLAN.whole_root(t(l)), Some(root), "{l}");
+    }
+    let gr = Graph::new(NetSpec::new(Arch::GrConvNet3, 4, 16, 224, 224)).unwrap();
+    let p = stream_plan(&gr).unwrap();
+    assert_eq!(p.step_count(), 7);
+    assert_eq!(
+        p.executed_macs(),
+        p.graph_macs(),
+        "no ECA, no skips: no recompute"
+    );
+}
+
+#[test]
+fn memory_table() {
+    println!("| arch | C | input | tensors arena | streamed arena | executed MACs |");
+    for (arch, c, h) in [
+        (Arch::EcaGraspNet, 32, 224),
+        (Arch::EcaGraspNet, 32, 112),
+        (Arch::EcaGraspNet, 16, 224),
+        (Arch::EcaGraspNet, 16, 112),
+        (Arch::GrConvNet3, 16, 224),
+    ] {
+        let g = Graph::new(NetSpec::new(arch, 4, c, h, h)).unwrap();
+        let p = stream_plan(&g).unwrap();
+        let t = plan(&g).bytes();
+        println!(
+            "| {arch} | {c} | {h} x {h} | {t} | {} | {} ({:.2}x) |",
+            p.bytes(),
+            p.executed_macs(),
+            ratio(&p)
+        );
+        assert!(
+            p.bytes() < t,
+            "{arch} C={c} {h}: streamed {} >= tensors {t}",
+            p.bytes()
+        );
+    }
+}
