@@ -5,11 +5,34 @@ use std::{env, fs, path::PathBuf};
 
 fn main() {
     let out = PathBuf::from(env::var_os("OUT_DIR").expect("cargo sets OUT_DIR"));
+    // FW_MEMORY=h743 limits the QEMU link to an STM32H743's region sizes.
+    println!("cargo:rerun-if-env-changed=FW_MEMORY");
+    let h743 = env::var("FW_MEMORY").is_ok_and(|m| m == "h743");
     let board = if env::var_os("CARGO_FEATURE_STM32H7").is_some() {
         "stm32h743"
+    } else if h743 {
+        "mps2-an500-h743"
     } else {
         "mps2-an500"
     };
+    // The network the firmware is built for: FW_CHANNELS (C, default 16) and FW_SIZE (input
+    // height and width, default 112), as constants in OUT_DIR/spec.rs.
+    let num = |key: &str, default: usize| -> usize {
+        println!("cargo:rerun-if-env-changed={key}");
+        match env::var(key) {
+            Ok(v) => v
+                .parse()
+                .unwrap_or_else(|_| panic!("{key}={v} is not a number")),
+            Err(_) => default,
+        }
+    };
+    let spec = format!(
+        "/// C of the network (FW_CHANNELS at build time).\npub const CHANNELS: usize = {};\n\
+         /// Input height and width (FW_SIZE at build time).\npub const SIZE: usize = {};\n",
+        num("FW_CHANNELS", 16),
+        num("FW_SIZE", 112)
+    );
+    fs::write(out.join("spec.rs"), spec).expect("writing spec.rs to OUT_DIR");
     let src = format!("memory/{board}.x");
     let map = fs::read(&src).unwrap_or_else(|e| panic!("reading {src}: {e}"));
     fs::write(out.join("memory.x"), map).expect("writing memory.x to OUT_DIR");

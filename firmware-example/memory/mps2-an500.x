@@ -5,13 +5,20 @@
  *   0x60000000 .. 0x60ffffff  PSRAM, 16 MiB
  * There is no flash: `-kernel` loads the ELF into SSRAM1 and boots from the vector table at 0.
  * SSRAM1 plays the flash: vectors, code, rodata (the model blob and the input frame).
- * SSRAM2&3 holds .data, .bss (the activation arena, 501,760 bytes for C = 16 at 112 x 112)
- * and the stack, which starts at the top of RAM and grows down towards .bss.
- * PSRAM is unused by this build; it is where a C = 32 224 x 224 arena (4,014,080 bytes) would
- * go, leaving SSRAM2&3 to the stack. */
+ * SSRAM2&3 holds .data, .bss, the activation arena (.arena: 501,760 bytes for C = 16 at
+ * 112 x 112 under the tensor schedule), the input frame buffer (.frame) and the stack, which
+ * starts at the top of RAM and grows down.
+ * PSRAM is unused by this build. `MEMORY=h743` (mps2-an500-h743.x) links the same firmware
+ * into an STM32H743's region sizes instead. */
 MEMORY
 {
   FLASH : ORIGIN = 0x00000000, LENGTH = 4M
   RAM   : ORIGIN = 0x20000000, LENGTH = 4M
   PSRAM : ORIGIN = 0x60000000, LENGTH = 16M
 }
+
+SECTIONS
+{
+  .arena (NOLOAD) : ALIGN(16) { *(.arena .arena.*); } > RAM
+  .frame (NOLOAD) : ALIGN(16) { *(.frame .frame.*); } > RAM
+} INSERT AFTER .bss;

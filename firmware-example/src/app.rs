@@ -2,16 +2,78 @@
 //! `embedded-hal` 1.0 traits and a small [`FrameSource`] trait, so the same code runs under
 //! QEMU and on a real board (see `qemu.rs` and `stm32h7.rs` for the implementations).
 
-use crc::{Crc, CRC_32_ISO_HDLC};
 use eca_grasp::blob::{BlobError, Model, TensorQuant};
-use eca_grasp::graph::{Head, NetSpec, Shape};
+use eca_grasp::graph::{NetSpec, Shape};
 use eca_grasp::grasp::{DecodeConfig, Grasp};
-use eca_grasp::runner::{RunError, Runner};
+use eca_grasp::runner::RunError;
+#[cfg(not(feature = "streamed"))]
+use eca_grasp::runner::Runner;
+#[cfg(feature = "streamed")]
+use eca_grasp::stream::{StreamPlan, StreamRunner};
 use embedded_hal::delay::DelayNs;
 use embedded_hal::digital::{Error as _, ErrorKind, OutputPin};
 
 /// Most grasps one frame reports (the decoder's `num_peaks` caps it further).
 pub const MAX_GRASPS: usize = 4;
+
+/// One schedule's runner, as the application drives it.
+pub trait Engine<'m> {
+    /// The model.
+    fn model(&self) -> &Model<'m>;
+    /// The buffer the frame source fills (NHWC int8 network input).
+    fn input_mut(&mut self) -> &mut [i8];
+    /// Runs the network on that input.
+    fn run(&mut self) -> Result<(), RunError>;
+    /// Decodes the grasps of the last run.
+    fn detect(&mut self) -> Result<heapless::Vec<Grasp, MAX_GRASPS>, RunError>;
+    /// CRC-32/ISO-HDLC of the four output maps.
+    fn maps_crc32(&self) -> u32;
+}
+
+#[cfg(not(feature = "streamed"))]
+impl<'m> Engine<'m> for Runner<'m, '_> {
+    fn model(&self) -> &Model<'m> {
+        Runner::model(self)
+    }
+    fn input_mut(&mut self) -> &mut [i8] {
+        Runner::input_mut(self)
+    }
+    fn run(&mut self) -> Result<(), RunError> {
+        Runner::run(self)
+    }
+    fn detect(&mut self) -> Result<heapless::Vec<Grasp, MAX_GRASPS>, RunError> {
+        Runner::detect::<MAX_GRASPS>(self, &DecodeConfig::DEFAULT)
+    }
+    fn maps_crc32(&self) -> u32 {
+        Runner::maps_crc32(self)
+    }
+}
+
+/// The streamed schedule's runner and the frame buffer it reads.
+#[cfg(feature = "streamed")]
+pub struct Streamed<'m, 'p, 'a, 'f> {
+    runner: StreamRunner<'m, 'p, 'a>,
+    frame: &'f mut [i8],
+}
+
+#[cfg(feature = "streamed")]
+impl<'m> Engine<'m> for Streamed<'m, '_, '_, '_> {
+    fn model(&self) -> &Model<'m> {
+        self.runner.model()
+    }
+    fn input_mut(&mut self) -> &mut [i8] {
+        self.frame
+    }
+    fn run(&mut self) -> Result<(), RunError> {
+        self.runner.run(self.frame)
+    }
+    fn detect(&mut self) -> Result<heapless::Vec<Grasp, MAX_GRASPS>, RunError> {
+        self.runner.detect::<MAX_GRASPS>(&DecodeConfig::DEFAULT)
+    }
+    fn maps_crc32(&self) -> u32 {
+        self.runner.maps_crc32()
+    }
+}
 
 /// Where the network input comes from: a camera pipeline on a real board, an embedded
 /// frame under QEMU.
@@ -71,23 +133,50 @@ pub struct Report {
     pub maps_crc32: u32,
 }
 
-/// CRC-32/ISO-HDLC (the zlib / PNG CRC) of the four output maps in [`Head::ALL`] order.
-pub fn maps_crc32(runner: &Runner<'_, '_>) -> u32 {
-    let crc = Crc::<u32>::new(&CRC_32_ISO_HDLC);
-    let mut digest = crc.digest();
-    for head in Head::ALL {
-        digest.update(bytemuck::cast_slice::<i8, u8>(runner.output(head)));
-    }
-    digest.finalize()
-}
-
 /// Parses `blob`, checks it is the network `expected` (the one the `arena` was sized for),
 /// binds the arena, logs the model, and returns the runner.
+#[cfg(not(feature = "streamed"))]
 pub fn load<'m, 'a, E>(
     blob: &'m [u8],
     expected: NetSpec,
     arena: &'a mut [u8],
 ) -> Result<Runner<'m, 'a>, AppError<E>> {
+    let model = open(blob, expected)?;
+    let arena_len = arena.len();
+    let runner = Runner::new(model, arena).map_err(AppError::Run)?;
+    defmt::info!(
+        "arena: {=usize} bytes planned, {=usize} bytes static (schedule tensors)",
+        runner.arena_used(),
+        arena_len
+    );
+    Ok(runner)
+}
+
+/// [`load`] for the streamed schedule: `plan` is the firmware's compile-time plan (a blob
+/// of another graph is [`RunError::PlanMismatch`]), `frame` the input frame buffer.
+#[cfg(feature = "streamed")]
+pub fn load_streamed<'m, 'p, 'a, 'f, E>(
+    blob: &'m [u8],
+    expected: NetSpec,
+    plan: &'p StreamPlan,
+    arena: &'a mut [u8],
+    frame: &'f mut [i8],
+) -> Result<Streamed<'m, 'p, 'a, 'f>, AppError<E>> {
+    let model = open(blob, expected)?;
+    let arena_len = arena.len();
+    let runner = StreamRunner::new(model, plan, arena).map_err(AppError::Run)?;
+    defmt::info!(
+        "arena: {=usize} bytes planned, {=usize} bytes static (schedule streamed: {=usize} steps, {=u64} MACs executed per frame)",
+        plan.bytes(),
+        arena_len,
+        plan.step_count(),
+        plan.executed_macs()
+    );
+    Ok(Streamed { runner, frame })
+}
+
+/// Parses `blob`, checks it holds network `expected`, and logs the model.
+fn open<E>(blob: &[u8], expected: NetSpec) -> Result<Model<'_>, AppError<E>> {
     let model = Model::from_bytes(blob).map_err(AppError::Blob)?;
     let found = model.spec();
     if found != expected {
@@ -116,30 +205,27 @@ pub fn load<'m, 'a, E>(
     if !model.metadata().is_empty() {
         defmt::info!("model metadata: {=str}", model.metadata());
     }
-    let arena_len = arena.len();
-    let runner = Runner::new(model, arena).map_err(AppError::Run)?;
-    defmt::info!(
-        "arena: {=usize} bytes planned, {=usize} bytes static",
-        runner.arena_used(),
-        arena_len
-    );
-    Ok(runner)
+    Ok(model)
 }
 
 /// Runs one frame: LED on, read the frame, run the network, decode grasps, LED off.
-pub fn run_frame<F, L>(
-    runner: &mut Runner<'_, '_>,
+pub fn run_frame<'m, R, F, L>(
+    runner: &mut R,
     source: &mut F,
     led: &mut L,
 ) -> Result<Report, AppError<F::Error>>
 where
+    R: Engine<'m>,
     F: FrameSource,
     L: OutputPin,
 {
     let led_err = |e: L::Error| AppError::Led(e.kind());
     led.set_high().map_err(led_err)?;
     let shape = runner.model().graph().input_shape();
-    let quant = runner.quant(0);
+    let quant = runner.model().tensor_quant(0).unwrap_or(TensorQuant {
+        scale: 1.0,
+        zero_point: 0,
+    });
     source
         .read_frame(shape, quant, runner.input_mut())
         .map_err(AppError::Frame)?;
@@ -152,15 +238,13 @@ where
             defmt::warn!("skip-decode: the grasps are not decoded");
             heapless::Vec::new()
         } else {
-            runner
-                .detect::<MAX_GRASPS>(&DecodeConfig::DEFAULT)
-                .map_err(AppError::Run)?
+            runner.detect().map_err(AppError::Run)?
         }
     };
     led.set_low().map_err(led_err)?;
     Ok(Report {
         grasps,
-        maps_crc32: maps_crc32(runner),
+        maps_crc32: runner.maps_crc32(),
     })
 }
 

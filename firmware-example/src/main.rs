@@ -38,16 +38,22 @@ mod stm32h7;
 use eca_grasp::arena::Arena;
 #[cfg(not(feature = "layer-bench"))]
 use eca_grasp::graph::{Arch, Graph, NetSpec};
-#[cfg(not(feature = "layer-bench"))]
+#[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 use eca_grasp::plan::{plan, Plan};
-#[cfg(not(feature = "layer-bench"))]
-use static_cell::ConstStaticCell;
+#[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
+use eca_grasp::stream::{stream_plan, StreamPlan};
 
-/// The network this firmware is built for: ECA-GraspNet, RGB-D input, C = 16 at 112 x 112
-/// (0.66 GMAC, a 501,760-byte arena). The embedded blob must hold exactly this network
-/// (checked at boot); change it together with the blob.
+/// `CHANNELS` and `SIZE`, fixed at build time by `FW_CHANNELS` / `FW_SIZE` (build.rs).
 #[cfg(not(feature = "layer-bench"))]
-pub const SPEC: NetSpec = NetSpec::new(Arch::EcaGraspNet, 4, 16, 112, 112);
+mod spec {
+    include!(concat!(env!("OUT_DIR"), "/spec.rs"));
+}
+
+/// The network this firmware is built for: ECA-GraspNet, RGB-D input, C = `FW_CHANNELS`
+/// (default 16) at `FW_SIZE` x `FW_SIZE` (default 112). The embedded blob must hold exactly
+/// this network (checked at boot); change it together with the blob.
+#[cfg(not(feature = "layer-bench"))]
+pub const SPEC: NetSpec = NetSpec::new(Arch::EcaGraspNet, 4, spec::CHANNELS, spec::SIZE, spec::SIZE);
 
 /// The graph of [`SPEC`], built at compile time.
 #[cfg(not(feature = "layer-bench"))]
@@ -56,17 +62,65 @@ const GRAPH: Graph = match Graph::new(SPEC) {
     Err(_) => panic!("SPEC is not a supported network"),
 };
 
-/// The memory plan of [`GRAPH`]: the arena size is a compile-time constant.
-#[cfg(not(feature = "layer-bench"))]
+/// The tensor schedule's memory plan of [`GRAPH`]: the arena size is a compile-time constant.
+#[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 const PLAN: Plan = plan(&GRAPH);
 
-/// Bytes of the activation arena.
-#[cfg(not(feature = "layer-bench"))]
-pub const ARENA_BYTES: usize = PLAN.bytes();
+/// The streamed schedule of [`GRAPH`] (feature `streamed`), computed at compile time.
+#[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
+static STREAM_PLAN: StreamPlan = match stream_plan(&GRAPH) {
+    Ok(p) => p,
+    Err(_) => panic!("GRAPH has no streamed schedule"),
+};
 
-/// The activation arena, zero-initialised in `.bss` (no flash, no stack copy).
+/// Bytes of the activation arena.
+#[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
+pub const ARENA_BYTES: usize = PLAN.bytes();
+/// Bytes of the activation arena.
+#[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
+pub const ARENA_BYTES: usize = match stream_plan(&GRAPH) {
+    Ok(p) => p.bytes(),
+    Err(_) => panic!("GRAPH has no streamed schedule"),
+};
+
+/// Bytes of the input frame buffer (the streamed schedule reads the frame outside the
+/// arena; the tensor schedule keeps it in the arena and needs none).
+#[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
+pub const FRAME_BYTES: usize = GRAPH.input_shape().len();
+/// Bytes of the input frame buffer (none: the tensor schedule's input is in the arena).
+#[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
+pub const FRAME_BYTES: usize = 0;
+
+/// The activation arena, in its own section (`.arena`: the AXI SRAM on an STM32H743).
 #[cfg(not(feature = "layer-bench"))]
-static ARENA: ConstStaticCell<Arena<ARENA_BYTES>> = ConstStaticCell::new(Arena::new());
+#[link_section = ".arena"]
+static mut ARENA: Arena<ARENA_BYTES> = Arena::new();
+/// The input frame buffer, in its own section (`.frame`: SRAM1..3 on an STM32H743).
+#[cfg(not(feature = "layer-bench"))]
+#[link_section = ".frame"]
+static mut FRAME_BUF: Arena<FRAME_BYTES> = Arena::new();
+#[cfg(not(feature = "layer-bench"))]
+static TAKEN: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
+
+/// The arena and the frame buffer, zeroed (their sections are not initialised at boot);
+/// `None` when already taken.
+#[cfg(not(feature = "layer-bench"))]
+fn take_buffers() -> Option<(&'static mut [u8], &'static mut [u8])> {
+    if TAKEN.swap(true, core::sync::atomic::Ordering::AcqRel) {
+        return None;
+    }
+    // SAFETY: `TAKEN` lets this function hand out the two statics only once, and nothing
+    // else names them, so these are the only references to them ever created.
+    let (arena, frame) = unsafe {
+        (
+            (*core::ptr::addr_of_mut!(ARENA)).as_mut_slice(),
+            (*core::ptr::addr_of_mut!(FRAME_BUF)).as_mut_slice(),
+        )
+    };
+    arena.fill(0);
+    frame.fill(0);
+    Some((arena, frame))
+}
 
 /// 16-byte alignment for embedded assets (`include_bytes!` gives alignment 1), so the blob's
 /// sections are 16-aligned in memory as they are in the file.
@@ -91,9 +145,19 @@ where
     F: app::FrameSource,
 {
     defmt::info!("eca-grasp firmware {=str}", env!("CARGO_PKG_VERSION"));
-    let arena = ARENA.take().as_mut_slice();
-    let result = app::load(&BLOB.0, SPEC, arena).and_then(|mut runner| {
-        let report = app::run_frame(&mut runner, source, led)?;
+    let Some((arena, frame)) = take_buffers() else {
+        defmt::error!("buffers taken twice");
+        return 1;
+    };
+    #[cfg(not(feature = "streamed"))]
+    let engine = {
+        let _ = frame;
+        app::load(&BLOB.0, SPEC, arena)
+    };
+    #[cfg(feature = "streamed")]
+    let engine = app::load_streamed(&BLOB.0, SPEC, &STREAM_PLAN, arena, bytemuck::cast_slice_mut(frame));
+    let result = engine.and_then(|mut engine| {
+        let report = app::run_frame(&mut engine, source, led)?;
         app::log_report(&report);
         Ok(())
     });
@@ -109,8 +173,9 @@ where
     }
     let (stack_used, stack_size) = stack::usage();
     defmt::info!(
-        "ram: arena {=usize} bytes, stack {=usize} of {=usize} bytes used",
+        "ram: arena {=usize} bytes, frame {=usize} bytes, stack {=usize} of {=usize} bytes used",
         ARENA_BYTES,
+        FRAME_BYTES,
         stack_used,
         stack_size
     );
