@@ -31,19 +31,30 @@ for tool in readelf cc; do
     command -v "$tool" >/dev/null || { apt-get update -qq && apt-get install -y -qq binutils gcc >/dev/null; break; }
 done
 
-echo "== firmware: QEMU run, checked against the host"
+echo "== firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112)"
 "$FW/run-qemu.sh"
+
+echo "== firmware: streamed schedule on the STM32H743 memory map, shipped C = 16 at 224 x 224"
+SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"
+
+echo "== firmware: streamed schedule on the STM32H743 memory map, the paper's C = 32 at 224 x 224"
+echo "   (seeded random weights with BatchNorm statistics from generated scenes: C = 32 is untrained)"
+SCHEDULE=streamed MEMORY=h743 SIZE=224 CHANNELS=32 "$FW/run-qemu.sh"
 
 echo "== firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
 (cd "$FW" && cargo fmt --check)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_CHANNELS=32 FW_SIZE=224 FW_MEMORY=h743 \
+    cargo clippy --release -q --features streamed -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --features layer-bench -- -D warnings)
 
 echo "== firmware: per-layer kernels under QEMU (each checked against Reference on the device)"
 "$FW/layer-bench.sh"
 
-echo "== firmware: real-board build (STM32H743, defmt over RTT)"
-(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo build --release --no-default-features --features stm32h7)
+echo "== firmware: real-board build (STM32H743, defmt over RTT): streamed C = 32 at 224 x 224 in the"
+echo "   board's regions (arena in the AXI SRAM, frame in SRAM1..3, stack in the DTCM)"
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_CHANNELS=32 FW_SIZE=224 \
+    cargo build --release --no-default-features --features stm32h7,streamed)
 ELF="$FW/target/thumbv7em-none-eabihf/release/eca-grasp-firmware"
 "$FW/elf-sizes.sh" "$ELF"
 # Leave the QEMU build in place for a later `cargo run --release`.

@@ -11,7 +11,15 @@
 # .ci/firmware.sh installs what is missing, then runs this.
 #
 # Environment (all optional):
-#   WEIGHTS        safetensors to quantize   (default: models/eca-graspnet-c16.safetensors)
+#   SCHEDULE       tensors | streamed        (default: tensors; streamed: eca_grasp::stream)
+#   MEMORY         full | h743               (default: full, QEMU's memories; h743: the link is
+#                  limited to an STM32H743's regions: arena in 512 KiB, frame in 288 KiB,
+#                  stack and the rest in 128 KiB, so it fails if anything does not fit)
+#   CHANNELS       C of the network          (default: 16)
+#   SIZE           input height and width    (default: 112)
+#   WEIGHTS        safetensors to quantize   (default: models/eca-graspnet-c16.safetensors
+#                  for C = 16; for another C, seeded random weights with BatchNorm statistics
+#                  measured on generated scenes, made by tests/examples/random_weights.rs)
 #   SHARED_DIR     shared data folder        (default: $ECA_GRASP_SHARED, else ../shared)
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
@@ -20,10 +28,16 @@ set -euo pipefail
 
 FW="$(cd "$(dirname "$0")" && pwd)"
 ROOT="$(cd "$FW/.." && pwd)"
-WEIGHTS="${WEIGHTS:-$ROOT/models/eca-graspnet-c16.safetensors}"
+SCHEDULE="${SCHEDULE:-tensors}"
+MEMORY="${MEMORY:-full}"
+CHANNELS="${CHANNELS:-16}"
+SIZE="${SIZE:-112}"
+case "$SCHEDULE" in tensors | streamed) ;; *) echo "FAIL: SCHEDULE=$SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
+case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
 SHARED_DIR="${SHARED_DIR:-${ECA_GRASP_SHARED:-$ROOT/../shared}}"
 QEMU_TIMEOUT="${QEMU_TIMEOUT:-300}"
-SIZE=112              # must match SPEC in src/main.rs (C = 16, 4 input channels, 112 x 112)
+# The firmware's SPEC (src/main.rs) is built from these (build.rs).
+export FW_CHANNELS="$CHANNELS" FW_SIZE="$SIZE" FW_MEMORY="$MEMORY"
 ELF_NAME=eca-grasp-firmware
 FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
 WORK="$FW_TARGET/qemu-run"
@@ -36,8 +50,21 @@ fail() { echo "FAIL: $*" >&2; exit 1; }
 for tool in qemu-system-arm defmt-print; do
     command -v "$tool" >/dev/null || fail "$tool not found (.ci/firmware.sh installs it)"
 done
-[ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
 mkdir -p "$WORK" "$FW/assets"
+if [ -z "${WEIGHTS:-}" ]; then
+    if [ "$CHANNELS" = 16 ]; then
+        WEIGHTS="$ROOT/models/eca-graspnet-c16.safetensors"
+    else
+        WEIGHTS="$WORK/random-eca-graspnet-c$CHANNELS-$SIZE.safetensors"
+        if [ ! -f "$WEIGHTS" ]; then
+            step "seeded random weights, C = $CHANNELS (no trained model: BatchNorm measured on generated scenes)"
+            (cd "$ROOT" && cargo run --release -q -p eca-grasp-tests --example random_weights -- \
+                eca-graspnet "$CHANNELS" "$SIZE" 3 "$WEIGHTS")
+        fi
+    fi
+fi
+[ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
+echo "configuration: ECA-GraspNet C=$CHANNELS ${SIZE}x$SIZE, schedule $SCHEDULE, memory map $MEMORY"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -82,6 +109,7 @@ fw_build() {
 # the instruction count (if any) lands in $WORK/NAME.insns.
 qemu_run() {
     local name="$1" features="$2"
+    [ "$SCHEDULE" = streamed ] && features="${features:+$features,}streamed"
     fw_build "$features" >/dev/null
     local plugin_args=()
     rm -f "$WORK/$name.insns"
@@ -96,7 +124,7 @@ qemu_run() {
 
 insns_of() { [ -f "$WORK/$1.insns" ] && grep -oE 'insns: [0-9]+' "$WORK/$1.insns" | tail -n1 | cut -d' ' -f2; }
 
-step "firmware under QEMU (mps2-an500, cortex-m7)"
+step "firmware under QEMU (mps2-an500, cortex-m7; schedule $SCHEDULE, memory $MEMORY)"
 START=$(date +%s.%N)
 STATUS=0
 qemu_run full "" || STATUS=$?
@@ -111,6 +139,7 @@ echo "maps-crc32 matches the host: $FW_CRC (QEMU wall time $(awk -v a="$START" -
 
 step "figures"
 FULL_ELF="$WORK/$ELF_NAME-full.elf"
+[ "$SCHEDULE" = streamed ] && FULL_ELF="$WORK/$ELF_NAME-streamed.elf"
 "$FW/elf-sizes.sh" "$FULL_ELF"
 echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (rodata)"
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
@@ -137,6 +166,6 @@ if [ -n "$PLUGIN" ]; then
         echo "note: the plugin printed no instruction count; skipped"
     fi
     # Leave the normal build as the last one, so a plain `cargo run --release` needs no rebuild.
-    fw_build "" >/dev/null
+    if [ "$SCHEDULE" = streamed ]; then fw_build streamed >/dev/null; else fw_build "" >/dev/null; fi
 fi
 echo "firmware OK"

@@ -18,4 +18,4 @@ SECTIONS
 {
   .arena (NOLOAD) : ALIGN(16) { *(.arena .arena.*); } > AXISRAM
   .frame (NOLOAD) : ALIGN(16) { *(.frame .frame.*); } > D2SRAM
-} INSERT AFTER .bss;
+} INSERT BEFORE .bss;

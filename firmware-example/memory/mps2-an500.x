@@ -21,4 +21,4 @@ SECTIONS
 {
   .arena (NOLOAD) : ALIGN(16) { *(.arena .arena.*); } > RAM
   .frame (NOLOAD) : ALIGN(16) { *(.frame .frame.*); } > RAM
-} INSERT AFTER .bss;
+} INSERT BEFORE .bss;

@@ -53,7 +53,8 @@ mod spec {
 /// (default 16) at `FW_SIZE` x `FW_SIZE` (default 112). The embedded blob must hold exactly
 /// this network (checked at boot); change it together with the blob.
 #[cfg(not(feature = "layer-bench"))]
-pub const SPEC: NetSpec = NetSpec::new(Arch::EcaGraspNet, 4, spec::CHANNELS, spec::SIZE, spec::SIZE);
+pub const SPEC: NetSpec =
+    NetSpec::new(Arch::EcaGraspNet, 4, spec::CHANNELS, spec::SIZE, spec::SIZE);
 
 /// The graph of [`SPEC`], built at compile time.
 #[cfg(not(feature = "layer-bench"))]
@@ -155,7 +156,13 @@ where
         app::load(&BLOB.0, SPEC, arena)
     };
     #[cfg(feature = "streamed")]
-    let engine = app::load_streamed(&BLOB.0, SPEC, &STREAM_PLAN, arena, bytemuck::cast_slice_mut(frame));
+    let engine = app::load_streamed(
+        &BLOB.0,
+        SPEC,
+        &STREAM_PLAN,
+        arena,
+        bytemuck::cast_slice_mut(frame),
+    );
     let result = engine.and_then(|mut engine| {
         let report = app::run_frame(&mut engine, source, led)?;
         app::log_report(&report);

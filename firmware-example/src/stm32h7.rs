@@ -54,6 +54,16 @@ impl Board {
         cp.DCB.enable_trace();
         cp.DWT.enable_cycle_counter();
 
+        // SRAM1..3 (D2) hold the input frame (section .frame): their clocks are off at reset.
+        dp.RCC.ahb2enr().modify(|_, w| {
+            w.sram1en()
+                .set_bit()
+                .sram2en()
+                .set_bit()
+                .sram3en()
+                .set_bit()
+        });
+        let _ = dp.RCC.ahb2enr().read();
         dp.RCC.ahb4enr().modify(|_, w| w.gpioben().set_bit());
         // Read back so the clock is on before the first GPIO access (RM0433 8.5.10).
         let _ = dp.RCC.ahb4enr().read();
