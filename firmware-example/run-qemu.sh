@@ -80,7 +80,7 @@ rm -rf "$REL_WORK/synth"
     --out assets/model.egq
 "$QUANTIZE" detect --blob assets/model.egq \
     --rgb "$REL_WORK/synth/pcd0000r.png" --depth "$REL_WORK/synth/pcd0000d.tiff" \
-    --save-frame assets/frame.bin | tee "$WORK/host-detect.txt"
+    --schedule "$SCHEDULE" --save-frame assets/frame.bin | tee "$WORK/host-detect.txt"
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
 [ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
 echo "host maps-crc32: $HOST_CRC"

@@ -15,6 +15,7 @@ use crate::detect::{self, DetectConfig};
 use crate::eval::{self, EvalConfig};
 use crate::inspect;
 use crate::pipeline::{self, QuantizeConfig};
+use crate::quantize::Schedule;
 
 /// `quantize`: PyTorch safetensors in, a calibrated int8 blob out; evaluation and detection.
 #[derive(Debug, Parser)]
@@ -58,6 +59,24 @@ pub enum MethodArg {
     Percentile,
     /// Clipping range minimising the quantization MSE.
     Mse,
+}
+
+/// Execution schedule of the int8 runtime (`--schedule`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ScheduleArg {
+    /// One node at a time over whole tensors (the input frame is in the arena).
+    Tensors,
+    /// The whole network a few rows at a time (smaller arena, some recomputation).
+    Streamed,
+}
+
+impl From<ScheduleArg> for Schedule {
+    fn from(a: ScheduleArg) -> Self {
+        match a {
+            ScheduleArg::Tensors => Schedule::Tensors,
+            ScheduleArg::Streamed => Schedule::Streamed,
+        }
+    }
 }
 
 /// Arguments of the default command: quantize a state dict into a blob.
@@ -113,6 +132,10 @@ pub struct EvalArgs {
     /// Network input size (square crop), a multiple of 4.
     #[arg(long, default_value_t = 224)]
     pub size: usize,
+    /// Execution schedule of the int8 runtime (same maps either way) [default: the one
+    /// with the smaller arena for the blob's graph].
+    #[arg(long, value_enum)]
+    pub schedule: Option<ScheduleArg>,
 }
 
 /// Arguments of `quantize detect`.
@@ -145,6 +168,10 @@ pub struct DetectArgs {
     /// Most grasps to print and draw (1 to 8).
     #[arg(long, default_value_t = 5)]
     pub grasps: usize,
+    /// Execution schedule of the int8 runtime (same maps either way) [default: the one
+    /// with the smaller arena for the blob's graph].
+    #[arg(long, value_enum)]
+    pub schedule: Option<ScheduleArg>,
 }
 
 /// Arguments of `quantize inspect`.
@@ -226,6 +253,27 @@ pub fn error_line(e: &anyhow::Error) -> String {
         }
     }
     line.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// The one-line form of a command-line parsing error (clap's own message spans several
+/// lines): its text without the `Usage:` and `For more information` lines, every line break
+/// turned into a space, starting with `error: `.
+pub fn clap_error_line(e: &clap::Error) -> String {
+    let text = e.render().to_string();
+    let kept: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| {
+            !l.is_empty() && !l.starts_with("Usage:") && !l.starts_with("For more information")
+        })
+        .collect();
+    let line = kept.join(" ");
+    let line = line.split_whitespace().collect::<Vec<_>>().join(" ");
+    if line.starts_with("error:") {
+        line
+    } else {
+        format!("error: {line}")
+    }
 }
 
 /// Runs `print` on stdout; a closed pipe (`quantize inspect M.egq | head`) ends the output
@@ -314,6 +362,32 @@ mod tests {
         assert_eq!(error_line(&e), "reading the frame: x.bin: gone");
         let e = anyhow::anyhow!("inner").context("outer");
         assert_eq!(error_line(&e), "outer: inner");
+    }
+
+    #[test]
+    fn schedule_values_parse_and_bad_ones_give_one_line() {
+        let cli = Cli::try_parse_from([
+            "quantize",
+            "detect",
+            "--blob",
+            "m",
+            "--schedule",
+            "streamed",
+        ])
+        .unwrap();
+        let Some(Command::Detect(a)) = cli.command else {
+            panic!("not detect");
+        };
+        assert_eq!(a.schedule.map(Schedule::from), Some(Schedule::Streamed));
+        let e = Cli::try_parse_from(["quantize", "detect", "--blob", "m", "--schedule", "bogus"])
+            .unwrap_err();
+        let line = clap_error_line(&e);
+        assert!(!line.contains('\n'), "{line:?}");
+        assert!(line.starts_with("error: "), "{line:?}");
+        for w in ["bogus", "--schedule", "tensors", "streamed"] {
+            assert!(line.contains(w), "{w:?} not in {line:?}");
+        }
+        assert!(!line.contains("For more information"), "{line:?}");
     }
 
     #[test]

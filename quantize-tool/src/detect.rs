@@ -25,7 +25,7 @@ use crate::cornell::{self, CornellError, Prepared, RgbImage};
 use crate::eval::MAX_GRASPS;
 use crate::fsutil;
 use crate::overlay::{self, Overlay, MAX_SCALE};
-use crate::quantize::{Int8Engine, Int8Frame};
+use crate::quantize::{Int8Engine, Int8Frame, Schedule};
 
 /// Where the frame comes from.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -58,6 +58,8 @@ pub struct DetectConfig {
     pub scale: u32,
     /// Most grasps to report.
     pub max_grasps: usize,
+    /// Execution schedule; `None`: the one with the smaller arena ([`Schedule::smallest`]).
+    pub schedule: Option<Schedule>,
 }
 
 impl DetectConfig {
@@ -88,6 +90,7 @@ impl DetectConfig {
             heatmap: a.heatmap,
             scale: a.scale,
             max_grasps: a.grasps,
+            schedule: a.schedule.map(Schedule::from),
         };
         let outputs: Vec<&PathBuf> = cfg.save_frame.iter().chain(cfg.png.iter()).collect();
         let mut inputs = vec![&cfg.blob];
@@ -221,6 +224,10 @@ pub struct DetectResult {
     pub grasps: Vec<Grasp>,
     /// The PNG overlay, encoded (with `--png`).
     pub png: Option<Vec<u8>>,
+    /// The execution schedule that ran (the maps do not depend on it).
+    pub schedule: Schedule,
+    /// Arena bytes of that schedule.
+    pub arena_bytes: usize,
 }
 
 impl DetectResult {
@@ -277,8 +284,10 @@ pub fn decode_maps(
 /// Runs the detection (nothing is written; see [`write_outputs`]).
 pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     let blob = read_blob(&cfg.blob)?;
-    let mut engine = Int8Engine::new(&blob)
-        .with_context(|| format!("{} is not a usable model blob", cfg.blob.display()))?;
+    let not_usable = || format!("{} is not a usable model blob", cfg.blob.display());
+    let model = eca_grasp::blob::Model::from_bytes(&blob).with_context(not_usable)?;
+    let schedule = Schedule::choose(cfg.schedule, model.graph());
+    let mut engine = Int8Engine::with_schedule(&blob, schedule).with_context(not_usable)?;
     let graph = *engine.model().graph();
     let spec = graph.spec();
     let in_shape = graph.input_shape();
@@ -371,6 +380,8 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         output,
         grasps,
         png,
+        schedule,
+        arena_bytes: engine.arena_bytes(),
     })
 }
 
@@ -406,13 +417,15 @@ pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::R
     let s = r.spec;
     writeln!(
         w,
-        "model: {} C={} input {} x {} x {} ({})",
+        "model: {} C={} input {} x {} x {} ({}), schedule {} (arena {} bytes)",
         s.arch,
         s.channels,
         s.in_channels,
         s.height,
         s.width,
-        r.blob.display()
+        r.blob.display(),
+        r.schedule,
+        r.arena_bytes
     )?;
     writeln!(w, "input: {}", r.source)?;
     if r.grasps.is_empty() {

@@ -13,7 +13,7 @@ use serde::Serialize;
 use crate::cli::EvalArgs;
 use crate::cornell::{self, Prepared};
 use crate::progress;
-use crate::quantize::{Int8Engine, Int8Frame};
+use crate::quantize::{Int8Engine, Int8Frame, Schedule};
 use crate::weights::load_state_dict;
 
 /// Most grasps reported per image (the metric scores the first).
@@ -34,6 +34,9 @@ pub struct EvalConfig {
     pub arch: Option<Arch>,
     /// Input size (square).
     pub size: usize,
+    /// Execution schedule of the int8 runtime; `None`: the one with the smaller arena
+    /// ([`Schedule::smallest`]). The figures do not depend on it.
+    pub schedule: Option<Schedule>,
 }
 
 impl EvalConfig {
@@ -55,6 +58,7 @@ impl EvalConfig {
             json: a.json,
             arch,
             size: a.size,
+            schedule: a.schedule.map(Schedule::from),
         })
     }
 }
@@ -217,18 +221,20 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
     };
     let mut engine = match &blob {
         Some(b) => {
-            let e = Int8Engine::new(b).with_context(|| {
+            let not_usable = || {
                 let p = cfg.blob.as_deref().unwrap_or(std::path::Path::new("?"));
                 format!("{} is not a usable model blob", p.display())
-            })?;
-            if e.model().spec() != model.graph().spec() {
+            };
+            let m = eca_grasp::blob::Model::from_bytes(b).with_context(not_usable)?;
+            if m.spec() != model.graph().spec() {
                 bail!(
                     "the blob is for {:?}, the weights give {:?}",
-                    e.model().spec(),
+                    m.spec(),
                     model.graph().spec()
                 );
             }
-            Some(e)
+            let schedule = Schedule::choose(cfg.schedule, m.graph());
+            Some(Int8Engine::with_schedule(b, schedule).with_context(not_usable)?)
         }
         None => None,
     };

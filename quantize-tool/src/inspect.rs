@@ -1,6 +1,7 @@
 //! `quantize inspect`: what a blob holds, read through the runtime's own validating parser
 //! ([`Model::from_bytes`]): the header, one line per layer record, and the sizes that matter
-//! on a microcontroller (flash bytes of the blob, arena bytes of the static plan, MACs).
+//! on a microcontroller (flash bytes of the blob, arena bytes of the static plan, MACs), and
+//! one `plan:` line per execution schedule ([`Schedule`]): its arena and executed MACs.
 //!
 //! ```no_run
 //! let report = quantize_tool::inspect::inspect_file("model.egq".as_ref())?;
@@ -15,6 +16,8 @@ use eca_grasp::blob::{header, BlobError, LayerOp, Model, TensorQuant};
 use eca_grasp::graph::{NetSpec, Op, Shape};
 use eca_grasp::plan::{keep_all_bytes, plan};
 use serde::Serialize;
+
+use crate::quantize::Schedule;
 
 /// One layer record.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -45,6 +48,44 @@ pub struct LayerInfo {
     pub weight_bytes: usize,
     /// Multiply-accumulates per frame.
     pub macs: u64,
+}
+
+/// One execution schedule's figures for the blob's graph.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SchedulePlan {
+    /// The schedule.
+    pub schedule: Schedule,
+    /// Arena bytes (`None` when the schedule is unavailable). The streamed arena excludes
+    /// the input frame, which the caller passes separately.
+    pub arena_bytes: Option<usize>,
+    /// MACs executed per frame, recomputation included (`None` when unavailable).
+    pub executed_macs: Option<u64>,
+    /// `executed_macs` over the graph's MACs (`None` when unavailable).
+    pub macs_ratio: Option<f64>,
+    /// Why the schedule is unavailable for this graph (`None` when it is available).
+    pub unavailable: Option<String>,
+}
+
+impl SchedulePlan {
+    /// The figures of `schedule` for `graph`.
+    pub fn of(schedule: Schedule, graph: &eca_grasp::graph::Graph) -> Self {
+        match schedule.cost(graph) {
+            Ok(c) => SchedulePlan {
+                schedule,
+                arena_bytes: Some(c.arena_bytes),
+                executed_macs: Some(c.executed_macs),
+                macs_ratio: Some(c.macs_ratio()),
+                unavailable: None,
+            },
+            Err(e) => SchedulePlan {
+                schedule,
+                arena_bytes: None,
+                executed_macs: None,
+                macs_ratio: None,
+                unavailable: Some(e.to_string()),
+            },
+        }
+    }
 }
 
 /// Everything `inspect` prints.
@@ -81,12 +122,17 @@ pub struct InspectReport {
     pub layers: Vec<LayerInfo>,
     /// Sum of the layers' section bytes.
     pub weight_bytes: usize,
-    /// Arena bytes of the static plan.
+    /// Arena bytes of the static (tensor) plan.
     pub arena_bytes: usize,
     /// Arena bytes if every tensor had its own buffer.
     pub keep_all_bytes: usize,
     /// MACs per frame.
     pub macs: u64,
+    /// Bytes of the quantized input frame (in the tensor arena; the streamed schedule reads
+    /// it from the caller, outside its arena).
+    pub input_frame_bytes: usize,
+    /// Per execution schedule, in [`Schedule::ALL`] order (tensors first).
+    pub schedules: Vec<SchedulePlan>,
 }
 
 fn shape_str(s: Shape) -> String {
@@ -168,6 +214,11 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
         arena_bytes: plan(&graph).bytes(),
         keep_all_bytes: keep_all_bytes(&graph),
         macs: graph.macs(),
+        input_frame_bytes: graph.input_shape().len(),
+        schedules: Schedule::ALL
+            .iter()
+            .map(|&s| SchedulePlan::of(s, &graph))
+            .collect(),
     })
 }
 
@@ -260,5 +311,108 @@ pub fn write_report(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::
         r.macs,
         r.macs as f64 / 1e9
     )?;
+    write_plans(w, r)
+}
+
+/// Writes one `plan:` line per schedule, then, when the streamed plan exists, a note that
+/// its arena excludes the input frame.
+pub fn write_plans(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::Result<()> {
+    for p in &r.schedules {
+        match (p.arena_bytes, p.executed_macs, &p.unavailable) {
+            (Some(bytes), Some(macs), None) => writeln!(
+                w,
+                "plan: schedule {}, arena {bytes} bytes, executed {macs} MACs ({:.2}x the graph's)",
+                p.schedule,
+                p.macs_ratio.unwrap_or(1.0)
+            )?,
+            (_, _, why) => writeln!(
+                w,
+                "plan: schedule {}, unavailable: {}",
+                p.schedule,
+                why.as_deref().unwrap_or("no plan")
+            )?,
+        }
+    }
+    if r.schedules
+        .iter()
+        .any(|p| p.schedule == Schedule::Streamed && p.arena_bytes.is_some())
+    {
+        writeln!(
+            w,
+            "note: the streamed arena excludes the input frame ({} bytes), which the caller passes separately",
+            r.input_frame_bytes
+        )?;
+    }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
+    use eca_grasp::graph::{Arch, Graph};
+
+    fn small_blob() -> Vec<u8> {
+        let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 4, 32, 32)).unwrap();
+        let model = FloatModel::new(graph, &StateDict::random(&graph, 5)).unwrap();
+        let shape = graph.input_shape();
+        let input = Tensor::new(
+            shape,
+            (0..shape.len())
+                .map(|i| ((i % 17) as f32 / 8.0) - 1.0)
+                .collect(),
+        )
+        .unwrap();
+        let method = crate::calibrate::Method::MinMax;
+        crate::pipeline::quantize_model(&model, &[input], method, "test")
+            .unwrap()
+            .0
+    }
+
+    fn plans_text(r: &InspectReport) -> String {
+        let mut out = Vec::new();
+        write_plans(&mut out, r).unwrap();
+        String::from_utf8(out).unwrap()
+    }
+
+    #[test]
+    fn one_plan_line_per_schedule_and_unavailable_streamed() {
+        let mut r = inspect(&small_blob()).unwrap();
+        let graph = Graph::new(r.spec).unwrap();
+        assert_eq!(r.schedules.len(), 2);
+        assert_eq!(r.schedules[0].arena_bytes, Some(r.arena_bytes));
+        let text = plans_text(&r);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(
+            lines[0],
+            format!(
+                "plan: schedule tensors, arena {} bytes, executed {} MACs (1.00x the graph's)",
+                r.arena_bytes,
+                graph.macs()
+            )
+        );
+        assert!(
+            lines[1].starts_with("plan: schedule streamed, arena "),
+            "{text}"
+        );
+        assert!(
+            lines[2].contains(&format!("({} bytes)", 4 * 32 * 32)),
+            "{text}"
+        );
+
+        r.schedules[1] = SchedulePlan {
+            schedule: Schedule::Streamed,
+            arena_bytes: None,
+            executed_macs: None,
+            macs_ratio: None,
+            unavailable: Some("more than 24 streamed steps".to_string()),
+        };
+        let text = plans_text(&r);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 2, "{text}");
+        assert_eq!(
+            lines[1],
+            "plan: schedule streamed, unavailable: more than 24 streamed steps"
+        );
+    }
 }

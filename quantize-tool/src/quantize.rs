@@ -17,6 +17,8 @@ use eca_grasp::kernels::{AddParams, Backend, EcaQuant};
 use eca_grasp::plan::plan;
 use eca_grasp::quant::{QuantParams, Rescale};
 use eca_grasp::runner::Runner;
+use eca_grasp::stream::{stream_plan, StreamError, StreamPlan, StreamRunner};
+use serde::Serialize;
 
 use crate::calibrate::{Method, Observer};
 
@@ -221,19 +223,131 @@ impl Int8Frame {
     }
 }
 
-/// Runs the int8 runtime on the host: a validated blob plus an owned arena.
+/// The execution schedule of the int8 runtime.
+///
+/// Both compute every output value with the same int8 kernels on the same values, so the
+/// four output maps (and the grasps decoded from them) are byte-identical; they differ in
+/// the arena they need and the MACs they execute.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    /// One node at a time over whole tensors ([`eca_grasp::plan`], [`Runner`]): the input
+    /// frame lives in the arena, and every node output can be observed.
+    Tensors,
+    /// The whole network a few rows at a time ([`eca_grasp::stream`], [`StreamRunner`]): a
+    /// much smaller arena that excludes the input frame, at the cost of recomputation; only
+    /// the final maps exist, so nothing per tensor can be observed.
+    Streamed,
+}
+
+/// What one schedule needs for one graph.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct ScheduleCost {
+    /// Arena bytes (for [`Schedule::Streamed`], excluding the input frame).
+    pub arena_bytes: usize,
+    /// MACs executed per frame, recomputation included.
+    pub executed_macs: u64,
+    /// The graph's MACs per frame.
+    pub graph_macs: u64,
+}
+
+impl ScheduleCost {
+    /// `executed_macs / graph_macs` (1 for the tensor schedule).
+    pub fn macs_ratio(&self) -> f64 {
+        self.executed_macs as f64 / self.graph_macs.max(1) as f64
+    }
+}
+
+impl Schedule {
+    /// Both schedules, tensors first.
+    pub const ALL: [Schedule; 2] = [Schedule::Tensors, Schedule::Streamed];
+
+    /// `tensors` or `streamed` (the `--schedule` value).
+    pub fn name(self) -> &'static str {
+        match self {
+            Schedule::Tensors => "tensors",
+            Schedule::Streamed => "streamed",
+        }
+    }
+
+    /// The arena and MACs of this schedule for `graph`; the streamed schedule fails where
+    /// the graph has no streamed plan.
+    pub fn cost(self, graph: &Graph) -> Result<ScheduleCost, StreamError> {
+        Ok(match self {
+            Schedule::Tensors => ScheduleCost {
+                arena_bytes: plan(graph).bytes(),
+                executed_macs: graph.macs(),
+                graph_macs: graph.macs(),
+            },
+            Schedule::Streamed => {
+                let sp = stream_plan(graph)?;
+                ScheduleCost {
+                    arena_bytes: sp.bytes(),
+                    executed_macs: sp.executed_macs(),
+                    graph_macs: sp.graph_macs(),
+                }
+            }
+        })
+    }
+
+    /// The schedule with the smaller arena for `graph`: streamed when its plan exists and
+    /// needs fewer bytes than the tensor plan, tensors otherwise.
+    pub fn smallest(graph: &Graph) -> Schedule {
+        match Schedule::Streamed.cost(graph) {
+            Ok(s) if s.arena_bytes < plan(graph).bytes() => Schedule::Streamed,
+            _ => Schedule::Tensors,
+        }
+    }
+
+    /// `requested`, or [`Schedule::smallest`] for `graph` when none was requested.
+    pub fn choose(requested: Option<Schedule>, graph: &Graph) -> Schedule {
+        requested.unwrap_or_else(|| Schedule::smallest(graph))
+    }
+}
+
+impl std::fmt::Display for Schedule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Runs the int8 runtime on the host: a validated blob, an execution [`Schedule`] and an
+/// owned arena sized for it.
 pub struct Int8Engine<'b> {
     model: Model<'b>,
+    /// The streamed plan: present exactly when the schedule is [`Schedule::Streamed`].
+    stream: Option<Box<StreamPlan>>,
     arena: Vec<u8>,
 }
 
 impl<'b> Int8Engine<'b> {
-    /// Parses `blob` and allocates the planned arena.
+    /// Parses `blob` and allocates the arena of the tensor schedule ([`Schedule::Tensors`],
+    /// which every observer-based use needs).
     pub fn new(blob: &'b [u8]) -> Result<Self> {
+        Self::with_schedule(blob, Schedule::Tensors)
+    }
+
+    /// Parses `blob` and allocates the arena of `schedule`. With [`Schedule::Streamed`], fails
+    /// where the blob's graph has no streamed plan, and [`Int8Engine::run_raw`] /
+    /// [`Int8Engine::run`] never call their observer.
+    pub fn with_schedule(blob: &'b [u8], schedule: Schedule) -> Result<Self> {
         let model = Model::from_bytes(blob)?;
-        let bytes = plan(model.graph()).bytes();
+        let (stream, bytes) = match schedule {
+            Schedule::Tensors => (None, plan(model.graph()).bytes()),
+            Schedule::Streamed => {
+                let sp = stream_plan(model.graph()).map_err(|e| {
+                    anyhow::anyhow!(
+                        "the streamed schedule is unavailable for {:?}: {e}",
+                        model.spec()
+                    )
+                })?;
+                let bytes = sp.bytes();
+                (Some(Box::new(sp)), bytes)
+            }
+        };
         Ok(Int8Engine {
             model,
+            stream,
             arena: vec![0u8; bytes + 16],
         })
     }
@@ -241,6 +355,20 @@ impl<'b> Int8Engine<'b> {
     /// The model.
     pub fn model(&self) -> &Model<'b> {
         &self.model
+    }
+
+    /// The execution schedule.
+    pub fn schedule(&self) -> Schedule {
+        if self.stream.is_some() {
+            Schedule::Streamed
+        } else {
+            Schedule::Tensors
+        }
+    }
+
+    /// Arena bytes the schedule needs (the owned buffer has 16 more, for alignment).
+    pub fn arena_bytes(&self) -> usize {
+        self.arena.len() - 16
     }
 
     /// Quantization of tensor `t`.
@@ -252,34 +380,59 @@ impl<'b> Int8Engine<'b> {
         QuantParams::new(tq.scale, tq.zero_point)
     }
 
-    /// Runs one already-quantized HWC frame with backend `B`, showing every node output to
-    /// `observer`, and decodes the grasps.
+    /// Runs one already-quantized HWC frame with backend `B` and decodes the grasps.
+    ///
+    /// With [`Schedule::Tensors`], every node output is shown to `observer` as it is
+    /// computed. With [`Schedule::Streamed`], `observer` is **never called**: only the final
+    /// maps exist, so calibration, SQNR and per-layer reports must use the tensor schedule.
     pub fn run_raw<B: Backend>(
         &mut self,
         frame: &[i8],
         observer: impl FnMut(TensorId, &[i8]),
     ) -> Result<Int8Frame> {
-        let mut runner = Runner::new(self.model, align_arena(&mut self.arena))?;
-        let inp = runner.input_mut();
-        if inp.len() != frame.len() {
+        let graph = *self.model.graph();
+        let in_shape = graph.input_shape();
+        if frame.len() != in_shape.len() {
             bail!(
                 "frame has {} bytes, the model's input {} ({})",
                 frame.len(),
-                inp.len(),
-                self.model.graph().input_shape()
+                in_shape.len(),
+                in_shape
             );
         }
-        inp.copy_from_slice(frame);
-        runner.run_with::<B>(observer)?;
-        let maps = Head::ALL.map(|h| runner.output(h).to_vec());
-        let grasps = runner
-            .detect::<{ crate::eval::MAX_GRASPS }>(&DecodeConfig::DEFAULT)?
-            .into_iter()
-            .collect();
+        let (maps, grasps) = match self.stream.as_deref() {
+            None => {
+                let mut runner = Runner::new(self.model, align_arena(&mut self.arena))?;
+                runner.input_mut().copy_from_slice(frame);
+                runner.run_with::<B>(observer)?;
+                let maps = Head::ALL.map(|h| runner.output(h).to_vec());
+                let grasps = runner
+                    .detect::<{ crate::eval::MAX_GRASPS }>(&DecodeConfig::DEFAULT)?
+                    .into_iter()
+                    .collect();
+                (maps, grasps)
+            }
+            Some(sp) => {
+                let mut runner = StreamRunner::new(self.model, sp, align_arena(&mut self.arena))?;
+                runner.run_with::<B>(frame)?;
+                let out = graph.output_shape();
+                let maps = Head::ALL.map(|h| {
+                    let mut m = vec![0i8; out.h * out.w];
+                    runner.copy_output(h, &mut m);
+                    m
+                });
+                let grasps = runner
+                    .detect::<{ crate::eval::MAX_GRASPS }>(&DecodeConfig::DEFAULT)?
+                    .into_iter()
+                    .collect();
+                (maps, grasps)
+            }
+        };
         Ok(Int8Frame { maps, grasps })
     }
 
-    /// Quantizes a float CHW input and runs it with the compile-time backend.
+    /// Quantizes a float CHW input and runs it with the compile-time backend (`observer` as
+    /// in [`Int8Engine::run_raw`]: never called with [`Schedule::Streamed`]).
     pub fn run(
         &mut self,
         input: &Tensor,
@@ -359,4 +512,49 @@ pub fn measure_sqnr<'a>(
         })?;
     }
     Ok(acc)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use eca_grasp::float_ref::StateDict;
+    use eca_grasp::graph::{Arch, NetSpec};
+
+    #[test]
+    fn both_schedules_give_the_same_frame_and_streamed_observes_nothing() {
+        let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 4, 32, 32)).unwrap();
+        let model = FloatModel::new(graph, &StateDict::random(&graph, 9)).unwrap();
+        let shape = graph.input_shape();
+        let input = Tensor::new(
+            shape,
+            (0..shape.len())
+                .map(|i| ((i % 23) as f32 / 11.0) - 1.0)
+                .collect(),
+        )
+        .unwrap();
+        let method = crate::calibrate::Method::MinMax;
+        let (blob, _) =
+            crate::pipeline::quantize_model(&model, std::slice::from_ref(&input), method, "t")
+                .expect("blob");
+        let mut tensors = Int8Engine::new(&blob).unwrap();
+        let mut streamed = Int8Engine::with_schedule(&blob, Schedule::Streamed).unwrap();
+        assert_eq!(tensors.schedule(), Schedule::Tensors);
+        assert_eq!(streamed.schedule(), Schedule::Streamed);
+        assert_eq!(
+            streamed.arena_bytes(),
+            Schedule::Streamed.cost(&graph).unwrap().arena_bytes
+        );
+        let (mut seen_t, mut seen_s) = (0, 0);
+        let a = tensors.run(&input, |_, _| seen_t += 1).unwrap();
+        let b = streamed.run(&input, |_, _| seen_s += 1).unwrap();
+        assert_eq!(seen_t, graph.len());
+        assert_eq!(seen_s, 0);
+        assert_eq!(a.maps, b.maps);
+        assert_eq!(a.maps_crc32(), b.maps_crc32());
+        assert_eq!(a.grasps, b.grasps);
+        // A frame of the wrong length is refused by both.
+        assert!(streamed
+            .run_raw::<eca_grasp::kernels::Active>(&[0; 3], |_, _| {})
+            .is_err());
+    }
 }

@@ -549,3 +549,259 @@ fn a_failed_second_write_removes_the_first() {
         "printed results of a failed run"
     );
 }
+
+/// The shipped weights (`models/eca-graspnet-c16.safetensors`).
+fn shipped_weights() -> PathBuf {
+    PathBuf::from(quantize_tool::demo::DEFAULT_WEIGHTS)
+}
+
+/// The shipped model quantized at `size` (one generated calibration scene) into `dir`.
+fn shipped_blob(dir: &Path, size: usize) -> PathBuf {
+    let blob = dir.join(format!("c16-{size}.egq"));
+    let size = size.to_string();
+    let o = quantize(&[
+        &"--weights",
+        &shipped_weights(),
+        &"--calib-synthetic",
+        &"1",
+        &"--size",
+        &size,
+        &"--out",
+        &blob,
+    ]);
+    assert!(o.status.success(), "quantize failed: {}", stderr(&o));
+    blob
+}
+
+/// One parsed `plan:` line: schedule, arena bytes, executed MACs, ratio.
+fn plan_lines(text: &str) -> Vec<(String, usize, u64, f64)> {
+    let re = regex::Regex::new(
+        r"^plan: schedule (tensors|streamed), arena ([0-9]+) bytes, executed ([0-9]+) MACs \(([0-9]+\.[0-9]{2})x the graph's\)$",
+    )
+    .unwrap();
+    text.lines()
+        .filter(|l| l.starts_with("plan: "))
+        .map(|l| {
+            let c = re
+                .captures(l)
+                .unwrap_or_else(|| panic!("{l:?} is not a plan line"));
+            (
+                c[1].to_string(),
+                c[2].parse().unwrap(),
+                c[3].parse().unwrap(),
+                c[4].parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// The grasp table rows of `detect`'s output (lines starting with a rank).
+fn grasp_lines(out: &str) -> Vec<String> {
+    out.lines()
+        .filter(|l| {
+            l.split_whitespace()
+                .next()
+                .is_some_and(|w| w.parse::<usize>().is_ok())
+        })
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn inspect_prints_one_plan_line_per_schedule() {
+    let dir = tempfile::tempdir().unwrap();
+    let blob = shipped_blob(dir.path(), 224);
+    let o = quantize(&[&"inspect", &blob]);
+    assert!(o.status.success(), "inspect failed: {}", stderr(&o));
+    let text = stdout(&o);
+    let plans = plan_lines(&text);
+    assert_eq!(plans.len(), 2, "{text}");
+    let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224)).unwrap();
+    let sp = eca_grasp::stream::stream_plan(&graph).unwrap();
+    let (ts, ta, tm, tr) = &plans[0];
+    assert_eq!(ts, "tensors");
+    assert_eq!(*ta, eca_grasp::plan::plan(&graph).bytes());
+    assert_eq!(*tm, graph.macs());
+    assert_eq!(*tr, 1.0);
+    let (ss, sa, sm, sr) = &plans[1];
+    assert_eq!(ss, "streamed");
+    assert_eq!(*sa, sp.bytes());
+    assert_eq!(*sm, sp.executed_macs());
+    let ratio = format!("{:.2}", sp.executed_macs() as f64 / graph.macs() as f64);
+    assert_eq!(format!("{sr:.2}"), ratio);
+    assert!(
+        sa < ta,
+        "streamed arena {sa} not below the tensor arena {ta}"
+    );
+    // The note on the input frame, and the totals line is still there.
+    let frame = (4 * 224 * 224).to_string();
+    assert!(
+        text.lines()
+            .any(|l| l.contains("streamed arena excludes the input frame") && l.contains(&frame)),
+        "{text}"
+    );
+    assert!(
+        text.contains(&format!("{} MACs/frame", graph.macs())),
+        "{text}"
+    );
+}
+
+#[test]
+fn detect_gives_the_same_maps_and_grasps_with_both_schedules() {
+    let dir = tempfile::tempdir().unwrap();
+    // 224: the centred crop of the generated scene holds the object, so there are grasps.
+    let blob = shipped_blob(dir.path(), 224);
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[
+        &"synth", &"--out", &scenes, &"--count", &"1", &"--seed", &"3",
+    ]);
+    assert!(o.status.success(), "synth failed: {}", stderr(&o));
+    let (rgb, depth) = (scenes.join("pcd0000r.png"), scenes.join("pcd0000d.tiff"));
+    let camera = |schedule: Option<&str>, frame: &Path| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"detect",
+            &"--blob",
+            &blob,
+            &"--rgb",
+            &rgb,
+            &"--depth",
+            &depth,
+            &"--save-frame",
+            &frame,
+            &"--grasps",
+            &"8",
+        ];
+        if let Some(s) = &schedule {
+            args.push(&"--schedule");
+            args.push(s);
+        }
+        let o = quantize(&args);
+        assert!(o.status.success(), "detect failed: {}", stderr(&o));
+        stdout(&o)
+    };
+    let (ft, fs, fd) = (
+        dir.path().join("t.bin"),
+        dir.path().join("s.bin"),
+        dir.path().join("d.bin"),
+    );
+    let tensors = camera(Some("tensors"), &ft);
+    let streamed = camera(Some("streamed"), &fs);
+    let default = camera(None, &fd);
+    assert!(tensors.contains("schedule tensors"), "{tensors}");
+    assert!(streamed.contains("schedule streamed"), "{streamed}");
+    // The streamed arena is the smaller one at 224, so it is the default.
+    assert!(default.contains("schedule streamed"), "{default}");
+    let crc = crc_line(&tensors);
+    assert_eq!(crc_line(&streamed), crc);
+    assert_eq!(crc_line(&default), crc);
+    let grasps = grasp_lines(&tensors);
+    assert!(!grasps.is_empty(), "no grasp in {tensors}");
+    assert_eq!(grasp_lines(&streamed), grasps);
+    assert_eq!(grasp_lines(&default), grasps);
+    let frame = std::fs::read(&ft).unwrap();
+    assert_eq!(frame.len(), 4 * 224 * 224);
+    assert_eq!(std::fs::read(&fs).unwrap(), frame);
+    assert_eq!(std::fs::read(&fd).unwrap(), frame);
+
+    // A saved frame gives the same run through --input-raw with either schedule.
+    for (schedule, saved) in [("tensors", &fs), ("streamed", &ft)] {
+        let o = quantize(&[
+            &"detect",
+            &"--blob",
+            &blob,
+            &"--input-raw",
+            saved,
+            &"--schedule",
+            &schedule,
+            &"--grasps",
+            &"8",
+        ]);
+        assert!(o.status.success(), "detect failed: {}", stderr(&o));
+        assert_eq!(
+            crc_line(&stdout(&o)),
+            crc,
+            "--input-raw --schedule {schedule}"
+        );
+        // The same grasps in crop coordinates (a raw frame has no image coordinates).
+        let crop_only = |l: &String| l.split_whitespace().take(7).collect::<Vec<_>>().join(" ");
+        assert_eq!(
+            grasp_lines(&stdout(&o))
+                .iter()
+                .map(crop_only)
+                .collect::<Vec<_>>(),
+            grasps.iter().map(crop_only).collect::<Vec<_>>(),
+            "--input-raw --schedule {schedule}"
+        );
+    }
+}
+
+#[test]
+fn eval_gives_the_same_int8_figures_with_both_schedules() {
+    let dir = tempfile::tempdir().unwrap();
+    let size = 112;
+    let blob = shipped_blob(dir.path(), size);
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[
+        &"synth", &"--out", &scenes, &"--count", &"2", &"--seed", &"3",
+    ]);
+    assert!(o.status.success(), "synth failed: {}", stderr(&o));
+    let size = size.to_string();
+    let eval = |schedule: &str| {
+        let json = dir.path().join(format!("eval-{schedule}.json"));
+        let o = quantize(&[
+            &"eval",
+            &"--weights",
+            &shipped_weights(),
+            &"--blob",
+            &blob,
+            &"--data",
+            &scenes,
+            &"--size",
+            &size,
+            &"--schedule",
+            &schedule,
+            &"--json",
+            &json,
+        ]);
+        assert!(o.status.success(), "eval failed: {}", stderr(&o));
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        (stdout(&o), report)
+    };
+    let (t_out, t_json) = eval("tensors");
+    let (s_out, s_json) = eval("streamed");
+    assert!(t_out.lines().any(|l| l.starts_with("int8 ")), "{t_out}");
+    assert_eq!(t_json["int8"]["total"], 2, "{t_json}");
+    assert_eq!(s_out, t_out);
+    assert_eq!(s_json, t_json);
+}
+
+#[test]
+fn unknown_schedule_is_a_one_line_error() {
+    let (dir, blob) = with_blob();
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![0u8; 4 * SIZE * SIZE]).unwrap();
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &raw,
+        &"--schedule",
+        &"bogus",
+    ]);
+    assert_one_line_error(&o, &["bogus", "--schedule", "tensors", "streamed"]);
+    assert!(stdout(&o).is_empty(), "{}", stdout(&o));
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &dir.path().join("w.safetensors"),
+        &"--blob",
+        &blob,
+        &"--data",
+        &dir.path(),
+        &"--schedule",
+        &"bogus",
+    ]);
+    assert_one_line_error(&o, &["bogus", "--schedule"]);
+}

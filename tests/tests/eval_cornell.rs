@@ -20,6 +20,7 @@ fn float_eval_matches_golden_image_by_image() {
         json: None,
         arch: None,
         size: 224,
+        schedule: None,
     };
     let started = std::time::Instant::now();
     let report = eval::run(&cfg).expect("eval runs");
