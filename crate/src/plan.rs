@@ -133,7 +133,7 @@ const fn lifetime(graph: &Graph, t: TensorId) -> (usize, usize) {
 
 /// Placement orders tried: size descending (TFLite Micro's greedy planner), first use
 /// ascending (a linear allocator), and size x lifetime descending.
-pub(crate) const ORDERS: usize = 3;
+const ORDERS: usize = 3;
 
 /// True when buffer `a` is placed before `b` under order `kind`.
 const fn before(a: &Buf, b: &Buf, kind: usize) -> bool {
@@ -155,11 +155,7 @@ const fn before(a: &Buf, b: &Buf, kind: usize) -> bool {
 }
 
 /// Buffer indices `0..count` in placement order `kind` (stable insertion sort).
-pub(crate) const fn sort_order<const M: usize>(
-    bufs: &[Buf; M],
-    count: usize,
-    kind: usize,
-) -> [usize; M] {
+const fn sort_order<const M: usize>(bufs: &[Buf; M], count: usize, kind: usize) -> [usize; M] {
     let mut order = [0usize; M];
     let mut k = 0;
     while k < count {
@@ -176,11 +172,7 @@ pub(crate) const fn sort_order<const M: usize>(
 
 /// Greedy first fit in `order`: each buffer at the lowest aligned offset clear of every
 /// already placed buffer live at the same time. Sets the offsets; returns the arena size.
-pub(crate) const fn place<const M: usize>(
-    bufs: &mut [Buf; M],
-    count: usize,
-    order: &[usize; M],
-) -> usize {
+const fn place<const M: usize>(bufs: &mut [Buf; M], count: usize, order: &[usize; M]) -> usize {
     // Placed buffers, sorted by offset.
     let mut placed = [0usize; M];
     let mut n_placed = 0;
@@ -222,6 +214,25 @@ pub(crate) const fn place<const M: usize>(
         k += 1;
     }
     bytes
+}
+
+/// Greedy first fit of the first `count` buffers under each of the [`ORDERS`] orders; the
+/// placement with the smallest arena and its size.
+pub(crate) const fn place_best<const M: usize>(bufs: &[Buf; M], count: usize) -> ([Buf; M], usize) {
+    let mut best = *bufs;
+    let mut best_bytes = usize::MAX;
+    let mut kind = 0;
+    while kind < ORDERS {
+        let order = sort_order(bufs, count, kind);
+        let mut trial = *bufs;
+        let bytes = place(&mut trial, count, &order);
+        if bytes < best_bytes {
+            best_bytes = bytes;
+            best = trial;
+        }
+        kind += 1;
+    }
+    (best, best_bytes)
 }
 
 /// Computes the memory plan of `graph` with the kernels' scratch sizes
@@ -370,20 +381,7 @@ pub const fn plan_with_scratch(
     }
 
     // Placement: greedy first fit under a few orders, keep the smallest arena.
-    let mut best = [EMPTY; MAX_BUFFERS];
-    let mut best_bytes = usize::MAX;
-    let mut kind = 0;
-    while kind < ORDERS {
-        let order = sort_order(&bufs, count, kind);
-        let mut trial = bufs;
-        let bytes = place(&mut trial, count, &order);
-        if bytes < best_bytes {
-            best_bytes = bytes;
-            best = trial;
-        }
-        kind += 1;
-    }
-    let bufs = best;
+    let (bufs, best_bytes) = place_best(&bufs, count);
     p.bytes = best_bytes;
 
     t = 0;

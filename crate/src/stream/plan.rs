@@ -3,7 +3,7 @@
 
 use super::cursor::{reads, Cursor};
 use crate::graph::{Graph, NetSpec, Op, TensorId, MAX_NODES, MAX_TENSORS};
-use crate::plan::{align_up, place, sort_order, Buf, EMPTY, ORDERS};
+use crate::plan::{align_up, place_best, Buf, EMPTY};
 use core::fmt;
 use core::ops::Range;
 
@@ -750,20 +750,7 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         count - 1
     };
 
-    let mut best = [EMPTY; MAX_BUFS];
-    let mut best_bytes = usize::MAX;
-    let mut kind = 0;
-    while kind < ORDERS {
-        let order = sort_order(&bufs, count, kind);
-        let mut trial = bufs;
-        let bytes = place(&mut trial, count, &order);
-        if bytes < best_bytes {
-            best_bytes = bytes;
-            best = trial;
-        }
-        kind += 1;
-    }
-    let bufs = best;
+    let (bufs, best_bytes) = place_best(&bufs, count);
 
     let mut plan = StreamPlan {
         spec: g.spec(),
