@@ -225,42 +225,11 @@ impl<'m, 'a> Runner<'m, 'a> {
                     }
                 }
                 (Op::Add, LayerParams::Add(a)) => {
-                    let (ta, tb) = (node.inputs[0], node.inputs[1]);
                     let p = add_params(&self.model, i, &a);
-                    let b_r = self.plan.tensor_range(tb);
-                    match self.plan.in_place(i) {
-                        Some(t) if t == ta => {
-                            let [acc, other] = carve(self.arena, [out_r, b_r])?;
-                            B::add_in_place(
-                                &p,
-                                bytemuck::cast_slice_mut(acc),
-                                bytemuck::cast_slice(other),
-                            )
-                            .map_err(err)?;
-                        }
-                        Some(_) => {
-                            // Writing into b's buffer: swap the roles (addition commutes
-                            // in the TFLite recipe, both terms are computed alike).
-                            let swapped = p.swapped();
-                            let [acc, other] = carve(self.arena, [out_r, a_r])?;
-                            B::add_in_place(
-                                &swapped,
-                                bytemuck::cast_slice_mut(acc),
-                                bytemuck::cast_slice(other),
-                            )
-                            .map_err(err)?;
-                        }
-                        None => {
-                            let [out, x, y] = carve(self.arena, [out_r, a_r, b_r])?;
-                            B::add(
-                                &p,
-                                bytemuck::cast_slice(x),
-                                bytemuck::cast_slice(y),
-                                bytemuck::cast_slice_mut(out),
-                            )
-                            .map_err(err)?;
-                        }
-                    }
+                    let b_r = self.plan.tensor_range(node.inputs[1]);
+                    // An in-place addition's output range is its input's (the plan groups
+                    // them), which is what `add_ranges` keys on.
+                    add_ranges::<B>(self.arena, &p, out_r, a_r, b_r).map_err(|e| e.at(i))?;
                 }
                 // Parse-time validation makes every record's op match its node.
                 _ => return Err(RunError::Layer { node: i }),
@@ -312,6 +281,56 @@ impl<'m, 'a> Runner<'m, 'a> {
             scratch,
             config,
         )?)
+    }
+}
+
+/// `out = a + b` over arena ranges, in place when `out` is `a`'s or `b`'s range (over `b`
+/// with the roles swapped: the recipe computes both terms alike, so `b + a` gives the same
+/// bytes). Shared by both schedules' runners; a kernel error is reported at node 0 (the
+/// caller re-labels it with [`RunError::at`]).
+pub(crate) fn add_ranges<B: kernels::Backend>(
+    arena: &mut [u8],
+    p: &kernels::AddParams,
+    out_r: core::ops::Range<usize>,
+    a_r: core::ops::Range<usize>,
+    b_r: core::ops::Range<usize>,
+) -> Result<(), RunError> {
+    let err = |error| RunError::Kernel { node: 0, error };
+    if out_r == a_r {
+        let [acc, other] = carve(arena, [out_r, b_r])?;
+        B::add_in_place(
+            p,
+            bytemuck::cast_slice_mut(acc),
+            bytemuck::cast_slice(other),
+        )
+        .map_err(err)
+    } else if out_r == b_r {
+        let [acc, other] = carve(arena, [out_r, a_r])?;
+        B::add_in_place(
+            &p.swapped(),
+            bytemuck::cast_slice_mut(acc),
+            bytemuck::cast_slice(other),
+        )
+        .map_err(err)
+    } else {
+        let [out, x, y] = carve(arena, [out_r, a_r, b_r])?;
+        B::add(
+            p,
+            bytemuck::cast_slice(x),
+            bytemuck::cast_slice(y),
+            bytemuck::cast_slice_mut(out),
+        )
+        .map_err(err)
+    }
+}
+
+impl RunError {
+    /// A kernel error re-labelled as coming from node `node` (other errors unchanged).
+    pub(crate) fn at(self, node: usize) -> RunError {
+        match self {
+            RunError::Kernel { error, .. } => RunError::Kernel { node, error },
+            e => e,
+        }
     }
 }
 

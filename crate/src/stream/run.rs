@@ -12,7 +12,7 @@ use crate::graph::{Graph, Head, Op, TensorId};
 use crate::grasp::{decode_int8_rows, DecodeConfig, Grasp, QuantRows};
 use crate::kernels::{Active, Backend, Rows};
 use crate::plan::ALIGN;
-use crate::runner::{add_params, conv_params, eca_params, RunError};
+use crate::runner::{add_params, add_ranges, conv_params, eca_params, RunError};
 
 /// A model bound to a streamed plan and an arena of at least [`StreamPlan::bytes`] bytes.
 /// The input frame is not in the arena: [`StreamRunner::run`] reads it from the caller.
@@ -237,32 +237,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                 }
                 let a_r = self.row_range(graph, step, ta, r);
                 let b_r = self.row_range(graph, step, tb, r);
-                if out_r == a_r {
-                    let [acc, other] = carve(self.arena, [out_r, b_r])?;
-                    B::add_in_place(
-                        &p,
-                        bytemuck::cast_slice_mut(acc),
-                        bytemuck::cast_slice(other),
-                    )
-                    .map_err(err)?;
-                } else if out_r == b_r {
-                    let [acc, other] = carve(self.arena, [out_r, a_r])?;
-                    B::add_in_place(
-                        &p.swapped(),
-                        bytemuck::cast_slice_mut(acc),
-                        bytemuck::cast_slice(other),
-                    )
-                    .map_err(err)?;
-                } else {
-                    let [out, x, y] = carve(self.arena, [out_r, a_r, b_r])?;
-                    B::add(
-                        &p,
-                        bytemuck::cast_slice(x),
-                        bytemuck::cast_slice(y),
-                        bytemuck::cast_slice_mut(out),
-                    )
-                    .map_err(err)?;
-                }
+                add_ranges::<B>(self.arena, &p, out_r, a_r, b_r).map_err(|e| e.at(n))?;
             }
             _ => return Err(RunError::Layer { node: n }),
         }
