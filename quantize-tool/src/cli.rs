@@ -147,15 +147,27 @@ pub struct DetectArgs {
     /// Camera RGB image (PNG, RGB8); the crop is centred on the image.
     #[arg(long)]
     pub rgb: Option<PathBuf>,
-    /// Camera depth image (single-channel float32 TIFF, metres).
+    /// Camera depth image: single-channel float32 TIFF (metres), or 16-bit PNG (counts of
+    /// --depth-scale metres; 0 = no reading).
     #[arg(long)]
     pub depth: Option<PathBuf>,
+    /// Metres per count of a 16-bit PNG depth image [default: 0.001, millimetres].
+    #[arg(long, value_name = "METRES")]
+    pub depth_scale: Option<f32>,
+    /// A camera-frame file (raw RGB888/RGB565 and f32/z16 buffers behind a header, as the
+    /// firmware embeds; see --save-camera); the crop is centred on the image.
+    #[arg(long, value_name = "FRAME.egcf")]
+    pub camera: Option<PathBuf>,
     /// The already-quantized network input (HWC int8, the bytes of `Runner::input_mut()`).
     #[arg(long, value_name = "FRAME.bin")]
     pub input_raw: Option<PathBuf>,
     /// Write the quantized network input here (atomically), e.g. to embed it in firmware.
     #[arg(long, value_name = "FRAME.bin")]
     pub save_frame: Option<PathBuf>,
+    /// Write the raw camera frame (the images the channels read) as a camera-frame file,
+    /// the form the firmware pre-processes on the device.
+    #[arg(long, value_name = "FRAME.egcf")]
+    pub save_camera: Option<PathBuf>,
     /// Write the crop with the grasp rectangles drawn over it as a PNG.
     #[arg(long, value_name = "OUT.png")]
     pub png: Option<PathBuf>,

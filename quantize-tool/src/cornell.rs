@@ -8,10 +8,12 @@
 //! - the evaluation crop is centred on the truncated mean of all ground-truth corner points,
 //!   clamped into the image;
 //! - depth: `clip(d - mean(d), -1, 1)` over the crop; RGB: `/ 255` minus the single mean of the
-//!   crop's three channels; the means are NumPy's float32 pairwise sums, so the result is
-//!   bit-identical with the reference input.
+//!   crop's three channels: computed by the runtime crate's one definition,
+//!   [`eca_grasp::preprocess`] (the same code the firmware runs), bit-identical with the
+//!   reference input; this module only reads files and builds the frame it takes
+//!   ([`RawImages`]).
 //!
-//! Missing depth: the reference has no handling (the Cornell TIFFs hold none). Here non-finite
+//! Missing depth: the reference has no handling (the Cornell TIFFs hold none). Non-finite
 //! depth pixels are left out of the mean and set to 0 (the crop's mean depth) after centring,
 //! so NaN never reaches the network; a crop without any finite depth is an error.
 //!
@@ -30,6 +32,10 @@ use std::path::{Path, PathBuf};
 use eca_grasp::float_ref::Tensor;
 use eca_grasp::graph::Shape;
 use eca_grasp::grasp::GraspRect;
+use eca_grasp::preprocess::{
+    self, ColourFormat, ColourImage, Crop, DepthFormat, Frame, PreprocessError,
+};
+use eca_grasp::quant::QuantParams;
 
 /// A rectangle as read from a Cornell file: four `[row, col]` integer corners (full image).
 pub type RectPoints = [[i32; 2]; 4];
@@ -130,6 +136,22 @@ pub enum CornellError {
         channels: usize,
         /// `"depth"` or `"RGB"`.
         what: &'static str,
+    },
+    /// The frame cannot be pre-processed ([`eca_grasp::preprocess`]'s typed error).
+    #[error("{stem}: {error}")]
+    Preprocess {
+        /// The sample stem or file.
+        stem: String,
+        /// What is wrong.
+        error: PreprocessError,
+    },
+    /// A camera-frame file that is not one.
+    #[error("{}: {error}", path.display())]
+    Camera {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        error: preprocess::CameraFileError,
     },
     /// Channel count other than 1 (depth), 3 (RGB) or 4 (depth, R, G, B), or a zero crop size.
     #[error(
@@ -421,120 +443,229 @@ pub fn gt_center(rects: &[RectPoints]) -> Option<[i64; 2]> {
 }
 
 /// Crop origin `(top, left)` for a `size` crop centred on `center` (`[row, col]`), clamped into
-/// a `width x height` image: `left = max(0, min(cx - size / 2, width - size))`, likewise top.
+/// a `width x height` image: `left = max(0, min(cx - size / 2, width - size))`, likewise top
+/// ([`Crop::CentredOn`], the one definition). A crop larger than the image starts at 0.
 pub fn crop_origin(center: [i64; 2], size: usize, width: usize, height: usize) -> (usize, usize) {
-    let half = (size / 2) as i64;
-    let clampv =
-        |c: i64, extent: usize| (c - half).min(extent as i64 - size as i64).max(0) as usize;
-    (clampv(center[0], height), clampv(center[1], width))
+    let crop = Crop::CentredOn {
+        row: center[0],
+        col: center[1],
+    };
+    // An axis the crop does not fit starts at 0 (as `max(0, ...)` gives).
+    crop.window(size.min(height), size.min(width), width, height)
+        .map_or((0, 0), |w| (w.top, w.left))
 }
 
-/// NumPy's pairwise summation (`np.add.reduce` inner loop) of a contiguous float32 run, with
-/// float32 accumulators.
-fn np_pairwise_f32(a: &[f32]) -> f32 {
-    eca_grasp::grasp::smooth::numpy_pairwise_sum(a)
+/// A 16-bit depth image in sensor units (a z16 PNG: millimetres by default), `height *
+/// width` values, 0 = no reading.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DepthUnits {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// `height * width` counts.
+    pub data: Vec<u16>,
 }
 
-fn check_crop(
-    path: &Path,
-    size: usize,
-    width: usize,
-    height: usize,
-    top: usize,
-    left: usize,
-) -> Result<(), CornellError> {
-    if size == 0 || top + size > height || left + size > width {
-        return Err(CornellError::CropTooLarge {
-            path: path.to_path_buf(),
-            size,
+/// Loads a 16-bit single-channel PNG depth image (counts of a depth scale; 0 = no reading).
+pub fn load_depth_png16(path: &Path) -> Result<DepthUnits, CornellError> {
+    let bytes = fs::read(path).map_err(io_err(path))?;
+    let img =
+        image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
+            CornellError::Png {
+                path: path.to_path_buf(),
+                msg: e.to_string(),
+            }
+        })?;
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    match img {
+        image::DynamicImage::ImageLuma16(b) => Ok(DepthUnits {
             width,
             height,
+            data: b.into_raw(),
+        }),
+        other => Err(CornellError::Format {
+            path: path.to_path_buf(),
+            found: format!("{:?} pixels", other.color()),
+            expected: "16-bit single-channel PNG depth",
+        }),
+    }
+}
+
+/// The raw images of a frame, owned, as one camera-frame file
+/// ([`eca_grasp::preprocess::encode_camera_file`]: RGB888 / RGB565 colour, f32 metres / z16
+/// depth, the formats the firmware reads), so that the int8 input is made from the same frame
+/// as the float one, and `detect --save-camera` writes exactly these bytes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawImages {
+    /// Width and height.
+    pub size: (usize, usize),
+    file: Vec<u8>,
+}
+
+impl RawImages {
+    /// Wraps the images `channels` input channels read (1: depth, 3: RGB, 4: both); the
+    /// others are not copied. The images must be the same size.
+    pub fn new(
+        stem: &str,
+        rgb: Option<&RgbImage>,
+        depth: Option<&DepthImage>,
+        channels: usize,
+    ) -> Result<Self, CornellError> {
+        let depth = if channels != 3 { depth } else { None };
+        let d = depth.map(|d| {
+            let bytes = d.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+            ((d.width, d.height), bytes, DepthFormat::F32Le)
         });
+        Self::from_parts(stem, rgb, d, channels)
     }
-    Ok(())
-}
 
-/// Elements NumPy's buffered iterator copies per chunk when it reduces a non-contiguous view
-/// (`np.getbufsize()`, 8192 by default).
-const NUMPY_BUFSIZE: usize = 8192;
+    /// As [`RawImages::new`] with a z16 depth image of `metres_per_unit` metres per count.
+    pub fn with_units(
+        stem: &str,
+        rgb: Option<&RgbImage>,
+        depth: Option<&DepthUnits>,
+        metres_per_unit: f32,
+        channels: usize,
+    ) -> Result<Self, CornellError> {
+        let depth = if channels != 3 { depth } else { None };
+        let d = depth.map(|d| {
+            let bytes = d.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+            (
+                (d.width, d.height),
+                bytes,
+                DepthFormat::Z16Le { metres_per_unit },
+            )
+        });
+        Self::from_parts(stem, rgb, d, channels)
+    }
 
-/// The depth channel of the crop at `(top, left)`: `clip(d - mean(d), -1, 1)`, float32, with
-/// the mean as NumPy computes it on the (non-contiguous) crop view: the buffered reduction
-/// copies the crop in row-major chunks of 8192 elements, each summed pairwise in float32 and
-/// added to a float32 accumulator, then divides by the count in float32 (bit-exact with the
-/// golden inputs). Non-finite pixels are excluded from the mean and become 0.
-pub fn normalise_depth(
-    depth: &DepthImage,
-    path: &Path,
-    top: usize,
-    left: usize,
-    size: usize,
-) -> Result<Vec<f32>, CornellError> {
-    check_crop(path, size, depth.width, depth.height, top, left)?;
-    let row = |r: usize| &depth.data[(top + r) * depth.width + left..][..size];
-    let all_finite = (0..size).all(|r| row(r).iter().all(|v| v.is_finite()));
-    let mean = if all_finite {
-        let crop: Vec<f32> = (0..size).flat_map(|r| row(r).iter().copied()).collect();
-        let mut acc = 0f32;
-        for chunk in crop.chunks(NUMPY_BUFSIZE) {
-            acc += np_pairwise_f32(chunk);
+    /// A camera-frame file's bytes (`detect --camera`), checked.
+    pub fn from_camera_file(path: &Path, file: Vec<u8>) -> Result<Self, CornellError> {
+        let frame = preprocess::parse_camera_file(&file).map_err(|error| CornellError::Camera {
+            path: path.to_path_buf(),
+            error,
+        })?;
+        let size = match (&frame.colour, &frame.depth) {
+            (Some(c), _) => (c.width(), c.height()),
+            (None, Some(d)) => (d.width(), d.height()),
+            (None, None) => (0, 0),
+        };
+        Ok(RawImages { size, file })
+    }
+
+    fn from_parts(
+        stem: &str,
+        rgb: Option<&RgbImage>,
+        depth: Option<((usize, usize), Vec<u8>, DepthFormat)>,
+        channels: usize,
+    ) -> Result<Self, CornellError> {
+        if !matches!(channels, 1 | 3 | 4) {
+            return Err(CornellError::Unsupported { channels, size: 0 });
         }
-        acc / crop.len() as f32
-    } else {
-        let (mut s, mut n) = (0f64, 0usize);
-        for r in 0..size {
-            for &v in row(r).iter().filter(|v| v.is_finite()) {
-                s += v as f64;
-                n += 1;
+        let rgb = if channels != 1 { rgb } else { None };
+        let missing = |what| CornellError::MissingImage {
+            stem: stem.to_string(),
+            channels,
+            what,
+        };
+        if channels != 3 && depth.is_none() {
+            return Err(missing("depth"));
+        }
+        if channels != 1 && rgb.is_none() {
+            return Err(missing("RGB"));
+        }
+        if let (Some((ds, _, _)), Some(c)) = (&depth, rgb) {
+            if *ds != (c.width, c.height) {
+                return Err(CornellError::SizeMismatch {
+                    stem: stem.to_string(),
+                    rgb: (c.width, c.height),
+                    depth: *ds,
+                });
             }
         }
-        if n == 0 {
-            return Err(CornellError::NoValidDepth(path.to_path_buf()));
-        }
-        (s / n as f64) as f32
-    };
-    let mut out = Vec::with_capacity(size * size);
-    for r in 0..size {
-        out.extend(row(r).iter().map(|&v| {
-            if v.is_finite() {
-                (v - mean).clamp(-1.0, 1.0)
-            } else {
-                0.0
+        let size = match (&depth, rgb) {
+            (Some((ds, _, _)), _) => *ds,
+            (None, Some(c)) => (c.width, c.height),
+            (None, None) => return Err(missing("depth")),
+        };
+        let err = |error| CornellError::Preprocess {
+            stem: stem.to_string(),
+            error,
+        };
+        let colour = rgb
+            .map(|c| ColourImage::new(&c.data, c.width, c.height, ColourFormat::Rgb888))
+            .transpose()
+            .map_err(err)?;
+        let depth = depth
+            .as_ref()
+            .map(|((w, h), b, f)| preprocess::DepthImage::new(b, *w, *h, *f))
+            .transpose()
+            .map_err(err)?;
+        let file = preprocess::encode_camera_file(&Frame { colour, depth }).map_err(|error| {
+            CornellError::Camera {
+                path: PathBuf::from(stem),
+                error,
             }
-        }));
+        })?;
+        Ok(RawImages { size, file })
     }
-    Ok(out)
+
+    /// The frame the crate pre-processes (views over the owned bytes).
+    pub fn frame(&self) -> Result<Frame<'_>, CornellError> {
+        preprocess::parse_camera_file(&self.file).map_err(|error| CornellError::Camera {
+            path: PathBuf::from("frame"),
+            error,
+        })
+    }
+
+    /// The camera-frame file bytes.
+    pub fn camera_file(&self) -> &[u8] {
+        &self.file
+    }
 }
 
-/// The RGB channels (CHW: R, G, B planes) of the crop at `(top, left)`: `v / 255` minus the
-/// single mean over the crop's three channels (NumPy: float32 pairwise sum of the contiguous
-/// HWC crop, divided by the count).
-pub fn normalise_rgb(
-    rgb: &RgbImage,
-    path: &Path,
-    top: usize,
-    left: usize,
+/// Maps a pre-processing error of sample `stem` to the tool's error, naming the file.
+fn preprocess_error(stem: &str, file: &Path, size: usize, e: PreprocessError) -> CornellError {
+    match e {
+        PreprocessError::CropOutside {
+            frame_width,
+            frame_height,
+            ..
+        } => CornellError::CropTooLarge {
+            path: file.to_path_buf(),
+            size,
+            width: frame_width,
+            height: frame_height,
+        },
+        PreprocessError::NoValidDepth => CornellError::NoValidDepth(file.to_path_buf()),
+        error => CornellError::Preprocess {
+            stem: stem.to_string(),
+            error,
+        },
+    }
+}
+
+/// Pre-processes `raw` with the crate's one definition ([`eca_grasp::preprocess::to_f32`])
+/// into the `channels x size x size` float input, cropped as `crop` says; returns the input
+/// and the crop origin. `file` names the image in errors.
+pub fn preprocess_f32(
+    stem: &str,
+    file: &Path,
+    raw: &RawImages,
+    crop: Crop,
+    channels: usize,
     size: usize,
-) -> Result<Vec<f32>, CornellError> {
-    check_crop(path, size, rgb.width, rgb.height, top, left)?;
-    let mut hwc = Vec::with_capacity(size * size * 3);
-    for r in 0..size {
-        let start = ((top + r) * rgb.width + left) * 3;
-        hwc.extend(
-            rgb.data[start..start + size * 3]
-                .iter()
-                .map(|&b| b as f32 / 255.0),
-        );
+) -> Result<(Tensor, usize, usize), CornellError> {
+    if !matches!(channels, 1 | 3 | 4) || size == 0 {
+        return Err(CornellError::Unsupported { channels, size });
     }
-    let mean = np_pairwise_f32(&hwc) / hwc.len() as f32;
-    let plane = size * size;
-    let mut out = vec![0f32; 3 * plane];
-    for (i, px) in hwc.chunks_exact(3).enumerate() {
-        for ch in 0..3 {
-            out[ch * plane + i] = px[ch] - mean;
-        }
-    }
-    Ok(out)
+    let shape = Shape::new(channels, size, size);
+    let mut data = vec![0f32; shape.len()];
+    let frame = raw.frame()?;
+    let w = preprocess::to_f32(&frame, crop, shape, &mut data)
+        .map_err(|e| preprocess_error(stem, file, size, e))?;
+    Ok((Tensor { shape, data }, w.top, w.left))
 }
 
 /// A pre-processed sample: the network input and the ground truth in crop coordinates.
@@ -548,6 +679,29 @@ pub struct Prepared {
     pub crop_left: usize,
     /// Positive rectangles shifted by `(-top, -left)`.
     pub gt: Vec<GraspRect>,
+    /// The raw images the input was made from (for the int8 input, [`Prepared::int8`]).
+    pub raw: RawImages,
+}
+
+impl Prepared {
+    /// The quantized HWC int8 input of the same frame and crop
+    /// ([`eca_grasp::preprocess::to_int8`]: the quantization of [`Prepared::input`], value
+    /// for value), for a model whose input is quantized as `q`.
+    pub fn int8(&self, q: QuantParams) -> Result<Vec<i8>, CornellError> {
+        let shape = self.input.shape;
+        let mut out = vec![0i8; shape.len()];
+        let crop = Crop::At {
+            top: self.crop_top,
+            left: self.crop_left,
+        };
+        preprocess::to_int8(&self.raw.frame()?, crop, shape, q, &mut out).map_err(|error| {
+            CornellError::Preprocess {
+                stem: "frame".into(),
+                error,
+            }
+        })?;
+        Ok(out)
+    }
 }
 
 /// Rectangles shifted by `(-top, -left)` into crop coordinates.
@@ -608,50 +762,23 @@ pub fn prepare(
         return Err(CornellError::Unsupported { channels, size });
     }
     let center = gt_center(rects).ok_or_else(|| CornellError::NoRects(names.cpos.clone()))?;
-    let depth = if channels != 3 { depth } else { None };
-    let rgb = if channels != 1 { rgb } else { None };
-    let missing = |what| CornellError::MissingImage {
-        stem: names.stem.clone(),
-        channels,
-        what,
+    let raw = RawImages::new(&names.stem, rgb, depth, channels)?;
+    let file = if channels == 3 {
+        &names.rgb
+    } else {
+        &names.depth
     };
-    if channels != 3 && depth.is_none() {
-        return Err(missing("depth"));
-    }
-    if channels != 1 && rgb.is_none() {
-        return Err(missing("RGB"));
-    }
-    if let (Some(d), Some(c)) = (depth, rgb) {
-        if (d.width, d.height) != (c.width, c.height) {
-            return Err(CornellError::SizeMismatch {
-                stem: names.stem.clone(),
-                rgb: (c.width, c.height),
-                depth: (d.width, d.height),
-            });
-        }
-    }
-    let (width, height) = match (depth, rgb) {
-        (Some(d), _) => (d.width, d.height),
-        (None, Some(c)) => (c.width, c.height),
-        (None, None) => return Err(missing("depth")),
+    let crop = Crop::CentredOn {
+        row: center[0],
+        col: center[1],
     };
-    let (top, left) = crop_origin(center, size, width, height);
-    let mut data = Vec::with_capacity(channels * size * size);
-    if let Some(d) = depth {
-        data.extend(normalise_depth(d, &names.depth, top, left, size)?);
-    }
-    if let Some(c) = rgb {
-        data.extend(normalise_rgb(c, &names.rgb, top, left, size)?);
-    }
-    let input = Tensor {
-        shape: Shape::new(channels, size, size),
-        data,
-    };
+    let (input, top, left) = preprocess_f32(&names.stem, file, &raw, crop, channels, size)?;
     Ok(Prepared {
         input,
         crop_top: top,
         crop_left: left,
         gt: to_crop_coords(rects, top, left),
+        raw,
     })
 }
 
@@ -699,54 +826,5 @@ mod tests {
         assert_eq!(crop_origin([50, 600], 224, 640, 480), (0, 416));
         assert_eq!(crop_origin([470, 10], 224, 640, 480), (256, 0));
         assert_eq!(crop_origin([100, 100], 225, 640, 480), (0, 0));
-    }
-
-    #[test]
-    fn pairwise_sum_matches_float_sum_closely() {
-        let v: Vec<f32> = (0..1000).map(|i| (i as f32 * 0.37).sin()).collect();
-        let exact: f64 = v.iter().map(|&x| x as f64).sum();
-        assert!((np_pairwise_f32(&v) as f64 - exact).abs() < 1e-4);
-        assert_eq!(np_pairwise_f32(&[1.0, 2.0, 3.0]), 6.0);
-    }
-
-    #[test]
-    fn depth_nan_is_replaced_and_rgb_is_centred() {
-        let mut d = DepthImage {
-            width: 4,
-            height: 4,
-            data: vec![0.5; 16],
-        };
-        d.data[5] = f32::NAN;
-        d.data[6] = 0.9;
-        let out = normalise_depth(&d, p(), 1, 1, 2).unwrap();
-        // finite values of the crop: 0.9, 0.5, 0.5 -> mean 0.6333
-        assert!(out.iter().all(|v| v.is_finite()));
-        assert_eq!(out[0], 0.0);
-        assert!((out[1] - (0.9 - 1.9 / 3.0)).abs() < 1e-6);
-        let all_nan = DepthImage {
-            width: 2,
-            height: 2,
-            data: vec![f32::NAN; 4],
-        };
-        assert!(matches!(
-            normalise_depth(&all_nan, p(), 0, 0, 2),
-            Err(CornellError::NoValidDepth(_))
-        ));
-        assert!(matches!(
-            normalise_depth(&d, p(), 3, 3, 2),
-            Err(CornellError::CropTooLarge { .. })
-        ));
-        let rgb = RgbImage {
-            width: 2,
-            height: 1,
-            data: vec![255, 0, 0, 0, 0, 255],
-        };
-        let out = normalise_rgb(&rgb, p(), 0, 0, 1).unwrap();
-        let m = 1.0 / 3.0;
-        assert!(
-            (out[0] - (1.0 - m)).abs() < 1e-6
-                && (out[1] + m).abs() < 1e-6
-                && (out[2] + m).abs() < 1e-6
-        );
     }
 }

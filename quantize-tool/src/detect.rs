@@ -15,28 +15,33 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use eca_grasp::float_ref::Tensor;
-use eca_grasp::graph::{Graph, Head, NetSpec, Shape};
+use eca_grasp::graph::{Graph, Head, NetSpec};
 use eca_grasp::grasp::{decode_int8, decode_scratch_len, DecodeConfig, Grasp, QuantMap};
+use eca_grasp::preprocess::Crop;
 use eca_grasp::quant::QuantParams;
 
 use crate::cli::DetectArgs;
-use crate::cornell::{self, CornellError, Prepared, RgbImage};
+use crate::cornell::{self, CornellError, Prepared, RawImages, RgbImage};
 use crate::eval::MAX_GRASPS;
 use crate::fsutil;
 use crate::overlay::{self, Overlay, MAX_SCALE};
 use crate::quantize::{Int8Engine, Int8Frame, Schedule};
 
 /// Where the frame comes from.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum FrameSource {
-    /// A camera frame: RGB PNG and/or float32 depth TIFF (what the channels need).
+    /// A camera frame: RGB PNG and/or depth (float32 TIFF in metres or 16-bit PNG), what the
+    /// channels need.
     Camera {
         /// `--rgb`.
         rgb: Option<PathBuf>,
         /// `--depth`.
         depth: Option<PathBuf>,
+        /// `--depth-scale` (16-bit PNG depth only).
+        depth_scale: Option<f32>,
     },
+    /// `--camera`: a camera-frame file (raw buffers behind a header).
+    CameraFile(PathBuf),
     /// `--input-raw`: the quantized HWC int8 network input.
     Raw(PathBuf),
 }
@@ -50,6 +55,8 @@ pub struct DetectConfig {
     pub source: FrameSource,
     /// Where to save the quantized input.
     pub save_frame: Option<PathBuf>,
+    /// Where to save the raw camera frame (camera-frame file).
+    pub save_camera: Option<PathBuf>,
     /// Where to write the PNG overlay.
     pub png: Option<PathBuf>,
     /// Put the quality heat map beside the crop.
@@ -65,14 +72,28 @@ pub struct DetectConfig {
 impl DetectConfig {
     /// Validates the parsed arguments.
     pub fn from_args(a: DetectArgs) -> Result<Self> {
-        let source = match (a.input_raw, a.rgb, a.depth) {
-            (Some(raw), None, None) => FrameSource::Raw(raw),
-            (Some(_), _, _) => bail!("--input-raw cannot be combined with --rgb / --depth"),
-            (None, None, None) => {
-                bail!("give the frame: --rgb R.png and/or --depth D.tiff, or --input-raw FRAME.bin")
+        let source = match (a.input_raw, a.camera, a.rgb, a.depth) {
+            (Some(raw), None, None, None) => FrameSource::Raw(raw),
+            (None, Some(cam), None, None) => FrameSource::CameraFile(cam),
+            (None, None, None, None) => {
+                bail!("give the frame: --rgb R.png and/or --depth D.tiff|D.png, --camera FRAME.egcf, or --input-raw FRAME.bin")
             }
-            (None, rgb, depth) => FrameSource::Camera { rgb, depth },
+            (None, None, rgb, depth) => FrameSource::Camera {
+                rgb,
+                depth,
+                depth_scale: a.depth_scale,
+            },
+            _ => bail!("give one frame: --rgb / --depth, --camera, or --input-raw"),
         };
+        if a.depth_scale.is_some() && !matches!(source, FrameSource::Camera { depth: Some(_), .. })
+        {
+            bail!("--depth-scale goes with --depth D.png (a 16-bit depth image)");
+        }
+        if a.save_camera.is_some() && matches!(source, FrameSource::Raw(_)) {
+            bail!(
+                "--save-camera needs a camera frame (--rgb / --depth or --camera), not --input-raw"
+            );
+        }
         if a.heatmap && a.png.is_none() {
             bail!("--heatmap needs --png OUT.png");
         }
@@ -86,28 +107,33 @@ impl DetectConfig {
             blob: a.blob,
             source,
             save_frame: a.save_frame,
+            save_camera: a.save_camera,
             png: a.png,
             heatmap: a.heatmap,
             scale: a.scale,
             max_grasps: a.grasps,
             schedule: a.schedule.map(Schedule::from),
         };
-        let outputs: Vec<&PathBuf> = cfg.save_frame.iter().chain(cfg.png.iter()).collect();
+        let outputs: Vec<&PathBuf> = cfg
+            .save_frame
+            .iter()
+            .chain(cfg.save_camera.iter())
+            .chain(cfg.png.iter())
+            .collect();
         let mut inputs = vec![&cfg.blob];
         match &cfg.source {
-            FrameSource::Raw(p) => inputs.push(p),
-            FrameSource::Camera { rgb, depth } => inputs.extend(rgb.iter().chain(depth.iter())),
+            FrameSource::Raw(p) | FrameSource::CameraFile(p) => inputs.push(p),
+            FrameSource::Camera { rgb, depth, .. } => inputs.extend(rgb.iter().chain(depth.iter())),
         }
         for o in &outputs {
             if inputs.iter().any(|i| same_file(i, o)) {
                 bail!("output {} would overwrite an input", o.display());
             }
         }
-        if outputs.len() == 2 && same_file(outputs[0], outputs[1]) {
-            bail!(
-                "--save-frame and --png name the same file {}",
-                outputs[0].display()
-            );
+        for (i, a) in outputs.iter().enumerate() {
+            if outputs[i + 1..].iter().any(|b| same_file(a, b)) {
+                bail!("two outputs name the same file {}", a.display());
+            }
         }
         Ok(cfg)
     }
@@ -124,22 +150,43 @@ fn same_file(a: &Path, b: &Path) -> bool {
 /// A camera frame pre-processed for the network, with the RGB image for pictures.
 #[derive(Clone, Debug)]
 pub struct CameraFrame {
-    /// The network input and crop origin (no ground truth: `gt` is empty).
+    /// The network input (float), the crop origin and the raw frame (no ground truth: `gt`
+    /// is empty).
     pub prepared: Prepared,
-    /// The full RGB image, when one was loaded.
+    /// The full RGB image, when one was loaded from a PNG.
     pub rgb: Option<RgbImage>,
     /// Full image width and height.
     pub image_size: (usize, usize),
 }
 
+/// The z16 depth scale `detect` assumes for a 16-bit PNG depth image: millimetres.
+pub const DEFAULT_DEPTH_SCALE: f32 = 0.001;
+
+/// Whether `path` starts with the PNG signature (a 16-bit depth PNG rather than a TIFF).
+fn is_png(path: &Path) -> Result<bool, CornellError> {
+    use std::io::Read;
+    let mut head = [0u8; 8];
+    let mut f = std::fs::File::open(path).map_err(|source| CornellError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let n = f.read(&mut head).map_err(|source| CornellError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(n == 8 && head == *b"\x89PNG\r\n\x1a\n")
+}
+
 /// Loads a live camera frame (DESIGN 4, "for a live camera frame: the image centre"): the
-/// `size x size` crop centred on the image (`left = max(0, min(w/2 - size/2, w - size))`,
-/// likewise top), the depth channel `clip(d - mean, -1, 1)` and the RGB channels
-/// `/ 255 - mean`, exactly [`cornell::load_input`]'s normalisation. `channels` 1 needs
-/// `depth`, 3 needs `rgb`, 4 both (the other one is not read).
+/// `size x size` crop centred on the image ([`Crop::Centre`]), pre-processed by the crate's
+/// one definition ([`eca_grasp::preprocess`]). `depth` is a float32 TIFF in metres or a
+/// 16-bit PNG in counts of `depth_scale` metres (default [`DEFAULT_DEPTH_SCALE`]; giving a
+/// scale with a TIFF is an error). `channels` 1 needs `depth`, 3 needs `rgb`, 4 both (the
+/// other one is not read).
 pub fn load_frame(
     rgb: Option<&Path>,
     depth: Option<&Path>,
+    depth_scale: Option<f32>,
     channels: usize,
     size: usize,
 ) -> Result<CameraFrame, CornellError> {
@@ -165,45 +212,78 @@ pub fn load_frame(
     } else {
         None
     };
-    let d = depth_path.map(cornell::load_depth).transpose()?;
     let c = rgb_path.map(cornell::load_rgb).transpose()?;
-    if let (Some(d), Some(c)) = (&d, &c) {
-        if (d.width, d.height) != (c.width, c.height) {
-            return Err(CornellError::SizeMismatch {
-                stem,
-                rgb: (c.width, c.height),
-                depth: (d.width, d.height),
-            });
+    let raw = match depth_path {
+        Some(p) if is_png(p)? => {
+            let d = cornell::load_depth_png16(p)?;
+            let scale = depth_scale.unwrap_or(DEFAULT_DEPTH_SCALE);
+            RawImages::with_units(&stem, c.as_ref(), Some(&d), scale, channels)?
         }
-    }
-    let (width, height) = match (&d, &c) {
-        (Some(d), _) => (d.width, d.height),
-        (None, Some(c)) => (c.width, c.height),
-        (None, None) => return Err(missing("depth")),
+        Some(p) => {
+            if depth_scale.is_some() {
+                return Err(CornellError::Format {
+                    path: p.to_path_buf(),
+                    found: "a float32 TIFF (metres) with --depth-scale".into(),
+                    expected: "--depth-scale only with a 16-bit PNG depth image",
+                });
+            }
+            let d = cornell::load_depth(p)?;
+            RawImages::new(&stem, c.as_ref(), Some(&d), channels)?
+        }
+        None => RawImages::new(&stem, c.as_ref(), None, channels)?,
     };
-    let center = [(height / 2) as i64, (width / 2) as i64];
-    let (top, left) = cornell::crop_origin(center, size, width, height);
-    let mut data = Vec::with_capacity(channels * size * size);
-    if let (Some(d), Some(p)) = (&d, depth_path) {
-        data.extend(cornell::normalise_depth(d, p, top, left, size)?);
-    }
-    if let (Some(c), Some(p)) = (&c, rgb_path) {
-        data.extend(cornell::normalise_rgb(c, p, top, left, size)?);
-    }
+    let file = depth_path.or(rgb_path).unwrap_or(Path::new("frame"));
+    let (input, top, left) =
+        cornell::preprocess_f32(&stem, file, &raw, Crop::Centre, channels, size)?;
     Ok(CameraFrame {
+        image_size: raw.size,
         prepared: Prepared {
-            input: Tensor {
-                shape: Shape::new(channels, size, size),
-                data,
-            },
+            input,
             crop_top: top,
             crop_left: left,
             gt: Vec::new(),
+            raw,
         },
         rgb: c,
-        image_size: (width, height),
     })
 }
+
+/// Loads a camera-frame file (`--camera`: raw RGB888 / RGB565 and f32 / z16 buffers behind a
+/// header, as a camera's DMA buffers are recorded; [`eca_grasp::preprocess`]) and
+/// pre-processes it as [`load_frame`] does. The file may not be larger than
+/// [`MAX_CAMERA_FILE`].
+pub fn load_camera_file(
+    path: &Path,
+    channels: usize,
+    size: usize,
+) -> Result<CameraFrame, CornellError> {
+    let bytes = fsutil::read_bounded(path, MAX_CAMERA_FILE).map_err(|e| CornellError::Format {
+        path: path.to_path_buf(),
+        found: format!("{e:#}"),
+        expected: "a camera frame file",
+    })?;
+    let raw = RawImages::from_camera_file(path, bytes)?;
+    let stem = path
+        .file_stem()
+        .map_or_else(|| "frame".to_string(), |s| s.to_string_lossy().into_owned());
+    let (input, top, left) =
+        cornell::preprocess_f32(&stem, path, &raw, Crop::Centre, channels, size)?;
+    Ok(CameraFrame {
+        image_size: raw.size,
+        prepared: Prepared {
+            input,
+            crop_top: top,
+            crop_left: left,
+            gt: Vec::new(),
+            raw,
+        },
+        rgb: None,
+    })
+}
+
+/// The largest camera-frame file `detect --camera` reads (a 4096 x 4096 RGB888 + f32 frame
+/// is 112 MiB).
+pub const MAX_CAMERA_FILE: u64 = 128 << 20;
 
 /// What `detect` found.
 #[derive(Clone, Debug)]
@@ -218,6 +298,8 @@ pub struct DetectResult {
     pub crop: Option<(usize, usize)>,
     /// The quantized HWC input that was run.
     pub frame: Vec<i8>,
+    /// The raw camera frame as a camera-frame file (camera inputs only).
+    pub camera: Option<Vec<u8>>,
     /// The int8 maps and the top-1 grasp as the runtime decoded them.
     pub output: Int8Frame,
     /// The grasps, best first (up to `max_grasps`; the first is the runtime's top-1).
@@ -292,7 +374,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     let spec = graph.spec();
     let in_shape = graph.input_shape();
     let in_q = engine.quant(0);
-    let (frame, source, crop, background) = match &cfg.source {
+    let (frame, source, crop, background, camera) = match &cfg.source {
         FrameSource::Raw(path) => {
             let bytes =
                 std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
@@ -309,38 +391,49 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
             }
             let frame: Vec<i8> = bytemuck::cast_slice(&bytes).to_vec();
             let source = format!("raw frame {} ({} bytes)", path.display(), bytes.len());
-            (frame, source, None, None)
+            (frame, source, None, None, None)
         }
-        FrameSource::Camera { rgb, depth } => {
+        FrameSource::Camera { .. } | FrameSource::CameraFile(_) => {
             if spec.height != spec.width {
                 bail!("camera frames need a square model input, the blob has {in_shape}");
             }
-            let f = load_frame(
-                rgb.as_deref(),
-                depth.as_deref(),
-                spec.in_channels,
-                spec.height,
-            )?;
-            let frame = engine.quantize_frame(&f.prepared.input)?;
+            let (f, files) = match &cfg.source {
+                FrameSource::Camera {
+                    rgb,
+                    depth,
+                    depth_scale,
+                } => {
+                    let f = load_frame(
+                        rgb.as_deref(),
+                        depth.as_deref(),
+                        *depth_scale,
+                        spec.in_channels,
+                        spec.height,
+                    )?;
+                    let files: Vec<String> = [depth, rgb]
+                        .into_iter()
+                        .flatten()
+                        .map(|p| p.display().to_string())
+                        .collect();
+                    (f, files.join(" + "))
+                }
+                FrameSource::CameraFile(p) | FrameSource::Raw(p) => (
+                    load_camera_file(p, spec.in_channels, spec.height)?,
+                    format!("camera frame {}", p.display()),
+                ),
+            };
+            let frame = f.prepared.int8(in_q)?;
             let (top, left) = (f.prepared.crop_top, f.prepared.crop_left);
-            let files: Vec<String> = [depth, rgb]
-                .into_iter()
-                .flatten()
-                .map(|p| p.display().to_string())
-                .collect();
             let source = format!(
-                "{}: {} x {} image, crop {} x {} at row {top}, col {left} (image centre)",
-                files.join(" + "),
-                f.image_size.0,
-                f.image_size.1,
-                spec.height,
-                spec.width
+                "{files}: {} x {} image, crop {} x {} at row {top}, col {left} (image centre)",
+                f.image_size.0, f.image_size.1, spec.height, spec.width
             );
             let background = match (&f.rgb, spec.in_channels) {
                 (Some(c), 3 | 4) => Some(overlay::crop_rgb(c, top, left, spec.height)?),
                 _ => None,
             };
-            (frame, source, Some((top, left)), background)
+            let camera = f.prepared.raw.camera_file().to_vec();
+            (frame, source, Some((top, left)), background, Some(camera))
         }
     };
     let output = engine
@@ -377,6 +470,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         source,
         crop,
         frame,
+        camera,
         output,
         grasps,
         png,
@@ -391,6 +485,9 @@ pub fn write_outputs(cfg: &DetectConfig, r: &DetectResult) -> Result<()> {
     let mut files: Vec<(&Path, &[u8])> = Vec::new();
     if let Some(p) = &cfg.save_frame {
         files.push((p, bytemuck::cast_slice(&r.frame)));
+    }
+    if let (Some(p), Some(cam)) = (&cfg.save_camera, &r.camera) {
+        files.push((p, cam));
     }
     if let (Some(p), Some(png)) = (&cfg.png, &r.png) {
         files.push((p, png));

@@ -281,7 +281,7 @@ pub fn evaluate_one(
     let (int8, agree, frame) = match engine {
         Some(e) => {
             let f = e
-                .run(&prep.input, |_, _| {})
+                .run_prepared(prep)
                 .with_context(|| format!("int8 run on {stem}"))?;
             (
                 Some(outcome(&f.grasps, &prep.gt)),

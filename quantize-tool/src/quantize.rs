@@ -7,6 +7,7 @@
 //! `input_scale * weight_scale[c] / output_scale` are computed by the runtime's own
 //! [`Rescale::from_real`], so there is a single definition of requantization.
 
+use crate::cornell::Prepared;
 use anyhow::{bail, Context, Result};
 use eca_grasp::arena::align_arena;
 use eca_grasp::blob::{write_blob, LayerRecord, Model, TensorQuant};
@@ -169,21 +170,7 @@ pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Res
 
 /// Quantizes a CHW float tensor into the runtime's HWC int8 layout.
 pub fn quantize_input(t: &Tensor, q: QuantParams, out: &mut [i8]) -> Result<()> {
-    let s = t.shape;
-    if out.len() != s.len() {
-        bail!(
-            "input buffer holds {} values, the tensor {}",
-            out.len(),
-            s.len()
-        );
-    }
-    for c in 0..s.c {
-        for y in 0..s.h {
-            for x in 0..s.w {
-                out[(y * s.w + x) * s.c + c] = q.quantize(t.data[(c * s.h + y) * s.w + x]);
-            }
-        }
-    }
+    eca_grasp::preprocess::quantize_chw(&t.data, t.shape, q, out)?;
     Ok(())
 }
 
@@ -214,12 +201,8 @@ impl Int8Frame {
     /// CRC-32 (ISO-HDLC) of the four int8 maps concatenated in [`Head::ALL`] order: the
     /// figure the firmware prints as `maps-crc32`.
     pub fn maps_crc32(&self) -> u32 {
-        let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
-        let mut d = crc.digest();
-        for m in &self.maps {
-            d.update(bytemuck::cast_slice(m));
-        }
-        d.finalize()
+        // The runtime's one definition, each map given as a single row.
+        eca_grasp::runner::maps_crc32_rows(|head, _| &self.maps[head as usize], 1)
     }
 }
 
@@ -440,6 +423,21 @@ impl<'b> Int8Engine<'b> {
     ) -> Result<Int8Frame> {
         let frame = self.quantize_frame(input)?;
         self.run_raw::<eca_grasp::kernels::Active>(&frame, observer)
+    }
+
+    /// Pre-processes `prep`'s raw frame straight to int8 ([`Prepared::int8`], the crate's
+    /// [`eca_grasp::preprocess::to_int8`], the firmware's code) and runs it with the
+    /// compile-time backend.
+    pub fn run_prepared(&mut self, prep: &Prepared) -> Result<Int8Frame> {
+        if prep.input.shape != self.model.graph().input_shape() {
+            bail!(
+                "input is {}, the model expects {}",
+                prep.input.shape,
+                self.model.graph().input_shape()
+            );
+        }
+        let frame = prep.int8(self.quant(0))?;
+        self.run_raw::<eca_grasp::kernels::Active>(&frame, |_, _| {})
     }
 
     /// The quantized HWC frame of a float CHW input.

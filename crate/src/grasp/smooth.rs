@@ -41,43 +41,7 @@ pub struct GaussKernel {
     w32: [f32; MAX_RADIUS + 1],
 }
 
-/// NumPy's pairwise summation of a contiguous array (`np.add.reduce`'s inner loop with the
-/// identity 0 as initial value, accumulating in `T`): blocks of up to 128 summed with eight
-/// accumulators, longer arrays split recursively as NumPy does. Used in f64 for the Gaussian
-/// kernel and in f32 by the host pre-processing, so both reproduce NumPy's rounding.
-pub fn numpy_pairwise_sum<T>(a: &[T]) -> T
-where
-    T: Copy + Default + core::ops::Add<Output = T> + core::ops::AddAssign,
-{
-    let n = a.len();
-    if n < 8 {
-        let mut res = T::default();
-        for &v in a {
-            res += v;
-        }
-        res
-    } else if n <= 128 {
-        let mut r = [a[0]; 8];
-        r.copy_from_slice(&a[..8]);
-        let mut i = 8;
-        while i < n - (n % 8) {
-            for j in 0..8 {
-                r[j] += a[i + j];
-            }
-            i += 8;
-        }
-        let mut res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
-        while i < n {
-            res += a[i];
-            i += 1;
-        }
-        res
-    } else {
-        let mut n2 = n / 2;
-        n2 -= n2 % 8;
-        numpy_pairwise_sum(&a[..n2]) + numpy_pairwise_sum(&a[n2..])
-    }
-}
+pub use crate::pairwise::numpy_pairwise_sum;
 
 impl GaussKernel {
     /// The kernel scipy builds for `sigma` and `truncate` (radius `int(truncate * sigma +
