@@ -31,8 +31,22 @@ for tool in readelf cc; do
     command -v "$tool" >/dev/null || { apt-get update -qq && apt-get install -y -qq binutils gcc >/dev/null; break; }
 done
 
-echo "== firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112)"
+echo "== firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
+echo "   a generated scene's raw camera frame, pre-processed on the device)"
 "$FW/run-qemu.sh"
+
+echo "== firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
+echo "   pre-processed on the device, streamed C = 16 at 224 x 224: maps-crc32 and grasps"
+echo "   equal to quantize detect --rgb pcd0100r.png --depth pcd0100d.tiff"
+SHARED="${ECA_GRASP_SHARED:-$ROOT/../shared}"
+if [ -f "$SHARED/cornell/01/pcd0100r.png" ]; then
+    SCHEDULE=streamed SIZE=224 IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+elif [ -n "${CI:-}" ]; then
+    echo "FAIL: $SHARED/cornell/01/pcd0100r.png not found; CI must have the shared data" >&2
+    exit 1
+else
+    echo "NOT RUN: $SHARED/cornell not found (set ECA_GRASP_SHARED)"
+fi
 
 echo "== firmware: streamed schedule on the STM32H743 memory map, shipped C = 16 at 224 x 224"
 SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"

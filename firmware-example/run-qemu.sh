@@ -20,6 +20,12 @@
 #   WEIGHTS        safetensors to quantize   (default: models/eca-graspnet-c16.safetensors
 #                  for C = 16; for another C, seeded random weights with BatchNorm statistics
 #                  measured on generated scenes, made by tests/examples/random_weights.rs)
+#   FRAME          camera | quantized        (default: camera with MEMORY=full, quantized with
+#                  h743): camera embeds the raw RGB888 + f32 depth frame (`detect
+#                  --save-camera`, 2.1 MiB for 640 x 480), pre-processed on the device;
+#                  quantized embeds the network input made on the host (`--save-frame`)
+#   IMAGE          a Cornell-format sample path without suffix, e.g. ../shared/cornell/pcd0100
+#                  (reads IMAGEr.png and IMAGEd.tiff)  (default: generated scene 0)
 #   SHARED_DIR     shared data folder        (default: $ECA_GRASP_SHARED, else ../shared)
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
@@ -34,6 +40,8 @@ CHANNELS="${CHANNELS:-16}"
 SIZE="${SIZE:-112}"
 case "$SCHEDULE" in tensors | streamed) ;; *) echo "FAIL: SCHEDULE=$SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
+if [ "$MEMORY" = full ]; then FRAME="${FRAME:-camera}"; else FRAME="${FRAME:-quantized}"; fi
+case "$FRAME" in camera | quantized) ;; *) echo "FAIL: FRAME=$FRAME (camera or quantized)" >&2; exit 1 ;; esac
 SHARED_DIR="${SHARED_DIR:-${ECA_GRASP_SHARED:-$ROOT/../shared}}"
 QEMU_TIMEOUT="${QEMU_TIMEOUT:-300}"
 # The firmware's SPEC (src/main.rs) is built from these (build.rs).
@@ -64,7 +72,7 @@ if [ -z "${WEIGHTS:-}" ]; then
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: ECA-GraspNet C=$CHANNELS ${SIZE}x$SIZE, schedule $SCHEDULE, memory map $MEMORY"
+echo "configuration: ECA-GraspNet C=$CHANNELS ${SIZE}x$SIZE, schedule $SCHEDULE, memory map $MEMORY, frame $FRAME"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -78,9 +86,17 @@ rm -rf "$REL_WORK/synth"
 "$QUANTIZE" synth --out "$REL_WORK/synth" --count 4 --seed 7
 "$QUANTIZE" --weights "$WEIGHTS" --calib "$REL_WORK/synth" --size "$SIZE" \
     --out assets/model.egq
-"$QUANTIZE" detect --blob assets/model.egq \
-    --rgb "$REL_WORK/synth/pcd0000r.png" --depth "$REL_WORK/synth/pcd0000d.tiff" \
-    --schedule "$SCHEDULE" --save-frame assets/frame.bin | tee "$WORK/host-detect.txt"
+if [ -n "${IMAGE:-}" ]; then
+    RGB="${IMAGE}r.png"; DEPTH="${IMAGE}d.tiff"
+    [ -f "$RGB" ] && [ -f "$DEPTH" ] || fail "IMAGE=$IMAGE: ${RGB} or ${DEPTH} not found"
+else
+    RGB="$REL_WORK/synth/pcd0000r.png"; DEPTH="$REL_WORK/synth/pcd0000d.tiff"
+fi
+SAVE=(--save-frame assets/frame.bin)
+[ "$FRAME" = camera ] && SAVE=(--save-camera assets/frame.bin)
+rm -f assets/frame.bin
+"$QUANTIZE" detect --blob assets/model.egq --rgb "$RGB" --depth "$DEPTH" \
+    --schedule "$SCHEDULE" "${SAVE[@]}" | tee "$WORK/host-detect.txt"
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
 [ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
 echo "host maps-crc32: $HOST_CRC"
@@ -136,12 +152,33 @@ FW_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/full.log" | tail -n1 | cut -
 [ -n "$FW_CRC" ] || fail "the firmware printed no maps-crc32"
 [ "$FW_CRC" = "$HOST_CRC" ] || fail "maps-crc32 differs: firmware $FW_CRC, host $HOST_CRC"
 echo "maps-crc32 matches the host: $FW_CRC (QEMU wall time $(awk -v a="$START" -v b="$END" 'BEGIN { printf "%.1f", b - a }') s)"
+# The grasps: each one the firmware logs must be the host's grasp of the same rank (row and
+# column exactly; angle, length, width as printed to 2 decimals, quality to 4).
+grep -oE 'grasp [0-9]+: row .*' "$WORK/full.log" \
+    | sed -E 's/grasp ([0-9]+): row ([^ ]+) col ([^ ]+) angle ([^ ]+) deg length ([^ ]+) px width ([^ ]+) px quality ([^ ]+)/\1 \2 \3 \4 \5 \6 \7/' \
+    > "$WORK/fw-grasps.txt"
+awk '/^ *[0-9]+ +[-0-9.]+ +[-0-9.]+ +[-0-9.]+ +[-0-9.]+ +[-0-9.]+ +[-0-9.]+/ { print $1, $2, $3, $4, $5, $6, $7 }' \
+    "$WORK/host-detect.txt" > "$WORK/host-grasps.txt"
+FW_N=$(grep -oE 'grasps: [0-9]+' "$WORK/full.log" | tail -n1 | cut -d' ' -f2)
+[ -n "$FW_N" ] || fail "the firmware printed no grasp count"
+[ "$(wc -l < "$WORK/fw-grasps.txt")" -eq "$FW_N" ] || fail "the firmware announced $FW_N grasps and logged $(wc -l < "$WORK/fw-grasps.txt")"
+awk 'NR == FNR { h[$1] = $0; next }
+     { split(h[$1], a, " ");
+       if (!($1 in h) || a[2] != $2 || a[3] != $3 ||
+           sprintf("%.2f", $4) != sprintf("%.2f", a[4]) || sprintf("%.2f", $5) != sprintf("%.2f", a[5]) ||
+           sprintf("%.2f", $6) != sprintf("%.2f", a[6]) || sprintf("%.4f", $7) != sprintf("%.4f", a[7])) {
+         printf "grasp %s: firmware %s, host %s\n", $1, $0, h[$1]; bad = 1 } }
+     END { exit bad }' "$WORK/host-grasps.txt" "$WORK/fw-grasps.txt" \
+    || fail "the firmware's grasps differ from the host's"
+HOST_N=$(wc -l < "$WORK/host-grasps.txt")
+[ "$FW_N" -ge 1 ] || [ "$HOST_N" -eq 0 ] || fail "the host found $HOST_N grasps, the firmware none"
+echo "grasps match the host: $FW_N (host printed $HOST_N)"
 
 step "figures"
 FULL_ELF="$WORK/$ELF_NAME-full.elf"
 [ "$SCHEDULE" = streamed ] && FULL_ELF="$WORK/$ELF_NAME-streamed.elf"
 "$FW/elf-sizes.sh" "$FULL_ELF"
-echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (rodata)"
+echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (rodata, $FRAME)"
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
 grep -E 'arena:|ram:' "$WORK/full.log" | sed 's/^/  /' || true
 MACS="$(grep -oE '[0-9]+ MACs per frame' "$WORK/full.log" | head -n1 | cut -d' ' -f1)"
@@ -155,6 +192,18 @@ if [ -n "$PLUGIN" ]; then
         FRAME_I=$((FULL_I - SKIP_I))
         echo "instructions: $FULL_I whole run, $SKIP_I without inference => $FRAME_I per frame (network + grasp decoding)"
         echo "instructions per MAC: $(ratio "$FRAME_I" "$MACS") ($MACS MACs per frame; QEMU counts instructions exactly and has no cycle model)"
+        STATUS=0
+        qemu_run noframe skip-inference,skip-frame || STATUS=$?
+        [ "$STATUS" -eq 0 ] || { cat "$WORK/noframe.log"; fail "skip-frame firmware exited with status $STATUS"; }
+        NOFRAME_I=$(insns_of noframe)
+        if [ -n "$NOFRAME_I" ]; then
+            PRE_I=$((SKIP_I - NOFRAME_I))
+            if [ "$FRAME" = camera ]; then
+                echo "  pre-processing on the device (camera frame to int8 input): $PRE_I instructions ($(ratio "$PRE_I" "$((SIZE * SIZE))") per input pixel)"
+            else
+                echo "  copying the quantized frame: $PRE_I instructions"
+            fi
+        fi
         if [ "${FIRMWARE_DETAIL:-0}" = 1 ]; then
             STATUS=0
             qemu_run nodecode skip-decode || STATUS=$?

@@ -1,7 +1,8 @@
 //! The int8 ECA-GraspNet on a Cortex-M7: one frame from static buffers.
 //!
-//! Embeds a model blob (`assets/model.egq`, made by the host `quantize` tool) and one input
-//! frame (`assets/frame.bin`, the quantized network input of a generated scene), sizes the
+//! Embeds a model blob (`assets/model.egq`, made by the host `quantize` tool) and one frame
+//! (`assets/frame.bin`: a raw camera frame, RGB + depth buffers as a camera's DMA would leave
+//! them, pre-processed on the device; or the already-quantized network input), sizes the
 //! activation arena at compile time from the runtime's const plan of `SPEC`, runs detection
 //! and logs through defmt: model info, arena bytes, the grasps and `maps-crc32`, which must
 //! equal what `quantize detect` prints on the host for the same blob and frame.
@@ -132,7 +133,8 @@ struct Aligned<T: ?Sized>(T);
 /// The model blob.
 #[cfg(not(feature = "layer-bench"))]
 static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/model.egq"));
-/// The input frame: quantized NHWC int8 network input.
+/// The frame: a camera-frame file (raw colour + depth, pre-processed on the device) or the
+/// quantized NHWC int8 network input (see `frame.rs`).
 #[cfg(not(feature = "layer-bench"))]
 static FRAME: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/frame.bin"));
 

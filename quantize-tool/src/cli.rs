@@ -152,7 +152,7 @@ pub struct DetectArgs {
     #[arg(long)]
     pub depth: Option<PathBuf>,
     /// Metres per count of a 16-bit PNG depth image [default: 0.001, millimetres].
-    #[arg(long, value_name = "METRES")]
+    #[arg(long, value_name = "METRES", allow_negative_numbers = true)]
     pub depth_scale: Option<f32>,
     /// A camera-frame file (raw RGB888/RGB565 and f32/z16 buffers behind a header, as the
     /// firmware embeds; see --save-camera); the crop is centred on the image.

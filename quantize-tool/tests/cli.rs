@@ -805,3 +805,167 @@ fn unknown_schedule_is_a_one_line_error() {
     ]);
     assert_one_line_error(&o, &["bogus", "--schedule"]);
 }
+
+/// A generated scene as files: `(rgb.png, depth.tiff, the depth in metres)`.
+fn scene_files(dir: &Path) -> (PathBuf, PathBuf, Vec<f32>, (u32, u32)) {
+    let scenes = dir.join("scenes");
+    let o = quantize(&[
+        &"synth", &"--out", &scenes, &"--count", &"1", &"--seed", &"9",
+    ]);
+    assert!(o.status.success(), "synth failed: {}", stderr(&o));
+    let depth = scenes.join("pcd0000d.tiff");
+    let d = quantize_tool::cornell::load_depth(&depth).unwrap();
+    (
+        scenes.join("pcd0000r.png"),
+        depth,
+        d.data,
+        (d.width as u32, d.height as u32),
+    )
+}
+
+fn write_tiff(path: &Path, w: u32, h: u32, data: &[f32]) {
+    let img = quantize_tool::cornell::DepthImage {
+        width: w as usize,
+        height: h as usize,
+        data: data.to_vec(),
+    };
+    std::fs::write(path, quantize_tool::synth::depth_tiff(&img).unwrap()).unwrap();
+}
+
+fn write_png16(path: &Path, w: u32, h: u32, units: &[u16]) {
+    let img =
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, units.to_vec()).unwrap();
+    img.save_with_format(path, image::ImageFormat::Png).unwrap();
+}
+
+#[test]
+fn png16_depth_and_camera_files_run_through_the_same_preprocessing() {
+    let (dir, blob) = with_blob();
+    let (rgb, _, metres, (w, h)) = scene_files(dir.path());
+    // The depth as 16-bit millimetres (every 9th pixel no reading), and as the f32 TIFF of
+    // exactly the values those counts stand for (NaN where 0).
+    let units: Vec<u16> = metres
+        .iter()
+        .enumerate()
+        .map(|(i, &m)| {
+            if i % 9 == 0 {
+                0
+            } else {
+                (m * 1000.0).round() as u16
+            }
+        })
+        .collect();
+    let png16 = dir.path().join("d16.png");
+    write_png16(&png16, w, h, &units);
+    let tiff = dir.path().join("d16.tiff");
+    let as_metres: Vec<f32> = units
+        .iter()
+        .map(|&u| if u == 0 { f32::NAN } else { u as f32 * 0.001 })
+        .collect();
+    write_tiff(&tiff, w, h, &as_metres);
+    let run = |depth: &Path, extra: &[&dyn AsRef<std::ffi::OsStr>]| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"detect", &"--blob", &blob, &"--rgb", &rgb, &"--depth", &depth,
+        ];
+        args.extend_from_slice(extra);
+        let o = quantize(&args);
+        assert!(o.status.success(), "detect failed: {}", stderr(&o));
+        stdout(&o)
+    };
+    let cam = dir.path().join("frame.egcf");
+    let from_png = run(&png16, &[&"--save-camera", &cam]);
+    let from_tiff = run(&tiff, &[]);
+    assert_eq!(crc_line(&from_png), crc_line(&from_tiff));
+    // Another scale is another frame.
+    let scaled = run(&png16, &[&"--depth-scale", &"0.0005"]);
+    assert_ne!(crc_line(&scaled), crc_line(&from_png));
+    // The saved camera-frame file: header + RGB888 + z16, and the same maps when read back.
+    let bytes = std::fs::read(&cam).unwrap();
+    assert_eq!(
+        bytes.len(),
+        32 + (w * h * 3) as usize + (w * h * 2) as usize
+    );
+    let o = quantize(&[&"detect", &"--blob", &blob, &"--camera", &cam]);
+    assert!(o.status.success(), "detect --camera failed: {}", stderr(&o));
+    assert_eq!(crc_line(&stdout(&o)), crc_line(&from_png));
+}
+
+#[test]
+fn bad_camera_frames_are_one_line_errors() {
+    let (dir, blob) = with_blob();
+    let (rgb, depth, metres, (w, h)) = scene_files(dir.path());
+    let png = dir.path().join("o.png");
+    let detect = |extra: &[&dyn AsRef<std::ffi::OsStr>]| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![&"detect", &"--blob", &blob];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&[&"--png", &png]);
+        quantize(&args)
+    };
+    // A depth scale of 0, NaN, negative: typed errors from the crate, one line each.
+    let units: Vec<u16> = metres.iter().map(|&m| (m * 1000.0) as u16).collect();
+    let png16 = dir.path().join("d16.png");
+    write_png16(&png16, w, h, &units);
+    for s in ["0", "NaN", "-0.001", "inf"] {
+        let o = detect(&[&"--rgb", &rgb, &"--depth", &png16, &"--depth-scale", &s]);
+        assert_one_line_error(&o, &["depth scale"]);
+    }
+    // --depth-scale with a float TIFF is refused.
+    let o = detect(&[
+        &"--rgb",
+        &rgb,
+        &"--depth",
+        &depth,
+        &"--depth-scale",
+        &"0.001",
+    ]);
+    assert_one_line_error(&o, &["--depth-scale"]);
+    // No valid depth in the crop.
+    let blind = dir.path().join("blind.tiff");
+    write_tiff(&blind, w, h, &vec![f32::NAN; (w * h) as usize]);
+    let o = detect(&[&"--rgb", &rgb, &"--depth", &blind]);
+    assert_one_line_error(&o, &["blind.tiff", "no finite depth"]);
+    let zeros = dir.path().join("zeros.png");
+    write_png16(&zeros, w, h, &vec![0u16; (w * h) as usize]);
+    let small_rgb = dir.path().join("small_r.png");
+    image::RgbImage::new(16, 16).save(&small_rgb).unwrap();
+    let o = detect(&[&"--rgb", &rgb, &"--depth", &zeros]);
+    assert_one_line_error(&o, &["zeros.png", "no finite depth"]);
+    // A frame smaller than the crop (the model's input is SIZE x SIZE).
+    let small_d = dir.path().join("small_d.tiff");
+    write_tiff(&small_d, 16, 16, &[0.5; 256]);
+    let o = detect(&[&"--rgb", &small_rgb, &"--depth", &small_d]);
+    assert_one_line_error(&o, &["does not fit", "16 x 16"]);
+    // A camera-frame file cut short, a forged one, and one from an endless device.
+    let cam = dir.path().join("f.egcf");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--rgb",
+        &rgb,
+        &"--depth",
+        &depth,
+        &"--save-camera",
+        &cam,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&cam).unwrap();
+    let cut = dir.path().join("cut.egcf");
+    std::fs::write(&cut, &bytes[..bytes.len() - 1]).unwrap();
+    let o = detect(&[&"--camera", &cut]);
+    assert_one_line_error(&o, &["cut.egcf", "header describes"]);
+    let mut forged = bytes.clone();
+    forged[8..12].copy_from_slice(&u32::MAX.to_le_bytes());
+    let fpath = dir.path().join("forged.egcf");
+    std::fs::write(&fpath, &forged).unwrap();
+    let o = detect(&[&"--camera", &fpath]);
+    assert_one_line_error(&o, &["forged.egcf"]);
+    if Path::new("/dev/zero").exists() {
+        let o = detect(&[&"--camera", &"/dev/zero"]);
+        assert_one_line_error(&o, &["/dev/zero"]);
+    }
+    // Two frame sources at once.
+    let o = detect(&[&"--camera", &cam, &"--rgb", &rgb]);
+    assert_one_line_error(&o, &["one frame"]);
+    assert_absent(&[&png]);
+}

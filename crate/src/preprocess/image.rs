@@ -301,7 +301,7 @@ impl<'a> DepthImage<'a> {
             }
             DepthFormat::Z16Le { metres_per_unit } => {
                 let u = u16::from_le_bytes([d[0], d[1]]);
-                (u != 0).then(|| u as f32 * metres_per_unit)
+                (u != 0).then_some(u as f32 * metres_per_unit)
             }
         }
     }

@@ -480,7 +480,7 @@ pub fn to_f32(
 }
 
 fn check_quant(q: QuantParams) -> Result<(), PreprocessError> {
-    if !(q.scale.is_finite() && q.scale > 0.0) || !(-128..=127).contains(&q.zero_point) {
+    if !(q.scale.is_finite() && q.scale > 0.0 && (-128..=127).contains(&q.zero_point)) {
         return Err(PreprocessError::InputQuant);
     }
     Ok(())

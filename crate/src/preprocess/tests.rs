@@ -250,6 +250,7 @@ fn invalid_depth_is_left_out_and_set_to_the_mean() {
 
 /// The plain formula, value by value, written independently of the module (except for the
 /// pairwise sum, tested in `crate::pairwise`).
+#[allow(clippy::too_many_arguments)]
 fn reference_chw(
     rgb: &[u8],
     depth: &[f32],
