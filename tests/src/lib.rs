@@ -174,7 +174,8 @@ pub fn compare_int8(
         let mut float = Vec::with_capacity(graph.tensor_count());
         let out = model.forward_with(&p.input, |_, t| float.push(t.data.clone()))?;
         let fg = decode_float(&out)?;
-        let frame = engine.quantize_frame(&p.input)?;
+        // The int8 input straight from the raw frame (the firmware's pre-processing).
+        let frame = p.int8(qs[0])?;
         c.sqnr
             .add(0, &float[0], &dequantize_hwc(&frame, graph.shape(0), qs[0]));
         let sqnr = &mut c.sqnr;

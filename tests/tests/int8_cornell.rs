@@ -25,6 +25,14 @@ const ECA_C16: &str = "models/eca-graspnet-c16.safetensors";
 /// GR-ConvNet3's float accuracy on the 50 images (`golden/grconvnet3-ch16/golden.json`: the
 /// original PyTorch code's result, which the float reference reproduces image by image).
 const GRCONVNET_FLOAT_CORRECT: usize = 41;
+/// GR-ConvNet3's int8 figure (MSE calibration on the 50 images) as the README's accuracy
+/// table states it.
+const GRCONVNET_INT8_CORRECT: usize = 41;
+/// The shipped ECA-GraspNet C = 16's figures on the 50 images as its model card
+/// (`models/README.md`) and the README state them: float 43/50, int8 43/50.
+const ECA_C16_FLOAT_CORRECT: usize = 43;
+/// See [`ECA_C16_FLOAT_CORRECT`].
+const ECA_C16_INT8_CORRECT: usize = 43;
 /// int8 may lose at most one image against float (the acceptance bound).
 const MAX_IMAGES_LOST: usize = 1;
 /// Fraction of images whose int8 top-1 grasp matches the float top-1 grasp (rectangle
@@ -107,6 +115,7 @@ fn check(
     layers: &[LayerReport],
     cmp: &Comparison,
     float_correct: usize,
+    int8_correct: usize,
     floors: &Floors,
 ) {
     assert_eq!(
@@ -118,6 +127,11 @@ fn check(
     assert!(
         cmp.int8_correct >= min_int8,
         "{name}: int8 correct {} < {min_int8} (float {float_correct} - {MAX_IMAGES_LOST})",
+        cmp.int8_correct
+    );
+    assert_eq!(
+        cmp.int8_correct, int8_correct,
+        "{name}: int8 accuracy {} != the stated {int8_correct}",
         cmp.int8_correct
     );
     let a = cmp.agreement();
@@ -152,6 +166,7 @@ fn grconvnet3_cornell_int8_matches_float() {
         &layers,
         &cmp,
         GRCONVNET_FLOAT_CORRECT,
+        GRCONVNET_INT8_CORRECT,
         &GRCONVNET_FLOORS,
     );
 }
@@ -170,12 +185,12 @@ fn eca_graspnet_c16_cornell_int8_matches_float() {
         return;
     }
     let (layers, cmp) = quantize_and_compare("eca-graspnet-c16", &weights, &shared);
-    // The project's model has no published float figure: int8 is held to its float result.
     check(
         "eca-graspnet-c16",
         &layers,
         &cmp,
-        cmp.float_correct,
+        ECA_C16_FLOAT_CORRECT,
+        ECA_C16_INT8_CORRECT,
         &ECA_C16_FLOORS,
     );
 }
