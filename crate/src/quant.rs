@@ -30,6 +30,28 @@ use fixed::types::I1F31;
 pub const SHIFT_MIN: i32 = -31;
 /// Largest shift kernels accept (`x * 2^31` would overflow int32 for every `x != 0`).
 pub const SHIFT_MAX: i32 = 30;
+/// Smallest non-zero Q31 multiplier kernels accept: a multiplier is normalized, 0 or in
+/// `[2^30, 2^31)` (what [`quantize_multiplier`] gives for every positive factor).
+pub const MULTIPLIER_MIN: i32 = 1 << 30;
+/// Smallest tensor scale a model may use. A smaller one represents no activation range of
+/// any use (255 steps span less than 3e-10).
+pub const SCALE_MIN: f32 = 1.0e-12;
+/// Largest tensor scale a model may use: 255 steps span at most 2.6e8, so every value the
+/// grasp decoder derives from a dequantized map (lengths and widths in pixels, smoothed
+/// maps) stays finite in f32. The scale 3.4e38 would make them infinite.
+pub const SCALE_MAX: f32 = 1.0e6;
+
+/// True when `zero_point` is an int8 value (`-128..=127`): the one zero-point rule of the
+/// blob reader and the kernels.
+pub const fn zero_point_is_valid(zero_point: i32) -> bool {
+    zero_point >= -128 && zero_point <= 127
+}
+
+/// True when `scale` is a usable tensor scale: finite and in
+/// [`SCALE_MIN`]`..=`[`SCALE_MAX`] (so also positive and not NaN).
+pub fn scale_is_valid(scale: f32) -> bool {
+    (SCALE_MIN..=SCALE_MAX).contains(&scale)
+}
 
 /// Per-tensor affine quantization of an int8 tensor: `real = scale * (q - zero_point)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -198,9 +220,21 @@ impl Rescale {
         self.multiplier as f64 / (1u64 << 31) as f64 * libm::ldexp(1.0, self.shift)
     }
 
-    /// True when the shift is in [`SHIFT_MIN`]`..=`[`SHIFT_MAX`] (what kernels accept).
-    pub const fn is_valid(&self) -> bool {
+    /// True when the shift is in [`SHIFT_MIN`]`..=`[`SHIFT_MAX`].
+    pub const fn shift_is_valid(&self) -> bool {
         self.shift >= SHIFT_MIN && self.shift <= SHIFT_MAX
+    }
+
+    /// True when the multiplier is normalized: 0 or at least [`MULTIPLIER_MIN`] (every
+    /// non-negative `i32` below 2^31 is below 2^31).
+    pub const fn multiplier_is_valid(&self) -> bool {
+        self.multiplier == 0 || self.multiplier >= MULTIPLIER_MIN
+    }
+
+    /// True when both the shift and the multiplier are valid: what every kernel (and so the
+    /// blob reader) accepts.
+    pub const fn is_valid(&self) -> bool {
+        self.shift_is_valid() && self.multiplier_is_valid()
     }
 
     /// [`multiply_by_quantized_multiplier`]`(x, self.multiplier, self.shift)`.
@@ -514,6 +548,33 @@ mod tests {
         let u = U16s::new(&t).unwrap();
         assert_eq!((u.len(), u.get(0), u.get(1), u.get(2)), (2, 7, 65535, 0));
         assert!(U16s::new(&t[..3]).is_err());
+    }
+
+    #[test]
+    fn parameter_rules() {
+        assert!(Rescale::new(0, 0).is_valid());
+        assert!(Rescale::new(MULTIPLIER_MIN, SHIFT_MIN).is_valid());
+        assert!(Rescale::new(i32::MAX, SHIFT_MAX).is_valid());
+        assert!(!Rescale::new(MULTIPLIER_MIN - 1, 0).is_valid());
+        assert!(!Rescale::new(-1, 0).multiplier_is_valid());
+        assert!(!Rescale::new(i32::MIN, 0).is_valid());
+        assert!(!Rescale::new(MULTIPLIER_MIN, SHIFT_MAX + 1).shift_is_valid());
+        assert!(!Rescale::new(MULTIPLIER_MIN, SHIFT_MIN - 1).is_valid());
+        // what the quantizer produces is always valid
+        for r in [1e-9, 0.3, 1.0, 7.5e8] {
+            assert!(Rescale::from_real(r).is_valid(), "{r}");
+        }
+        assert!(zero_point_is_valid(-128) && zero_point_is_valid(127));
+        assert!(!zero_point_is_valid(128) && !zero_point_is_valid(-129));
+        assert!(!zero_point_is_valid(65408));
+        for ok in [SCALE_MIN, 0.004, 1.0, SCALE_MAX] {
+            assert!(scale_is_valid(ok), "{ok}");
+        }
+        for bad in [0.0, -0.1, f32::NAN, f32::INFINITY, 3.4e38, 2.0e6, 1e-13] {
+            assert!(!scale_is_valid(bad), "{bad}");
+        }
+        // the largest scale keeps a dequantized value times a large factor finite
+        assert!((SCALE_MAX * 255.0 * 150.0 * 150.0).is_finite());
     }
 
     #[test]

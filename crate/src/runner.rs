@@ -20,12 +20,11 @@
 use core::fmt;
 
 use crate::arena::{carve, check_arena_aligned, ArenaError};
-use crate::blob::{LayerParams, Model, TensorQuant};
+use crate::blob::{add_params, conv_params, eca_params, LayerParams, Model, TensorQuant};
 use crate::graph::{Head, Op, TensorId};
 use crate::grasp::{decode_int8, DecodeConfig, DecodeError, Grasp, QuantMap};
-use crate::kernels::{self, Active, Backend, ConvGeometry, EcaScalars, KernelError, OutputStage};
+use crate::kernels::{self, Active, Backend, KernelError};
 use crate::plan::{plan, Plan};
-use crate::quant::Rescale;
 
 /// Why a run failed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -345,71 +344,6 @@ pub fn maps_crc32_rows<'x>(row: impl Fn(Head, usize) -> &'x [i8], h: usize) -> u
         }
     }
     digest.finalize()
-}
-
-/// The kernel parameters of convolution node `i` (record `c`).
-pub(crate) fn conv_params<'m>(
-    model: &Model<'m>,
-    i: usize,
-    c: &crate::blob::ConvLayer<'m>,
-) -> Result<kernels::ConvParams<'m>, KernelError> {
-    let graph = model.graph();
-    let node = graph.node(i);
-    let spec = match node.op {
-        Op::Conv { spec, .. } => spec,
-        _ => c.spec,
-    };
-    let q = |t| {
-        model.tensor_quant(t).unwrap_or(TensorQuant {
-            scale: 1.0,
-            zero_point: 0,
-        })
-    };
-    Ok(kernels::ConvParams {
-        geometry: ConvGeometry::new(spec, graph.shape(node.inputs[0]))?,
-        weights: c.weights,
-        bias: c.bias,
-        multiplier: c.multiplier,
-        shift: c.shift,
-        input_zero_point: q(node.inputs[0]).zero_point,
-        output: OutputStage {
-            zero_point: q(i + 1).zero_point,
-            min: c.act_min as i32,
-            max: c.act_max as i32,
-        },
-    })
-}
-
-/// The kernel parameters of an ECA record.
-pub(crate) fn eca_params<'m>(e: &crate::blob::EcaLayer<'m>) -> kernels::EcaParams<'m> {
-    let mut words = [0i32; EcaScalars::WORDS];
-    for (w, s) in words.iter_mut().zip(e.scalars.as_slice()) {
-        *w = *s;
-    }
-    kernels::EcaParams {
-        scalars: EcaScalars::from_words(words),
-        weights: e.weights,
-        table: e.table,
-    }
-}
-
-/// The kernel parameters of addition node `i` (record `a`).
-pub(crate) fn add_params(
-    model: &Model<'_>,
-    i: usize,
-    a: &crate::blob::AddLayer,
-) -> kernels::AddParams {
-    let node = model.graph().node(i);
-    let zp = |t| model.tensor_quant(t).map_or(0, |q| q.zero_point);
-    kernels::AddParams {
-        a_zero_point: zp(node.inputs[0]),
-        a: Rescale::new(a.in1_multiplier, a.in1_shift),
-        b_zero_point: zp(node.inputs[1]),
-        b: Rescale::new(a.in2_multiplier, a.in2_shift),
-        left_shift: a.left_shift,
-        rescale: Rescale::new(a.out_multiplier, a.out_shift),
-        output: OutputStage::none(zp(i + 1)),
-    }
 }
 
 fn map(d: &[u8], tq: TensorQuant) -> QuantMap<'_> {

@@ -10,6 +10,8 @@ use eca_grasp::blob::{
     LayerOp, Model, CRC_LEN, FORMAT_VERSION, HEADER_LEN, TENSOR_QUANT_LEN,
 };
 use eca_grasp::graph::{Graph, Op, SpecError};
+use eca_grasp::kernels::{Buffer, KernelError, RescaleOf};
+use eca_grasp::quant::{SCALE_MAX, SCALE_MIN};
 use std::collections::BTreeSet;
 
 struct Case {
@@ -53,6 +55,16 @@ impl Case {
     }
 }
 
+fn shift(of: RescaleOf, found: i32) -> KernelError {
+    KernelError::Shift { of, found }
+}
+fn multiplier(of: RescaleOf, found: i32) -> KernelError {
+    KernelError::Multiplier { of, found }
+}
+fn zero_point(of: Buffer, found: i32) -> KernelError {
+    KernelError::ZeroPoint { of, found }
+}
+
 fn variant(e: &BlobError) -> String {
     let d = format!("{e:?}");
     d.split(|c: char| !c.is_alphanumeric())
@@ -62,7 +74,7 @@ fn variant(e: &BlobError) -> String {
 }
 
 /// Every variant of `BlobError`; the test fails when one of them is never produced.
-const ALL_VARIANTS: [&str; 29] = [
+const ALL_VARIANTS: [&str; 27] = [
     "Truncated",
     "BadMagic",
     "UnsupportedVersion",
@@ -81,15 +93,13 @@ const ALL_VARIANTS: [&str; 29] = [
     "LayerMismatch",
     "ScalarCount",
     "SectionCount",
-    "BadScalar",
-    "ActivationRange",
+    "Parameter",
+    "ZeroPointMismatch",
     "ReluFloor",
     "SectionMisaligned",
     "SectionLength",
     "SectionOutOfBounds",
     "SectionOverlap",
-    "BadMultiplier",
-    "BadShift",
     "BadWeight",
     "WriterInput",
 ];
@@ -263,7 +273,17 @@ fn every_variant_is_produced_precisely() {
 
     // Tensor quantization.
     let q = |t: usize| HEADER_LEN + TENSOR_QUANT_LEN * t;
-    for bad in [0.0f32, -0.5, f32::INFINITY] {
+    // Not positive, infinite, or outside the sane range (3.4e38 made every length infinite).
+    for bad in [
+        0.0f32,
+        -0.5,
+        f32::INFINITY,
+        f32::MAX,
+        3.4e38,
+        SCALE_MAX * 1.01,
+        SCALE_MIN / 2.0,
+        f32::MIN_POSITIVE,
+    ] {
         check(
             e.sealed(|b, _| b[q(3)..q(3) + 4].copy_from_slice(&bad.to_le_bytes())),
             BlobError::BadScale {
@@ -288,6 +308,13 @@ fn every_variant_is_produced_precisely() {
         BlobError::BadZeroPoint {
             tensor: 5,
             found: 128,
+        },
+    );
+    check(
+        e.sealed(|b, _| set_i32(b, q(5) + 4, 65408)),
+        BlobError::BadZeroPoint {
+            tensor: 5,
+            found: 65408,
         },
     );
     check(
@@ -392,7 +419,32 @@ fn every_variant_is_produced_precisely() {
         BlobError::ScalarCount {
             node: add,
             found: 9,
-            min: 0,
+            min: 7,
+            max: 8,
+        },
+    );
+    let eca = e.first(|op| matches!(op, Op::Eca { .. }));
+    check(
+        e.sealed(|b, g| {
+            b[rec(g, eca) + r::N_SCALARS] = 5;
+            b[rec(g, eca) + r::SCALARS + 4 * 5..rec(g, eca) + r::SCALARS + 32].fill(0);
+        }),
+        BlobError::ScalarCount {
+            node: eca,
+            found: 5,
+            min: 6,
+            max: 8,
+        },
+    );
+    check(
+        e.sealed(|b, g| {
+            b[rec(g, add) + r::N_SCALARS] = 6;
+            b[rec(g, add) + r::SCALARS + 4 * 6..rec(g, add) + r::SCALARS + 32].fill(0);
+        }),
+        BlobError::ScalarCount {
+            node: add,
+            found: 6,
+            min: 7,
             max: 8,
         },
     );
@@ -406,13 +458,65 @@ fn every_variant_is_produced_precisely() {
             offset: rec(g, add) + r::SCALARS + 4 * 7,
         },
     );
-    for (index, value) in [(0usize, 32i32), (1, -1), (2, -32), (5, i32::MIN), (6, 40)] {
+    // Add scalars: every one the kernel's `AddParams::validate` refuses, and nothing else.
+    let add_cases = [
+        (0usize, 21i32, KernelError::LeftShift { found: 21 }),
+        (0, 31, KernelError::LeftShift { found: 31 }),
+        (0, -1, KernelError::LeftShift { found: -1 }),
+        (1, -1, multiplier(RescaleOf::AddInputA, -1)),
+        (1, 5, multiplier(RescaleOf::AddInputA, 5)),
+        (2, -32, shift(RescaleOf::AddInputA, -32)),
+        (2, 31, shift(RescaleOf::AddInputA, 31)),
+        (
+            3,
+            (1 << 30) - 1,
+            multiplier(RescaleOf::AddInputB, (1 << 30) - 1),
+        ),
+        (4, 31, shift(RescaleOf::AddInputB, 31)),
+        (5, i32::MIN, multiplier(RescaleOf::AddOutput, i32::MIN)),
+        (6, 40, shift(RescaleOf::AddOutput, 40)),
+        (6, 31, shift(RescaleOf::AddOutput, 31)),
+    ];
+    for (index, value, error) in add_cases {
         check(
             e.sealed(|b, g| set_i32(b, rec(g, add) + r::SCALARS + 4 * index, value)),
-            BlobError::BadScalar {
-                node: add,
-                index,
-                found: value,
+            BlobError::Parameter { node: add, error },
+        );
+    }
+    // ECA scalars: zero points (range, then agreement with the tensor table), rescales.
+    let eca_in = e.graph.node(eca).inputs()[0];
+    let zp = |b: &[u8], t: usize| i32::from_le_bytes(b[q(t) + 4..q(t) + 8].try_into().unwrap());
+    let eca_cases = [
+        (0usize, 200i32, zero_point(Buffer::Input, 200)),
+        (1, -129, zero_point(Buffer::Output, -129)),
+        (
+            2,
+            -1_042_808_844,
+            multiplier(RescaleOf::EcaIndex, -1_042_808_844),
+        ),
+        (3, 31, shift(RescaleOf::EcaIndex, 31)),
+        (3, -32, shift(RescaleOf::EcaIndex, -32)),
+        (4, 1, multiplier(RescaleOf::EcaOutput, 1)),
+        (5, 31, shift(RescaleOf::EcaOutput, 31)),
+        (5, -32, shift(RescaleOf::EcaOutput, -32)),
+    ];
+    for (index, value, error) in eca_cases {
+        check(
+            e.sealed(|b, g| set_i32(b, rec(g, eca) + r::SCALARS + 4 * index, value)),
+            BlobError::Parameter { node: eca, error },
+        );
+    }
+    for (scalar, tensor) in [(0usize, eca_in), (1, eca + 1)] {
+        let stored = zp(&e.bytes, tensor);
+        let other = if stored == 0 { 1 } else { 0 };
+        check(
+            e.sealed(|b, g| set_i32(b, rec(g, eca) + r::SCALARS + 4 * scalar, other)),
+            BlobError::ZeroPointMismatch {
+                node: eca,
+                scalar,
+                tensor,
+                found: other,
+                expected: stored,
             },
         );
     }
@@ -423,10 +527,9 @@ fn every_variant_is_produced_precisely() {
                 set_i32(b, rec(g, lin) + r::SCALARS, lo);
                 set_i32(b, rec(g, lin) + r::SCALARS + 4, hi);
             }),
-            BlobError::ActivationRange {
+            BlobError::Parameter {
                 node: lin,
-                min: lo,
-                max: hi,
+                error: KernelError::Clamp { min: lo, max: hi },
             },
         );
     }
@@ -565,10 +668,9 @@ fn every_variant_is_produced_precisely() {
     for bad in [1i32, (1 << 30) - 1, -1, i32::MIN] {
         check(
             e.sealed(|b, _| set_i32(b, m2 + 4, bad)),
-            BlobError::BadMultiplier {
+            BlobError::Parameter {
                 node: 3,
-                channel: 1,
-                found: bad,
+                error: multiplier(RescaleOf::Channel(1), bad),
             },
         );
     }
@@ -576,10 +678,9 @@ fn every_variant_is_produced_precisely() {
     for bad in [31i32, -32, i32::MAX] {
         check(
             gr.sealed(|b, _| set_i32(b, s3, bad)),
-            BlobError::BadShift {
+            BlobError::Parameter {
                 node: 2,
-                channel: 0,
-                found: bad,
+                error: shift(RescaleOf::Channel(0), bad),
             },
         );
     }

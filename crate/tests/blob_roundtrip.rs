@@ -118,10 +118,12 @@ fn writer_refuses_what_the_reader_refuses() {
     m.records[0].sections[2] = mult;
     assert_eq!(
         write_blob(spec, &m.quants, &m.records, "").unwrap_err(),
-        BlobError::BadMultiplier {
+        BlobError::Parameter {
             node: 0,
-            channel: 1,
-            found: 5
+            error: eca_grasp::kernels::KernelError::Multiplier {
+                of: eca_grasp::kernels::RescaleOf::Channel(1),
+                found: 5
+            }
         }
     );
     // Section of the wrong length.

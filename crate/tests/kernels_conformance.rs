@@ -5,7 +5,7 @@ mod kernels_common;
 
 use eca_grasp::graph::{ConvSpec, Shape};
 use eca_grasp::kernels::{
-    AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage, Reference,
+    AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage, Reference, RescaleOf,
 };
 use eca_grasp::quant::{QuantParams, Rescale};
 use kernels_common::{graph_geometries, ConvProblem, QuantizedConv, Rng};
@@ -326,7 +326,7 @@ fn bad_sizes<B: Backend>() {
     assert_eq!(
         B::conv2d(&bs, &p.input, &mut out),
         Err(KernelError::Shift {
-            channel: 2,
+            of: RescaleOf::Channel(2),
             found: 40
         })
     );
@@ -334,7 +334,10 @@ fn bad_sizes<B: Backend>() {
     bz.input_zero_point = 200;
     assert!(matches!(
         B::conv2d(&bz, &p.input, &mut out),
-        Err(KernelError::ZeroPoint { found: 200 })
+        Err(KernelError::ZeroPoint {
+            of: Buffer::Input,
+            found: 200
+        })
     ));
     // add
     let ap = AddParams::from_quant(

@@ -2,6 +2,7 @@
 
 use super::LayerOp;
 use crate::graph::SpecError;
+use crate::kernels::KernelError;
 use core::fmt;
 
 /// Why [`Model::from_bytes`](super::Model::from_bytes) (or the writer) rejected a blob.
@@ -78,7 +79,8 @@ pub enum BlobError {
         /// Length of the valid UTF-8 prefix.
         valid_up_to: usize,
     },
-    /// A tensor's scale is not finite and positive.
+    /// A tensor's scale is not finite or outside
+    /// [`SCALE_MIN`](crate::quant::SCALE_MIN)`..=`[`SCALE_MAX`](crate::quant::SCALE_MAX).
     BadScale {
         /// Tensor.
         tensor: usize,
@@ -139,23 +141,30 @@ pub enum BlobError {
         /// Count the op needs.
         expected: usize,
     },
-    /// An Add scalar is out of range (a multiplier < 0 or a shift outside [-31, 31]).
-    BadScalar {
+    /// A record's parameters, as the runner hands them to its kernel, fail that kernel's own
+    /// validation (`ConvParams::validate`, `AddParams::validate`, `EcaParams::validate`): a
+    /// shift, multiplier, zero point, left shift or clamp out of range, or a shape the kernel
+    /// cannot run. The same check every backend runs first, so a blob that parses never fails
+    /// it at run time.
+    Parameter {
         /// Node.
         node: usize,
-        /// Scalar index.
-        index: usize,
-        /// Value found.
-        found: i32,
+        /// What the kernel's validation said.
+        error: KernelError,
     },
-    /// A conv's activation range is not an int8 range with min <= max.
-    ActivationRange {
+    /// An ECA record stores a zero point (scalar `scalar`: 0 the input's, 1 the output's)
+    /// that differs from the tensor table's entry for that tensor.
+    ZeroPointMismatch {
         /// Node.
         node: usize,
-        /// act_min found.
-        min: i32,
-        /// act_max found.
-        max: i32,
+        /// Scalar index in the record.
+        scalar: usize,
+        /// The tensor the zero point belongs to.
+        tensor: usize,
+        /// Zero point in the record.
+        found: i32,
+        /// Zero point in the tensor table.
+        expected: i32,
     },
     /// A conv with fused ReLU clamps below its output zero point (it would pass negatives).
     ReluFloor {
@@ -211,24 +220,6 @@ pub enum BlobError {
         other_node: usize,
         /// The earlier section.
         other_section: usize,
-    },
-    /// A conv requantization multiplier is neither 0 nor in [2^30, 2^31).
-    BadMultiplier {
-        /// Node.
-        node: usize,
-        /// Output channel.
-        channel: usize,
-        /// Value found.
-        found: i32,
-    },
-    /// A conv requantization shift is outside [-31, 30].
-    BadShift {
-        /// Node.
-        node: usize,
-        /// Output channel.
-        channel: usize,
-        /// Value found.
-        found: i32,
     },
     /// A conv weight is -128 (weights are symmetric, [-127, 127]).
     BadWeight {
@@ -293,7 +284,9 @@ impl fmt::Display for BlobError {
             ),
             BadScale { tensor, scale } => write!(
                 f,
-                "tensor {tensor}: scale {scale} is not finite and positive"
+                "tensor {tensor}: scale {scale:e} is outside [{:e}, {:e}]",
+                crate::quant::SCALE_MIN,
+                crate::quant::SCALE_MAX
             ),
             BadZeroPoint { tensor, found } => write!(
                 f,
@@ -328,13 +321,16 @@ impl fmt::Display for BlobError {
                 found,
                 expected,
             } => write!(f, "node {node}: {found} sections, expected {expected}"),
-            BadScalar { node, index, found } => write!(
+            Parameter { node, error } => write!(f, "node {node}: {error}"),
+            ZeroPointMismatch {
+                node,
+                scalar,
+                tensor,
+                found,
+                expected,
+            } => write!(
                 f,
-                "node {node}: scalar {index} = {found} out of range"
-            ),
-            ActivationRange { node, min, max } => write!(
-                f,
-                "node {node}: activation range [{min}, {max}] is not an int8 range"
+                "node {node}: scalar {scalar} stores zero point {found}, tensor {tensor} has {expected}"
             ),
             ReluFloor {
                 node,
@@ -380,22 +376,6 @@ impl fmt::Display for BlobError {
             } => write!(
                 f,
                 "node {node} section {section} overlaps node {other_node} section {other_section}"
-            ),
-            BadMultiplier {
-                node,
-                channel,
-                found,
-            } => write!(
-                f,
-                "node {node} channel {channel}: multiplier {found} is neither 0 nor in [2^30, 2^31)"
-            ),
-            BadShift {
-                node,
-                channel,
-                found,
-            } => write!(
-                f,
-                "node {node} channel {channel}: shift {found} outside [-31, 30]"
             ),
             BadWeight { node, index } => write!(
                 f,

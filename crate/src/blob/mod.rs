@@ -8,12 +8,28 @@
 //!
 //! [`Model::from_bytes`] validates the whole blob up front (lengths, magic, version, CRC,
 //! spec, every record against the graph, section bounds / overlap / alignment / exact length,
-//! every scalar and per-channel parameter range); after that no accessor can fail or panic.
+//! every scalar and per-channel parameter); after that no accessor can fail or panic.
 //! With the `std` feature, [`write_blob`] produces exactly what the reader accepts.
+//!
+//! # A blob that parses runs
+//!
+//! The reader checks every record's parameters with the kernels' own validation
+//! (`ConvParams::validate`, `EcaParams::validate`, `AddParams::validate` in
+//! [`crate::kernels`]), run on exactly the parameters the runners build from the record and
+//! the tensor table (one builder serves both). Every backend runs the same validation before
+//! it computes, so for a model that [`Model::from_bytes`] accepted, neither
+//! [`Runner::run`](crate::runner::Runner::run) nor
+//! [`StreamRunner::run`](crate::stream::StreamRunner::run) can fail on a parameter, whatever
+//! the input frame; their only errors are about the caller's arena, plan and frame length.
+//! Every parameter is stored once, except an ECA record's two zero points, which must equal
+//! the tensor table's ([`BlobError::ZeroPointMismatch`]). `crate/tests/blob_mutation.rs` and
+//! the fuzz target in `crate/fuzz/` run both runners on every mutated blob that parses.
 //!
 //! ```
 //! use eca_grasp::blob::{write_blob, LayerParams, LayerRecord, Model, TensorQuant};
 //! use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+//! use eca_grasp::kernels::EcaScalars;
+//! use eca_grasp::quant::Rescale;
 //!
 //! let spec = NetSpec::new(Arch::GrConvNet3, 1, 4, 16, 16);
 //! let graph = Graph::new(spec)?;
@@ -28,7 +44,13 @@
 //!         -128,
 //!         127,
 //!     ),
-//!     Op::Eca { k, .. } => LayerRecord::eca(&vec![0; k], &[0; 256], &[]),
+//!     // The zero points an ECA record stores must be its tensors' (here all -128).
+//!     Op::Eca { k, .. } => LayerRecord::eca(&vec![0; k], &[0; 256], &EcaScalars {
+//!         input_zero_point: -128,
+//!         output_zero_point: -128,
+//!         index: Rescale::ZERO,
+//!         output: Rescale::new(1 << 30, 0),
+//!     }.to_words()),
 //!     Op::Add => LayerRecord::add(&[20, 1 << 30, 0, 1 << 30, 0, 1 << 30, 0]),
 //! }).collect();
 //! let quants = vec![TensorQuant { scale: 0.05, zero_point: -128 }; graph.tensor_count()];
@@ -85,7 +107,7 @@
 //!
 //! | offset | size | type | field |
 //! |---|---|---|---|
-//! | 0 | 4 | `f32` | scale, finite and > 0 (real = scale * (q - zero_point)) |
+//! | 0 | 4 | `f32` | scale, in [`SCALE_MIN`](crate::quant::SCALE_MIN)` = 1e-12 ..= `[`SCALE_MAX`](crate::quant::SCALE_MAX)` = 1e6` (real = scale * (q - zero_point)) |
 //! | 4 | 4 | `i32` | zero point, in [-128, 127] |
 //!
 //! ## Layer record (80 bytes)
@@ -94,7 +116,7 @@
 //! |---|---|---|---|
 //! | 0 | 1 | `u8` | op code ([`LayerOp`]): 1 Conv2d, 2 ConvTranspose2d, 3 Eca, 4 Add; must match the graph node |
 //! | 1 | 1 | `u8` | flags: bit 0 = ReLU fused (must match the graph), other bits 0 |
-//! | 2 | 1 | `u8` | scalar count (Conv: 2..=8, Eca / Add: 0..=8) |
+//! | 2 | 1 | `u8` | scalar count (Conv: 2..=8, Eca: 6..=8, Add: 7..=8; [`LayerOp::min_scalars`]) |
 //! | 3 | 1 | `u8` | section count (Conv: 4, Eca: 2, Add: 0) |
 //! | 4 | 2 | `u16` | input tensor 0 |
 //! | 6 | 2 | `u16` | input tensor 1 (Add), `0xFFFF` otherwise |
@@ -117,11 +139,14 @@
 //! | | 1 | bias `i32 [out_c]` (scale = input scale * weight scale) | `4 out_c` | |
 //! | | 2 | requantization multiplier `i32 [out_c]`, Q31 | `4 out_c` | 0 or in [2^30, 2^31) |
 //! | | 3 | requantization shift `i32 [out_c]` (positive = left) | `4 out_c` | in [-31, 30] |
-//! | | scalars | `[0]` act_min, `[1]` act_max, `[2..]` kernel-defined | | int8, min <= max, ReLU: act_min >= output zero point |
+//! | | scalars | `[0]` act_min, `[1]` act_max, `[2..]` kernel-defined (read by no kernel) | | int8, min <= max, ReLU: act_min >= output zero point |
 //! | Eca | 0 | Conv1d weights `i8 [k]` | `k` | |
 //! | | 1 | sigmoid table, 256 x `u16` | 512 | |
-//! | | scalars | kernel-defined | | |
-//! | Add | scalars | `[0]` left_shift, `[1]` in1_mult, `[2]` in1_shift, `[3]` in2_mult, `[4]` in2_shift, `[5]` out_mult, `[6]` out_shift, `[7]` kernel-defined | | multipliers >= 0, shifts in [-31, 31] |
+//! | | scalars | `[0]` input zero point, `[1]` output zero point, `[2]` index multiplier, `[3]` index shift, `[4]` output multiplier, `[5]` output shift ([`EcaScalars::to_words`](crate::kernels::EcaScalars::to_words)), `[6..]` kernel-defined | | zero points equal to the tensor table's; multipliers 0 or in [2^30, 2^31), shifts in [-31, 30] |
+//! | Add | scalars | `[0]` left_shift, `[1]` in1_mult, `[2]` in1_shift, `[3]` in2_mult, `[4]` in2_shift, `[5]` out_mult, `[6]` out_shift ([`AddParams::to_words`](crate::kernels::AddParams::to_words)), `[7]` kernel-defined | | left_shift in [0, 20], multipliers 0 or in [2^30, 2^31), shifts in [-31, 30] |
+//!
+//! Zero points are the tensor table's (Conv: input and output tensors; Add: both inputs and
+//! the output); the multiplier and shift ranges are [`Rescale::is_valid`](crate::quant::Rescale::is_valid)'s.
 //!
 //! ## CRC trailer
 //!
@@ -133,7 +158,8 @@
 //!
 //! Length and framing come first, so that a short read is told apart from corruption:
 //! [`BlobError::Truncated`] means "the header is intact but the slice ends early"; then the
-//! CRC; then the contents. A blob embedded with `include_bytes!` has alignment 1; to get the
+//! CRC; then the contents: the header, the tensor table, every record's structure (op,
+//! geometry, counts, sections) and last every record's parameters. A blob embedded with `include_bytes!` has alignment 1; to get the
 //! sections 16-aligned in memory wrap it, e.g.
 //! `#[repr(C, align(16))] struct Aligned<T: ?Sized>(T);`
 //! `static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("model.bin"));`
@@ -141,11 +167,13 @@
 //! A blob stored in a larger flash partition can be cut to size with [`Model::peek_len`].
 
 mod error;
+mod params;
 mod reader;
 #[cfg(feature = "std")]
 mod writer;
 
 pub use error::BlobError;
+pub(crate) use params::{add_params, conv_params, eca_params};
 pub use reader::{AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, Model, Scalars};
 #[cfg(feature = "std")]
 pub use writer::{reseal, write_blob, LayerRecord};
@@ -319,11 +347,15 @@ impl LayerOp {
         }
     }
 
-    /// Least number of scalars a record of this op has.
+    /// Least number of scalars a record of this op has: the words its kernel reads (Conv:
+    /// the clamp, 2; Eca: [`EcaScalars::WORDS`](crate::kernels::EcaScalars::WORDS), 6; Add:
+    /// [`AddParams::WORDS`](crate::kernels::AddParams::WORDS), 7). Further scalars, up to
+    /// [`MAX_SCALARS`], are kernel-defined and read by no kernel.
     pub const fn min_scalars(self) -> usize {
         match self {
             LayerOp::Conv2d | LayerOp::ConvTranspose2d => 2,
-            LayerOp::Eca | LayerOp::Add => 0,
+            LayerOp::Eca => crate::kernels::EcaScalars::WORDS,
+            LayerOp::Add => crate::kernels::AddParams::WORDS,
         }
     }
 }
@@ -343,7 +375,7 @@ impl fmt::Display for LayerOp {
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct TensorQuant {
-    /// Scale, finite and > 0.
+    /// Scale, in [`SCALE_MIN`](crate::quant::SCALE_MIN)`..=`[`SCALE_MAX`](crate::quant::SCALE_MAX).
     pub scale: f32,
     /// Zero point, in [-128, 127].
     pub zero_point: i32,

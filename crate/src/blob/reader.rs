@@ -1,12 +1,13 @@
 //! Zero-copy, validate-everything-up-front blob reader.
 
+use super::params::validate_params;
 use super::{
     align16, crc32, header as h, layer_table_offset, metadata_offset, record as r, BlobError,
     LayerOp, TensorQuant, CRC_LEN, ECA_TABLE_LEN, FORMAT_VERSION, HEADER_LEN, MAGIC, MAX_SCALARS,
     MAX_SECTIONS, NO_INPUT, RECORD_LEN, SECTION_ALIGN, TENSOR_QUANT_LEN,
 };
 use crate::graph::{Arch, ConvSpec, Graph, NetSpec, Node, Op, TensorId};
-use crate::quant::{I32s, U16s};
+use crate::quant::{scale_is_valid, zero_point_is_valid, I32s, U16s};
 use core::fmt;
 
 // Panic-free little-endian reads: a range outside `b` reads as 0. Every read the validated
@@ -388,13 +389,13 @@ impl<'a> Model<'a> {
         // Tensor quantization.
         for t in 0..graph.tensor_count() {
             let q = read_quant(bytes, t);
-            if !(q.scale.is_finite() && q.scale > 0.0) {
+            if !scale_is_valid(q.scale) {
                 return Err(BlobError::BadScale {
                     tensor: t,
                     scale: q.scale,
                 });
             }
-            if !(-128..=127).contains(&q.zero_point) {
+            if !zero_point_is_valid(q.zero_point) {
                 return Err(BlobError::BadZeroPoint {
                     tensor: t,
                     found: q.zero_point,
@@ -408,11 +409,14 @@ impl<'a> Model<'a> {
             validate_record(bytes, &graph, i, node, rec, data_start, end, layer_off)?;
         }
 
-        Ok(Model {
+        // Every record's kernel parameters, through the kernels' own validation.
+        let model = Model {
             bytes,
             graph,
             metadata,
-        })
+        };
+        validate_params(&model)?;
+        Ok(model)
     }
 
     /// The graph the blob describes.
@@ -568,44 +572,8 @@ fn validate_record(
             });
         }
     }
-    match expected {
-        LayerOp::Conv2d | LayerOp::ConvTranspose2d => {
-            let (lo, hi) = (scalar(0), scalar(1));
-            if !(-128..=127).contains(&lo) || !(-128..=127).contains(&hi) || lo > hi {
-                return Err(BlobError::ActivationRange {
-                    node: i,
-                    min: lo,
-                    max: hi,
-                });
-            }
-            let zp = read_quant(bytes, i + 1).zero_point;
-            if relu && lo < zp {
-                return Err(BlobError::ReluFloor {
-                    node: i,
-                    act_min: lo,
-                    zero_point: zp,
-                });
-            }
-        }
-        LayerOp::Add => {
-            for j in 0..n_scalars.min(7) {
-                let v = scalar(j);
-                let ok = if j % 2 == 1 {
-                    v >= 0
-                } else {
-                    (-31..=31).contains(&v)
-                };
-                if !ok {
-                    return Err(BlobError::BadScalar {
-                        node: i,
-                        index: j,
-                        found: v,
-                    });
-                }
-            }
-        }
-        LayerOp::Eca => {}
-    }
+    // Scalar values: checked with the kernels' validation once every record is known
+    // (`validate_params`).
 
     // Sections.
     let n_sections = bytes[rec + r::N_SECTIONS] as usize;
@@ -685,32 +653,7 @@ fn validate_record(
         if let Some(index) = w.iter().position(|&b| b as i8 == -128) {
             return Err(BlobError::BadWeight { node: i, index });
         }
-        let (mo, ml) = section_entry(bytes, rec, 2);
-        for (channel, found) in I32s::truncating(sub(bytes, mo as usize, ml as usize))
-            .iter()
-            .enumerate()
-        {
-            if found != 0 && found < (1 << 30) {
-                return Err(BlobError::BadMultiplier {
-                    node: i,
-                    channel,
-                    found,
-                });
-            }
-        }
-        let (so, sl) = section_entry(bytes, rec, 3);
-        for (channel, found) in I32s::truncating(sub(bytes, so as usize, sl as usize))
-            .iter()
-            .enumerate()
-        {
-            if !(-31..=30).contains(&found) {
-                return Err(BlobError::BadShift {
-                    node: i,
-                    channel,
-                    found,
-                });
-            }
-        }
+        // Multipliers and shifts: `validate_params`.
     }
     Ok(())
 }

@@ -71,7 +71,7 @@ use core::fmt;
 
 use crate::graph::{ConvSpec, Graph, Op, Shape};
 pub use crate::quant::I32s;
-use crate::quant::{QuantParams, Rescale, U16s};
+use crate::quant::{zero_point_is_valid, QuantParams, Rescale, U16s};
 
 pub mod optimized;
 pub mod reference;
@@ -123,6 +123,38 @@ impl fmt::Display for Buffer {
     }
 }
 
+/// Which requantization step a [`KernelError::Shift`] or [`KernelError::Multiplier`] is about.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+#[non_exhaustive]
+pub enum RescaleOf {
+    /// Output channel `c` of a (transposed) convolution.
+    Channel(usize),
+    /// The addition's rescale of its first input ([`AddParams::a`]).
+    AddInputA,
+    /// The addition's rescale of its second input ([`AddParams::b`]).
+    AddInputB,
+    /// The addition's output rescale ([`AddParams::rescale`]).
+    AddOutput,
+    /// ECA's Conv1d-to-table-index rescale ([`EcaScalars::index`]).
+    EcaIndex,
+    /// ECA's output rescale ([`EcaScalars::output`]).
+    EcaOutput,
+}
+
+impl fmt::Display for RescaleOf {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RescaleOf::Channel(c) => write!(f, "output channel {c} rescale"),
+            RescaleOf::AddInputA => f.write_str("addition's first-input rescale"),
+            RescaleOf::AddInputB => f.write_str("addition's second-input rescale"),
+            RescaleOf::AddOutput => f.write_str("addition's output rescale"),
+            RescaleOf::EcaIndex => f.write_str("ECA table-index rescale"),
+            RescaleOf::EcaOutput => f.write_str("ECA output rescale"),
+        }
+    }
+}
+
 /// Why a kernel refused its arguments (nothing was written).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -152,15 +184,25 @@ pub enum KernelError {
         /// What the kernel computes.
         expected: bool,
     },
-    /// A per-channel shift outside [`SHIFT_MIN`](crate::quant::SHIFT_MIN)`..=`[`SHIFT_MAX`](crate::quant::SHIFT_MAX).
+    /// A rescale's shift outside [`SHIFT_MIN`](crate::quant::SHIFT_MIN)`..=`[`SHIFT_MAX`](crate::quant::SHIFT_MAX).
     Shift {
-        /// Output channel (0 for per-tensor rescales).
-        channel: usize,
+        /// Which rescale.
+        of: RescaleOf,
         /// The shift.
+        found: i32,
+    },
+    /// A rescale's Q31 multiplier that is neither 0 nor in `[2^30, 2^31)`
+    /// ([`MULTIPLIER_MIN`](crate::quant::MULTIPLIER_MIN)).
+    Multiplier {
+        /// Which rescale.
+        of: RescaleOf,
+        /// The multiplier.
         found: i32,
     },
     /// A zero point outside `-128..=127`.
     ZeroPoint {
+        /// Whose zero point: [`Buffer::Input`], [`Buffer::InputB`] or [`Buffer::Output`].
+        of: Buffer,
         /// The zero point.
         found: i32,
     },
@@ -234,14 +276,18 @@ impl fmt::Display for KernelError {
                 f,
                 "spec says transposed = {found}, kernel computes transposed = {expected}"
             ),
-            KernelError::Shift { channel, found } => write!(
+            KernelError::Shift { of, found } => write!(
                 f,
-                "shift {found} of channel {channel} is outside {}..={}",
+                "shift {found} of the {of} is outside {}..={}",
                 crate::quant::SHIFT_MIN,
                 crate::quant::SHIFT_MAX
             ),
-            KernelError::ZeroPoint { found } => {
-                write!(f, "zero point {found} is outside -128..=127")
+            KernelError::Multiplier { of, found } => write!(
+                f,
+                "multiplier {found} of the {of} is neither 0 nor in [2^30, 2^31)"
+            ),
+            KernelError::ZeroPoint { of, found } => {
+                write!(f, "{of} zero point {found} is outside -128..=127")
             }
             KernelError::Clamp { min, max } => {
                 write!(f, "clamp {min}..={max} is not a sub-range of -128..=127")
@@ -314,10 +360,8 @@ impl OutputStage {
 
     /// Checks the zero point and the clamp range.
     pub const fn validate(&self) -> Result<(), KernelError> {
-        if self.zero_point < -128 || self.zero_point > 127 {
-            return Err(KernelError::ZeroPoint {
-                found: self.zero_point,
-            });
+        if let Err(e) = check_zero_point(Buffer::Output, self.zero_point) {
+            return Err(e);
         }
         if self.min < -128 || self.max > 127 || self.min > self.max {
             return Err(KernelError::Clamp {
@@ -343,22 +387,26 @@ impl OutputStage {
     }
 }
 
-const fn check_zero_point(zp: i32) -> Result<(), KernelError> {
-    if zp < -128 || zp > 127 {
-        Err(KernelError::ZeroPoint { found: zp })
-    } else {
+/// The zero-point rule ([`zero_point_is_valid`]) as a kernel error about buffer `of`.
+const fn check_zero_point(of: Buffer, zp: i32) -> Result<(), KernelError> {
+    if zero_point_is_valid(zp) {
         Ok(())
+    } else {
+        Err(KernelError::ZeroPoint { of, found: zp })
     }
 }
 
-const fn check_rescale(channel: usize, r: Rescale) -> Result<(), KernelError> {
-    if r.is_valid() {
-        Ok(())
-    } else {
-        Err(KernelError::Shift {
-            channel,
-            found: r.shift,
+/// The rescale rule ([`Rescale::is_valid`]) as a kernel error about rescale `of`.
+const fn check_rescale(of: RescaleOf, r: Rescale) -> Result<(), KernelError> {
+    if !r.shift_is_valid() {
+        Err(KernelError::Shift { of, found: r.shift })
+    } else if !r.multiplier_is_valid() {
+        Err(KernelError::Multiplier {
+            of,
+            found: r.multiplier,
         })
+    } else {
+        Ok(())
     }
 }
 
@@ -521,10 +569,10 @@ impl ConvParams<'_> {
         check_len(Buffer::Bias, self.bias.len(), oc)?;
         check_len(Buffer::Multiplier, self.multiplier.len(), oc)?;
         check_len(Buffer::Shift, self.shift.len(), oc)?;
-        check_zero_point(self.input_zero_point)?;
+        check_zero_point(Buffer::Input, self.input_zero_point)?;
         self.output.validate()?;
         for c in 0..oc {
-            check_rescale(c, self.rescale(c))?;
+            check_rescale(RescaleOf::Channel(c), self.rescale(c))?;
         }
         Ok(())
     }
@@ -625,12 +673,15 @@ impl AddParams {
         }
     }
 
-    /// Checks the parameters.
+    /// Checks the parameters: the zero points are int8, `left_shift` is in
+    /// `0..=`[`ADD_LEFT_SHIFT`] (so `(q - zp) << left_shift` fits an int32) and every rescale
+    /// is valid ([`Rescale::is_valid`]). The blob reader runs this same check on every Add
+    /// record, and every backend before computing.
     pub const fn validate(&self) -> Result<(), KernelError> {
-        if let Err(e) = check_zero_point(self.a_zero_point) {
+        if let Err(e) = check_zero_point(Buffer::Input, self.a_zero_point) {
             return Err(e);
         }
-        if let Err(e) = check_zero_point(self.b_zero_point) {
+        if let Err(e) = check_zero_point(Buffer::InputB, self.b_zero_point) {
             return Err(e);
         }
         if self.left_shift < 0 || self.left_shift > ADD_LEFT_SHIFT {
@@ -638,16 +689,47 @@ impl AddParams {
                 found: self.left_shift,
             });
         }
-        if let Err(e) = check_rescale(0, self.a) {
+        if let Err(e) = check_rescale(RescaleOf::AddInputA, self.a) {
             return Err(e);
         }
-        if let Err(e) = check_rescale(0, self.b) {
+        if let Err(e) = check_rescale(RescaleOf::AddInputB, self.b) {
             return Err(e);
         }
-        if let Err(e) = check_rescale(0, self.rescale) {
+        if let Err(e) = check_rescale(RescaleOf::AddOutput, self.rescale) {
             return Err(e);
         }
         self.output.validate()
+    }
+
+    /// Number of int32 words in [`AddParams::to_words`] (the scalars of a blob's Add record).
+    pub const WORDS: usize = 7;
+
+    /// `[left_shift, a.multiplier, a.shift, b.multiplier, b.shift, rescale.multiplier,
+    /// rescale.shift]`: the scalars an Add record stores (its zero points are the tensors').
+    pub const fn to_words(&self) -> [i32; Self::WORDS] {
+        [
+            self.left_shift,
+            self.a.multiplier,
+            self.a.shift,
+            self.b.multiplier,
+            self.b.shift,
+            self.rescale.multiplier,
+            self.rescale.shift,
+        ]
+    }
+
+    /// Inverse of [`AddParams::to_words`], with the zero points of `a`, `b` and the output
+    /// (no activation).
+    pub const fn from_words(w: [i32; Self::WORDS], zero_points: [i32; 3]) -> Self {
+        AddParams {
+            a_zero_point: zero_points[0],
+            a: Rescale::new(w[1], w[2]),
+            b_zero_point: zero_points[1],
+            b: Rescale::new(w[3], w[4]),
+            left_shift: w[0],
+            rescale: Rescale::new(w[5], w[6]),
+            output: OutputStage::none(zero_points[2]),
+        }
     }
 
     /// `a` input term: `rescale_a((q - a_zp) << left_shift)`.
@@ -738,6 +820,22 @@ impl EcaScalars {
             output: Rescale::new(w[4], w[5]),
         }
     }
+
+    /// Checks the scalars: both zero points int8, both rescales valid
+    /// ([`Rescale::is_valid`]). Part of [`EcaParams::validate`] and
+    /// [`EcaParams::sums_to_gates`], and so of the blob reader's check of every ECA record.
+    pub const fn validate(&self) -> Result<(), KernelError> {
+        if let Err(e) = check_zero_point(Buffer::Input, self.input_zero_point) {
+            return Err(e);
+        }
+        if let Err(e) = check_zero_point(Buffer::Output, self.output_zero_point) {
+            return Err(e);
+        }
+        if let Err(e) = check_rescale(RescaleOf::EcaIndex, self.index) {
+            return Err(e);
+        }
+        check_rescale(RescaleOf::EcaOutput, self.output)
+    }
 }
 
 /// An int8 ECA node: scalars, Conv1d weights and gate table.
@@ -780,11 +878,7 @@ impl EcaParams<'_> {
         let len = pixels * shape.c;
         check_len(Buffer::Input, input_len, len)?;
         check_len(Buffer::Output, output_len, len)?;
-        check_zero_point(self.scalars.input_zero_point)?;
-        check_zero_point(self.scalars.output_zero_point)?;
-        check_rescale(0, self.scalars.index)?;
-        check_rescale(0, self.scalars.output)?;
-        Ok(())
+        self.scalars.validate()
     }
 
     /// Step 1: the fixed-point mean of a channel from its int32 sum over `pixels` pixels.
@@ -837,6 +931,14 @@ impl EcaParams<'_> {
         if k.is_multiple_of(2) || k > ECA_MAX_K {
             return Err(KernelError::EcaKernel { found: k });
         }
+        if pixels > ECA_MAX_PIXELS {
+            return Err(KernelError::TooManyPixels {
+                found: pixels,
+                max: ECA_MAX_PIXELS,
+            });
+        }
+        check_len(Buffer::Table, self.table.len(), ECA_TABLE_LEN)?;
+        self.scalars.validate()?;
         // |mean| <= 255 * 2^ECA_MEAN_FRAC_BITS fits an i16.
         let mut means = [0i16; ECA_MAX_CHANNELS];
         for (m, &s) in means.iter_mut().zip(buf.iter()) {
@@ -926,8 +1028,8 @@ impl EcaQuant {
         if k.is_multiple_of(2) || k > ECA_MAX_K {
             return Err(KernelError::EcaKernel { found: k });
         }
-        check_zero_point(input.zero_point)?;
-        check_zero_point(output.zero_point)?;
+        check_zero_point(Buffer::Input, input.zero_point)?;
+        check_zero_point(Buffer::Output, output.zero_point)?;
         let max_abs = weights.iter().fold(0f32, |m, w| m.max(w.abs()));
         let weight_scale = if max_abs > 0.0 { max_abs / 127.0 } else { 1.0 };
         let mut wq = heapless::Vec::new();
@@ -1166,6 +1268,109 @@ mod tests {
                     "{qa} {qb}: {got} vs {want}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn validators_name_the_parameter() {
+        let ok = EcaScalars {
+            input_zero_point: -3,
+            output_zero_point: 4,
+            index: Rescale::new(1 << 30, -5),
+            output: Rescale::new(i32::MAX, 30),
+        };
+        assert_eq!(ok.validate(), Ok(()));
+        let bad = [
+            (
+                EcaScalars {
+                    input_zero_point: 200,
+                    ..ok
+                },
+                KernelError::ZeroPoint {
+                    of: Buffer::Input,
+                    found: 200,
+                },
+            ),
+            (
+                EcaScalars {
+                    output_zero_point: -129,
+                    ..ok
+                },
+                KernelError::ZeroPoint {
+                    of: Buffer::Output,
+                    found: -129,
+                },
+            ),
+            (
+                EcaScalars {
+                    index: Rescale::new(1 << 30, 31),
+                    ..ok
+                },
+                KernelError::Shift {
+                    of: RescaleOf::EcaIndex,
+                    found: 31,
+                },
+            ),
+            (
+                EcaScalars {
+                    output: Rescale::new(-1_042_808_844, 0),
+                    ..ok
+                },
+                KernelError::Multiplier {
+                    of: RescaleOf::EcaOutput,
+                    found: -1_042_808_844,
+                },
+            ),
+        ];
+        let table = [0u8; 2 * ECA_TABLE_LEN];
+        for (scalars, want) in bad {
+            assert_eq!(scalars.validate(), Err(want));
+            let p = EcaParams {
+                scalars,
+                weights: &[1, 2, 3],
+                table: U16s::new(&table).unwrap(),
+            };
+            // both the whole-tensor and the streamed entry points refuse it
+            assert_eq!(p.validate(Shape::new(2, 1, 1), 2, 2), Err(want));
+            assert_eq!(p.sums_to_gates(&mut [0, 0], 1), Err(want));
+        }
+        let a = AddParams::from_quant(
+            QuantParams::new(0.02, -3),
+            QuantParams::new(0.05, 10),
+            QuantParams::new(0.06, 1),
+        );
+        assert_eq!(AddParams::from_words(a.to_words(), [-3, 10, 1]), a);
+        for (words, want) in [
+            (
+                [21, 1 << 30, 0, 1 << 30, 0, 1 << 30, 0],
+                KernelError::LeftShift { found: 21 },
+            ),
+            (
+                [20, 1 << 30, 31, 1 << 30, 0, 1 << 30, 0],
+                KernelError::Shift {
+                    of: RescaleOf::AddInputA,
+                    found: 31,
+                },
+            ),
+            (
+                [20, 1 << 30, 0, 5, 0, 1 << 30, 0],
+                KernelError::Multiplier {
+                    of: RescaleOf::AddInputB,
+                    found: 5,
+                },
+            ),
+            (
+                [20, 1 << 30, 0, 1 << 30, 0, 1 << 30, -32],
+                KernelError::Shift {
+                    of: RescaleOf::AddOutput,
+                    found: -32,
+                },
+            ),
+        ] {
+            assert_eq!(
+                AddParams::from_words(words, [0, 0, 0]).validate(),
+                Err(want)
+            );
         }
     }
 

@@ -7,12 +7,12 @@ use core::ops::Range;
 use super::cursor::Cursor;
 use super::plan::{Step, StepKind, StreamPlan};
 use crate::arena::{carve, ArenaError};
-use crate::blob::{LayerParams, Model, TensorQuant};
+use crate::blob::{add_params, conv_params, eca_params, LayerParams, Model, TensorQuant};
 use crate::graph::{Graph, Head, Op, TensorId};
 use crate::grasp::{decode_int8_rows, DecodeConfig, Grasp, QuantRows};
 use crate::kernels::{Active, Backend, Rows};
 use crate::plan::ALIGN;
-use crate::runner::{add_params, add_ranges, conv_params, eca_params, RunError};
+use crate::runner::{add_ranges, RunError};
 
 /// A model bound to a streamed plan and an arena of at least [`StreamPlan::bytes`] bytes.
 /// The input frame is not in the arena: [`StreamRunner::run`] reads it from the caller.

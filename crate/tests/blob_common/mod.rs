@@ -6,6 +6,8 @@ use eca_grasp::blob::{
     Model, TensorQuant, RECORD_LEN,
 };
 use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+use eca_grasp::kernels::{EcaScalars, ADD_LEFT_SHIFT};
+use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
 
 /// SplitMix64: a tiny deterministic generator (no dependency, reproducible blobs).
 pub struct Rng(pub u64);
@@ -30,6 +32,19 @@ pub fn small_specs() -> [NetSpec; 2] {
         NetSpec::new(Arch::EcaGraspNet, 4, 4, 16, 16),
         NetSpec::new(Arch::GrConvNet3, 4, 4, 16, 16),
     ]
+}
+
+/// A random valid rescale: a normalized multiplier (0 one time in 16) and any valid shift.
+pub fn rescale(rng: &mut Rng) -> Rescale {
+    let multiplier = if rng.range(0, 15) == 0 {
+        0
+    } else {
+        rng.range(i64::from(MULTIPLIER_MIN), i64::from(i32::MAX)) as i32
+    };
+    Rescale::new(
+        multiplier,
+        rng.range(i64::from(SHIFT_MIN), i64::from(SHIFT_MAX)) as i32,
+    )
 }
 
 /// A random model that satisfies every reader rule: what the writer is given.
@@ -83,21 +98,27 @@ pub fn random_model(spec: NetSpec, seed: u64) -> RandomModel {
             Op::Eca { k, .. } => {
                 let w: Vec<i8> = (0..k).map(|_| rng.range(-128, 127) as i8).collect();
                 let table: Vec<u16> = (0..256).map(|_| rng.next_u64() as u16).collect();
-                let scalars: Vec<i32> = (0..rng.range(0, 8))
-                    .map(|_| rng.next_u64() as i32)
-                    .collect();
+                // The six words the kernel reads (zero points as the tensor table has them),
+                // then up to two kernel-defined ones.
+                let mut scalars = EcaScalars {
+                    input_zero_point: quants[n.inputs[0]].zero_point,
+                    output_zero_point: quants[i + 1].zero_point,
+                    index: rescale(&mut rng),
+                    output: rescale(&mut rng),
+                }
+                .to_words()
+                .to_vec();
+                for _ in 0..rng.range(0, 2) {
+                    scalars.push(rng.next_u64() as i32);
+                }
                 LayerRecord::eca(&w, &table, &scalars)
             }
             Op::Add => {
-                let mut s = vec![
-                    rng.range(0, 31) as i32,
-                    rng.range(0, i32::MAX as i64) as i32,
-                    rng.range(-31, 31) as i32,
-                    rng.range(0, i32::MAX as i64) as i32,
-                    rng.range(-31, 31) as i32,
-                    rng.range(0, i32::MAX as i64) as i32,
-                    rng.range(-31, 31) as i32,
-                ];
+                let mut s = vec![rng.range(0, i64::from(ADD_LEFT_SHIFT)) as i32];
+                for _ in 0..3 {
+                    let r = rescale(&mut rng);
+                    s.extend([r.multiplier, r.shift]);
+                }
                 if rng.range(0, 1) == 1 {
                     s.push(rng.next_u64() as i32);
                 }

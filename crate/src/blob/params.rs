@@ -1,0 +1,148 @@
+//! The kernel parameters of a model's records, built in one place: the runners
+//! ([`crate::runner`], [`crate::stream`]) hand these to the kernels, and
+//! [`Model::from_bytes`] runs each kernel's own validation on exactly these values
+//! ([`validate_params`]). So "the blob parses" implies "no kernel refuses a parameter": the
+//! parse-time check and the run-time check are the same function on the same values.
+
+use super::{BlobError, ConvLayer, EcaLayer, LayerParams, Model, TensorQuant};
+use crate::graph::Op;
+use crate::kernels::{
+    AddParams, ConvGeometry, ConvParams, EcaParams, EcaScalars, KernelError, OutputStage,
+};
+
+/// Tensor `t`'s quantization (every tensor has one in a validated model).
+fn quant(model: &Model<'_>, t: usize) -> TensorQuant {
+    model.tensor_quant(t).unwrap_or(TensorQuant {
+        scale: 1.0,
+        zero_point: 0,
+    })
+}
+
+/// The kernel parameters of convolution node `i` (record `c`): geometry from the graph,
+/// zero points from the tensor table, everything else from the record.
+pub(crate) fn conv_params<'m>(
+    model: &Model<'m>,
+    i: usize,
+    c: &ConvLayer<'m>,
+) -> Result<ConvParams<'m>, KernelError> {
+    let graph = model.graph();
+    let node = graph.node(i);
+    let spec = match node.op {
+        Op::Conv { spec, .. } => spec,
+        _ => c.spec,
+    };
+    Ok(ConvParams {
+        geometry: ConvGeometry::new(spec, graph.shape(node.inputs[0]))?,
+        weights: c.weights,
+        bias: c.bias,
+        multiplier: c.multiplier,
+        shift: c.shift,
+        input_zero_point: quant(model, node.inputs[0]).zero_point,
+        output: OutputStage {
+            zero_point: quant(model, i + 1).zero_point,
+            min: c.act_min as i32,
+            max: c.act_max as i32,
+        },
+    })
+}
+
+/// The kernel parameters of an ECA record (its scalars are [`EcaScalars::to_words`]).
+pub(crate) fn eca_params<'m>(e: &EcaLayer<'m>) -> EcaParams<'m> {
+    let mut words = [0i32; EcaScalars::WORDS];
+    for (w, s) in words.iter_mut().zip(e.scalars.as_slice()) {
+        *w = *s;
+    }
+    EcaParams {
+        scalars: EcaScalars::from_words(words),
+        weights: e.weights,
+        table: e.table,
+    }
+}
+
+/// The kernel parameters of addition node `i` (record `a`): rescales and left shift from the
+/// record, zero points from the tensor table.
+pub(crate) fn add_params(model: &Model<'_>, i: usize, a: &super::AddLayer) -> AddParams {
+    let node = model.graph().node(i);
+    let zp = |t| quant(model, t).zero_point;
+    let mut words = [0i32; AddParams::WORDS];
+    for (w, s) in words.iter_mut().zip(a.scalars.as_slice()) {
+        *w = *s;
+    }
+    AddParams::from_words(words, [zp(node.inputs[0]), zp(node.inputs[1]), zp(i + 1)])
+}
+
+/// The parse-time half of the invariant: every record's kernel parameters, built as the
+/// runners build them, pass the kernel's own validation for the node's graph shapes; ECA
+/// zero points (stored in the record and in the tensor table) agree; a ReLU conv does not
+/// clamp below its output zero point. Runs after the structural checks (op, counts, section
+/// lengths), so every view it reads is complete.
+pub(super) fn validate_params(model: &Model<'_>) -> Result<(), BlobError> {
+    let graph = model.graph();
+    for (i, node) in graph.nodes().iter().enumerate() {
+        let err = |error| BlobError::Parameter { node: i, error };
+        let layer = model.layer(i).ok_or(BlobError::NodeCount {
+            found: i,
+            expected: graph.len(),
+        })?;
+        match (node.op, layer.params()) {
+            (Op::Conv { spec, relu, .. }, LayerParams::Conv(c)) => {
+                // The raw clamp scalars (the view saturates them to i8).
+                let (min, max) = (c.scalars.get_or_zero(0), c.scalars.get_or_zero(1));
+                let zero_point = quant(model, i + 1).zero_point;
+                OutputStage {
+                    zero_point,
+                    min,
+                    max,
+                }
+                .validate()
+                .map_err(err)?;
+                if relu && min < zero_point {
+                    return Err(BlobError::ReluFloor {
+                        node: i,
+                        act_min: min,
+                        zero_point,
+                    });
+                }
+                let p = conv_params(model, i, &c).map_err(err)?;
+                let g = p.geometry;
+                p.validate(spec.transposed, g.input_len(), g.output_len())
+                    .map_err(err)?;
+            }
+            (Op::Eca { .. }, LayerParams::Eca(e)) => {
+                let p = eca_params(&e);
+                let shape = node.out_shape;
+                let len = shape.c.saturating_mul(shape.h).saturating_mul(shape.w);
+                p.validate(shape, len, len).map_err(err)?;
+                let s = p.scalars;
+                for (scalar, found, tensor) in [
+                    (0, s.input_zero_point, node.inputs[0]),
+                    (1, s.output_zero_point, i + 1),
+                ] {
+                    let expected = quant(model, tensor).zero_point;
+                    if found != expected {
+                        return Err(BlobError::ZeroPointMismatch {
+                            node: i,
+                            scalar,
+                            tensor,
+                            found,
+                            expected,
+                        });
+                    }
+                }
+            }
+            (Op::Add, LayerParams::Add(a)) => {
+                add_params(model, i, &a).validate().map_err(err)?;
+            }
+            // The structural checks made every record's op its node's.
+            (op, _) => {
+                let expected = super::LayerOp::of(&op);
+                return Err(BlobError::OpMismatch {
+                    node: i,
+                    found: layer.op(),
+                    expected,
+                });
+            }
+        }
+    }
+    Ok(())
+}
