@@ -1,5 +1,8 @@
-//! Mutated blobs never make the reader panic: it either errors or yields a model whose
-//! accessors all work and keep the reader's promises.
+//! Mutated blobs (header, tables, records and sections; the CRC recomputed for most) never
+//! make the reader panic: it either returns a typed error or yields a model whose accessors
+//! all work and keep the reader's promises, and which both runners (tensor and streamed
+//! schedule) run on random and extreme frames without any error, with equal output maps and
+//! finite grasps ([`run_both`]): a blob that parses never fails on a parameter.
 //!
 //! `BLOB_MUTATION_CASES` sets the proptest case count (default [`DEFAULT_CASES`]).
 #![cfg(feature = "std")] // the writer builds the test blobs
@@ -7,8 +10,8 @@
 mod blob_common;
 
 use blob_common::*;
-use eca_grasp::blob::{reseal, Model, HEADER_LEN};
-use eca_grasp::graph::Graph;
+use eca_grasp::blob::{record, reseal, Model, HEADER_LEN, TENSOR_QUANT_LEN};
+use eca_grasp::graph::{Graph, Op};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
 use std::collections::BTreeMap;
@@ -22,7 +25,7 @@ fn bases() -> &'static [(Vec<u8>, Graph)] {
     static B: OnceLock<Vec<(Vec<u8>, Graph)>> = OnceLock::new();
     B.get_or_init(|| {
         let mut v = Vec::new();
-        for spec in small_specs() {
+        for spec in small_specs().into_iter().chain(tiny_specs()) {
             for seed in [1u64, 2] {
                 let g = Graph::new(spec).unwrap();
                 v.push((random_blob(spec, seed), g));
@@ -34,6 +37,34 @@ fn bases() -> &'static [(Vec<u8>, Graph)] {
         v
     })
 }
+
+/// Values next to every parameter rule's boundary (as little-endian words).
+const BOUNDARY_WORDS: [u32; 24] = [
+    20,
+    21,
+    30,
+    31,
+    32,
+    (-31i32) as u32,
+    (-32i32) as u32,
+    127,
+    128,
+    (-128i32) as u32,
+    (-129i32) as u32,
+    200,
+    65408,
+    (1 << 30) - 1,
+    (1 << 30) + 1,
+    i32::MAX as u32,
+    (-1_042_808_844i32) as u32,
+    0x7F7F_FFFF, // f32::MAX (3.4e38)
+    0x7F80_0000, // +inf
+    0x7FC0_0000, // NaN
+    0x4974_2400, // 1e6, the largest scale
+    0x4974_2410, // just above it
+    0x2B8C_BCCC, // 1e-12, the smallest scale
+    0x0000_0001, // the smallest subnormal
+];
 
 #[derive(Clone, Debug)]
 enum Mutation {
@@ -51,10 +82,14 @@ enum Mutation {
     Extend { bytes: Vec<u8> },
 }
 
+/// Words that sit on or next to a validation boundary (shifts, left shifts, zero points,
+/// multipliers, scales as f32 bits, lengths and offsets).
 fn word() -> impl Strategy<Value = u32> {
     prop_oneof![
         any::<u32>(),
         (0u32..64),
+        (-64i32..0).prop_map(|x| x as u32),
+        prop::sample::select(BOUNDARY_WORDS.to_vec()),
         Just(u32::MAX),
         Just(0x8000_0000),
         Just(1 << 30),
@@ -122,9 +157,10 @@ fn mutated_blobs_never_panic() {
         0..bases().len(),
         proptest::collection::vec(mutation(), 1..4),
         prop_oneof![1 => Just(false), 3 => Just(true)],
+        (0u8..4, any::<u64>()),
     );
     runner
-        .run(&strategy, |(base, muts, seal)| {
+        .run(&strategy, |(base, muts, seal, (kind, seed))| {
             let (orig, g) = &bases()[base];
             let mut b = orig.clone();
             for m in &muts {
@@ -136,10 +172,12 @@ fn mutated_blobs_never_panic() {
             let key = match Model::from_bytes(&b) {
                 Ok(model) => {
                     exercise(&model);
+                    // Parsed, so it must run: any runner error panics inside.
+                    run_both(&model, &frame(&model, kind, seed));
                     if b == *orig {
-                        "Ok (unchanged)"
+                        "Ok (unchanged), ran"
                     } else {
-                        "Ok (changed)"
+                        "Ok (changed), ran"
                     }
                     .to_string()
                 }
@@ -179,6 +217,64 @@ fn mutated_blobs_never_panic() {
         deep * 4 >= total,
         "only {deep} of {total} reached the content checks"
     );
+    // And enough changed blobs were accepted, so that the runners ran on forged parameters.
+    let ran = outcomes.get("Ok (changed), ran").copied().unwrap_or(0);
+    assert!(
+        ran * 50 >= total,
+        "only {ran} of {total} changed blobs parsed and ran"
+    );
+}
+
+/// Every scalar of every record, every tensor-table word and every per-channel multiplier and
+/// shift of every conv, set to each boundary value and resealed (the tiny graphs): each blob
+/// is refused with a typed error or runs on a random frame.
+#[test]
+fn every_parameter_word_every_boundary_value() {
+    let (mut tried, mut accepted) = (0u64, 0u64);
+    let mut refused = BTreeMap::<String, u64>::new();
+    for spec in tiny_specs() {
+        let g = Graph::new(spec).unwrap();
+        let orig = random_blob(spec, 7);
+        let mut words = Vec::new();
+        for t in 0..g.tensor_count() {
+            words.push(HEADER_LEN + TENSOR_QUANT_LEN * t); // scale
+            words.push(HEADER_LEN + TENSOR_QUANT_LEN * t + 4); // zero point
+        }
+        for (i, n) in g.nodes().iter().enumerate() {
+            words.extend((0..8).map(|j| rec(&g, i) + record::SCALARS + 4 * j));
+            if let Op::Conv { spec: cs, .. } = n.op {
+                for sec in [2, 3] {
+                    let (off, _) = section(&orig, &g, i, sec);
+                    words.extend((0..cs.out_c).map(|c| off + 4 * c));
+                }
+            }
+        }
+        for &at in &words {
+            for v in BOUNDARY_WORDS.iter().copied().chain([0, 1, u32::MAX]) {
+                let mut b = orig.clone();
+                b[at..at + 4].copy_from_slice(&v.to_le_bytes());
+                reseal(&mut b);
+                tried += 1;
+                match Model::from_bytes(&b) {
+                    Ok(m) => {
+                        exercise(&m);
+                        run_both(&m, &frame(&m, (at / 4 % 4) as u8, at as u64 ^ u64::from(v)));
+                        accepted += 1;
+                    }
+                    Err(e) => {
+                        let d = format!("{e:?}");
+                        let k = d.split(['(', ' ', '{']).next().unwrap().to_string();
+                        *refused.entry(k).or_default() += 1;
+                    }
+                }
+            }
+        }
+    }
+    eprintln!("{tried} parameter words set to boundary values: {accepted} parsed and ran, refused: {refused:?}");
+    assert!(accepted * 10 >= tried && refused.values().sum::<u64>() * 10 >= tried);
+    for k in ["Parameter", "BadScale", "BadZeroPoint", "ZeroPointMismatch"] {
+        assert!(refused.contains_key(k), "no {k} among {refused:?}");
+    }
 }
 
 /// Exhaustive: every byte of the header, tables and metadata set to a few values, resealed
@@ -197,6 +293,7 @@ fn every_structural_byte_every_value_class() {
                 parsed += 1;
                 if let Ok(m) = Model::from_bytes(&b) {
                     exercise(&m);
+                    run_both(&m, &frame(&m, v, i as u64));
                     accepted += 1;
                 }
             }

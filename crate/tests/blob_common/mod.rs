@@ -1,13 +1,18 @@
 //! Shared by the blob tests: random but valid models for a graph, and byte-patching helpers.
 #![allow(dead_code)]
 
+use eca_grasp::arena::align_arena;
 use eca_grasp::blob::{
     layer_table_offset, metadata_offset, record, write_blob, LayerOp, LayerParams, LayerRecord,
     Model, TensorQuant, RECORD_LEN,
 };
-use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+use eca_grasp::graph::{Arch, Graph, Head, NetSpec, Op};
+use eca_grasp::grasp::DecodeConfig;
 use eca_grasp::kernels::{EcaScalars, ADD_LEFT_SHIFT};
+use eca_grasp::plan::plan;
 use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
+use eca_grasp::runner::Runner;
+use eca_grasp::stream::{stream_plan, StreamRunner};
 
 /// SplitMix64: a tiny deterministic generator (no dependency, reproducible blobs).
 pub struct Rng(pub u64);
@@ -45,6 +50,92 @@ pub fn rescale(rng: &mut Rng) -> Rescale {
         multiplier,
         rng.range(i64::from(SHIFT_MIN), i64::from(SHIFT_MAX)) as i32,
     )
+}
+
+/// Tiny graphs, cheap to run (a few tens of thousands of MACs): what the mutation tests run
+/// the runners on.
+pub fn tiny_specs() -> [NetSpec; 2] {
+    [
+        NetSpec::new(Arch::EcaGraspNet, 4, 2, 8, 8),
+        NetSpec::new(Arch::GrConvNet3, 3, 2, 8, 8),
+    ]
+}
+
+/// An input frame for `model`: `kind` 0 is random (from `seed`), 1 all -128, 2 all 127, 3 the
+/// input zero point.
+pub fn frame(model: &Model<'_>, kind: u8, seed: u64) -> Vec<i8> {
+    let n = model.graph().input_shape().len();
+    match kind % 4 {
+        0 => {
+            let mut rng = Rng(seed);
+            (0..n).map(|_| rng.next_u64() as i8).collect()
+        }
+        1 => vec![-128; n],
+        2 => vec![127; n],
+        _ => vec![model.tensor_quant(0).unwrap().zero_point as i8; n],
+    }
+}
+
+/// Decoding for maps of a few pixels: up to four peaks anywhere, any quality (the default's
+/// 20-pixel border would leave no peak in an 8 x 8 map).
+pub const TINY_DECODE: DecodeConfig = DecodeConfig {
+    num_peaks: 4,
+    threshold_abs: f32::MIN,
+    min_distance: 1,
+    exclude_border: 0,
+    ..DecodeConfig::DEFAULT
+};
+
+/// Runs `model` on `frame` with both schedules (the tensor [`Runner`] and the
+/// [`StreamRunner`]) and decodes the grasps of each ([`TINY_DECODE`]): a model
+/// `Model::from_bytes` accepted must run on any frame, so every error here panics (fails the
+/// test) with the model's spec. Both schedules must give the same output maps (CRC) and the
+/// same grasps; every dequantized output value (times the width scale) and every grasp field
+/// must be finite. Returns the maps' CRC.
+pub fn run_both(model: &Model<'_>, frame: &[i8]) -> u32 {
+    let g = model.graph();
+    let spec = model.spec();
+    let fail = |what: &str, e: &dyn std::fmt::Display| -> ! {
+        panic!("{what} failed on a blob that parsed ({spec:?}): {e}")
+    };
+    let mut buf = vec![0u8; plan(g).bytes() + 16];
+    let mut runner =
+        Runner::new(*model, align_arena(&mut buf)).unwrap_or_else(|e| fail("Runner::new", &e));
+    runner.input_mut().copy_from_slice(frame);
+    runner.run().unwrap_or_else(|e| fail("Runner::run", &e));
+    let crc = runner.maps_crc32();
+    for head in Head::ALL {
+        let q = runner.quant(g.outputs()[head as usize]);
+        for &v in runner.output(head) {
+            let real = q.scale * (i32::from(v) - q.zero_point) as f32;
+            assert!(
+                (real * TINY_DECODE.width_scale).is_finite(),
+                "{head:?} value {v} dequantizes to {real} (scale {}, {spec:?})",
+                q.scale
+            );
+        }
+    }
+    let grasps = runner
+        .detect::<4>(&TINY_DECODE)
+        .unwrap_or_else(|e| fail("Runner::detect", &e));
+    let sp = stream_plan(g).unwrap_or_else(|e| fail("stream_plan", &e));
+    let mut sbuf = vec![0u8; sp.bytes() + 16];
+    let mut streamed = StreamRunner::new(*model, &sp, align_arena(&mut sbuf))
+        .unwrap_or_else(|e| fail("StreamRunner::new", &e));
+    streamed
+        .run(frame)
+        .unwrap_or_else(|e| fail("StreamRunner::run", &e));
+    assert_eq!(streamed.maps_crc32(), crc, "schedules differ ({spec:?})");
+    let sgrasps = streamed
+        .detect::<4>(&TINY_DECODE)
+        .unwrap_or_else(|e| fail("StreamRunner::detect", &e));
+    assert_eq!(sgrasps, grasps, "schedules decode differently ({spec:?})");
+    for gr in &grasps {
+        for v in [gr.row, gr.col, gr.angle, gr.length, gr.width, gr.quality] {
+            assert!(v.is_finite(), "non-finite grasp {gr:?} ({spec:?})");
+        }
+    }
+    crc
 }
 
 /// A random model that satisfies every reader rule: what the writer is given.
