@@ -8,8 +8,16 @@ fn main() {
     // FW_MEMORY=h743 limits the QEMU link to an STM32H743's region sizes.
     println!("cargo:rerun-if-env-changed=FW_MEMORY");
     let h743 = env::var("FW_MEMORY").is_ok_and(|m| m == "h743");
+    // A Cortex-M55 build (thumbv8m.main) runs on QEMU's MPS3 AN547, with the Helium kernels.
+    let m55 = env::var("TARGET").is_ok_and(|t| t.starts_with("thumbv8m.main"));
+    println!("cargo::rustc-check-cfg=cfg(fw_m55)");
+    if m55 {
+        println!("cargo::rustc-cfg=fw_m55");
+    }
     let board = if env::var_os("CARGO_FEATURE_STM32H7").is_some() {
         "stm32h743"
+    } else if m55 {
+        "mps3-an547"
     } else if h743 {
         "mps2-an500-h743"
     } else {

@@ -18,6 +18,9 @@
 # No assets and no host tool are needed.
 #
 # Environment (all optional):
+#   CPU                 cortex-m7 (default: mps2-an500, the DSP kernels) | cortex-m55
+#                       (mps3-an547, thumbv8m.main-none-eabihf with -C target-cpu=cortex-m55:
+#                       the Helium kernels); the reference figures are CMSIS-NN's on that core
 #   SHARED_DIR          shared data folder (default: $ECA_GRASP_SHARED, else ../shared)
 #   QEMU_TIMEOUT        seconds per QEMU run (default: 120)
 #   LAYER_BENCH_N       N (default: 1)
@@ -34,9 +37,15 @@ N="${LAYER_BENCH_N:-1}"
 SHAPES="${LAYER_BENCH_SHAPES:-conv3x3 conv4x4s2 conv9x9 convT4x4s2}"
 # Small odd shapes run once each, for correctness only (the micro-kernel's tails).
 CHECK_SHAPES="${LAYER_BENCH_CHECK_SHAPES-tails3x3 tailsT3x3s2}"
+CPU="${CPU:-cortex-m7}"
+case "$CPU" in
+    cortex-m7) TRIPLE=thumbv7em-none-eabihf; MACHINE=mps2-an500 ;;
+    cortex-m55) TRIPLE=thumbv8m.main-none-eabihf; MACHINE=mps3-an547 ;;
+    *) echo "FAIL: CPU=$CPU (cortex-m7 or cortex-m55)" >&2; exit 1 ;;
+esac
 ELF_NAME=eca-grasp-firmware
 FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
-WORK="$FW_TARGET/layer-bench"
+WORK="$FW_TARGET/layer-bench-$CPU"
 
 fail() { echo "FAIL: $*" >&2; exit 1; }
 commas() { sed ':a;s/\B[0-9]\{3\}\>/,&/;ta' <<<"$1"; }
@@ -65,6 +74,11 @@ describe() {
 cmsis_m7() {
     case "$1" in conv3x3) echo 1.76 ;; conv4x4s2) echo 1.78 ;; conv9x9) echo 2.54 ;; convT4x4s2) echo 7.09 ;; esac
 }
+# CMSIS-NN with Helium on the Cortex-M55 (mps3-an547); no figure for the 4x4 stride-2 conv.
+cmsis_m55() {
+    case "$1" in conv3x3) echo 0.21 ;; conv9x9) echo 0.49 ;; convT4x4s2) echo 0.80 ;; *) echo "-" ;; esac
+}
+cmsis() { if [ "$CPU" = cortex-m55 ]; then cmsis_m55 "$1"; else cmsis_m7 "$1"; fi; }
 microflow() {
     case "$1" in conv3x3) echo 9.68 ;; convT4x4s2) echo "(no such op)" ;; *) echo "-" ;; esac
 }
@@ -73,12 +87,12 @@ microflow() {
 bench() {
     local shape="$1" repeat="$2" name="$1-r$2"
     (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" LAYER_BENCH_SHAPE="$shape" LAYER_BENCH_REPEAT="$repeat" \
-        cargo build --release --features layer-bench) >&2
+        cargo build --release --target "$TRIPLE" --features layer-bench) >&2
     local elf="$WORK/$name.elf"
-    cp "$FW_TARGET/thumbv7em-none-eabihf/release/$ELF_NAME" "$elf"
+    cp "$FW_TARGET/$TRIPLE/release/$ELF_NAME" "$elf"
     rm -f "$WORK/$name.insns"
     local status=0
-    timeout -k 10 "$QEMU_TIMEOUT" qemu-system-arm -machine mps2-an500 -cpu cortex-m7 -nographic \
+    timeout -k 10 "$QEMU_TIMEOUT" qemu-system-arm -machine "$MACHINE" -cpu "$CPU" -nographic \
         -semihosting-config enable=on,target=native -kernel "$elf" \
         -plugin "$PLUGIN" -d plugin -D "$WORK/$name.insns" > "$WORK/$name.defmt" || status=$?
     [ "$status" -ne 124 ] && [ "$status" -ne 137 ] || fail "$name: QEMU ran past ${QEMU_TIMEOUT}s"
@@ -132,12 +146,19 @@ for shape in $SHAPES; do
     DIFF=$((I2 - I1))
     [ "$DIFF" -gt 0 ] || fail "$shape: $I2 instructions for 2N calls, not more than $I1 for N"
     OURS="$(awk -v d="$DIFF" -v n="$N" -v m="$MACS" 'BEGIN { printf "%.2f", d / (n * m) }')"
-    RATIO="$(awk -v a="$OURS" -v b="$(cmsis_m7 "$shape")" 'BEGIN { printf "%.2f", a / b }')"
+    REF="$(cmsis "$shape")"
+    if [ "$REF" = "-" ]; then RATIO="-"; else
+        RATIO="$(awk -v a="$OURS" -v b="$REF" 'BEGIN { printf "%.2fx", a / b }')"
+    fi
     echo "   $I1 instructions for $N call(s), $I2 for $((2 * N)): $((DIFF / N)) per call, $OURS per MAC" >&2
-    ROWS+=("| $(describe "$shape") | $(commas "$MACS") | **$OURS** | $(cmsis_m7 "$shape") | ${RATIO}x | $(microflow "$shape") |")
+    ROWS+=("| $(describe "$shape") | $(commas "$MACS") | **$OURS** | $REF | $RATIO | $(microflow "$shape") |")
 done
 
 echo
-echo "| layer | MACs | eca-grasp \`Optimized\`, Cortex-M7 (insn/MAC) | CMSIS-NN, Cortex-M7 DSP | eca-grasp / CMSIS-NN | microflow 0.1.3, Cortex-M7 |"
+if [ "$CPU" = cortex-m55 ]; then
+    echo "| layer | MACs | eca-grasp \`Optimized\` (Helium), Cortex-M55 (insn/MAC) | CMSIS-NN, Cortex-M55 Helium | eca-grasp / CMSIS-NN | microflow 0.1.3, Cortex-M7 |"
+else
+    echo "| layer | MACs | eca-grasp \`Optimized\`, Cortex-M7 (insn/MAC) | CMSIS-NN, Cortex-M7 DSP | eca-grasp / CMSIS-NN | microflow 0.1.3, Cortex-M7 |"
+fi
 echo "|---|---|---|---|---|---|"
 printf '%s\n' "${ROWS[@]}"

@@ -11,6 +11,9 @@
 # .ci/firmware.sh installs what is missing, then runs this.
 #
 # Environment (all optional):
+#   CPU            cortex-m7 | cortex-m55    (default: cortex-m7 on QEMU's mps2-an500;
+#                  cortex-m55: thumbv8m.main-none-eabihf with -C target-cpu=cortex-m55, which
+#                  selects the Helium kernels, on QEMU's mps3-an547, memory/mps3-an547.x)
 #   SCHEDULE       tensors | streamed        (default: tensors; streamed: eca_grasp::stream)
 #   MEMORY         full | h743               (default: full, QEMU's memories; h743: the link is
 #                  limited to an STM32H743's regions: arena in 512 KiB, frame in 288 KiB,
@@ -38,6 +41,13 @@ SCHEDULE="${SCHEDULE:-tensors}"
 MEMORY="${MEMORY:-full}"
 CHANNELS="${CHANNELS:-16}"
 SIZE="${SIZE:-112}"
+CPU="${CPU:-cortex-m7}"
+case "$CPU" in
+    cortex-m7) TRIPLE=thumbv7em-none-eabihf; MACHINE=mps2-an500 ;;
+    cortex-m55) TRIPLE=thumbv8m.main-none-eabihf; MACHINE=mps3-an547 ;;
+    *) echo "FAIL: CPU=$CPU (cortex-m7 or cortex-m55)" >&2; exit 1 ;;
+esac
+[ "$CPU" = cortex-m7 ] || [ "${MEMORY:-full}" = full ] || { echo "FAIL: MEMORY=$MEMORY is a Cortex-M7 (STM32H743) map" >&2; exit 1; }
 case "$SCHEDULE" in tensors | streamed) ;; *) echo "FAIL: SCHEDULE=$SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
 if [ "$MEMORY" = full ]; then FRAME="${FRAME:-camera}"; else FRAME="${FRAME:-quantized}"; fi
@@ -72,7 +82,7 @@ if [ -z "${WEIGHTS:-}" ]; then
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: ECA-GraspNet C=$CHANNELS ${SIZE}x$SIZE, schedule $SCHEDULE, memory map $MEMORY, frame $FRAME"
+echo "configuration: ECA-GraspNet C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -114,8 +124,8 @@ fi
 # fw_build FEATURES...: builds the QEMU firmware with extra features, prints the ELF path.
 fw_build() {
     local features="$1" suffix="${1:-full}"
-    (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" cargo build --release ${features:+--features "$features"}) >&2
-    local elf="$FW_TARGET/thumbv7em-none-eabihf/release/$ELF_NAME"
+    (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" cargo build --release --target "$TRIPLE" ${features:+--features "$features"}) >&2
+    local elf="$FW_TARGET/$TRIPLE/release/$ELF_NAME"
     cp "$elf" "$WORK/$ELF_NAME-$suffix.elf"
     echo "$WORK/$ELF_NAME-$suffix.elf"
 }
@@ -132,7 +142,7 @@ qemu_run() {
     [ -n "$PLUGIN" ] && plugin_args=(-plugin "$PLUGIN" -d plugin -D "$WORK/$name.insns")
     local status=0
     (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" timeout -k 10 "$QEMU_TIMEOUT" \
-        cargo run --release ${features:+--features "$features"} -- "${plugin_args[@]}") \
+        cargo run --release --target "$TRIPLE" ${features:+--features "$features"} -- "${plugin_args[@]}") \
         > "$WORK/$name.defmt" || status=$?
     defmt-print -e "$WORK/$ELF_NAME-${features:-full}.elf" < "$WORK/$name.defmt" > "$WORK/$name.log" || true
     return "$status"
@@ -140,7 +150,7 @@ qemu_run() {
 
 insns_of() { [ -f "$WORK/$1.insns" ] && grep -oE 'insns: [0-9]+' "$WORK/$1.insns" | tail -n1 | cut -d' ' -f2; }
 
-step "firmware under QEMU (mps2-an500, cortex-m7; schedule $SCHEDULE, memory $MEMORY)"
+step "firmware under QEMU ($MACHINE, $CPU; schedule $SCHEDULE, memory $MEMORY)"
 START=$(date +%s.%N)
 STATUS=0
 qemu_run full "" || STATUS=$?

@@ -22,3 +22,9 @@ SECTIONS
   .arena (NOLOAD) : ALIGN(16) { *(.arena .arena.*); } > RAM
   .frame (NOLOAD) : ALIGN(16) { *(.frame .frame.*); } > RAM
 } INSERT BEFORE .bss;
+
+/* The embedded model blob and frame (section .assets) stay in flash with the other rodata. */
+SECTIONS
+{
+  .assets : ALIGN(16) { *(.assets .assets.*); } > FLASH
+} INSERT AFTER .rodata;

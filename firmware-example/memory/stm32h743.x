@@ -17,3 +17,9 @@ SECTIONS
   .arena (NOLOAD) : ALIGN(16) { *(.arena .arena.*); } > AXISRAM
   .frame (NOLOAD) : ALIGN(16) { *(.frame .frame.*); } > D2SRAM
 } INSERT BEFORE .bss;
+
+/* The embedded model blob and frame (section .assets) stay in flash with the other rodata. */
+SECTIONS
+{
+  .assets : ALIGN(16) { *(.assets .assets.*); } > FLASH
+} INSERT AFTER .rodata;

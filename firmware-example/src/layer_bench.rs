@@ -257,6 +257,9 @@ pub fn run() -> i32 {
         Optimized::NAME
     );
 
+    if let Some(code) = lanes::check() {
+        return code;
+    }
     let input = INPUT.take();
     let output = OUTPUT.take();
     let expected = EXPECTED.take();
@@ -326,4 +329,104 @@ pub fn run() -> i32 {
     }
     defmt::info!("layer-bench: output matches the reference backend");
     0
+}
+
+/// On a Helium core: the assembly lanes against their portable model (`mve::Model`) on
+/// every run length 0..=70 and on edge values, before the layer runs (exit 8 on a mismatch).
+mod lanes {
+    #[cfg(fw_m55)]
+    pub fn check() -> Option<i32> {
+        use eca_grasp::kernels::optimized::mve::{LaneParams, Lanes, Model, Stage};
+        use eca_grasp::kernels::optimized::mve_asm::Mve;
+        let mut rng = super::Rng(0x1234_5678);
+        let mut buf = [[0i8; 80]; 4];
+        for n in 0..=70usize {
+            for b in buf.iter_mut() {
+                b.iter_mut().for_each(|v| *v = rng.next() as u8 as i8);
+            }
+            let init = [rng.next() as i32, 7, -9, i32::MAX];
+            let (mut a, mut m) = (init, init);
+            Mve::dot2x2(&mut a, n, &buf[0], &buf[1], &buf[2], &buf[3]);
+            Model::dot2x2(&mut m, n, &buf[0], &buf[1], &buf[2], &buf[3]);
+            if a != m {
+                defmt::error!("lanes: dot2x2 n {=usize}: asm {}, model {}", n, a, m);
+                return Some(8);
+            }
+            // Several rows: run lengths n / 3 + 1 at strides n / 3 + 1 ..= n / 3 + 6.
+            let rows = 1 + n % 4;
+            let run = n / 3 + 1;
+            let xs = run + n % 6;
+            if (rows - 1) * xs + run <= 80 {
+                let (mut a, mut m) = (init, init);
+                Mve::dot2x2_rows(
+                    &mut a, rows, run, &buf[0], &buf[1], xs, &buf[2], &buf[3], run,
+                );
+                Model::dot2x2_rows(
+                    &mut m, rows, run, &buf[0], &buf[1], xs, &buf[2], &buf[3], run,
+                );
+                if a != m {
+                    defmt::error!(
+                        "lanes: dot2x2_rows {=usize} x {=usize}: asm {}, model {}",
+                        rows,
+                        run,
+                        a,
+                        m
+                    );
+                    return Some(8);
+                }
+            }
+            let mut copied = [0i8; 80];
+            Mve::copy(&mut copied[..n], &buf[1][..n]);
+            if copied[..n] != buf[1][..n] || copied[n..].iter().any(|&v| v != 0) {
+                defmt::error!("lanes: copy of {=usize} bytes differs", n);
+                return Some(8);
+            }
+            let (sa, sm) = (Mve::sum(&buf[0][..n]), Model::sum(&buf[0][..n]));
+            if sa != sm {
+                defmt::error!("lanes: sum n {=usize}: asm {=i32}, model {=i32}", n, sa, sm);
+                return Some(8);
+            }
+        }
+        let edges = [i32::MIN, -1 << 30, -3, -1, 0, 1, 3, 1 << 30, i32::MAX];
+        for i in 0..400u32 {
+            let acc = core::array::from_fn(|_| {
+                if i % 3 == 0 {
+                    edges[(rng.next() % 9) as usize]
+                } else {
+                    rng.next() as i32
+                }
+            });
+            let shift = (rng.next() % 62) as i32 - 31;
+            let p = LaneParams {
+                bias: core::array::from_fn(|_| (rng.next() % 2001) as i32 - 1000),
+                left: [shift.max(0); 4],
+                multiplier: core::array::from_fn(|_| (1 << 30) | (rng.next() >> 2) as i32),
+                right: [shift.min(0), shift.min(0), 0, -1],
+            };
+            let zp = (rng.next() % 256) as i32 - 128;
+            let s = Stage {
+                zero_point: zp,
+                min: if i % 2 == 0 { zp } else { -128 },
+                max: 127,
+            };
+            let (qa, qm) = (Mve::requantize(acc, &p, s), Model::requantize(acc, &p, s));
+            if qa != qm {
+                defmt::error!(
+                    "lanes: requantize {} shift {=i32}: asm {}, model {}",
+                    acc,
+                    shift,
+                    qa,
+                    qm
+                );
+                return Some(8);
+            }
+        }
+        defmt::info!("lanes: the Helium assembly equals its model (dot2x2, dot2x2_rows, copy and sum on lengths 0..=70, 400 requantizations)");
+        None
+    }
+
+    #[cfg(not(fw_m55))]
+    pub fn check() -> Option<i32> {
+        None
+    }
 }

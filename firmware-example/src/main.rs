@@ -130,13 +130,21 @@ fn take_buffers() -> Option<(&'static mut [u8], &'static mut [u8])> {
 #[repr(C, align(16))]
 struct Aligned<T: ?Sized>(T);
 
-/// The model blob.
+/// The model blob (section `.assets`: flash, or QSPI on the AN547).
 #[cfg(not(feature = "layer-bench"))]
-static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/model.egq"));
+static BLOB: &Aligned<[u8]> = &BLOB_DATA;
+#[cfg(not(feature = "layer-bench"))]
+#[link_section = ".assets"]
+static BLOB_DATA: Aligned<[u8; include_bytes!("../assets/model.egq").len()]> =
+    Aligned(*include_bytes!("../assets/model.egq"));
 /// The frame: a camera-frame file (raw colour + depth, pre-processed on the device) or the
 /// quantized NHWC int8 network input (see `frame.rs`).
 #[cfg(not(feature = "layer-bench"))]
-static FRAME: &Aligned<[u8]> = &Aligned(*include_bytes!("../assets/frame.bin"));
+static FRAME: &Aligned<[u8]> = &FRAME_DATA;
+#[cfg(not(feature = "layer-bench"))]
+#[link_section = ".assets"]
+static FRAME_DATA: Aligned<[u8; include_bytes!("../assets/frame.bin").len()]> =
+    Aligned(*include_bytes!("../assets/frame.bin"));
 
 /// Runs one frame with whatever LED, delay and frame source the board provides; returns the
 /// process exit code (0 on success).

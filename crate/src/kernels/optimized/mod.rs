@@ -37,6 +37,9 @@ mod arm;
 mod conv;
 mod conv_i8;
 mod dot;
+pub mod mve;
+#[cfg(eca_grasp_mve)]
+pub mod mve_asm;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod x86;
 
@@ -138,6 +141,11 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         );
         return;
     }
+    // Helium: the weights reordered once, one dot product per output pixel.
+    #[cfg(eca_grasp_mve)]
+    if mode != Mode::Int8 && mve::conv_tensor::<mve_asm::Mve>(p, &rows, output) {
+        return;
+    }
     for (oy, row) in output.chunks_mut(row_len).enumerate() {
         serial_row(p, &rows, oy, row, mode);
     }
@@ -146,6 +154,11 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
 /// One output row from input rows `rows`, serially: stack tiles where they fit (unless
 /// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops.
 fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
+    // Helium: int8 operands, `VMLADAVA` (every layer whose strip fits its stack buffer).
+    #[cfg(eca_grasp_mve)]
+    if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
+        return;
+    }
     let tile = balanced_tile(p);
     if mode != Mode::Int8 && tile > 0 && conv::weights_len(p) <= WEIGHT_CAPACITY {
         let mut x = [0i16; TILE_CAPACITY];

@@ -1,0 +1,708 @@
+//! The Helium (M-profile Vector Extension, Cortex-M55 / M85) convolution row kernel: int8
+//! operands straight from the input rows, 16 MACs per `VMLADAVA.S8`, and the requantization
+//! four lanes at a time.
+//!
+//! # Scheme
+//!
+//! For output row `oy`, the `J_y` input rows it reads (in tap order; a row outside the image
+//! is all zero point) are copied into a *strip*, each padded left and right with the input
+//! zero point to cover every column the row's pixels read. A padded value is then the real 0,
+//! so with `sum_w` the sum of the taps used,
+//!
+//! `acc = bias + sum (x - zp) * w = (bias - zp * sum_w) + sum x * w`
+//!
+//! over all taps, padding included: every output pixel is `J_y` dot products, one per strip
+//! row, of a contiguous int8 run of the strip (the `J_x` adjacent columns the pixel reads:
+//! `J_x * in_c` values) with a contiguous int8 run of weights. For a convolution those are the
+//! weights of tap row `ky` as stored (OHWI: `k * in_c` values, the rows one after another);
+//! for a transposed one (stride phases, as in `conv.rs`) the taps of the pixel's row and phase
+//! are first copied in input order into a small buffer per pair of output channels. The
+//! assembly runs all `J_y` rows of a pixel pair in one block.
+//!
+//! The micro-kernel computes 2 output pixels (of the same phase) x 2 output channels: per 16
+//! int8 values, 4 vector loads and 4 `VMLADAVA.S8` (64 MACs), in a tail-predicated loop
+//! (`DLSTP.8` / `LETP`), so a run of any length needs no scalar tail. An odd pixel or channel
+//! is computed as a pair with itself (its duplicate lanes write the same bytes).
+//!
+//! The four accumulators of a block are requantized together: lanes `[p0 c0, p0 c1, p1 c0,
+//! p1 c1]` with per-lane bias, shifts and multipliers laid out once per row. `VQRDMULH` is
+//! exactly gemmlowp's `SaturatingRoundingDoublingHighMul`, and `VRSHL` by `-e` after adding
+//! `-1` to negative values (saturating) is exactly its `RoundingDivideByPOT` (round half away
+//! from zero); [`requantize_model`] writes the lane arithmetic out in portable Rust, and the
+//! host tests prove it equal to [`crate::quant`] on edge and random values.
+//!
+//! The driver here is safe, portable code, generic over [`Lanes`]: on the device the
+//! assembly of `mve_asm.rs`, on the host [`Model`], a lane-by-lane Rust model of the same
+//! instructions (16-lane predicated chunks included), so that the tiling, pairing, padding and
+//! tails are tested against the reference kernels on the host.
+
+use super::conv::Axis;
+use crate::kernels::{ConvParams, Rows};
+
+/// Bytes of the strip (`J_y` padded input rows) the kernel keeps on the stack.
+pub const STRIP_CAPACITY: usize = 48 * 1024;
+/// int8 weights per output channel of the taps of one row and phase of a transposed
+/// convolution, reordered into the strip's order (two channels are kept).
+pub const PHASE_WEIGHTS_CAPACITY: usize = 4096;
+
+/// The per-block lane parameters: lanes `[p0 c0, p0 c1, p1 c0, p1 c1]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[repr(C, align(16))]
+pub struct LaneParams {
+    /// `bias - zp_in * sum_w` per lane.
+    pub bias: [i32; 4],
+    /// Left shift (`max(shift, 0)`).
+    pub left: [i32; 4],
+    /// Q31 multiplier.
+    pub multiplier: [i32; 4],
+    /// Minus the right shift (`min(shift, 0)`), as `VRSHL` takes it.
+    pub right: [i32; 4],
+}
+
+/// The output stage broadcast to every lane.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stage {
+    /// Output zero point.
+    pub zero_point: i32,
+    /// Lower clamp.
+    pub min: i32,
+    /// Upper clamp.
+    pub max: i32,
+}
+
+/// The vector operations the driver needs: the assembly on a Helium core, a Rust model
+/// elsewhere.
+pub trait Lanes {
+    /// `acc += [x0 . w0, x0 . w1, x1 . w0, x1 . w1]` (wrapping; the lane order of
+    /// [`LaneParams`]: pixel-major) over the first `n` values of each run (all at least `n`
+    /// long).
+    fn dot2x2(acc: &mut [i32; 4], n: usize, x0: &[i8], x1: &[i8], w0: &[i8], w1: &[i8]);
+    /// [`Lanes::dot2x2`] summed over `rows` runs of `n` values: run `j` of the pixels at
+    /// `x0[j * xs..]`, `x1[j * xs..]`, of the channels at `w0[j * ws..]`, `w1[j * ws..]` (the
+    /// slices hold at least `(rows - 1) * stride + n` values).
+    #[allow(clippy::too_many_arguments)]
+    fn dot2x2_rows(
+        acc: &mut [i32; 4],
+        rows: usize,
+        n: usize,
+        x0: &[i8],
+        x1: &[i8],
+        xs: usize,
+        w0: &[i8],
+        w1: &[i8],
+        ws: usize,
+    ) {
+        for j in 0..rows {
+            Self::dot2x2(
+                acc,
+                n,
+                &x0[j * xs..],
+                &x1[j * xs..],
+                &w0[j * ws..],
+                &w1[j * ws..],
+            );
+        }
+    }
+    /// The wrapping sum of `w`.
+    fn sum(w: &[i8]) -> i32;
+    /// `dst.copy_from_slice(src)` (equal lengths; a vector loop on the device, where the
+    /// library `memcpy` copies bytes one at a time for unaligned buffers).
+    fn copy(dst: &mut [i8], src: &[i8]);
+    /// The four lanes `acc` requantized with `p` and `s`.
+    fn requantize(acc: [i32; 4], p: &LaneParams, s: Stage) -> [i8; 4];
+}
+
+/// The portable model of the Helium lanes.
+pub struct Model;
+
+/// `VQRDMULH.S32` on one lane: `sat((2 a b + 2^31) >> 32)`, computed as
+/// `(a b + 2^30) >> 31` (the same value; no overflow in i64).
+pub const fn vqrdmulh(a: i32, b: i32) -> i32 {
+    let r = ((a as i64) * (b as i64) + (1i64 << 30)) >> 31;
+    if r > i32::MAX as i64 {
+        i32::MAX
+    } else {
+        r as i32
+    }
+}
+
+/// `VRSHL.S32` on one lane by a non-positive `shift`: `(x + 2^(e-1)) >> e` with `e = -shift`
+/// (exact, no overflow), `x` for 0.
+pub const fn vrshl_right(x: i32, shift: i32) -> i32 {
+    if shift >= 0 {
+        return x;
+    }
+    let e = -shift as u32;
+    ((x as i64 + (1i64 << (e - 1))) >> e) as i32
+}
+
+/// The lane arithmetic of the Helium requantization, in the instructions' order: `VADD` the
+/// bias, `VSHL` left (wrapping), `VQRDMULH`, the fix-up `VAND` / `VSHR #31` / `VQADD` (minus 1
+/// for negative values when shifting right), `VRSHL` right, `VQADD` the zero point, `VMAX` /
+/// `VMIN` the clamp.
+pub const fn requantize_model(
+    acc: i32,
+    bias: i32,
+    left: i32,
+    multiplier: i32,
+    right: i32,
+    s: Stage,
+) -> i8 {
+    let x = acc.wrapping_add(bias).wrapping_shl(left as u32);
+    let x = vqrdmulh(x, multiplier);
+    let fix = (x & right) >> 31;
+    let x = vrshl_right(x.saturating_add(fix), right);
+    let v = x.saturating_add(s.zero_point);
+    let v = if v < s.min { s.min } else { v };
+    let v = if v > s.max { s.max } else { v };
+    v as i8
+}
+
+impl Lanes for Model {
+    fn dot2x2(acc: &mut [i32; 4], n: usize, x0: &[i8], x1: &[i8], w0: &[i8], w1: &[i8]) {
+        // As DLSTP.8 / LETP run it: chunks of 16 lanes, the last one predicated.
+        let mut k = 0;
+        while k < n {
+            let lanes = (n - k).min(16);
+            for i in k..k + lanes {
+                let (a, b) = (i32::from(x0[i]), i32::from(x1[i]));
+                let (c, d) = (i32::from(w0[i]), i32::from(w1[i]));
+                acc[0] = acc[0].wrapping_add(a * c);
+                acc[1] = acc[1].wrapping_add(a * d);
+                acc[2] = acc[2].wrapping_add(b * c);
+                acc[3] = acc[3].wrapping_add(b * d);
+            }
+            k += lanes;
+        }
+    }
+
+    fn sum(w: &[i8]) -> i32 {
+        w.iter().fold(0i32, |s, &v| s.wrapping_add(i32::from(v)))
+    }
+
+    fn copy(dst: &mut [i8], src: &[i8]) {
+        dst.copy_from_slice(src);
+    }
+
+    fn requantize(acc: [i32; 4], p: &LaneParams, s: Stage) -> [i8; 4] {
+        core::array::from_fn(|i| {
+            requantize_model(acc[i], p.bias[i], p.left[i], p.multiplier[i], p.right[i], s)
+        })
+    }
+}
+
+/// What output row `oy` reads: its `J_y` input rows (first input row `y0`, tap order) and the
+/// strip's columns `lo..hi`.
+#[derive(Clone, Copy, Debug)]
+struct RowPlan {
+    y_phase: usize,
+    y0: isize,
+    taps_y: usize,
+    lo: isize,
+    cols: usize,
+}
+
+fn row_plan(p: &ConvParams<'_>, oy: usize) -> RowPlan {
+    let g = p.geometry;
+    let (ay, ax) = axes(p);
+    let ry = ay.reach(oy);
+    let mut lo = isize::MAX;
+    let mut hi = isize::MIN;
+    for ox in 0..g.output.w {
+        let r = ax.reach(ox);
+        if r.taps > 0 {
+            lo = lo.min(r.start);
+            hi = hi.max(r.start + r.taps as isize);
+        }
+    }
+    let cols = if hi > lo { (hi - lo) as usize } else { 0 };
+    RowPlan {
+        y_phase: ry.phase,
+        y0: ry.start,
+        taps_y: ry.taps,
+        lo: if cols > 0 { lo } else { 0 },
+        cols,
+    }
+}
+
+fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
+    let s = p.geometry.spec;
+    (
+        Axis::new(s.k, s.stride, s.pad, s.transposed),
+        Axis::new(s.k, s.stride, s.pad, s.transposed),
+    )
+}
+
+/// Whether [`conv_row`] can run layer `p` (its strip and phase weights fit the stack
+/// buffers).
+pub fn fits(p: &ConvParams<'_>) -> bool {
+    let g = p.geometry;
+    let (ay, ax) = axes(p);
+    let strip = row_plan(p, 0).cols * ay.max_taps() * g.input.c;
+    let phase_w = ay.max_taps() * ax.max_taps() * g.input.c;
+    strip <= STRIP_CAPACITY && (!g.spec.transposed || phase_w <= PHASE_WEIGHTS_CAPACITY)
+}
+
+/// Output row `oy` of the validated (transposed) convolution `p` from input rows `input`,
+/// with the vector operations of `L`; `false` (nothing written) when the layer does not fit
+/// the stack buffers ([`fits`]).
+#[inline(never)]
+pub fn conv_row<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) -> bool {
+    if !fits(p) {
+        return false;
+    }
+    let mut strip = [0i8; STRIP_CAPACITY];
+    let mut phase_w = [0i8; 2 * PHASE_WEIGHTS_CAPACITY];
+    conv_row_with::<L>(p, input, oy, row, &mut strip, &mut phase_w);
+    true
+}
+
+/// [`conv_row`] with caller-provided buffers (`strip` and `phase_w` at least as large as
+/// [`fits`] requires).
+fn conv_row_with<L: Lanes>(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    strip: &mut [i8],
+    phase_w: &mut [i8],
+) {
+    let g = p.geometry;
+    let (k, ic, iw, ih) = (g.spec.k, g.input.c, g.input.w, g.input.h);
+    let (ow, oc) = (g.output.w, g.output.c);
+    let (ay, ax) = axes(p);
+    let zp = p.input_zero_point as i8;
+    let plan = row_plan(p, oy);
+    let stage = Stage {
+        zero_point: p.output.zero_point,
+        min: p.output.min,
+        max: p.output.max,
+    };
+    // The strip: the J_y rows of the row's taps (`[j][col][in_c]`, `cols` columns from
+    // `lo`), zero point outside the image. A pixel's J_x columns of strip row `j` are one
+    // contiguous run of `J_x * in_c` values.
+    let row_bytes = plan.cols * ic;
+    let data = input.data();
+    let left = ((-plan.lo).max(0) as usize).min(plan.cols);
+    let first = plan.lo.max(0) as usize;
+    let inside = iw.saturating_sub(first).min(plan.cols - left);
+    for j in 0..plan.taps_y {
+        let dst = &mut strip[j * row_bytes..(j + 1) * row_bytes];
+        let iy = plan.y0 + j as isize;
+        if iy < 0 || iy >= ih as isize {
+            dst.fill(zp);
+            continue;
+        }
+        let src = &data[input.start(iy as usize)..][..iw * ic];
+        dst[..left * ic].fill(zp);
+        L::copy(
+            &mut dst[left * ic..(left + inside) * ic],
+            &src[first * ic..(first + inside) * ic],
+        );
+        dst[(left + inside) * ic..].fill(zp);
+    }
+    let mut params = LaneParams::default();
+    for fx in 0..ax.phases() {
+        let taps_x = ax.phase_taps(fx);
+        let run = taps_x * ic;
+        // The output pixels of this phase: fx, fx + s, ... (every pixel for a convolution).
+        let (first_px, step) = if g.spec.transposed {
+            (
+                (fx + g.spec.stride - g.spec.pad % g.spec.stride) % g.spec.stride,
+                g.spec.stride,
+            )
+        } else {
+            (0, 1)
+        };
+        let mut ob = 0;
+        while ob < oc {
+            let pair = oc - ob >= 2;
+            let chans = [ob, if pair { ob + 1 } else { ob }];
+            // The weight rows of the two channels, `ws` apart: a convolution's as stored (OHWI:
+            // tap row `ky` = strip row `j`, `k * in_c` values); a transposed convolution's taps
+            // of this row and phase copied in the strip's order (`[j][tap_x][in_c]`).
+            let mut sum_w = [0i32; 2];
+            if g.spec.transposed {
+                for (c, &o) in chans.iter().enumerate() {
+                    let dst = &mut phase_w[c * PHASE_WEIGHTS_CAPACITY..][..plan.taps_y * run];
+                    for j in 0..plan.taps_y {
+                        let ky = ay.tap(plan.y_phase, plan.taps_y, j);
+                        for jx in 0..taps_x {
+                            let kx = ax.tap(fx, taps_x, jx);
+                            let src = ((o * k + ky) * k + kx) * ic;
+                            L::copy(
+                                &mut dst[(j * taps_x + jx) * ic..][..ic],
+                                &p.weights[src..src + ic],
+                            );
+                        }
+                    }
+                    sum_w[c] = L::sum(dst);
+                }
+            } else {
+                for (c, &o) in chans.iter().enumerate() {
+                    sum_w[c] = L::sum(&p.weights[o * k * k * ic..(o + 1) * k * k * ic]);
+                }
+            }
+            for (c, &o) in chans.iter().enumerate() {
+                let r = p.rescale(o);
+                let b = p
+                    .bias
+                    .get(o)
+                    .wrapping_sub(i32::from(zp).wrapping_mul(sum_w[c]));
+                for lane in [c, c + 2] {
+                    params.bias[lane] = b;
+                    params.left[lane] = r.shift.max(0);
+                    params.multiplier[lane] = r.multiplier;
+                    params.right[lane] = r.shift.min(0);
+                }
+            }
+            let (w0, w1, ws): (&[i8], &[i8], usize) = if g.spec.transposed {
+                let (a, b) = phase_w.split_at(PHASE_WEIGHTS_CAPACITY);
+                let len = plan.taps_y * run;
+                (&a[..len], &b[..len], run)
+            } else {
+                let kk = k * k * ic;
+                (
+                    &p.weights[chans[0] * kk..][..kk],
+                    &p.weights[chans[1] * kk..][..kk],
+                    k * ic,
+                )
+            };
+            let mut ox = first_px;
+            while ox < ow {
+                let ox2 = if ox + step < ow { ox + step } else { ox };
+                let mut acc = [0i32; 4];
+                if run > 0 && plan.taps_y > 0 {
+                    let s0 = (ax.reach(ox).start - plan.lo) as usize * ic;
+                    let s1 = (ax.reach(ox2).start - plan.lo) as usize * ic;
+                    L::dot2x2_rows(
+                        &mut acc,
+                        plan.taps_y,
+                        run,
+                        &strip[s0..],
+                        &strip[s1..],
+                        row_bytes,
+                        w0,
+                        w1,
+                        ws,
+                    );
+                }
+                let q = L::requantize(acc, &params, stage);
+                row[ox * oc + ob] = q[0];
+                row[ox2 * oc + ob] = q[2];
+                if pair {
+                    row[ox * oc + ob + 1] = q[1];
+                    row[ox2 * oc + ob + 1] = q[3];
+                }
+                ox = ox2 + step;
+            }
+            ob += if pair { 2 } else { 1 };
+        }
+    }
+}
+
+/// int8 weights of a whole convolution, reordered once per call for [`conv_tensor`].
+pub const WEIGHT_CACHE_CAPACITY: usize = 40 * 1024;
+
+/// The whole output of the validated, non-transposed convolution `p` (every row), with the
+/// weights reordered once per call so that every output pixel is **one** dot product: the
+/// strip of each row is stored column-major (`[col][ky][in_c]`) and the weights as
+/// `[o][kx][ky][in_c]`, so a pixel's `k` columns are one contiguous run of `k * k * in_c`
+/// values. `false` (nothing written) for a transposed convolution or when the weights or a
+/// strip do not fit ([`WEIGHT_CACHE_CAPACITY`], [`STRIP_CAPACITY`]); the caller then runs
+/// the rows one by one ([`conv_row`]).
+#[inline(never)]
+pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut [i8]) -> bool {
+    let g = p.geometry;
+    let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
+    let kk = k * k * ic;
+    if g.spec.transposed || oc * kk > WEIGHT_CACHE_CAPACITY || !fits(p) {
+        return false;
+    }
+    let mut wcache = [0i8; WEIGHT_CACHE_CAPACITY];
+    let mut strip = [0i8; STRIP_CAPACITY];
+    // [o][kx][ky][in_c] and the per-channel bias corrections.
+    for o in 0..oc {
+        for kx in 0..k {
+            for ky in 0..k {
+                let src = ((o * k + ky) * k + kx) * ic;
+                L::copy(
+                    &mut wcache[o * kk + (kx * k + ky) * ic..][..ic],
+                    &p.weights[src..src + ic],
+                );
+            }
+        }
+    }
+    let zp = p.input_zero_point as i8;
+    let stage = Stage {
+        zero_point: p.output.zero_point,
+        min: p.output.min,
+        max: p.output.max,
+    };
+    let (ow, iw, ih) = (g.output.w, g.input.w, g.input.h);
+    let row_len = ow * oc;
+    let col_bytes = k * ic;
+    let data = input.data();
+    let (s, pad) = (g.spec.stride, g.spec.pad);
+    let mut params = [LaneParams::default(); 1];
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        let plan = row_plan(p, oy);
+        // The column-major strip of this row: [col][ky][in_c].
+        for j in 0..k {
+            let iy = plan.y0 + j as isize;
+            let src =
+                (iy >= 0 && iy < ih as isize).then(|| &data[input.start(iy as usize)..][..iw * ic]);
+            for c in 0..plan.cols {
+                let dst = &mut strip[c * col_bytes + j * ic..][..ic];
+                let ix = plan.lo + c as isize;
+                match src {
+                    Some(src) if ix >= 0 && (ix as usize) < iw => {
+                        L::copy(dst, &src[ix as usize * ic..][..ic]);
+                    }
+                    _ => dst.fill(zp),
+                }
+            }
+        }
+        let mut ob = 0;
+        while ob < oc {
+            let pair = oc - ob >= 2;
+            let chans = [ob, if pair { ob + 1 } else { ob }];
+            let lp = &mut params[0];
+            for (c, &o) in chans.iter().enumerate() {
+                let w = &wcache[o * kk..(o + 1) * kk];
+                let r = p.rescale(o);
+                let b = p
+                    .bias
+                    .get(o)
+                    .wrapping_sub(i32::from(zp).wrapping_mul(L::sum(w)));
+                for lane in [c, c + 2] {
+                    lp.bias[lane] = b;
+                    lp.left[lane] = r.shift.max(0);
+                    lp.multiplier[lane] = r.multiplier;
+                    lp.right[lane] = r.shift.min(0);
+                }
+            }
+            let lp = params[0];
+            let w0 = &wcache[chans[0] * kk..][..kk];
+            let w1 = &wcache[chans[1] * kk..][..kk];
+            // Output pixel ox starts at strip column ox * s - pad - lo.
+            let base =
+                |ox: usize| ((ox * s) as isize - pad as isize - plan.lo) as usize * col_bytes;
+            let mut ox = 0;
+            while ox < ow {
+                let ox2 = if ox + 1 < ow { ox + 1 } else { ox };
+                let (s0, s1) = (base(ox), base(ox2));
+                let mut acc = [0i32; 4];
+                L::dot2x2(
+                    &mut acc,
+                    kk,
+                    &strip[s0..s0 + kk],
+                    &strip[s1..s1 + kk],
+                    w0,
+                    w1,
+                );
+                let q = L::requantize(acc, &lp, stage);
+                row[ox * oc + ob] = q[0];
+                row[ox2 * oc + ob] = q[2];
+                if pair {
+                    row[ox * oc + ob + 1] = q[1];
+                    row[ox2 * oc + ob + 1] = q[3];
+                }
+                ox = ox2 + 1;
+            }
+            ob += if pair { 2 } else { 1 };
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::{ConvSpec, Shape};
+    use crate::kernels::{Backend, ConvGeometry, OutputStage, Reference};
+    use crate::quant::{multiply_by_quantized_multiplier, I32s};
+    use proptest::prelude::*;
+
+    /// The Helium lane arithmetic is gemmlowp's requantization, value for value.
+    #[test]
+    fn requantization_identity_on_edges() {
+        let xs = [
+            i32::MIN,
+            i32::MIN + 1,
+            -(1 << 30) - 1,
+            -(1 << 30),
+            -3,
+            -2,
+            -1,
+            0,
+            1,
+            2,
+            3,
+            1 << 30,
+            i32::MAX - 1,
+            i32::MAX,
+        ];
+        let ms = [0, 1 << 30, (1 << 30) + 1, 1518500250, i32::MAX, i32::MIN];
+        let stage = Stage {
+            zero_point: 0,
+            min: i32::MIN,
+            max: i32::MAX,
+        };
+        for &x in &xs {
+            for &m in &ms {
+                for shift in -31..=30 {
+                    let want = multiply_by_quantized_multiplier(x, m, shift);
+                    let x2 = x.wrapping_shl(shift.max(0) as u32);
+                    let got = {
+                        let y = vqrdmulh(x2, m);
+                        let fix = (y & shift.min(0)) >> 31;
+                        vrshl_right(y.saturating_add(fix), shift.min(0))
+                    };
+                    assert_eq!(got, want, "x {x} m {m} shift {shift}");
+                    let _ = stage;
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(20000))]
+        #[test]
+        fn requantization_identity_random(acc in any::<i32>(), bias in -100_000i32..100_000, m in (1i32 << 30)..i32::MAX, shift in -31i32..=30, zp in -128i32..=127) {
+            let stage = Stage { zero_point: zp, min: -128, max: 127 };
+            let r = crate::quant::Rescale::new(m, shift);
+            let out = OutputStage { zero_point: zp, min: -128, max: 127 };
+            let want = out.requantize(acc.wrapping_add(bias), r);
+            let got = requantize_model(acc, bias, shift.max(0), m, shift.min(0), stage);
+            prop_assert_eq!(got, want);
+        }
+    }
+
+    fn le(v: &[i32]) -> std::vec::Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    /// A layer with random weights and parameters; runs the driver with the model lanes on
+    /// every output row and compares with the reference backend.
+    fn check(spec: ConvSpec, h: usize, w: usize, seed: u64) {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        let input_shape = Shape::new(spec.in_c, h, w);
+        let geometry = ConvGeometry::new(spec, input_shape).unwrap();
+        let out = geometry.output;
+        let weights: std::vec::Vec<i8> = (0..spec.out_c * spec.k * spec.k * spec.in_c)
+            .map(|_| next() as i8)
+            .collect();
+        let input: std::vec::Vec<i8> = (0..input_shape.len()).map(|_| next() as i8).collect();
+        let bias = le(&(0..spec.out_c)
+            .map(|_| (next() % 20001) as i32 - 10000)
+            .collect::<std::vec::Vec<_>>());
+        let mult = le(&(0..spec.out_c)
+            .map(|_| (1 << 30) + (next() % (1 << 30)) as i32)
+            .collect::<std::vec::Vec<_>>());
+        let shift = le(&(0..spec.out_c)
+            .map(|_| -((next() % 14) as i32) - 4)
+            .collect::<std::vec::Vec<_>>());
+        let zp_in = (next() % 256) as i32 - 128;
+        let zp_out = (next() % 256) as i32 - 128;
+        let relu = next() % 2 == 0;
+        let p = ConvParams {
+            geometry,
+            weights: &weights,
+            bias: I32s::new(&bias).unwrap(),
+            multiplier: I32s::new(&mult).unwrap(),
+            shift: I32s::new(&shift).unwrap(),
+            input_zero_point: zp_in,
+            output: OutputStage {
+                zero_point: zp_out,
+                min: if relu { zp_out } else { -128 },
+                max: 127,
+            },
+        };
+        let mut want = std::vec![0i8; out.len()];
+        Reference::conv(&p, &input, &mut want).unwrap();
+        let rows = Rows::whole(&input, w * spec.in_c, h).unwrap();
+        let mut got = std::vec![0x55i8; out.len()];
+        let row_len = out.w * out.c;
+        for (oy, r) in got.chunks_mut(row_len).enumerate() {
+            assert!(conv_row::<Model>(&p, &rows, oy, r), "{spec:?} does not fit");
+        }
+        assert_eq!(got, want, "{spec:?} on {h} x {w}, row by row");
+        let mut whole = std::vec![0x55i8; out.len()];
+        if conv_tensor::<Model>(&p, &rows, &mut whole) {
+            assert_eq!(whole, want, "{spec:?} on {h} x {w}, whole tensor");
+        } else {
+            assert!(
+                spec.transposed,
+                "{spec:?}: the whole-tensor path refused a convolution"
+            );
+        }
+    }
+
+    fn spec(
+        in_c: usize,
+        out_c: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        transposed: bool,
+        out_pad: usize,
+    ) -> ConvSpec {
+        ConvSpec {
+            transposed,
+            in_c,
+            out_c,
+            k,
+            stride,
+            pad,
+            out_pad,
+        }
+    }
+
+    fn conv(
+        in_c: usize,
+        out_c: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        transposed: bool,
+    ) -> ConvSpec {
+        spec(in_c, out_c, k, stride, pad, transposed, 0)
+    }
+
+    #[test]
+    fn the_networks_layer_shapes_match_the_reference() {
+        check(conv(64, 64, 3, 1, 1, false), 6, 7, 1);
+        check(conv(32, 64, 4, 2, 1, false), 8, 10, 2);
+        check(conv(4, 16, 9, 1, 4, false), 10, 9, 3);
+        check(conv(64, 32, 4, 2, 1, true), 5, 6, 4);
+        check(conv(16, 1, 2, 1, 0, false), 5, 5, 5);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        /// Every geometry both graphs use and odd ones: channel counts that are not multiples
+        /// of 16 or 2, odd widths, strides 1 to 3, both convolutions, output padding.
+        #[test]
+        fn random_geometries_match_the_reference(
+            in_c in 1usize..40, out_c in 1usize..7, k in 1usize..6, stride in 1usize..4,
+            pad in 0usize..3, h in 1usize..9, w in 1usize..11, transposed in any::<bool>(),
+            op in 0usize..2, seed in any::<u64>(),
+        ) {
+            let pad = pad.min(k - 1);
+            let op = if transposed { op.min(stride - 1) } else { 0 };
+            let spec = spec(in_c, out_c, k, stride, pad, transposed, op);
+            let input = Shape::new(in_c, h, w);
+            if ConvGeometry::new(spec, input).is_err() {
+                return Ok(());
+            }
+            check(spec, h, w, seed);
+        }
+    }
+}

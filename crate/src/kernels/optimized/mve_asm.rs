@@ -1,0 +1,240 @@
+//! The Helium (MVE) instructions of the `mve.rs` convolution kernel, as inline assembly:
+//! the tail-predicated 2 x 2 dot-product loop, the weight sum and the four-lane
+//! requantization. Compiled only for an Armv8.1-M core with MVE (`cfg(eca_grasp_mve)`, set by
+//! `build.rs` for `-C target-cpu=cortex-m55` / `cortex-m85` or `+mve`).
+//!
+//! # Safety
+//!
+//! Five `asm!` blocks. The four loops read through raw pointers only within slices whose
+//! lengths were checked (by slicing) just before; their loads are tail-predicated, so no lane
+//! past the `n` values is read (or, for the copy, written). The requantization reads the 64-byte [`LaneParams`] and writes
+//! 4 bytes into a local array. None touches the stack; all clobber the vector registers
+//! they name and the flags.
+#![allow(unsafe_code)]
+
+use super::mve::{LaneParams, Lanes, Stage};
+
+/// The Helium implementation of [`Lanes`].
+pub struct Mve;
+
+impl Lanes for Mve {
+    #[inline(always)]
+    fn dot2x2(acc: &mut [i32; 4], n: usize, x0: &[i8], x1: &[i8], w0: &[i8], w1: &[i8]) {
+        if n == 0 {
+            return;
+        }
+        let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
+        let [mut a0, mut a1, mut a2, mut a3] = *acc;
+        // SAFETY: DLSTP.8 sets up `ceil(n / 16)` iterations whose last one is predicated to
+        // the remaining `n mod 16` lanes, so each of the four post-incrementing VLDRB.8s reads
+        // exactly the `n` bytes of its slice (checked above). VMLADAVA needs even registers
+        // for its accumulators (r0, r2, r4, r8 here). No stack, no writes to memory.
+        unsafe {
+            core::arch::asm!(
+                "dlstp.8 lr, {n}",
+                "2:",
+                "vldrb.8 q0, [{x0}], #16",
+                "vldrb.8 q1, [{x1}], #16",
+                "vldrb.8 q2, [{w0}], #16",
+                "vldrb.8 q3, [{w1}], #16",
+                "vmladava.s8 r0, q0, q2",
+                "vmladava.s8 r2, q0, q3",
+                "vmladava.s8 r4, q1, q2",
+                "vmladava.s8 r8, q1, q3",
+                "letp lr, 2b",
+                n = in(reg) n,
+                x0 = inout(reg) x0.as_ptr() => _,
+                x1 = inout(reg) x1.as_ptr() => _,
+                w0 = inout(reg) w0.as_ptr() => _,
+                w1 = inout(reg) w1.as_ptr() => _,
+                inout("r0") a0,
+                inout("r2") a1,
+                inout("r4") a2,
+                inout("r8") a3,
+                out("lr") _,
+                out("q0") _,
+                out("q1") _,
+                out("q2") _,
+                out("q3") _,
+                options(readonly, nostack),
+            );
+        }
+        *acc = [a0, a1, a2, a3];
+    }
+
+    #[inline(always)]
+    fn dot2x2_rows(
+        acc: &mut [i32; 4],
+        rows: usize,
+        n: usize,
+        x0: &[i8],
+        x1: &[i8],
+        xs: usize,
+        w0: &[i8],
+        w1: &[i8],
+        ws: usize,
+    ) {
+        if rows == 0 || n == 0 {
+            return;
+        }
+        // Bounds: row j reads `n` values from `j * stride` on; the last one ends here.
+        let (xl, wl) = ((rows - 1) * xs + n, (rows - 1) * ws + n);
+        let (x0, x1, w0, w1) = (&x0[..xl], &x1[..xl], &w0[..wl], &w1[..wl]);
+        // After a row's loop the pointers have advanced by 16 per iteration, the last one
+        // included: the adjustments bring them to the next row.
+        let stepped = n.div_ceil(16) * 16;
+        let mut block: [i32; 4] = [
+            n as i32,
+            xs as i32 - stepped as i32,
+            ws as i32 - stepped as i32,
+            rows as i32,
+        ];
+        let [mut a0, mut a1, mut a2, mut a3] = *acc;
+        // SAFETY: for each of the `rows` rows, DLSTP.8 runs `ceil(n / 16)` iterations whose
+        // last one is predicated to the remaining lanes, so each VLDRB.8 reads the `n` bytes
+        // from the row's start (`j * xs` or `j * ws` into its slice), all within the lengths
+        // checked above; between rows the pointers move to the next row's start. The only
+        // write is the row count in `block` (a local). VMLADAVA needs even accumulators.
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {t}, [{pp}]",
+                "dlstp.8 lr, {t}",
+                "3:",
+                "vldrb.8 q0, [{x0}], #16",
+                "vldrb.8 q1, [{x1}], #16",
+                "vldrb.8 q2, [{w0}], #16",
+                "vldrb.8 q3, [{w1}], #16",
+                "vmladava.s8 r0, q0, q2",
+                "vmladava.s8 r2, q0, q3",
+                "vmladava.s8 r4, q1, q2",
+                "vmladava.s8 r8, q1, q3",
+                "letp lr, 3b",
+                "ldr {t}, [{pp}, #4]",
+                "add {x0}, {t}",
+                "add {x1}, {t}",
+                "ldr {t}, [{pp}, #8]",
+                "add {w0}, {t}",
+                "add {w1}, {t}",
+                "ldr {t}, [{pp}, #12]",
+                "subs {t}, #1",
+                "str {t}, [{pp}, #12]",
+                "bne 2b",
+                pp = in(reg) block.as_mut_ptr(),
+                t = out(reg) _,
+                x0 = inout(reg) x0.as_ptr() => _,
+                x1 = inout(reg) x1.as_ptr() => _,
+                w0 = inout(reg) w0.as_ptr() => _,
+                w1 = inout(reg) w1.as_ptr() => _,
+                inout("r0") a0,
+                inout("r2") a1,
+                inout("r4") a2,
+                inout("r8") a3,
+                out("lr") _,
+                out("q0") _,
+                out("q1") _,
+                out("q2") _,
+                out("q3") _,
+                options(nostack),
+            );
+        }
+        let _ = &mut block;
+        *acc = [a0, a1, a2, a3];
+    }
+
+    #[inline(always)]
+    fn sum(w: &[i8]) -> i32 {
+        if w.is_empty() {
+            return 0;
+        }
+        let mut s = 0i32;
+        // SAFETY: as in `dot2x2`: the predicated loop reads exactly the `w.len()` bytes of `w`.
+        unsafe {
+            core::arch::asm!(
+                "dlstp.8 lr, {n}",
+                "2:",
+                "vldrb.8 q0, [{w}], #16",
+                "vaddva.s8 r0, q0",
+                "letp lr, 2b",
+                n = in(reg) w.len(),
+                w = inout(reg) w.as_ptr() => _,
+                inout("r0") s,
+                out("lr") _,
+                out("q0") _,
+                options(readonly, nostack),
+            );
+        }
+        s
+    }
+
+    #[inline(always)]
+    fn copy(dst: &mut [i8], src: &[i8]) {
+        let n = dst.len();
+        if n == 0 {
+            return;
+        }
+        let src = &src[..n];
+        // SAFETY: the predicated loop reads exactly the `n` bytes of `src` and writes exactly
+        // the `n` bytes of `dst` (distinct borrows, so they do not overlap).
+        unsafe {
+            core::arch::asm!(
+                "dlstp.8 lr, {n}",
+                "2:",
+                "vldrb.u8 q0, [{s}], #16",
+                "vstrb.8 q0, [{d}], #16",
+                "letp lr, 2b",
+                n = in(reg) n,
+                s = inout(reg) src.as_ptr() => _,
+                d = inout(reg) dst.as_mut_ptr() => _,
+                out("lr") _,
+                out("q0") _,
+                options(nostack),
+            );
+        }
+    }
+
+    #[inline(always)]
+    fn requantize(acc: [i32; 4], p: &LaneParams, s: Stage) -> [i8; 4] {
+        let mut out = [0i8; 4];
+        // SAFETY: reads the four 16-byte vectors of `p` (16-aligned by its type) and writes the
+        // four bytes of `out`; registers only otherwise.
+        unsafe {
+            core::arch::asm!(
+                "vmov q0[2], q0[0], {a0}, {a2}",
+                "vmov q0[3], q0[1], {a1}, {a3}",
+                "vldrw.u32 q1, [{p}]",
+                "vadd.i32 q0, q0, q1",
+                "vldrw.u32 q1, [{p}, #16]",
+                "vshl.s32 q0, q0, q1",
+                "vldrw.u32 q1, [{p}, #32]",
+                "vqrdmulh.s32 q0, q0, q1",
+                "vldrw.u32 q1, [{p}, #48]",
+                "vand q2, q0, q1",
+                "vshr.s32 q2, q2, #31",
+                "vqadd.s32 q0, q0, q2",
+                "vrshl.s32 q0, q0, q1",
+                "vdup.32 q1, {zp}",
+                "vqadd.s32 q0, q0, q1",
+                "vdup.32 q1, {min}",
+                "vmax.s32 q0, q0, q1",
+                "vdup.32 q1, {max}",
+                "vmin.s32 q0, q0, q1",
+                "vstrb.32 q0, [r1]",
+                a0 = in(reg) acc[0],
+                a1 = in(reg) acc[1],
+                a2 = in(reg) acc[2],
+                a3 = in(reg) acc[3],
+                p = in(reg) p as *const LaneParams,
+                zp = in(reg) s.zero_point,
+                min = in(reg) s.min,
+                max = in(reg) s.max,
+                in("r1") out.as_mut_ptr(),
+                out("q0") _,
+                out("q1") _,
+                out("q2") _,
+                options(nostack),
+            );
+        }
+        out
+    }
+}
