@@ -11,10 +11,13 @@
 //! Unsafe code is denied crate-wide, with two exceptions, each one module whose every `unsafe`
 //! block carries a `// SAFETY:` note: `kernels::optimized::x86` (host only: feature `std` on
 //! x86_64), whose AVX-512 VNNI intrinsics are called after run-time feature detection, and
-//! `kernels::optimized::arm` (Cortex-M only), whose `SMLAD` micro-kernel is inline assembly
-//! reading only inside bounds-checked slices. Both are checked byte for byte against the
-//! reference kernels: the first by the host conformance tests, the second on the device under
-//! QEMU (`firmware-example/layer-bench.sh` and the whole-network CRC of `run-qemu.sh`).
+//! the instruction level of `kernels::optimized::arm` (only on Cortex-M with the DSP
+//! extension, `cfg(eca_grasp_dsp)` from `build.rs`), whose `SMLAD` micro-kernel is inline
+//! assembly reading only inside bounds-checked slices. Both are checked byte for byte against
+//! the reference kernels: the first by the host conformance tests, the second on the device
+//! under QEMU (`firmware-example/layer-bench.sh` and the whole-network CRC of `run-qemu.sh`).
+//! Everything of the `SMLAD` micro-kernel but the assembly (tiling, pairing, tails) also runs
+//! in the host conformance tests, with a portable `smlad` (`kernels::optimized::SmladTiles`).
 #![cfg_attr(not(any(test, feature = "std")), no_std)]
 #![deny(missing_docs)]
 #![deny(unsafe_code)]

@@ -220,26 +220,62 @@ fn eca_conforms<B: Backend>(p: &EcaProblem) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// True when a backend can run here; otherwise prints `NOT RUN: ...` (the run's output then
+/// says which backend was not checked) or, under CI (`CI` set), fails: CI machines have every
+/// backend's instructions.
+fn available(backend: &str, here: bool, why: &str) -> bool {
+    if here {
+        return true;
+    }
+    let msg = format!("conformance of backend {backend:?}: {why}");
+    if std::env::var_os("CI").is_some() {
+        panic!("{msg}; CI must run it");
+    }
+    eprintln!("NOT RUN: {msg}");
+    false
+}
+
 /// Instantiates the whole conformance suite for one backend: every backend must pass it.
+/// `$here` says whether the backend runs on this machine (a backend that would silently fall
+/// back to another one is skipped: its `runs_here` test reports `NOT RUN`, or fails under CI).
 macro_rules! backend_conformance {
     ($name:ident, $backend:ty) => {
+        backend_conformance!($name, $backend, true, "");
+    };
+    ($name:ident, $backend:ty, $here:expr, $why:expr) => {
         mod $name {
             use super::*;
+            fn here() -> bool {
+                $here
+            }
             proptest! {
                 #![proptest_config(config())]
                 #[test]
-                fn conv2d(p in conv_problem(false)) { conv_conforms::<$backend>(&p)?; }
+                fn conv2d(p in conv_problem(false)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
                 #[test]
-                fn conv_transpose2d(p in conv_problem(true)) { conv_conforms::<$backend>(&p)?; }
+                fn conv_transpose2d(p in conv_problem(true)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
                 #[test]
-                fn add(p in add_problem()) { add_conforms::<$backend>(&p)?; }
+                fn add(p in add_problem()) {
+                    if here() { add_conforms::<$backend>(&p)?; }
+                }
                 #[test]
-                fn eca(p in eca_problem()) { eca_conforms::<$backend>(&p)?; }
+                fn eca(p in eca_problem()) {
+                    if here() { eca_conforms::<$backend>(&p)?; }
+                }
             }
 
             #[test]
             fn bad_sizes_are_errors_not_panics() {
                 bad_sizes::<$backend>();
+            }
+
+            #[test]
+            fn runs_here() {
+                let _ = available(<$backend as Backend>::NAME, here(), $why);
             }
         }
     };
@@ -251,11 +287,28 @@ backend_conformance!(
     eca_grasp::kernels::optimized::StackTiles
 );
 backend_conformance!(optimized_int8_rows, eca_grasp::kernels::optimized::Int8Rows);
+// The Cortex-M kernels: the SMLAD micro-kernel's tiling, pairing and tails with a portable
+// `smlad`, and the table-driven addition (never the AVX-512 one).
+backend_conformance!(
+    optimized_smlad_tiles,
+    eca_grasp::kernels::optimized::SmladTiles
+);
 #[cfg(target_arch = "x86_64")]
 backend_conformance!(
     optimized_avx512_vnni,
-    eca_grasp::kernels::optimized::Avx512Vnni
+    eca_grasp::kernels::optimized::Avx512Vnni,
+    eca_grasp::kernels::optimized::Avx512Vnni::available(),
+    "this CPU has no AVX-512F + AVX-512 VNNI"
 );
+#[cfg(not(target_arch = "x86_64"))]
+#[test]
+fn optimized_avx512_vnni_runs_here() {
+    let _ = available(
+        "optimized (avx512 vnni)",
+        false,
+        "not an x86_64 host: the AVX-512 VNNI backend is not compiled",
+    );
+}
 backend_conformance!(reference, Reference);
 
 fn bad_sizes<B: Backend>() {
@@ -524,7 +577,7 @@ fn random_problems_are_not_mostly_saturated() {
 #[test]
 fn every_graph_node_conforms() {
     use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
-    use eca_grasp::kernels::optimized::{Int8Rows, StackTiles};
+    use eca_grasp::kernels::optimized::{Int8Rows, SmladTiles, StackTiles};
     for (arch, hw) in [(Arch::EcaGraspNet, 16), (Arch::GrConvNet3, 12)] {
         let g = Graph::new(NetSpec::new(arch, 4, 32, hw, hw)).unwrap();
         for (i, n) in g.nodes().iter().enumerate() {
@@ -537,6 +590,7 @@ fn every_graph_node_conforms() {
                     assert_eq!(run_conv::<Optimized>(&p).unwrap(), want, "{}", n.label);
                     assert_eq!(run_conv::<StackTiles>(&p).unwrap(), want, "{}", n.label);
                     assert_eq!(run_conv::<Int8Rows>(&p).unwrap(), want, "{}", n.label);
+                    assert_eq!(run_conv::<SmladTiles>(&p).unwrap(), want, "{}", n.label);
                 }
                 Op::Eca { k, .. } => {
                     let in_q = QuantParams::new(0.03, -10);
@@ -551,6 +605,7 @@ fn every_graph_node_conforms() {
                         float_weights: w,
                     };
                     eca_conforms::<Optimized>(&p).unwrap();
+                    eca_conforms::<SmladTiles>(&p).unwrap();
                 }
                 Op::Add => {
                     let p = AddProblem {
@@ -563,6 +618,7 @@ fn every_graph_node_conforms() {
                         b: rng.i8s(in_shape.len()),
                     };
                     add_conforms::<Optimized>(&p).unwrap();
+                    add_conforms::<SmladTiles>(&p).unwrap();
                 }
             }
         }

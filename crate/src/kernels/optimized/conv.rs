@@ -1,141 +1,42 @@
 //! The optimized Conv2d / ConvTranspose2d row kernel: int16 tiles and dot products.
 //!
-//! Both convolutions are written as one "phase convolution". Along each axis, output
-//! coordinate `o` reads `J` consecutive input coordinates `start(o) .. start(o) + J`:
-//!
-//! * Conv2d: `start = o * s - p`, `J = k`, the `j`-th of them through tap `j`.
-//! * ConvTranspose2d: with phase `f = (o + p) mod s`, the taps `f, f + s, ...` (there are
-//!   `J = ceil((k - f) / s)`) read inputs `(o + p) / s, (o + p) / s - 1, ...`; reversed, that is
-//!   `start = (o + p) / s - (J - 1)` and the `j`-th input goes through tap `f + (J - 1 - j) s`.
-//!   Stride 1 is thus a convolution with flipped taps, stride 2 four small convolutions (one
-//!   per output phase) with a 2 x 2 subset of the 4 x 4 taps each.
+//! Both convolutions are written as one "phase convolution" (the geometry is `phase.rs`'s):
+//! along each axis an output coordinate reads consecutive input coordinates through the taps
+//! of its stride phase. Stride 1 is thus a convolution with flipped taps, stride 2 four small
+//! convolutions (one per output phase) with a 2 x 2 subset of the 4 x 4 taps each.
 //!
 //! For one output row and a tile of output pixels the kernel widens the input rows it reads
 //! (`x - zp` as int16, zero outside the image, so padding costs nothing in the inner loop) and,
 //! per block of output channels, the taps of this row's phase (int16, phase-major, in input
 //! order). The tile is stored column-major (`[col][row][in_c]`) and the taps as
 //! `[tap_x][row][in_c]`, so every output pixel is one dot product of two contiguous int16 runs
-//! of `J_x * J_y * in_c` values: `pmaddwd` on x86; on Cortex-M7 the 2-channel x 2-pixel `SMLAD`
-//! micro-kernel of `arm.rs` (pixels `ox` and `ox + s` share a phase, hence their weights).
+//! of `J_x * J_y * in_c` values. Two micro-kernels compute the dot products (the `SMLAD`
+//! const parameter of [`conv_row`]): four output channels per pixel ([`block`], `pmaddwd` on
+//! x86), or the 2-channel x 2-pixel `SMLAD` micro-kernel of `arm.rs` (pixels `ox` and `ox + s`
+//! share a phase, hence their weights), native on Cortex-M with the DSP extension and, with a
+//! portable `smlad`, everywhere else for the conformance tests ([`super::SmladTiles`]).
 //! Accumulators stay in registers; nothing the size of the output is ever allocated.
 
+use super::phase::{axes, Axis, Reach};
 use crate::kernels::{ConvParams, Rows};
 use crate::quant::Rescale;
 
-/// Output channels per block (they share every loaded input value).
-#[cfg(not(target_arch = "arm"))]
-pub(super) const OC_BLOCK: usize = 4;
-/// Output channels per block on Cortex-M: two, computed two pixels at a time by the `SMLAD`
-/// micro-kernel of `arm.rs` (each loaded word of inputs or weights feeds two `SMLAD`s).
-#[cfg(target_arch = "arm")]
-pub(super) const OC_BLOCK: usize = 2;
+/// Output channels per block of the dot-product micro-kernel (they share every loaded input
+/// value).
+const DOT_OC_BLOCK: usize = 4;
+/// Output channels per block of the `SMLAD` micro-kernel: two, computed two pixels at a time
+/// (each loaded word of inputs or weights feeds two `SMLAD`s).
+const SMLAD_OC_BLOCK: usize = 2;
+/// True where the `SMLAD` micro-kernel is the native one: Cortex-M with the DSP extension
+/// (M4, M7, M33 with DSP); a Cortex-M3 or M0 build uses the dot-product one.
+pub(super) const NATIVE_SMLAD: bool = cfg!(eca_grasp_dsp);
 
-/// One spatial axis of a (transposed) convolution.
-#[derive(Clone, Copy, Debug)]
-pub(super) struct Axis {
-    k: usize,
-    s: usize,
-    p: usize,
-    transposed: bool,
-}
-
-/// What output coordinate `o` reads along one axis.
-#[derive(Clone, Copy, Debug)]
-pub(super) struct Reach {
-    /// Phase (`(o + p) mod s` for transposed convolutions, 0 otherwise).
-    pub(super) phase: usize,
-    /// First input coordinate read (may be negative or past the end: padding).
-    pub(super) start: isize,
-    /// Number of consecutive input coordinates read.
-    pub(super) taps: usize,
-}
-
-impl Axis {
-    pub(super) fn new(k: usize, s: usize, p: usize, transposed: bool) -> Self {
-        Axis {
-            k,
-            s,
-            p,
-            transposed,
-        }
-    }
-
-    /// Taps of phase `f`.
-    #[inline(always)]
-    pub(super) fn phase_taps(&self, f: usize) -> usize {
-        if !self.transposed {
-            self.k
-        } else if f < self.k {
-            (self.k - f).div_ceil(self.s)
-        } else {
-            0
-        }
-    }
-
-    #[inline(always)]
-    pub(super) fn reach(&self, o: usize) -> Reach {
-        if self.transposed {
-            let t = o + self.p;
-            let phase = t % self.s;
-            let taps = self.phase_taps(phase);
-            Reach {
-                phase,
-                start: (t / self.s) as isize - taps as isize + 1,
-                taps,
-            }
-        } else {
-            Reach {
-                phase: 0,
-                start: (o * self.s) as isize - self.p as isize,
-                taps: self.k,
-            }
-        }
-    }
-
-    /// Kernel tap through which the `j`-th input of a phase-`f` coordinate with `taps` inputs
-    /// is read.
-    #[inline(always)]
-    pub(super) fn tap(&self, f: usize, taps: usize, j: usize) -> usize {
-        if self.transposed {
-            f + (taps - 1 - j) * self.s
-        } else {
-            j
-        }
-    }
-
-    /// Number of phases.
-    #[inline(always)]
-    pub(super) fn phases(&self) -> usize {
-        if self.transposed {
-            self.s
-        } else {
-            1
-        }
-    }
-
-    /// Sum of the taps of the phases before `f` (offset of phase `f` in phase-major storage).
-    #[inline(always)]
-    pub(super) fn phase_offset(&self, f: usize) -> usize {
-        (0..f).map(|g| self.phase_taps(g)).sum()
-    }
-
-    /// Most taps any coordinate reads.
-    pub(super) fn max_taps(&self) -> usize {
-        (0..self.phases())
-            .map(|f| self.phase_taps(f))
-            .max()
-            .unwrap_or(0)
-    }
-
-    /// An upper bound on the input coordinates a run of `t` consecutive outputs reads.
-    pub(super) fn span_bound(&self, t: usize) -> usize {
-        if t == 0 {
-            0
-        } else if self.transposed {
-            (t - 1) / self.s + 1 + self.k
-        } else {
-            (t - 1) * self.s + self.k
-        }
+/// Output channels per block of the micro-kernel `smlad` selects.
+pub(super) const fn oc_block(smlad: bool) -> usize {
+    if smlad {
+        SMLAD_OC_BLOCK
+    } else {
+        DOT_OC_BLOCK
     }
 }
 
@@ -146,18 +47,10 @@ pub(super) fn tile_len(p: &ConvParams<'_>, tile: usize) -> usize {
     ay.max_taps() * ax.span_bound(tile) * g.input.c
 }
 
-/// The weights a row kernel widens per block of output channels.
-pub(super) fn weights_len(p: &ConvParams<'_>) -> usize {
+/// The weights a row kernel widens per block of output channels (micro-kernel `smlad`).
+pub(super) fn weights_len(p: &ConvParams<'_>, smlad: bool) -> usize {
     let (ay, _) = axes(p);
-    OC_BLOCK * ay.max_taps() * p.geometry.spec.k * p.geometry.input.c
-}
-
-pub(super) fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
-    let s = p.geometry.spec;
-    (
-        Axis::new(s.k, s.stride, s.pad, s.transposed),
-        Axis::new(s.k, s.stride, s.pad, s.transposed),
-    )
+    oc_block(smlad) * ay.max_taps() * p.geometry.spec.k * p.geometry.input.c
 }
 
 /// `acc[j] += sum_i x[i] * w[j][i]` over contiguous int16 runs (`w[j]` at least as long).
@@ -217,9 +110,10 @@ fn dot_x86(x: &[i16], w: &[i16]) -> i32 {
     a
 }
 
-/// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`; `xbuf`
-/// holds at least [`tile_len`]`(tile)` and `wbuf` at least [`weights_len`] values.
-pub(super) fn conv_row(
+/// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`, with the
+/// `SMLAD` micro-kernel or the dot-product one; `xbuf` holds at least [`tile_len`]`(tile)` and
+/// `wbuf` at least [`weights_len`]`(SMLAD)` values.
+pub(super) fn conv_row<const SMLAD: bool>(
     p: &ConvParams<'_>,
     input: &Rows<'_>,
     oy: usize,
@@ -276,15 +170,15 @@ pub(super) fn conv_row(
                 dst.fill(0);
             }
         }
+        let block_len = oc_block(SMLAD);
         let mut ob = 0;
         while ob < oc {
-            let nb = OC_BLOCK.min(oc - ob);
+            let nb = block_len.min(oc - ob);
             widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
-            if nb == OC_BLOCK {
-                #[cfg(target_arch = "arm")]
+            if nb == SMLAD_OC_BLOCK && SMLAD {
                 super::arm::block2(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
-                #[cfg(not(target_arch = "arm"))]
-                block::<OC_BLOCK>(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
+            } else if nb == DOT_OC_BLOCK && !SMLAD {
+                block::<DOT_OC_BLOCK>(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
             } else {
                 for j in 0..nb {
                     block::<1>(

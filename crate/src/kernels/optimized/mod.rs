@@ -21,22 +21,25 @@
 //!   1 KiB tables on the stack), leaving one requantization per element.
 //! * ECA sums channels in blocks of [`ECA_BLOCK`] over contiguous pixels.
 //!
-//! Three configurations of the convolutions exist, all bit-identical and all run through the
+//! Four configurations of the convolutions exist, all bit-identical and all run through the
 //! conformance suite on the host: [`Optimized`] (with `std`: rows in parallel, int16 buffers
 //! of one output row per worker on the heap; without: the same as [`StackTiles`], falling back
 //! to [`Int8Rows`] for layers whose weight block exceeds [`WEIGHT_CAPACITY`]), [`StackTiles`]
 //! (serial, int16 tiles on the stack, at most [`TILE_CAPACITY`] + [`WEIGHT_CAPACITY`] values:
-//! 28 KiB) and [`Int8Rows`] (serial, no buffers, int8 operands widened in registers).
+//! 28 KiB), [`Int8Rows`] (serial, no buffers, int8 operands widened in registers) and
+//! [`SmladTiles`] (what a Cortex-M with the DSP extension runs: [`StackTiles`] with the
+//! `SMLAD` micro-kernel, a portable `smlad` off those targets, and the table-driven
+//! addition). A Cortex-M3 or M0 (no DSP extension) runs the dot-product micro-kernel instead.
 
 use super::reference::check_add;
 use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, Rows, ECA_MAX_CHANNELS};
 use crate::graph::{ConvSpec, Shape};
 
-#[cfg(target_arch = "arm")]
 mod arm;
 mod conv;
 mod conv_i8;
 mod dot;
+mod phase;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod x86;
 
@@ -101,6 +104,16 @@ enum Mode {
     /// Serial rows, AVX-512 VNNI for every layer when the CPU has it (else [`Mode::Best`]).
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     Vnni,
+    /// [`Mode::Stack`] with the `SMLAD` micro-kernel on every target (portable `smlad` off the
+    /// DSP targets) and the table-driven addition: the Cortex-M kernels.
+    Smlad,
+}
+
+impl Mode {
+    /// Whether the int16-tile rows use the `SMLAD` micro-kernel.
+    const fn smlad(self) -> bool {
+        conv::NATIVE_SMLAD || matches!(self, Mode::Smlad)
+    }
 }
 
 /// A validated (transposed) convolution, row by row, in configuration `mode`.
@@ -128,13 +141,14 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     };
     #[cfg(feature = "std")]
     // `Mode::Best`, or `Mode::Vnni` on a CPU without VNNI
-    if mode != Mode::Stack && mode != Mode::Int8 {
+    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
         use rayon::prelude::*;
         let tile = g.output.w;
-        let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p));
+        let smlad = mode.smlad();
+        let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p, smlad));
         output.par_chunks_mut(row_len).enumerate().for_each_init(
             || (std::vec![0i16; xl], std::vec![0i16; wl]),
-            |(x, w), (oy, row)| conv::conv_row(p, &rows, oy, row, tile, x, w),
+            |(x, w), (oy, row)| tiles_row(p, &rows, oy, row, tile, x, w, smlad),
         );
         return;
     }
@@ -143,14 +157,35 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     }
 }
 
+/// One output row of the int16 tiles with the `SMLAD` micro-kernel or the dot-product one.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn tiles_row(
+    p: &ConvParams<'_>,
+    rows: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    tile: usize,
+    x: &mut [i16],
+    w: &mut [i16],
+    smlad: bool,
+) {
+    if smlad {
+        conv::conv_row::<true>(p, rows, oy, row, tile, x, w);
+    } else {
+        conv::conv_row::<false>(p, rows, oy, row, tile, x, w);
+    }
+}
+
 /// One output row from input rows `rows`, serially: stack tiles where they fit (unless
 /// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops.
 fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     let tile = balanced_tile(p);
-    if mode != Mode::Int8 && tile > 0 && conv::weights_len(p) <= WEIGHT_CAPACITY {
+    let smlad = mode.smlad();
+    if mode != Mode::Int8 && tile > 0 && conv::weights_len(p, smlad) <= WEIGHT_CAPACITY {
         let mut x = [0i16; TILE_CAPACITY];
         let mut w = [0i16; WEIGHT_CAPACITY];
-        conv::conv_row(p, rows, oy, row, tile, &mut x, &mut w);
+        tiles_row(p, rows, oy, row, tile, &mut x, &mut w, smlad);
     } else if p.geometry.spec.transposed {
         conv_i8::conv_transpose2d_row(p, rows, oy, row);
     } else {
@@ -162,11 +197,12 @@ fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mo
 /// stack or int8 forms) the int16 buffers are on the heap, sized for the whole row.
 fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     #[cfg(feature = "std")]
-    if mode != Mode::Stack && mode != Mode::Int8 {
+    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
         let tile = p.geometry.output.w;
+        let smlad = mode.smlad();
         let mut x = std::vec![0i16; conv::tile_len(p, tile)];
-        let mut w = std::vec![0i16; conv::weights_len(p)];
-        conv::conv_row(p, rows, oy, row, tile, &mut x, &mut w);
+        let mut w = std::vec![0i16; conv::weights_len(p, smlad)];
+        tiles_row(p, rows, oy, row, tile, &mut x, &mut w, smlad);
         return;
     }
     serial_row(p, rows, oy, row, mode);
@@ -183,7 +219,7 @@ fn balanced_tile(p: &ConvParams<'_>) -> usize {
         return 0;
     }
     let tile = ow.div_ceil(ow.div_ceil(most));
-    let unit = 2 * conv::axes(p).1.phases();
+    let unit = 2 * phase::axes(p).1.phases();
     let even = tile.next_multiple_of(unit);
     if even <= most {
         even
@@ -214,8 +250,19 @@ pub struct StackTiles;
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Int8Rows;
 
+/// The kernels a Cortex-M with the DSP extension runs, on any target: [`StackTiles`] with the
+/// 2-channel x 2-pixel `SMLAD` micro-kernel of `arm.rs` (the same Rust tiling, pairing and
+/// tails; off the DSP targets only the instruction is swapped for a portable `smlad`) and the
+/// table-driven addition (never the AVX-512 one). On a DSP target it is [`Optimized`] without
+/// `std`. The host's conformance suite runs it byte for byte against [`super::Reference`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SmladTiles;
+
 macro_rules! optimized_backend {
     ($ty:ty, $name:expr, $mode:expr) => {
+        optimized_backend!($ty, $name, $mode, true);
+    };
+    ($ty:ty, $name:expr, $mode:expr, $vector_add:expr) => {
         impl Backend for $ty {
             const NAME: &'static str = $name;
 
@@ -256,11 +303,11 @@ macro_rules! optimized_backend {
                 b: &[i8],
                 output: &mut [i8],
             ) -> Result<(), KernelError> {
-                add(p, a, b, output)
+                add(p, a, b, output, $vector_add)
             }
 
             fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError> {
-                add_in_place(p, a, b)
+                add_in_place(p, a, b, $vector_add)
             }
 
             fn eca(
@@ -286,6 +333,12 @@ macro_rules! optimized_backend {
 optimized_backend!(Optimized, "optimized", Mode::Best);
 optimized_backend!(StackTiles, "optimized (stack tiles)", Mode::Stack);
 optimized_backend!(Int8Rows, "optimized (int8 rows)", Mode::Int8);
+optimized_backend!(
+    SmladTiles,
+    "optimized (Cortex-M: smlad tiles, table addition)",
+    Mode::Smlad,
+    false
+);
 
 /// [`Optimized`] restricted to serial rows and the AVX-512 VNNI kernel for every convolution
 /// (any output channel count), so that the conformance suite exercises it on its own; on a CPU
@@ -305,12 +358,20 @@ impl Avx512Vnni {
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 optimized_backend!(Avx512Vnni, "optimized (avx512 vnni)", Mode::Vnni);
 
-fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+/// `out = a + b`: the AVX-512 kernel where `vector` and the CPU has it, else the tables.
+fn add(
+    p: &AddParams,
+    a: &[i8],
+    b: &[i8],
+    output: &mut [i8],
+    vector: bool,
+) -> Result<(), KernelError> {
     check_add(p, a.len(), b.len(), output.len())?;
+    let _ = vector;
     let (ta, tb) = add_tables(p);
     let run = |a: &[i8], b: &[i8], out: &mut [i8]| {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if x86::available() {
+        if vector && x86::available() {
             return x86::add(p, a, b, out);
         }
         for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
@@ -331,12 +392,14 @@ fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), Kerne
     Ok(())
 }
 
-fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError> {
+/// `a = a + b` ([`add`]'s choice of kernel).
+fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8], vector: bool) -> Result<(), KernelError> {
     check_add(p, a.len(), b.len(), a.len())?;
+    let _ = vector;
     let (ta, tb) = add_tables(p);
     let run = |a: &mut [i8], b: &[i8]| {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if x86::available() {
+        if vector && x86::available() {
             return x86::add_in_place(p, a, b);
         }
         for (x, &y) in a.iter_mut().zip(b) {

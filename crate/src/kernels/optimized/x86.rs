@@ -50,7 +50,7 @@ use core::arch::x86_64::{
 
 use core::arch::x86_64::{_mm512_cvtepi8_epi32, _mm_loadu_si128};
 
-use super::conv::{axes, Axis};
+use super::phase::{axes, Axis};
 use crate::kernels::{AddParams, ConvParams};
 use crate::quant::Rescale;
 
