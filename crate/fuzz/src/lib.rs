@@ -1,0 +1,319 @@
+//! What one fuzz input does, shared by the libFuzzer target (`fuzz_targets/blob_from_bytes.rs`)
+//! and the plain std driver (`src/bin/blob_mutate.rs`).
+//!
+//! The first input byte picks the mode:
+//! - even: the rest of the input is parsed as is (framing, magic, version, CRC);
+//! - odd: bits 1..=2 pick one of four valid built-in blobs ([`bases`], [`SPECS`]: ECA-GraspNet
+//!   and GR-ConvNet3 at C = 1 and 2, 4 x 4 and 8 x 8), and the rest is a list of
+//!   `(u16 LE offset, u8 value)` patches applied to it, after which the CRC is recomputed
+//!   (a forged blob with a valid CRC), so that the fuzzer reaches the content checks behind the
+//!   CRC and the parameters the kernels read.
+//!
+//! Whatever parses must keep the reader's promises ([`exercise`]) and run: both schedules (the
+//! tensor [`Runner`] and the [`StreamRunner`]) on a frame the input picks, with equal output
+//! maps, finite dequantized outputs and finite grasps ([`run_both`]). Any error after a
+//! successful parse panics, which the fuzzer reports as a crash.
+
+use eca_grasp::arena::align_arena;
+use eca_grasp::blob::{reseal, write_blob, LayerParams, LayerRecord, Model, TensorQuant};
+use eca_grasp::graph::{Arch, Graph, Head, NetSpec, Op};
+use eca_grasp::grasp::DecodeConfig;
+use eca_grasp::kernels::{EcaScalars, ADD_LEFT_SHIFT};
+use eca_grasp::plan::plan;
+use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
+use eca_grasp::runner::Runner;
+use eca_grasp::stream::{stream_plan, StreamPlan, StreamRunner};
+use std::sync::OnceLock;
+
+/// What one input came to (for statistics).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Outcome {
+    /// `Model::from_bytes` returned a typed error.
+    Refused,
+    /// It parsed, and both schedules ran and decoded.
+    Ran,
+    /// It parsed (accessors checked) but its resolution exceeds [`MAX_RUN_SIDE`].
+    TooLargeToRun,
+    /// The input was empty.
+    Empty,
+}
+
+/// The one-thread rayon pool the runs execute on.
+fn pool() -> &'static rayon::ThreadPool {
+    static P: OnceLock<rayon::ThreadPool> = OnceLock::new();
+    P.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("rayon pool")
+    })
+}
+
+/// The streamed plan of `spec`'s graph, computed once per spec.
+fn cached_stream_plan(g: &Graph) -> Result<StreamPlan, eca_grasp::stream::StreamError> {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static C: OnceLock<
+        Mutex<HashMap<NetSpec, Result<StreamPlan, eca_grasp::stream::StreamError>>>,
+    > = OnceLock::new();
+    let mut c = C
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
+    *c.entry(g.spec()).or_insert_with(|| stream_plan(g))
+}
+
+/// SplitMix64: deterministic parameters for the built-in blobs and frames.
+struct Mix(u64);
+
+impl Mix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    fn range(&mut self, lo: i64, hi: i64) -> i64 {
+        lo + (self.next() % ((hi - lo + 1) as u64)) as i64
+    }
+    fn rescale(&mut self) -> Rescale {
+        Rescale::new(
+            self.range(i64::from(MULTIPLIER_MIN), i64::from(i32::MAX)) as i32,
+            self.range(i64::from(SHIFT_MIN), i64::from(SHIFT_MAX)) as i32,
+        )
+    }
+}
+
+/// The four specs of the built-in blobs, cheap to run (at most about 100,000 MACs); at C = 2
+/// the bottleneck has 8 channels, enough for the AVX-512 VNNI kernel
+/// (`VNNI_MIN_OUT_C`), and C = 1 gives the one-channel paths.
+pub const SPECS: [NetSpec; 4] = [
+    NetSpec::new(Arch::EcaGraspNet, 4, 2, 8, 8),
+    NetSpec::new(Arch::GrConvNet3, 3, 2, 8, 8),
+    NetSpec::new(Arch::EcaGraspNet, 1, 1, 4, 4),
+    NetSpec::new(Arch::GrConvNet3, 4, 1, 8, 8),
+];
+
+/// A valid blob for `spec` with seeded random parameters (every reader rule kept).
+pub fn base(spec: NetSpec, seed: u64) -> Vec<u8> {
+    let g = Graph::new(spec).expect("spec");
+    let mut rng = Mix(seed);
+    let quants: Vec<TensorQuant> = (0..g.tensor_count())
+        .map(|_| TensorQuant {
+            scale: rng.range(1, 1000) as f32 * 1e-4,
+            zero_point: rng.range(-128, 127) as i32,
+        })
+        .collect();
+    let records: Vec<LayerRecord> = g
+        .nodes()
+        .iter()
+        .enumerate()
+        .map(|(i, n)| match n.op {
+            Op::Conv { spec: cs, relu, .. } => {
+                let w: Vec<i8> = (0..cs.weight_len())
+                    .map(|_| rng.range(-127, 127) as i8)
+                    .collect();
+                let bias: Vec<i32> = (0..cs.out_c)
+                    .map(|_| rng.range(-50_000, 50_000) as i32)
+                    .collect();
+                let r: Vec<Rescale> = (0..cs.out_c)
+                    .map(|_| Rescale::new(rng.rescale().multiplier, rng.range(-14, -6) as i32))
+                    .collect();
+                let zp = quants[i + 1].zero_point;
+                let lo = if relu { zp } else { -128 };
+                LayerRecord::conv(
+                    &cs,
+                    &w,
+                    &bias,
+                    &r.iter().map(|r| r.multiplier).collect::<Vec<_>>(),
+                    &r.iter().map(|r| r.shift).collect::<Vec<_>>(),
+                    lo as i8,
+                    127,
+                )
+            }
+            Op::Eca { k, .. } => {
+                let w: Vec<i8> = (0..k).map(|_| rng.range(-127, 127) as i8).collect();
+                let table: Vec<u16> = (0..256).map(|j| (j * 256) as u16).collect();
+                let s = EcaScalars {
+                    input_zero_point: quants[n.inputs[0]].zero_point,
+                    output_zero_point: quants[i + 1].zero_point,
+                    index: rng.rescale(),
+                    output: Rescale::new(rng.rescale().multiplier, -16),
+                };
+                LayerRecord::eca(&w, &table, &s.to_words())
+            }
+            Op::Add => {
+                let mut s = vec![ADD_LEFT_SHIFT];
+                for _ in 0..3 {
+                    let r = rng.rescale();
+                    s.extend([r.multiplier, r.shift.min(0)]);
+                }
+                LayerRecord::add(&s)
+            }
+        })
+        .collect();
+    write_blob(spec, &quants, &records, "fuzz base").expect("valid base")
+}
+
+/// The built-in blobs, one per [`SPECS`] entry.
+pub fn bases() -> &'static [Vec<u8>; 4] {
+    static B: OnceLock<[Vec<u8>; 4]> = OnceLock::new();
+    B.get_or_init(|| core::array::from_fn(|i| base(SPECS[i], i as u64 + 1)))
+}
+
+/// Decoding for maps of a few pixels: up to four peaks anywhere, any quality.
+pub const TINY_DECODE: DecodeConfig = DecodeConfig {
+    num_peaks: 4,
+    threshold_abs: f32::MIN,
+    min_distance: 1,
+    exclude_border: 0,
+    ..DecodeConfig::DEFAULT
+};
+
+/// Checks every accessor of an accepted model against the reader's promises.
+pub fn exercise(m: &Model<'_>) {
+    let g = m.graph();
+    assert_eq!(Graph::new(m.spec()).unwrap(), *g);
+    let _ = m.metadata().len();
+    for t in 0..g.tensor_count() {
+        let q = m.tensor_quant(t).unwrap();
+        assert!(eca_grasp::quant::scale_is_valid(q.scale));
+        assert!(eca_grasp::quant::zero_point_is_valid(q.zero_point));
+    }
+    assert!(m.layer(g.len()).is_none());
+    for (i, n) in g.nodes().iter().enumerate() {
+        let l = m.layer(i).unwrap();
+        match (l.params(), n.op) {
+            (LayerParams::Conv(c), Op::Conv { spec, .. }) => {
+                assert_eq!(c.weights.len(), spec.weight_len());
+                assert_eq!(c.bias.len(), spec.out_c);
+                assert!(c
+                    .multiplier
+                    .iter()
+                    .zip(c.shift.iter())
+                    .all(|(m, s)| Rescale::new(m, s).is_valid()));
+                assert!(c.act_min <= c.act_max);
+            }
+            (LayerParams::Eca(e), Op::Eca { k, .. }) => {
+                assert_eq!(e.weights.len(), k);
+                assert_eq!(e.table.len(), 256);
+            }
+            (LayerParams::Add(_), Op::Add) => {}
+            _ => panic!("layer {i} does not match its node"),
+        }
+    }
+}
+
+/// An input frame for `model`: `kind` 0 is seeded random, 1 all -128, 2 all 127, 3 the input
+/// zero point.
+pub fn frame(model: &Model<'_>, kind: u8, seed: u64) -> Vec<i8> {
+    let n = model.graph().input_shape().len();
+    match kind % 4 {
+        0 => {
+            let mut rng = Mix(seed);
+            (0..n).map(|_| rng.next() as i8).collect()
+        }
+        1 => vec![-128; n],
+        2 => vec![127; n],
+        _ => vec![model.tensor_quant(0).unwrap().zero_point as i8; n],
+    }
+}
+
+/// Runs both schedules on `frame` and decodes; panics on any error, on differing maps or
+/// grasps, and on non-finite dequantized outputs or grasps.
+pub fn run_both(model: &Model<'_>, frame: &[i8]) {
+    let g = model.graph();
+    let spec = model.spec();
+    let fail = |what: &str, e: &dyn std::fmt::Display| -> ! {
+        panic!("{what} failed on a blob that parsed ({spec:?}): {e}")
+    };
+    let mut buf = vec![0u8; plan(g).bytes() + 16];
+    let mut runner =
+        Runner::new(*model, align_arena(&mut buf)).unwrap_or_else(|e| fail("Runner::new", &e));
+    runner.input_mut().copy_from_slice(frame);
+    runner.run().unwrap_or_else(|e| fail("Runner::run", &e));
+    for head in Head::ALL {
+        let q = runner.quant(g.outputs()[head as usize]);
+        for &v in runner.output(head) {
+            let real = q.scale * (i32::from(v) - q.zero_point) as f32;
+            assert!(
+                (real * TINY_DECODE.width_scale).is_finite(),
+                "{head:?}: {real}"
+            );
+        }
+    }
+    let grasps = runner
+        .detect::<4>(&TINY_DECODE)
+        .unwrap_or_else(|e| fail("Runner::detect", &e));
+    let sp = cached_stream_plan(g).unwrap_or_else(|e| fail("stream_plan", &e));
+    let mut sbuf = vec![0u8; sp.bytes() + 16];
+    let mut streamed = StreamRunner::new(*model, &sp, align_arena(&mut sbuf))
+        .unwrap_or_else(|e| fail("StreamRunner::new", &e));
+    streamed
+        .run(frame)
+        .unwrap_or_else(|e| fail("StreamRunner::run", &e));
+    assert_eq!(
+        streamed.maps_crc32(),
+        runner.maps_crc32(),
+        "schedules differ"
+    );
+    let sgrasps = streamed
+        .detect::<4>(&TINY_DECODE)
+        .unwrap_or_else(|e| fail("StreamRunner::detect", &e));
+    assert_eq!(sgrasps, grasps, "schedules decode differently");
+    for gr in &grasps {
+        for v in [gr.row, gr.col, gr.angle, gr.length, gr.width, gr.quality] {
+            assert!(v.is_finite(), "non-finite grasp {gr:?}");
+        }
+    }
+}
+
+/// The blob an input describes (see the module docs), and the frame kind and seed it picks.
+pub fn forge(data: &[u8]) -> Option<(Vec<u8>, u8, u64)> {
+    let (&mode, rest) = data.split_first()?;
+    let seed = eca_grasp::blob::crc32(data) as u64;
+    let kind = mode >> 3;
+    if mode & 1 == 0 {
+        return Some((rest.to_vec(), kind, seed));
+    }
+    let mut b = bases()[(mode as usize >> 1) & 3].clone();
+    for p in rest.chunks_exact(3) {
+        let off = u16::from_le_bytes([p[0], p[1]]) as usize;
+        if off < b.len() {
+            b[off] = p[2];
+        }
+    }
+    reseal(&mut b);
+    Some((b, kind, seed))
+}
+
+/// Largest input height and width the runners are run at. A patched header can ask for up
+/// to 4096 x 4096 (section lengths do not depend on the resolution), whose run takes seconds
+/// and hundreds of MB; such a blob is parsed and its accessors checked, but not run. The
+/// kernels' tiling and tails are all reached at these sizes.
+pub const MAX_RUN_SIDE: usize = 32;
+
+/// One fuzz input: forge, parse, and run what parses (panics on any broken promise).
+pub fn one_input(data: &[u8]) -> Outcome {
+    let Some((blob, kind, seed)) = forge(data) else {
+        return Outcome::Empty;
+    };
+    match Model::from_bytes(&blob) {
+        Ok(m) => {
+            exercise(&m);
+            let s = m.spec();
+            if s.height > MAX_RUN_SIDE || s.width > MAX_RUN_SIDE {
+                return Outcome::TooLargeToRun;
+            }
+            // On a one-thread pool entered here, the runners' parallel loops run inline
+            // (no hand-off to another thread per kernel call).
+            pool().install(|| run_both(&m, &frame(&m, kind, seed)));
+            Outcome::Ran
+        }
+        Err(e) => {
+            assert!(!e.to_string().is_empty());
+            Outcome::Refused
+        }
+    }
+}
