@@ -15,23 +15,24 @@
 //! # Where it runs
 //!
 //! The tiling, the pairing of pixels and every tail ([`block2`], [`dot2x1`], the remainder of
-//! [`dot2x2`]) are plain Rust, compiled on every target. Only the instruction level differs:
-//! module `isa` is the inline assembly (one `SMLAD`, and the unrolled bulk loop of
-//! [`dot2x2`]) on Cortex-M with the DSP extension (`cfg(eca_grasp_dsp)`, set by `build.rs`:
+//! [`dot2x2`]) are plain Rust, compiled on every target. Only the instruction level differs.
+//! On Cortex-M with the DSP extension (`cfg(eca_grasp_dsp)`, set by `build.rs`:
 //! `target_feature = "dsp"`, or an Armv7E-M target on stable rustc, which does not report Arm
-//! features; M4, M7), and
-//! a portable `smlad` (the same wrapping arithmetic in Rust) with a bulk loop of the same
-//! loads and `SMLAD`s in the same order everywhere else. The portable form is what the host's
-//! conformance suite runs byte for byte against the reference ([`super::SmladTiles`]); the
-//! assembly is checked against the reference on the device (`firmware-example/layer-bench.sh`).
-//! A Cortex-M3 / M0 build (no DSP) does not use this micro-kernel at all: its convolutions run
-//! the dot-product one of `conv.rs`.
+//! features; M4, M7) it is inline assembly: `smlad` in module `isa` and the unrolled bulk loop
+//! of [`dot2x2`]. Everywhere else it is a portable `smlad` (the same wrapping arithmetic in
+//! Rust) and a bulk loop of the same word loads and `SMLAD`s in the same order. The portable
+//! form is what the host's conformance suite runs byte for byte against the reference
+//! ([`super::SmladTiles`]); the assembly is checked against the reference on the device
+//! (`firmware-example/layer-bench.sh`). A Cortex-M3 / M0 build (no DSP) does not use this
+//! micro-kernel at all: its convolutions run the dot-product one of `conv.rs`.
 //!
 //! # Safety
 //!
-//! On DSP targets module `isa` holds two `asm!` blocks: `smlad` (one register-only
-//! instruction) and the bulk loop, which reads through raw pointers only within slices whose
-//! lengths were checked (by slicing) just before. Everything else is safe code.
+//! On DSP targets (only) the module holds two `asm!` blocks: `smlad` (one register-only
+//! instruction) and the bulk loop of [`dot2x2`], which reads through raw pointers only within
+//! slices whose lengths were checked (by slicing) just before. Everything else is safe code.
+
+#![cfg_attr(eca_grasp_dsp, allow(unsafe_code))]
 
 use super::phase::Axis;
 use crate::kernels::ConvParams;
@@ -39,7 +40,6 @@ use crate::quant::Rescale;
 
 /// The instruction level on Cortex-M with the DSP extension: inline assembly.
 #[cfg(eca_grasp_dsp)]
-#[allow(unsafe_code)]
 mod isa {
     /// `acc + a.lo * b.lo + a.hi * b.hi` (signed int16 halves), wrapping: one `SMLAD`.
     #[inline(always)]
@@ -58,25 +58,46 @@ mod isa {
         }
         acc
     }
+}
 
-    /// The bulk of `dot2x2`: `groups` groups of four int16 values of each run (`4 * groups`
-    /// at most every slice's length) added into `a = [a00, a01, a10, a11]`.
+/// The instruction level everywhere else: `SMLAD`'s arithmetic in Rust.
+#[cfg(not(eca_grasp_dsp))]
+mod isa {
+    /// `acc + a.lo * b.lo + a.hi * b.hi` (signed int16 halves), wrapping, as `SMLAD`
+    /// computes it.
     #[inline(always)]
-    pub(super) fn groups(
-        groups: usize,
-        x0: &[i16],
-        x1: &[i16],
-        w0: &[i16],
-        w1: &[i16],
-        a: [i32; 4],
-    ) -> [i32; 4] {
-        let [mut a00, mut a01, mut a10, mut a11] = a;
-        let n = 4 * groups;
-        let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
-        if groups == 0 {
-            return a;
-        }
-        // SAFETY: the loop reads `2 * groups` words (`4 * groups = n` int16 values) from
+    pub(super) fn smlad(acc: i32, a: u32, b: u32) -> i32 {
+        let lo = i32::from(a as u16 as i16) * i32::from(b as u16 as i16);
+        let hi = i32::from((a >> 16) as u16 as i16) * i32::from((b >> 16) as u16 as i16);
+        acc.wrapping_add(lo).wrapping_add(hi)
+    }
+}
+
+use isa::smlad;
+
+/// The int16 values `s[i]` (low half) and `s[i + 1]` (high half) as one word (LLVM makes this a
+/// single `LDR`).
+#[inline(always)]
+fn pair(s: &[i16], i: usize) -> u32 {
+    (s[i] as u16 as u32) | ((s[i + 1] as u16 as u32) << 16)
+}
+
+/// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` (channel-major) over runs of
+/// `n` int16 values, wrapping.
+///
+/// The bulk (`n / 4` groups of four values): on DSP targets one assembly loop, unrolled twice:
+/// per group 6 post-incrementing word loads (the weight register is reused, so that the loop
+/// needs 12 registers, all Thumb has for `asm!` operands) and 8 `SMLAD`s, then `SUBS` + `BNE`:
+/// 18 instructions per 16 MACs; elsewhere the same word loads and `SMLAD`s in the same order,
+/// in Rust. The rest (at most 3 values) is done in Rust on every target.
+#[inline(always)]
+fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]; 2] {
+    let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
+    let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
+    let groups = n / 4;
+    #[cfg(eca_grasp_dsp)]
+    if groups > 0 {
+        // SAFETY: the loop reads `2 * groups` words (`4 * groups <= n` int16 values) from
         // each of the four pointers, and each points to a slice of `n` int16 values, so every
         // load is in bounds. The words need not be 4-aligned: Armv7-M's LDR allows unaligned
         // access (LLVM itself emits such LDRs for the combined int16 loads elsewhere in this
@@ -118,73 +139,18 @@ mod isa {
                 options(readonly, nostack),
             );
         }
-        [a00, a01, a10, a11]
     }
-}
-
-/// The instruction level everywhere else: `SMLAD`'s arithmetic in Rust, and the bulk loop as
-/// the assembly's loads and `SMLAD`s in the same order.
-#[cfg(not(eca_grasp_dsp))]
-mod isa {
-    use super::pair;
-
-    /// `acc + a.lo * b.lo + a.hi * b.hi` (signed int16 halves), wrapping, as `SMLAD`
-    /// computes it.
-    #[inline(always)]
-    pub(super) fn smlad(acc: i32, a: u32, b: u32) -> i32 {
-        let lo = i32::from(a as u16 as i16) * i32::from(b as u16 as i16);
-        let hi = i32::from((a >> 16) as u16 as i16) * i32::from((b >> 16) as u16 as i16);
-        acc.wrapping_add(lo).wrapping_add(hi)
+    // The assembly's loads and `SMLAD`s, in the same order.
+    #[cfg(not(eca_grasp_dsp))]
+    for k in (0..4 * groups).step_by(2) {
+        let (p0, p1) = (pair(x0, k), pair(x1, k));
+        let c = pair(w0, k);
+        a00 = smlad(a00, p0, c);
+        a01 = smlad(a01, p1, c);
+        let c = pair(w1, k);
+        a10 = smlad(a10, p0, c);
+        a11 = smlad(a11, p1, c);
     }
-
-    /// The bulk of `dot2x2`: `groups` groups of four int16 values of each run added into
-    /// `a = [a00, a01, a10, a11]`; per group the assembly's two halves of 4 word loads and
-    /// 4 `SMLAD`s.
-    #[inline(always)]
-    pub(super) fn groups(
-        groups: usize,
-        x0: &[i16],
-        x1: &[i16],
-        w0: &[i16],
-        w1: &[i16],
-        a: [i32; 4],
-    ) -> [i32; 4] {
-        let [mut a00, mut a01, mut a10, mut a11] = a;
-        for k in (0..4 * groups).step_by(2) {
-            let (p0, p1) = (pair(x0, k), pair(x1, k));
-            let c = pair(w0, k);
-            a00 = smlad(a00, p0, c);
-            a01 = smlad(a01, p1, c);
-            let c = pair(w1, k);
-            a10 = smlad(a10, p0, c);
-            a11 = smlad(a11, p1, c);
-        }
-        [a00, a01, a10, a11]
-    }
-}
-
-use isa::smlad;
-
-/// The int16 values `s[i]` (low half) and `s[i + 1]` (high half) as one word (LLVM makes this a
-/// single `LDR`).
-#[inline(always)]
-fn pair(s: &[i16], i: usize) -> u32 {
-    (s[i] as u16 as u32) | ((s[i + 1] as u16 as u32) << 16)
-}
-
-/// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` (channel-major) over runs of
-/// `n` int16 values, wrapping.
-///
-/// The bulk (`n / 4` groups of four values) is `isa::groups`: on DSP targets one assembly
-/// loop, unrolled twice: per group 6 post-incrementing word loads (the weight register is
-/// reused, so that the loop needs 12 registers, all Thumb has for `asm!` operands) and 8
-/// `SMLAD`s, then `SUBS` + `BNE`: 18 instructions per 16 MACs. The rest (at most 3 values) is
-/// done here, in Rust.
-#[inline(always)]
-fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]; 2] {
-    let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
-    let groups = n / 4;
-    let [mut a00, mut a01, mut a10, mut a11] = isa::groups(groups, x0, x1, w0, w1, [0; 4]);
     let mut k = 4 * groups;
     while k + 1 < n {
         let (p0, p1) = (pair(x0, k), pair(x1, k));

@@ -35,6 +35,7 @@ pub(super) struct Reach {
 
 impl Axis {
     /// The axis of a kernel of size `k`, stride `s` and padding `p`.
+    #[inline]
     pub(super) fn new(k: usize, s: usize, p: usize, transposed: bool) -> Self {
         Axis {
             k,
@@ -105,6 +106,7 @@ impl Axis {
     }
 
     /// Most taps any coordinate reads.
+    #[inline]
     pub(super) fn max_taps(&self) -> usize {
         (0..self.phases())
             .map(|f| self.phase_taps(f))
@@ -113,6 +115,7 @@ impl Axis {
     }
 
     /// An upper bound on the input coordinates a run of `t` consecutive outputs reads.
+    #[inline]
     pub(super) fn span_bound(&self, t: usize) -> usize {
         if t == 0 {
             0
@@ -125,6 +128,7 @@ impl Axis {
 }
 
 /// The (vertical, horizontal) axes of `p`'s convolution.
+#[inline]
 pub(super) fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
     let s = p.geometry.spec;
     (
