@@ -12,34 +12,68 @@
 //! sticky Q flag), which is exactly the reference's wrapping int32 accumulation, so the results
 //! stay bit-identical.
 //!
+//! # Where it runs
+//!
+//! The tiling, the pairing of pixels and every tail ([`block2`], [`dot2x1`], the remainder of
+//! [`dot2x2`]) are plain Rust, compiled on every target. Only the instruction level differs.
+//! On Cortex-M with the DSP extension (`cfg(eca_grasp_dsp)`, set by `build.rs`:
+//! `target_feature = "dsp"`, or an Armv7E-M target on stable rustc, which does not report Arm
+//! features; M4, M7) it is inline assembly: `smlad` in module `isa` and the unrolled bulk loop
+//! of [`dot2x2`]. Everywhere else it is a portable `smlad` (the same wrapping arithmetic in
+//! Rust) and a bulk loop of the same word loads and `SMLAD`s in the same order. The portable
+//! form is what the host's conformance suite runs byte for byte against the reference
+//! ([`super::SmladTiles`]); the assembly is checked against the reference on the device
+//! (`firmware-example/layer-bench.sh`). A Cortex-M3 / M0 build (no DSP) does not use this
+//! micro-kernel at all: its convolutions run the dot-product one of `conv.rs`.
+//!
 //! # Safety
 //!
-//! The module holds two `asm!` blocks: [`smlad`] (one register-only instruction) and the inner
-//! loop of [`dot2x2`], which reads through raw pointers only within slices whose lengths were
-//! checked (by slicing) just before. Everything else is safe code.
-#![allow(unsafe_code)]
+//! On DSP targets (only) the module holds two `asm!` blocks: `smlad` (one register-only
+//! instruction) and the bulk loop of [`dot2x2`], which reads through raw pointers only within
+//! slices whose lengths were checked (by slicing) just before. Everything else is safe code.
 
-use super::conv::Axis;
+#![cfg_attr(eca_grasp_dsp, allow(unsafe_code))]
+
+use super::phase::Axis;
 use crate::kernels::ConvParams;
 use crate::quant::Rescale;
 
-/// `acc + a.lo * b.lo + a.hi * b.hi` (signed int16 halves), wrapping: one `SMLAD`.
-#[inline(always)]
-fn smlad(acc: i32, a: u32, b: u32) -> i32 {
-    let mut acc = acc;
-    // SAFETY: SMLAD only reads two general registers and writes one (plus the Q flag, which
-    // the block does not promise to preserve); it touches no memory and no stack.
-    unsafe {
-        core::arch::asm!(
-            "smlad {acc}, {a}, {b}, {acc}",
-            acc = inout(reg) acc,
-            a = in(reg) a,
-            b = in(reg) b,
-            options(pure, nomem, nostack),
-        );
+/// The instruction level on Cortex-M with the DSP extension: inline assembly.
+#[cfg(eca_grasp_dsp)]
+mod isa {
+    /// `acc + a.lo * b.lo + a.hi * b.hi` (signed int16 halves), wrapping: one `SMLAD`.
+    #[inline(always)]
+    pub(super) fn smlad(acc: i32, a: u32, b: u32) -> i32 {
+        let mut acc = acc;
+        // SAFETY: SMLAD only reads two general registers and writes one (plus the Q flag,
+        // which the block does not promise to preserve); it touches no memory and no stack.
+        unsafe {
+            core::arch::asm!(
+                "smlad {acc}, {a}, {b}, {acc}",
+                acc = inout(reg) acc,
+                a = in(reg) a,
+                b = in(reg) b,
+                options(pure, nomem, nostack),
+            );
+        }
+        acc
     }
-    acc
 }
+
+/// The instruction level everywhere else: `SMLAD`'s arithmetic in Rust.
+#[cfg(not(eca_grasp_dsp))]
+mod isa {
+    /// `acc + a.lo * b.lo + a.hi * b.hi` (signed int16 halves), wrapping, as `SMLAD`
+    /// computes it.
+    #[inline(always)]
+    pub(super) fn smlad(acc: i32, a: u32, b: u32) -> i32 {
+        let lo = i32::from(a as u16 as i16) * i32::from(b as u16 as i16);
+        let hi = i32::from((a >> 16) as u16 as i16) * i32::from((b >> 16) as u16 as i16);
+        acc.wrapping_add(lo).wrapping_add(hi)
+    }
+}
+
+use isa::smlad;
 
 /// The int16 values `s[i]` (low half) and `s[i + 1]` (high half) as one word (LLVM makes this a
 /// single `LDR`).
@@ -51,15 +85,17 @@ fn pair(s: &[i16], i: usize) -> u32 {
 /// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` (channel-major) over runs of
 /// `n` int16 values, wrapping.
 ///
-/// The bulk (`n / 4` groups of four values) is one assembly loop, unrolled twice: per group 6
-/// post-incrementing word loads (the weight register is reused, so that the loop needs 12
-/// registers, all Thumb has for `asm!` operands) and 8 `SMLAD`s, then `SUBS` + `BNE`: 18
-/// instructions per 16 MACs. The rest (at most 3 values) is done in Rust.
+/// The bulk (`n / 4` groups of four values): on DSP targets one assembly loop, unrolled twice:
+/// per group 6 post-incrementing word loads (the weight register is reused, so that the loop
+/// needs 12 registers, all Thumb has for `asm!` operands) and 8 `SMLAD`s, then `SUBS` + `BNE`:
+/// 18 instructions per 16 MACs; elsewhere the same word loads and `SMLAD`s in the same order,
+/// in Rust. The rest (at most 3 values) is done in Rust on every target.
 #[inline(always)]
 fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]; 2] {
     let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
     let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
     let groups = n / 4;
+    #[cfg(eca_grasp_dsp)]
     if groups > 0 {
         // SAFETY: the loop reads `2 * groups` words (`4 * groups <= n` int16 values) from
         // each of the four pointers, and each points to a slice of `n` int16 values, so every
@@ -103,6 +139,17 @@ fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]
                 options(readonly, nostack),
             );
         }
+    }
+    // The assembly's loads and `SMLAD`s, in the same order.
+    #[cfg(not(eca_grasp_dsp))]
+    for k in (0..4 * groups).step_by(2) {
+        let (p0, p1) = (pair(x0, k), pair(x1, k));
+        let c = pair(w0, k);
+        a00 = smlad(a00, p0, c);
+        a01 = smlad(a01, p1, c);
+        let c = pair(w1, k);
+        a10 = smlad(a10, p0, c);
+        a11 = smlad(a11, p1, c);
     }
     let mut k = 4 * groups;
     while k + 1 < n {

@@ -36,7 +36,7 @@
 //! instructions (16-lane predicated chunks included), so that the tiling, pairing, padding and
 //! tails are tested against the reference kernels on the host.
 
-use super::conv::Axis;
+use super::phase::Axis;
 use crate::kernels::{ConvParams, Rows};
 
 /// Bytes of the strip (`J_y` padded input rows) the kernel keeps on the stack.
