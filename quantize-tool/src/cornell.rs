@@ -200,15 +200,56 @@ impl Sample {
             None => Ok(Vec::new()),
         }
     }
+
+    /// The sample's files: `r.png`, `d.tiff`, `cpos.txt` and, when present, `cneg.txt`.
+    pub fn files(&self) -> Vec<PathBuf> {
+        let mut v = vec![self.rgb.clone(), self.depth.clone(), self.cpos.clone()];
+        v.extend(self.cneg.iter().cloned());
+        v
+    }
 }
 
-/// Finds the samples under `root` (recursively), sorted by stem (then path). A missing or
-/// unreadable folder, a folder without samples, and a `cpos.txt` without its `r.png` or
-/// `d.tiff` are errors.
+/// The largest image file (PNG or TIFF) read from a data folder: a 4096 x 4096 float32 TIFF
+/// is 64 MiB.
+pub const MAX_IMAGE_FILE: u64 = 128 << 20;
+
+/// The largest rectangle file read (Cornell's hold a few hundred bytes).
+pub const MAX_RECT_FILE: u64 = 16 << 20;
+
+/// Reads `path`, at most `max` bytes (a longer or endless file is an error naming it).
+fn read_file(path: &Path, max: u64) -> Result<Vec<u8>, CornellError> {
+    use io::Read;
+    let f = fs::File::open(path).map_err(io_err(path))?;
+    let mut bytes = Vec::new();
+    f.take(max + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io_err(path))?;
+    if bytes.len() as u64 > max {
+        return Err(CornellError::Io {
+            path: path.to_path_buf(),
+            source: io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("larger than {max} bytes"),
+            ),
+        });
+    }
+    Ok(bytes)
+}
+
+/// Finds the samples under `root` (recursively, following links to folders), sorted by stem
+/// (then path). Each real folder is walked once, so links that lead back to a folder already
+/// walked (`d/loop -> .`) neither loop nor count a sample twice. A missing or unreadable
+/// folder, a folder without samples, and a `cpos.txt` without its `r.png` or `d.tiff` are
+/// errors.
 pub fn discover(root: &Path) -> Result<Vec<Sample>, CornellError> {
     let mut out = Vec::new();
     let mut stack = vec![root.to_path_buf()];
+    let mut walked = std::collections::HashSet::new();
     while let Some(dir) = stack.pop() {
+        let real = fs::canonicalize(&dir).map_err(io_err(&dir))?;
+        if !walked.insert(real) {
+            continue;
+        }
         let rd = fs::read_dir(&dir).map_err(io_err(&dir))?;
         for entry in rd {
             let entry = entry.map_err(io_err(&dir))?;
@@ -320,7 +361,11 @@ pub fn parse_rects(text: &str, path: &Path) -> Result<Vec<RectPoints>, CornellEr
 
 /// Reads and parses a rectangle file ([`parse_rects`]).
 pub fn read_rects(path: &Path) -> Result<Vec<RectPoints>, CornellError> {
-    let text = fs::read_to_string(path).map_err(io_err(path))?;
+    let bytes = read_file(path, MAX_RECT_FILE)?;
+    let text = String::from_utf8(bytes).map_err(|e| CornellError::Io {
+        path: path.to_path_buf(),
+        source: io::Error::new(io::ErrorKind::InvalidData, e),
+    })?;
     parse_rects(&text, path)
 }
 
@@ -349,7 +394,7 @@ pub struct DepthImage {
 /// Loads a PNG as RGB8 (RGBA8 is accepted and its alpha dropped; other pixel types are
 /// errors).
 pub fn load_rgb(path: &Path) -> Result<RgbImage, CornellError> {
-    let bytes = fs::read(path).map_err(io_err(path))?;
+    let bytes = read_file(path, MAX_IMAGE_FILE)?;
     let img =
         image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
             CornellError::Png {
@@ -469,7 +514,7 @@ pub struct DepthUnits {
 
 /// Loads a 16-bit single-channel PNG depth image (counts of a depth scale; 0 = no reading).
 pub fn load_depth_png16(path: &Path) -> Result<DepthUnits, CornellError> {
-    let bytes = fs::read(path).map_err(io_err(path))?;
+    let bytes = read_file(path, MAX_IMAGE_FILE)?;
     let img =
         image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
             CornellError::Png {

@@ -457,10 +457,19 @@ fn scene_rng(seed: u64, index: usize) -> Draw {
 /// `count` scenes, deterministic from `seed`; `scenes(n, s)` is a prefix of `scenes(m, s)` for
 /// `n <= m`.
 pub fn scenes(count: usize, seed: u64) -> Vec<Scene> {
-    (0..count)
-        .map(|i| generate(&mut scene_rng(seed, i)).0)
-        .collect()
+    (0..count).map(|i| scene(seed, i)).collect()
 }
+
+/// Scene `index` of the set `seed` (the `index`-th of [`scenes`]).
+pub fn scene(seed: u64, index: usize) -> Scene {
+    generate(&mut scene_rng(seed, index)).0
+}
+
+/// The most generated scenes a command takes (`--calib-synthetic`, `synth --count`,
+/// `demo --scenes`): each is a 640 x 480 RGB-D image pair in memory or on disk, so a larger
+/// count is refused up front rather than exhausting memory or disk. (Cornell itself has
+/// 885 images.)
+pub const MAX_SCENES: usize = 1000;
 
 /// `depth` as an uncompressed single-channel float32 TIFF (the `tiff` crate's encoder; Cornell's
 /// own files use the same sample format, so [`cornell::load_depth`] reads both).

@@ -73,12 +73,30 @@ pub enum WeightsError {
     },
 }
 
-/// Reads a safetensors state dict from `path`.
+/// The largest state-dict file read (1 GiB; the shipped C = 16 weights are well under 1 MiB,
+/// a model a microcontroller can hold is far below this).
+pub const MAX_WEIGHTS_FILE: u64 = 1 << 30;
+
+/// Reads a safetensors state dict from `path` (at most [`MAX_WEIGHTS_FILE`] bytes: a longer
+/// or endless file is an error, never an unbounded read).
 pub fn load_state_dict(path: &Path) -> Result<StateDict, WeightsError> {
-    let bytes = std::fs::read(path).map_err(|source| WeightsError::Io {
+    use std::io::Read;
+    let io = |source| WeightsError::Io {
         path: path.to_path_buf(),
         source,
-    })?;
+    };
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .map_err(io)?
+        .take(MAX_WEIGHTS_FILE + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io)?;
+    if bytes.len() as u64 > MAX_WEIGHTS_FILE {
+        return Err(io(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("larger than {MAX_WEIGHTS_FILE} bytes"),
+        )));
+    }
     parse_state_dict(&bytes, path)
 }
 
