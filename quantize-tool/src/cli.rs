@@ -3,6 +3,7 @@
 //! computes all its results before it writes the first file, so a failure leaves nothing
 //! behind.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -288,8 +289,9 @@ pub fn clap_error_line(e: &clap::Error) -> String {
     }
 }
 
-/// Runs `print` on stdout; a closed pipe (`quantize inspect M.egq | head`) ends the output
-/// quietly with success, other write errors are errors.
+/// Runs `print` on stdout (every command's results go through it, after its files are
+/// written); a closed pipe (`quantize inspect M.egq | head`) ends the output quietly with
+/// success, other write errors are errors.
 fn to_stdout(
     print: impl FnOnce(&mut std::io::StdoutLock<'static>) -> std::io::Result<()>,
 ) -> Result<ExitCode> {
@@ -309,7 +311,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Eval(a)) => {
             let cfg = EvalConfig::from_args(a)?;
             let report = eval::run(&cfg)?;
-            eval::print_summary(&report);
+            // The file first: a closed stdout (`| head -1`) must not lose it.
             if let Some(path) = &cfg.json {
                 crate::fsutil::write_atomic(
                     path,
@@ -317,7 +319,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                 )?;
                 eprintln!("wrote {}", path.display());
             }
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| eval::write_summary(w, &report))
         }
         Some(Command::Detect(a)) => {
             let cfg = DetectConfig::from_args(a)?;
@@ -330,30 +332,31 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             to_stdout(|w| inspect::write_report(w, &report))
         }
         Some(Command::Synth(a)) => {
-            if a.count == 0 {
-                bail!("--count must be at least 1");
+            let max = crate::synth::MAX_SCENES;
+            if !(1..=max).contains(&a.count) {
+                bail!("--count must be in 1..={max}, got {}", a.count);
             }
             let files = crate::synth::write_dataset(&a.out, a.count, a.seed)?;
-            println!(
-                "wrote {} scenes ({} files, seed {}) to {}",
-                a.count,
-                files.len(),
-                a.seed,
-                a.out.display()
-            );
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| {
+                writeln!(
+                    w,
+                    "wrote {} scenes ({} files, seed {}) to {}",
+                    a.count,
+                    files.len(),
+                    a.seed,
+                    a.out.display()
+                )
+            })
         }
         Some(Command::Demo(a)) => {
             let cfg = DemoConfig::from_args(a)?;
             let report = demo::run(&cfg)?;
-            demo::print(&report, &cfg.weights);
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| demo::write(w, &report, &cfg.weights))
         }
         None => {
             let cfg = QuantizeConfig::from_args(cli.quantize)?;
             let report = pipeline::run(&cfg)?;
-            pipeline::print_report(&report);
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| pipeline::write_report(w, &report))
         }
     }
 }

@@ -20,7 +20,6 @@ use serde::Serialize;
 
 use crate::calibrate::Method;
 use crate::cli::DemoArgs;
-use crate::detect::write_all_or_nothing;
 use crate::eval::{self, EvalReport, Summary};
 use crate::overlay::{self, Overlay};
 use crate::pipeline::{self, CalibSource, QuantizeConfig, QuantizeReport};
@@ -83,9 +82,10 @@ impl DemoConfig {
                 w
             }
         };
-        if a.scenes < 2 {
+        if !(2..=synth::MAX_SCENES).contains(&a.scenes) {
             bail!(
-                "--scenes must be at least 2 (half calibrate, half are evaluated), got {}",
+                "--scenes must be in 2..={} (half calibrate, half are evaluated), got {}",
+                synth::MAX_SCENES,
                 a.scenes
             );
         }
@@ -235,7 +235,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
     let json = serde_json::to_string_pretty(&qreport)?;
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
-    write_all_or_nothing(&[
+    crate::fsutil::write_all_atomic(&[
         (blob_path.as_path(), blob.as_slice()),
         (report_path.as_path(), json.as_bytes()),
         (png_path.as_path(), png.as_slice()),
@@ -262,50 +262,57 @@ fn secs(s: f64) -> String {
     format!("{s:.1} s")
 }
 
-/// Prints the accuracy / memory / flash table, the timing and the files written.
-pub fn print(r: &DemoReport, weights: &Path) {
+/// Writes the accuracy / memory / flash table, the timing and the files written (to stdout
+/// in the CLI).
+pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &Path) -> std::io::Result<()> {
     let q = &r.quantize;
-    println!("model       {} from {}", q.spec, weights.display());
-    println!(
+    writeln!(w, "model       {} from {}", q.spec, weights.display())?;
+    writeln!(
+        w,
         "calibration {} generated scenes, method {}",
         q.calibration_images, q.method
-    );
-    println!();
+    )?;
+    writeln!(w)?;
     let width = r.rows.iter().map(|row| row.data.len()).max().unwrap_or(4);
-    println!(
+    writeln!(
+        w,
         "{:<width$}  {:>16}  {:>16}  {:>9}",
         "data", "float top-1", "int8 top-1", "agreement"
-    );
+    )?;
     for row in &r.rows {
         let e = &row.eval;
-        println!(
+        writeln!(
+            w,
             "{:<width$}  {:>16}  {:>16}  {:>8.1}%",
             row.data,
             cell(&e.float),
             e.int8.as_ref().map(cell).unwrap_or_default(),
             100.0 * e.agreement.unwrap_or(0.0)
-        );
+        )?;
     }
-    println!();
-    println!("flash       blob {} bytes", q.blob_bytes);
-    println!(
+    writeln!(w)?;
+    writeln!(w, "flash       blob {} bytes", q.blob_bytes)?;
+    writeln!(
+        w,
         "ram         arena {} bytes planned (keep-all {} bytes, {:.1}x less)",
         q.arena_bytes,
         q.keep_all_bytes,
         q.keep_all_bytes as f64 / q.arena_bytes.max(1) as f64
-    );
-    println!("compute     {:.3} GMAC per frame", q.macs as f64 / 1e9);
+    )?;
+    writeln!(w, "compute     {:.3} GMAC per frame", q.macs as f64 / 1e9)?;
     let frames: usize = r.rows.iter().map(|row| row.eval.images.len()).sum();
-    println!(
+    writeln!(
+        w,
         "time        quantize {} | evaluate {} ({frames} images, float + int8) | total {}",
         secs(r.quantize_s),
         secs(r.eval_s),
         secs(r.total_s)
-    );
-    println!("overlay     int8 grasps on {}", r.overlay_scene);
+    )?;
+    writeln!(w, "overlay     int8 grasps on {}", r.overlay_scene)?;
     for f in &r.files {
-        println!("wrote {f}");
+        writeln!(w, "wrote {f}")?;
     }
+    Ok(())
 }
 
 #[cfg(test)]

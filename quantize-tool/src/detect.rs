@@ -10,7 +10,8 @@
 //! `detect --input-raw` of a saved frame reproduces the run bit for bit.
 //!
 //! Everything (inference, decoding, the PNG encoding) is computed before the first file is
-//! written; when a later write fails, the files written before it are removed.
+//! written; the files are then written all or nothing, and a failure keeps the files that
+//! were there before ([`fsutil::write_all_atomic`]).
 
 use std::path::{Path, PathBuf};
 
@@ -114,37 +115,23 @@ impl DetectConfig {
             max_grasps: a.grasps,
             schedule: a.schedule.map(Schedule::from),
         };
-        let outputs: Vec<&PathBuf> = cfg
+        let outputs: Vec<&Path> = cfg
             .save_frame
             .iter()
             .chain(cfg.save_camera.iter())
             .chain(cfg.png.iter())
+            .map(PathBuf::as_path)
             .collect();
-        let mut inputs = vec![&cfg.blob];
+        let mut inputs = vec![cfg.blob.clone()];
         match &cfg.source {
-            FrameSource::Raw(p) | FrameSource::CameraFile(p) => inputs.push(p),
-            FrameSource::Camera { rgb, depth, .. } => inputs.extend(rgb.iter().chain(depth.iter())),
-        }
-        for o in &outputs {
-            if inputs.iter().any(|i| same_file(i, o)) {
-                bail!("output {} would overwrite an input", o.display());
+            FrameSource::Raw(p) | FrameSource::CameraFile(p) => inputs.push(p.clone()),
+            FrameSource::Camera { rgb, depth, .. } => {
+                inputs.extend(rgb.iter().chain(depth.iter()).cloned())
             }
         }
-        for (i, a) in outputs.iter().enumerate() {
-            if outputs[i + 1..].iter().any(|b| same_file(a, b)) {
-                bail!("two outputs name the same file {}", a.display());
-            }
-        }
+        fsutil::refuse_overwrite(&outputs, &inputs)?;
         Ok(cfg)
     }
-}
-
-fn same_file(a: &Path, b: &Path) -> bool {
-    a == b
-        || matches!(
-            (std::fs::canonicalize(a), std::fs::canonicalize(b)),
-            (Ok(x), Ok(y)) if x == y
-        )
 }
 
 /// A camera frame pre-processed for the network, with the RGB image for pictures.
@@ -319,9 +306,10 @@ impl DetectResult {
     }
 }
 
-/// Reads and validates a blob file (one-line errors naming the file).
+/// Reads ([`fsutil::read_blob_file`], bounded) and validates a blob file (one-line errors
+/// naming the file).
 pub fn read_blob(path: &Path) -> Result<Vec<u8>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading blob {}", path.display()))?;
+    let bytes = fsutil::read_blob_file(path)?;
     eca_grasp::blob::Model::from_bytes(&bytes)
         .with_context(|| format!("{} is not a usable model blob", path.display()))?;
     Ok(bytes)
@@ -376,13 +364,23 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     let in_q = engine.quant(0);
     let (frame, source, crop, background, camera) = match &cfg.source {
         FrameSource::Raw(path) => {
-            let bytes =
-                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            // One byte more than the input: enough to tell a longer file, never unbounded.
+            let mut bytes = Vec::new();
+            std::fs::File::open(path)
+                .and_then(|f| {
+                    use std::io::Read;
+                    f.take(in_shape.len() as u64 + 1).read_to_end(&mut bytes)
+                })
+                .with_context(|| format!("reading {}", path.display()))?;
             if bytes.len() != in_shape.len() {
+                let found = if bytes.len() > in_shape.len() {
+                    format!("more than {}", in_shape.len())
+                } else {
+                    bytes.len().to_string()
+                };
                 bail!(
-                    "{}: {} bytes, but the model's input is {} x {} x {} (HWC int8) = {} bytes",
+                    "{}: {found} bytes, but the model's input is {} x {} x {} (HWC int8) = {} bytes",
                     path.display(),
-                    bytes.len(),
                     in_shape.h,
                     in_shape.w,
                     in_shape.c,
@@ -441,6 +439,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         .context("int8 inference")?;
     let grasps = decode_maps(&graph, &output.maps, |t| engine.quant(t), cfg.max_grasps)
         .context("decoding the grasps")?;
+    check_finite(&grasps, &format!("{}", cfg.blob.display()))?;
     let png = match &cfg.png {
         None => None,
         Some(_) => {
@@ -479,8 +478,30 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     })
 }
 
-/// Writes `--save-frame` and `--png` (each atomically); when one write fails, the files
-/// already written are removed.
+/// Refuses grasps with a non-finite field (a blob whose output scales overflow would
+/// otherwise print `inf` lengths as a success): the error names `origin`.
+pub fn check_finite(grasps: &[Grasp], origin: &str) -> Result<()> {
+    for (i, g) in grasps.iter().enumerate() {
+        let fields = [
+            ("row", g.row),
+            ("col", g.col),
+            ("angle", g.angle),
+            ("length", g.length),
+            ("width", g.width),
+            ("quality", g.quality),
+        ];
+        if let Some((name, v)) = fields.iter().find(|(_, v)| !v.is_finite()) {
+            bail!(
+                "{origin}: grasp {} has a non-finite {name} ({v}); the blob's output scales are not usable",
+                i + 1
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Writes `--save-frame`, `--save-camera` and `--png`, all or nothing
+/// ([`fsutil::write_all_atomic`]: on a failure the files that were there before are kept).
 pub fn write_outputs(cfg: &DetectConfig, r: &DetectResult) -> Result<()> {
     let mut files: Vec<(&Path, &[u8])> = Vec::new();
     if let Some(p) = &cfg.save_frame {
@@ -492,21 +513,7 @@ pub fn write_outputs(cfg: &DetectConfig, r: &DetectResult) -> Result<()> {
     if let (Some(p), Some(png)) = (&cfg.png, &r.png) {
         files.push((p, png));
     }
-    write_all_or_nothing(&files)
-}
-
-/// Writes every `(path, bytes)` atomically, in order; on the first failure removes the ones
-/// already written and returns the error.
-pub fn write_all_or_nothing(files: &[(&Path, &[u8])]) -> Result<()> {
-    for (i, (path, bytes)) in files.iter().enumerate() {
-        if let Err(e) = fsutil::write_atomic(path, bytes) {
-            for (done, _) in &files[..i] {
-                let _ = std::fs::remove_file(done);
-            }
-            return Err(e);
-        }
-    }
-    Ok(())
+    fsutil::write_all_atomic(&files)
 }
 
 /// Writes the grasps and the `maps-crc32:` line (to stdout in the CLI).

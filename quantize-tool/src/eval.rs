@@ -11,10 +11,11 @@ use eca_grasp::metric;
 use serde::Serialize;
 
 use crate::cli::EvalArgs;
-use crate::cornell::{self, Prepared};
-use crate::progress;
+use crate::cornell::{self, Prepared, Sample};
+use crate::detect::check_finite;
 use crate::quantize::{Int8Engine, Int8Frame, Schedule};
 use crate::weights::load_state_dict;
+use crate::{fsutil, progress};
 
 /// Most grasps reported per image (the metric scores the first).
 pub const MAX_GRASPS: usize = 8;
@@ -214,9 +215,15 @@ pub fn top1_agree(a: &[Grasp], b: &[Grasp]) -> bool {
 
 /// Runs the evaluation.
 pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
+    if let Some(json) = &cfg.json {
+        let mut inputs = vec![cfg.weights.clone()];
+        inputs.extend(cfg.blob.iter().cloned());
+        inputs.extend(cornell::discover(&cfg.data)?.iter().flat_map(Sample::files));
+        fsutil::refuse_overwrite(&[json], &inputs)?;
+    }
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
     let blob = match &cfg.blob {
-        Some(p) => Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+        Some(p) => Some(fsutil::read_blob_file(p)?),
         None => None,
     };
     let mut engine = match &blob {
@@ -278,11 +285,13 @@ pub fn evaluate_one(
         .forward(&prep.input)
         .with_context(|| format!("float forward on {stem}"))?;
     let grasps = decode_float(&out).with_context(|| format!("decoding {stem}"))?;
+    check_finite(&grasps, &format!("float reference on {stem}"))?;
     let (int8, agree, frame) = match engine {
         Some(e) => {
             let f = e
                 .run_prepared(prep)
                 .with_context(|| format!("int8 run on {stem}"))?;
+            check_finite(&f.grasps, &format!("int8 run on {stem}"))?;
             (
                 Some(outcome(&f.grasps, &prep.gt)),
                 Some(top1_agree(&grasps, &f.grasps)),
@@ -322,29 +331,33 @@ pub fn summarize(images: Vec<ImageReport>, with_int8: bool) -> EvalReport {
     }
 }
 
-/// Prints the summary table.
-pub fn print_summary(r: &EvalReport) {
-    println!(
+/// Writes the summary table (to stdout in the CLI).
+pub fn write_summary(w: &mut impl std::io::Write, r: &EvalReport) -> std::io::Result<()> {
+    writeln!(
+        w,
         "{:<8} {:>8} {:>6} {:>9}",
         "engine", "correct", "total", "accuracy"
-    );
-    println!(
+    )?;
+    writeln!(
+        w,
         "{:<8} {:>8} {:>6} {:>8.1}%",
         "float",
         r.float.correct,
         r.float.total,
         100.0 * r.float.accuracy
-    );
+    )?;
     if let Some(q) = &r.int8 {
-        println!(
+        writeln!(
+            w,
             "{:<8} {:>8} {:>6} {:>8.1}%",
             "int8",
             q.correct,
             q.total,
             100.0 * q.accuracy
-        );
+        )?;
     }
     if let Some(a) = r.agreement {
-        println!("int8/float top-1 agreement: {:.1}%", 100.0 * a);
+        writeln!(w, "int8/float top-1 agreement: {:.1}%", 100.0 * a)?;
     }
+    Ok(())
 }

@@ -222,11 +222,15 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
     })
 }
 
-/// Reads and inspects a blob file; errors name the file.
+/// Reads (bounded, [`crate::fsutil::read_blob_file`]) and inspects a blob file; a blob whose
+/// tensor scales are unusable ([`crate::quantize::check_tensor_scales`]) is an error too.
+/// Errors name the file.
 pub fn inspect_file(path: &Path) -> Result<InspectReport> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading blob {}", path.display()))?;
-    let mut r = inspect(&bytes)
-        .with_context(|| format!("{} is not a usable model blob", path.display()))?;
+    let bytes = crate::fsutil::read_blob_file(path)?;
+    let not_usable = || format!("{} is not a usable model blob", path.display());
+    let mut r = inspect(&bytes).with_context(not_usable)?;
+    let model = Model::from_bytes(&bytes).with_context(not_usable)?;
+    crate::quantize::check_tensor_scales(&model).with_context(not_usable)?;
     r.path = PathBuf::from(path).display().to_string();
     Ok(r)
 }
@@ -240,12 +244,33 @@ fn channel_names(c: usize) -> &'static str {
     }
 }
 
-/// Writes the header, the per-layer table and the totals (to stdout in the CLI).
+/// `s` with every control character (line breaks, ESC, ...) and every bidirectional
+/// formatting character written as a Rust escape (`\n`, `\u{1b}`, `\u{202e}`), so that text
+/// from a blob (or a file name) prints as one line and cannot forge other output lines or
+/// terminal effects.
+pub fn escape_control(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        let bidi = matches!(c, '\u{200e}' | '\u{200f}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}');
+        if c.is_control() || bidi {
+            out.extend(c.escape_default());
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// Writes the header, the per-layer table and the totals (to stdout in the CLI). The file
+/// name and the blob's metadata are printed through [`escape_control`].
 pub fn write_report(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::Result<()> {
     writeln!(
         w,
         "blob {}: {} bytes, format version {}, crc32 {:08x} (ok)",
-        r.path, r.blob_bytes, r.format_version, r.crc32
+        escape_control(&r.path),
+        r.blob_bytes,
+        r.format_version,
+        r.crc32
     )?;
     writeln!(
         w,
@@ -263,9 +288,9 @@ pub fn write_report(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::
         w,
         "metadata: {}",
         if r.metadata.is_empty() {
-            "(none)"
+            "(none)".to_string()
         } else {
-            &r.metadata
+            escape_control(&r.metadata)
         }
     )?;
     writeln!(
@@ -373,6 +398,15 @@ mod tests {
         let mut out = Vec::new();
         write_plans(&mut out, r).unwrap();
         String::from_utf8(out).unwrap()
+    }
+
+    #[test]
+    fn control_characters_are_escaped() {
+        assert_eq!(escape_control("calib=a; b"), "calib=a; b");
+        assert_eq!(
+            escape_control("x\nblob y (ok)\u{1b}[2J\u{202e}\t"),
+            "x\\nblob y (ok)\\u{1b}[2J\\u{202e}\\t"
+        );
     }
 
     #[test]

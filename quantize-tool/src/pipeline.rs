@@ -66,7 +66,10 @@ impl QuantizeConfig {
             (Some(_), Some(_)) => bail!("--calib and --calib-synthetic are mutually exclusive"),
             (None, None) => bail!("--calib DIR or --calib-synthetic N is required"),
             (Some(dir), None) => CalibSource::Dir(dir),
-            (None, Some(0)) => bail!("--calib-synthetic must be at least 1"),
+            (None, Some(n)) if !(1..=crate::synth::MAX_SCENES).contains(&n) => bail!(
+                "--calib-synthetic must be in 1..={}, got {n}",
+                crate::synth::MAX_SCENES
+            ),
             (None, Some(count)) => CalibSource::Synthetic {
                 count,
                 seed: a.seed,
@@ -192,48 +195,110 @@ pub fn quantize_model(
     Ok((blob, layers))
 }
 
-/// Runs the quantize command.
+/// Runs the quantize command: refuses an output that would overwrite an input (the weights,
+/// a calibration file), computes everything, then writes the blob and its report all or
+/// nothing ([`fsutil::write_all_atomic`]: a failure keeps the files that were there).
 pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
+    let report_path = report_path(&cfg.out);
+    let mut inputs = vec![cfg.weights.clone()];
+    if let CalibSource::Dir(dir) = &cfg.calib {
+        let samples = cornell::discover(dir)
+            .with_context(|| format!("calibration folder {}", dir.display()))?;
+        inputs.extend(samples.iter().flat_map(cornell::Sample::files));
+    }
+    fsutil::refuse_overwrite(&[&cfg.out, &report_path], &inputs)?;
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
     let (blob, report) = quantize_loaded(cfg, &model)?;
-    let report_path = report_path(&cfg.out);
     let json = serde_json::to_string_pretty(&report)?;
-    // Everything is computed; write the pair so that a failure leaves neither file.
-    fsutil::write_atomic(&cfg.out, &blob)?;
-    if let Err(e) = fsutil::write_atomic(&report_path, json.as_bytes()) {
-        let _ = std::fs::remove_file(&cfg.out);
-        return Err(e);
-    }
+    fsutil::write_all_atomic(&[(&cfg.out, &blob), (&report_path, json.as_bytes())])?;
     Ok(report)
+}
+
+/// CRC-64/XZ of `bytes`: the content checksum recorded in a blob's metadata.
+pub fn crc64(bytes: &[u8]) -> u64 {
+    const CRC: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_XZ);
+    CRC.checksum(bytes)
+}
+
+/// The content checksum of a calibration set: CRC-64/XZ over, sample by sample in
+/// [`cornell::discover`]'s order, the stem and then, for `r.png`, `d.tiff` and `cpos.txt`,
+/// the file name, its length and its bytes. It depends on the files' names and contents only,
+/// not on the folder they are in.
+pub fn calib_checksum(samples: &[cornell::Sample]) -> Result<u64> {
+    const CRC: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_XZ);
+    let mut d = CRC.digest();
+    for s in samples {
+        d.update(s.stem.as_bytes());
+        d.update(&[0]);
+        for f in [&s.rgb, &s.depth, &s.cpos] {
+            let bytes = fsutil::read_bounded(f, cornell::MAX_IMAGE_FILE)?;
+            d.update(f.file_name().unwrap_or_default().as_encoded_bytes());
+            d.update(&[0]);
+            d.update(&(bytes.len() as u64).to_le_bytes());
+            d.update(&bytes);
+        }
+    }
+    Ok(d.finalize())
 }
 
 /// The quantize command's work on an already-loaded `model` (the one `cfg.weights` gives):
 /// loads the calibration inputs of `cfg.calib`, quantizes with `cfg.method` and returns the
 /// blob and its report (`out` = `cfg.out`). Nothing is written; [`run`] writes the pair, the
 /// `demo` command writes it together with its other files.
+///
+/// The blob's metadata names what it was built from without any folder: the weights' file
+/// name and CRC-64, the calibration images' count, first and last stem and checksum
+/// ([`calib_checksum`]) or the generated set's count and seed, and the method; so the same
+/// weights, data and options give the same blob bytes in every folder and on every machine.
 pub fn quantize_loaded(
     cfg: &QuantizeConfig,
     model: &FloatModel,
 ) -> Result<(Vec<u8>, QuantizeReport)> {
     let graph = *model.graph();
     let spec = graph.spec();
-    let inputs = match &cfg.calib {
-        CalibSource::Dir(dir) => load_inputs(dir, spec.in_channels, cfg.size)
-            .with_context(|| format!("calibration folder {}", dir.display()))?,
+    let (inputs, calib) = match &cfg.calib {
+        CalibSource::Dir(dir) => {
+            let ctx = || format!("calibration folder {}", dir.display());
+            let samples = cornell::discover(dir).with_context(ctx)?;
+            let pb = progress::bar(samples.len() as u64, "load");
+            let mut v = Vec::with_capacity(samples.len());
+            for s in &samples {
+                v.push(
+                    cornell::load_input(s, spec.in_channels, cfg.size)
+                        .with_context(ctx)?
+                        .input,
+                );
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+            let sum = calib_checksum(&samples).with_context(ctx)?;
+            let (first, last) = (&samples[0].stem, &samples[samples.len() - 1].stem);
+            let calib = format!(
+                "{} images {first}..{last} (crc64 {sum:016x})",
+                samples.len()
+            );
+            (v, calib)
+        }
         CalibSource::Synthetic { count, seed } => {
-            let scenes = crate::synth::scenes(*count, *seed);
-            crate::synth::scene_inputs(&scenes, spec.in_channels, cfg.size)
-                .context("synthetic calibration scenes")?
+            // One scene at a time: only the network inputs are kept.
+            let v = (0..*count)
+                .map(|i| {
+                    let scene = crate::synth::scene(*seed, i);
+                    Ok(crate::synth::scene_input(&scene, spec.in_channels, cfg.size)?.input)
+                })
+                .collect::<Result<Vec<_>>>()
+                .context("synthetic calibration scenes")?;
+            (v, format!("{} ({count} images)", cfg.calib))
         }
     };
+    let weights_bytes = fsutil::read_bounded(&cfg.weights, crate::weights::MAX_WEIGHTS_FILE)?;
     let metadata = format!(
-        "weights={}; calib={} ({} images); method={}",
+        "weights={} (crc64 {:016x}); calib={calib}; method={}",
         cfg.weights
             .file_name()
             .unwrap_or_default()
             .to_string_lossy(),
-        cfg.calib,
-        inputs.len(),
+        crc64(&weights_bytes),
         cfg.method
     );
     let (blob, layers) = quantize_model(model, &inputs, cfg.method, &metadata)?;
@@ -262,32 +327,38 @@ pub fn report_path(out: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// Prints the per-layer table and totals.
-pub fn print_report(r: &QuantizeReport) {
-    println!(
+/// Writes the per-layer table and totals (to stdout in the CLI).
+pub fn write_report(w: &mut impl std::io::Write, r: &QuantizeReport) -> std::io::Result<()> {
+    writeln!(
+        w,
         "{}  ({}, {} calibration images)",
         r.spec, r.method, r.calibration_images
-    );
-    println!(
+    )?;
+    writeln!(
+        w,
         "{:>3} {:<12} {:<6} {:>10} {:>5} {:>9} {:>9} {:>14}",
         "#", "tensor", "op", "scale", "zp", "SQNR dB", "w bytes", "MACs"
-    );
+    )?;
     for l in &r.layers {
-        println!(
+        writeln!(
+            w,
             "{:>3} {:<12} {:<6} {:>10.6} {:>5} {:>9.2} {:>9} {:>14}",
             l.node, l.label, l.op, l.scale, l.zero_point, l.sqnr_db, l.weight_bytes, l.macs
-        );
+        )?;
     }
-    println!(
+    writeln!(
+        w,
         "blob {} bytes (flash) | arena {} bytes (keep-all {}) | {:.3} GMAC/frame",
         r.blob_bytes,
         r.arena_bytes,
         r.keep_all_bytes,
         r.macs as f64 / 1e9
-    );
-    println!(
+    )?;
+    writeln!(
+        w,
         "wrote {} and {}",
         r.out,
         report_path(Path::new(&r.out)).display()
-    );
+    )?;
+    Ok(())
 }

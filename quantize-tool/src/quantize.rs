@@ -23,14 +23,47 @@ use serde::Serialize;
 
 use crate::calibrate::{Method, Observer};
 
-/// Observes every tensor of the float model over `inputs`.
+/// How tensor `t` of `graph` is named in errors: `input`, or the node's label with its
+/// state-dict prefix where that differs (`bn1 (conv1)`).
+pub fn tensor_name(graph: &Graph, t: TensorId) -> String {
+    if t == 0 {
+        return "input".to_string();
+    }
+    let node = graph.node(t - 1);
+    match node.op {
+        Op::Conv { name, .. } | Op::Eca { name, .. } if name != node.label => {
+            format!("{} ({name})", node.label)
+        }
+        _ => node.label.to_string(),
+    }
+}
+
+/// Observes every tensor of the float model over `inputs`. A non-finite value in any tensor
+/// (finite weights whose products overflow, say) is an error naming the tensor and the
+/// input, never a silently unusable range.
 pub fn calibrate<'a>(
     model: &FloatModel,
     inputs: impl IntoIterator<Item = &'a Tensor>,
 ) -> Result<Observer> {
-    let mut obs = Observer::new(model.graph().tensor_count());
-    for input in inputs {
-        model.forward_with(input, |t, x| obs.observe(t, &x.data))?;
+    let graph = model.graph();
+    let mut obs = Observer::new(graph.tensor_count());
+    for (i, input) in inputs.into_iter().enumerate() {
+        let mut bad: Option<(TensorId, f32)> = None;
+        model.forward_with(input, |t, x| {
+            if bad.is_none() {
+                if let Some(&v) = x.data.iter().find(|v| !v.is_finite()) {
+                    bad = Some((t, v));
+                }
+            }
+            obs.observe(t, &x.data)
+        })?;
+        if let Some((t, v)) = bad {
+            bail!(
+                "tensor {}: the float reference gives a non-finite value ({v}) on calibration input {} (weights too large?)",
+                tensor_name(graph, t),
+                i + 1
+            );
+        }
     }
     if obs.inputs() == 0 {
         bail!("no calibration input");
@@ -70,6 +103,12 @@ pub fn quantize_conv_weights(
             ((o * i_n + i) * k + ky) * k + kx
         }
     };
+    if let Some(v) = weight.iter().find(|v| !v.is_finite()) {
+        bail!(
+            "{}: a folded weight is not finite ({v})",
+            tensor_name(graph, node + 1)
+        );
+    }
     let mut q = vec![0i8; weight.len()];
     let mut scales = vec![0f32; o_n];
     for o in 0..o_n {
@@ -82,6 +121,12 @@ pub fn quantize_conv_weights(
             }
         }
         let s = if max > 0.0 { max / 127.0 } else { 1.0 };
+        if !(s.is_finite() && s > 0.0) {
+            bail!(
+                "{}: the weight scale of output channel {o} is not finite ({s})",
+                tensor_name(graph, node + 1)
+            );
+        }
         scales[o] = s;
         for ky in 0..k {
             for kx in 0..k {
@@ -105,6 +150,15 @@ pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Res
             graph.tensor_count()
         );
     }
+    for (t, q) in qp.iter().enumerate() {
+        if !(q.scale.is_finite() && q.scale > 0.0) {
+            bail!(
+                "tensor {}: activation scale {} is not finite and positive",
+                tensor_name(graph, t),
+                q.scale
+            );
+        }
+    }
     let mut records = Vec::with_capacity(graph.len());
     for (i, node) in graph.nodes().iter().enumerate() {
         let q_in = qp[node.inputs[0]];
@@ -120,6 +174,12 @@ pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Res
                 let mut bias = Vec::with_capacity(spec.out_c);
                 let mut mult = Vec::with_capacity(spec.out_c);
                 let mut shift = Vec::with_capacity(spec.out_c);
+                if let Some(v) = b.iter().find(|v| !v.is_finite()) {
+                    bail!(
+                        "{}: a folded bias is not finite ({v})",
+                        tensor_name(graph, i + 1)
+                    );
+                }
                 for o in 0..spec.out_c {
                     let acc_scale = q_in.scale as f64 * ws[o] as f64;
                     let bq = (b[o] as f64 / acc_scale).round();
@@ -294,6 +354,32 @@ impl std::fmt::Display for Schedule {
     }
 }
 
+/// The range of tensor scales the tool accepts in a blob: a real value is `scale * (q - zp)`
+/// with `|q - zp| <= 255`, and every figure derived from it (grasp widths, lengths,
+/// qualities) must stay finite.
+pub const TENSOR_SCALE_RANGE: std::ops::RangeInclusive<f32> = 1e-12..=1e6;
+
+/// Refuses a blob with a tensor scale outside [`TENSOR_SCALE_RANGE`] (or not finite): such a
+/// blob parses, but its results would be infinite or meaningless. The error names the
+/// tensor.
+pub fn check_tensor_scales(model: &Model<'_>) -> Result<()> {
+    let graph = model.graph();
+    for t in 0..graph.tensor_count() {
+        if let Some(q) = model.tensor_quant(t) {
+            if !TENSOR_SCALE_RANGE.contains(&q.scale) {
+                bail!(
+                    "tensor {}: scale {:e} is outside {:e}..={:e}",
+                    tensor_name(graph, t),
+                    q.scale,
+                    TENSOR_SCALE_RANGE.start(),
+                    TENSOR_SCALE_RANGE.end()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Runs the int8 runtime on the host: a validated blob, an execution [`Schedule`] and an
 /// owned arena sized for it.
 pub struct Int8Engine<'b> {
@@ -315,6 +401,7 @@ impl<'b> Int8Engine<'b> {
     /// [`Int8Engine::run`] never call their observer.
     pub fn with_schedule(blob: &'b [u8], schedule: Schedule) -> Result<Self> {
         let model = Model::from_bytes(blob)?;
+        check_tensor_scales(&model)?;
         let (stream, bytes) = match schedule {
             Schedule::Tensors => (None, plan(model.graph()).bytes()),
             Schedule::Streamed => {

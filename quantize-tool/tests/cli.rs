@@ -969,3 +969,423 @@ fn bad_camera_frames_are_one_line_errors() {
     assert_one_line_error(&o, &["one frame"]);
     assert_absent(&[&png]);
 }
+
+// ---- issue 14: defects found by feeding the binary bad and forged input ----
+
+/// Runs `quantize args` with its stdout a pipe that is closed before the command prints.
+fn quantize_closed_stdout(args: &[&dyn AsRef<std::ffi::OsStr>]) -> Output {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quantize"));
+    for a in args {
+        c.arg(a);
+    }
+    let mut child = c
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("running the quantize binary");
+    drop(child.stdout.take());
+    child.wait_with_output().expect("waiting for quantize")
+}
+
+/// Defect 1: a closed stdout pipe (`| head -1`, `| true`) is not a panic, and the files are
+/// written all the same.
+#[test]
+fn a_closed_stdout_is_not_a_panic() {
+    let (dir, w) = with_weights();
+    let size = SIZE.to_string();
+    let scenes = dir.path().join("scenes");
+    let out = dir.path().join("m.egq");
+    let json = dir.path().join("eval.json");
+    let runs: [(&str, Vec<&dyn AsRef<std::ffi::OsStr>>, &Path); 3] = [
+        (
+            "synth",
+            vec![&"synth", &"--out", &scenes, &"--count", &"1"],
+            &scenes,
+        ),
+        (
+            "quantize",
+            vec![
+                &"--weights",
+                &w,
+                &"--calib-synthetic",
+                &"1",
+                &"--size",
+                &size,
+                &"--out",
+                &out,
+            ],
+            &out,
+        ),
+        (
+            "eval",
+            vec![
+                &"eval",
+                &"--weights",
+                &w,
+                &"--blob",
+                &out,
+                &"--data",
+                &scenes,
+                &"--size",
+                &size,
+                &"--json",
+                &json,
+            ],
+            &json,
+        ),
+    ];
+    for (what, args, file) in runs {
+        let o = quantize_closed_stdout(&args);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(0), "{what}: {err}");
+        assert!(
+            !err.contains("panicked") && !err.contains("Broken pipe"),
+            "{what}: {err}"
+        );
+        assert!(file.exists(), "{what}: {} not written", file.display());
+    }
+}
+
+/// Defect 2: links in a data folder that lead back to a folder already walked neither loop
+/// nor count a sample twice.
+#[cfg(unix)]
+#[test]
+fn symlink_cycles_in_a_data_folder_are_walked_once() {
+    let (dir, w) = with_weights();
+    let size = SIZE.to_string();
+    let d = dir.path().join("d");
+    let o = quantize(&[&"synth", &"--out", &d, &"--count", &"1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for l in ["a", "b", "loop"] {
+        std::os::unix::fs::symlink(".", d.join(l)).unwrap();
+    }
+    let out = dir.path().join("m.egq");
+    let o = quantize_calib(&w, &d, &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(report_of(&out)).unwrap()).unwrap();
+    assert_eq!(report["calibration_images"], 1);
+    let json = dir.path().join("eval.json");
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &w,
+        &"--data",
+        &d,
+        &"--size",
+        &size,
+        &"--json",
+        &json,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(report["float"]["total"], 1, "{report}");
+}
+
+/// Defect 3: a failed write keeps the files that were there before (all or nothing).
+#[test]
+fn a_failed_write_keeps_the_previous_files() {
+    let (dir, blob) = with_blob();
+    let w = dir.path().join("w.safetensors");
+    let before = std::fs::read(&blob).unwrap();
+    // The report cannot be written: the blob of an earlier run must survive.
+    std::fs::remove_file(report_of(&blob)).unwrap();
+    std::fs::create_dir(report_of(&blob)).unwrap();
+    let size = SIZE.to_string();
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"3",
+        &"--seed",
+        &"9",
+        &"--size",
+        &size,
+        &"--out",
+        &blob,
+    ]);
+    assert_one_line_error(&o, &["m.egq.report.json"]);
+    assert_eq!(
+        std::fs::read(&blob).unwrap(),
+        before,
+        "the old blob was lost"
+    );
+
+    // detect: the PNG cannot be written, so an existing --save-frame file is kept as it was.
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![3u8; 4 * SIZE * SIZE]).unwrap();
+    let saved = dir.path().join("saved.bin");
+    std::fs::write(&saved, b"an older frame").unwrap();
+    let png = dir.path().join("o.png");
+    std::fs::create_dir(&png).unwrap();
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &raw,
+        &"--save-frame",
+        &saved,
+        &"--png",
+        &png,
+    ]);
+    assert_one_line_error(&o, &["o.png"]);
+    assert_eq!(std::fs::read(&saved).unwrap(), b"an older frame");
+    // No temporary or backup file is left behind.
+    let stray: Vec<_> = entries(dir.path())
+        .into_iter()
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(stray.is_empty(), "{stray:?}");
+}
+
+/// Defect 4: an output that would overwrite an input of `quantize` or `eval` is refused,
+/// and the input is left as it was.
+#[test]
+fn an_output_never_overwrites_an_input() {
+    let (dir, blob) = with_blob();
+    let w = dir.path().join("w.safetensors");
+    let weights_before = std::fs::read(&w).unwrap();
+    let o = quantize_synthetic(&w, &w);
+    assert_one_line_error(&o, &["w.safetensors", "overwrite"]);
+    assert_eq!(std::fs::read(&w).unwrap(), weights_before);
+
+    let calib = dir.path().join("calib");
+    let o = quantize(&[&"synth", &"--out", &calib, &"--count", &"1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let image = calib.join("pcd0000r.png");
+    let image_before = std::fs::read(&image).unwrap();
+    let o = quantize_calib(&w, &calib, &image);
+    assert_one_line_error(&o, &["pcd0000r.png", "overwrite"]);
+    assert_eq!(std::fs::read(&image).unwrap(), image_before);
+    // The same file by another name (`calib/./x`) is refused too.
+    let o = quantize_calib(&w, &calib, &calib.join(".").join("pcd0000cpos.txt"));
+    assert_one_line_error(&o, &["pcd0000cpos.txt", "overwrite"]);
+
+    let blob_before = std::fs::read(&blob).unwrap();
+    let size = SIZE.to_string();
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &w,
+        &"--blob",
+        &blob,
+        &"--data",
+        &calib,
+        &"--size",
+        &size,
+        &"--json",
+        &blob,
+    ]);
+    assert_one_line_error(&o, &["m.egq", "overwrite"]);
+    assert_eq!(std::fs::read(&blob).unwrap(), blob_before);
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &w,
+        &"--data",
+        &calib,
+        &"--size",
+        &size,
+        &"--json",
+        &w,
+    ]);
+    assert_one_line_error(&o, &["w.safetensors", "overwrite"]);
+    assert_eq!(std::fs::read(&w).unwrap(), weights_before);
+}
+
+/// `blob` with the scale of every tensor in `tensors` set to `scale` and the CRC fixed.
+fn forged_scales(blob: &Path, name: &str, tensors: &[usize], scale: f32) -> PathBuf {
+    edited_blob(blob, name, |b| {
+        for &t in tensors {
+            let at = eca_grasp::blob::HEADER_LEN + eca_grasp::blob::TENSOR_QUANT_LEN * t;
+            b[at..at + 4].copy_from_slice(&scale.to_le_bytes());
+        }
+        let n = b.len() - eca_grasp::blob::CRC_LEN;
+        let crc = eca_grasp::blob::crc32(&b[..n]);
+        b[n..].copy_from_slice(&crc.to_le_bytes());
+    })
+}
+
+/// Defect 6: a (valid-CRC) blob whose output scales overflow never reports infinite grasps
+/// as a success: `detect` and `eval --json` fail with one line and write nothing.
+#[test]
+fn infinite_results_are_refused() {
+    let (dir, blob) = with_blob();
+    let outputs = Graph::new(spec()).unwrap().outputs();
+    let forged = forged_scales(&blob, "huge.egq", &outputs, 3.4e38);
+    let o = quantize(&[&"inspect", &forged]);
+    assert_one_line_error(&o, &["huge.egq", "scale"]);
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![3u8; 4 * SIZE * SIZE]).unwrap();
+    let png = dir.path().join("o.png");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &forged,
+        &"--input-raw",
+        &raw,
+        &"--png",
+        &png,
+    ]);
+    assert_one_line_error(&o, &["huge.egq"]);
+    assert!(!stdout(&o).contains("inf"), "{}", stdout(&o));
+    assert_absent(&[&png]);
+
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[&"synth", &"--out", &scenes, &"--count", &"2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json = dir.path().join("eval.json");
+    let size = SIZE.to_string();
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &dir.path().join("w.safetensors"),
+        &"--blob",
+        &forged,
+        &"--data",
+        &scenes,
+        &"--size",
+        &size,
+        &"--json",
+        &json,
+    ]);
+    assert_one_line_error(&o, &["huge.egq"]);
+    assert_absent(&[&json]);
+}
+
+/// Defect 7: finite weights whose products overflow are refused, naming the tensor.
+#[test]
+fn overflowing_weights_are_refused() {
+    assert_bad_weights(
+        |sd| {
+            for v in &mut sd.get_mut("conv1.weight").expect("key present").data {
+                *v = 3e38;
+            }
+        },
+        &["conv1"],
+    );
+}
+
+/// Defect 8: `inspect` escapes control characters of the blob's metadata, so it cannot
+/// forge output lines or terminal effects.
+#[test]
+fn inspect_escapes_control_characters_in_the_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = Graph::new(spec()).unwrap();
+    let model = eca_grasp::float_ref::FloatModel::new(graph, &random_sd(4)).unwrap();
+    let inputs =
+        quantize_tool::synth::scene_inputs(&quantize_tool::synth::scenes(1, 1), 4, SIZE).unwrap();
+    let metadata = "x\nblob fake.egq: 1 bytes, format version 1, crc32 00000000 (ok)\u{1b}[2J\r";
+    let (bytes, _) = quantize_tool::pipeline::quantize_model(
+        &model,
+        &inputs,
+        quantize_tool::calibrate::Method::MinMax,
+        metadata,
+    )
+    .unwrap();
+    let blob = dir.path().join("m.egq");
+    std::fs::write(&blob, bytes).unwrap();
+    let o = quantize(&[&"inspect", &blob]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert_eq!(
+        text.lines().filter(|l| l.starts_with("blob ")).count(),
+        1,
+        "{text}"
+    );
+    assert!(!text.contains('\u{1b}') && !text.contains('\r'), "{text:?}");
+    let meta: Vec<&str> = text
+        .lines()
+        .filter(|l| l.starts_with("metadata: "))
+        .collect();
+    assert_eq!(
+        meta,
+        ["metadata: x\\nblob fake.egq: 1 bytes, format version 1, crc32 00000000 (ok)\\u{1b}[2J\\r"]
+    );
+}
+
+/// Defect 10: endless inputs and absurd counts are refused up front, never an unbounded
+/// read or allocation.
+#[cfg(unix)]
+#[test]
+fn unbounded_inputs_are_refused() {
+    let (dir, blob) = with_blob();
+    let zero = Path::new("/dev/zero");
+    let o = quantize(&[&"inspect", &zero]);
+    assert_one_line_error(&o, &["/dev/zero"]);
+    let o = quantize(&[&"detect", &"--blob", &blob, &"--input-raw", &zero]);
+    let expected = format!("more than {} bytes", 4 * SIZE * SIZE);
+    assert_one_line_error(&o, &["/dev/zero", &expected]);
+    let o = quantize(&[&"detect", &"--blob", &zero, &"--input-raw", &zero]);
+    assert_one_line_error(&o, &["/dev/zero"]);
+    let out = dir.path().join("n.egq");
+    let w = dir.path().join("w.safetensors");
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"1000000",
+        &"--out",
+        &out,
+    ]);
+    assert_one_line_error(&o, &["--calib-synthetic", "1000000"]);
+    let o = quantize(&[
+        &"synth",
+        &"--out",
+        &dir.path().join("s"),
+        &"--count",
+        &"1000000",
+    ]);
+    assert_one_line_error(&o, &["--count", "1000000"]);
+    let o = quantize(&[&"demo", &"--scenes", &"1000000", &"--no-data"]);
+    assert_one_line_error(&o, &["--scenes", "1000000"]);
+    assert_absent(&[&out, &dir.path().join("s")]);
+}
+
+/// Issue 14 item 6: the same weights, calibration files and options give the same blob bytes
+/// in two different folders, and the blob records no folder.
+#[test]
+fn blobs_are_the_same_from_any_folder() {
+    let (dir, w) = with_weights();
+    let a = dir.path().join("a").join("calib");
+    let o = quantize(&[&"synth", &"--out", &a, &"--count", &"2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let b = dir
+        .path()
+        .join("elsewhere")
+        .join("deeper")
+        .join("other-name");
+    std::fs::create_dir_all(&b).unwrap();
+    for f in entries(&a) {
+        std::fs::copy(&f, b.join(f.file_name().unwrap())).unwrap();
+    }
+    let (out_a, out_b) = (dir.path().join("a.egq"), b.join("m.egq"));
+    let o = quantize_calib(&w, &a, &out_a);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = quantize_calib(&w, &b, &out_b);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (x, y) = (
+        std::fs::read(&out_a).unwrap(),
+        std::fs::read(&out_b).unwrap(),
+    );
+    assert!(x == y, "the two blobs differ");
+    let root = dir.path().to_string_lossy();
+    let text = String::from_utf8_lossy(&x);
+    for folder in [root.as_ref(), "/a/calib", "other-name"] {
+        assert!(!text.contains(folder), "the blob records {folder:?}");
+    }
+    let o = quantize(&[&"inspect", &out_a]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let re = regex::Regex::new(
+        r"(?m)^metadata: weights=w\.safetensors \(crc64 [0-9a-f]{16}\); calib=2 images pcd0000\.\.pcd0001 \(crc64 [0-9a-f]{16}\); method=mse$",
+    )
+    .unwrap();
+    assert!(re.is_match(&stdout(&o)), "{}", stdout(&o));
+    // Other calibration content gives another checksum.
+    let o = quantize(&[&"synth", &"--out", &b, &"--count", &"2", &"--seed", &"7"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = quantize_calib(&w, &b, &out_b);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_ne!(std::fs::read(&out_b).unwrap(), x);
+}
