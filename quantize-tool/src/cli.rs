@@ -351,7 +351,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Demo(a)) => {
             let cfg = DemoConfig::from_args(a)?;
             let report = demo::run(&cfg)?;
-            to_stdout(|w| demo::write(w, &report, &cfg.weights))
+            to_stdout(|w| demo::write(w, &report, &cfg.shown.0))
         }
         None => {
             let cfg = QuantizeConfig::from_args(cli.quantize)?;

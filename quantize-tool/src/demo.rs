@@ -37,6 +37,32 @@ pub const DEFAULT_WEIGHTS: &str = concat!(
 /// exists and no `--data` is given.
 pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/cornell");
 
+/// `path` as the demo prints a default path: a relative path as it is, an absolute one
+/// relative to the current folder (`models/x.safetensors`, `../shared/cornell`) where the
+/// two share a prefix.
+pub fn shown(path: &Path) -> String {
+    let Ok(cwd) = std::env::current_dir() else {
+        return path.display().to_string();
+    };
+    if !path.is_absolute() {
+        return path.display().to_string();
+    }
+    let (p, c): (Vec<_>, Vec<_>) = (path.components().collect(), cwd.components().collect());
+    let common = p.iter().zip(&c).take_while(|(a, b)| a == b).count();
+    if common == 0 {
+        return path.display().to_string();
+    }
+    let mut rel = PathBuf::new();
+    for _ in common..c.len() {
+        rel.push("..");
+    }
+    rel.extend(&p[common..]);
+    if rel.as_os_str().is_empty() {
+        rel.push(".");
+    }
+    rel.display().to_string()
+}
+
 /// Enlargement of the overlay picture.
 const OVERLAY_SCALE: u32 = 2;
 
@@ -53,6 +79,10 @@ pub struct DemoConfig {
     pub data: Option<PathBuf>,
     /// Output folder.
     pub out_dir: PathBuf,
+    /// How the output names the weights and the data folder: as given on the command line,
+    /// and the defaults relative to the current folder ([`shown`]), so that the printed
+    /// table holds no absolute path of one machine.
+    pub shown: (String, Option<String>),
     /// Input size (square).
     pub size: usize,
 }
@@ -62,6 +92,7 @@ impl DemoConfig {
     /// a `--data` folder must exist; without `--data` (and without `--no-data`)
     /// [`DEFAULT_DATA`] is used when it exists.
     pub fn from_args(a: DemoArgs) -> Result<Self> {
+        let (weights_given, data_given) = (a.weights.is_some(), a.data.is_some());
         let weights = match a.weights {
             Some(w) => {
                 if !w.is_file() {
@@ -105,7 +136,23 @@ impl DemoConfig {
                 .ok()
                 .filter(|d| d.is_dir()),
         };
+        // The defaults relative to the current folder, what the user gave as given.
+        let shown = (
+            if weights_given {
+                weights.display().to_string()
+            } else {
+                shown(&weights)
+            },
+            data.as_deref().map(|d| {
+                if data_given {
+                    d.display().to_string()
+                } else {
+                    shown(d)
+                }
+            }),
+        );
         Ok(DemoConfig {
+            shown,
             weights,
             scenes: a.scenes,
             seed: a.seed,
@@ -203,7 +250,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         let report = eval::evaluate_dir(&model, Some(&mut engine), dir, cfg.size)
             .with_context(|| format!("real data {}", dir.display()))?;
         rows.push(DataRow {
-            data: format!("real {}", dir.display()),
+            data: format!("real {}", cfg.shown.1.as_deref().unwrap_or("?")),
             eval: report,
         });
     }
@@ -264,9 +311,9 @@ fn secs(s: f64) -> String {
 
 /// Writes the accuracy / memory / flash table, the timing and the files written (to stdout
 /// in the CLI).
-pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &Path) -> std::io::Result<()> {
+pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &str) -> std::io::Result<()> {
     let q = &r.quantize;
-    writeln!(w, "model       {} from {}", q.spec, weights.display())?;
+    writeln!(w, "model       {} from {weights}", q.spec)?;
     writeln!(
         w,
         "calibration {} generated scenes, method {}",
@@ -318,6 +365,16 @@ pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &Path) -> std
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn default_paths_are_shown_relative_to_the_current_folder() {
+        let cwd = std::env::current_dir().unwrap();
+        assert_eq!(shown(&cwd.join("models").join("x.st")), "models/x.st");
+        let sibling = cwd.parent().unwrap().join("shared").join("cornell");
+        assert_eq!(shown(&sibling), "../shared/cornell");
+        assert_eq!(shown(Path::new("rel/dir")), "rel/dir");
+        assert_eq!(shown(&cwd), ".");
+    }
 
     #[test]
     fn the_default_weights_are_the_shipped_file() {
