@@ -77,26 +77,69 @@ pub enum WeightsError {
 /// a model a microcontroller can hold is far below this).
 pub const MAX_WEIGHTS_FILE: u64 = 1 << 30;
 
-/// Reads a safetensors state dict from `path` (at most [`MAX_WEIGHTS_FILE`] bytes: a longer
-/// or endless file is an error, never an unbounded read).
-pub fn load_state_dict(path: &Path) -> Result<StateDict, WeightsError> {
+/// The largest safetensors header (the format's own limit).
+const MAX_HEADER: u64 = 100_000_000;
+
+/// How many bytes of the safetensors file `f` to read: the length its header declares
+/// (8 + header + the end of the last tensor's data); where the header cannot be read, just
+/// the bytes that show it, for the parser to name what is wrong.
+fn declared_len(f: &mut std::fs::File) -> std::io::Result<u64> {
     use std::io::Read;
+    let mut n8 = Vec::with_capacity(8);
+    f.take(8).read_to_end(&mut n8)?;
+    let Ok(n8) = <[u8; 8]>::try_from(n8.as_slice()) else {
+        return Ok(n8.len() as u64);
+    };
+    let n = u64::from_le_bytes(n8);
+    if n > MAX_HEADER {
+        return Ok(8);
+    }
+    let mut header = Vec::new();
+    f.take(n).read_to_end(&mut header)?;
+    let end = serde_json::from_slice::<serde_json::Value>(&header)
+        .ok()
+        .and_then(|v| {
+            let o = v.as_object()?;
+            Some(
+                o.iter()
+                    .filter(|(k, _)| *k != "__metadata__")
+                    .filter_map(|(_, t)| t.get("data_offsets")?.get(1)?.as_u64())
+                    .max()
+                    .unwrap_or(0),
+            )
+        });
+    Ok(match end {
+        Some(e) => (8 + n).saturating_add(e),
+        None => 8 + header.len() as u64,
+    })
+}
+
+/// Reads a safetensors state dict from `path`: the bytes its header declares (one more, so
+/// that a longer file is the parser's error), at most [`MAX_WEIGHTS_FILE`]; an endless file
+/// such as `/dev/zero` is never read without bound.
+pub fn load_state_dict(path: &Path) -> Result<StateDict, WeightsError> {
+    use std::io::{Read, Seek};
     let io = |source| WeightsError::Io {
         path: path.to_path_buf(),
         source,
     };
-    let mut bytes = Vec::new();
-    std::fs::File::open(path)
-        .map_err(io)?
-        .take(MAX_WEIGHTS_FILE + 1)
-        .read_to_end(&mut bytes)
-        .map_err(io)?;
-    if bytes.len() as u64 > MAX_WEIGHTS_FILE {
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let declared = declared_len(&mut f).map_err(io)?;
+    if declared > MAX_WEIGHTS_FILE {
         return Err(io(std::io::Error::new(
             std::io::ErrorKind::InvalidData,
-            format!("larger than {MAX_WEIGHTS_FILE} bytes"),
+            format!("its header declares {declared} bytes, more than {MAX_WEIGHTS_FILE}"),
         )));
     }
+    let mut bytes = Vec::new();
+    match f.rewind() {
+        Ok(()) => f,
+        // Not seekable (a pipe): open again.
+        Err(_) => std::fs::File::open(path).map_err(io)?,
+    }
+    .take(declared + 1)
+    .read_to_end(&mut bytes)
+    .map_err(io)?;
     parse_state_dict(&bytes, path)
 }
 

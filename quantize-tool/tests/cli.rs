@@ -1331,6 +1331,15 @@ fn unbounded_inputs_are_refused() {
     ]);
     assert_one_line_error(&o, &["--calib-synthetic", "1000000"]);
     let o = quantize(&[
+        &"--weights",
+        &zero,
+        &"--calib-synthetic",
+        &"1",
+        &"--out",
+        &out,
+    ]);
+    assert_one_line_error(&o, &["/dev/zero"]);
+    let o = quantize(&[
         &"synth",
         &"--out",
         &dir.path().join("s"),
