@@ -130,28 +130,32 @@ pub const MAX_BLOB_BYTES: u64 = 256 << 20;
 pub fn read_blob_file(path: &Path) -> Result<Vec<u8>> {
     use eca_grasp::blob::{header, HEADER_LEN, MAGIC};
     let ctx = || format!("reading blob {}", path.display());
-    let f = std::fs::File::open(path).with_context(ctx)?;
-    let mut head = Vec::with_capacity(HEADER_LEN);
-    f.take(HEADER_LEN as u64)
-        .read_to_end(&mut head)
+    let mut f = std::fs::File::open(path).with_context(ctx)?;
+    let mut bytes = Vec::with_capacity(HEADER_LEN);
+    (&mut f)
+        .take(HEADER_LEN as u64)
+        .read_to_end(&mut bytes)
         .with_context(ctx)?;
-    if head.len() < HEADER_LEN || head[..MAGIC.len()] != MAGIC {
-        return Ok(head);
+    if bytes.len() < HEADER_LEN || bytes[..MAGIC.len()] != MAGIC {
+        return Ok(bytes);
     }
     let t = header::TOTAL_LEN;
-    let total = u32::from_le_bytes([head[t], head[t + 1], head[t + 2], head[t + 3]]) as u64;
+    let total = u32::from_le_bytes([bytes[t], bytes[t + 1], bytes[t + 2], bytes[t + 3]]) as u64;
     if total > MAX_BLOB_BYTES {
         bail!(
             "{}: the header declares {total} bytes, more than the {MAX_BLOB_BYTES} this tool reads",
             path.display()
         );
     }
-    let bytes = read_bounded(path, total.max(HEADER_LEN as u64)).map_err(|_| {
-        anyhow::anyhow!(
+    // The rest, and one byte more to tell a longer file.
+    let rest = total.saturating_sub(HEADER_LEN as u64) + 1;
+    f.take(rest).read_to_end(&mut bytes).with_context(ctx)?;
+    if bytes.len() as u64 > total.max(HEADER_LEN as u64) {
+        bail!(
             "{}: longer than the {total} bytes its header declares",
             path.display()
-        )
-    })?;
+        );
+    }
     Ok(bytes)
 }
 

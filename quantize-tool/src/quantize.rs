@@ -354,10 +354,10 @@ impl std::fmt::Display for Schedule {
     }
 }
 
-/// The range of tensor scales the tool accepts in a blob: a real value is `scale * (q - zp)`
-/// with `|q - zp| <= 255`, and every figure derived from it (grasp widths, lengths,
-/// qualities) must stay finite.
-pub const TENSOR_SCALE_RANGE: std::ops::RangeInclusive<f32> = 1e-12..=1e6;
+/// The range of tensor scales the tool accepts in a blob: positive and normal, and small
+/// enough that every figure derived from `scale * (q - zp)` (`|q - zp| <= 255`: grasp
+/// widths, lengths, qualities, sums over a map) stays finite.
+pub const TENSOR_SCALE_RANGE: std::ops::RangeInclusive<f32> = f32::MIN_POSITIVE..=1e6;
 
 /// Refuses a blob with a tensor scale outside [`TENSOR_SCALE_RANGE`] (or not finite): such a
 /// blob parses, but its results would be infinite or meaningless. The error names the

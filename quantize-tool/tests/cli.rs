@@ -1319,6 +1319,15 @@ fn unbounded_inputs_are_refused() {
     assert_one_line_error(&o, &["/dev/zero", &expected]);
     let o = quantize(&[&"detect", &"--blob", &zero, &"--input-raw", &zero]);
     assert_one_line_error(&o, &["/dev/zero"]);
+    // A header that declares 4 GiB, and a blob with bytes past its declared length.
+    let huge = edited_blob(&blob, "huge.egq", |b| {
+        b[header::TOTAL_LEN..header::TOTAL_LEN + 4].copy_from_slice(&u32::MAX.to_le_bytes())
+    });
+    let o = quantize(&[&"inspect", &huge]);
+    assert_one_line_error(&o, &["huge.egq", "4294967295"]);
+    let long = edited_blob(&blob, "long.egq", |b| b.extend_from_slice(&[0; 16]));
+    let o = quantize(&[&"inspect", &long]);
+    assert_one_line_error(&o, &["long.egq", "longer than"]);
     let out = dir.path().join("n.egq");
     let w = dir.path().join("w.safetensors");
     let o = quantize(&[
