@@ -89,7 +89,7 @@ pub struct QuantizeArgs {
     /// Cornell-format calibration folder (searched recursively).
     #[arg(long)]
     pub calib: Option<PathBuf>,
-    /// Calibrate on N generated scenes instead of `--calib` (no data needed).
+    /// Calibrate on N generated scenes instead of `--calib` (no data needed; N at most 1000).
     #[arg(long, value_name = "N")]
     pub calib_synthetic: Option<usize>,
     /// Seed of the generated calibration scenes (`--calib-synthetic`).
@@ -200,7 +200,7 @@ pub struct SynthArgs {
     /// Output folder (created when absent).
     #[arg(long)]
     pub out: PathBuf,
-    /// Number of scenes.
+    /// Number of scenes (1 to 1000).
     #[arg(long)]
     pub count: usize,
     /// Seed of the scene set.
@@ -214,7 +214,7 @@ pub struct DemoArgs {
     /// PyTorch state_dict (.safetensors) [default: the shipped models/eca-graspnet-c16.safetensors].
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Generated scenes: the first half calibrate, the others are evaluated.
+    /// Generated scenes: the first half calibrate, the others are evaluated (2 to 1000).
     #[arg(long, default_value_t = 16)]
     pub scenes: usize,
     /// Seed of the generated scenes.
@@ -403,6 +403,11 @@ mod tests {
             assert!(line.contains(w), "{w:?} not in {line:?}");
         }
         assert!(!line.contains("For more information"), "{line:?}");
+    }
+
+    #[test]
+    fn the_documented_scene_limit_is_the_enforced_one() {
+        assert_eq!(crate::synth::MAX_SCENES, 1000);
     }
 
     #[test]
