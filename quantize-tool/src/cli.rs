@@ -3,6 +3,7 @@
 //! computes all its results before it writes the first file, so a failure leaves nothing
 //! behind.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -88,7 +89,7 @@ pub struct QuantizeArgs {
     /// Cornell-format calibration folder (searched recursively).
     #[arg(long)]
     pub calib: Option<PathBuf>,
-    /// Calibrate on N generated scenes instead of `--calib` (no data needed).
+    /// Calibrate on N generated scenes instead of `--calib` (no data needed; N at most 1000).
     #[arg(long, value_name = "N")]
     pub calib_synthetic: Option<usize>,
     /// Seed of the generated calibration scenes (`--calib-synthetic`).
@@ -199,7 +200,7 @@ pub struct SynthArgs {
     /// Output folder (created when absent).
     #[arg(long)]
     pub out: PathBuf,
-    /// Number of scenes.
+    /// Number of scenes (1 to 1000).
     #[arg(long)]
     pub count: usize,
     /// Seed of the scene set.
@@ -213,7 +214,7 @@ pub struct DemoArgs {
     /// PyTorch state_dict (.safetensors) [default: the shipped models/eca-graspnet-c16.safetensors].
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Generated scenes: the first half calibrate, the others are evaluated.
+    /// Generated scenes: the first half calibrate, the others are evaluated (2 to 1000).
     #[arg(long, default_value_t = 16)]
     pub scenes: usize,
     /// Seed of the generated scenes.
@@ -288,8 +289,9 @@ pub fn clap_error_line(e: &clap::Error) -> String {
     }
 }
 
-/// Runs `print` on stdout; a closed pipe (`quantize inspect M.egq | head`) ends the output
-/// quietly with success, other write errors are errors.
+/// Runs `print` on stdout (every command's results go through it, after its files are
+/// written); a closed pipe (`quantize inspect M.egq | head`) ends the output quietly with
+/// success, other write errors are errors.
 fn to_stdout(
     print: impl FnOnce(&mut std::io::StdoutLock<'static>) -> std::io::Result<()>,
 ) -> Result<ExitCode> {
@@ -309,7 +311,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Some(Command::Eval(a)) => {
             let cfg = EvalConfig::from_args(a)?;
             let report = eval::run(&cfg)?;
-            eval::print_summary(&report);
+            // The file first: a closed stdout (`| head -1`) must not lose it.
             if let Some(path) = &cfg.json {
                 crate::fsutil::write_atomic(
                     path,
@@ -317,7 +319,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                 )?;
                 eprintln!("wrote {}", path.display());
             }
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| eval::write_summary(w, &report))
         }
         Some(Command::Detect(a)) => {
             let cfg = DetectConfig::from_args(a)?;
@@ -330,30 +332,31 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             to_stdout(|w| inspect::write_report(w, &report))
         }
         Some(Command::Synth(a)) => {
-            if a.count == 0 {
-                bail!("--count must be at least 1");
+            let max = crate::synth::MAX_SCENES;
+            if !(1..=max).contains(&a.count) {
+                bail!("--count must be in 1..={max}, got {}", a.count);
             }
             let files = crate::synth::write_dataset(&a.out, a.count, a.seed)?;
-            println!(
-                "wrote {} scenes ({} files, seed {}) to {}",
-                a.count,
-                files.len(),
-                a.seed,
-                a.out.display()
-            );
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| {
+                writeln!(
+                    w,
+                    "wrote {} scenes ({} files, seed {}) to {}",
+                    a.count,
+                    files.len(),
+                    a.seed,
+                    a.out.display()
+                )
+            })
         }
         Some(Command::Demo(a)) => {
             let cfg = DemoConfig::from_args(a)?;
             let report = demo::run(&cfg)?;
-            demo::print(&report, &cfg.weights);
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| demo::write(w, &report, &cfg.shown.0))
         }
         None => {
             let cfg = QuantizeConfig::from_args(cli.quantize)?;
             let report = pipeline::run(&cfg)?;
-            pipeline::print_report(&report);
-            Ok(ExitCode::SUCCESS)
+            to_stdout(|w| pipeline::write_report(w, &report))
         }
     }
 }
@@ -400,6 +403,11 @@ mod tests {
             assert!(line.contains(w), "{w:?} not in {line:?}");
         }
         assert!(!line.contains("For more information"), "{line:?}");
+    }
+
+    #[test]
+    fn the_documented_scene_limit_is_the_enforced_one() {
+        assert_eq!(crate::synth::MAX_SCENES, 1000);
     }
 
     #[test]

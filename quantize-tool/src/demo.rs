@@ -20,7 +20,6 @@ use serde::Serialize;
 
 use crate::calibrate::Method;
 use crate::cli::DemoArgs;
-use crate::detect::write_all_or_nothing;
 use crate::eval::{self, EvalReport, Summary};
 use crate::overlay::{self, Overlay};
 use crate::pipeline::{self, CalibSource, QuantizeConfig, QuantizeReport};
@@ -38,6 +37,32 @@ pub const DEFAULT_WEIGHTS: &str = concat!(
 /// exists and no `--data` is given.
 pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/cornell");
 
+/// `path` as the demo prints a default path: a relative path as it is, an absolute one
+/// relative to the current folder (`models/x.safetensors`, `../shared/cornell`) where the
+/// two share a prefix.
+pub fn shown(path: &Path) -> String {
+    let Ok(cwd) = std::env::current_dir() else {
+        return path.display().to_string();
+    };
+    if !path.is_absolute() {
+        return path.display().to_string();
+    }
+    let (p, c): (Vec<_>, Vec<_>) = (path.components().collect(), cwd.components().collect());
+    let common = p.iter().zip(&c).take_while(|(a, b)| a == b).count();
+    if common == 0 {
+        return path.display().to_string();
+    }
+    let mut rel = PathBuf::new();
+    for _ in common..c.len() {
+        rel.push("..");
+    }
+    rel.extend(&p[common..]);
+    if rel.as_os_str().is_empty() {
+        rel.push(".");
+    }
+    rel.display().to_string()
+}
+
 /// Enlargement of the overlay picture.
 const OVERLAY_SCALE: u32 = 2;
 
@@ -54,6 +79,10 @@ pub struct DemoConfig {
     pub data: Option<PathBuf>,
     /// Output folder.
     pub out_dir: PathBuf,
+    /// How the output names the weights and the data folder: as given on the command line,
+    /// and the defaults relative to the current folder ([`shown`]), so that the printed
+    /// table holds no absolute path of one machine.
+    pub shown: (String, Option<String>),
     /// Input size (square).
     pub size: usize,
 }
@@ -63,6 +92,7 @@ impl DemoConfig {
     /// a `--data` folder must exist; without `--data` (and without `--no-data`)
     /// [`DEFAULT_DATA`] is used when it exists.
     pub fn from_args(a: DemoArgs) -> Result<Self> {
+        let (weights_given, data_given) = (a.weights.is_some(), a.data.is_some());
         let weights = match a.weights {
             Some(w) => {
                 if !w.is_file() {
@@ -83,9 +113,10 @@ impl DemoConfig {
                 w
             }
         };
-        if a.scenes < 2 {
+        if !(2..=synth::MAX_SCENES).contains(&a.scenes) {
             bail!(
-                "--scenes must be at least 2 (half calibrate, half are evaluated), got {}",
+                "--scenes must be in 2..={} (half calibrate, half are evaluated), got {}",
+                synth::MAX_SCENES,
                 a.scenes
             );
         }
@@ -105,7 +136,23 @@ impl DemoConfig {
                 .ok()
                 .filter(|d| d.is_dir()),
         };
+        // The defaults relative to the current folder, what the user gave as given.
+        let shown = (
+            if weights_given {
+                weights.display().to_string()
+            } else {
+                shown(&weights)
+            },
+            data.as_deref().map(|d| {
+                if data_given {
+                    d.display().to_string()
+                } else {
+                    shown(d)
+                }
+            }),
+        );
         Ok(DemoConfig {
+            shown,
             weights,
             scenes: a.scenes,
             seed: a.seed,
@@ -203,7 +250,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         let report = eval::evaluate_dir(&model, Some(&mut engine), dir, cfg.size)
             .with_context(|| format!("real data {}", dir.display()))?;
         rows.push(DataRow {
-            data: format!("real {}", dir.display()),
+            data: format!("real {}", cfg.shown.1.as_deref().unwrap_or("?")),
             eval: report,
         });
     }
@@ -235,7 +282,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
     let json = serde_json::to_string_pretty(&qreport)?;
     std::fs::create_dir_all(&cfg.out_dir)
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
-    write_all_or_nothing(&[
+    crate::fsutil::write_all_atomic(&[
         (blob_path.as_path(), blob.as_slice()),
         (report_path.as_path(), json.as_bytes()),
         (png_path.as_path(), png.as_slice()),
@@ -262,55 +309,72 @@ fn secs(s: f64) -> String {
     format!("{s:.1} s")
 }
 
-/// Prints the accuracy / memory / flash table, the timing and the files written.
-pub fn print(r: &DemoReport, weights: &Path) {
+/// Writes the accuracy / memory / flash table, the timing and the files written (to stdout
+/// in the CLI).
+pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &str) -> std::io::Result<()> {
     let q = &r.quantize;
-    println!("model       {} from {}", q.spec, weights.display());
-    println!(
+    writeln!(w, "model       {} from {weights}", q.spec)?;
+    writeln!(
+        w,
         "calibration {} generated scenes, method {}",
         q.calibration_images, q.method
-    );
-    println!();
+    )?;
+    writeln!(w)?;
     let width = r.rows.iter().map(|row| row.data.len()).max().unwrap_or(4);
-    println!(
+    writeln!(
+        w,
         "{:<width$}  {:>16}  {:>16}  {:>9}",
         "data", "float top-1", "int8 top-1", "agreement"
-    );
+    )?;
     for row in &r.rows {
         let e = &row.eval;
-        println!(
+        writeln!(
+            w,
             "{:<width$}  {:>16}  {:>16}  {:>8.1}%",
             row.data,
             cell(&e.float),
             e.int8.as_ref().map(cell).unwrap_or_default(),
             100.0 * e.agreement.unwrap_or(0.0)
-        );
+        )?;
     }
-    println!();
-    println!("flash       blob {} bytes", q.blob_bytes);
-    println!(
+    writeln!(w)?;
+    writeln!(w, "flash       blob {} bytes", q.blob_bytes)?;
+    writeln!(
+        w,
         "ram         arena {} bytes planned (keep-all {} bytes, {:.1}x less)",
         q.arena_bytes,
         q.keep_all_bytes,
         q.keep_all_bytes as f64 / q.arena_bytes.max(1) as f64
-    );
-    println!("compute     {:.3} GMAC per frame", q.macs as f64 / 1e9);
+    )?;
+    writeln!(w, "compute     {:.3} GMAC per frame", q.macs as f64 / 1e9)?;
     let frames: usize = r.rows.iter().map(|row| row.eval.images.len()).sum();
-    println!(
+    writeln!(
+        w,
         "time        quantize {} | evaluate {} ({frames} images, float + int8) | total {}",
         secs(r.quantize_s),
         secs(r.eval_s),
         secs(r.total_s)
-    );
-    println!("overlay     int8 grasps on {}", r.overlay_scene);
+    )?;
+    writeln!(w, "overlay     int8 grasps on {}", r.overlay_scene)?;
     for f in &r.files {
-        println!("wrote {f}");
+        writeln!(w, "wrote {f}")?;
     }
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn default_paths_are_shown_relative_to_the_current_folder() {
+        let cwd = std::env::current_dir().unwrap();
+        assert_eq!(shown(&cwd.join("models").join("x.st")), "models/x.st");
+        let sibling = cwd.parent().unwrap().join("shared").join("cornell");
+        assert_eq!(shown(&sibling), "../shared/cornell");
+        assert_eq!(shown(Path::new("rel/dir")), "rel/dir");
+        assert_eq!(shown(&cwd), ".");
+    }
 
     #[test]
     fn the_default_weights_are_the_shipped_file() {
