@@ -18,7 +18,7 @@ if ! command -v qemu-system-arm >/dev/null; then
     apt-get install -y -qq --no-install-recommends qemu-system-arm >/dev/null
 fi
 qemu-system-arm --version | head -n1
-rustup target add thumbv7em-none-eabihf
+rustup target add thumbv7em-none-eabihf thumbv8m.main-none-eabihf
 if ! command -v defmt-print >/dev/null \
     || ! defmt-print --version 2>/dev/null | grep -q "$DEFMT_PRINT_VERSION"; then
     # Its own target dir, so the build does not disturb the workspace's.
@@ -34,6 +34,10 @@ done
 echo "== firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
 echo "   a generated scene's raw camera frame, pre-processed on the device)"
 "$FW/run-qemu.sh"
+
+echo "== firmware: Cortex-M55 (Helium kernels) on QEMU mps3-an547, C = 16 at 112 x 112, the same app,"
+echo "   blob and camera frame as the M7 run: maps-crc32 and grasps equal to the host's"
+CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
 
 echo "== firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
 echo "   pre-processed on the device, streamed C = 16 at 224 x 224: maps-crc32 and grasps"
@@ -61,9 +65,16 @@ echo "== firmware: format and lints (its own workspace; needs the assets run-qem
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_CHANNELS=32 FW_SIZE=224 FW_MEMORY=h743 \
     cargo clippy --release -q --features streamed -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --features layer-bench -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --target thumbv8m.main-none-eabihf -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --target thumbv8m.main-none-eabihf \
+    --features layer-bench -- -D warnings)
 
 echo "== firmware: per-layer kernels under QEMU (each checked against Reference on the device)"
 "$FW/layer-bench.sh"
+
+echo "== firmware: per-layer kernels on the Cortex-M55 (Helium; the assembly lanes checked against"
+echo "   their portable model, every output against Reference, on the device)"
+CPU=cortex-m55 "$FW/layer-bench.sh"
 
 echo "== firmware: real-board build (STM32H743, defmt over RTT): streamed C = 32 at 224 x 224 in the"
 echo "   board's regions (arena in the AXI SRAM, frame in SRAM1..3, stack in the DTCM)"
