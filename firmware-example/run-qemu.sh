@@ -88,8 +88,8 @@ step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
 QUANTIZE="$HOST_TARGET/release/quantize"
 [ -x "$QUANTIZE" ] || fail "$QUANTIZE not built"
-# Relative paths from $FW, so that the blob's metadata (which names the calibration folder)
-# and hence the blob are the same bytes on every machine.
+# Paths relative to $FW (the blob's metadata records file names and content hashes, not
+# folders, so the blob is the same bytes from any folder on any machine).
 REL_WORK="target/qemu-run"
 cd "$FW"
 rm -rf "$REL_WORK/synth"
@@ -188,7 +188,7 @@ step "figures"
 FULL_ELF="$WORK/$ELF_NAME-full.elf"
 [ "$SCHEDULE" = streamed ] && FULL_ELF="$WORK/$ELF_NAME-streamed.elf"
 "$FW/elf-sizes.sh" "$FULL_ELF"
-echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (rodata, $FRAME)"
+echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (section .assets, $FRAME frame)"
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
 grep -E 'arena:|ram:' "$WORK/full.log" | sed 's/^/  /' || true
 MACS="$(grep -oE '[0-9]+ MACs per frame' "$WORK/full.log" | head -n1 | cut -d' ' -f1)"
