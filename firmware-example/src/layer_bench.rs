@@ -387,6 +387,25 @@ mod lanes {
                 return Some(8);
             }
         }
+        let ident = LaneParams {
+            bias: [0; 4],
+            left: [0; 4],
+            multiplier: [i32::MAX; 4],
+            right: [0; 4],
+        };
+        let st = Stage {
+            zero_point: 0,
+            min: -128,
+            max: 127,
+        };
+        let lanes_out = Mve::requantize([1, 2, 3, 4], &ident, st);
+        if lanes_out != [1, 2, 3, 4] {
+            defmt::error!(
+                "lanes: the accumulators land in lanes {} (want [1, 2, 3, 4])",
+                lanes_out
+            );
+            return Some(8);
+        }
         let edges = [i32::MIN, -1 << 30, -3, -1, 0, 1, 3, 1 << 30, i32::MAX];
         for i in 0..400u32 {
             let acc = core::array::from_fn(|_| {
@@ -421,7 +440,50 @@ mod lanes {
                 return Some(8);
             }
         }
-        defmt::info!("lanes: the Helium assembly equals its model (dot2x2, dot2x2_rows, copy and sum on lengths 0..=70, 400 requantizations)");
+        // The vector addition against the scalar `finish`, out of place and in place.
+        use eca_grasp::kernels::AddParams;
+        use eca_grasp::quant::QuantParams;
+        for t in 0..8u32 {
+            let qa = QuantParams::new(
+                0.01 + (t % 3) as f32 * 0.03,
+                (rng.next() % 200) as i32 - 100,
+            );
+            let qb = QuantParams::new(
+                0.02 + (t % 5) as f32 * 0.01,
+                (rng.next() % 200) as i32 - 100,
+            );
+            let qo = QuantParams::new(0.015 + t as f32 * 0.02, (rng.next() % 200) as i32 - 100);
+            let p = AddParams::from_quant(qa, qb, qo);
+            let mut ta = [0i32; 256];
+            let mut tb = [0i32; 256];
+            for i in 0..256 {
+                ta[i] = p.term_a(i as u8 as i8);
+                tb[i] = p.term_b(i as u8 as i8);
+            }
+            let n = 57 + t as usize;
+            let mut out = [0i8; 80];
+            Mve::add_elements(&p, &ta, &tb, &buf[0][..n], &buf[1][..n], &mut out[..n]);
+            let mut inplace = buf[0];
+            Mve::add_elements_in_place(&p, &ta, &tb, &mut inplace[..n], &buf[1][..n]);
+            for i in 0..n {
+                let want = p.finish(ta[buf[0][i] as u8 as usize], tb[buf[1][i] as u8 as usize]);
+                if out[i] != want || inplace[i] != want {
+                    defmt::error!(
+                        "lanes: add element {=usize}: asm {=i8} / {=i8}, scalar {=i8}",
+                        i,
+                        out[i],
+                        inplace[i],
+                        want
+                    );
+                    return Some(8);
+                }
+            }
+            if out[n..].iter().any(|&v| v != 0) || inplace[n..] != buf[0][n..] {
+                defmt::error!("lanes: add wrote past its {=usize} elements", n);
+                return Some(8);
+            }
+        }
+        defmt::info!("lanes: the Helium assembly equals its model (dot2x2, dot2x2_rows, copy and sum on lengths 0..=70, 400 requantizations, 8 vector additions)");
         None
     }
 

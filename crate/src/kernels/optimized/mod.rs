@@ -387,6 +387,10 @@ fn add(
         if vector && x86::available() {
             return x86::add(p, a, b, out);
         }
+        #[cfg(eca_grasp_mve)]
+        if vector {
+            return mve_asm::add(p, &ta, &tb, a, b, out);
+        }
         for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
             *o = p.finish(ta[x as u8 as usize], tb[y as u8 as usize]);
         }
@@ -414,6 +418,10 @@ fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8], vector: bool) -> Result<(
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if vector && x86::available() {
             return x86::add_in_place(p, a, b);
+        }
+        #[cfg(eca_grasp_mve)]
+        if vector {
+            return mve_asm::add_in_place(p, &ta, &tb, a, b);
         }
         for (x, &y) in a.iter_mut().zip(b) {
             *x = p.finish(ta[*x as u8 as usize], tb[y as u8 as usize]);
@@ -445,6 +453,12 @@ fn eca(
     while c0 < c {
         let nb = ECA_BLOCK.min(c - c0);
         let gates = eca_gates(p, c, &means, c0, nb);
+        // Helium: all channels in one block, four per vector.
+        #[cfg(eca_grasp_mve)]
+        if nb == c {
+            mve_asm::eca_scale(p, &gates[..nb], input, output);
+            break;
+        }
         for (src, dst) in input.chunks_exact(c).zip(output.chunks_exact_mut(c)) {
             for ((o, &q), &g) in dst[c0..c0 + nb]
                 .iter_mut()
@@ -468,6 +482,11 @@ fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), 
     while c0 < c {
         let nb = ECA_BLOCK.min(c - c0);
         let gates = eca_gates(p, c, &means, c0, nb);
+        #[cfg(eca_grasp_mve)]
+        if nb == c {
+            mve_asm::eca_scale_in_place(p, &gates[..nb], data);
+            break;
+        }
         for px in data.chunks_exact_mut(c) {
             for (q, &g) in px[c0..c0 + nb].iter_mut().zip(&gates[..nb]) {
                 *q = p.scale(*q, g);

@@ -5,7 +5,8 @@
 //!
 //! # Safety
 //!
-//! Five `asm!` blocks. The four loops read through raw pointers only within slices whose
+//! Seven `asm!` blocks (the vector addition's in [`add_raw`] and ECA's scaling in
+//! [`eca_scale_raw`], `unsafe fn`s whose callers pass checked slices). The four loops read through raw pointers only within slices whose
 //! lengths were checked (by slicing) just before; their loads are tail-predicated, so no lane
 //! past the `n` values is read (or, for the copy, written). The requantization reads the 64-byte [`LaneParams`] and writes
 //! 4 bytes into a local array. None touches the stack; all clobber the vector registers
@@ -236,5 +237,289 @@ impl Lanes for Mve {
             );
         }
         out
+    }
+}
+
+/// `out[i] = stage(requantize(ta[a[i] as u8] + tb[b[i] as u8]))` for `n` elements, 4 per
+/// iteration: two widening byte loads, two gathers from the 256-entry term tables, the
+/// requantization of [`super::mve::requantize_model`] (bias 0) and a narrowing store.
+///
+/// # Safety
+///
+/// `a`, `b` and `out` must be valid for `n` bytes (reads, reads, writes); `out` may equal `a`
+/// or `b` (each element is read before it is written) but must not overlap them otherwise.
+unsafe fn add_raw(
+    ta: &[i32; 256],
+    tb: &[i32; 256],
+    a: *const i8,
+    b: *const i8,
+    out: *mut i8,
+    n: usize,
+    p: &LaneParams,
+    s: Stage,
+) {
+    if n == 0 {
+        return;
+    }
+    // SAFETY: the caller guarantees the three buffers of `n` bytes; DLSTP.32 predicates the
+    // last iteration to the remaining `n mod 4` lanes, so no byte past `n` is read or
+    // written. The gathers index the 256-entry tables with zero-extended bytes (0..=255).
+    // `p`'s left shift, multiplier and right shift vectors are read before the loop.
+    unsafe {
+        core::arch::asm!(
+            "vldrw.u32 q4, [r5, #16]",
+            "vldrw.u32 q5, [r5, #32]",
+            "vldrw.u32 q6, [r5, #48]",
+            "vdup.32 q7, {zp}",
+            "dlstp.32 lr, {n}",
+            "2:",
+            "vldrb.u32 q0, [r0], #4",
+            "vldrb.u32 q1, [r1], #4",
+            "vldrw.u32 q2, [r3, q0, uxtw #2]",
+            "vldrw.u32 q3, [r4, q1, uxtw #2]",
+            "vadd.i32 q2, q2, q3",
+            "vshl.s32 q2, q2, q4",
+            "vqrdmulh.s32 q2, q2, q5",
+            "vand q1, q2, q6",
+            "vshr.s32 q1, q1, #31",
+            "vqadd.s32 q2, q2, q1",
+            "vrshl.s32 q2, q2, q6",
+            "vqadd.s32 q2, q2, q7",
+            "vdup.32 q1, {min}",
+            "vmax.s32 q2, q2, q1",
+            "vdup.32 q1, {max}",
+            "vmin.s32 q2, q2, q1",
+            "vstrb.32 q2, [r2], #4",
+            "letp lr, 2b",
+            zp = in(reg) s.zero_point,
+            min = in(reg) s.min,
+            max = in(reg) s.max,
+            n = in(reg) n,
+            // The widening loads and stores and the gathers take low base registers.
+            inout("r0") a => _,
+            inout("r1") b => _,
+            inout("r2") out => _,
+            in("r3") ta.as_ptr(),
+            in("r4") tb.as_ptr(),
+            in("r5") p as *const LaneParams,
+            out("lr") _,
+            out("q0") _, out("q1") _, out("q2") _, out("q3") _,
+            out("q4") _, out("q5") _, out("q6") _, out("q7") _,
+            options(nostack),
+        );
+    }
+}
+
+/// The lane parameters of one rescale for every lane (bias 0).
+fn broadcast(r: crate::quant::Rescale) -> LaneParams {
+    LaneParams {
+        bias: [0; 4],
+        left: [r.shift.max(0); 4],
+        multiplier: [r.multiplier; 4],
+        right: [r.shift.min(0); 4],
+    }
+}
+
+impl Mve {
+    /// [`add`] (for the on-device checks).
+    pub fn add_elements(
+        p: &crate::kernels::AddParams,
+        ta: &[i32; 256],
+        tb: &[i32; 256],
+        a: &[i8],
+        b: &[i8],
+        out: &mut [i8],
+    ) {
+        add(p, ta, tb, a, b, out);
+    }
+
+    /// [`add_in_place`] (for the on-device checks).
+    pub fn add_elements_in_place(
+        p: &crate::kernels::AddParams,
+        ta: &[i32; 256],
+        tb: &[i32; 256],
+        a: &mut [i8],
+        b: &[i8],
+    ) {
+        add_in_place(p, ta, tb, a, b);
+    }
+}
+
+/// `out = finish(ta[a], tb[b])` element-wise with Helium (the lengths are checked).
+pub fn add(
+    p: &crate::kernels::AddParams,
+    ta: &[i32; 256],
+    tb: &[i32; 256],
+    a: &[i8],
+    b: &[i8],
+    out: &mut [i8],
+) {
+    let n = out.len().min(a.len()).min(b.len());
+    let stage = Stage {
+        zero_point: p.output.zero_point,
+        min: p.output.min,
+        max: p.output.max,
+    };
+    // SAFETY: the three slices hold at least `n` bytes, and `out` is a distinct `&mut`.
+    unsafe {
+        add_raw(
+            ta,
+            tb,
+            a.as_ptr(),
+            b.as_ptr(),
+            out.as_mut_ptr(),
+            n,
+            &broadcast(p.rescale),
+            stage,
+        )
+    }
+}
+
+/// `a = finish(ta[a], tb[b])` in place with Helium.
+pub fn add_in_place(
+    p: &crate::kernels::AddParams,
+    ta: &[i32; 256],
+    tb: &[i32; 256],
+    a: &mut [i8],
+    b: &[i8],
+) {
+    let n = a.len().min(b.len());
+    let stage = Stage {
+        zero_point: p.output.zero_point,
+        min: p.output.min,
+        max: p.output.max,
+    };
+    let ptr = a.as_mut_ptr();
+    // SAFETY: `a` (read and written at the same index, read first) and `b` hold `n` bytes
+    // and do not overlap (`a` is a `&mut`).
+    unsafe {
+        add_raw(
+            ta,
+            tb,
+            ptr,
+            b.as_ptr(),
+            ptr,
+            n,
+            &broadcast(p.rescale),
+            stage,
+        )
+    }
+}
+
+/// ECA's step 4 over `pixels` HWC pixels of `c` channels with Helium, 4 channels per
+/// iteration: `clamp(ozp + apply((q - izp) * gate[c]))` (wrapping product, then the
+/// requantization of [`super::mve::requantize_model`] with bias 0).
+///
+/// # Safety
+///
+/// `gates` must be valid for `c` reads, `src` and `dst` for `pixels * c` bytes (`dst` may
+/// equal `src`: each element is read before it is written, else they must not overlap).
+#[allow(clippy::too_many_arguments)]
+unsafe fn eca_scale_raw(
+    gates: &[i32],
+    src: *const i8,
+    dst: *mut i8,
+    pixels: usize,
+    p: &LaneParams,
+    input_zero_point: i32,
+    output_zero_point: i32,
+) {
+    let c = gates.len();
+    if c == 0 || pixels == 0 {
+        return;
+    }
+    // SAFETY: per pixel, DLSTP.32 runs `ceil(c / 4)` iterations, the last predicated to the
+    // remaining channels, so each pixel reads `c` gates from the start of `gates` and `c`
+    // bytes of `src`, and writes `c` bytes of `dst`, the pointers moving on by exactly `c`
+    // bytes per pixel (`src` / `dst` post-increment by 4 per iteration: the predicated last
+    // iteration's excess is taken back). The caller guarantees the lengths.
+    unsafe {
+        core::arch::asm!(
+            "vldrw.u32 q4, [r5, #16]",
+            "vldrw.u32 q5, [r5, #32]",
+            "vldrw.u32 q6, [r5, #48]",
+            "vdup.32 q7, {ozp}",
+            "2:",
+            "mov r2, {g}",
+            "dlstp.32 lr, {c}",
+            "3:",
+            "vldrb.s32 q0, [r0], #4",
+            "vdup.32 q1, {izp}",
+            "vsub.i32 q0, q0, q1",
+            "vldrw.u32 q1, [r2], #16",
+            "vmul.i32 q0, q0, q1",
+            "vshl.s32 q0, q0, q4",
+            "vqrdmulh.s32 q0, q0, q5",
+            "vand q1, q0, q6",
+            "vshr.s32 q1, q1, #31",
+            "vqadd.s32 q0, q0, q1",
+            "vrshl.s32 q0, q0, q6",
+            "vqadd.s32 q0, q0, q7",
+            "vmov.i32 q1, #127",
+            "vmin.s32 q0, q0, q1",
+            "vmvn.i32 q1, #127",
+            "vmax.s32 q0, q0, q1",
+            "vstrb.32 q0, [r1], #4",
+            "letp lr, 3b",
+            "add r0, {back}",
+            "add r1, {back}",
+            "subs {px}, #1",
+            "bne 2b",
+            g = in(reg) gates.as_ptr(),
+            c = in(reg) c,
+            back = in(reg) c as i32 - (c.div_ceil(4) * 4) as i32,
+            izp = in(reg) input_zero_point,
+            ozp = in(reg) output_zero_point,
+            px = inout(reg) pixels => _,
+            inout("r0") src => _,
+            inout("r1") dst => _,
+            out("r2") _,
+            in("r5") p as *const LaneParams,
+            out("lr") _,
+            out("q0") _, out("q1") _,
+            out("q4") _, out("q5") _, out("q6") _, out("q7") _,
+            options(nostack),
+        );
+    }
+}
+
+/// ECA's step 4 (`out[px][c] = p.scale(input[px][c], gates[c])`) with Helium; the lengths
+/// are those of whole pixels of `gates.len()` channels.
+pub fn eca_scale(p: &crate::kernels::EcaParams<'_>, gates: &[i32], input: &[i8], out: &mut [i8]) {
+    let c = gates.len().max(1);
+    let pixels = input.len().min(out.len()) / c;
+    let s = &p.scalars;
+    // SAFETY: `gates` has `c` entries and both slices hold `pixels * c` bytes; `out` is a
+    // distinct `&mut`.
+    unsafe {
+        eca_scale_raw(
+            gates,
+            input.as_ptr(),
+            out.as_mut_ptr(),
+            pixels,
+            &broadcast(s.output),
+            s.input_zero_point,
+            s.output_zero_point,
+        )
+    }
+}
+
+/// [`eca_scale`] in place.
+pub fn eca_scale_in_place(p: &crate::kernels::EcaParams<'_>, gates: &[i32], data: &mut [i8]) {
+    let c = gates.len().max(1);
+    let pixels = data.len() / c;
+    let s = &p.scalars;
+    let ptr = data.as_mut_ptr();
+    // SAFETY: `data` holds `pixels * c` bytes, each read before it is written.
+    unsafe {
+        eca_scale_raw(
+            gates,
+            ptr,
+            ptr,
+            pixels,
+            &broadcast(s.output),
+            s.input_zero_point,
+            s.output_zero_point,
+        )
     }
 }
