@@ -517,6 +517,27 @@ fn eca_means(p: &EcaParams<'_>, shape: Shape, input: &[i8], means: &mut [i16]) {
     while c0 < c {
         let nb = ECA_BLOCK.min(c - c0);
         let mut sums = [0i32; ECA_BLOCK];
+        // Helium: 16 channels per pass over the pixels, four vector accumulators.
+        #[cfg(eca_grasp_mve)]
+        if nb.is_multiple_of(16) {
+            for b in (0..nb).step_by(16) {
+                match mve_asm::eca_sums16(input, c, c0 + b, pixels) {
+                    Some(s16) => sums[b..b + 16].copy_from_slice(&s16),
+                    None => {
+                        for px in input.chunks_exact(c) {
+                            for (s, &q) in sums[b..b + 16].iter_mut().zip(&px[c0 + b..]) {
+                                *s = s.wrapping_add(q as i32);
+                            }
+                        }
+                    }
+                }
+            }
+            for (m, &s) in means[c0..c0 + nb].iter_mut().zip(&sums[..nb]) {
+                *m = p.channel_mean(s, pixels) as i16;
+            }
+            c0 += nb;
+            continue;
+        }
         for px in input.chunks_exact(c) {
             for (s, &q) in sums[..nb].iter_mut().zip(&px[c0..c0 + nb]) {
                 *s = s.wrapping_add(q as i32);

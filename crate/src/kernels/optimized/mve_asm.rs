@@ -5,7 +5,7 @@
 //!
 //! # Safety
 //!
-//! Seven `asm!` blocks (the vector addition's in [`add_raw`] and ECA's scaling in
+//! Eight `asm!` blocks (the vector addition's in [`add_raw`] and ECA's scaling in
 //! [`eca_scale_raw`], `unsafe fn`s whose callers pass checked slices). The four loops read through raw pointers only within slices whose
 //! lengths were checked (by slicing) just before; their loads are tail-predicated, so no lane
 //! past the `n` values is read (or, for the copy, written). The requantization reads the 64-byte [`LaneParams`] and writes
@@ -248,6 +248,7 @@ impl Lanes for Mve {
 ///
 /// `a`, `b` and `out` must be valid for `n` bytes (reads, reads, writes); `out` may equal `a`
 /// or `b` (each element is read before it is written) but must not overlap them otherwise.
+#[allow(clippy::too_many_arguments)]
 unsafe fn add_raw(
     ta: &[i32; 256],
     tb: &[i32; 256],
@@ -522,4 +523,50 @@ pub fn eca_scale_in_place(p: &crate::kernels::EcaParams<'_>, gates: &[i32], data
             s.output_zero_point,
         )
     }
+}
+
+/// ECA's channel sums of 16 channels `c0..c0 + 16` over the `pixels` HWC pixels of `c`
+/// channels in `input` (wrapping int32, as the scalar kernel): four vector accumulators.
+/// `None` when the block does not have 16 channels inside the pixel or `input` is short.
+pub fn eca_sums16(input: &[i8], c: usize, c0: usize, pixels: usize) -> Option<[i32; 16]> {
+    if c0 + 16 > c || pixels == 0 || input.len() < pixels * c {
+        return None;
+    }
+    let mut sums = [0i32; 16];
+    let base = input[c0..].as_ptr();
+    // SAFETY: per pixel the four VLDRB.S32 read bytes `c0..c0 + 16` of the pixel (`c0 + 16 <=
+    // c`), and the pointer moves on by `c`, `pixels` times, inside `input` (checked above).
+    // The four VSTRW write the 64 bytes of `sums`.
+    unsafe {
+        core::arch::asm!(
+            "vmov.i32 q4, #0",
+            "vmov.i32 q5, #0",
+            "vmov.i32 q6, #0",
+            "vmov.i32 q7, #0",
+            "2:",
+            "vldrb.s32 q0, [r0]",
+            "vadd.i32 q4, q4, q0",
+            "vldrb.s32 q0, [r0, #4]",
+            "vadd.i32 q5, q5, q0",
+            "vldrb.s32 q0, [r0, #8]",
+            "vadd.i32 q6, q6, q0",
+            "vldrb.s32 q0, [r0, #12]",
+            "vadd.i32 q7, q7, q0",
+            "add r0, {c}",
+            "subs {px}, #1",
+            "bne 2b",
+            "vstrw.32 q4, [{s}]",
+            "vstrw.32 q5, [{s}, #16]",
+            "vstrw.32 q6, [{s}, #32]",
+            "vstrw.32 q7, [{s}, #48]",
+            c = in(reg) c,
+            px = inout(reg) pixels => _,
+            s = in(reg) sums.as_mut_ptr(),
+            inout("r0") base => _,
+            out("q0") _,
+            out("q4") _, out("q5") _, out("q6") _, out("q7") _,
+            options(nostack),
+        );
+    }
+    Some(sums)
 }
