@@ -220,8 +220,20 @@ pub fn load_frame(
         None => RawImages::new(&stem, c.as_ref(), None, channels)?,
     };
     let file = depth_path.or(rgb_path).unwrap_or(Path::new("frame"));
+    centred_frame(&stem, file, raw, c, channels, size)
+}
+
+/// The live-frame pre-processing of `raw` (crop at the image centre) as a [`CameraFrame`].
+fn centred_frame(
+    stem: &str,
+    file: &Path,
+    raw: RawImages,
+    rgb: Option<RgbImage>,
+    channels: usize,
+    size: usize,
+) -> Result<CameraFrame, CornellError> {
     let (input, top, left) =
-        cornell::preprocess_f32(&stem, file, &raw, Crop::Centre, channels, size)?;
+        cornell::preprocess_f32(stem, file, &raw, Crop::Centre, channels, size)?;
     Ok(CameraFrame {
         image_size: raw.size,
         prepared: Prepared {
@@ -231,7 +243,7 @@ pub fn load_frame(
             gt: Vec::new(),
             raw,
         },
-        rgb: c,
+        rgb,
     })
 }
 
@@ -253,19 +265,7 @@ pub fn load_camera_file(
     let stem = path
         .file_stem()
         .map_or_else(|| "frame".to_string(), |s| s.to_string_lossy().into_owned());
-    let (input, top, left) =
-        cornell::preprocess_f32(&stem, path, &raw, Crop::Centre, channels, size)?;
-    Ok(CameraFrame {
-        image_size: raw.size,
-        prepared: Prepared {
-            input,
-            crop_top: top,
-            crop_left: left,
-            gt: Vec::new(),
-            raw,
-        },
-        rgb: None,
-    })
+    centred_frame(&stem, path, raw, None, channels, size)
 }
 
 /// The largest camera-frame file `detect --camera` reads (a 4096 x 4096 RGB888 + f32 frame

@@ -301,7 +301,7 @@ fn conv_row_with<L: Lanes>(
         );
         dst[(left + inside) * ic..].fill(zp);
     }
-    let mut params = LaneParams::default();
+
     for fx in 0..ax.phases() {
         let taps_x = ax.phase_taps(fx);
         let run = taps_x * ic;
@@ -343,19 +343,7 @@ fn conv_row_with<L: Lanes>(
                     sum_w[c] = L::sum(&p.weights[o * k * k * ic..(o + 1) * k * k * ic]);
                 }
             }
-            for (c, &o) in chans.iter().enumerate() {
-                let r = p.rescale(o);
-                let b = p
-                    .bias
-                    .get(o)
-                    .wrapping_sub(i32::from(zp).wrapping_mul(sum_w[c]));
-                for lane in [c, c + 2] {
-                    params.bias[lane] = b;
-                    params.left[lane] = r.shift.max(0);
-                    params.multiplier[lane] = r.multiplier;
-                    params.right[lane] = r.shift.min(0);
-                }
-            }
+            let params = lane_params(p, chans, sum_w);
             let (w0, w1, ws): (&[i8], &[i8], usize) = if g.spec.transposed {
                 let (a, b) = phase_w.split_at(PHASE_WEIGHTS_CAPACITY);
                 let len = plan.taps_y * run;
@@ -387,17 +375,50 @@ fn conv_row_with<L: Lanes>(
                         ws,
                     );
                 }
-                let q = L::requantize(acc, &params, stage);
-                row[ox * oc + ob] = q[0];
-                row[ox2 * oc + ob] = q[2];
-                if pair {
-                    row[ox * oc + ob + 1] = q[1];
-                    row[ox2 * oc + ob + 1] = q[3];
-                }
+                store(
+                    row,
+                    oc,
+                    ob,
+                    [ox, ox2],
+                    pair,
+                    L::requantize(acc, &params, stage),
+                );
                 ox = ox2 + step;
             }
             ob += if pair { 2 } else { 1 };
         }
+    }
+}
+
+/// The lane parameters of output channels `chans` (lanes `[c0, c1, c0, c1]`) whose weights
+/// used sum to `sum_w`: the bias with the input zero point folded in, the shifts and
+/// multipliers.
+fn lane_params(p: &ConvParams<'_>, chans: [usize; 2], sum_w: [i32; 2]) -> LaneParams {
+    let zp = p.input_zero_point;
+    let mut params = LaneParams::default();
+    for (c, &o) in chans.iter().enumerate() {
+        let r = p.rescale(o);
+        let b = p.bias.get(o).wrapping_sub(zp.wrapping_mul(sum_w[c]));
+        for lane in [c, c + 2] {
+            params.bias[lane] = b;
+            params.left[lane] = r.shift.max(0);
+            params.multiplier[lane] = r.multiplier;
+            params.right[lane] = r.shift.min(0);
+        }
+    }
+    params
+}
+
+/// Writes a block's four lanes `[p0 c0, p0 c1, p1 c0, p1 c1]` into output row `row` (`oc`
+/// channels per pixel) at channel `ob` of pixels `px`; `pair` false: channel `ob` only (the
+/// duplicate lanes hold the same values).
+#[inline(always)]
+fn store(row: &mut [i8], oc: usize, ob: usize, px: [usize; 2], pair: bool, q: [i8; 4]) {
+    row[px[0] * oc + ob] = q[0];
+    row[px[1] * oc + ob] = q[2];
+    if pair {
+        row[px[0] * oc + ob + 1] = q[1];
+        row[px[1] * oc + ob + 1] = q[3];
     }
 }
 
@@ -444,7 +465,6 @@ pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut 
     let col_bytes = k * ic;
     let data = input.data();
     let (s, pad) = (g.spec.stride, g.spec.pad);
-    let mut params = [LaneParams::default(); 1];
     for (oy, row) in output.chunks_mut(row_len).enumerate() {
         let plan = row_plan(p, oy);
         // The column-major strip of this row: [col][ky][in_c].
@@ -467,22 +487,8 @@ pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut 
         while ob < oc {
             let pair = oc - ob >= 2;
             let chans = [ob, if pair { ob + 1 } else { ob }];
-            let lp = &mut params[0];
-            for (c, &o) in chans.iter().enumerate() {
-                let w = &wcache[o * kk..(o + 1) * kk];
-                let r = p.rescale(o);
-                let b = p
-                    .bias
-                    .get(o)
-                    .wrapping_sub(i32::from(zp).wrapping_mul(L::sum(w)));
-                for lane in [c, c + 2] {
-                    lp.bias[lane] = b;
-                    lp.left[lane] = r.shift.max(0);
-                    lp.multiplier[lane] = r.multiplier;
-                    lp.right[lane] = r.shift.min(0);
-                }
-            }
-            let lp = params[0];
+            let sum_w = chans.map(|o| L::sum(&wcache[o * kk..(o + 1) * kk]));
+            let lp = lane_params(p, chans, sum_w);
             let w0 = &wcache[chans[0] * kk..][..kk];
             let w1 = &wcache[chans[1] * kk..][..kk];
             // Output pixel ox starts at strip column ox * s - pad - lo.
@@ -501,13 +507,7 @@ pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut 
                     w0,
                     w1,
                 );
-                let q = L::requantize(acc, &lp, stage);
-                row[ox * oc + ob] = q[0];
-                row[ox2 * oc + ob] = q[2];
-                if pair {
-                    row[ox * oc + ob + 1] = q[1];
-                    row[ox2 * oc + ob + 1] = q[3];
-                }
+                store(row, oc, ob, [ox, ox2], pair, L::requantize(acc, &lp, stage));
                 ox = ox2 + 1;
             }
             ob += if pair { 2 } else { 1 };
