@@ -313,11 +313,26 @@ pub fn exercise(model: &Model<'_>) -> u64 {
                 assert_eq!(e.k, k);
                 assert_eq!(e.weights.len(), k);
                 assert_eq!(e.table.len(), 256);
+                // The scalars the kernel reads are present, valid, and agree with the table.
+                let w = e.scalars.as_slice();
+                assert!(w.len() >= EcaScalars::WORDS);
+                let s = EcaScalars::from_words(w[..EcaScalars::WORDS].try_into().unwrap());
+                assert_eq!(s.validate(), Ok(()));
+                let zp = |t| model.tensor_quant(t).unwrap().zero_point;
+                assert_eq!(s.input_zero_point, zp(n.inputs()[0]));
+                assert_eq!(s.output_zero_point, zp(i + 1));
                 acc = acc.wrapping_add(e.table.iter().fold(0u64, |a, v| a.wrapping_add(v as u64)));
             }
             LayerParams::Add(a) => {
                 assert!(matches!(n.op, Op::Add));
-                assert!(a.in1_multiplier >= 0 && a.in2_multiplier >= 0 && a.out_multiplier >= 0);
+                assert!((0..=ADD_LEFT_SHIFT).contains(&a.left_shift));
+                for (m, sh) in [
+                    (a.in1_multiplier, a.in1_shift),
+                    (a.in2_multiplier, a.in2_shift),
+                    (a.out_multiplier, a.out_shift),
+                ] {
+                    assert!(Rescale::new(m, sh).is_valid(), "{m} {sh}");
+                }
                 acc = acc.wrapping_add(a.left_shift as u64);
             }
         }
