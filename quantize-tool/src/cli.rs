@@ -4,19 +4,23 @@
 //! behind.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+use eca_grasp::graph::Arch;
+
 use crate::calibrate::Method;
-use crate::demo::{self, DemoConfig};
-use crate::detect::{self, DetectConfig};
-use crate::eval::{self, EvalConfig};
+use crate::demo::{self, shown, DemoConfig, DEFAULT_DATA, DEFAULT_WEIGHTS};
+use crate::detect::{self, DetectConfig, FrameSource};
+use crate::eval::{self, EvalConfig, MAX_GRASPS};
 use crate::inspect;
-use crate::pipeline::{self, QuantizeConfig};
+use crate::overlay::MAX_SCALE;
+use crate::pipeline::{self, CalibSource, QuantizeConfig};
 use crate::quantize::Schedule;
+use crate::{fsutil, synth};
 
 /// `quantize`: PyTorch safetensors in, a calibrated int8 blob out; evaluation and detection.
 #[derive(Debug, Parser)]
@@ -49,6 +53,26 @@ pub enum Command {
     /// Quantize the shipped model on generated scenes, evaluate float and int8, print the
     /// accuracy / memory / flash table and write the blob and a grasp overlay (no data needed).
     Demo(DemoArgs),
+}
+
+/// Network architecture (`--arch`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ArchArg {
+    /// ECA-GraspNet.
+    #[value(name = "eca-graspnet")]
+    EcaGraspnet,
+    /// GR-ConvNet3.
+    #[value(name = "grconvnet3")]
+    Grconvnet3,
+}
+
+impl From<ArchArg> for Arch {
+    fn from(a: ArchArg) -> Self {
+        match a {
+            ArchArg::EcaGraspnet => Arch::EcaGraspNet,
+            ArchArg::Grconvnet3 => Arch::GrConvNet3,
+        }
+    }
 }
 
 /// Calibration range method.
@@ -98,9 +122,9 @@ pub struct QuantizeArgs {
     /// Output blob (.egq); written atomically, with a report `<out>.report.json` beside it.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Architecture (`eca-graspnet` or `grconvnet3`); inferred from the keys when absent.
-    #[arg(long)]
-    pub arch: Option<String>,
+    /// Architecture; inferred from the state_dict keys when absent.
+    #[arg(long, value_enum)]
+    pub arch: Option<ArchArg>,
     /// Network input size (square crop), a multiple of 4.
     #[arg(long, default_value_t = 224)]
     pub size: usize,
@@ -127,9 +151,9 @@ pub struct EvalArgs {
     /// Write the per-image results as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Architecture (`eca-graspnet` or `grconvnet3`); inferred from the keys when absent.
-    #[arg(long)]
-    pub arch: Option<String>,
+    /// Architecture; inferred from the state_dict keys when absent.
+    #[arg(long, value_enum)]
+    pub arch: Option<ArchArg>,
     /// Network input size (square crop), a multiple of 4.
     #[arg(long, default_value_t = 224)]
     pub size: usize,
@@ -358,6 +382,208 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             let report = pipeline::run(&cfg)?;
             to_stdout(|w| pipeline::write_report(w, &report))
         }
+    }
+}
+
+// The parsed arguments become each command's plain configuration here, so that the command
+// modules do not depend on the command line.
+
+impl DemoConfig {
+    /// Validates the parsed arguments: the weights file must exist, at least 2 scenes,
+    /// a `--data` folder must exist; without `--data` (and without `--no-data`)
+    /// [`DEFAULT_DATA`] is used when it exists.
+    pub fn from_args(a: DemoArgs) -> Result<Self> {
+        let (weights_given, data_given) = (a.weights.is_some(), a.data.is_some());
+        let weights = match a.weights {
+            Some(w) => {
+                if !w.is_file() {
+                    bail!("--weights {}: no such file", w.display());
+                }
+                w
+            }
+            None => {
+                // Canonical, so that the output names the file without `quantize-tool/..`.
+                let w = std::fs::canonicalize(DEFAULT_WEIGHTS)
+                    .unwrap_or_else(|_| PathBuf::from(DEFAULT_WEIGHTS));
+                if !w.is_file() {
+                    bail!(
+                        "the shipped default weights {} are missing (pass --weights FILE.safetensors)",
+                        w.display()
+                    );
+                }
+                w
+            }
+        };
+        if !(2..=synth::MAX_SCENES).contains(&a.scenes) {
+            bail!(
+                "--scenes must be in 2..={} (half calibrate, half are evaluated), got {}",
+                synth::MAX_SCENES,
+                a.scenes
+            );
+        }
+        if a.size == 0 || !a.size.is_multiple_of(4) {
+            bail!("--size must be a positive multiple of 4, got {}", a.size);
+        }
+        let data = match (a.data, a.no_data) {
+            (Some(_), true) => bail!("--data and --no-data are mutually exclusive"),
+            (Some(d), false) => {
+                if !d.is_dir() {
+                    bail!("--data {}: no such folder", d.display());
+                }
+                Some(d)
+            }
+            (None, true) => None,
+            (None, false) => std::fs::canonicalize(DEFAULT_DATA)
+                .ok()
+                .filter(|d| d.is_dir()),
+        };
+        // The defaults relative to the current folder, what the user gave as given.
+        let shown = (
+            if weights_given {
+                weights.display().to_string()
+            } else {
+                shown(&weights)
+            },
+            data.as_deref().map(|d| {
+                if data_given {
+                    d.display().to_string()
+                } else {
+                    shown(d)
+                }
+            }),
+        );
+        Ok(DemoConfig {
+            shown,
+            weights,
+            scenes: a.scenes,
+            seed: a.seed,
+            data,
+            out_dir: a.out_dir,
+            size: a.size,
+        })
+    }
+
+    /// Scenes used for calibration (the first ones of the set).
+    pub fn calib_scenes(&self) -> usize {
+        self.scenes / 2
+    }
+}
+
+impl DetectConfig {
+    /// Validates the parsed arguments.
+    pub fn from_args(a: DetectArgs) -> Result<Self> {
+        let source = match (a.input_raw, a.camera, a.rgb, a.depth) {
+            (Some(raw), None, None, None) => FrameSource::Raw(raw),
+            (None, Some(cam), None, None) => FrameSource::CameraFile(cam),
+            (None, None, None, None) => {
+                bail!("give the frame: --rgb R.png and/or --depth D.tiff|D.png, --camera FRAME.egcf, or --input-raw FRAME.bin")
+            }
+            (None, None, rgb, depth) => FrameSource::Camera {
+                rgb,
+                depth,
+                depth_scale: a.depth_scale,
+            },
+            _ => bail!("give one frame: --rgb / --depth, --camera, or --input-raw"),
+        };
+        if a.depth_scale.is_some() && !matches!(source, FrameSource::Camera { depth: Some(_), .. })
+        {
+            bail!("--depth-scale goes with --depth D.png (a 16-bit depth image)");
+        }
+        if a.save_camera.is_some() && matches!(source, FrameSource::Raw(_)) {
+            bail!(
+                "--save-camera needs a camera frame (--rgb / --depth or --camera), not --input-raw"
+            );
+        }
+        if a.heatmap && a.png.is_none() {
+            bail!("--heatmap needs --png OUT.png");
+        }
+        if !(1..=MAX_SCALE).contains(&a.scale) {
+            bail!("--scale must be in 1..={MAX_SCALE}, got {}", a.scale);
+        }
+        if !(1..=MAX_GRASPS).contains(&a.grasps) {
+            bail!("--grasps must be in 1..={MAX_GRASPS}, got {}", a.grasps);
+        }
+        let cfg = DetectConfig {
+            blob: a.blob,
+            source,
+            save_frame: a.save_frame,
+            save_camera: a.save_camera,
+            png: a.png,
+            heatmap: a.heatmap,
+            scale: a.scale,
+            max_grasps: a.grasps,
+            schedule: a.schedule.map(Schedule::from),
+        };
+        let outputs: Vec<&Path> = cfg
+            .save_frame
+            .iter()
+            .chain(cfg.save_camera.iter())
+            .chain(cfg.png.iter())
+            .map(PathBuf::as_path)
+            .collect();
+        let mut inputs = vec![cfg.blob.clone()];
+        match &cfg.source {
+            FrameSource::Raw(p) | FrameSource::CameraFile(p) => inputs.push(p.clone()),
+            FrameSource::Camera { rgb, depth, .. } => {
+                inputs.extend(rgb.iter().chain(depth.iter()).cloned())
+            }
+        }
+        fsutil::refuse_overwrite(&outputs, &inputs)?;
+        Ok(cfg)
+    }
+}
+
+impl EvalConfig {
+    /// Validates the parsed arguments.
+    pub fn from_args(a: EvalArgs) -> Result<Self> {
+        let arch = a.arch.map(Arch::from);
+        if a.size == 0 || !a.size.is_multiple_of(4) {
+            bail!("--size must be a positive multiple of 4, got {}", a.size);
+        }
+        Ok(EvalConfig {
+            weights: a.weights,
+            blob: a.blob,
+            data: a.data,
+            json: a.json,
+            arch,
+            size: a.size,
+            schedule: a.schedule.map(Schedule::from),
+        })
+    }
+}
+
+impl QuantizeConfig {
+    /// Validates the parsed arguments.
+    pub fn from_args(a: QuantizeArgs) -> Result<Self> {
+        let weights = a
+            .weights
+            .context("--weights is required (see `quantize --help`)")?;
+        let calib = match (a.calib, a.calib_synthetic) {
+            (Some(_), Some(_)) => bail!("--calib and --calib-synthetic are mutually exclusive"),
+            (None, None) => bail!("--calib DIR or --calib-synthetic N is required"),
+            (Some(dir), None) => CalibSource::Dir(dir),
+            (None, Some(n)) if !(1..=crate::synth::MAX_SCENES).contains(&n) => bail!(
+                "--calib-synthetic must be in 1..={}, got {n}",
+                crate::synth::MAX_SCENES
+            ),
+            (None, Some(count)) => CalibSource::Synthetic {
+                count,
+                seed: a.seed,
+            },
+        };
+        let out = a.out.context("--out MODEL.egq is required")?;
+        let arch = a.arch.map(Arch::from);
+        if a.size == 0 || !a.size.is_multiple_of(4) {
+            bail!("--size must be a positive multiple of 4, got {}", a.size);
+        }
+        Ok(QuantizeConfig {
+            weights,
+            calib,
+            out,
+            arch,
+            size: a.size,
+            method: a.method.method(a.percentile)?,
+        })
     }
 }
 

@@ -14,12 +14,11 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use eca_grasp::graph::Head;
 use serde::Serialize;
 
 use crate::calibrate::Method;
-use crate::cli::DemoArgs;
 use crate::eval::{self, EvalReport, Summary};
 use crate::overlay::{self, Overlay};
 use crate::pipeline::{self, CalibSource, QuantizeConfig, QuantizeReport};
@@ -85,87 +84,6 @@ pub struct DemoConfig {
     pub shown: (String, Option<String>),
     /// Input size (square).
     pub size: usize,
-}
-
-impl DemoConfig {
-    /// Validates the parsed arguments: the weights file must exist, at least 2 scenes,
-    /// a `--data` folder must exist; without `--data` (and without `--no-data`)
-    /// [`DEFAULT_DATA`] is used when it exists.
-    pub fn from_args(a: DemoArgs) -> Result<Self> {
-        let (weights_given, data_given) = (a.weights.is_some(), a.data.is_some());
-        let weights = match a.weights {
-            Some(w) => {
-                if !w.is_file() {
-                    bail!("--weights {}: no such file", w.display());
-                }
-                w
-            }
-            None => {
-                // Canonical, so that the output names the file without `quantize-tool/..`.
-                let w = std::fs::canonicalize(DEFAULT_WEIGHTS)
-                    .unwrap_or_else(|_| PathBuf::from(DEFAULT_WEIGHTS));
-                if !w.is_file() {
-                    bail!(
-                        "the shipped default weights {} are missing (pass --weights FILE.safetensors)",
-                        w.display()
-                    );
-                }
-                w
-            }
-        };
-        if !(2..=synth::MAX_SCENES).contains(&a.scenes) {
-            bail!(
-                "--scenes must be in 2..={} (half calibrate, half are evaluated), got {}",
-                synth::MAX_SCENES,
-                a.scenes
-            );
-        }
-        if a.size == 0 || !a.size.is_multiple_of(4) {
-            bail!("--size must be a positive multiple of 4, got {}", a.size);
-        }
-        let data = match (a.data, a.no_data) {
-            (Some(_), true) => bail!("--data and --no-data are mutually exclusive"),
-            (Some(d), false) => {
-                if !d.is_dir() {
-                    bail!("--data {}: no such folder", d.display());
-                }
-                Some(d)
-            }
-            (None, true) => None,
-            (None, false) => std::fs::canonicalize(DEFAULT_DATA)
-                .ok()
-                .filter(|d| d.is_dir()),
-        };
-        // The defaults relative to the current folder, what the user gave as given.
-        let shown = (
-            if weights_given {
-                weights.display().to_string()
-            } else {
-                shown(&weights)
-            },
-            data.as_deref().map(|d| {
-                if data_given {
-                    d.display().to_string()
-                } else {
-                    shown(d)
-                }
-            }),
-        );
-        Ok(DemoConfig {
-            shown,
-            weights,
-            scenes: a.scenes,
-            seed: a.seed,
-            data,
-            out_dir: a.out_dir,
-            size: a.size,
-        })
-    }
-
-    /// Scenes used for calibration (the first ones of the set).
-    pub fn calib_scenes(&self) -> usize {
-        self.scenes / 2
-    }
 }
 
 /// One evaluated data set.

@@ -21,11 +21,10 @@ use eca_grasp::grasp::{decode_int8, decode_scratch_len, DecodeConfig, Grasp, Qua
 use eca_grasp::preprocess::Crop;
 use eca_grasp::quant::QuantParams;
 
-use crate::cli::DetectArgs;
 use crate::cornell::{self, CornellError, Prepared, RawImages, RgbImage};
 use crate::eval::MAX_GRASPS;
 use crate::fsutil;
-use crate::overlay::{self, Overlay, MAX_SCALE};
+use crate::overlay::{self, Overlay};
 use crate::quantize::{Int8Engine, Int8Frame, Schedule};
 
 /// Where the frame comes from.
@@ -68,70 +67,6 @@ pub struct DetectConfig {
     pub max_grasps: usize,
     /// Execution schedule; `None`: the one with the smaller arena ([`Schedule::smallest`]).
     pub schedule: Option<Schedule>,
-}
-
-impl DetectConfig {
-    /// Validates the parsed arguments.
-    pub fn from_args(a: DetectArgs) -> Result<Self> {
-        let source = match (a.input_raw, a.camera, a.rgb, a.depth) {
-            (Some(raw), None, None, None) => FrameSource::Raw(raw),
-            (None, Some(cam), None, None) => FrameSource::CameraFile(cam),
-            (None, None, None, None) => {
-                bail!("give the frame: --rgb R.png and/or --depth D.tiff|D.png, --camera FRAME.egcf, or --input-raw FRAME.bin")
-            }
-            (None, None, rgb, depth) => FrameSource::Camera {
-                rgb,
-                depth,
-                depth_scale: a.depth_scale,
-            },
-            _ => bail!("give one frame: --rgb / --depth, --camera, or --input-raw"),
-        };
-        if a.depth_scale.is_some() && !matches!(source, FrameSource::Camera { depth: Some(_), .. })
-        {
-            bail!("--depth-scale goes with --depth D.png (a 16-bit depth image)");
-        }
-        if a.save_camera.is_some() && matches!(source, FrameSource::Raw(_)) {
-            bail!(
-                "--save-camera needs a camera frame (--rgb / --depth or --camera), not --input-raw"
-            );
-        }
-        if a.heatmap && a.png.is_none() {
-            bail!("--heatmap needs --png OUT.png");
-        }
-        if !(1..=MAX_SCALE).contains(&a.scale) {
-            bail!("--scale must be in 1..={MAX_SCALE}, got {}", a.scale);
-        }
-        if !(1..=MAX_GRASPS).contains(&a.grasps) {
-            bail!("--grasps must be in 1..={MAX_GRASPS}, got {}", a.grasps);
-        }
-        let cfg = DetectConfig {
-            blob: a.blob,
-            source,
-            save_frame: a.save_frame,
-            save_camera: a.save_camera,
-            png: a.png,
-            heatmap: a.heatmap,
-            scale: a.scale,
-            max_grasps: a.grasps,
-            schedule: a.schedule.map(Schedule::from),
-        };
-        let outputs: Vec<&Path> = cfg
-            .save_frame
-            .iter()
-            .chain(cfg.save_camera.iter())
-            .chain(cfg.png.iter())
-            .map(PathBuf::as_path)
-            .collect();
-        let mut inputs = vec![cfg.blob.clone()];
-        match &cfg.source {
-            FrameSource::Raw(p) | FrameSource::CameraFile(p) => inputs.push(p.clone()),
-            FrameSource::Camera { rgb, depth, .. } => {
-                inputs.extend(rgb.iter().chain(depth.iter()).cloned())
-            }
-        }
-        fsutil::refuse_overwrite(&outputs, &inputs)?;
-        Ok(cfg)
-    }
 }
 
 /// A camera frame pre-processed for the network, with the RGB image for pictures.

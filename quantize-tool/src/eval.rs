@@ -10,7 +10,6 @@ use eca_grasp::grasp::{decode, decode_scratch_len, DecodeConfig, Grasp, GraspRec
 use eca_grasp::metric;
 use serde::Serialize;
 
-use crate::cli::EvalArgs;
 use crate::cornell::{self, Prepared, Sample};
 use crate::detect::check_finite;
 use crate::quantize::{Int8Engine, Int8Frame, Schedule};
@@ -38,30 +37,6 @@ pub struct EvalConfig {
     /// Execution schedule of the int8 runtime; `None`: the one with the smaller arena
     /// ([`Schedule::smallest`]). The figures do not depend on it.
     pub schedule: Option<Schedule>,
-}
-
-impl EvalConfig {
-    /// Validates the parsed arguments.
-    pub fn from_args(a: EvalArgs) -> Result<Self> {
-        let arch = match a.arch.as_deref() {
-            None => None,
-            Some(s) => Some(Arch::from_name(s).with_context(|| {
-                format!("unknown architecture {s:?} (expected eca-graspnet or grconvnet3)")
-            })?),
-        };
-        if a.size == 0 || !a.size.is_multiple_of(4) {
-            bail!("--size must be a positive multiple of 4, got {}", a.size);
-        }
-        Ok(EvalConfig {
-            weights: a.weights,
-            blob: a.blob,
-            data: a.data,
-            json: a.json,
-            arch,
-            size: a.size,
-            schedule: a.schedule.map(Schedule::from),
-        })
-    }
 }
 
 /// Accuracy of one engine over the data set.

@@ -2,14 +2,13 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
 use eca_grasp::graph::{Arch, Op};
 use eca_grasp::plan::{keep_all_bytes, plan};
 use serde::Serialize;
 
 use crate::calibrate::Method;
-use crate::cli::QuantizeArgs;
 use crate::eval::load_float_model;
 use crate::quantize::{build_blob, calibrate, measure_sqnr, tensor_qparams};
 use crate::{cornell, fsutil, progress};
@@ -54,46 +53,6 @@ pub struct QuantizeConfig {
     pub size: usize,
     /// Range method.
     pub method: Method,
-}
-
-impl QuantizeConfig {
-    /// Validates the parsed arguments.
-    pub fn from_args(a: QuantizeArgs) -> Result<Self> {
-        let weights = a
-            .weights
-            .context("--weights is required (see `quantize --help`)")?;
-        let calib = match (a.calib, a.calib_synthetic) {
-            (Some(_), Some(_)) => bail!("--calib and --calib-synthetic are mutually exclusive"),
-            (None, None) => bail!("--calib DIR or --calib-synthetic N is required"),
-            (Some(dir), None) => CalibSource::Dir(dir),
-            (None, Some(n)) if !(1..=crate::synth::MAX_SCENES).contains(&n) => bail!(
-                "--calib-synthetic must be in 1..={}, got {n}",
-                crate::synth::MAX_SCENES
-            ),
-            (None, Some(count)) => CalibSource::Synthetic {
-                count,
-                seed: a.seed,
-            },
-        };
-        let out = a.out.context("--out MODEL.egq is required")?;
-        let arch = match a.arch.as_deref() {
-            None => None,
-            Some(s) => Some(Arch::from_name(s).with_context(|| {
-                format!("unknown architecture {s:?} (expected eca-graspnet or grconvnet3)")
-            })?),
-        };
-        if a.size == 0 || !a.size.is_multiple_of(4) {
-            bail!("--size must be a positive multiple of 4, got {}", a.size);
-        }
-        Ok(QuantizeConfig {
-            weights,
-            calib,
-            out,
-            arch,
-            size: a.size,
-            method: a.method.method(a.percentile)?,
-        })
-    }
 }
 
 /// One line of the per-layer report.

@@ -1407,3 +1407,21 @@ fn blobs_are_the_same_from_any_folder() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert_ne!(std::fs::read(&out_b).unwrap(), x);
 }
+
+#[test]
+fn unknown_architecture_is_a_one_line_error() {
+    let (dir, w) = with_weights();
+    let out = dir.path().join("m.egq");
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"2",
+        &"--arch",
+        &"resnet",
+        &"--out",
+        &out,
+    ]);
+    assert_one_line_error(&o, &["resnet", "eca-graspnet", "grconvnet3"]);
+    assert_absent(&[&out]);
+}
