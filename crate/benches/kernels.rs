@@ -14,7 +14,7 @@ use core::array;
 use criterion::{black_box, criterion_group, Criterion, Throughput};
 use eca_grasp::graph::{ConvSpec, Shape};
 use eca_grasp::kernels::{Backend, Optimized, Reference};
-use kernels_common::{ConvProblem, QuantizedConv, Rng};
+use kernels_common::{ConvProblem, I8s, QuantizedConv, Rng};
 use microflow::activation::FusedActivation;
 use microflow::buffer::Buffer2D;
 use microflow::ops::{conv_2d, Conv2DOptions};

@@ -34,5 +34,6 @@ pub mod pairwise;
 pub mod plan;
 pub mod preprocess;
 pub mod quant;
+pub mod rng;
 pub mod runner;
 pub mod stream;

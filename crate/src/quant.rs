@@ -504,13 +504,8 @@ mod tests {
     fn mbqm_matches_real_product() {
         // Against an exact rational computation: |result - x * M| <= 1 when the double
         // rounding is accounted for (each step rounds by at most 1/2).
-        let mut state = 0x1234_5678u32;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            state
-        };
+        let mut rng = crate::rng::Rng::new(0x1234_5678);
+        let mut next = || rng.next_u32();
         for _ in 0..10_000 {
             let x = next() as i32 >> (next() % 16);
             let m = ((next() >> 1) | (1 << 30)) as i32;

@@ -193,13 +193,8 @@ fn no_live_buffers_overlap_with_current_scratch() {
 #[test]
 fn no_live_buffers_overlap_with_random_scratch() {
     // Deterministic pseudo-random scratch sizes (the kernels' are placeholders for now).
-    let mut state = 0x1234_5678_9abc_def0u64;
-    let mut next = move |m: usize| {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state % m as u64) as usize
-    };
+    let mut rng = eca_grasp::rng::Rng::new(0x1234_5678_9abc_def0);
+    let mut next = move |m: usize| rng.below(m);
     let mut worst: f64 = 1.0;
     let mut plans = 0;
     for spec in specs() {

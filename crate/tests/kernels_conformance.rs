@@ -8,7 +8,7 @@ use eca_grasp::kernels::{
     AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage, Reference, RescaleOf,
 };
 use eca_grasp::quant::{QuantParams, Rescale};
-use kernels_common::{graph_geometries, ConvProblem, QuantizedConv, Rng};
+use kernels_common::{graph_geometries, ConvProblem, I8s, QuantizedConv, Rng};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 

@@ -207,22 +207,21 @@ static BIAS: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
 static MULTIPLIER: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
 static SHIFT: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
 
-/// xorshift32: deterministic, seedable, no dependencies.
-struct Rng(u32);
+/// The workspace's one deterministic generator, with the two draws this bench makes.
+struct Rng(eca_grasp::rng::Rng);
 
 impl Rng {
-    fn next(&mut self) -> u32 {
-        let mut x = self.0;
-        x ^= x << 13;
-        x ^= x >> 17;
-        x ^= x << 5;
-        self.0 = x;
-        x
+    fn new(seed: u64) -> Self {
+        Rng(eca_grasp::rng::Rng::new(seed))
     }
 
-    /// Uniform-ish over `lo..=hi` (modulo bias is irrelevant here).
+    fn next(&mut self) -> u32 {
+        self.0.next_u32()
+    }
+
+    /// Uniform over `lo..=hi`.
     fn range(&mut self, lo: i32, hi: i32) -> i32 {
-        lo + (self.next() % (hi - lo + 1) as u32) as i32
+        self.0.range(i64::from(lo), i64::from(hi)) as i32
     }
 }
 
@@ -266,7 +265,7 @@ pub fn run() -> i32 {
     let weights = WEIGHTS.take();
     let (bias, multiplier, shift) = (BIAS.take(), MULTIPLIER.take(), SHIFT.take());
 
-    let mut rng = Rng(0x2545_f491);
+    let mut rng = Rng::new(0x2545_f491);
     input.iter_mut().for_each(|x| *x = rng.next() as u8 as i8);
     weights
         .iter_mut()
@@ -338,7 +337,7 @@ mod lanes {
     pub fn check() -> Option<i32> {
         use eca_grasp::kernels::optimized::mve::{LaneParams, Lanes, Model, Stage};
         use eca_grasp::kernels::optimized::mve_asm::Mve;
-        let mut rng = super::Rng(0x1234_5678);
+        let mut rng = super::Rng::new(0x1234_5678);
         let mut buf = [[0i8; 80]; 4];
         for n in 0..=70usize {
             for b in buf.iter_mut() {

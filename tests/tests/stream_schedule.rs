@@ -13,29 +13,19 @@ use eca_grasp::stream::{stream_plan, StreamRunner};
 use quantize_tool::calibrate::Method;
 use quantize_tool::pipeline::quantize_model;
 
-/// SplitMix64 (reproducible cases without a dependency).
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n
-    }
-    fn unit(&mut self) -> f32 {
-        (self.next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    }
+/// The workspace's one deterministic generator (reproducible cases).
+use eca_grasp::rng::Rng;
+
+/// Uniform in `[-1, 1)`.
+fn signed_unit(rng: &mut Rng) -> f32 {
+    rng.uniform(-1.0, 1.0)
 }
 
 fn random_input(spec: NetSpec, rng: &mut Rng) -> Tensor {
     let g = Graph::new(spec).unwrap();
     let shape = g.input_shape();
     // Smooth-ish fields (so activations vary spatially) plus noise.
-    let (fy, fx) = (rng.unit() * 0.5, rng.unit() * 0.5);
+    let (fy, fx) = (signed_unit(rng) * 0.5, signed_unit(rng) * 0.5);
     let data = (0..shape.len())
         .map(|i| {
             let (c, y, x) = (
@@ -43,7 +33,7 @@ fn random_input(spec: NetSpec, rng: &mut Rng) -> Tensor {
                 (i / shape.w) % shape.h,
                 i % shape.w,
             );
-            ((y as f32 * fy + x as f32 * fx + c as f32).sin() * 0.8 + 0.2 * rng.unit())
+            ((y as f32 * fy + x as f32 * fx + c as f32).sin() * 0.8 + 0.2 * signed_unit(rng))
                 .clamp(-1.0, 1.0)
         })
         .collect();
@@ -56,7 +46,7 @@ fn case(spec: NetSpec, seed: u64) -> (Vec<u8>, Vec<Vec<i8>>) {
     let graph = Graph::new(spec).unwrap();
     let sd = StateDict::random(&graph, seed);
     let model = FloatModel::new(graph, &sd).unwrap();
-    let mut rng = Rng(seed ^ 0x5eed);
+    let mut rng = Rng::new(seed ^ 0x5eed);
     let calib: Vec<Tensor> = (0..2).map(|_| random_input(spec, &mut rng)).collect();
     let (blob, _) = quantize_model(&model, &calib, Method::MinMax, "stream test").unwrap();
     let m = Model::from_bytes(&blob).unwrap();
@@ -120,7 +110,7 @@ fn assert_maps(what: &str, a: &[Vec<i8>; 4], b: &[Vec<i8>; 4]) {
 
 #[test]
 fn streamed_equals_tensors_on_random_graphs() {
-    let mut rng = Rng(2026);
+    let mut rng = Rng::new(2026);
     let mut cases = 0;
     for k in 0..12 {
         let arch = if k % 2 == 0 {
@@ -128,10 +118,10 @@ fn streamed_equals_tensors_on_random_graphs() {
         } else {
             Arch::GrConvNet3
         };
-        let c = [1usize, 2, 3, 4, 8][rng.below(5) as usize];
-        let h = 4 * (1 + rng.below(12) as usize);
-        let w = 4 * (1 + rng.below(12) as usize);
-        let inc = [1usize, 3, 4][rng.below(3) as usize];
+        let c = [1usize, 2, 3, 4, 8][rng.below(5)];
+        let h = 4 * (1 + rng.below(12));
+        let w = 4 * (1 + rng.below(12));
+        let inc = [1usize, 3, 4][rng.below(3)];
         let spec = NetSpec::new(arch, inc, c, h, w);
         let (blob, frames) = case(spec, 100 + k);
         for (f, frame) in frames.iter().enumerate() {

@@ -63,20 +63,15 @@ fn cached_stream_plan(g: &Graph) -> Result<StreamPlan, eca_grasp::stream::Stream
     *c.entry(g.spec()).or_insert_with(|| stream_plan(g))
 }
 
-/// SplitMix64: deterministic parameters for the built-in blobs and frames.
-struct Mix(u64);
+/// Deterministic parameters for the built-in blobs and frames: the workspace's one generator.
+use eca_grasp::rng::Rng as Mix;
 
-impl Mix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn range(&mut self, lo: i64, hi: i64) -> i64 {
-        lo + (self.next() % ((hi - lo + 1) as u64)) as i64
-    }
+/// A random valid rescale.
+trait RescaleOf {
+    fn rescale(&mut self) -> Rescale;
+}
+
+impl RescaleOf for Mix {
     fn rescale(&mut self) -> Rescale {
         Rescale::new(
             self.range(i64::from(MULTIPLIER_MIN), i64::from(i32::MAX)) as i32,
@@ -98,7 +93,7 @@ pub const SPECS: [NetSpec; 4] = [
 /// A valid blob for `spec` with seeded random parameters (every reader rule kept).
 pub fn base(spec: NetSpec, seed: u64) -> Vec<u8> {
     let g = Graph::new(spec).expect("spec");
-    let mut rng = Mix(seed);
+    let mut rng = Mix::new(seed);
     let quants: Vec<TensorQuant> = (0..g.tensor_count())
         .map(|_| TensorQuant {
             scale: rng.range(1, 1000) as f32 * 1e-4,
@@ -211,8 +206,8 @@ pub fn frame(model: &Model<'_>, kind: u8, seed: u64) -> Vec<i8> {
     let n = model.graph().input_shape().len();
     match kind % 4 {
         0 => {
-            let mut rng = Mix(seed);
-            (0..n).map(|_| rng.next() as i8).collect()
+            let mut rng = Mix::new(seed);
+            (0..n).map(|_| rng.next_u64() as i8).collect()
         }
         1 => vec![-128; n],
         2 => vec![127; n],

@@ -14,22 +14,8 @@ use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
 use eca_grasp::runner::Runner;
 use eca_grasp::stream::{stream_plan, StreamRunner};
 
-/// SplitMix64: a tiny deterministic generator (no dependency, reproducible blobs).
-pub struct Rng(pub u64);
-
-impl Rng {
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in `lo..=hi`.
-    pub fn range(&mut self, lo: i64, hi: i64) -> i64 {
-        lo + (self.next_u64() % ((hi - lo + 1) as u64)) as i64
-    }
-}
+/// The workspace's one deterministic generator (reproducible blobs).
+pub use eca_grasp::rng::Rng;
 
 /// The two small graphs the brief names.
 pub fn small_specs() -> [NetSpec; 2] {
@@ -67,7 +53,7 @@ pub fn frame(model: &Model<'_>, kind: u8, seed: u64) -> Vec<i8> {
     let n = model.graph().input_shape().len();
     match kind % 4 {
         0 => {
-            let mut rng = Rng(seed);
+            let mut rng = Rng::new(seed);
             (0..n).map(|_| rng.next_u64() as i8).collect()
         }
         1 => vec![-128; n],
@@ -148,7 +134,7 @@ pub struct RandomModel {
 
 pub fn random_model(spec: NetSpec, seed: u64) -> RandomModel {
     let g = Graph::new(spec).expect("spec");
-    let mut rng = Rng(seed);
+    let mut rng = Rng::new(seed);
     let quants: Vec<TensorQuant> = (0..g.tensor_count())
         .map(|_| TensorQuant {
             scale: (rng.range(1, 1000) as f32) * 1e-4,

@@ -6,31 +6,17 @@ use eca_grasp::graph::{Arch, ConvSpec, Graph, NetSpec, Op, Shape};
 use eca_grasp::kernels::{ConvGeometry, ConvParams, OutputStage};
 use eca_grasp::quant::{i32_le_bytes, I32s, QuantParams, Rescale};
 
-/// A small deterministic generator (xorshift64*), so a proptest case is its seed.
-pub struct Rng(u64);
+/// The workspace's one deterministic generator, so a proptest case is its seed.
+pub use eca_grasp::rng::Rng;
 
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
-    }
-    pub fn i8(&mut self) -> i8 {
-        (self.next_u64() >> 56) as u8 as i8
-    }
-    /// Uniform in `lo..=hi`.
-    pub fn range(&mut self, lo: i64, hi: i64) -> i64 {
-        lo + (self.next_u64() % (hi - lo + 1) as u64) as i64
-    }
-    /// Uniform in `[0, 1)`.
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    pub fn i8s(&mut self, n: usize) -> Vec<i8> {
+/// `n` random int8 values at a time.
+pub trait I8s {
+    /// `n` random int8 values.
+    fn i8s(&mut self, n: usize) -> Vec<i8>;
+}
+
+impl I8s for Rng {
+    fn i8s(&mut self, n: usize) -> Vec<i8> {
         (0..n).map(|_| self.i8()).collect()
     }
 }

@@ -19,23 +19,8 @@ const INTERESTING: [u8; 16] = [
     0, 1, 20, 21, 30, 31, 32, 0x7F, 0x80, 0xC8, 0xE0, 0xE1, 0xFF, 0x3F, 0x40, 0x49,
 ];
 
-struct Mix(u64);
-impl Mix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        if n == 0 {
-            0
-        } else {
-            (self.next() % n as u64) as usize
-        }
-    }
-}
+/// The workspace's one generator.
+use eca_grasp::rng::Rng as Mix;
 
 fn mutate(rng: &mut Mix, input: &mut Vec<u8>, other: &[u8]) {
     for _ in 0..1 + rng.below(4) {
@@ -51,11 +36,11 @@ fn mutate(rng: &mut Mix, input: &mut Vec<u8>, other: &[u8]) {
             }
             2 if len > 0 => {
                 let i = rng.below(len);
-                input[i] = rng.next() as u8;
+                input[i] = rng.next_u64() as u8;
             }
             3 => {
                 let i = rng.below(len + 1);
-                input.insert(i, rng.next() as u8);
+                input.insert(i, rng.next_u64() as u8);
             }
             4 if len > 1 => {
                 input.remove(rng.below(len));
@@ -71,7 +56,7 @@ fn mutate(rng: &mut Mix, input: &mut Vec<u8>, other: &[u8]) {
                 let v = if rng.below(2) == 0 {
                     INTERESTING[rng.below(INTERESTING.len())]
                 } else {
-                    rng.next() as u8
+                    rng.next_u64() as u8
                 };
                 input.extend_from_slice(&off.to_le_bytes());
                 input.push(v);
@@ -210,7 +195,7 @@ fn main() {
     std::panic::set_hook(Box::new(|_| {}));
     let start = Instant::now();
     let limit = time.map(Duration::from_secs);
-    let mut rng = Mix(seed);
+    let mut rng = Mix::new(seed);
     let (mut execs, mut crashes) = (0u64, 0u64);
     let mut outcomes = BTreeMap::<Outcome, u64>::new();
     let mut next_report = 1u64;

@@ -586,13 +586,8 @@ mod tests {
     /// A layer with random weights and parameters; runs the driver with the model lanes on
     /// every output row and compares with the reference backend.
     fn check(spec: ConvSpec, h: usize, w: usize, seed: u64) {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rng = crate::rng::Rng::new(seed);
+        let mut next = || rng.next_u64();
         let input_shape = Shape::new(spec.in_c, h, w);
         let geometry = ConvGeometry::new(spec, input_shape).unwrap();
         let out = geometry.output;
