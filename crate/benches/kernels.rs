@@ -86,71 +86,38 @@ fn run_microflow(q: &QuantizedConv, input: &MfInput, filters: &MfFilters, k: &Mf
     out.buffer[0][(0, 0)][0]
 }
 
-/// Graph-shaped layers (ECA-GraspNet C = 32 shapes at a reduced resolution).
-fn graph_layers() -> Vec<(&'static str, ConvProblem)> {
+/// The graph's own layers: every distinct convolution (geometry and input shape) of
+/// ECA-GraspNet C = 32 at 56 x 56 (the paper's channel counts at a quarter of the resolution,
+/// so a bench run stays short), read from the one graph description, not typed by hand.
+fn graph_layers() -> Vec<(String, ConvProblem)> {
+    use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+    let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 56, 56)).unwrap();
     let mut rng = Rng::new(3);
-    let mk = |name, transposed, in_c, out_c, k, stride, pad, hw: usize, rng: &mut Rng| {
-        let spec = ConvSpec {
-            transposed,
-            in_c,
-            out_c,
-            k,
-            stride,
-            pad,
-            out_pad: 0,
-        };
-        (
-            name,
-            ConvProblem::random(spec, Shape::new(in_c, hw, hw), rng, 2, true).unwrap(),
-        )
-    };
-    vec![
-        mk("conv1 9x9 4->32 @56", false, 4, 32, 9, 1, 4, 56, &mut rng),
-        mk(
-            "conv2 4x4s2 32->64 @56",
-            false,
-            32,
-            64,
-            4,
-            2,
-            1,
-            56,
-            &mut rng,
-        ),
-        mk(
-            "res 3x3 128->128 @28",
-            false,
-            128,
-            128,
-            3,
-            1,
-            1,
-            28,
-            &mut rng,
-        ),
-        mk(
-            "conv4 convT 4x4s2 128->64 @28",
-            true,
-            128,
-            64,
-            4,
-            2,
-            1,
-            28,
-            &mut rng,
-        ),
-        mk(
-            "conv6 convT 9x9 32->32 @56",
-            true,
-            32,
-            32,
-            9,
-            1,
-            4,
-            56,
-            &mut rng,
-        ),
-    ]
+    let mut seen: Vec<(ConvSpec, Shape)> = Vec::new();
+    let mut layers = Vec::new();
+    for n in g.nodes() {
+        if let Op::Conv { spec, .. } = n.op {
+            let input = g.shape(n.inputs()[0]);
+            if seen.contains(&(spec, input)) {
+                continue;
+            }
+            seen.push((spec, input));
+            let name = format!(
+                "{} {}{}x{}s{} {}->{} @{}",
+                n.label,
+                if spec.transposed { "convT " } else { "" },
+                spec.k,
+                spec.k,
+                spec.stride,
+                spec.in_c,
+                spec.out_c,
+                input.h
+            );
+            let prob = ConvProblem::random(spec, input, &mut rng, 2, true).unwrap();
+            layers.push((name, prob));
+        }
+    }
+    layers
 }
 
 fn macs(p: &ConvProblem) -> u64 {
@@ -193,7 +160,7 @@ fn benches(c: &mut Criterion) {
         let p = prob.params();
         let mut out = prob.output_buffer();
         g.throughput(Throughput::Elements(macs(&prob)));
-        g.bench_function(name, |b| {
+        g.bench_function(name.as_str(), |b| {
             b.iter(|| Optimized::conv(&p, black_box(&prob.input), &mut out).unwrap())
         });
     }
