@@ -122,3 +122,70 @@ fn memory_table() {
         );
     }
 }
+
+/// The README's memory table ("Memory and flash"), row by row: tensor-schedule arena,
+/// streamed arena, executed MACs (to the 0.01 G printed) and keep-every-tensor bytes.
+#[test]
+fn readme_memory_table() {
+    let rows: [(Arch, usize, usize, usize, usize, f64, usize); 5] = [
+        (
+            Arch::EcaGraspNet,
+            32,
+            224,
+            4_014_080,
+            523_904,
+            14.06,
+            18_063_360,
+        ),
+        (
+            Arch::EcaGraspNet,
+            32,
+            112,
+            1_003_520,
+            161_920,
+            3.51,
+            4_515_840,
+        ),
+        (
+            Arch::EcaGraspNet,
+            16,
+            224,
+            2_007_040,
+            438_144,
+            4.04,
+            9_232_384,
+        ),
+        (
+            Arch::EcaGraspNet,
+            16,
+            112,
+            501_760,
+            118_720,
+            1.01,
+            2_308_096,
+        ),
+        (
+            Arch::GrConvNet3,
+            16,
+            224,
+            1_620_000,
+            438_144,
+            2.89,
+            6_845_504,
+        ),
+    ];
+    for (arch, c, size, tensors, streamed, gmacs, keep_all) in rows {
+        let g = Graph::new(NetSpec::new(arch, 4, c, size, size)).unwrap();
+        let s = stream_plan(&g).unwrap();
+        let what = format!("{arch} C={c} {size}");
+        assert_eq!(plan(&g).bytes(), tensors, "{what}: tensors arena");
+        assert_eq!(s.bytes(), streamed, "{what}: streamed arena");
+        let executed = (s.executed_macs() as f64 / 1e7).round() / 100.0;
+        assert_eq!(executed, gmacs, "{what}: executed GMACs");
+        assert_eq!(
+            eca_grasp::plan::keep_all_bytes(&g),
+            keep_all,
+            "{what}: keep-all"
+        );
+    }
+}
