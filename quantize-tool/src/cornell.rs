@@ -391,17 +391,21 @@ pub struct DepthImage {
     pub data: Vec<f32>,
 }
 
+/// Reads (bounded) and decodes the PNG at `path`.
+fn decode_png(path: &Path) -> Result<image::DynamicImage, CornellError> {
+    let bytes = read_file(path, MAX_IMAGE_FILE)?;
+    image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
+        CornellError::Png {
+            path: path.to_path_buf(),
+            msg: e.to_string(),
+        }
+    })
+}
+
 /// Loads a PNG as RGB8 (RGBA8 is accepted and its alpha dropped; other pixel types are
 /// errors).
 pub fn load_rgb(path: &Path) -> Result<RgbImage, CornellError> {
-    let bytes = read_file(path, MAX_IMAGE_FILE)?;
-    let img =
-        image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
-            CornellError::Png {
-                path: path.to_path_buf(),
-                msg: e.to_string(),
-            }
-        })?;
+    let img = decode_png(path)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     let data = match img {
         image::DynamicImage::ImageRgb8(b) => b.into_raw(),
@@ -514,14 +518,7 @@ pub struct DepthUnits {
 
 /// Loads a 16-bit single-channel PNG depth image (counts of a depth scale; 0 = no reading).
 pub fn load_depth_png16(path: &Path) -> Result<DepthUnits, CornellError> {
-    let bytes = read_file(path, MAX_IMAGE_FILE)?;
-    let img =
-        image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
-            CornellError::Png {
-                path: path.to_path_buf(),
-                msg: e.to_string(),
-            }
-        })?;
+    let img = decode_png(path)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     match img {
         image::DynamicImage::ImageLuma16(b) => Ok(DepthUnits {
