@@ -33,6 +33,7 @@ fn layer_3x3() -> QuantizedConv {
         stride: 1,
         pad: 1,
         out_pad: 0,
+        dilation: 1,
     };
     QuantizedConv::random(spec, Shape::new(C, H, H), 7, true)
 }
@@ -261,7 +262,7 @@ fn summary() {
 /// load on the machine).
 fn frame() {
     use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
-    use eca_grasp::kernels::{AddParams, EcaQuant};
+    use eca_grasp::kernels::{AddParams, EcaQuant, ResampleGeometry};
     use eca_grasp::quant::QuantParams;
     let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224)).unwrap();
     let mut rng = Rng::new(11);
@@ -300,6 +301,14 @@ fn frame() {
                 let t = single_thread(|| {
                     cpu_per_call(|| Optimized::add(&p, &a, &b, &mut out).unwrap())
                 });
+                other += t;
+                t
+            }
+            Op::MaxPool { .. } | Op::Upsample { .. } => {
+                let g = ResampleGeometry::for_node(&g, i).unwrap().unwrap();
+                let input = rng.i8s(g.input_len());
+                let mut out = vec![0; g.output_len()];
+                let t = cpu_per_call(|| Optimized::resample(&g, &input, &mut out).unwrap());
                 other += t;
                 t
             }

@@ -4,6 +4,11 @@
 //! quantizer and the blob format) walks this graph; the architecture is written down nowhere
 //! else. The graph is built by `const fn`, so firmware can size its arena at compile time.
 //!
+//! Four architectures are described: ECA-GraspNet and GR-ConvNet3 (RGB-D, 224 x 224 in the
+//! papers) and the depth-only baselines GG-CNN and GG-CNN2 (300 x 300), which add stride-3
+//! (transposed) convolutions with output padding, dilated convolutions, 2 x 2 max-pooling and
+//! bilinear x2 upsampling (`align_corners = true`).
+//!
 //! A graph is a topologically ordered list of [`Node`]s. Tensor 0 is the network input; node
 //! `i` writes tensor `i + 1`. Batch normalisation and ReLU are attributes of the convolution
 //! they follow (they are folded / fused by every engine), ECA and element-wise additions are
@@ -18,7 +23,8 @@
 
 use core::fmt;
 
-/// Most nodes any supported graph has (GR-ConvNet3: 25, ECA-GraspNet: 28).
+/// Most nodes any supported graph has (GR-ConvNet3: 25, ECA-GraspNet: 28, GG-CNN: 10,
+/// GG-CNN2: 16).
 pub const MAX_NODES: usize = 32;
 /// Most tensors any supported graph has (the input plus one per node).
 pub const MAX_TENSORS: usize = MAX_NODES + 1;
@@ -34,6 +40,14 @@ pub enum Arch {
     EcaGraspNet,
     /// GR-ConvNet3 (GenerativeResnet): five residual blocks, 2 x 2 valid heads, no skips.
     GrConvNet3,
+    /// GG-CNN (Morrison et al.): three strided convolutions, three transposed convolutions
+    /// with output padding, ReLU after each, 2 x 2 valid heads. Widths C, C/2, C/4, C/4,
+    /// C/2, C (the published model: C = 32).
+    GgCnn,
+    /// GG-CNN2: convolutions, two 2 x 2 max-pools, two dilated convolutions (2, 4), two
+    /// bilinear x2 upsamplings (`align_corners = true`), 1 x 1 heads. Widths C four times,
+    /// 2C twice, C twice (the published model: C = 16).
+    GgCnn2,
 }
 
 impl Arch {
@@ -42,14 +56,21 @@ impl Arch {
         match self {
             Arch::EcaGraspNet => "eca-graspnet",
             Arch::GrConvNet3 => "grconvnet3",
+            Arch::GgCnn => "ggcnn",
+            Arch::GgCnn2 => "ggcnn2",
         }
     }
+
+    /// Every architecture, in code order.
+    pub const ALL: [Arch; 4] = [Arch::EcaGraspNet, Arch::GrConvNet3, Arch::GgCnn, Arch::GgCnn2];
 
     /// Parses [`Arch::name`].
     pub fn from_name(s: &str) -> Option<Self> {
         match s {
             "eca-graspnet" => Some(Arch::EcaGraspNet),
             "grconvnet3" => Some(Arch::GrConvNet3),
+            "ggcnn" => Some(Arch::GgCnn),
+            "ggcnn2" => Some(Arch::GgCnn2),
             _ => None,
         }
     }
@@ -59,6 +80,8 @@ impl Arch {
         match self {
             Arch::EcaGraspNet => 1,
             Arch::GrConvNet3 => 2,
+            Arch::GgCnn => 3,
+            Arch::GgCnn2 => 4,
         }
     }
 
@@ -67,15 +90,27 @@ impl Arch {
         match code {
             1 => Some(Arch::EcaGraspNet),
             2 => Some(Arch::GrConvNet3),
+            3 => Some(Arch::GgCnn),
+            4 => Some(Arch::GgCnn2),
             _ => None,
         }
     }
 
-    /// Number of residual blocks.
+    /// Number of residual blocks (0 for the GG-CNNs).
     pub const fn residual_blocks(self) -> usize {
         match self {
             Arch::EcaGraspNet => 4,
             Arch::GrConvNet3 => 5,
+            Arch::GgCnn | Arch::GgCnn2 => 0,
+        }
+    }
+
+    /// The input resolution of the published models (224 for the RGB-D networks, 300 for the
+    /// GG-CNNs): the crop pre-processing takes.
+    pub const fn default_size(self) -> usize {
+        match self {
+            Arch::EcaGraspNet | Arch::GrConvNet3 => 224,
+            Arch::GgCnn | Arch::GgCnn2 => 300,
         }
     }
 }
@@ -143,6 +178,25 @@ pub enum SpecError {
         /// Given width.
         width: usize,
     },
+    /// The architecture does not map this resolution back onto itself (GG-CNN: H and W must
+    /// be multiples of 12).
+    OutputSize {
+        /// Given height.
+        height: usize,
+        /// Given width.
+        width: usize,
+        /// Height of the output maps.
+        out_h: usize,
+        /// Width of the output maps.
+        out_w: usize,
+    },
+    /// The architecture's layer widths need C to be a multiple of `multiple` (GG-CNN: 4).
+    ChannelMultiple {
+        /// What was given.
+        found: usize,
+        /// The multiple required.
+        multiple: usize,
+    },
 }
 
 impl fmt::Display for SpecError {
@@ -157,6 +211,20 @@ impl fmt::Display for SpecError {
             SpecError::Resolution { height, width } => write!(
                 f,
                 "resolution must be positive multiples of 4 up to 4096, found {height} x {width}"
+            ),
+            SpecError::OutputSize {
+                height,
+                width,
+                out_h,
+                out_w,
+            } => write!(
+                f,
+                "at {height} x {width} this architecture's output maps are {out_h} x {out_w}, \
+                 not the input size (GG-CNN needs multiples of 12)"
+            ),
+            SpecError::ChannelMultiple { found, multiple } => write!(
+                f,
+                "this architecture needs a channel size that is a multiple of {multiple}, found {found}"
             ),
         }
     }
@@ -197,7 +265,8 @@ impl fmt::Display for Shape {
     }
 }
 
-/// Geometry of a 2-D convolution or transposed convolution (square kernels, equal strides).
+/// Geometry of a 2-D convolution or transposed convolution (square kernels, equal strides;
+/// dilation only for convolutions).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub struct ConvSpec {
@@ -215,6 +284,9 @@ pub struct ConvSpec {
     pub pad: usize,
     /// Extra rows/columns on the bottom/right of a transposed convolution's output.
     pub out_pad: usize,
+    /// Spacing of the kernel taps (1 = dense; only convolutions, not transposed ones, may
+    /// have more): tap `j` reads input `o * stride - pad + j * dilation`.
+    pub dilation: usize,
 }
 
 impl ConvSpec {
@@ -240,11 +312,44 @@ impl ConvSpec {
             }
         } else {
             let padded = n + 2 * self.pad;
-            if padded < self.k {
+            let span = self.span();
+            if padded < span {
                 None
             } else {
-                Some((padded - self.k) / self.stride + 1)
+                Some((padded - span) / self.stride + 1)
             }
+        }
+    }
+
+    /// Input rows (columns) one output row (column) of a convolution spans:
+    /// `(k - 1) * dilation + 1` (`k` when dense).
+    pub const fn span(&self) -> usize {
+        if self.k == 0 {
+            0
+        } else {
+            (self.k - 1) * self.dilation + 1
+        }
+    }
+
+    /// A dense (dilation 1) convolution or transposed convolution.
+    pub const fn dense(
+        transposed: bool,
+        in_c: usize,
+        out_c: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        out_pad: usize,
+    ) -> Self {
+        ConvSpec {
+            transposed,
+            in_c,
+            out_c,
+            k,
+            stride,
+            pad,
+            out_pad,
+            dilation: 1,
         }
     }
 
@@ -299,6 +404,19 @@ pub enum Op {
     },
     /// Element-wise addition of two same-shaped tensors (residual or skip), no activation.
     Add,
+    /// `k x k` max-pooling, stride `k`, no padding, floor mode (PyTorch `MaxPool2d(k)`):
+    /// output `floor(h / k) x floor(w / k)`. Its output has its input's quantization.
+    MaxPool {
+        /// Window and stride.
+        k: usize,
+    },
+    /// Bilinear upsampling by an integer `factor` with `align_corners = true` (PyTorch
+    /// `UpsamplingBilinear2d(scale_factor)`): output pixel `o` samples input coordinate
+    /// `o * (n - 1) / (factor * n - 1)`. Its output has its input's quantization.
+    Upsample {
+        /// Scale factor (2 in GG-CNN2).
+        factor: usize,
+    },
 }
 
 /// The role of an element-wise addition (for reports and the blob).
@@ -353,7 +471,8 @@ pub struct Node {
     pub out_shape: Shape,
     /// Name of the tensor it writes, as PyTorch hooks would see it: the BatchNorm name for a
     /// conv with BN (`bn1`, `res1.bn2`), the conv name otherwise (`conv6`), `ecaN` for ECA,
-    /// `resN` for a residual block's output, `skip5` / `skip6` for the FPN additions.
+    /// `resN` for a residual block's output, `skip5` / `skip6` for the FPN additions; the
+    /// module name for the GG-CNNs (`convt2`, `features.4`).
     pub label: &'static str,
     /// Layer or output head.
     pub role: Role,
@@ -451,6 +570,22 @@ impl Builder {
         label: &'static str,
         role: Role,
     ) -> TensorId {
+        self.conv_d(input, name, bn, relu, out_c, geom, 1, label, role)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    const fn conv_d(
+        &mut self,
+        input: TensorId,
+        name: &'static str,
+        bn: Option<&'static str>,
+        relu: bool,
+        out_c: usize,
+        geom: (usize, usize, usize, usize, bool),
+        dilation: usize,
+        label: &'static str,
+        role: Role,
+    ) -> TensorId {
         let s = self.shape(input);
         let (k, stride, pad, out_pad, transposed) = geom;
         let spec = ConvSpec {
@@ -461,6 +596,7 @@ impl Builder {
             stride,
             pad,
             out_pad,
+            dilation,
         };
         let (h, w) = match spec.out_hw(s.h, s.w) {
             Some(hw) => hw,
@@ -494,6 +630,221 @@ impl Builder {
             label: name,
             role: Role::Layer,
         })
+    }
+
+    /// A plain convolution with ReLU, labelled by its name (the GG-CNNs' layers).
+    const fn relu_conv(
+        &mut self,
+        input: TensorId,
+        name: &'static str,
+        out_c: usize,
+        geom: (usize, usize, usize, usize, bool),
+        dilation: usize,
+    ) -> TensorId {
+        self.conv_d(input, name, None, true, out_c, geom, dilation, name, Role::Layer)
+    }
+
+    const fn max_pool(&mut self, input: TensorId, k: usize, label: &'static str) -> TensorId {
+        let s = self.shape(input);
+        self.push(Node {
+            op: Op::MaxPool { k },
+            inputs: [input, 0],
+            n_inputs: 1,
+            out_shape: Shape::new(s.c, s.h / k, s.w / k),
+            label,
+            role: Role::Layer,
+        })
+    }
+
+    const fn upsample(&mut self, input: TensorId, factor: usize, label: &'static str) -> TensorId {
+        let s = self.shape(input);
+        self.push(Node {
+            op: Op::Upsample { factor },
+            inputs: [input, 0],
+            n_inputs: 1,
+            out_shape: Shape::new(s.c, s.h * factor, s.w * factor),
+            label,
+            role: Role::Layer,
+        })
+    }
+
+    /// The four heads on `x`, each a `k x k` valid convolution to one channel.
+    const fn heads(&mut self, x: TensorId, k: usize) -> [TensorId; 4] {
+        let mut outputs = [0; 4];
+        let mut h = 0;
+        while h < 4 {
+            let head = Head::ALL[h];
+            outputs[h] = self.conv(
+                x,
+                head.name(),
+                None,
+                false,
+                1,
+                (k, 1, 0, 0, false),
+                head.name(),
+                Role::Head(head),
+            );
+            h += 1;
+        }
+        outputs
+    }
+
+    /// ECA-GraspNet or GR-ConvNet3: encoder, residual blocks, decoder, heads (DESIGN 2).
+    const fn resnet(&mut self, arch: Arch, c: usize) -> [TensorId; 4] {
+        let eca = matches!(arch, Arch::EcaGraspNet);
+        let l = Role::Layer;
+        let e1 = self.conv(
+            0,
+            "conv1",
+            Some("bn1"),
+            true,
+            c,
+            (9, 1, 4, 0, false),
+            "bn1",
+            l,
+        );
+        let mut e2 = self.conv(
+            e1,
+            "conv2",
+            Some("bn2"),
+            true,
+            2 * c,
+            (4, 2, 1, 0, false),
+            "bn2",
+            l,
+        );
+        if eca {
+            e2 = self.eca(e2, "eca2");
+        }
+        let mut x = self.conv(
+            e2,
+            "conv3",
+            Some("bn3"),
+            true,
+            4 * c,
+            (4, 2, 1, 0, false),
+            "bn3",
+            l,
+        );
+        if eca {
+            x = self.eca(x, "eca3");
+        }
+        let mut r = 0;
+        while r < arch.residual_blocks() {
+            let t = self.conv(
+                x,
+                RES_CONV1[r],
+                Some(RES_BN1[r]),
+                true,
+                4 * c,
+                (3, 1, 1, 0, false),
+                RES_BN1[r],
+                l,
+            );
+            let t = self.conv(
+                t,
+                RES_CONV2[r],
+                Some(RES_BN2[r]),
+                false,
+                4 * c,
+                (3, 1, 1, 0, false),
+                RES_BN2[r],
+                l,
+            );
+            x = self.add(t, x, RES_OUT[r]);
+            r += 1;
+        }
+        let d6 = if eca {
+            let d4 = self.conv(
+                x,
+                "conv4",
+                Some("bn4"),
+                true,
+                2 * c,
+                (4, 2, 1, 0, true),
+                "bn4",
+                l,
+            );
+            let d4 = self.eca(d4, "eca4");
+            let s5 = self.add(d4, e2, "skip5");
+            let d5 = self.conv(
+                s5,
+                "conv5",
+                Some("bn5"),
+                true,
+                c,
+                (4, 2, 1, 0, true),
+                "bn5",
+                l,
+            );
+            let d5 = self.eca(d5, "eca5");
+            let s6 = self.add(d5, e1, "skip6");
+            self.conv(
+                s6,
+                "conv6",
+                Some("bn6"),
+                true,
+                c,
+                (9, 1, 4, 0, true),
+                "bn6",
+                l,
+            )
+        } else {
+            let d4 = self.conv(
+                x,
+                "conv4",
+                Some("bn4"),
+                true,
+                2 * c,
+                (4, 2, 1, 1, true),
+                "bn4",
+                l,
+            );
+            let d5 = self.conv(
+                d4,
+                "conv5",
+                Some("bn5"),
+                true,
+                c,
+                (4, 2, 2, 1, true),
+                "bn5",
+                l,
+            );
+            self.conv(d5, "conv6", None, false, c, (9, 1, 4, 0, true), "conv6", l)
+        };
+        let head_k = if eca { 1 } else { 2 };
+        self.heads(d6, head_k)
+    }
+
+    /// GG-CNN (`models/ggcnn.py`): conv 9/s3/p3, 5/s2/p2, 3/s2/p1; ConvT 3/s2/p1/op1,
+    /// 5/s2/p2/op1, 9/s3/p3/op1; ReLU after each; 2 x 2 heads.
+    const fn ggcnn(&mut self, c: usize) -> [TensorId; 4] {
+        let x = self.relu_conv(0, "conv1", c, (9, 3, 3, 0, false), 1);
+        let x = self.relu_conv(x, "conv2", c / 2, (5, 2, 2, 0, false), 1);
+        let x = self.relu_conv(x, "conv3", c / 4, (3, 2, 1, 0, false), 1);
+        let x = self.relu_conv(x, "convt1", c / 4, (3, 2, 1, 1, true), 1);
+        let x = self.relu_conv(x, "convt2", c / 2, (5, 2, 2, 1, true), 1);
+        let x = self.relu_conv(x, "convt3", c, (9, 3, 3, 1, true), 1);
+        self.heads(x, 2)
+    }
+
+    /// GG-CNN2 (`models/ggcnn2.py`, the `features` Sequential): conv 11/p5, 5/p2, pool,
+    /// 5/p2, 5/p2, pool, 5/p4 dilation 2, 5/p8 dilation 4, up x2, 3/p1, up x2, 3/p1, ReLU
+    /// after each conv; 1 x 1 heads.
+    const fn ggcnn2(&mut self, c: usize) -> [TensorId; 4] {
+        let x = self.relu_conv(0, "features.0", c, (11, 1, 5, 0, false), 1);
+        let x = self.relu_conv(x, "features.2", c, (5, 1, 2, 0, false), 1);
+        let x = self.max_pool(x, 2, "features.4");
+        let x = self.relu_conv(x, "features.5", c, (5, 1, 2, 0, false), 1);
+        let x = self.relu_conv(x, "features.7", c, (5, 1, 2, 0, false), 1);
+        let x = self.max_pool(x, 2, "features.9");
+        let x = self.relu_conv(x, "features.10", 2 * c, (5, 1, 4, 0, false), 2);
+        let x = self.relu_conv(x, "features.12", 2 * c, (5, 1, 8, 0, false), 4);
+        let x = self.upsample(x, 2, "features.14");
+        let x = self.relu_conv(x, "features.15", c, (3, 1, 1, 0, false), 1);
+        let x = self.upsample(x, 2, "features.17");
+        let x = self.relu_conv(x, "features.18", c, (3, 1, 1, 0, false), 1);
+        self.heads(x, 1)
     }
 
     const fn add(&mut self, a: TensorId, b: TensorId, label: &'static str) -> TensorId {
@@ -535,152 +886,30 @@ impl Graph {
             });
         }
         let c = spec.channels;
-        let eca = matches!(spec.arch, Arch::EcaGraspNet);
+        if matches!(spec.arch, Arch::GgCnn) && !c.is_multiple_of(4) {
+            return Err(SpecError::ChannelMultiple {
+                found: c,
+                multiple: 4,
+            });
+        }
         let mut b = Builder {
             nodes: [PLACEHOLDER; MAX_NODES],
             len: 0,
             in_shape: Shape::new(spec.in_channels, spec.height, spec.width),
         };
-        let l = Role::Layer;
-        let e1 = b.conv(
-            0,
-            "conv1",
-            Some("bn1"),
-            true,
-            c,
-            (9, 1, 4, 0, false),
-            "bn1",
-            l,
-        );
-        let mut e2 = b.conv(
-            e1,
-            "conv2",
-            Some("bn2"),
-            true,
-            2 * c,
-            (4, 2, 1, 0, false),
-            "bn2",
-            l,
-        );
-        if eca {
-            e2 = b.eca(e2, "eca2");
-        }
-        let mut x = b.conv(
-            e2,
-            "conv3",
-            Some("bn3"),
-            true,
-            4 * c,
-            (4, 2, 1, 0, false),
-            "bn3",
-            l,
-        );
-        if eca {
-            x = b.eca(x, "eca3");
-        }
-        let mut r = 0;
-        while r < spec.arch.residual_blocks() {
-            let t = b.conv(
-                x,
-                RES_CONV1[r],
-                Some(RES_BN1[r]),
-                true,
-                4 * c,
-                (3, 1, 1, 0, false),
-                RES_BN1[r],
-                l,
-            );
-            let t = b.conv(
-                t,
-                RES_CONV2[r],
-                Some(RES_BN2[r]),
-                false,
-                4 * c,
-                (3, 1, 1, 0, false),
-                RES_BN2[r],
-                l,
-            );
-            x = b.add(t, x, RES_OUT[r]);
-            r += 1;
-        }
-        let d6 = if eca {
-            let d4 = b.conv(
-                x,
-                "conv4",
-                Some("bn4"),
-                true,
-                2 * c,
-                (4, 2, 1, 0, true),
-                "bn4",
-                l,
-            );
-            let d4 = b.eca(d4, "eca4");
-            let s5 = b.add(d4, e2, "skip5");
-            let d5 = b.conv(
-                s5,
-                "conv5",
-                Some("bn5"),
-                true,
-                c,
-                (4, 2, 1, 0, true),
-                "bn5",
-                l,
-            );
-            let d5 = b.eca(d5, "eca5");
-            let s6 = b.add(d5, e1, "skip6");
-            b.conv(
-                s6,
-                "conv6",
-                Some("bn6"),
-                true,
-                c,
-                (9, 1, 4, 0, true),
-                "bn6",
-                l,
-            )
-        } else {
-            let d4 = b.conv(
-                x,
-                "conv4",
-                Some("bn4"),
-                true,
-                2 * c,
-                (4, 2, 1, 1, true),
-                "bn4",
-                l,
-            );
-            let d5 = b.conv(
-                d4,
-                "conv5",
-                Some("bn5"),
-                true,
-                c,
-                (4, 2, 2, 1, true),
-                "bn5",
-                l,
-            );
-            b.conv(d5, "conv6", None, false, c, (9, 1, 4, 0, true), "conv6", l)
+        let outputs = match spec.arch {
+            Arch::EcaGraspNet | Arch::GrConvNet3 => b.resnet(spec.arch, c),
+            Arch::GgCnn => b.ggcnn(c),
+            Arch::GgCnn2 => b.ggcnn2(c),
         };
-        let head_geom = if eca {
-            (1, 1, 0, 0, false)
-        } else {
-            (2, 1, 0, 0, false)
-        };
-        let mut outputs = [0; 4];
-        let mut h = 0;
-        while h < 4 {
-            let head = Head::ALL[h];
-            outputs[h] = b.conv(
-                d6,
-                head.name(),
-                None,
-                false,
-                1,
-                head_geom,
-                head.name(),
-                Role::Head(head),
-            );
-            h += 1;
+        let out = b.shape(outputs[0]);
+        if out.h != spec.height || out.w != spec.width {
+            return Err(SpecError::OutputSize {
+                height: spec.height,
+                width: spec.width,
+                out_h: out.h,
+                out_w: out.w,
+            });
         }
         Ok(Graph {
             spec,
@@ -826,7 +1055,7 @@ impl Graph {
                 Op::Eca { name, k } => {
                     f(Param::new(name, "conv.weight", &[1, 1, k], ParamKind::F32))
                 }
-                Op::Add => {}
+                Op::Add | Op::MaxPool { .. } | Op::Upsample { .. } => {}
             }
         }
     }
@@ -940,6 +1169,57 @@ mod tests {
         let mut keys = 0;
         g.for_each_param(|_| keys += 1);
         assert_eq!(keys, 110);
+    }
+
+    #[test]
+    fn ggcnn_sizes_match_the_published_models() {
+        // DESIGN 8: 62,420 and 66,676 parameters (ggcnn-architectures.json's layer lists).
+        let g = Graph::new(NetSpec::new(Arch::GgCnn, 1, 32, 300, 300)).unwrap();
+        assert_eq!(g.param_count(), 62_420);
+        assert_eq!(g.len(), 10);
+        let at = |g: &Graph, l: &str| g.shape(g.tensor_by_label(l).unwrap());
+        assert_eq!(at(&g, "conv1"), Shape::new(32, 100, 100));
+        assert_eq!(at(&g, "conv3"), Shape::new(8, 25, 25));
+        assert_eq!(at(&g, "convt1"), Shape::new(8, 50, 50));
+        assert_eq!(at(&g, "convt3"), Shape::new(32, 301, 301));
+        assert_eq!(g.output_shape(), Shape::new(1, 300, 300));
+        let g2 = Graph::new(NetSpec::new(Arch::GgCnn2, 1, 16, 300, 300)).unwrap();
+        assert_eq!(g2.param_count(), 66_676);
+        assert_eq!(g2.len(), 16);
+        assert_eq!(at(&g2, "features.4"), Shape::new(16, 150, 150));
+        assert_eq!(at(&g2, "features.9"), Shape::new(16, 75, 75));
+        assert_eq!(at(&g2, "features.12"), Shape::new(32, 75, 75));
+        assert_eq!(at(&g2, "features.14"), Shape::new(32, 150, 150));
+        assert_eq!(at(&g2, "features.17"), Shape::new(16, 300, 300));
+        assert_eq!(g2.output_shape(), Shape::new(1, 300, 300));
+        let Op::Conv { spec, .. } = g2.node(g2.tensor_by_label("features.12").unwrap() - 1).op
+        else {
+            panic!("features.12 is a convolution")
+        };
+        assert_eq!((spec.k, spec.pad, spec.dilation, spec.span()), (5, 8, 4, 17));
+        let mut keys = 0;
+        g.for_each_param(|_| keys += 1);
+        assert_eq!(keys, 20);
+        let mut keys = 0;
+        g2.for_each_param(|_| keys += 1);
+        assert_eq!(keys, 24);
+        // GG-CNN maps only multiples of 12 onto themselves; C must split in quarters.
+        assert!(matches!(
+            Graph::new(NetSpec::new(Arch::GgCnn, 1, 32, 296, 296)),
+            Err(SpecError::OutputSize { out_h: 300, .. })
+        ));
+        assert!(Graph::new(NetSpec::new(Arch::GgCnn, 1, 32, 24, 48)).is_ok());
+        assert_eq!(
+            Graph::new(NetSpec::new(Arch::GgCnn, 1, 30, 300, 300)).unwrap_err(),
+            SpecError::ChannelMultiple {
+                found: 30,
+                multiple: 4
+            }
+        );
+        for arch in Arch::ALL {
+            assert_eq!(Arch::from_code(arch.code()), Some(arch));
+            assert_eq!(Arch::from_name(arch.name()), Some(arch));
+        }
     }
 
     #[test]

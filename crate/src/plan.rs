@@ -295,7 +295,8 @@ pub const fn plan_with_scratch(
         let candidates = match node.op {
             Op::Eca { .. } => 1,
             Op::Add => node.n_inputs,
-            Op::Conv { .. } => 0,
+            // Pooling shrinks and upsampling grows its tensor: never in place here.
+            Op::Conv { .. } | Op::MaxPool { .. } | Op::Upsample { .. } => 0,
         };
         let mut j = 0;
         while j < candidates {

@@ -20,7 +20,9 @@
 use core::fmt;
 
 use crate::arena::{carve, check_arena_aligned, ArenaError};
-use crate::blob::{add_params, conv_params, eca_params, LayerParams, Model, TensorQuant};
+use crate::blob::{
+    add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
+};
 use crate::graph::{Head, Op, TensorId};
 use crate::grasp::{decode_int8, DecodeConfig, DecodeError, Grasp, QuantMap};
 use crate::kernels::{self, Active, Backend, KernelError};
@@ -229,6 +231,12 @@ impl<'m, 'a> Runner<'m, 'a> {
                     // An in-place addition's output range is its input's (the plan groups
                     // them), which is what `add_ranges` keys on.
                     add_ranges::<B>(self.arena, &p, out_r, a_r, b_r).map_err(|e| e.at(i))?;
+                }
+                (Op::MaxPool { .. } | Op::Upsample { .. }, LayerParams::Resample(_)) => {
+                    let g = resample_geometry(&self.model, i).map_err(err)?;
+                    let [out, inp] = carve(self.arena, [out_r, a_r])?;
+                    B::resample(&g, bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out))
+                        .map_err(err)?;
                 }
                 // Parse-time validation makes every record's op match its node.
                 _ => return Err(RunError::Layer { node: i }),

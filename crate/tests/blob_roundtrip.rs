@@ -80,6 +80,7 @@ fn round_trip_every_field() {
                             s[..7]
                         );
                     }
+                    LayerParams::Resample(r) => assert_eq!(r.scalars.as_slice(), &rec.scalars[..]),
                 }
             }
             // Deterministic: the same input gives the same bytes.

@@ -70,6 +70,7 @@ fn conv_problem(transposed: bool) -> impl Strategy<Value = ConvProblem> {
                     stride,
                     pad,
                     out_pad,
+                    dilation: 1,
                 };
                 let mut rng = Rng::new(seed);
                 // shifts scattered by 3 octaves around the typical one: mostly in range, with
@@ -320,6 +321,7 @@ fn bad_sizes<B: Backend>() {
         stride: 1,
         pad: 1,
         out_pad: 0,
+        dilation: 1,
     };
     let p = ConvProblem::random(spec, Shape::new(3, 4, 4), &mut Rng::new(1), 1, false).unwrap();
     let mut out = p.output_buffer();
@@ -477,6 +479,7 @@ fn reference_matches_float_on_every_graph_geometry() {
                 stride,
                 pad,
                 out_pad,
+                dilation: 1,
             };
             let (d, n) = reference_vs_float(
                 spec,
@@ -578,7 +581,12 @@ fn random_problems_are_not_mostly_saturated() {
 fn every_graph_node_conforms() {
     use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
     use eca_grasp::kernels::optimized::{Int8Rows, SmladTiles, StackTiles};
-    for (arch, hw) in [(Arch::EcaGraspNet, 16), (Arch::GrConvNet3, 12)] {
+    for (arch, hw) in [
+        (Arch::EcaGraspNet, 16),
+        (Arch::GrConvNet3, 12),
+        (Arch::GgCnn, 24),
+        (Arch::GgCnn2, 16),
+    ] {
         let g = Graph::new(NetSpec::new(arch, 4, 32, hw, hw)).unwrap();
         for (i, n) in g.nodes().iter().enumerate() {
             let mut rng = Rng::new(i as u64);
@@ -606,6 +614,17 @@ fn every_graph_node_conforms() {
                     };
                     eca_conforms::<Optimized>(&p).unwrap();
                     eca_conforms::<SmladTiles>(&p).unwrap();
+                }
+                Op::MaxPool { .. } | Op::Upsample { .. } => {
+                    let r = eca_grasp::kernels::ResampleGeometry::for_node(&g, i)
+                        .unwrap()
+                        .unwrap();
+                    let input = rng.i8s(r.input_len());
+                    let mut want = vec![0i8; r.output_len()];
+                    Reference::resample(&r, &input, &mut want).unwrap();
+                    let mut got = vec![0i8; r.output_len()];
+                    Optimized::resample(&r, &input, &mut got).unwrap();
+                    assert_eq!(got, want, "{}", n.label);
                 }
                 Op::Add => {
                     let p = AddProblem {

@@ -134,6 +134,7 @@ fn reference_conv2d_matches_microflow() {
                 stride,
                 pad,
                 out_pad,
+                dilation: 1,
             };
             let q = QuantizedConv::random(spec, Shape::new(in_c, h, w), 1000 + seed, relu);
             let mut ours = q.problem.output_buffer();

@@ -54,6 +54,7 @@ const fn conv(in_c: usize, out_c: usize, k: usize, stride: usize, pad: usize) ->
         stride,
         pad,
         out_pad: 0,
+        dilation: 1,
     }
 }
 

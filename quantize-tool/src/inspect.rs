@@ -169,6 +169,9 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
                     if c.out_pad != 0 {
                         g.push_str(&format!(" op{}", c.out_pad));
                     }
+                    if c.dilation != 1 {
+                        g.push_str(&format!(" d{}", c.dilation));
+                    }
                     if relu {
                         g.push_str(" +relu");
                     }
@@ -176,6 +179,10 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
                 }
                 Op::Eca { k, .. } => format!("k{k} over {} ch", n.out_shape.c),
                 Op::Add => format!("{} + {}", label(n.inputs[0]), label(n.inputs[1])),
+                Op::MaxPool { k } => format!("{k}x{k} max of {}", label(n.inputs[0])),
+                Op::Upsample { factor } => {
+                    format!("bilinear x{factor} of {}", label(n.inputs[0]))
+                }
             };
             let (qi, qo) = (tq(n.inputs[0]), tq(i + 1));
             LayerInfo {

@@ -138,6 +138,8 @@ pub fn quantize_model(
                 ),
                 Op::Eca { k, .. } => ("eca", k + 512),
                 Op::Add => ("add", 0),
+                Op::MaxPool { .. } => ("maxpool", 0),
+                Op::Upsample { .. } => ("upsample", 0),
             };
             LayerReport {
                 node: i,

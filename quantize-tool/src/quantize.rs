@@ -10,7 +10,7 @@
 use crate::cornell::Prepared;
 use anyhow::{bail, Context, Result};
 use eca_grasp::arena::align_arena;
-use eca_grasp::blob::{write_blob, LayerRecord, Model, TensorQuant};
+use eca_grasp::blob::{write_blob, LayerOp, LayerRecord, Model, TensorQuant};
 use eca_grasp::float_ref::{FloatModel, Tensor};
 use eca_grasp::graph::{Graph, Head, Op, Shape, TensorId};
 use eca_grasp::grasp::{DecodeConfig, Grasp};
@@ -72,10 +72,19 @@ pub fn calibrate<'a>(
 }
 
 /// The int8 parameters of every tensor.
+///
+/// A max-pooling or upsampling output takes its input's parameters (its values lie within its
+/// input's range, and the int8 kernels need both equal: `BlobError::QuantMismatch`).
 pub fn tensor_qparams(obs: &Observer, graph: &Graph, method: Method) -> Vec<QuantParams> {
-    (0..graph.tensor_count())
+    let mut qp: Vec<QuantParams> = (0..graph.tensor_count())
         .map(|t| obs.qparams(t, method))
-        .collect()
+        .collect();
+    for (i, n) in graph.nodes().iter().enumerate() {
+        if matches!(n.op, Op::MaxPool { .. } | Op::Upsample { .. }) {
+            qp[i + 1] = qp[n.inputs[0]];
+        }
+    }
+    qp
 }
 
 /// Per-channel symmetric quantization of one convolution: OHWI int8 weights, their scales.
@@ -202,6 +211,15 @@ pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Res
                 let e =
                     EcaQuant::new(q_in, q_out, w).map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
                 LayerRecord::eca(&e.weights, &e.table, &e.scalars.to_words())
+            }
+            Op::MaxPool { .. } | Op::Upsample { .. } => {
+                if q_in != q_out {
+                    bail!(
+                        "{}: a pooling or upsampling output must be quantized like its input",
+                        tensor_name(graph, i + 1)
+                    );
+                }
+                LayerRecord::resample(LayerOp::of(&node.op))
             }
             Op::Add => {
                 let a = AddParams::from_quant(q_in, qp[node.inputs[1]], q_out);

@@ -166,6 +166,16 @@ pub enum BlobError {
         /// Zero point in the tensor table.
         expected: i32,
     },
+    /// A max-pooling or upsampling whose output tensor is not quantized like its input (the
+    /// kernels work on the int8 values and need both equal).
+    QuantMismatch {
+        /// Node.
+        node: usize,
+        /// Its input tensor.
+        input: usize,
+        /// Its output tensor.
+        output: usize,
+    },
     /// A conv with fused ReLU clamps below its output zero point (it would pass negatives).
     ReluFloor {
         /// Node.
@@ -331,6 +341,14 @@ impl fmt::Display for BlobError {
             } => write!(
                 f,
                 "node {node}: scalar {scalar} stores zero point {found}, tensor {tensor} has {expected}"
+            ),
+            QuantMismatch {
+                node,
+                input,
+                output,
+            } => write!(
+                f,
+                "node {node}: tensor {output} must have the scale and zero point of its input tensor {input}"
             ),
             ReluFloor {
                 node,

@@ -92,7 +92,7 @@
 //! |---|---|---|---|
 //! | 0 | 8 | `[u8; 8]` | magic [`MAGIC`] = `b"ECAGRASP"` |
 //! | 8 | 2 | `u16` | format version, [`FORMAT_VERSION`] = 1 |
-//! | 10 | 1 | `u8` | architecture, [`Arch::code`](crate::graph::Arch::code) (1 = eca-graspnet, 2 = grconvnet3) |
+//! | 10 | 1 | `u8` | architecture, [`Arch::code`](crate::graph::Arch::code) (1 = eca-graspnet, 2 = grconvnet3, 3 = ggcnn, 4 = ggcnn2) |
 //! | 11 | 1 | `u8` | reserved, 0 |
 //! | 12 | 4 | `u32` | `total_len`: length of the whole file in bytes, CRC trailer included |
 //! | 16 | 2 | `u16` | input channels (1, 3 or 4) |
@@ -114,16 +114,16 @@
 //!
 //! | offset | size | type | field |
 //! |---|---|---|---|
-//! | 0 | 1 | `u8` | op code ([`LayerOp`]): 1 Conv2d, 2 ConvTranspose2d, 3 Eca, 4 Add; must match the graph node |
-//! | 1 | 1 | `u8` | flags: bit 0 = ReLU fused (must match the graph), other bits 0 |
-//! | 2 | 1 | `u8` | scalar count (Conv: 2..=8, Eca: 6..=8, Add: 7..=8; [`LayerOp::min_scalars`]) |
-//! | 3 | 1 | `u8` | section count (Conv: 4, Eca: 2, Add: 0) |
+//! | 0 | 1 | `u8` | op code ([`LayerOp`]): 1 Conv2d, 2 ConvTranspose2d, 3 Eca, 4 Add, 5 MaxPool2d, 6 Upsample (bilinear, `align_corners`); must match the graph node |
+//! | 1 | 1 | `u8` | flags: bit 0 = ReLU fused (must match the graph), bits 4..=7 = dilation - 1 (Conv2d; must match the graph, 0 otherwise), other bits 0 |
+//! | 2 | 1 | `u8` | scalar count (Conv: 2..=8, Eca: 6..=8, Add: 7..=8, MaxPool2d / Upsample: 0..=8; [`LayerOp::min_scalars`]) |
+//! | 3 | 1 | `u8` | section count (Conv: 4, Eca: 2, Add / MaxPool2d / Upsample: 0) |
 //! | 4 | 2 | `u16` | input tensor 0 |
 //! | 6 | 2 | `u16` | input tensor 1 (Add), `0xFFFF` otherwise |
-//! | 8 | 2 | `u16` | input channels (Eca / Add: the channels) |
-//! | 10 | 2 | `u16` | output channels (Eca / Add: the channels) |
-//! | 12 | 1 | `u8` | kernel size k (Eca: the Conv1d k; Add: 0) |
-//! | 13 | 1 | `u8` | stride (Eca / Add: 0) |
+//! | 8 | 2 | `u16` | input channels (Eca / Add / MaxPool2d / Upsample: the channels) |
+//! | 10 | 2 | `u16` | output channels (the same) |
+//! | 12 | 1 | `u8` | kernel size k (Eca: the Conv1d k; MaxPool2d: the window; Add / Upsample: 0) |
+//! | 13 | 1 | `u8` | stride (MaxPool2d: the window; Upsample: the scale factor; Eca / Add: 0) |
 //! | 14 | 1 | `u8` | padding (Eca / Add: 0) |
 //! | 15 | 1 | `u8` | output padding (transposed conv; otherwise 0) |
 //! | 16 | 32 | `[i32; 8]` | scalars; the unused ones 0 |
@@ -143,6 +143,7 @@
 //! | Eca | 0 | Conv1d weights `i8 [k]` | `k` | |
 //! | | 1 | sigmoid table, 256 x `u16` | 512 | |
 //! | | scalars | `[0]` input zero point, `[1]` output zero point, `[2]` index multiplier, `[3]` index shift, `[4]` output multiplier, `[5]` output shift ([`EcaScalars::to_words`](crate::kernels::EcaScalars::to_words)), `[6..]` kernel-defined | | zero points equal to the tensor table's; multipliers 0 or in [2^30, 2^31), shifts in [-31, 30] |
+//! | MaxPool2d / Upsample | scalars | `[0..]` kernel-defined (read by no kernel); the output tensor's quantization must equal the input's ([`BlobError::QuantMismatch`]) | | |
 //! | Add | scalars | `[0]` left_shift, `[1]` in1_mult, `[2]` in1_shift, `[3]` in2_mult, `[4]` in2_shift, `[5]` out_mult, `[6]` out_shift ([`AddParams::to_words`](crate::kernels::AddParams::to_words)), `[7]` kernel-defined | | left_shift in [0, 20], multipliers 0 or in [2^30, 2^31), shifts in [-31, 30] |
 //!
 //! Zero points are the tensor table's (Conv: input and output tensors; Add: both inputs and
@@ -173,7 +174,7 @@ mod reader;
 mod writer;
 
 pub use error::BlobError;
-pub(crate) use params::{add_params, conv_params, eca_params};
+pub(crate) use params::{add_params, conv_params, eca_params, resample_geometry};
 pub use reader::{AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, Model, Scalars};
 #[cfg(feature = "std")]
 pub use writer::{reseal, write_blob, LayerRecord};
@@ -264,6 +265,10 @@ pub mod record {
     pub const SECTIONS: usize = 48;
     /// Flag bit: ReLU fused.
     pub const FLAG_RELU: u8 = 1;
+    /// Flags bits 4..=7: the convolution's dilation minus 1 (0 for every other op).
+    pub const DILATION_SHIFT: u8 = 4;
+    /// Mask of the dilation bits.
+    pub const DILATION_MASK: u8 = 0xF0;
 }
 
 /// Offset of the layer table for a graph of `nodes` nodes.
@@ -299,6 +304,10 @@ pub enum LayerOp {
     Eca,
     /// Element-wise addition.
     Add,
+    /// `k x k` max-pooling (GG-CNN2).
+    MaxPool2d,
+    /// Bilinear upsampling, `align_corners = true` (GG-CNN2).
+    Upsample,
 }
 
 impl LayerOp {
@@ -309,6 +318,8 @@ impl LayerOp {
             LayerOp::ConvTranspose2d => 2,
             LayerOp::Eca => 3,
             LayerOp::Add => 4,
+            LayerOp::MaxPool2d => 5,
+            LayerOp::Upsample => 6,
         }
     }
 
@@ -319,6 +330,8 @@ impl LayerOp {
             2 => Some(LayerOp::ConvTranspose2d),
             3 => Some(LayerOp::Eca),
             4 => Some(LayerOp::Add),
+            5 => Some(LayerOp::MaxPool2d),
+            6 => Some(LayerOp::Upsample),
             _ => None,
         }
     }
@@ -335,6 +348,8 @@ impl LayerOp {
             }
             Op::Eca { .. } => LayerOp::Eca,
             Op::Add => LayerOp::Add,
+            Op::MaxPool { .. } => LayerOp::MaxPool2d,
+            Op::Upsample { .. } => LayerOp::Upsample,
         }
     }
 
@@ -343,19 +358,21 @@ impl LayerOp {
         match self {
             LayerOp::Conv2d | LayerOp::ConvTranspose2d => 4,
             LayerOp::Eca => 2,
-            LayerOp::Add => 0,
+            LayerOp::Add | LayerOp::MaxPool2d | LayerOp::Upsample => 0,
         }
     }
 
     /// Least number of scalars a record of this op has: the words its kernel reads (Conv:
     /// the clamp, 2; Eca: [`EcaScalars::WORDS`](crate::kernels::EcaScalars::WORDS), 6; Add:
-    /// [`AddParams::WORDS`](crate::kernels::AddParams::WORDS), 7). Further scalars, up to
+    /// [`AddParams::WORDS`](crate::kernels::AddParams::WORDS), 7; pooling and upsampling: 0).
+    /// Further scalars, up to
     /// [`MAX_SCALARS`], are kernel-defined and read by no kernel.
     pub const fn min_scalars(self) -> usize {
         match self {
             LayerOp::Conv2d | LayerOp::ConvTranspose2d => 2,
             LayerOp::Eca => crate::kernels::EcaScalars::WORDS,
             LayerOp::Add => crate::kernels::AddParams::WORDS,
+            LayerOp::MaxPool2d | LayerOp::Upsample => 0,
         }
     }
 }
@@ -367,6 +384,8 @@ impl fmt::Display for LayerOp {
             LayerOp::ConvTranspose2d => "ConvTranspose2d",
             LayerOp::Eca => "Eca",
             LayerOp::Add => "Add",
+            LayerOp::MaxPool2d => "MaxPool2d",
+            LayerOp::Upsample => "Upsample",
         })
     }
 }

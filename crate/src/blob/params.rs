@@ -8,6 +8,7 @@ use super::{BlobError, ConvLayer, EcaLayer, LayerParams, Model, TensorQuant};
 use crate::graph::Op;
 use crate::kernels::{
     AddParams, ConvGeometry, ConvParams, EcaParams, EcaScalars, KernelError, OutputStage,
+    ResampleGeometry,
 };
 
 /// Tensor `t`'s quantization (every tensor has one in a validated model).
@@ -71,6 +72,18 @@ pub(crate) fn add_params(model: &Model<'_>, i: usize, a: &super::AddLayer) -> Ad
     AddParams::from_words(words, [zp(node.inputs[0]), zp(node.inputs[1]), zp(i + 1)])
 }
 
+/// The geometry of pooling or upsampling node `i`, from the graph.
+pub(crate) fn resample_geometry(model: &Model<'_>, i: usize) -> Result<ResampleGeometry, KernelError> {
+    let graph = model.graph();
+    match ResampleGeometry::for_node(graph, i) {
+        Some(g) => g,
+        None => Err(KernelError::Row {
+            row: i,
+            rows: graph.len(),
+        }),
+    }
+}
+
 /// The parse-time half of the invariant: every record's kernel parameters, built as the
 /// runners build them, pass the kernel's own validation for the node's graph shapes; ECA
 /// zero points (stored in the record and in the tensor table) agree; a ReLU conv does not
@@ -132,6 +145,18 @@ pub(super) fn validate_params(model: &Model<'_>) -> Result<(), BlobError> {
             }
             (Op::Add, LayerParams::Add(a)) => {
                 add_params(model, i, &a).validate().map_err(err)?;
+            }
+            (Op::MaxPool { .. } | Op::Upsample { .. }, LayerParams::Resample(_)) => {
+                let g = resample_geometry(model, i).map_err(err)?;
+                g.validate(g.input_len(), g.output_len()).map_err(err)?;
+                let (input, output) = (quant(model, node.inputs[0]), quant(model, i + 1));
+                if input != output {
+                    return Err(BlobError::QuantMismatch {
+                        node: i,
+                        input: node.inputs[0],
+                        output: i + 1,
+                    });
+                }
             }
             // The structural checks made every record's op its node's.
             (op, _) => {

@@ -7,6 +7,7 @@ use super::{
     MAX_SECTIONS, NO_INPUT, RECORD_LEN, SECTION_ALIGN, TENSOR_QUANT_LEN,
 };
 use crate::graph::{Arch, ConvSpec, Graph, NetSpec, Node, Op, TensorId};
+use crate::kernels::Resample;
 use crate::quant::{scale_is_valid, zero_point_is_valid, I32s, U16s};
 use core::fmt;
 
@@ -126,6 +127,18 @@ pub enum LayerParams<'a> {
     Eca(EcaLayer<'a>),
     /// Addition.
     Add(AddLayer),
+    /// Max-pooling or upsampling (no parameters: the geometry is the graph's).
+    Resample(ResampleLayer),
+}
+
+/// A max-pooling or upsampling layer: no weights, its output quantized like its input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct ResampleLayer {
+    /// The operation (from the graph; equal to the record's geometry).
+    pub op: Resample,
+    /// Kernel-defined scalars (read by no kernel).
+    pub scalars: Scalars,
 }
 
 /// One validated layer record, borrowing its sections from the blob.
@@ -168,7 +181,7 @@ impl<'a> LayerView<'a> {
     /// The int8 weights (section 0 of a conv or ECA record; empty for Add).
     pub fn weights(&self) -> &'a [i8] {
         match self.op {
-            LayerOp::Add => &[],
+            LayerOp::Add | LayerOp::MaxPool2d | LayerOp::Upsample => &[],
             _ => bytemuck::cast_slice(self.section(0)),
         }
     }
@@ -203,6 +216,14 @@ impl<'a> LayerView<'a> {
                 out_shift: s.get_or_zero(6),
                 scalars: s,
             }),
+            Op::MaxPool { k } => LayerParams::Resample(ResampleLayer {
+                op: Resample::MaxPool { k },
+                scalars: s,
+            }),
+            Op::Upsample { factor } => LayerParams::Resample(ResampleLayer {
+                op: Resample::Bilinear { factor },
+                scalars: s,
+            }),
         }
     }
 }
@@ -227,6 +248,7 @@ impl fmt::Debug for Model<'_> {
 
 /// Expected geometry of a record: (field name, value) in record order.
 fn expected_geometry(node: &Node) -> [(&'static str, usize, u32); 6] {
+    let c = node.out_shape.c;
     let (in_c, out_c, k, stride, pad, out_pad) = match node.op {
         Op::Conv { spec, .. } => (
             spec.in_c,
@@ -236,8 +258,10 @@ fn expected_geometry(node: &Node) -> [(&'static str, usize, u32); 6] {
             spec.pad,
             spec.out_pad,
         ),
-        Op::Eca { k, .. } => (node.out_shape.c, node.out_shape.c, k, 0, 0, 0),
-        Op::Add => (node.out_shape.c, node.out_shape.c, 0, 0, 0, 0),
+        Op::Eca { k, .. } => (c, c, k, 0, 0, 0),
+        Op::Add => (c, c, 0, 0, 0, 0),
+        Op::MaxPool { k } => (c, c, k, k, 0, 0),
+        Op::Upsample { factor } => (c, c, 0, factor, 0, 0),
     };
     [
         ("in_c", r::IN_C, in_c as u32),
@@ -262,7 +286,7 @@ fn expected_section_lens(node: &Node) -> [u64; MAX_SECTIONS] {
             ]
         }
         Op::Eca { k, .. } => [k as u64, ECA_TABLE_LEN as u64, 0, 0],
-        Op::Add => [0; MAX_SECTIONS],
+        Op::Add | Op::MaxPool { .. } | Op::Upsample { .. } => [0; MAX_SECTIONS],
     }
 }
 
@@ -503,7 +527,7 @@ fn validate_record(
         });
     }
     let flags = bytes[rec + r::FLAGS];
-    if flags & !r::FLAG_RELU != 0 {
+    if flags & !(r::FLAG_RELU | r::DILATION_MASK) != 0 {
         return Err(BlobError::ReservedNonZero {
             offset: rec + r::FLAGS,
         });
@@ -515,6 +539,19 @@ fn validate_record(
             field: "relu",
             found: (flags & r::FLAG_RELU) as u32,
             expected: relu as u32,
+        });
+    }
+    let dilation = match node.op {
+        Op::Conv { spec, .. } => spec.dilation as u32,
+        _ => 1,
+    };
+    let found_dilation = ((flags & r::DILATION_MASK) >> r::DILATION_SHIFT) as u32 + 1;
+    if found_dilation != dilation {
+        return Err(BlobError::LayerMismatch {
+            node: i,
+            field: "dilation",
+            found: found_dilation,
+            expected: dilation,
         });
     }
     let inputs = node.inputs();

@@ -64,6 +64,16 @@ impl LayerRecord {
         }
     }
 
+    /// A max-pooling or upsampling record (no sections, no scalars; the geometry is the
+    /// graph's).
+    pub fn resample(op: LayerOp) -> Self {
+        LayerRecord {
+            op,
+            scalars: Vec::new(),
+            sections: Vec::new(),
+        }
+    }
+
     /// An Add record: `[left_shift, in1_mult, in1_shift, in2_mult, in2_shift, out_mult,
     /// out_shift, ...]`.
     pub fn add(scalars: &[i32]) -> Self {
@@ -178,6 +188,11 @@ pub fn write_blob(
     for (i, (node, rec)) in graph.nodes().iter().zip(records).enumerate() {
         let at = layer_off + RECORD_LEN * i;
         out[at + r::OP] = rec.op.code();
+        let c = node.out_shape.c;
+        let dilation = match node.op {
+            Op::Conv { spec, .. } => spec.dilation,
+            _ => 1,
+        };
         let (relu, geom) = match node.op {
             Op::Conv { relu, spec, .. } => (
                 relu,
@@ -190,10 +205,14 @@ pub fn write_blob(
                     spec.out_pad,
                 ),
             ),
-            Op::Eca { k, .. } => (false, (node.out_shape.c, node.out_shape.c, k, 0, 0, 0)),
-            Op::Add => (false, (node.out_shape.c, node.out_shape.c, 0, 0, 0, 0)),
+            Op::Eca { k, .. } => (false, (c, c, k, 0, 0, 0)),
+            Op::Add => (false, (c, c, 0, 0, 0, 0)),
+            Op::MaxPool { k } => (false, (c, c, k, k, 0, 0)),
+            Op::Upsample { factor } => (false, (c, c, 0, factor, 0, 0)),
         };
-        out[at + r::FLAGS] = if relu { r::FLAG_RELU } else { 0 };
+        // Dilations of the supported graphs are at most 4 (the field holds up to 16).
+        let dilation_bits = ((dilation.clamp(1, 16) - 1) as u8) << r::DILATION_SHIFT;
+        out[at + r::FLAGS] = if relu { r::FLAG_RELU } else { 0 } | dilation_bits;
         out[at + r::N_SCALARS] = rec.scalars.len() as u8;
         out[at + r::N_SECTIONS] = rec.sections.len() as u8;
         let inputs = node.inputs();

@@ -207,6 +207,10 @@ enum NodeParams {
         weight: Vec<f32>,
     },
     Add,
+    MaxPool {
+        k: usize,
+    },
+    Upsample,
 }
 
 /// The f32 model: a [`Graph`] with its parameters, BatchNorm folded into the convolutions.
@@ -299,14 +303,19 @@ impl FloatModel {
                         None => (w.to_vec(), b.to_vec()),
                     };
                     let in_shape = graph.shape(n.inputs[0]);
+                    // A dilated convolution runs as the dense one of its spread-out kernel
+                    // (zeros between the taps): the same products, plus exact zeros.
+                    let (dense, spread) = ops::undilate(&spec, &weight);
                     let plan =
-                        ops::ConvPlan::new(&spec, in_shape, n.out_shape, &weight, &bias, relu);
+                        ops::ConvPlan::new(&dense, in_shape, n.out_shape, &spread, &bias, relu);
                     NodeParams::Conv { weight, bias, plan }
                 }
                 Op::Eca { name, .. } => NodeParams::Eca {
                     weight: get(name, "conv.weight").to_vec(),
                 },
                 Op::Add => NodeParams::Add,
+                Op::MaxPool { k } => NodeParams::MaxPool { k },
+                Op::Upsample { .. } => NodeParams::Upsample,
             };
             params.push(p);
         }
@@ -397,6 +406,14 @@ impl FloatModel {
                         ops::eca(get(node.inputs[0]), node.out_shape, weight)
                     }
                     NodeParams::Add => ops::add(get(node.inputs[0]), get(node.inputs[1])),
+                    NodeParams::MaxPool { k } => {
+                        ops::max_pool(get(node.inputs[0]), g.shape(node.inputs[0]), *k)
+                    }
+                    NodeParams::Upsample => ops::upsample_bilinear(
+                        get(node.inputs[0]),
+                        g.shape(node.inputs[0]),
+                        node.out_shape,
+                    ),
                 }
             };
             let t = Tensor {

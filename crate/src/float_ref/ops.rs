@@ -513,3 +513,89 @@ pub(crate) fn add(a: &[f32], b: &[f32]) -> Vec<f32> {
         });
     out
 }
+
+/// A dilated convolution as a dense one: the spec with kernel `(k - 1) d + 1` and dilation 1,
+/// and the PyTorch-layout weight spread out with zeros between the taps (dense specs are
+/// returned unchanged). Every product of the dilated definition appears once; the others are
+/// products with exact zeros, which leave an f32 sum unchanged.
+pub(crate) fn undilate(spec: &ConvSpec, weight: &[f32]) -> (ConvSpec, Vec<f32>) {
+    if spec.dilation <= 1 || spec.transposed {
+        return (*spec, weight.to_vec());
+    }
+    let (k, d) = (spec.k, spec.dilation);
+    let kk = spec.span();
+    let mut spread = vec![0f32; spec.out_c * spec.in_c * kk * kk];
+    for oc in 0..spec.out_c {
+        for ic in 0..spec.in_c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let src = ((oc * spec.in_c + ic) * k + ky) * k + kx;
+                    let dst = ((oc * spec.in_c + ic) * kk + ky * d) * kk + kx * d;
+                    spread[dst] = weight[src];
+                }
+            }
+        }
+    }
+    let dense = ConvSpec {
+        k: kk,
+        dilation: 1,
+        ..*spec
+    };
+    (dense, spread)
+}
+
+/// `k x k` max-pooling, stride `k`, no padding, floor mode (PyTorch `MaxPool2d(k)`).
+pub(crate) fn max_pool(input: &[f32], s: Shape, k: usize) -> Vec<f32> {
+    let (oh, ow) = (s.h / k, s.w / k);
+    let mut out = Vec::with_capacity(s.c * oh * ow);
+    for c in 0..s.c {
+        let plane = &input[c * s.h * s.w..(c + 1) * s.h * s.w];
+        for oy in 0..oh {
+            for ox in 0..ow {
+                let mut m = f32::NEG_INFINITY;
+                for ky in 0..k {
+                    for kx in 0..k {
+                        m = m.max(plane[(oy * k + ky) * s.w + ox * k + kx]);
+                    }
+                }
+                out.push(m);
+            }
+        }
+    }
+    out
+}
+
+/// Bilinear resize to `out` with `align_corners = true`, as PyTorch's CPU kernel computes it:
+/// `src = o * ((n - 1) / (m - 1))` in f32, `i0 = floor(src)`, `i1 = min(i0 + 1, n - 1)`,
+/// `l1 = src - i0`, `l0 = 1 - l1`, and
+/// `out = l0y * (l0x * a + l1x * b) + l1y * (l0x * c + l1x * d)`.
+pub(crate) fn upsample_bilinear(input: &[f32], s: Shape, out: Shape) -> Vec<f32> {
+    let axis = |n: usize, m: usize| -> Vec<(usize, usize, f32, f32)> {
+        let scale = if m > 1 {
+            (n as f32 - 1.0) / (m as f32 - 1.0)
+        } else {
+            0.0
+        };
+        (0..m)
+            .map(|o| {
+                let src = scale * o as f32;
+                let i0 = (src as usize).min(n - 1);
+                let i1 = if i0 + 1 < n { i0 + 1 } else { i0 };
+                let l1 = src - i0 as f32;
+                (i0, i1, 1.0 - l1, l1)
+            })
+            .collect()
+    };
+    let (ys, xs) = (axis(s.h, out.h), axis(s.w, out.w));
+    let mut data = Vec::with_capacity(out.len());
+    for c in 0..s.c {
+        let plane = &input[c * s.h * s.w..(c + 1) * s.h * s.w];
+        for &(y0, y1, ly0, ly1) in &ys {
+            let (r0, r1) = (&plane[y0 * s.w..][..s.w], &plane[y1 * s.w..][..s.w]);
+            for &(x0, x1, lx0, lx1) in &xs {
+                data.push(ly0 * (lx0 * r0[x0] + lx1 * r0[x1]) + ly1 * (lx0 * r1[x0] + lx1 * r1[x1]));
+            }
+        }
+    }
+    data
+}

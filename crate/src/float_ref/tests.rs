@@ -28,8 +28,9 @@ fn naive_conv(spec: &ConvSpec, x: &Tensor, w: &[f32], b: &[f32]) -> Tensor {
         for c in 0..spec.in_c {
             for ky in 0..k {
                 for kx in 0..k {
-                    let iy = (y * spec.stride + ky) as isize - spec.pad as isize;
-                    let ix = (xx * spec.stride + kx) as isize - spec.pad as isize;
+                    let d = spec.dilation;
+                    let iy = (y * spec.stride + ky * d) as isize - spec.pad as isize;
+                    let ix = (xx * spec.stride + kx * d) as isize - spec.pad as isize;
                     if iy >= 0 && ix >= 0 && (iy as usize) < s.h && (ix as usize) < s.w {
                         acc += w[((o * spec.in_c + c) * k + ky) * k + kx] as f64
                             * x.at(c, iy as usize, ix as usize) as f64;
@@ -91,6 +92,7 @@ fn conv_matches_naive_on_random_shapes() {
             stride,
             pad,
             out_pad: 0,
+            dilation: 1,
         };
         let (h, w) = (1 + rng.below(13), 1 + rng.below(13));
         if spec.out_hw(h, w).is_none() {
@@ -130,6 +132,7 @@ fn conv_transpose_matches_naive_on_random_shapes() {
             pad: rng.below(k),
             // PyTorch needs output_padding < stride; exercise both 0 and the maximum.
             out_pad: if i % 2 == 0 { 0 } else { stride - 1 },
+            dilation: 1,
         };
         let (h, w) = (1 + rng.below(9), 1 + rng.below(9));
         if spec.out_hw(h, w).is_none() {
@@ -180,6 +183,7 @@ fn network_geometries_in_every_gemm_mode() {
                 stride,
                 pad,
                 out_pad,
+                dilation: 1,
             };
             let (h, w) = (9, 12);
             let x = Tensor::random(Shape::new(in_c, h, w), rng.next_u64(), -1.0, 1.0);
@@ -211,6 +215,7 @@ fn large_conv_is_tiled_and_exact() {
         stride: 1,
         pad: 4,
         out_pad: 0,
+        dilation: 1,
     };
     let mut rng = Rng::new(14);
     let x = Tensor::random(Shape::new(8, 70, 61), 3, -1.0, 1.0);
@@ -232,6 +237,7 @@ fn conv2d_rejects_bad_arguments() {
         stride: 1,
         pad: 1,
         out_pad: 0,
+        dilation: 1,
     };
     let x = Tensor::zeros(Shape::new(2, 4, 4));
     let w = vec![0.0; spec.weight_len()];
@@ -321,6 +327,36 @@ fn naive_forward(g: &Graph, sd: &StateDict, input: &Tensor) -> Vec<Tensor> {
                     .collect();
                 Tensor::from_fn(x.shape, |ch, yy, xx| x.at(ch, yy, xx) * gate[ch])
             }
+            Op::MaxPool { k } => Tensor::from_fn(n.out_shape, |ch, yy, xx| {
+                let mut m = f32::NEG_INFINITY;
+                for ky in 0..k {
+                    for kx in 0..k {
+                        m = m.max(x.at(ch, yy * k + ky, xx * k + kx));
+                    }
+                }
+                m
+            }),
+            // align_corners: output o samples input o (n - 1) / (m - 1), in f64.
+            Op::Upsample { .. } => {
+                let coord = |o: usize, n: usize, m: usize| {
+                    let src = if m > 1 {
+                        o as f64 * (n - 1) as f64 / (m - 1) as f64
+                    } else {
+                        0.0
+                    };
+                    let i0 = (src.floor() as usize).min(n - 1);
+                    (i0, (i0 + 1).min(n - 1), src - i0 as f64)
+                };
+                let (s, o) = (x.shape, n.out_shape);
+                Tensor::from_fn(o, |ch, yy, xx| {
+                    let (y0, y1, fy) = coord(yy, s.h, o.h);
+                    let (x0, x1, fx) = coord(xx, s.w, o.w);
+                    let v = |a: usize, b: usize| x.at(ch, a, b) as f64;
+                    let top = v(y0, x0) * (1.0 - fx) + v(y0, x1) * fx;
+                    let bottom = v(y1, x0) * (1.0 - fx) + v(y1, x1) * fx;
+                    (top * (1.0 - fy) + bottom * fy) as f32
+                })
+            }
             Op::Add => {
                 let b = &ts[n.inputs[1]];
                 Tensor::new(
@@ -355,6 +391,8 @@ fn whole_graphs_match_unfolded_naive_walk() {
     for (arch, c, h, w) in [
         (Arch::EcaGraspNet, 4, 16, 12),
         (Arch::GrConvNet3, 3, 12, 16),
+        (Arch::GgCnn, 8, 24, 36),
+        (Arch::GgCnn2, 4, 20, 12),
     ] {
         let g = Graph::new(NetSpec::new(arch, 4, c, h, w)).unwrap();
         let sd = StateDict::random(&g, 21);

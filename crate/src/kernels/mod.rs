@@ -45,7 +45,7 @@
 //! use eca_grasp::graph::{ConvSpec, Shape};
 //! use eca_grasp::kernels::{Backend, ConvGeometry, ConvParams, Optimized, OutputStage, Reference};
 //! use eca_grasp::quant::{i32_le_bytes, I32s};
-//! let spec = ConvSpec { transposed: false, in_c: 2, out_c: 1, k: 1, stride: 1, pad: 0, out_pad: 0 };
+//! let spec = ConvSpec::dense(false, 2, 1, 1, 1, 0, 0);
 //! let geometry = ConvGeometry::new(spec, Shape::new(2, 1, 2))?;
 //! let (bias, mult, shift) = (i32_le_bytes(&[10]), i32_le_bytes(&[1 << 30]), i32_le_bytes(&[0]));
 //! let p = ConvParams {
@@ -71,10 +71,12 @@ use core::fmt;
 
 use crate::graph::{ConvSpec, Graph, Op, Shape};
 pub use crate::quant::I32s;
+pub use resample::{max_pool_in_place, resample_row, Resample, ResampleGeometry};
 use crate::quant::{zero_point_is_valid, QuantParams, Rescale, U16s};
 
 pub mod optimized;
 pub mod reference;
+mod resample;
 mod rows;
 
 pub use rows::Rows;
@@ -177,6 +179,15 @@ pub enum KernelError {
         /// The input shape given.
         input: Shape,
     },
+    /// The input shape does not fit the max-pooling or upsampling (zero window or factor,
+    /// empty output, sizes that overflow `usize`), or the output shape is not the one it
+    /// derives.
+    ResampleGeometry {
+        /// The operation.
+        op: Resample,
+        /// The input shape given.
+        input: Shape,
+    },
     /// A plain convolution was given to the transposed kernel or the other way round.
     Transposed {
         /// What the spec says.
@@ -263,15 +274,19 @@ impl fmt::Display for KernelError {
             } => write!(f, "{buffer} has {found} elements, expected {expected}"),
             KernelError::Geometry { spec, input } => write!(
                 f,
-                "input {input} does not fit a {}convolution {} -> {} k{} s{} p{} op{}",
+                "input {input} does not fit a {}convolution {} -> {} k{} s{} p{} op{} d{}",
                 if spec.transposed { "transposed " } else { "" },
                 spec.in_c,
                 spec.out_c,
                 spec.k,
                 spec.stride,
                 spec.pad,
-                spec.out_pad
+                spec.out_pad,
+                spec.dilation
             ),
+            KernelError::ResampleGeometry { op, input } => {
+                write!(f, "input {input} does not fit a {op}")
+            }
             KernelError::Transposed { found, expected } => write!(
                 f,
                 "spec says transposed = {found}, kernel computes transposed = {expected}"
@@ -448,6 +463,10 @@ impl ConvGeometry {
         if spec.k == 0 || spec.stride == 0 || spec.in_c == 0 || spec.out_c == 0 {
             return bad;
         }
+        // Dilation: at least 1; transposed convolutions are dense.
+        if spec.dilation == 0 || (spec.transposed && spec.dilation != 1) {
+            return bad;
+        }
         if input.c != spec.in_c || input.h == 0 || input.w == 0 {
             return bad;
         }
@@ -460,6 +479,7 @@ impl ConvGeometry {
             || spec.stride > LIMIT
             || spec.pad > LIMIT
             || spec.out_pad > LIMIT
+            || spec.dilation > LIMIT / spec.k
         {
             return bad;
         }
@@ -609,13 +629,14 @@ impl ConvParams<'_> {
     }
 }
 
-/// Most input rows one output row of a (transposed) convolution reads: `k` for a
-/// convolution, `ceil(k / s)` for a transposed one (the taps of its largest stride phase).
+/// Most input rows one output row of a (transposed) convolution reads: `(k - 1) d + 1` for a
+/// convolution of dilation `d`, `ceil(k / s)` for a transposed one (the taps of its largest
+/// stride phase).
 pub const fn row_span(spec: ConvSpec) -> usize {
     if spec.transposed {
         spec.k.div_ceil(spec.stride)
     } else {
-        spec.k
+        spec.span()
     }
 }
 
@@ -1146,6 +1167,43 @@ pub trait Backend {
 
     /// ECA in place (output buffer = input buffer).
     fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError>;
+
+    /// Output row `oy` of a max-pooling or a bilinear upsampling ([`Resample`]), its input rows
+    /// read from `input` (a ring or the whole tensor). Input and output share one
+    /// quantization, so the kernel works on the int8 values directly. The default is the
+    /// scalar definition ([`resample_row`]); a backend may override it.
+    fn resample_row(
+        g: &ResampleGeometry,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [i8],
+    ) -> Result<(), KernelError> {
+        g.validate_row(&input, oy, row.len())?;
+        resample_row(g, &input, oy, row);
+        Ok(())
+    }
+
+    /// The whole-tensor [`Backend::resample_row`].
+    fn resample(g: &ResampleGeometry, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+        g.validate(input.len(), output.len())?;
+        let rows = Rows::whole(input, g.input.w * g.input.c, g.input.h)?;
+        let row_len = g.output.w * g.output.c;
+        if row_len == 0 {
+            return Ok(());
+        }
+        for (oy, row) in output.chunks_mut(row_len).enumerate() {
+            resample_row(g, &rows, oy, row);
+        }
+        Ok(())
+    }
+
+    /// Max-pooling in place: `data` holds the input; the output is written over its first
+    /// `output.len()` values (safe in raster order: every value is written at or before the
+    /// lowest position any later value reads). Only [`Resample::MaxPool`].
+    fn max_pool_in_place(g: &ResampleGeometry, data: &mut [i8]) -> Result<(), KernelError> {
+        g.validate(data.len(), g.output_len())?;
+        max_pool_in_place(g, data)
+    }
 }
 
 /// Arena scratch bytes node `node` of `graph` needs in the optimized backend (0 for every
@@ -1166,6 +1224,7 @@ pub const fn scratch_bytes(graph: &Graph, node: usize) -> usize {
         }
         Op::Eca { .. } => optimized::eca_scratch_bytes(n.out_shape),
         Op::Add => optimized::add_scratch_bytes(n.out_shape),
+        Op::MaxPool { .. } | Op::Upsample { .. } => 0,
     }
 }
 
@@ -1176,8 +1235,9 @@ mod tests {
 
     #[test]
     fn every_graph_node_has_geometry_and_no_scratch() {
-        for arch in [Arch::EcaGraspNet, Arch::GrConvNet3] {
-            let g = Graph::new(NetSpec::new(arch, 4, 32, 224, 224)).unwrap();
+        for arch in Arch::ALL {
+            let size = 12 * arch.default_size().div_ceil(12);
+            let g = Graph::new(NetSpec::new(arch, 4, 32, size, size)).unwrap();
             for (i, n) in g.nodes().iter().enumerate() {
                 assert_eq!(scratch_bytes(&g, i), 0);
                 match n.op {
@@ -1187,6 +1247,10 @@ mod tests {
                     }
                     Op::Eca { .. } => assert!(n.out_shape.c <= ECA_MAX_CHANNELS),
                     Op::Add => assert!(ConvGeometry::for_node(&g, i).is_none()),
+                    Op::MaxPool { .. } | Op::Upsample { .. } => {
+                        let r = ResampleGeometry::for_node(&g, i).unwrap().unwrap();
+                        assert_eq!(r.output, n.out_shape, "{}", n.label);
+                    }
                 }
             }
             assert_eq!(scratch_bytes(&g, 1000), 0);
@@ -1203,6 +1267,7 @@ mod tests {
             stride: 1,
             pad: 0,
             out_pad: 0,
+            dilation: 1,
         };
         // wrong channel count
         assert!(ConvGeometry::new(spec, Shape::new(2, 10, 10)).is_err());

@@ -10,6 +10,7 @@
 
 use super::plan::{Step, StepKind};
 use crate::graph::{Graph, Op, MAX_TENSORS};
+use crate::kernels::ResampleGeometry;
 
 /// Input rows `(lo, hi)` (inclusive, not clipped to the input) that output row `y` of node
 /// `n` reads; `lo > hi` when it reads none.
@@ -18,6 +19,7 @@ pub(crate) const fn reads(g: &Graph, n: usize, y: usize) -> (isize, isize) {
     match node.op {
         Op::Conv { spec, .. } => {
             let (k, s, p) = (spec.k as isize, spec.stride as isize, spec.pad as isize);
+            let span = spec.span() as isize;
             let y = y as isize;
             if spec.transposed {
                 let t = y + p;
@@ -31,10 +33,17 @@ pub(crate) const fn reads(g: &Graph, n: usize, y: usize) -> (isize, isize) {
                 (hi - taps + 1, hi)
             } else {
                 let lo = y * s - p;
-                (lo, lo + k - 1)
+                (lo, lo + span - 1)
             }
         }
         Op::Eca { .. } | Op::Add => (y as isize, y as isize),
+        Op::MaxPool { .. } | Op::Upsample { .. } => match ResampleGeometry::for_node(g, n) {
+            Some(Ok(r)) => {
+                let (lo, hi) = r.reads(y);
+                (lo as isize, hi as isize)
+            }
+            _ => (0, -1),
+        },
     }
 }
 

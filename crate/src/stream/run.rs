@@ -7,7 +7,7 @@ use core::ops::Range;
 use super::cursor::Cursor;
 use super::plan::{Step, StepKind, StreamPlan};
 use crate::arena::{carve, ArenaError};
-use crate::blob::{add_params, conv_params, eca_params, LayerParams, Model, TensorQuant};
+use crate::blob::{add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant};
 use crate::graph::{Graph, Head, Op, TensorId};
 use crate::grasp::{decode_int8_rows, DecodeConfig, Grasp, QuantRows};
 use crate::kernels::{Active, Backend, Rows};
@@ -238,6 +238,26 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                 let a_r = self.row_range(graph, step, ta, r);
                 let b_r = self.row_range(graph, step, tb, r);
                 add_ranges::<B>(self.arena, &p, out_r, a_r, b_r).map_err(|e| e.at(n))?;
+            }
+            (Op::MaxPool { .. } | Op::Upsample { .. }, LayerParams::Resample(_)) => {
+                let g = resample_geometry(&self.model, n).map_err(err)?;
+                let u = node.inputs[0];
+                let su = graph.shape(u);
+                match self.src(graph, step, u) {
+                    Src::Frame => {
+                        let rows = Rows::whole(input, su.w * su.c, su.h).map_err(err)?;
+                        let [out] = carve(self.arena, [out_r])?;
+                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out))
+                            .map_err(err)?;
+                    }
+                    Src::Arena(in_r, slots) => {
+                        let [out, inp] = carve(self.arena, [out_r, in_r])?;
+                        let rows = Rows::ring(bytemuck::cast_slice(inp), su.w * su.c, slots)
+                            .map_err(err)?;
+                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out))
+                            .map_err(err)?;
+                    }
+                }
             }
             _ => return Err(RunError::Layer { node: n }),
         }

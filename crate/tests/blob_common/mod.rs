@@ -8,7 +8,7 @@ use eca_grasp::blob::{
 };
 use eca_grasp::graph::{Arch, Graph, Head, NetSpec, Op};
 use eca_grasp::grasp::DecodeConfig;
-use eca_grasp::kernels::{EcaScalars, ADD_LEFT_SHIFT};
+use eca_grasp::kernels::{EcaScalars, ResampleGeometry, ADD_LEFT_SHIFT};
 use eca_grasp::plan::plan;
 use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
 use eca_grasp::runner::Runner;
@@ -18,10 +18,12 @@ use eca_grasp::stream::{stream_plan, StreamRunner};
 pub use eca_grasp::rng::Rng;
 
 /// The two small graphs the brief names.
-pub fn small_specs() -> [NetSpec; 2] {
+pub fn small_specs() -> [NetSpec; 4] {
     [
         NetSpec::new(Arch::EcaGraspNet, 4, 4, 16, 16),
         NetSpec::new(Arch::GrConvNet3, 4, 4, 16, 16),
+        NetSpec::new(Arch::GgCnn, 1, 4, 24, 24),
+        NetSpec::new(Arch::GgCnn2, 1, 4, 16, 16),
     ]
 }
 
@@ -135,17 +137,24 @@ pub struct RandomModel {
 pub fn random_model(spec: NetSpec, seed: u64) -> RandomModel {
     let g = Graph::new(spec).expect("spec");
     let mut rng = Rng::new(seed);
-    let quants: Vec<TensorQuant> = (0..g.tensor_count())
+    let mut quants: Vec<TensorQuant> = (0..g.tensor_count())
         .map(|_| TensorQuant {
             scale: (rng.range(1, 1000) as f32) * 1e-4,
             zero_point: rng.range(-128, 127) as i32,
         })
         .collect();
+    // Pooling and upsampling outputs share their input's quantization.
+    for (i, n) in g.nodes().iter().enumerate() {
+        if matches!(n.op, Op::MaxPool { .. } | Op::Upsample { .. }) {
+            quants[i + 1] = quants[n.inputs[0]];
+        }
+    }
     let records = g
         .nodes()
         .iter()
         .enumerate()
         .map(|(i, n)| match n.op {
+            Op::MaxPool { .. } | Op::Upsample { .. } => LayerRecord::resample(LayerOp::of(&n.op)),
             Op::Conv { spec: cs, relu, .. } => {
                 let w: Vec<i8> = (0..cs.weight_len())
                     .map(|_| rng.range(-127, 127) as i8)
@@ -320,6 +329,13 @@ pub fn exercise(model: &Model<'_>) -> u64 {
                     assert!(Rescale::new(m, sh).is_valid(), "{m} {sh}");
                 }
                 acc = acc.wrapping_add(a.left_shift as u64);
+            }
+            LayerParams::Resample(r) => {
+                assert_eq!(r.op, ResampleGeometry::for_node(g, i).unwrap().unwrap().op);
+                assert_eq!(
+                    model.tensor_quant(i + 1).unwrap(),
+                    model.tensor_quant(n.inputs()[0]).unwrap()
+                );
             }
         }
     }

@@ -9,11 +9,12 @@ use crate::quant::Rescale;
 /// Output channels computed together (sharing each loaded input value).
 const OC_BLOCK: usize = 4;
 
-/// Taps `t` in `lo..hi` with `0 <= base + t - pad < n` (for a kernel of `k` taps).
+/// Taps `t` in `lo..hi` with `0 <= base + t * d - pad < n` (for a kernel of `k` taps spaced
+/// `d` apart).
 #[inline(always)]
-fn valid_taps(base: usize, pad: usize, k: usize, n: usize) -> (usize, usize) {
-    let lo = pad.saturating_sub(base).min(k);
-    let hi = (n + pad).saturating_sub(base).min(k);
+fn valid_taps(base: usize, pad: usize, k: usize, d: usize, n: usize) -> (usize, usize) {
+    let lo = pad.saturating_sub(base).div_ceil(d).min(k);
+    let hi = (n + pad).saturating_sub(base).div_ceil(d).min(k);
     (lo, hi.max(lo))
 }
 
@@ -29,31 +30,74 @@ fn block_params(p: &ConvParams<'_>, ob: usize) -> ([i32; OC_BLOCK], [Rescale; OC
     (bias, rescale)
 }
 
-/// Output row `oy` of a Conv2d (`row` is `out_w * out_c` values).
+/// What one output row of a Conv2d reads, as runs of contiguous input values, one dot product
+/// each: the whole valid part of a kernel row when dense, one tap otherwise.
+#[derive(Clone, Copy)]
+struct TapRuns {
+    k: usize,
+    s: usize,
+    pad: usize,
+    d: usize,
+    iw: usize,
+    ic: usize,
+    per_ky: usize,
+    oy: usize,
+}
+
+impl TapRuns {
+    /// Calls `f(input offset, weight offset within the channel, length)` for every run of
+    /// output pixel `ox` in kernel row `ky` (a valid one).
+    #[inline(always)]
+    fn each(&self, rows: &Rows<'_>, ox: usize, ky: usize, mut f: impl FnMut(usize, usize, usize)) {
+        let (k, s, pad, d, ic) = (self.k, self.s, self.pad, self.d, self.ic);
+        let (kx0, kx1) = valid_taps(ox * s, pad, k, d, self.iw);
+        if kx1 == kx0 {
+            return;
+        }
+        let base = rows.start(self.oy * s + ky * d - pad);
+        if d == 1 {
+            let ix0 = ox * s + kx0 - pad;
+            f(base + ix0 * ic, ky * self.per_ky + kx0 * ic, (kx1 - kx0) * ic);
+        } else {
+            for kx in kx0..kx1 {
+                let ix = ox * s + kx * d - pad;
+                f(base + ix * ic, ky * self.per_ky + kx * ic, ic);
+            }
+        }
+    }
+}
+
+/// Output row `oy` of a Conv2d (`row` is `out_w * out_c` values). Dense kernels take one dot
+/// product per kernel row (`k * in_c` contiguous values), dilated ones one per tap.
 pub(super) fn conv2d_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8]) {
     let input = rows.data();
     let g = p.geometry;
-    let (k, s, pad) = (g.spec.k, g.spec.stride, g.spec.pad);
+    let (k, s, pad, d) = (g.spec.k, g.spec.stride, g.spec.pad, g.spec.dilation);
     let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
     let (ow, oc) = (g.output.w, g.output.c);
     let zp = p.input_zero_point as i16;
-    let (ky0, ky1) = valid_taps(oy * s, pad, k, ih);
+    let (ky0, ky1) = valid_taps(oy * s, pad, k, d, ih);
     let per_ky = k * ic;
     let per_oc = k * per_ky;
     let w = p.weights;
+    let tap_runs = TapRuns {
+        k,
+        s,
+        pad,
+        d,
+        iw,
+        ic,
+        per_ky,
+        oy,
+    };
     let mut ob = 0;
     while ob + OC_BLOCK <= oc {
         let (bias, rescale) = block_params(p, ob);
         for ox in 0..ow {
-            let (kx0, kx1) = valid_taps(ox * s, pad, k, iw);
-            let n = (kx1 - kx0) * ic;
             let mut acc = bias;
-            if n > 0 {
-                let ix0 = ox * s + kx0 - pad;
-                for ky in ky0..ky1 {
-                    let iy = oy * s + ky - pad;
-                    let xo = rows.start(iy) + ix0 * ic;
-                    let wo = ob * per_oc + ky * per_ky + kx0 * ic;
+            for ky in ky0..ky1 {
+                tap_runs.each(rows, ox, ky, |xo, wk, n| {
+                    let wo = ob * per_oc + wk;
                     dot4(
                         &mut acc,
                         &input[xo..xo + n],
@@ -65,7 +109,7 @@ pub(super) fn conv2d_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &m
                             &w[wo + 3 * per_oc..],
                         ],
                     );
-                }
+                });
             }
             let out = &mut row[ox * oc + ob..ox * oc + ob + OC_BLOCK];
             for j in 0..OC_BLOCK {
@@ -77,17 +121,12 @@ pub(super) fn conv2d_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &m
     for o in ob..oc {
         let (bias, rescale) = (p.bias.get(o), p.rescale(o));
         for ox in 0..ow {
-            let (kx0, kx1) = valid_taps(ox * s, pad, k, iw);
-            let n = (kx1 - kx0) * ic;
             let mut acc = bias;
-            if n > 0 {
-                let ix0 = ox * s + kx0 - pad;
-                for ky in ky0..ky1 {
-                    let iy = oy * s + ky - pad;
-                    let xo = rows.start(iy) + ix0 * ic;
-                    let wo = o * per_oc + ky * per_ky + kx0 * ic;
+            for ky in ky0..ky1 {
+                tap_runs.each(rows, ox, ky, |xo, wk, n| {
+                    let wo = o * per_oc + wk;
                     acc = acc.wrapping_add(dot1(&input[xo..xo + n], zp, &w[wo..]));
-                }
+                });
             }
             row[ox * oc + o] = p.output.requantize(acc, rescale);
         }

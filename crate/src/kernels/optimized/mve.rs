@@ -657,6 +657,7 @@ mod tests {
             stride,
             pad,
             out_pad,
+            dilation: 1,
         }
     }
 

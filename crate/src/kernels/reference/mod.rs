@@ -124,11 +124,12 @@ fn whole_rows(
     Ok(())
 }
 
-/// Output row `oy` of a Conv2d: `out[ox][o] = stage(bias[o] + sum (in[oy*s-p+ky][ox*s-p+kx][i]
-/// - in_zp) * w[o][ky][kx][i])`, padded taps contributing nothing.
+/// Output row `oy` of a Conv2d with dilation `d`: `out[ox][o] = stage(bias[o] + sum
+/// (in[oy*s-p+ky*d][ox*s-p+kx*d][i] - in_zp) * w[o][ky][kx][i])`, padded taps contributing
+/// nothing.
 fn conv2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
     let g = p.geometry;
-    let (k, s, pad) = (g.spec.k, g.spec.stride, g.spec.pad as isize);
+    let (k, s, pad, d) = (g.spec.k, g.spec.stride, g.spec.pad as isize, g.spec.dilation);
     let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
     let (ow, oc) = (g.output.w, g.output.c);
     let zp = p.input_zero_point;
@@ -136,12 +137,12 @@ fn conv2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
         for o in 0..oc {
             let mut acc = p.bias.get(o);
             for ky in 0..k {
-                let Some(iy) = coord((oy * s + ky) as isize - pad, ih) else {
+                let Some(iy) = coord((oy * s + ky * d) as isize - pad, ih) else {
                     continue;
                 };
                 let in_row = input.row(iy);
                 for kx in 0..k {
-                    let Some(ix) = coord((ox * s + kx) as isize - pad, iw) else {
+                    let Some(ix) = coord((ox * s + kx * d) as isize - pad, iw) else {
                         continue;
                     };
                     for i in 0..ic {
