@@ -62,7 +62,12 @@ impl Arch {
     }
 
     /// Every architecture, in code order.
-    pub const ALL: [Arch; 4] = [Arch::EcaGraspNet, Arch::GrConvNet3, Arch::GgCnn, Arch::GgCnn2];
+    pub const ALL: [Arch; 4] = [
+        Arch::EcaGraspNet,
+        Arch::GrConvNet3,
+        Arch::GgCnn,
+        Arch::GgCnn2,
+    ];
 
     /// Parses [`Arch::name`].
     pub fn from_name(s: &str) -> Option<Self> {
@@ -641,7 +646,17 @@ impl Builder {
         geom: (usize, usize, usize, usize, bool),
         dilation: usize,
     ) -> TensorId {
-        self.conv_d(input, name, None, true, out_c, geom, dilation, name, Role::Layer)
+        self.conv_d(
+            input,
+            name,
+            None,
+            true,
+            out_c,
+            geom,
+            dilation,
+            name,
+            Role::Layer,
+        )
     }
 
     const fn max_pool(&mut self, input: TensorId, k: usize, label: &'static str) -> TensorId {
@@ -1196,7 +1211,10 @@ mod tests {
         else {
             panic!("features.12 is a convolution")
         };
-        assert_eq!((spec.k, spec.pad, spec.dilation, spec.span()), (5, 8, 4, 17));
+        assert_eq!(
+            (spec.k, spec.pad, spec.dilation, spec.span()),
+            (5, 8, 4, 17)
+        );
         let mut keys = 0;
         g.for_each_param(|_| keys += 1);
         assert_eq!(keys, 20);

@@ -73,7 +73,10 @@ pub(crate) fn add_params(model: &Model<'_>, i: usize, a: &super::AddLayer) -> Ad
 }
 
 /// The geometry of pooling or upsampling node `i`, from the graph.
-pub(crate) fn resample_geometry(model: &Model<'_>, i: usize) -> Result<ResampleGeometry, KernelError> {
+pub(crate) fn resample_geometry(
+    model: &Model<'_>,
+    i: usize,
+) -> Result<ResampleGeometry, KernelError> {
     let graph = model.graph();
     match ResampleGeometry::for_node(graph, i) {
         Some(g) => g,

@@ -593,7 +593,9 @@ pub(crate) fn upsample_bilinear(input: &[f32], s: Shape, out: Shape) -> Vec<f32>
         for &(y0, y1, ly0, ly1) in &ys {
             let (r0, r1) = (&plane[y0 * s.w..][..s.w], &plane[y1 * s.w..][..s.w]);
             for &(x0, x1, lx0, lx1) in &xs {
-                data.push(ly0 * (lx0 * r0[x0] + lx1 * r0[x1]) + ly1 * (lx0 * r1[x0] + lx1 * r1[x1]));
+                data.push(
+                    ly0 * (lx0 * r0[x0] + lx1 * r0[x1]) + ly1 * (lx0 * r1[x0] + lx1 * r1[x1]),
+                );
             }
         }
     }

@@ -287,12 +287,41 @@ impl StateDict {
         errors
     }
 
-    /// Infers the network from the keys: `eca2.conv.weight` present means ECA-GraspNet,
-    /// `res5.*` present GR-ConvNet3; C is `conv1.weight`'s dimension 0 and the input channel
-    /// count its dimension 1. `height` and `width` are the resolution to run at. The result is
+    /// Infers the network from the keys: `convt1.weight` present means GG-CNN,
+    /// `features.0.weight` GG-CNN2 (C and the input channels are that tensor's dimensions 0
+    /// and 1); otherwise `eca2.conv.weight` present means ECA-GraspNet, `res5.*` present
+    /// GR-ConvNet3; C is `conv1.weight`'s dimension 0 and the input channel count its
+    /// dimension 1. `height` and `width` are the resolution to run at. The result is
     /// validated with [`Graph::new`]; it does not check the other tensors (use
     /// [`StateDict::check`]).
     pub fn infer_spec(&self, height: usize, width: usize) -> Result<NetSpec, ParamError> {
+        for (key, arch) in [
+            ("convt1.weight", Arch::GgCnn),
+            ("features.0.weight", Arch::GgCnn2),
+        ] {
+            if !self.entries.contains_key(key) {
+                continue;
+            }
+            let first = if arch == Arch::GgCnn {
+                "conv1.weight"
+            } else {
+                key
+            };
+            let shape = self.entries.get(first).map(|e| &e.shape[..]);
+            let (c, n) = match shape {
+                Some(&[c, n, _, _]) => (c, n),
+                _ => {
+                    return Err(ParamError::UnknownArch {
+                        detail: std::format!(
+                            "`{key}` names {arch}, but `{first}` is missing or not 4-D"
+                        ),
+                    })
+                }
+            };
+            let spec = NetSpec::new(arch, n, c, height, width);
+            Graph::new(spec).map_err(ParamError::Spec)?;
+            return Ok(spec);
+        }
         let Some(w) = self.entries.get("conv1.weight") else {
             return Err(ParamError::UnknownArch {
                 detail: "no `conv1.weight` key".to_string(),
@@ -322,7 +351,8 @@ impl StateDict {
             }
             (false, false) => {
                 return Err(ParamError::UnknownArch {
-                    detail: "neither `eca2.conv.weight` (ECA-GraspNet) nor `res5.*` (GR-ConvNet3)"
+                    detail: "none of `eca2.conv.weight` (ECA-GraspNet), `res5.*` (GR-ConvNet3), \
+                             `convt1.weight` (GG-CNN), `features.0.weight` (GG-CNN2)"
                         .to_string(),
                 })
             }

@@ -71,8 +71,8 @@ use core::fmt;
 
 use crate::graph::{ConvSpec, Graph, Op, Shape};
 pub use crate::quant::I32s;
-pub use resample::{max_pool_in_place, resample_row, Resample, ResampleGeometry};
 use crate::quant::{zero_point_is_valid, QuantParams, Rescale, U16s};
+pub use resample::{max_pool_in_place, resample_row, Resample, ResampleGeometry};
 
 pub mod optimized;
 pub mod reference;

@@ -155,7 +155,12 @@ impl ResampleGeometry {
     }
 
     /// Checks everything [`super::Backend::resample_row`] needs for output row `oy`.
-    pub fn validate_row(&self, input: &Rows<'_>, oy: usize, row_len: usize) -> Result<(), KernelError> {
+    pub fn validate_row(
+        &self,
+        input: &Rows<'_>,
+        oy: usize,
+        row_len: usize,
+    ) -> Result<(), KernelError> {
         self.validate(self.input_len(), self.output_len())?;
         check(Buffer::Input, input.row_len(), self.input.w * self.input.c)?;
         check(Buffer::Output, row_len, self.output.w * self.output.c)?;
@@ -219,7 +224,10 @@ pub fn resample_row(g: &ResampleGeometry, input: &Rows<'_>, oy: usize, row: &mut
         }
         Resample::Bilinear { .. } => {
             let (n_y, n_x) = (g.input.h, g.input.w);
-            let (dy, dx) = ((g.output.h - 1).max(1) as i64, (g.output.w - 1).max(1) as i64);
+            let (dy, dx) = (
+                (g.output.h - 1).max(1) as i64,
+                (g.output.w - 1).max(1) as i64,
+            );
             let (iy, ry) = source(oy, n_y, g.output.h);
             let iy1 = if iy + 1 < n_y { iy + 1 } else { iy };
             let (r0, r1) = (input.row(iy), input.row(iy1));

@@ -7,7 +7,9 @@ use core::ops::Range;
 use super::cursor::Cursor;
 use super::plan::{Step, StepKind, StreamPlan};
 use crate::arena::{carve, ArenaError};
-use crate::blob::{add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant};
+use crate::blob::{
+    add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
+};
 use crate::graph::{Graph, Head, Op, TensorId};
 use crate::grasp::{decode_int8_rows, DecodeConfig, Grasp, QuantRows};
 use crate::kernels::{Active, Backend, Rows};
@@ -247,15 +249,13 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                     Src::Frame => {
                         let rows = Rows::whole(input, su.w * su.c, su.h).map_err(err)?;
                         let [out] = carve(self.arena, [out_r])?;
-                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out))
-                            .map_err(err)?;
+                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out)).map_err(err)?;
                     }
                     Src::Arena(in_r, slots) => {
                         let [out, inp] = carve(self.arena, [out_r, in_r])?;
                         let rows = Rows::ring(bytemuck::cast_slice(inp), su.w * su.c, slots)
                             .map_err(err)?;
-                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out))
-                            .map_err(err)?;
+                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out)).map_err(err)?;
                     }
                 }
             }

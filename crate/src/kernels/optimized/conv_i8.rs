@@ -57,7 +57,11 @@ impl TapRuns {
         let base = rows.start(self.oy * s + ky * d - pad);
         if d == 1 {
             let ix0 = ox * s + kx0 - pad;
-            f(base + ix0 * ic, ky * self.per_ky + kx0 * ic, (kx1 - kx0) * ic);
+            f(
+                base + ix0 * ic,
+                ky * self.per_ky + kx0 * ic,
+                (kx1 - kx0) * ic,
+            );
         } else {
             for kx in kx0..kx1 {
                 let ix = ox * s + kx * d - pad;

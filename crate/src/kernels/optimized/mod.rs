@@ -126,6 +126,12 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     if row_len == 0 {
         return;
     }
+    if g.spec.dilation > 1 {
+        if let Ok(rows) = Rows::whole(input, g.input.w * g.input.c, g.input.h) {
+            dilated_rows(p, &rows, output, row_len);
+        }
+        return;
+    }
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     match mode {
         Mode::Best if g.output.c >= VNNI_MIN_OUT_C && x86::available() => {
@@ -142,6 +148,7 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     let Ok(rows) = Rows::whole(input, g.input.w * g.input.c, g.input.h) else {
         return;
     };
+
     #[cfg(feature = "std")]
     // `Mode::Best`, or `Mode::Vnni` on a CPU without VNNI
     if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
@@ -162,6 +169,23 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     }
     for (oy, row) in output.chunks_mut(row_len).enumerate() {
         serial_row(p, &rows, oy, row, mode);
+    }
+}
+
+/// A dilated convolution, row by row (with `std` rows in parallel): the buffer-free int8 row
+/// kernel, one dot product per tap (the int16 tiles assume consecutive taps).
+fn dilated_rows(p: &ConvParams<'_>, rows: &Rows<'_>, output: &mut [i8], row_len: usize) {
+    #[cfg(feature = "std")]
+    {
+        use rayon::prelude::*;
+        output
+            .par_chunks_mut(row_len)
+            .enumerate()
+            .for_each(|(oy, row)| conv_i8::conv2d_row(p, rows, oy, row));
+    }
+    #[cfg(not(feature = "std"))]
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        conv_i8::conv2d_row(p, rows, oy, row);
     }
 }
 
@@ -188,6 +212,10 @@ fn tiles_row(
 /// One output row from input rows `rows`, serially: stack tiles where they fit (unless
 /// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops.
 fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
+    if p.geometry.spec.dilation > 1 {
+        conv_i8::conv2d_row(p, rows, oy, row);
+        return;
+    }
     // Helium: int8 operands, `VMLADAVA` (every layer whose strip fits its stack buffer).
     #[cfg(eca_grasp_mve)]
     if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
@@ -210,7 +238,11 @@ fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mo
 /// stack or int8 forms) the int16 buffers are on the heap, sized for the whole row.
 fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     #[cfg(feature = "std")]
-    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
+    if p.geometry.spec.dilation == 1
+        && mode != Mode::Stack
+        && mode != Mode::Int8
+        && mode != Mode::Smlad
+    {
         let tile = p.geometry.output.w;
         let smlad = mode.smlad();
         let mut x = std::vec![0i16; conv::tile_len(p, tile)];

@@ -129,7 +129,12 @@ fn whole_rows(
 /// nothing.
 fn conv2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
     let g = p.geometry;
-    let (k, s, pad, d) = (g.spec.k, g.spec.stride, g.spec.pad as isize, g.spec.dilation);
+    let (k, s, pad, d) = (
+        g.spec.k,
+        g.spec.stride,
+        g.spec.pad as isize,
+        g.spec.dilation,
+    );
     let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
     let (ow, oc) = (g.output.w, g.output.c);
     let zp = p.input_zero_point;
