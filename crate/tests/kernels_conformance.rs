@@ -5,7 +5,8 @@ mod kernels_common;
 
 use eca_grasp::graph::{ConvSpec, Shape};
 use eca_grasp::kernels::{
-    AddParams, Backend, Buffer, EcaQuant, KernelError, Optimized, OutputStage, Reference, RescaleOf,
+    row_span, AddParams, Backend, Buffer, ConvGeometry, EcaQuant, KernelError, Optimized,
+    OutputStage, Reference, Resample, ResampleGeometry, RescaleOf, Rows,
 };
 use eca_grasp::quant::{QuantParams, Rescale};
 use kernels_common::{graph_geometries, ConvProblem, I8s, QuantizedConv, Rng};
@@ -61,7 +62,7 @@ fn conv_problem(transposed: bool) -> impl Strategy<Value = ConvProblem> {
         .prop_filter_map(
             "empty output",
             move |(gi, in_c, out_c, h, w, seed, relu)| {
-                let (transposed, k, stride, pad, out_pad) = geoms[gi];
+                let (transposed, k, stride, pad, out_pad, dilation) = geoms[gi];
                 let spec = ConvSpec {
                     transposed,
                     in_c,
@@ -70,7 +71,7 @@ fn conv_problem(transposed: bool) -> impl Strategy<Value = ConvProblem> {
                     stride,
                     pad,
                     out_pad,
-                    dilation: 1,
+                    dilation,
                 };
                 let mut rng = Rng::new(seed);
                 // shifts scattered by 3 octaves around the typical one: mostly in range, with
@@ -86,11 +87,196 @@ fn run_conv<B: Backend>(p: &ConvProblem) -> Result<Vec<i8>, KernelError> {
     Ok(out)
 }
 
-/// What a backend must reproduce, byte for byte, on a random problem.
+/// What a backend must reproduce, byte for byte, on a random problem: the reference's
+/// whole-tensor output, both whole-tensor and row by row through a ring ([`conv_rows`]).
 fn conv_conforms<B: Backend>(p: &ConvProblem) -> Result<(), TestCaseError> {
     let want = run_conv::<Reference>(p).unwrap();
     let got = run_conv::<B>(p).unwrap();
-    prop_assert_eq!(got, want, "{} differs on {:?}", B::NAME, p.geometry);
+    prop_assert_eq!(&got, &want, "{} differs on {:?}", B::NAME, p.geometry);
+    let rows = conv_rows::<B>(p, p.input_zero_point as u64);
+    prop_assert_eq!(
+        &rows,
+        &want,
+        "{} conv_row differs on {:?}",
+        B::NAME,
+        p.geometry
+    );
+    Ok(())
+}
+
+/// Input rows `lo..=hi` (clipped to the input) between the first and the last one output row
+/// `oy` of `g` reads; `None` when it reads none (only bias).
+fn conv_reads(g: &ConvGeometry, oy: usize) -> Option<(usize, usize)> {
+    let s = g.spec;
+    let ih = g.input.h as isize;
+    let (lo, hi) = if s.transposed {
+        // taps ky with oy + p - ky = iy * stride
+        let t = oy as isize + s.pad as isize;
+        let ys: Vec<isize> = (0..s.k as isize)
+            .filter(|ky| (t - ky).rem_euclid(s.stride as isize) == 0)
+            .map(|ky| (t - ky).div_euclid(s.stride as isize))
+            .filter(|&iy| iy >= 0 && iy < ih)
+            .collect();
+        (*ys.iter().min()?, *ys.iter().max()?)
+    } else {
+        let lo = (oy * s.stride) as isize - s.pad as isize;
+        let hi = lo + s.span() as isize - 1;
+        (lo.max(0), hi.min(ih - 1))
+    };
+    (lo <= hi).then_some((lo as usize, hi as usize))
+}
+
+/// Fills `ring` (`slots` rows of `row_len`) as the streamed runner does for one output row:
+/// input rows `lo..=hi` of `input` in slots `y % slots` (checked distinct), random values in
+/// every other slot (so a kernel reading a row it was not given shows).
+fn fill_ring(
+    ring: &mut [i8],
+    input: &[i8],
+    row_len: usize,
+    slots: usize,
+    reads: Option<(usize, usize)>,
+    rng: &mut Rng,
+) {
+    for v in ring.iter_mut() {
+        *v = rng.i8();
+    }
+    if let Some((lo, hi)) = reads {
+        assert!(hi - lo < slots, "rows {lo}..={hi} do not fit {slots} slots");
+        for y in lo..=hi {
+            let s = y % slots;
+            ring[s * row_len..][..row_len].copy_from_slice(&input[y * row_len..][..row_len]);
+        }
+    }
+}
+
+/// `B::conv_row` for every output row, from a ring of exactly the slots one output row needs
+/// (`row_span(spec)`, or the input's height when smaller): what the streamed runner does.
+fn conv_rows<B: Backend>(p: &ConvProblem, seed: u64) -> Vec<i8> {
+    let g = p.geometry;
+    let slots = row_span(g.spec).min(g.input.h);
+    let (rl, ol) = (g.input.w * g.input.c, g.output.w * g.output.c);
+    let mut ring = vec![0i8; slots * rl];
+    let mut out = p.output_buffer();
+    let params = p.params();
+    let mut rng = Rng::new(seed);
+    for oy in 0..g.output.h {
+        fill_ring(&mut ring, &p.input, rl, slots, conv_reads(&g, oy), &mut rng);
+        let rows = Rows::ring(&ring, rl, slots).unwrap();
+        B::conv_row(&params, rows, oy, &mut out[oy * ol..][..ol]).unwrap();
+    }
+    out
+}
+
+/// A random convolution of free geometry: kernel 1..=9, strides and dilations from the given
+/// ranges (transposed ones dense), padding 0..=8, output padding 0..=2 below the stride
+/// (transposed only), small odd and even sizes and channel counts.
+fn free_conv(
+    transposed: bool,
+    strides: std::ops::RangeInclusive<usize>,
+    dilations: std::ops::RangeInclusive<usize>,
+) -> impl Strategy<Value = ConvProblem> {
+    (
+        (1usize..=9, strides, 0usize..=8, 0usize..=2, dilations),
+        (1usize..=5, 1usize..=6, 1usize..=17, 1usize..=17),
+        any::<u64>(),
+        any::<bool>(),
+    )
+        .prop_filter_map(
+            "invalid geometry",
+            move |((k, stride, pad, out_pad, dilation), (in_c, out_c, h, w), seed, relu)| {
+                let spec = ConvSpec {
+                    transposed,
+                    in_c,
+                    out_c,
+                    k,
+                    stride,
+                    pad,
+                    out_pad: if transposed { out_pad % stride } else { 0 },
+                    dilation: if transposed { 1 } else { dilation },
+                };
+                let mut rng = Rng::new(seed);
+                ConvProblem::random(spec, Shape::new(in_c, h, w), &mut rng, 3, relu)
+            },
+        )
+}
+
+/// A max-pooling or bilinear upsampling problem.
+#[derive(Clone, Debug)]
+struct ResampleProblem {
+    geometry: ResampleGeometry,
+    input: Vec<i8>,
+}
+
+/// Pooling with k 2 or 3 (odd sizes floor), upsampling by 2 or 3, on sizes including 1 x N
+/// and N x 1 inputs and odd channel counts.
+fn resample_problem() -> impl Strategy<Value = ResampleProblem> {
+    let sizes = || prop::sample::select(vec![1usize, 1, 2, 3, 4, 5, 6, 7, 9, 11, 13]);
+    (
+        any::<bool>(),
+        2usize..=3,
+        1usize..=7,
+        sizes(),
+        sizes(),
+        any::<u64>(),
+    )
+        .prop_filter_map(
+            "input smaller than the window",
+            |(pool, n, c, h, w, seed)| {
+                let op = if pool {
+                    Resample::MaxPool { k: n }
+                } else {
+                    Resample::Bilinear { factor: n }
+                };
+                let geometry = ResampleGeometry::new(op, Shape::new(c, h, w)).ok()?;
+                let mut rng = Rng::new(seed);
+                Some(ResampleProblem {
+                    geometry,
+                    input: rng.i8s(geometry.input_len()),
+                })
+            },
+        )
+}
+
+fn run_resample<B: Backend>(p: &ResampleProblem) -> Vec<i8> {
+    let mut out = vec![0i8; p.geometry.output_len()];
+    B::resample(&p.geometry, &p.input, &mut out).unwrap();
+    out
+}
+
+/// `B::resample_row` for every output row from a ring of exactly `row_span()` slots.
+fn resample_rows<B: Backend>(p: &ResampleProblem, seed: u64) -> Vec<i8> {
+    let g = p.geometry;
+    let slots = g.row_span();
+    let (rl, ol) = (g.input.w * g.input.c, g.output.w * g.output.c);
+    let mut ring = vec![0i8; slots * rl];
+    let mut out = vec![0i8; g.output_len()];
+    let mut rng = Rng::new(seed);
+    for oy in 0..g.output.h {
+        fill_ring(&mut ring, &p.input, rl, slots, Some(g.reads(oy)), &mut rng);
+        let rows = Rows::ring(&ring, rl, slots).unwrap();
+        B::resample_row(&g, rows, oy, &mut out[oy * ol..][..ol]).unwrap();
+    }
+    out
+}
+
+/// Whole tensor, row by row through a ring, and (pooling) in place: all equal the reference.
+fn resample_conforms<B: Backend>(p: &ResampleProblem) -> Result<(), TestCaseError> {
+    let want = run_resample::<Reference>(p);
+    let got = run_resample::<B>(p);
+    prop_assert_eq!(&got, &want, "{} resample on {:?}", B::NAME, p.geometry);
+    let rows = resample_rows::<B>(p, want.len() as u64);
+    prop_assert_eq!(&rows, &want, "{} resample_row on {:?}", B::NAME, p.geometry);
+    if let Resample::MaxPool { .. } = p.geometry.op {
+        let mut data = p.input.clone();
+        B::max_pool_in_place(&p.geometry, &mut data).unwrap();
+        prop_assert_eq!(
+            &data[..want.len()],
+            &want[..],
+            "{} max_pool_in_place on {:?}",
+            B::NAME,
+            p.geometry
+        );
+    }
     Ok(())
 }
 
@@ -260,6 +446,30 @@ macro_rules! backend_conformance {
                     if here() { conv_conforms::<$backend>(&p)?; }
                 }
                 #[test]
+                fn conv2d_stride3(p in free_conv(false, 3..=3, 1..=4)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
+                #[test]
+                fn conv_transpose2d_stride3(p in free_conv(true, 3..=3, 1..=1)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
+                #[test]
+                fn conv2d_dilated(p in free_conv(false, 1..=3, 2..=4)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
+                #[test]
+                fn conv2d_free(p in free_conv(false, 1..=3, 1..=4)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
+                #[test]
+                fn conv_transpose2d_free(p in free_conv(true, 1..=3, 1..=1)) {
+                    if here() { conv_conforms::<$backend>(&p)?; }
+                }
+                #[test]
+                fn resample(p in resample_problem()) {
+                    if here() { resample_conforms::<$backend>(&p)?; }
+                }
+                #[test]
                 fn add(p in add_problem()) {
                     if here() { add_conforms::<$backend>(&p)?; }
                 }
@@ -272,6 +482,13 @@ macro_rules! backend_conformance {
             #[test]
             fn bad_sizes_are_errors_not_panics() {
                 bad_sizes::<$backend>();
+            }
+
+            #[test]
+            fn bad_geometries_are_errors_not_panics() {
+                if here() {
+                    bad_geometries::<$backend>();
+                }
             }
 
             #[test]
@@ -466,7 +683,9 @@ fn reference_vs_float(spec: ConvSpec, input: Shape, seed: u64, relu: bool) -> (u
 #[test]
 fn reference_matches_float_on_every_graph_geometry() {
     let mut total = (0, 0);
-    for (gi, &(transposed, k, stride, pad, out_pad)) in graph_geometries().iter().enumerate() {
+    for (gi, &(transposed, k, stride, pad, out_pad, dilation)) in
+        graph_geometries().iter().enumerate()
+    {
         for (case, (in_c, out_c, h, w)) in [(3, 5, 7, 6), (8, 4, 10, 9), (1, 3, 4, 5)]
             .into_iter()
             .enumerate()
@@ -479,7 +698,7 @@ fn reference_matches_float_on_every_graph_geometry() {
                 stride,
                 pad,
                 out_pad,
-                dilation: 1,
+                dilation,
             };
             let (d, n) = reference_vs_float(
                 spec,
@@ -638,6 +857,313 @@ fn every_graph_node_conforms() {
                     };
                     add_conforms::<Optimized>(&p).unwrap();
                     add_conforms::<SmladTiles>(&p).unwrap();
+                }
+            }
+        }
+    }
+}
+
+/// The new geometries' error paths: dilation 0 or a dilated transposed convolution, rings too
+/// short, rows out of range, wrong lengths, zero window or factor, an upsampling given to
+/// `max_pool_in_place`, edited geometries: all `KernelError`s, never panics.
+fn bad_geometries<B: Backend>() {
+    let spec = ConvSpec {
+        transposed: false,
+        in_c: 3,
+        out_c: 2,
+        k: 3,
+        stride: 1,
+        pad: 2,
+        out_pad: 0,
+        dilation: 2,
+    };
+    let input = Shape::new(3, 6, 5);
+    let zero = ConvSpec {
+        dilation: 0,
+        ..spec
+    };
+    assert!(matches!(
+        ConvGeometry::new(zero, input),
+        Err(KernelError::Geometry { .. })
+    ));
+    let dilated_t = ConvSpec {
+        transposed: true,
+        ..spec
+    };
+    assert!(matches!(
+        ConvGeometry::new(dilated_t, input),
+        Err(KernelError::Geometry { .. })
+    ));
+    // span (5 - 1) * 4 + 1 = 17 > 6 rows
+    let too_wide = ConvSpec {
+        k: 5,
+        pad: 0,
+        dilation: 4,
+        ..spec
+    };
+    assert!(ConvGeometry::new(too_wide, input).is_err());
+
+    let p = ConvProblem::random(spec, input, &mut Rng::new(3), 1, false).unwrap();
+    let params = p.params();
+    let mut out = p.output_buffer();
+    for d in [0, 7] {
+        let mut edited = params;
+        edited.geometry.spec.dilation = d;
+        assert!(
+            B::conv2d(&edited, &p.input, &mut out).is_err(),
+            "dilation {d}"
+        );
+    }
+    let mut edited = params;
+    edited.geometry.spec.transposed = true;
+    assert!(B::conv_transpose2d(&edited, &p.input, &mut out).is_err());
+    // rows: span 5, so a ring of 4 slots is too short
+    let rl = input.w * input.c;
+    let ol = p.geometry.output.w * p.geometry.output.c;
+    assert_eq!(row_span(spec), 5);
+    let ring = vec![0i8; 4 * rl];
+    let mut row = vec![0i8; ol];
+    assert_eq!(
+        B::conv_row(&params, Rows::ring(&ring, rl, 4).unwrap(), 0, &mut row),
+        Err(KernelError::RingTooShort { slots: 4, need: 5 })
+    );
+    let ring = vec![0i8; 5 * rl];
+    let rows = Rows::ring(&ring, rl, 5).unwrap();
+    let oh = p.geometry.output.h;
+    assert_eq!(
+        B::conv_row(&params, rows, oh, &mut row),
+        Err(KernelError::Row { row: oh, rows: oh })
+    );
+    assert!(matches!(
+        B::conv_row(&params, rows, 0, &mut row[1..]),
+        Err(KernelError::Length {
+            buffer: Buffer::Output,
+            ..
+        })
+    ));
+    let short = vec![0i8; 5 * (rl - 1)];
+    assert!(matches!(
+        B::conv_row(&params, Rows::ring(&short, rl - 1, 5).unwrap(), 0, &mut row),
+        Err(KernelError::Length {
+            buffer: Buffer::Input,
+            ..
+        })
+    ));
+    assert!(B::conv_row(&params, rows, 0, &mut row).is_ok());
+    // a transposed stride-3 convolution: 3 taps per phase, ring of 2 slots too short
+    let t = ConvSpec {
+        transposed: true,
+        in_c: 2,
+        out_c: 3,
+        k: 9,
+        stride: 3,
+        pad: 3,
+        out_pad: 1,
+        dilation: 1,
+    };
+    let pt = ConvProblem::random(t, Shape::new(2, 4, 4), &mut Rng::new(4), 1, false).unwrap();
+    let trl = 4 * 2;
+    let tring = vec![0i8; 2 * trl];
+    let mut trow = vec![0i8; pt.geometry.output.w * 3];
+    assert_eq!(
+        B::conv_row(
+            &pt.params(),
+            Rows::ring(&tring, trl, 2).unwrap(),
+            0,
+            &mut trow
+        ),
+        Err(KernelError::RingTooShort { slots: 2, need: 3 })
+    );
+
+    // resampling
+    let shape = Shape::new(3, 5, 7);
+    for op in [Resample::MaxPool { k: 0 }, Resample::Bilinear { factor: 0 }] {
+        assert_eq!(
+            ResampleGeometry::new(op, shape),
+            Err(KernelError::ResampleGeometry { op, input: shape })
+        );
+    }
+    assert!(ResampleGeometry::new(Resample::MaxPool { k: 6 }, shape).is_err());
+    assert!(ResampleGeometry::new(Resample::MaxPool { k: 2 }, Shape::new(0, 4, 4)).is_err());
+    let pool = ResampleGeometry::new(Resample::MaxPool { k: 2 }, shape).unwrap();
+    assert_eq!(pool.output, Shape::new(3, 2, 3));
+    let up = ResampleGeometry::new(Resample::Bilinear { factor: 2 }, shape).unwrap();
+    let input = Rng::new(5).i8s(shape.len());
+    for g in [pool, up] {
+        let mut o = vec![0i8; g.output_len()];
+        assert!(matches!(
+            B::resample(&g, &input[1..], &mut o),
+            Err(KernelError::Length {
+                buffer: Buffer::Input,
+                ..
+            })
+        ));
+        assert!(matches!(
+            B::resample(&g, &input, &mut o[1..]),
+            Err(KernelError::Length {
+                buffer: Buffer::Output,
+                ..
+            })
+        ));
+        let mut edited = g;
+        edited.output.w += 1;
+        let mut o2 = vec![0i8; edited.output_len()];
+        assert!(B::resample(&edited, &input, &mut o2).is_err());
+        let rl = shape.w * shape.c;
+        let ol = g.output.w * g.output.c;
+        let need = g.row_span();
+        let ring = vec![0i8; (need - 1) * rl];
+        let mut row = vec![0i8; ol];
+        assert_eq!(
+            B::resample_row(&g, Rows::ring(&ring, rl, need - 1).unwrap(), 0, &mut row),
+            Err(KernelError::RingTooShort {
+                slots: need - 1,
+                need
+            })
+        );
+        let ring = vec![0i8; need * rl];
+        let rows = Rows::ring(&ring, rl, need).unwrap();
+        assert_eq!(
+            B::resample_row(&g, rows, g.output.h, &mut row),
+            Err(KernelError::Row {
+                row: g.output.h,
+                rows: g.output.h
+            })
+        );
+        assert!(matches!(
+            B::resample_row(&g, rows, 0, &mut row[1..]),
+            Err(KernelError::Length {
+                buffer: Buffer::Output,
+                ..
+            })
+        ));
+        assert!(B::resample_row(&g, rows, 0, &mut row).is_ok());
+    }
+    let mut data = input.clone();
+    assert!(matches!(
+        B::max_pool_in_place(&up, &mut data),
+        Err(KernelError::ResampleGeometry { .. })
+    ));
+    assert_eq!(data, input, "a failed call leaves the data alone");
+    assert!(matches!(
+        B::max_pool_in_place(&pool, &mut data[1..]),
+        Err(KernelError::Length {
+            buffer: Buffer::Input,
+            ..
+        })
+    ));
+}
+
+/// The graphs' convolutions include GG-CNN's stride-3 layers and GG-CNN2's dilated ones, so the
+/// graph-geometry properties cover them.
+#[test]
+fn graph_geometries_include_gg_cnn() {
+    let g = graph_geometries();
+    // (transposed, k, stride, pad, out_pad, dilation)
+    for want in [
+        (false, 9, 3, 3, 0, 1),
+        (true, 9, 3, 3, 1, 1),
+        (false, 5, 1, 4, 0, 2),
+        (false, 5, 1, 8, 0, 4),
+    ] {
+        assert!(g.contains(&want), "{want:?} missing from {g:?}");
+    }
+}
+
+/// Reference max-pooling against the definition: the maximum of each `k x k` window.
+fn max_pool_definition(g: &ResampleGeometry, x: &[i8]) -> Vec<i8> {
+    let Resample::MaxPool { k } = g.op else {
+        unreachable!()
+    };
+    let (c, w) = (g.input.c, g.input.w);
+    let mut out = Vec::new();
+    for oy in 0..g.output.h {
+        for ox in 0..g.output.w {
+            for ch in 0..c {
+                let window =
+                    (0..k * k).map(|t| x[((oy * k + t / k) * w + ox * k + t % k) * c + ch]);
+                out.push(window.max().unwrap());
+            }
+        }
+    }
+    out
+}
+
+fn gcd(a: i128, b: i128) -> i128 {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// `align_corners` source coordinate of output `o` on an axis of `n` inputs, `m` outputs, as
+/// a reduced fraction `(num, den)`.
+fn source_fraction(o: usize, n: usize, m: usize) -> (i128, i128) {
+    if m == 1 {
+        return (0, 1);
+    }
+    let (num, den) = ((o * (n - 1)) as i128, (m - 1) as i128);
+    let g = gcd(num, den).max(1);
+    (num / g, den / g)
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    #[test]
+    fn max_pool_reference_matches_definition(p in resample_problem()) {
+        if let Resample::MaxPool { .. } = p.geometry.op {
+            let got = run_resample::<Reference>(&p);
+            prop_assert_eq!(got, max_pool_definition(&p.geometry, &p.input));
+        }
+    }
+
+    /// The int8 upsampling against bilinear interpolation (`align_corners = true`) computed
+    /// independently: in f64 it is within half a step (plus float noise), and it equals the
+    /// exact rational value rounded half up.
+    #[test]
+    fn bilinear_reference_is_exact(p in resample_problem()) {
+        let g = p.geometry;
+        if let Resample::Bilinear { .. } = g.op {
+            let got = run_resample::<Reference>(&p);
+            let (c, nh, nw, mh, mw) = (g.input.c, g.input.h, g.input.w, g.output.h, g.output.w);
+            let q = |y: usize, x: usize, ch: usize| p.input[(y * nw + x) * c + ch];
+            for oy in 0..mh {
+                // f64 coordinates
+                let sy = if mh > 1 { oy as f64 * (nh - 1) as f64 / (mh - 1) as f64 } else { 0.0 };
+                let y0 = sy.floor() as usize;
+                let fy = sy - y0 as f64;
+                // rational ones
+                let (ny, dy) = source_fraction(oy, nh, mh);
+                let (ry0, ay) = (ny.div_euclid(dy) as usize, ny.rem_euclid(dy));
+                prop_assert_eq!(ry0, y0);
+                let y1 = (y0 + 1).min(nh - 1);
+                for ox in 0..mw {
+                    let sx = if mw > 1 { ox as f64 * (nw - 1) as f64 / (mw - 1) as f64 } else { 0.0 };
+                    let x0 = sx.floor() as usize;
+                    let fx = sx - x0 as f64;
+                    let (nx, dx) = source_fraction(ox, nw, mw);
+                    let (rx0, ax) = (nx.div_euclid(dx) as usize, nx.rem_euclid(dx));
+                    prop_assert_eq!(rx0, x0);
+                    let x1 = (x0 + 1).min(nw - 1);
+                    for ch in 0..c {
+                        let v = |y, x| f64::from(q(y, x, ch));
+                        let real = (1.0 - fy) * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1))
+                            + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1));
+                        let out = got[(oy * mw + ox) * c + ch];
+                        prop_assert!(
+                            (f64::from(out) - real).abs() <= 0.5 + 1e-9,
+                            "{:?} at ({}, {}, {}): {} vs {}", g, oy, ox, ch, out, real
+                        );
+                        let r = |y, x| i128::from(q(y, x, ch));
+                        let num = (dy - ay) * ((dx - ax) * r(y0, x0) + ax * r(y0, x1))
+                            + ay * ((dx - ax) * r(y1, x0) + ax * r(y1, x1));
+                        let den = dy * dx;
+                        // round half up: floor(num / den + 1 / 2)
+                        let exact = (2 * num + den).div_euclid(2 * den);
+                        prop_assert_eq!(i128::from(out), exact, "{:?} at ({}, {}, {})", g, oy, ox, ch);
+                    }
                 }
             }
         }

@@ -12,9 +12,9 @@ mod kernels_common;
 
 use core::array;
 
-use eca_grasp::graph::{ConvSpec, Shape};
+use eca_grasp::graph::{Arch, ConvSpec, Shape};
 use eca_grasp::kernels::{Backend, Reference};
-use kernels_common::{graph_geometries, QuantizedConv};
+use kernels_common::{graph_geometries_of, QuantizedConv};
 use microflow::activation::FusedActivation;
 use microflow::buffer::Buffer2D;
 use microflow::ops::{conv_2d, Conv2DOptions};
@@ -110,11 +110,16 @@ fn microflow_conv<
 
 #[test]
 fn reference_conv2d_matches_microflow() {
-    let geoms: Vec<_> = graph_geometries().into_iter().filter(|g| !g.0).collect();
+    // GG-CNN's geometries (k9 s3 p3, dilation) are neither SAME nor VALID: microflow cannot
+    // express them; the float comparison of the conformance suite covers them.
+    let geoms: Vec<_> = graph_geometries_of(&[Arch::EcaGraspNet, Arch::GrConvNet3])
+        .into_iter()
+        .filter(|g| !g.0)
+        .collect();
     let mut hist = [0usize; 2 * MAX_ABS_DIFF as usize + 3];
     let mut total = 0usize;
     let mut covered = Vec::new();
-    for (_, k, stride, pad, out_pad) in geoms {
+    for (_, k, stride, pad, out_pad, _) in geoms {
         for seed in 0..SEEDS {
             let relu = seed % 2 == 1;
             // (in_c, out_c, h, w) per geometry: graph-like channel ratios at a small size

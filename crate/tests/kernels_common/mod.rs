@@ -21,15 +21,28 @@ impl I8s for Rng {
     }
 }
 
-/// Every distinct convolution geometry `(transposed, k, stride, pad, out_pad)` of the
-/// supported graphs, read from the one graph description.
-pub fn graph_geometries() -> Vec<(bool, usize, usize, usize, usize)> {
+/// A convolution geometry of a graph: `(transposed, k, stride, pad, out_pad, dilation)`.
+pub type GraphGeometry = (bool, usize, usize, usize, usize, usize);
+
+/// Every distinct convolution geometry of the graphs of `archs`, read from the one graph
+/// description (each graph built at the first of a few resolutions it accepts).
+pub fn graph_geometries_of(archs: &[Arch]) -> Vec<GraphGeometry> {
     let mut out = Vec::new();
-    for arch in [Arch::EcaGraspNet, Arch::GrConvNet3] {
-        let g = Graph::new(NetSpec::new(arch, 4, 16, 224, 224)).unwrap();
+    for &arch in archs {
+        let g = [224, 300, 24, 16]
+            .into_iter()
+            .find_map(|hw| Graph::new(NetSpec::new(arch, 4, 16, hw, hw)).ok())
+            .unwrap_or_else(|| panic!("no test resolution builds {arch:?}"));
         for n in g.nodes() {
             if let Op::Conv { spec, .. } = n.op {
-                let key = (spec.transposed, spec.k, spec.stride, spec.pad, spec.out_pad);
+                let key = (
+                    spec.transposed,
+                    spec.k,
+                    spec.stride,
+                    spec.pad,
+                    spec.out_pad,
+                    spec.dilation,
+                );
                 if !out.contains(&key) {
                     out.push(key);
                 }
@@ -37,6 +50,12 @@ pub fn graph_geometries() -> Vec<(bool, usize, usize, usize, usize)> {
         }
     }
     out
+}
+
+/// Every distinct convolution geometry of every supported graph ([`Arch::ALL`]), dilated ones
+/// (GG-CNN2) included.
+pub fn graph_geometries() -> Vec<GraphGeometry> {
+    graph_geometries_of(&Arch::ALL)
 }
 
 /// An owned int8 convolution problem.
@@ -146,10 +165,11 @@ impl ConvProblem {
 }
 
 /// Float conv / convT on dequantized values, written from PyTorch's definitions (the transposed
-/// one as a scatter, unlike the kernels' gather): returns HWC real outputs.
+/// one as a scatter, unlike the kernels' gather; taps `dilation` apart): returns HWC real
+/// outputs.
 pub fn float_conv(g: &ConvGeometry, x: &[f64], w: &[f64], bias: &[f64]) -> Vec<f64> {
     let s = g.spec;
-    let (k, st, pad) = (s.k, s.stride as isize, s.pad as isize);
+    let (k, st, pad, dil) = (s.k, s.stride as isize, s.pad as isize, s.dilation as isize);
     let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
     let (oh, ow, oc) = (g.output.h, g.output.w, g.output.c);
     let mut out = vec![0.0; oh * ow * oc];
@@ -185,8 +205,8 @@ pub fn float_conv(g: &ConvGeometry, x: &[f64], w: &[f64], bias: &[f64]) -> Vec<f
                     let mut acc = 0.0;
                     for ky in 0..k {
                         for kx in 0..k {
-                            let iy = oy as isize * st - pad + ky as isize;
-                            let ix = ox as isize * st - pad + kx as isize;
+                            let iy = oy as isize * st - pad + ky as isize * dil;
+                            let ix = ox as isize * st - pad + kx as isize * dil;
                             if iy < 0 || ix < 0 || iy >= ih as isize || ix >= iw as isize {
                                 continue;
                             }
