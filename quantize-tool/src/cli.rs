@@ -64,6 +64,12 @@ pub enum ArchArg {
     /// GR-ConvNet3.
     #[value(name = "grconvnet3")]
     Grconvnet3,
+    /// GG-CNN (depth only, 300 x 300).
+    #[value(name = "ggcnn")]
+    Ggcnn,
+    /// GG-CNN2 (depth only, 300 x 300).
+    #[value(name = "ggcnn2")]
+    Ggcnn2,
 }
 
 impl From<ArchArg> for Arch {
@@ -71,6 +77,8 @@ impl From<ArchArg> for Arch {
         match a {
             ArchArg::EcaGraspnet => Arch::EcaGraspNet,
             ArchArg::Grconvnet3 => Arch::GrConvNet3,
+            ArchArg::Ggcnn => Arch::GgCnn,
+            ArchArg::Ggcnn2 => Arch::GgCnn2,
         }
     }
 }
@@ -125,9 +133,10 @@ pub struct QuantizeArgs {
     /// Architecture; inferred from the state_dict keys when absent.
     #[arg(long, value_enum)]
     pub arch: Option<ArchArg>,
-    /// Network input size (square crop), a multiple of 4.
-    #[arg(long, default_value_t = 224)]
-    pub size: usize,
+    /// Network input size (square crop), a multiple of 4 [default: the architecture's, 224;
+    /// 300 for GG-CNN and GG-CNN2].
+    #[arg(long)]
+    pub size: Option<usize>,
     /// Calibration method.
     #[arg(long, value_enum, default_value_t = MethodArg::Mse)]
     pub method: MethodArg,
@@ -154,9 +163,10 @@ pub struct EvalArgs {
     /// Architecture; inferred from the state_dict keys when absent.
     #[arg(long, value_enum)]
     pub arch: Option<ArchArg>,
-    /// Network input size (square crop), a multiple of 4.
-    #[arg(long, default_value_t = 224)]
-    pub size: usize,
+    /// Network input size (square crop), a multiple of 4 [default: the architecture's, 224;
+    /// 300 for GG-CNN and GG-CNN2].
+    #[arg(long)]
+    pub size: Option<usize>,
     /// Execution schedule of the int8 runtime (same maps either way) [default: the one
     /// with the smaller arena for the blob's graph].
     #[arg(long, value_enum)]
@@ -533,20 +543,35 @@ impl DetectConfig {
     }
 }
 
+/// `--size`, or the input size of the architecture (`--arch`, else inferred from the weights'
+/// keys): 300 for the GG-CNNs, 224 otherwise. Weights that cannot be read give 224 here; the
+/// command then reports why they cannot be read.
+fn input_size(size: Option<usize>, arch: Option<Arch>, weights: &std::path::Path) -> Result<usize> {
+    let size = size.unwrap_or_else(|| {
+        let arch = arch.or_else(|| {
+            let sd = crate::weights::load_state_dict(weights).ok()?;
+            Some(sd.infer_spec(300, 300).ok()?.arch)
+        });
+        arch.map_or(224, Arch::default_size)
+    });
+    if size == 0 || !size.is_multiple_of(4) {
+        bail!("--size must be a positive multiple of 4, got {size}");
+    }
+    Ok(size)
+}
+
 impl EvalConfig {
     /// Validates the parsed arguments.
     pub fn from_args(a: EvalArgs) -> Result<Self> {
         let arch = a.arch.map(Arch::from);
-        if a.size == 0 || !a.size.is_multiple_of(4) {
-            bail!("--size must be a positive multiple of 4, got {}", a.size);
-        }
+        let size = input_size(a.size, arch, &a.weights)?;
         Ok(EvalConfig {
             weights: a.weights,
             blob: a.blob,
             data: a.data,
             json: a.json,
             arch,
-            size: a.size,
+            size,
             schedule: a.schedule.map(Schedule::from),
         })
     }
@@ -573,15 +598,13 @@ impl QuantizeConfig {
         };
         let out = a.out.context("--out MODEL.egq is required")?;
         let arch = a.arch.map(Arch::from);
-        if a.size == 0 || !a.size.is_multiple_of(4) {
-            bail!("--size must be a positive multiple of 4, got {}", a.size);
-        }
+        let size = input_size(a.size, arch, &weights)?;
         Ok(QuantizeConfig {
             weights,
             calib,
             out,
             arch,
-            size: a.size,
+            size,
             method: a.method.method(a.percentile)?,
         })
     }
@@ -641,5 +664,38 @@ mod tests {
         let cli = Cli::try_parse_from(["quantize", "--weights", "w"]).unwrap();
         let m = cli.quantize.method.method(cli.quantize.percentile).unwrap();
         assert_eq!(m, crate::calibrate::DEFAULT_METHOD);
+    }
+
+    #[test]
+    fn size_defaults_to_the_architecture_s() {
+        use eca_grasp::float_ref::StateDict;
+        use eca_grasp::graph::{Graph, NetSpec};
+        let dir = std::env::temp_dir().join(format!("eca-grasp-cli-size-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (arch, c, want) in [
+            (Arch::GgCnn, 8, 300),
+            (Arch::GgCnn2, 4, 300),
+            (Arch::EcaGraspNet, 4, 224),
+            (Arch::GrConvNet3, 4, 224),
+        ] {
+            let n = if matches!(arch, Arch::GgCnn | Arch::GgCnn2) {
+                1
+            } else {
+                4
+            };
+            let g = Graph::new(NetSpec::new(arch, n, c, 24, 24)).unwrap();
+            let path = dir.join(format!("{}.safetensors", arch.name()));
+            crate::weights::save_state_dict(&StateDict::random(&g, 1), &path).unwrap();
+            assert_eq!(input_size(None, None, &path).unwrap(), want, "{arch}");
+            assert_eq!(input_size(Some(112), None, &path).unwrap(), 112);
+            assert_eq!(input_size(None, Some(arch), &dir).unwrap(), want);
+        }
+        assert_eq!(input_size(None, None, &dir.join("absent")).unwrap(), 224);
+        assert!(input_size(Some(30), None, &dir.join("absent")).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+        let cli = Cli::try_parse_from(["quantize", "--weights", "w", "--arch", "ggcnn2"]).unwrap();
+        assert_eq!(cli.quantize.arch.map(Arch::from), Some(Arch::GgCnn2));
+        let cli = Cli::try_parse_from(["quantize", "--weights", "w", "--arch", "ggcnn"]).unwrap();
+        assert_eq!(cli.quantize.arch.map(Arch::from), Some(Arch::GgCnn));
     }
 }
