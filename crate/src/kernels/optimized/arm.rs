@@ -228,7 +228,13 @@ pub(super) fn block2(
         for ox in base..t1.min(base + step) {
             let r = ax.reach(ox);
             let n = r.taps * col_len;
-            let xo = (r.start - lo) as usize * col_len;
+            // A phase without taps (a transposed convolution with k < s) reads no column: its
+            // start may lie before the tile's.
+            let xo = if n > 0 {
+                (r.start - lo) as usize * col_len
+            } else {
+                0
+            };
             let wo = ax.phase_offset(r.phase) * col_len;
             let oy = ox + step;
             if oy < t1 {
