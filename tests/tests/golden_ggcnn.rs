@@ -66,8 +66,8 @@ const MAX_IMAGES_LOST: usize = 1;
 const MIN_AGREEMENT: f64 = 0.90;
 
 fn golden_json(shared: &Path, net: &Net) -> serde_json::Value {
-    let text = std::fs::read_to_string(shared.join(net.golden).join("golden.json"))
-        .expect("golden.json");
+    let text =
+        std::fs::read_to_string(shared.join(net.golden).join("golden.json")).expect("golden.json");
     serde_json::from_str(&text).expect("golden.json parses")
 }
 
@@ -135,7 +135,12 @@ fn preprocessed_inputs_match_golden() {
         for stem in STEMS {
             let s = samples.iter().find(|s| s.stem == stem).expect("sample");
             let p = cornell::load_input(s, 1, SIZE).expect("load");
-            let want = npy(&shared, &net, &format!("{stem}_input.npy"), &[1, SIZE, SIZE]);
+            let want = npy(
+                &shared,
+                &net,
+                &format!("{stem}_input.npy"),
+                &[1, SIZE, SIZE],
+            );
             let e = rel_l2(&p.input.data, &want);
             let d = max_abs(&p.input.data, &want);
             let exact = p
@@ -150,7 +155,11 @@ fn preprocessed_inputs_match_golden() {
                 net.name,
                 want.len()
             );
-            assert!(e <= GOLDEN_REL_L2, "{} {stem} input: rel L2 {e:.3e}", net.name);
+            assert!(
+                e <= GOLDEN_REL_L2,
+                "{} {stem} input: rel L2 {e:.3e}",
+                net.name
+            );
         }
     }
 }
@@ -166,8 +175,17 @@ fn smoothed(pos: &[f32], cos: &[f32], sin: &[f32], width: &[f32]) -> [Vec<f32>; 
     let mut tmp = vec![0f32; SIZE * SIZE];
     let mut run = |input: &[f32], sigma: f64| {
         let mut out = vec![0f32; SIZE * SIZE];
-        gaussian_filter(input, SIZE, SIZE, sigma, 4.0, Precision::F64, &mut out, &mut tmp)
-            .unwrap();
+        gaussian_filter(
+            input,
+            SIZE,
+            SIZE,
+            sigma,
+            4.0,
+            Precision::F64,
+            &mut out,
+            &mut tmp,
+        )
+        .unwrap();
         out
     };
     [run(pos, 2.0), run(&ang, 2.0), run(&wpx, 1.0)]
@@ -185,12 +203,22 @@ fn outputs_and_filtered_maps_match_golden() {
         let g = *model.graph();
         let mut worst = 0f64;
         for stem in STEMS {
-            let x = npy(&shared, &net, &format!("{stem}_input.npy"), &[1, SIZE, SIZE]);
+            let x = npy(
+                &shared,
+                &net,
+                &format!("{stem}_input.npy"),
+                &[1, SIZE, SIZE],
+            );
             let x = Tensor::new(g.input_shape(), x).unwrap();
             let out = model.forward(&x).expect("forward");
             for head in Head::ALL {
                 let name = head_file(head);
-                let want = npy(&shared, &net, &format!("{stem}_out_{name}.npy"), &[SIZE, SIZE]);
+                let want = npy(
+                    &shared,
+                    &net,
+                    &format!("{stem}_out_{name}.npy"),
+                    &[SIZE, SIZE],
+                );
                 let got = &out.get(head).data;
                 let e = rel_l2(got, &want);
                 eprintln!(
@@ -198,15 +226,14 @@ fn outputs_and_filtered_maps_match_golden() {
                     net.name,
                     max_abs(got, &want)
                 );
-                assert!(e <= GOLDEN_REL_L2, "{} {stem} {name}: rel L2 {e:.3e}", net.name);
+                assert!(
+                    e <= GOLDEN_REL_L2,
+                    "{} {stem} {name}: rel L2 {e:.3e}",
+                    net.name
+                );
                 worst = worst.max(e);
             }
-            let maps = smoothed(
-                &out.pos.data,
-                &out.cos.data,
-                &out.sin.data,
-                &out.width.data,
-            );
+            let maps = smoothed(&out.pos.data, &out.cos.data, &out.sin.data, &out.width.data);
             for (k, name) in ["q", "angle", "width"].iter().enumerate() {
                 let want = npy(
                     &shared,
@@ -228,7 +255,10 @@ fn outputs_and_filtered_maps_match_golden() {
                 worst = worst.max(e);
             }
         }
-        eprintln!("{}: worst rel L2 {worst:.3e} (limit {GOLDEN_REL_L2:.0e})", net.name);
+        eprintln!(
+            "{}: worst rel L2 {worst:.3e} (limit {GOLDEN_REL_L2:.0e})",
+            net.name
+        );
     }
 }
 
