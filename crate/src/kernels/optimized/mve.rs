@@ -233,10 +233,14 @@ fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
     )
 }
 
-/// Whether [`conv_row`] can run layer `p` (its strip and phase weights fit the stack
-/// buffers).
+/// Whether [`conv_row`] can run layer `p`: a dense one (the strips hold consecutive columns
+/// and rows, so a dilated convolution is declined and runs the int8 rows) whose strip and
+/// phase weights fit the stack buffers.
 pub fn fits(p: &ConvParams<'_>) -> bool {
     let g = p.geometry;
+    if g.spec.dilation != 1 {
+        return false;
+    }
     let (ay, ax) = axes(p);
     let strip = row_plan(p, 0).cols * ay.max_taps() * g.input.c;
     let phase_w = ay.max_taps() * ax.max_taps() * g.input.c;
@@ -670,6 +674,38 @@ mod tests {
         transposed: bool,
     ) -> ConvSpec {
         spec(in_c, out_c, k, stride, pad, transposed, 0)
+    }
+
+    /// GG-CNN2's dilated layers: the Helium driver declines them (writing nothing), both row
+    /// by row and whole-tensor, so the optimized backend runs its dilated int8 rows instead.
+    #[test]
+    fn dilated_layers_are_declined() {
+        for (k, pad, dilation) in [(5, 4, 2), (5, 8, 4), (3, 1, 2)] {
+            let spec = ConvSpec {
+                dilation,
+                ..conv(16, 8, k, 1, pad, false)
+            };
+            let geometry = ConvGeometry::new(spec, Shape::new(16, 9, 9)).unwrap();
+            let weights = std::vec![1i8; geometry.weight_len()];
+            let words = le(&[0; 8]);
+            let mult = le(&[1 << 30; 8]);
+            let p = ConvParams {
+                geometry,
+                weights: &weights,
+                bias: I32s::new(&words).unwrap(),
+                multiplier: I32s::new(&mult).unwrap(),
+                shift: I32s::new(&words).unwrap(),
+                input_zero_point: 0,
+                output: OutputStage::none(0),
+            };
+            assert!(!fits(&p));
+            let input = std::vec![3i8; geometry.input_len()];
+            let rows = Rows::whole(&input, 9 * 16, 9).unwrap();
+            let mut out = std::vec![0x55i8; geometry.output_len()];
+            assert!(!conv_row::<Model>(&p, &rows, 0, &mut out[..9 * 8]));
+            assert!(!conv_tensor::<Model>(&p, &rows, &mut out));
+            assert!(out.iter().all(|&v| v == 0x55), "nothing written");
+        }
     }
 
     #[test]
