@@ -3,7 +3,8 @@
 //!
 //! `cargo bench -p eca-grasp --bench kernels` (criterion). After criterion's report, a short
 //! summary prints times and ratios measured with the same inputs, then a whole ECA-GraspNet
-//! C = 32 frame; `-- --summary` / `-- --frame` print only those.
+//! C = 32 frame and GG-CNN2's dilated layers; `-- --summary` / `-- --frame` / `-- --dilated`
+//! print only those.
 
 #[path = "../tests/kernels_common/mod.rs"]
 mod kernels_common;
@@ -257,6 +258,64 @@ fn summary() {
     }
 }
 
+/// GG-CNN2's dilated layers (300 x 300 input, so 75 x 75 at those layers; 216 M of its
+/// 1.57 G MACs) in every serial configuration, on one thread by on-CPU time per call: the
+/// int16 tiles (dot-product and portable-`SMLAD` micro-kernels) against the buffer-free int8
+/// rows the dilated layers ran on before the tiles knew dilation.
+fn dilated() {
+    use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+    use eca_grasp::kernels::optimized::{Int8Rows, SmladTiles, StackTiles};
+    let g = Graph::new(NetSpec::new(Arch::GgCnn2, 4, 16, 300, 300)).unwrap();
+    let mut rng = Rng::new(5);
+    println!("\nGG-CNN2 dilated layers, 1 thread, on-CPU time per call:");
+    for n in g.nodes() {
+        let Op::Conv { spec, .. } = n.op else {
+            continue;
+        };
+        if spec.dilation == 1 {
+            continue;
+        }
+        let input = g.shape(n.inputs()[0]);
+        let prob = ConvProblem::random(spec, input, &mut rng, 2, true).unwrap();
+        let p = prob.params();
+        let mut out = prob.output_buffer();
+        let mut want = prob.output_buffer();
+        Reference::conv(&p, &prob.input, &mut want).unwrap();
+        let mut time =
+            |name: &str, f: fn(&eca_grasp::kernels::ConvParams<'_>, &[i8], &mut [i8])| {
+                let d = single_thread(|| cpu_per_call(|| f(&p, &prob.input, &mut out)));
+                assert_eq!(out, want, "{name}");
+                println!(
+                    "  {} k{} d{} {}->{} @{}x{}: {name:<34} {:>8.3} ms ({:.2} GMAC/s)",
+                    n.label,
+                    spec.k,
+                    spec.dilation,
+                    spec.in_c,
+                    spec.out_c,
+                    input.h,
+                    input.w,
+                    d.as_secs_f64() * 1e3,
+                    macs(&prob) as f64 / d.as_secs_f64() / 1e9
+                );
+                d
+            };
+        let rows = time("int8 rows (previous dilated path)", |p, x, o| {
+            Int8Rows::conv(p, x, o).unwrap()
+        });
+        let tiles = time("stack tiles (dot micro-kernel)", |p, x, o| {
+            StackTiles::conv(p, x, o).unwrap()
+        });
+        time("smlad tiles (portable smlad)", |p, x, o| {
+            SmladTiles::conv(p, x, o).unwrap()
+        });
+        time("optimized", |p, x, o| Optimized::conv(p, x, o).unwrap());
+        println!(
+            "    int8 rows / stack tiles: {:.2}x",
+            rows.as_secs_f64() / tiles.as_secs_f64()
+        );
+    }
+}
+
 /// One ECA-GraspNet C = 32 frame at 224 x 224 through the optimized kernels (random weights
 /// and rescales, every node), on one thread, timed by on-CPU time per call (robust to other
 /// load on the machine).
@@ -344,12 +403,15 @@ fn main() {
     // the benchmarked kernels agree, quickly.
     if std::env::args().any(|a| a == "--frame") {
         frame();
+    } else if std::env::args().any(|a| a == "--dilated") {
+        dilated();
     } else if std::env::args().any(|a| a == "--summary") {
         summary();
     } else if std::env::args().any(|a| a == "--bench") {
         group();
         Criterion::default().configure_from_args().final_summary();
         summary();
+        dilated();
     } else {
         let q = layer_3x3();
         let (mut a, mut b) = (q.problem.output_buffer(), q.problem.output_buffer());

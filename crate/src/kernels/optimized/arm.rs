@@ -34,7 +34,7 @@
 
 #![cfg_attr(eca_grasp_dsp, allow(unsafe_code))]
 
-use super::phase::Axis;
+use super::phase::{Axis, TileCols};
 use crate::kernels::ConvParams;
 use crate::quant::Rescale;
 
@@ -193,8 +193,8 @@ fn dot2x1(n: usize, x: &[i16], w0: &[i16], w1: &[i16]) -> [i32; 2] {
     [a0, a1]
 }
 
-/// Pixels `t0..t1` of output channels `ob, ob + 1` from the widened tile `xbuf` (tile column
-/// `c` at `c * col_len`, the tile starting at input column `lo`) and weights `wbuf` (channel
+/// Pixels `t0..t1` of output channels `ob, ob + 1` from the widened tile `xbuf` (input column
+/// `x` at `tc.pos(x) * col_len`) and weights `wbuf` (channel
 /// `ob` at 0, `ob + 1` at `per_oc`; phase `f` at `phase_offset(f) * col_len`): the same sums
 /// as `conv::block::<2>`, two pixels of equal phase (`ox`, `ox + phases`) at a time.
 #[allow(clippy::too_many_arguments)]
@@ -205,7 +205,7 @@ pub(super) fn block2(
     ob: usize,
     t0: usize,
     t1: usize,
-    lo: isize,
+    tc: &TileCols,
     col_len: usize,
     per_oc: usize,
     xbuf: &[i16],
@@ -230,18 +230,14 @@ pub(super) fn block2(
             let n = r.taps * col_len;
             // A phase without taps (a transposed convolution with k < s) reads no column: its
             // start may lie before the tile's.
-            let xo = if n > 0 {
-                (r.start - lo) as usize * col_len
-            } else {
-                0
-            };
+            let xo = if n > 0 { tc.pos(r.start) * col_len } else { 0 };
             let wo = ax.phase_offset(r.phase) * col_len;
             let oy = ox + step;
             if oy < t1 {
                 let mut acc = [bias, bias];
                 if n > 0 {
                     let r2 = ax.reach(oy);
-                    let xo2 = (r2.start - lo) as usize * col_len;
+                    let xo2 = tc.pos(r2.start) * col_len;
                     let d = dot2x2(n, &xbuf[xo..], &xbuf[xo2..], &w0[wo..], &w1[wo..]);
                     for c in 0..2 {
                         for q in 0..2 {

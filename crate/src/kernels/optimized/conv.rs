@@ -3,7 +3,10 @@
 //! Both convolutions are written as one "phase convolution" (the geometry is `phase.rs`'s):
 //! along each axis an output coordinate reads consecutive input coordinates through the taps
 //! of its stride phase. Stride 1 is thus a convolution with flipped taps, stride 2 four small
-//! convolutions (one per output phase) with a 2 x 2 subset of the 4 x 4 taps each.
+//! convolutions (one per output phase) with a 2 x 2 subset of the 4 x 4 taps each. A dilated
+//! convolution reads the coordinates `start + j d`: only those rows are widened, and the
+//! tile's columns are grouped by residue class modulo `d` ([`TileCols`]) so that a pixel's
+//! columns stay one contiguous run.
 //!
 //! For one output row and a tile of output pixels the kernel widens the input rows it reads
 //! (`x - zp` as int16, zero outside the image, so padding costs nothing in the inner loop) and,
@@ -17,7 +20,7 @@
 //! portable `smlad`, everywhere else for the conformance tests ([`super::SmladTiles`]).
 //! Accumulators stay in registers; nothing the size of the output is ever allocated.
 
-use super::phase::{axes, Axis, Reach};
+use super::phase::{axes, Axis, Reach, TileCols};
 use crate::kernels::{ConvParams, Rows};
 use crate::quant::Rescale;
 
@@ -128,10 +131,11 @@ pub(super) fn conv_row<const SMLAD: bool>(
     let (ow, oc) = (g.output.w, g.output.c);
     let (ay, ax) = axes(p);
     let zp = p.input_zero_point as i16;
-    // Rows of this output row, restricted to those inside the image (the others are zero).
+    // Rows of this output row (`start + j d`), restricted to those inside the image (the
+    // others are zero).
     let ry = ay.reach(oy);
-    let jy0 = (-ry.start).clamp(0, ry.taps as isize) as usize;
-    let jy1 = (g.input.h as isize - ry.start).clamp(jy0 as isize, ry.taps as isize) as usize;
+    let dil = ax.dilation();
+    let (jy0, jy1) = ry.inside(g.input.h, ay.dilation());
     let rows = jy1 - jy0;
     // Weights of one output channel in `wbuf`: [phase_x][row][tap_x][in_c].
     let per_oc = rows * k * ic;
@@ -145,22 +149,23 @@ pub(super) fn conv_row<const SMLAD: bool>(
             let r = ax.reach(ox);
             if r.taps > 0 {
                 lo = lo.min(r.start);
-                hi = hi.max(r.start + r.taps as isize);
+                hi = hi.max(r.start + ((r.taps - 1) * dil) as isize + 1);
             }
         }
         let cols = if hi > lo { (hi - lo) as usize } else { 0 };
-        // Widen the input tile, column-major: [col][row][in_c], x - zp, zero outside the image.
-        // The `taps_x` columns a pixel reads are then one contiguous run of
-        // `taps_x * rows * in_c` values, matching the weights' [tap_x][row][in_c] order.
+        let tc = TileCols { lo, cols, d: dil };
+        // Widen the input tile, column-major: [col][row][in_c], x - zp, zero outside the image,
+        // the columns by residue class modulo the dilation ([`TileCols`]). The `taps_x` columns
+        // a pixel reads are then one contiguous run of `taps_x * rows * in_c` values, matching
+        // the weights' [tap_x][row][in_c] order.
         let col_len = rows * ic;
-        for (c, dst) in xbuf[..cols * col_len]
-            .chunks_exact_mut(col_len.max(1))
-            .enumerate()
+        for (ix, dst) in tc
+            .columns()
+            .zip(xbuf[..cols * col_len].chunks_exact_mut(col_len.max(1)))
         {
-            let ix = lo + c as isize;
             if ix >= 0 && (ix as usize) < iw {
                 for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
-                    let iy = (ry.start + (jy0 + jr) as isize) as usize;
+                    let iy = (ry.start + ((jy0 + jr) * ay.dilation()) as isize) as usize;
                     let o = input.start(iy) + ix as usize * ic;
                     for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
                         *d = i16::from(x) - zp;
@@ -176,9 +181,9 @@ pub(super) fn conv_row<const SMLAD: bool>(
             let nb = block_len.min(oc - ob);
             widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
             if nb == SMLAD_OC_BLOCK && SMLAD {
-                super::arm::block2(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
+                super::arm::block2(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
             } else if nb == DOT_OC_BLOCK && !SMLAD {
-                block::<DOT_OC_BLOCK>(p, &ax, ob, t0, t1, lo, col_len, per_oc, xbuf, wbuf, row);
+                block::<DOT_OC_BLOCK>(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
             } else {
                 for j in 0..nb {
                     block::<1>(
@@ -187,7 +192,7 @@ pub(super) fn conv_row<const SMLAD: bool>(
                         ob + j,
                         t0,
                         t1,
-                        lo,
+                        &tc,
                         col_len,
                         per_oc,
                         xbuf,
@@ -249,7 +254,7 @@ fn block<const N: usize>(
     ob: usize,
     t0: usize,
     t1: usize,
-    lo: isize,
+    tc: &TileCols,
     col_len: usize,
     per_oc: usize,
     xbuf: &[i16],
@@ -264,7 +269,7 @@ fn block<const N: usize>(
         let n = r.taps * col_len;
         let mut acc = bias;
         if n > 0 {
-            let xo = (r.start - lo) as usize * col_len;
+            let xo = tc.pos(r.start) * col_len;
             let wo = ax.phase_offset(r.phase) * col_len;
             dot::<N>(
                 &mut acc,

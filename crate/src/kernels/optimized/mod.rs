@@ -15,6 +15,12 @@
 //!   only meets the taps `ky = (oy + p) mod s, + s, ...` (k / s of them), each reading input row
 //!   `(oy + p - ky) / s`; stride 1 is the same walk, a convolution with flipped taps. No int32
 //!   buffer the size of the output (TFLite Micro's approach) is needed.
+//! * Dilated convolutions (GG-CNN2) run on the same int16 tiles: an output row gathers the
+//!   input rows `start + j d` only, and a tile stores its columns by residue class modulo the
+//!   dilation (`phase::TileCols`), so that the `k` columns `start + j d` a pixel reads are
+//!   consecutive and each pixel is still one dot product of contiguous runs (the `SMLAD`
+//!   micro-kernel unchanged). The AVX-512 VNNI kernel and the Helium driver are dense-only
+//!   and decline dilated layers, which then take the int16 tiles.
 //! * With the `std` feature, output rows are split across threads with rayon; every row is
 //!   computed by the same code either way, so results are bit-identical.
 //! * The addition precomputes both inputs' rescaled terms for all 256 int8 values (two
@@ -126,14 +132,10 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     if row_len == 0 {
         return;
     }
-    if g.spec.dilation > 1 {
-        if let Ok(rows) = Rows::whole(input, g.input.w * g.input.c, g.input.h) {
-            dilated_rows(p, &rows, output, row_len);
-        }
-        return;
-    }
+    // The AVX-512 VNNI kernel runs dense convolutions only; dilated ones take the int16 tiles.
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     match mode {
+        _ if g.spec.dilation > 1 => {}
         Mode::Best if g.output.c >= VNNI_MIN_OUT_C && x86::available() => {
             x86::conv(p, input, output, true);
             return;
@@ -172,23 +174,6 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     }
 }
 
-/// A dilated convolution, row by row (with `std` rows in parallel): the buffer-free int8 row
-/// kernel, one dot product per tap (the int16 tiles assume consecutive taps).
-fn dilated_rows(p: &ConvParams<'_>, rows: &Rows<'_>, output: &mut [i8], row_len: usize) {
-    #[cfg(feature = "std")]
-    {
-        use rayon::prelude::*;
-        output
-            .par_chunks_mut(row_len)
-            .enumerate()
-            .for_each(|(oy, row)| conv_i8::conv2d_row(p, rows, oy, row));
-    }
-    #[cfg(not(feature = "std"))]
-    for (oy, row) in output.chunks_mut(row_len).enumerate() {
-        conv_i8::conv2d_row(p, rows, oy, row);
-    }
-}
-
 /// One output row of the int16 tiles with the `SMLAD` micro-kernel or the dot-product one.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
@@ -212,11 +197,8 @@ fn tiles_row(
 /// One output row from input rows `rows`, serially: stack tiles where they fit (unless
 /// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops.
 fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
-    if p.geometry.spec.dilation > 1 {
-        conv_i8::conv2d_row(p, rows, oy, row);
-        return;
-    }
-    // Helium: int8 operands, `VMLADAVA` (every layer whose strip fits its stack buffer).
+    // Helium: int8 operands, `VMLADAVA` (every dense layer whose strip fits its stack buffer;
+    // dilated ones take the int16 tiles below).
     #[cfg(eca_grasp_mve)]
     if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
         return;
@@ -238,11 +220,7 @@ fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mo
 /// stack or int8 forms) the int16 buffers are on the heap, sized for the whole row.
 fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     #[cfg(feature = "std")]
-    if p.geometry.spec.dilation == 1
-        && mode != Mode::Stack
-        && mode != Mode::Int8
-        && mode != Mode::Smlad
-    {
+    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
         let tile = p.geometry.output.w;
         let smlad = mode.smlad();
         let mut x = std::vec![0i16; conv::tile_len(p, tile)];

@@ -234,7 +234,7 @@ fn axes(p: &ConvParams<'_>) -> (Axis, Axis) {
 }
 
 /// Whether [`conv_row`] can run layer `p`: a dense one (the strips hold consecutive columns
-/// and rows, so a dilated convolution is declined and runs the int8 rows) whose strip and
+/// and rows, so a dilated convolution is declined and runs the int16 tiles) whose strip and
 /// phase weights fit the stack buffers.
 pub fn fits(p: &ConvParams<'_>) -> bool {
     let g = p.geometry;
@@ -677,7 +677,7 @@ mod tests {
     }
 
     /// GG-CNN2's dilated layers: the Helium driver declines them (writing nothing), both row
-    /// by row and whole-tensor, so the optimized backend runs its dilated int8 rows instead.
+    /// by row and whole-tensor, so the optimized backend runs them on its int16 tiles instead.
     #[test]
     fn dilated_layers_are_declined() {
         for (k, pad, dilation) in [(5, 4, 2), (5, 8, 4), (3, 1, 2)] {

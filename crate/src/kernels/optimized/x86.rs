@@ -222,9 +222,12 @@ fn prepare<'a>(p: &'a ConvParams<'a>, input: &[i8]) -> Prepared<'a> {
     }
 }
 
-/// Runs a validated (transposed) convolution; the caller checked [`available`].
+/// Runs a validated dense (transposed) convolution; the caller checked [`available`] (and
+/// routes dilated convolutions to the int16 tiles: this kernel's padded rows assume
+/// consecutive taps).
 pub(super) fn conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], parallel: bool) {
     let g = p.geometry;
+    debug_assert_eq!(g.spec.dilation, 1, "the VNNI kernel is dense-only");
     let row_len = g.output.w * g.output.c;
     if row_len == 0 {
         return;
