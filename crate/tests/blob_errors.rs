@@ -27,6 +27,13 @@ impl Case {
             graph: Graph::new(spec).unwrap(),
         }
     }
+    fn ggcnn2() -> Case {
+        let spec = small_specs()[3];
+        Case {
+            bytes: random_blob(spec, 13),
+            graph: Graph::new(spec).unwrap(),
+        }
+    }
     fn grconv() -> Case {
         let spec = small_specs()[1];
         Case {
@@ -74,7 +81,7 @@ fn variant(e: &BlobError) -> String {
 }
 
 /// Every variant of `BlobError`; the test fails when one of them is never produced.
-const ALL_VARIANTS: [&str; 27] = [
+const ALL_VARIANTS: [&str; 28] = [
     "Truncated",
     "BadMagic",
     "UnsupportedVersion",
@@ -95,6 +102,7 @@ const ALL_VARIANTS: [&str; 27] = [
     "SectionCount",
     "Parameter",
     "ZeroPointMismatch",
+    "QuantMismatch",
     "ReluFloor",
     "SectionMisaligned",
     "SectionLength",
@@ -349,7 +357,7 @@ fn every_variant_is_produced_precisely() {
         },
     );
     check(
-        e.sealed(|b, g| b[rec(g, 0) + r::FLAGS] |= 0x80),
+        e.sealed(|b, g| b[rec(g, 0) + r::FLAGS] |= 0x08),
         BlobError::ReservedNonZero {
             offset: rec(g, 0) + r::FLAGS,
         },
@@ -684,6 +692,111 @@ fn every_variant_is_produced_precisely() {
             },
         );
     }
+
+    // GG-CNN2: pooling / upsampling records and the dilation bits.
+    let g2 = Case::ggcnn2();
+    let pool = g2.node("features.4");
+    let up = g2.node("features.14");
+    let dilated = g2.node("features.10");
+    assert!(matches!(g2.graph.node(pool).op, Op::MaxPool { k: 2 }));
+    let quant_at = |t: usize| HEADER_LEN + TENSOR_QUANT_LEN * t;
+    for (node, input) in [
+        (pool, g2.graph.node(pool).inputs()[0]),
+        (up, g2.graph.node(up).inputs()[0]),
+    ] {
+        // The output's zero point, then its scale, differs from the input's.
+        check(
+            g2.sealed(|b, _| {
+                let zp = get_u32(b, quant_at(node + 1) + 4) as i32;
+                set_i32(b, quant_at(node + 1) + 4, if zp == 0 { 1 } else { 0 });
+            }),
+            BlobError::QuantMismatch {
+                node,
+                input,
+                output: node + 1,
+            },
+        );
+        check(
+            g2.sealed(|b, _| {
+                let s = f32::from_bits(get_u32(b, quant_at(node + 1)));
+                set_u32(b, quant_at(node + 1), (s * 1.5).to_bits());
+            }),
+            BlobError::QuantMismatch {
+                node,
+                input,
+                output: node + 1,
+            },
+        );
+    }
+    check(
+        g2.sealed(|b, g| b[rec(g, pool) + r::OP] = LayerOp::Upsample.code()),
+        BlobError::OpMismatch {
+            node: pool,
+            found: LayerOp::Upsample,
+            expected: LayerOp::MaxPool2d,
+        },
+    );
+    check(
+        g2.sealed(|b, g| b[rec(g, pool) + r::K] = 3),
+        BlobError::LayerMismatch {
+            node: pool,
+            field: "k",
+            found: 3,
+            expected: 2,
+        },
+    );
+    check(
+        g2.sealed(|b, g| b[rec(g, up) + r::STRIDE] = 3),
+        BlobError::LayerMismatch {
+            node: up,
+            field: "stride",
+            found: 3,
+            expected: 2,
+        },
+    );
+    // Dilation 2 stored as bits 4..=7 = 1: cleared, raised, or set on a non-convolution.
+    assert_eq!(g2.bytes[rec(&g2.graph, dilated) + r::FLAGS] & r::DILATION_MASK, 0x10);
+    check(
+        g2.sealed(|b, g| b[rec(g, dilated) + r::FLAGS] &= !r::DILATION_MASK),
+        BlobError::LayerMismatch {
+            node: dilated,
+            field: "dilation",
+            found: 1,
+            expected: 2,
+        },
+    );
+    check(
+        g2.sealed(|b, g| b[rec(g, dilated) + r::FLAGS] |= 0xF0),
+        BlobError::LayerMismatch {
+            node: dilated,
+            field: "dilation",
+            found: 16,
+            expected: 2,
+        },
+    );
+    check(
+        g2.sealed(|b, g| b[rec(g, up) + r::FLAGS] |= 0x30),
+        BlobError::LayerMismatch {
+            node: up,
+            field: "dilation",
+            found: 4,
+            expected: 1,
+        },
+    );
+    check(
+        g2.sealed(|b, g| b[rec(g, dilated) + r::FLAGS] |= 0x02),
+        BlobError::ReservedNonZero {
+            offset: rec(&g2.graph, dilated) + r::FLAGS,
+        },
+    );
+    check(
+        g2.sealed(|b, g| b[rec(g, pool) + r::N_SECTIONS] = 1),
+        BlobError::SectionCount {
+            node: pool,
+            found: 1,
+            expected: 0,
+        },
+    );
 
     // Writer input.
     let m = random_model(small_specs()[1], 5);
