@@ -52,6 +52,21 @@ else
     echo "NOT RUN: $SHARED/cornell not found (set ECA_GRASP_SHARED)"
 fi
 
+echo "== firmware: the published depth-only GG-CNN (C = 32) and GG-CNN2 (C = 16) at their 300 x 300,"
+echo "   streamed, on a real Cornell depth image (pcd0100) as a raw f32 depth camera frame,"
+echo "   pre-processed on the device (depth only): maps-crc32 and grasps equal to quantize detect's"
+if [ -f "$SHARED/cornell/01/pcd0100d.tiff" ] && [ -f "$SHARED/models/ggcnn_cornell_depth.safetensors" ] \
+    && [ -f "$SHARED/models/ggcnn2_cornell_depth.safetensors" ]; then
+    for arch in ggcnn ggcnn2; do
+        ARCH=$arch SCHEDULE=streamed SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+    done
+elif [ -n "${CI:-}" ]; then
+    echo "FAIL: $SHARED/cornell/01/pcd0100d.tiff or $SHARED/models/ggcnn{,2}_cornell_depth.safetensors not found; CI must have the shared data" >&2
+    exit 1
+else
+    echo "NOT RUN: $SHARED/cornell or $SHARED/models/ggcnn*_cornell_depth.safetensors not found (set ECA_GRASP_SHARED)"
+fi
+
 echo "== firmware: streamed schedule on the STM32H743 memory map, shipped C = 16 at 224 x 224"
 SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"
 

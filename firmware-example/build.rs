@@ -23,8 +23,10 @@ fn main() {
     } else {
         "mps2-an500"
     };
-    // The network the firmware is built for: FW_CHANNELS (C, default 16) and FW_SIZE (input
-    // height and width, default 112), as constants in OUT_DIR/spec.rs.
+    // The network the firmware is built for: FW_ARCH (eca-graspnet default, grconvnet3,
+    // ggcnn, ggcnn2), FW_CHANNELS (C, default 16) and FW_SIZE (input height and width,
+    // default 112), as constants in OUT_DIR/spec.rs. The input channels follow the
+    // architecture: 1 (depth) for the GG-CNNs, 4 (RGB-D) otherwise.
     let num = |key: &str, default: usize| -> usize {
         println!("cargo:rerun-if-env-changed={key}");
         match env::var(key) {
@@ -34,8 +36,20 @@ fn main() {
             Err(_) => default,
         }
     };
+    println!("cargo:rerun-if-env-changed=FW_ARCH");
+    let arch = env::var("FW_ARCH").unwrap_or_else(|_| "eca-graspnet".into());
+    let (variant, in_channels) = match arch.as_str() {
+        "eca-graspnet" => ("EcaGraspNet", 4),
+        "grconvnet3" => ("GrConvNet3", 4),
+        "ggcnn" => ("GgCnn", 1),
+        "ggcnn2" => ("GgCnn2", 1),
+        _ => panic!("FW_ARCH={arch}: eca-graspnet, grconvnet3, ggcnn or ggcnn2"),
+    };
     let spec = format!(
-        "/// C of the network (FW_CHANNELS at build time).\npub const CHANNELS: usize = {};\n\
+        "/// The architecture (FW_ARCH at build time).\npub const ARCH: Arch = Arch::{variant};\n\
+         /// Input channels: 1 (depth) for the GG-CNNs, 4 (RGB-D) otherwise.\n\
+         pub const IN_CHANNELS: usize = {in_channels};\n\
+         /// C of the network (FW_CHANNELS at build time).\npub const CHANNELS: usize = {};\n\
          /// Input height and width (FW_SIZE at build time).\npub const SIZE: usize = {};\n",
         num("FW_CHANNELS", 16),
         num("FW_SIZE", 112)

@@ -18,11 +18,19 @@
 #   MEMORY         full | h743               (default: full, QEMU's memories; h743: the link is
 #                  limited to an STM32H743's regions: arena in 512 KiB, frame in 288 KiB,
 #                  stack and the rest in 128 KiB, so it fails if anything does not fit)
-#   CHANNELS       C of the network          (default: 16)
-#   SIZE           input height and width    (default: 112)
+#   ARCH           eca-graspnet | grconvnet3 | ggcnn | ggcnn2   (default: eca-graspnet; the
+#                  GG-CNNs are depth only: 1 input channel, the others RGB-D)
+#   CHANNELS       C of the network          (default: 16; 32 for ggcnn, the published width)
+#   SIZE           input height and width    (default: 112; 224 for grconvnet3, 300 for ggcnn
+#                  and ggcnn2: their published inputs)
 #   WEIGHTS        safetensors to quantize   (default: models/eca-graspnet-c16.safetensors
-#                  for C = 16; for another C, seeded random weights with BatchNorm statistics
+#                  for ECA-GraspNet C = 16; for grconvnet3, ggcnn, ggcnn2 at the published C
+#                  the shared published model, $SHARED_DIR/models/grconvnet3_cornell_rgbd_ch16,
+#                  ggcnn_cornell_depth, ggcnn2_cornell_depth .safetensors; for another C of
+#                  eca-graspnet or grconvnet3, seeded random weights with BatchNorm statistics
 #                  measured on generated scenes, made by tests/examples/random_weights.rs)
+#   CALIB          calibration images        (default: 4 generated scenes, `quantize synth`;
+#                  or a Cornell folder such as ../shared/cornell)
 #   FRAME          camera | quantized        (default: camera with MEMORY=full, quantized with
 #                  h743): camera embeds the raw RGB888 + f32 depth frame (`detect
 #                  --save-camera`, 2.1 MiB for 640 x 480), pre-processed on the device;
@@ -39,8 +47,16 @@ FW="$(cd "$(dirname "$0")" && pwd)"
 ROOT="$(cd "$FW/.." && pwd)"
 SCHEDULE="${SCHEDULE:-tensors}"
 MEMORY="${MEMORY:-full}"
-CHANNELS="${CHANNELS:-16}"
-SIZE="${SIZE:-112}"
+ARCH="${ARCH:-eca-graspnet}"
+case "$ARCH" in
+    eca-graspnet) ARCH_NAME=ECA-GraspNet; PUBLISHED_C=16; DEFAULT_SIZE=112 ;;
+    grconvnet3) ARCH_NAME=GR-ConvNet3; PUBLISHED_C=16; DEFAULT_SIZE=224 ;;
+    ggcnn) ARCH_NAME=GG-CNN; PUBLISHED_C=32; DEFAULT_SIZE=300 ;;
+    ggcnn2) ARCH_NAME=GG-CNN2; PUBLISHED_C=16; DEFAULT_SIZE=300 ;;
+    *) echo "FAIL: ARCH=$ARCH (eca-graspnet, grconvnet3, ggcnn or ggcnn2)" >&2; exit 1 ;;
+esac
+CHANNELS="${CHANNELS:-$PUBLISHED_C}"
+SIZE="${SIZE:-$DEFAULT_SIZE}"
 CPU="${CPU:-cortex-m7}"
 case "$CPU" in
     cortex-m7) TRIPLE=thumbv7em-none-eabihf; MACHINE=mps2-an500 ;;
@@ -53,9 +69,15 @@ case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" 
 if [ "$MEMORY" = full ]; then FRAME="${FRAME:-camera}"; else FRAME="${FRAME:-quantized}"; fi
 case "$FRAME" in camera | quantized) ;; *) echo "FAIL: FRAME=$FRAME (camera or quantized)" >&2; exit 1 ;; esac
 SHARED_DIR="${SHARED_DIR:-${ECA_GRASP_SHARED:-$ROOT/../shared}}"
+# Paths given relative to the caller's folder (the script works in $FW below).
+abs_path() { case "$1" in /* | "") echo "$1" ;; *) echo "$PWD/$1" ;; esac; }
+SHARED_DIR="$(abs_path "$SHARED_DIR")"
+WEIGHTS="$(abs_path "${WEIGHTS:-}")"
+IMAGE="$(abs_path "${IMAGE:-}")"
+CALIB="$(abs_path "${CALIB:-}")"
 QEMU_TIMEOUT="${QEMU_TIMEOUT:-300}"
 # The firmware's SPEC (src/main.rs) is built from these (build.rs).
-export FW_CHANNELS="$CHANNELS" FW_SIZE="$SIZE" FW_MEMORY="$MEMORY"
+export FW_ARCH="$ARCH" FW_CHANNELS="$CHANNELS" FW_SIZE="$SIZE" FW_MEMORY="$MEMORY"
 ELF_NAME=eca-grasp-firmware
 FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
 WORK="$FW_TARGET/qemu-run"
@@ -70,19 +92,26 @@ for tool in qemu-system-arm defmt-print; do
 done
 mkdir -p "$WORK" "$FW/assets"
 if [ -z "${WEIGHTS:-}" ]; then
-    if [ "$CHANNELS" = 16 ]; then
-        WEIGHTS="$ROOT/models/eca-graspnet-c16.safetensors"
+    if [ "$CHANNELS" = "$PUBLISHED_C" ]; then
+        case "$ARCH" in
+            eca-graspnet) WEIGHTS="$ROOT/models/eca-graspnet-c16.safetensors" ;;
+            grconvnet3) WEIGHTS="$SHARED_DIR/models/grconvnet3_cornell_rgbd_ch16.safetensors" ;;
+            *) WEIGHTS="$SHARED_DIR/models/${ARCH}_cornell_depth.safetensors" ;;
+        esac
     else
-        WEIGHTS="$WORK/random-eca-graspnet-c$CHANNELS-$SIZE.safetensors"
+        case "$ARCH" in
+            ggcnn | ggcnn2) fail "ARCH=$ARCH has trained weights only for C = $PUBLISHED_C (set WEIGHTS for C = $CHANNELS)" ;;
+        esac
+        WEIGHTS="$WORK/random-$ARCH-c$CHANNELS-$SIZE.safetensors"
         if [ ! -f "$WEIGHTS" ]; then
             step "seeded random weights, C = $CHANNELS (no trained model: BatchNorm measured on generated scenes)"
             (cd "$ROOT" && cargo run --release -q -p eca-grasp-tests --example random_weights -- \
-                eca-graspnet "$CHANNELS" "$SIZE" 3 "$WEIGHTS")
+                "$ARCH" "$CHANNELS" "$SIZE" 3 "$WEIGHTS")
         fi
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: ECA-GraspNet C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME"
+echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -94,7 +123,7 @@ REL_WORK="target/qemu-run"
 cd "$FW"
 rm -rf "$REL_WORK/synth"
 "$QUANTIZE" synth --out "$REL_WORK/synth" --count 4 --seed 7
-"$QUANTIZE" --weights "$WEIGHTS" --calib "$REL_WORK/synth" --size "$SIZE" \
+"$QUANTIZE" --weights "$WEIGHTS" --calib "${CALIB:-$REL_WORK/synth}" --size "$SIZE" \
     --out assets/model.egq
 if [ -n "${IMAGE:-}" ]; then
     RGB="${IMAGE}r.png"; DEPTH="${IMAGE}d.tiff"

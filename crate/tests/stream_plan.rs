@@ -2,6 +2,10 @@
 //!
 //! `cargo test -p eca-grasp --test stream_plan -- --nocapture` prints the memory table.
 
+mod blob_common;
+
+use blob_common::{frame, random_blob, run_both};
+use eca_grasp::blob::Model;
 use eca_grasp::graph::{Arch, Graph, NetSpec};
 use eca_grasp::plan::plan;
 use eca_grasp::stream::{stream_plan, StepKind, StreamPlan};
@@ -187,5 +191,64 @@ fn readme_memory_table() {
             keep_all,
             "{what}: keep-all"
         );
+    }
+}
+
+/// The published GG-CNN (C = 32) and GG-CNN2 (C = 16), depth only, at their 300 x 300.
+const GG_SPECS: [NetSpec; 2] = [
+    NetSpec::new(Arch::GgCnn, 1, 32, 300, 300),
+    NetSpec::new(Arch::GgCnn2, 1, 16, 300, 300),
+];
+
+/// Const-evaluated, as the firmware does it (`FW_ARCH=ggcnn` / `ggcnn2`, `--features streamed`).
+static GG_PLANS: [StreamPlan; 2] = [gg_plan(GG_SPECS[0]), gg_plan(GG_SPECS[1])];
+
+const fn gg_plan(spec: NetSpec) -> StreamPlan {
+    let g = match Graph::new(spec) {
+        Ok(g) => g,
+        Err(_) => panic!("spec"),
+    };
+    match stream_plan(&g) {
+        Ok(p) => p,
+        Err(_) => panic!("no streamed plan"),
+    }
+}
+
+#[test]
+fn ggcnn_graphs_have_a_streamed_plan_at_300() {
+    for (spec, p) in GG_SPECS.iter().zip(&GG_PLANS) {
+        let g = Graph::new(*spec).unwrap();
+        let t = plan(&g).bytes();
+        println!(
+            "{} C={} 300x300: tensors arena {t} bytes, streamed arena {} bytes ({} steps), executed {} MACs ({:.2}x the graph's {})",
+            spec.arch,
+            spec.channels,
+            p.bytes(),
+            p.step_count(),
+            p.executed_macs(),
+            ratio(p),
+            p.graph_macs()
+        );
+        assert_eq!(p.graph_macs(), g.macs());
+        assert!(p.executed_macs() >= p.graph_macs());
+        assert!(
+            p.bytes() < t,
+            "{}: streamed {} >= tensors {t}",
+            spec.arch,
+            p.bytes()
+        );
+    }
+}
+
+/// The streamed runner's output maps (and grasps) equal the tensor runner's, on random blobs
+/// of both GG-CNN graphs at 300 x 300 and a random, an all -128 and an all 127 frame.
+#[test]
+fn ggcnn_streamed_maps_equal_tensor_maps_at_300() {
+    for (k, spec) in GG_SPECS.iter().enumerate() {
+        let blob = random_blob(*spec, 300 + k as u64);
+        let model = Model::from_bytes(&blob).unwrap();
+        for kind in 0..3 {
+            run_both(&model, &frame(&model, kind, 7 + k as u64));
+        }
     }
 }

@@ -38,24 +38,32 @@ mod stm32h7;
 #[cfg(not(feature = "layer-bench"))]
 use eca_grasp::arena::Arena;
 #[cfg(not(feature = "layer-bench"))]
-use eca_grasp::graph::{Arch, Graph, NetSpec};
+use eca_grasp::graph::{Graph, NetSpec};
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 use eca_grasp::plan::{plan, Plan};
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
 use eca_grasp::stream::{stream_plan, StreamPlan};
 
-/// `CHANNELS` and `SIZE`, fixed at build time by `FW_CHANNELS` / `FW_SIZE` (build.rs).
+/// `ARCH`, `IN_CHANNELS`, `CHANNELS` and `SIZE`, fixed at build time by `FW_ARCH`,
+/// `FW_CHANNELS` and `FW_SIZE` (build.rs).
 #[cfg(not(feature = "layer-bench"))]
 mod spec {
+    use eca_grasp::graph::Arch;
     include!(concat!(env!("OUT_DIR"), "/spec.rs"));
 }
 
-/// The network this firmware is built for: ECA-GraspNet, RGB-D input, C = `FW_CHANNELS`
-/// (default 16) at `FW_SIZE` x `FW_SIZE` (default 112). The embedded blob must hold exactly
-/// this network (checked at boot); change it together with the blob.
+/// The network this firmware is built for: `FW_ARCH` (default ECA-GraspNet; also GR-ConvNet3,
+/// GG-CNN, GG-CNN2), RGB-D input (depth only for the GG-CNNs), C = `FW_CHANNELS` (default 16)
+/// at `FW_SIZE` x `FW_SIZE` (default 112). The embedded blob must hold exactly this network
+/// (checked at boot); change it together with the blob.
 #[cfg(not(feature = "layer-bench"))]
-pub const SPEC: NetSpec =
-    NetSpec::new(Arch::EcaGraspNet, 4, spec::CHANNELS, spec::SIZE, spec::SIZE);
+pub const SPEC: NetSpec = NetSpec::new(
+    spec::ARCH,
+    spec::IN_CHANNELS,
+    spec::CHANNELS,
+    spec::SIZE,
+    spec::SIZE,
+);
 
 /// The graph of [`SPEC`], built at compile time.
 #[cfg(not(feature = "layer-bench"))]
