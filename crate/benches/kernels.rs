@@ -3,8 +3,8 @@
 //!
 //! `cargo bench -p eca-grasp --bench kernels` (criterion). After criterion's report, a short
 //! summary prints times and ratios measured with the same inputs, then a whole ECA-GraspNet
-//! C = 32 frame and GG-CNN2's dilated layers; `-- --summary` / `-- --frame` / `-- --dilated`
-//! print only those.
+//! C = 32 frame, GG-CNN2's dilated layers and its resampling nodes; `-- --summary` /
+//! `-- --frame` / `-- --dilated` / `-- --resample` print only those.
 
 #[path = "../tests/kernels_common/mod.rs"]
 mod kernels_common;
@@ -316,6 +316,38 @@ fn dilated() {
     }
 }
 
+/// GG-CNN2's pooling and upsampling nodes (300 x 300 input), 1 thread, on-CPU time per call:
+/// the reference's scalar rows against the optimized ones.
+fn resampling() {
+    use eca_grasp::graph::{Arch, Graph, NetSpec};
+    use eca_grasp::kernels::optimized::StackTiles;
+    use eca_grasp::kernels::ResampleGeometry;
+    let g = Graph::new(NetSpec::new(Arch::GgCnn2, 4, 16, 300, 300)).unwrap();
+    let mut rng = Rng::new(6);
+    println!("\nGG-CNN2 pooling / upsampling, 1 thread, on-CPU time per call:");
+    for i in 0..g.len() {
+        let Some(Ok(r)) = ResampleGeometry::for_node(&g, i) else {
+            continue;
+        };
+        let input = rng.i8s(r.input_len());
+        let mut want = vec![0i8; r.output_len()];
+        let mut out = vec![0i8; r.output_len()];
+        let reference = cpu_per_call(|| Reference::resample(&r, &input, &mut want).unwrap());
+        let opt =
+            single_thread(|| cpu_per_call(|| StackTiles::resample(&r, &input, &mut out).unwrap()));
+        assert_eq!(out, want);
+        println!(
+            "  {} {} on {}: reference {:>7.3} ms, optimized {:>7.3} ms ({:.1}x)",
+            g.node(i).label,
+            r.op,
+            r.input,
+            reference.as_secs_f64() * 1e3,
+            opt.as_secs_f64() * 1e3,
+            reference.as_secs_f64() / opt.as_secs_f64()
+        );
+    }
+}
+
 /// One ECA-GraspNet C = 32 frame at 224 x 224 through the optimized kernels (random weights
 /// and rescales, every node), on one thread, timed by on-CPU time per call (robust to other
 /// load on the machine).
@@ -405,6 +437,8 @@ fn main() {
         frame();
     } else if std::env::args().any(|a| a == "--dilated") {
         dilated();
+    } else if std::env::args().any(|a| a == "--resample") {
+        resampling();
     } else if std::env::args().any(|a| a == "--summary") {
         summary();
     } else if std::env::args().any(|a| a == "--bench") {
@@ -412,6 +446,7 @@ fn main() {
         Criterion::default().configure_from_args().final_summary();
         summary();
         dilated();
+        resampling();
     } else {
         let q = layer_3x3();
         let (mut a, mut b) = (q.problem.output_buffer(), q.problem.output_buffer());

@@ -195,7 +195,7 @@ fn check(buffer: Buffer, found: usize, expected: usize) -> Result<(), KernelErro
 
 /// Output coordinate `o` of an axis of `n` inputs and `m` outputs, `align_corners = true`:
 /// `(i, r)` with `o (n - 1) = i (m - 1) + r`, `0 <= r < m - 1` (`(0, 0)` when `m == 1`).
-const fn source(o: usize, n: usize, m: usize) -> (usize, usize) {
+pub(crate) const fn source(o: usize, n: usize, m: usize) -> (usize, usize) {
     if m <= 1 {
         return (0, 0);
     }

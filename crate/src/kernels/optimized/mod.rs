@@ -38,7 +38,10 @@
 //! addition). A Cortex-M3 or M0 (no DSP extension) runs the dot-product micro-kernel instead.
 
 use super::reference::check_add;
-use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, Rows, ECA_MAX_CHANNELS};
+use super::{
+    AddParams, Backend, ConvParams, EcaParams, KernelError, ResampleGeometry, Rows,
+    ECA_MAX_CHANNELS,
+};
 use crate::graph::{ConvSpec, Shape};
 
 mod arm;
@@ -49,6 +52,7 @@ pub mod mve;
 #[cfg(eca_grasp_mve)]
 pub mod mve_asm;
 mod phase;
+mod upsample;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod x86;
 
@@ -349,6 +353,25 @@ macro_rules! optimized_backend {
             ) -> Result<(), KernelError> {
                 eca_in_place(p, shape, data)
             }
+
+            fn resample_row(
+                g: &ResampleGeometry,
+                input: Rows<'_>,
+                oy: usize,
+                row: &mut [i8],
+            ) -> Result<(), KernelError> {
+                g.validate_row(&input, oy, row.len())?;
+                upsample::row(g, &input, oy, row);
+                Ok(())
+            }
+
+            fn resample(
+                g: &ResampleGeometry,
+                input: &[i8],
+                output: &mut [i8],
+            ) -> Result<(), KernelError> {
+                resample(g, input, output, $mode)
+            }
         }
     };
 }
@@ -380,6 +403,36 @@ impl Avx512Vnni {
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 optimized_backend!(Avx512Vnni, "optimized (avx512 vnni)", Mode::Vnni);
+
+/// A whole-tensor resampling, row by row ([`upsample::row`]); with `std` (in [`Mode::Best`])
+/// rows in parallel.
+fn resample(
+    g: &ResampleGeometry,
+    input: &[i8],
+    output: &mut [i8],
+    mode: Mode,
+) -> Result<(), KernelError> {
+    g.validate(input.len(), output.len())?;
+    let rows = Rows::whole(input, g.input.w * g.input.c, g.input.h)?;
+    let row_len = g.output.w * g.output.c;
+    if row_len == 0 {
+        return Ok(());
+    }
+    let _ = mode;
+    #[cfg(feature = "std")]
+    if mode == Mode::Best {
+        use rayon::prelude::*;
+        output
+            .par_chunks_mut(row_len)
+            .enumerate()
+            .for_each(|(oy, row)| upsample::row(g, &rows, oy, row));
+        return Ok(());
+    }
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        upsample::row(g, &rows, oy, row);
+    }
+    Ok(())
+}
 
 /// `out = a + b`: the AVX-512 kernel where `vector` and the CPU has it, else the tables.
 fn add(
