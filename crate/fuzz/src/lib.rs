@@ -3,8 +3,10 @@
 //!
 //! The first input byte picks the mode:
 //! - even: the rest of the input is parsed as is (framing, magic, version, CRC);
-//! - odd: bits 1..=2 pick one of four valid built-in blobs ([`bases`], [`SPECS`]: ECA-GraspNet
-//!   and GR-ConvNet3 at C = 1 and 2, 4 x 4 and 8 x 8), and the rest is a list of
+//! - odd: bits 1..=3 (modulo 6) pick one of six valid built-in blobs ([`bases`], [`SPECS`]:
+//!   ECA-GraspNet and GR-ConvNet3 at C = 1 and 2, 4 x 4 and 8 x 8; GG-CNN at 12 x 12 and
+//!   GG-CNN2 at 8 x 8, with their pooling, upsampling and dilated records), and the rest is a
+//!   list of
 //!   `(u16 LE offset, u8 value)` patches applied to it, after which the CRC is recomputed
 //!   (a forged blob with a valid CRC), so that the fuzzer reaches the content checks behind the
 //!   CRC and the parameters the kernels read.
@@ -80,26 +82,34 @@ impl RescaleOf for Mix {
     }
 }
 
-/// The four specs of the built-in blobs, cheap to run (at most about 100,000 MACs); at C = 2
+/// The six specs of the built-in blobs, cheap to run (at most about 100,000 MACs); at C = 2
 /// the bottleneck has 8 channels, enough for the AVX-512 VNNI kernel
 /// (`VNNI_MIN_OUT_C`), and C = 1 gives the one-channel paths.
-pub const SPECS: [NetSpec; 4] = [
+pub const SPECS: [NetSpec; 6] = [
     NetSpec::new(Arch::EcaGraspNet, 4, 2, 8, 8),
     NetSpec::new(Arch::GrConvNet3, 3, 2, 8, 8),
     NetSpec::new(Arch::EcaGraspNet, 1, 1, 4, 4),
     NetSpec::new(Arch::GrConvNet3, 4, 1, 8, 8),
+    NetSpec::new(Arch::GgCnn, 1, 4, 12, 12),
+    NetSpec::new(Arch::GgCnn2, 1, 2, 8, 8),
 ];
 
 /// A valid blob for `spec` with seeded random parameters (every reader rule kept).
 pub fn base(spec: NetSpec, seed: u64) -> Vec<u8> {
     let g = Graph::new(spec).expect("spec");
     let mut rng = Mix::new(seed);
-    let quants: Vec<TensorQuant> = (0..g.tensor_count())
+    let mut quants: Vec<TensorQuant> = (0..g.tensor_count())
         .map(|_| TensorQuant {
             scale: rng.range(1, 1000) as f32 * 1e-4,
             zero_point: rng.range(-128, 127) as i32,
         })
         .collect();
+    // Pooling and upsampling outputs are quantized like their inputs.
+    for (i, n) in g.nodes().iter().enumerate() {
+        if matches!(n.op, Op::MaxPool { .. } | Op::Upsample { .. }) {
+            quants[i + 1] = quants[n.inputs[0]];
+        }
+    }
     let records: Vec<LayerRecord> = g
         .nodes()
         .iter()
@@ -146,14 +156,17 @@ pub fn base(spec: NetSpec, seed: u64) -> Vec<u8> {
                 }
                 LayerRecord::add(&s)
             }
+            Op::MaxPool { .. } | Op::Upsample { .. } => {
+                LayerRecord::resample(eca_grasp::blob::LayerOp::of(&n.op))
+            }
         })
         .collect();
     write_blob(spec, &quants, &records, "fuzz base").expect("valid base")
 }
 
 /// The built-in blobs, one per [`SPECS`] entry.
-pub fn bases() -> &'static [Vec<u8>; 4] {
-    static B: OnceLock<[Vec<u8>; 4]> = OnceLock::new();
+pub fn bases() -> &'static [Vec<u8>; SPECS.len()] {
+    static B: OnceLock<[Vec<u8>; SPECS.len()]> = OnceLock::new();
     B.get_or_init(|| core::array::from_fn(|i| base(SPECS[i], i as u64 + 1)))
 }
 
@@ -195,6 +208,9 @@ pub fn exercise(m: &Model<'_>) {
                 assert_eq!(e.table.len(), 256);
             }
             (LayerParams::Add(_), Op::Add) => {}
+            (LayerParams::Resample(_), Op::MaxPool { .. } | Op::Upsample { .. }) => {
+                assert_eq!(m.tensor_quant(i + 1), m.tensor_quant(n.inputs[0]));
+            }
             _ => panic!("layer {i} does not match its node"),
         }
     }
@@ -272,7 +288,7 @@ pub fn forge(data: &[u8]) -> Option<(Vec<u8>, u8, u64)> {
     if mode & 1 == 0 {
         return Some((rest.to_vec(), kind, seed));
     }
-    let mut b = bases()[(mode as usize >> 1) & 3].clone();
+    let mut b = bases()[((mode as usize >> 1) & 7) % SPECS.len()].clone();
     for p in rest.chunks_exact(3) {
         let off = u16::from_le_bytes([p[0], p[1]]) as usize;
         if off < b.len() {

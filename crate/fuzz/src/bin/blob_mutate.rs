@@ -123,6 +123,16 @@ fn write_seeds(dir: &std::path::Path) {
                         &(-32i32).to_le_bytes(),
                     );
                 }
+                Op::MaxPool { .. } | Op::Upsample { .. } => {
+                    // The output's zero point off its input's (QuantMismatch).
+                    let zp = HEADER_LEN + TENSOR_QUANT_LEN * (i + 1) + 4;
+                    patch(&format!("n{i}-out-zp"), zp, &[0x55]);
+                    patch(
+                        &format!("n{i}-flags-dilation"),
+                        rec(i) + record::FLAGS,
+                        &[0x10],
+                    );
+                }
                 Op::Conv { .. } => {
                     // Section offsets, from the sections' addresses inside the blob.
                     let l = m.layer(i).expect("layer");
