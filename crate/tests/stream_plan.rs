@@ -131,7 +131,7 @@ fn memory_table() {
 /// streamed arena, executed MACs (to the 0.01 G printed) and keep-every-tensor bytes.
 #[test]
 fn readme_memory_table() {
-    let rows: [(Arch, usize, usize, usize, usize, f64, usize); 5] = [
+    let rows: [(Arch, usize, usize, usize, usize, f64, usize); 7] = [
         (
             Arch::EcaGraspNet,
             32,
@@ -177,9 +177,16 @@ fn readme_memory_table() {
             2.89,
             6_845_504,
         ),
+        (Arch::GgCnn, 32, 300, 3_259_232, 769_200, 0.53, 3_894_240),
+        (Arch::GgCnn2, 16, 300, 2_880_000, 769_200, 1.57, 8_820_000),
     ];
     for (arch, c, size, tensors, streamed, gmacs, keep_all) in rows {
-        let g = Graph::new(NetSpec::new(arch, 4, c, size, size)).unwrap();
+        let in_c = if matches!(arch, Arch::GgCnn | Arch::GgCnn2) {
+            1
+        } else {
+            4
+        };
+        let g = Graph::new(NetSpec::new(arch, in_c, c, size, size)).unwrap();
         let s = stream_plan(&g).unwrap();
         let what = format!("{arch} C={c} {size}");
         assert_eq!(plan(&g).bytes(), tensors, "{what}: tensors arena");
