@@ -755,7 +755,10 @@ fn every_variant_is_produced_precisely() {
         },
     );
     // Dilation 2 stored as bits 4..=7 = 1: cleared, raised, or set on a non-convolution.
-    assert_eq!(g2.bytes[rec(&g2.graph, dilated) + r::FLAGS] & r::DILATION_MASK, 0x10);
+    assert_eq!(
+        g2.bytes[rec(&g2.graph, dilated) + r::FLAGS] & r::DILATION_MASK,
+        0x10
+    );
     check(
         g2.sealed(|b, g| b[rec(g, dilated) + r::FLAGS] &= !r::DILATION_MASK),
         BlobError::LayerMismatch {

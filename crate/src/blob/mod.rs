@@ -26,7 +26,7 @@
 //! the fuzz target in `crate/fuzz/` run both runners on every mutated blob that parses.
 //!
 //! ```
-//! use eca_grasp::blob::{write_blob, LayerParams, LayerRecord, Model, TensorQuant};
+//! use eca_grasp::blob::{write_blob, LayerOp, LayerParams, LayerRecord, Model, TensorQuant};
 //! use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
 //! use eca_grasp::kernels::EcaScalars;
 //! use eca_grasp::quant::Rescale;
@@ -52,6 +52,9 @@
 //!         output: Rescale::new(1 << 30, 0),
 //!     }.to_words()),
 //!     Op::Add => LayerRecord::add(&[20, 1 << 30, 0, 1 << 30, 0, 1 << 30, 0]),
+//!     // Pooling and upsampling carry no parameters (their output is quantized like their
+//!     // input: all tensors share one quantization here).
+//!     Op::MaxPool { .. } | Op::Upsample { .. } => LayerRecord::resample(LayerOp::of(&n.op)),
 //! }).collect();
 //! let quants = vec![TensorQuant { scale: 0.05, zero_point: -128 }; graph.tensor_count()];
 //! let bytes = write_blob(spec, &quants, &records, "example")?;
