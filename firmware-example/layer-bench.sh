@@ -24,7 +24,8 @@
 #   SHARED_DIR          shared data folder (default: $ECA_GRASP_SHARED, else ../shared)
 #   QEMU_TIMEOUT        seconds per QEMU run (default: 120)
 #   LAYER_BENCH_N       N (default: 1)
-#   LAYER_BENCH_SHAPES  shapes to run (default: conv3x3 conv4x4s2 conv9x9 convT4x4s2)
+#   LAYER_BENCH_SHAPES  shapes to run (default: conv3x3 conv4x4s2 conv9x9 convT4x4s2; also
+#                       gg9x9s3 ggT9x9s3 gghead2x2 ggdil5x5d4, GG-CNN's layer kinds)
 #   LAYER_BENCH_CHECK_SHAPES  odd shapes run once against the reference, not timed
 #                       (default: tails3x3 tailsT3x3s2; empty: none)
 set -euo pipefail
@@ -68,11 +69,15 @@ describe() {
         conv4x4s2) echo "conv 4x4 stride 2, 32 -> 64, 56 -> 28, pad 1" ;;
         conv9x9) echo "conv 9x9, 4 -> 16, 56 x 56, pad 4" ;;
         convT4x4s2) echo "transposed conv 4x4 stride 2, 64 -> 32, 28 -> 56, pad 1" ;;
+        gg9x9s3) echo "GG-CNN conv 9x9 stride 3, 1 -> 32, 60 -> 20, pad 3" ;;
+        ggT9x9s3) echo "GG-CNN transposed conv 9x9 stride 3, 16 -> 32, 20 -> 61, pad 3, output pad 1" ;;
+        gghead2x2) echo "GG-CNN head conv 2x2, 32 -> 1, 61 -> 60" ;;
+        ggdil5x5d4) echo "GG-CNN2 conv 5x5 dilation 4, 32 -> 32, 25 x 25, pad 8" ;;
         *) fail "unknown shape $1" ;;
     esac
 }
 cmsis_m7() {
-    case "$1" in conv3x3) echo 1.76 ;; conv4x4s2) echo 1.78 ;; conv9x9) echo 2.54 ;; convT4x4s2) echo 7.09 ;; esac
+    case "$1" in conv3x3) echo 1.76 ;; conv4x4s2) echo 1.78 ;; conv9x9) echo 2.54 ;; convT4x4s2) echo 7.09 ;; *) echo "-" ;; esac
 }
 # CMSIS-NN with Helium on the Cortex-M55 (mps3-an547); no figure for the 4x4 stride-2 conv.
 cmsis_m55() {
@@ -121,6 +126,10 @@ macs_of() {
         conv4x4s2) echo $((28 * 28 * 64 * 4 * 4 * 32)) ;;
         conv9x9) echo $((56 * 56 * 16 * 9 * 9 * 4)) ;;
         convT4x4s2) echo $((28 * 28 * 64 * 4 * 4 * 32)) ;;
+        gg9x9s3) echo $((20 * 20 * 32 * 9 * 9 * 1)) ;;
+        ggT9x9s3) echo $((20 * 20 * 16 * 9 * 9 * 32)) ;;
+        gghead2x2) echo $((60 * 60 * 1 * 2 * 2 * 32)) ;;
+        ggdil5x5d4) echo $((25 * 25 * 32 * 5 * 5 * 32)) ;;
     esac
 }
 

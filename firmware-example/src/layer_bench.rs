@@ -7,8 +7,9 @@
 //! environment variables read with `option_env!` in const context (cargo rebuilds when they
 //! change):
 //!
-//! * `LAYER_BENCH_SHAPE`: `conv3x3` (default), `conv4x4s2`, `conv9x9`, `convT4x4s2`, or the
-//!   check-only `tails3x3` and `tailsT3x3s2` (see [`LAYERS`]);
+//! * `LAYER_BENCH_SHAPE`: `conv3x3` (default), `conv4x4s2`, `conv9x9`, `convT4x4s2`, the
+//!   check-only `tails3x3` and `tailsT3x3s2`, or the GG-CNN kinds `gg9x9s3`, `ggT9x9s3`,
+//!   `gghead2x2` and `ggdil5x5d4` (see [`LAYERS`]);
 //! * `LAYER_BENCH_REPEAT`: a decimal count, at least 1 (default 1).
 //!
 //! Anything else fails the build. The instruction cost of one layer call is the difference
@@ -63,7 +64,7 @@ const fn conv(in_c: usize, out_c: usize, k: usize, stride: usize, pad: usize) ->
 /// micro-kernel (an odd dot-product length, an odd output-channel count, an unpaired pixel, and
 /// for the transposed one phases of different tap counts), which the four even shapes and the
 /// network never do.
-pub const LAYERS: [Layer; 6] = [
+pub const LAYERS: [Layer; 10] = [
     // conv 3x3, 64 -> 64, 28 x 28, pad 1
     Layer {
         name: "conv3x3",
@@ -107,6 +108,37 @@ pub const LAYERS: [Layer; 6] = [
         },
         input: Shape::new(3, 7, 7),
     },
+    // GG-CNN / GG-CNN2 layer kinds the shapes above lack (no published CMSIS-NN figure), at
+    // reduced spatial sizes: GG-CNN's conv1 (9x9 stride 3, 1 -> 32, 60 -> 20), its convt3
+    // (transposed 9x9 stride 3 output padding 1, 16 -> 32, 20 -> 61), its 2x2 valid heads
+    // (32 -> 1, 61 -> 60) and GG-CNN2's features.12 (5x5 dilation 4, 32 -> 32, 25 x 25, pad 8).
+    Layer {
+        name: "gg9x9s3",
+        spec: conv(1, 32, 9, 3, 3),
+        input: Shape::new(1, 60, 60),
+    },
+    Layer {
+        name: "ggT9x9s3",
+        spec: ConvSpec {
+            transposed: true,
+            out_pad: 1,
+            ..conv(16, 32, 9, 3, 3)
+        },
+        input: Shape::new(16, 20, 20),
+    },
+    Layer {
+        name: "gghead2x2",
+        spec: conv(32, 1, 2, 1, 0),
+        input: Shape::new(32, 61, 61),
+    },
+    Layer {
+        name: "ggdil5x5d4",
+        spec: ConvSpec {
+            dilation: 4,
+            ..conv(32, 32, 5, 1, 8)
+        },
+        input: Shape::new(32, 25, 25),
+    },
 ];
 
 const fn str_eq(a: &str, b: &str) -> bool {
@@ -135,7 +167,7 @@ const fn select_layer(name: Option<&str>) -> Layer {
         }
         i += 1;
     }
-    panic!("LAYER_BENCH_SHAPE must be conv3x3, conv4x4s2, conv9x9, convT4x4s2, tails3x3 or tailsT3x3s2")
+    panic!("LAYER_BENCH_SHAPE must be conv3x3, conv4x4s2, conv9x9, convT4x4s2, tails3x3, tailsT3x3s2, gg9x9s3, ggT9x9s3, gghead2x2 or ggdil5x5d4")
 }
 
 const fn parse_repeat(value: Option<&str>) -> u32 {
