@@ -462,10 +462,21 @@ const fn simulate(g: &Graph, s: &mut Step, alias_src: usize, host: usize) -> Sim
     let mut n = 0;
     while n < g.len() {
         if s.is_member(n) {
-            if let Op::Conv { spec, .. } = g.node(n).op {
+            // Convolutions, pooling and upsampling read a window of rows (ECA and additions
+            // one row).
+            let span = match g.node(n).op {
+                Op::Conv { spec, .. } => crate::kernels::row_span(spec),
+                Op::MaxPool { .. } | Op::Upsample { .. } => {
+                    match crate::kernels::ResampleGeometry::for_node(g, n) {
+                        Some(Ok(r)) => r.row_span(),
+                        _ => 0,
+                    }
+                }
+                Op::Eca { .. } | Op::Add => 0,
+            };
+            if span > 0 {
                 let u = g.node(n).inputs[0];
                 if u > 0 && s.ring_root[u] != NONE {
-                    let span = crate::kernels::row_span(spec);
                     let h = g.shape(u).h;
                     let need = if span < h { span } else { h };
                     let root = s.ring_root[u];
