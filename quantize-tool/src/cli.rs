@@ -264,9 +264,10 @@ pub struct DemoArgs {
     /// Output folder for model.egq, model.egq.report.json and overlay.png.
     #[arg(long, default_value = "target/demo")]
     pub out_dir: PathBuf,
-    /// Network input size (square crop), a multiple of 4.
-    #[arg(long, default_value_t = 224)]
-    pub size: usize,
+    /// Network input size (square crop), a multiple of 4 [default: the architecture's, 224;
+    /// 300 for GG-CNN and GG-CNN2].
+    #[arg(long)]
+    pub size: Option<usize>,
 }
 
 impl MethodArg {
@@ -431,9 +432,7 @@ impl DemoConfig {
                 a.scenes
             );
         }
-        if a.size == 0 || !a.size.is_multiple_of(4) {
-            bail!("--size must be a positive multiple of 4, got {}", a.size);
-        }
+        let size = input_size(a.size, None, &weights)?;
         let data = match (a.data, a.no_data) {
             (Some(_), true) => bail!("--data and --no-data are mutually exclusive"),
             (Some(d), false) => {
@@ -469,7 +468,7 @@ impl DemoConfig {
             seed: a.seed,
             data,
             out_dir: a.out_dir,
-            size: a.size,
+            size,
         })
     }
 
