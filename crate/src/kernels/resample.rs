@@ -15,7 +15,7 @@
 
 use core::fmt;
 
-use super::{Buffer, KernelError, Rows};
+use super::{check_len, Buffer, KernelError, Rows};
 use crate::graph::{Graph, Op, Shape};
 
 /// A resolution-changing operation without weights.
@@ -150,8 +150,8 @@ impl ResampleGeometry {
                 input: self.input,
             });
         }
-        check(Buffer::Input, input_len, self.input_len())?;
-        check(Buffer::Output, output_len, self.output_len())
+        check_len(Buffer::Input, input_len, self.input_len())?;
+        check_len(Buffer::Output, output_len, self.output_len())
     }
 
     /// Checks everything [`super::Backend::resample_row`] needs for output row `oy`.
@@ -162,8 +162,8 @@ impl ResampleGeometry {
         row_len: usize,
     ) -> Result<(), KernelError> {
         self.validate(self.input_len(), self.output_len())?;
-        check(Buffer::Input, input.row_len(), self.input.w * self.input.c)?;
-        check(Buffer::Output, row_len, self.output.w * self.output.c)?;
+        check_len(Buffer::Input, input.row_len(), self.input.w * self.input.c)?;
+        check_len(Buffer::Output, row_len, self.output.w * self.output.c)?;
         if oy >= self.output.h {
             return Err(KernelError::Row {
                 row: oy,
@@ -178,18 +178,6 @@ impl ResampleGeometry {
             });
         }
         Ok(())
-    }
-}
-
-fn check(buffer: Buffer, found: usize, expected: usize) -> Result<(), KernelError> {
-    if found == expected {
-        Ok(())
-    } else {
-        Err(KernelError::Length {
-            buffer,
-            found,
-            expected,
-        })
     }
 }
 

@@ -12,7 +12,7 @@ use crate::blob::{
 };
 use crate::graph::{Graph, Head, Op, TensorId};
 use crate::grasp::{decode_int8_rows, DecodeConfig, Grasp, QuantRows};
-use crate::kernels::{Active, Backend, Rows};
+use crate::kernels::{Active, Backend, KernelError, Rows};
 use crate::plan::ALIGN;
 use crate::runner::{add_ranges, RunError};
 
@@ -193,21 +193,9 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         match (node.op, layer.params()) {
             (Op::Conv { .. }, LayerParams::Conv(c)) => {
                 let p = conv_params(&self.model, n, &c).map_err(err)?;
-                let u = node.inputs[0];
-                let su = graph.shape(u);
-                match self.src(graph, step, u) {
-                    Src::Frame => {
-                        let rows = Rows::whole(input, su.w * su.c, su.h).map_err(err)?;
-                        let [out] = carve(self.arena, [out_r])?;
-                        B::conv_row(&p, rows, r, bytemuck::cast_slice_mut(out)).map_err(err)?;
-                    }
-                    Src::Arena(in_r, slots) => {
-                        let [out, inp] = carve(self.arena, [out_r, in_r])?;
-                        let rows = Rows::ring(bytemuck::cast_slice(inp), su.w * su.c, slots)
-                            .map_err(err)?;
-                        B::conv_row(&p, rows, r, bytemuck::cast_slice_mut(out)).map_err(err)?;
-                    }
-                }
+                self.windowed_row(graph, step, n, out_r, input, |rows, out| {
+                    B::conv_row(&p, rows, r, out)
+                })?;
             }
             (Op::Eca { .. }, LayerParams::Eca(e)) => {
                 let p = eca_params(&e);
@@ -243,25 +231,42 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             }
             (Op::MaxPool { .. } | Op::Upsample { .. }, LayerParams::Resample(_)) => {
                 let g = resample_geometry(&self.model, n).map_err(err)?;
-                let u = node.inputs[0];
-                let su = graph.shape(u);
-                match self.src(graph, step, u) {
-                    Src::Frame => {
-                        let rows = Rows::whole(input, su.w * su.c, su.h).map_err(err)?;
-                        let [out] = carve(self.arena, [out_r])?;
-                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out)).map_err(err)?;
-                    }
-                    Src::Arena(in_r, slots) => {
-                        let [out, inp] = carve(self.arena, [out_r, in_r])?;
-                        let rows = Rows::ring(bytemuck::cast_slice(inp), su.w * su.c, slots)
-                            .map_err(err)?;
-                        B::resample_row(&g, rows, r, bytemuck::cast_slice_mut(out)).map_err(err)?;
-                    }
-                }
+                self.windowed_row(graph, step, n, out_r, input, |rows, out| {
+                    B::resample_row(&g, rows, r, out)
+                })?;
             }
             _ => return Err(RunError::Layer { node: n }),
         }
         Ok(())
+    }
+
+    /// Runs `kernel` on the rows node `n` reads (the frame, or its input's ring in the arena)
+    /// and the output row `out_r`: what convolutions, pooling and upsampling share.
+    fn windowed_row(
+        &mut self,
+        graph: &Graph,
+        step: &Step,
+        n: usize,
+        out_r: Range<usize>,
+        input: &[i8],
+        kernel: impl FnOnce(Rows<'_>, &mut [i8]) -> Result<(), KernelError>,
+    ) -> Result<(), RunError> {
+        let err = |error| RunError::Kernel { node: n, error };
+        let u = graph.node(n).inputs[0];
+        let su = graph.shape(u);
+        match self.src(graph, step, u) {
+            Src::Frame => {
+                let rows = Rows::whole(input, su.w * su.c, su.h).map_err(err)?;
+                let [out] = carve(self.arena, [out_r])?;
+                kernel(rows, bytemuck::cast_slice_mut(out)).map_err(err)
+            }
+            Src::Arena(in_r, slots) => {
+                let [out, inp] = carve(self.arena, [out_r, in_r])?;
+                let rows =
+                    Rows::ring(bytemuck::cast_slice(inp), su.w * su.c, slots).map_err(err)?;
+                kernel(rows, bytemuck::cast_slice_mut(out)).map_err(err)
+            }
+        }
     }
 
     /// Adds row `r` of ECA node `eca`'s input to its channel sums.

@@ -653,16 +653,7 @@ mod tests {
         transposed: bool,
         out_pad: usize,
     ) -> ConvSpec {
-        ConvSpec {
-            transposed,
-            in_c,
-            out_c,
-            k,
-            stride,
-            pad,
-            out_pad,
-            dilation: 1,
-        }
+        ConvSpec::dense(transposed, in_c, out_c, k, stride, pad, out_pad)
     }
 
     fn conv(
