@@ -12,6 +12,14 @@
 //! sticky Q flag), which is exactly the reference's wrapping int32 accumulation, so the results
 //! stay bit-identical.
 //!
+//! The one-output-channel convolutions without padding (the grasp heads) take a tile-free path
+//! instead, [`conv_row_1ch`]: with a single channel every widened input value would feed only
+//! `k * k` MACs, so widening the rows into a tile costs more than the dot products. It reads
+//! the int8 rows directly, widening in registers with `SXTB16` (the even bytes of a word as
+//! two int16 lanes; `SXTB16 .., ROR #8` the odd ones, as in CMSIS-NN), the weights the same
+//! way (their lanes then match the inputs'), and folds the input zero point into the bias
+//! (every pixel reads every tap): 28 instructions per 16 MACs in the inner loop.
+//!
 //! # Where it runs
 //!
 //! The tiling, the pairing of pixels and every tail ([`block2`], [`dot2x1`], the remainder of
@@ -28,14 +36,16 @@
 //!
 //! # Safety
 //!
-//! On DSP targets (only) the module holds two `asm!` blocks: `smlad` (one register-only
-//! instruction) and the bulk loop of [`dot2x2`], which reads through raw pointers only within
-//! slices whose lengths were checked (by slicing) just before. Everything else is safe code.
+//! On DSP targets (only) the module holds three `asm!` blocks: `smlad` (one register-only
+//! instruction) and the bulk loops of [`dot2x2`] and [`dot_i8_1x2`], which read through raw
+//! pointers only within slices whose lengths were checked (by slicing) just before. Everything
+//! else is safe code. Off DSP targets `sxtb16` is modelled in Rust (like `smlad`) and the unit
+//! tests check the model and the one-channel micro-kernel against plain Rust sums.
 
 #![cfg_attr(eca_grasp_dsp, allow(unsafe_code))]
 
 use super::phase::{Axis, TileCols};
-use crate::kernels::ConvParams;
+use crate::kernels::{ConvParams, Rows};
 use crate::quant::Rescale;
 
 /// The instruction level on Cortex-M with the DSP extension: inline assembly.
@@ -71,9 +81,20 @@ mod isa {
         let hi = i32::from((a >> 16) as u16 as i16) * i32::from((b >> 16) as u16 as i16);
         acc.wrapping_add(lo).wrapping_add(hi)
     }
+
+    /// Bytes 0 and 2 of `x`, sign-extended to the low and high int16 halves, as `SXTB16`
+    /// computes them (`SXTB16 x, ROR #8` is `sxtb16(x.rotate_right(8))`: bytes 1 and 3).
+    #[inline(always)]
+    pub(super) fn sxtb16(x: u32) -> u32 {
+        let lo = x as u8 as i8 as i16 as u16 as u32;
+        let hi = (x >> 16) as u8 as i8 as i16 as u16 as u32;
+        lo | (hi << 16)
+    }
 }
 
 use isa::smlad;
+#[cfg(not(eca_grasp_dsp))]
+use isa::sxtb16;
 
 /// The int16 values `s[i]` (low half) and `s[i + 1]` (high half) as one word (LLVM makes this a
 /// single `LDR`).
@@ -257,5 +278,213 @@ pub(super) fn block2(
             }
         }
         base += 2 * step;
+    }
+}
+
+/// Whether [`conv_row_1ch`] computes layer `p`: a convolution (not transposed) to one output
+/// channel without padding or dilation (the grasp heads: every tap of every output pixel is
+/// inside the image).
+pub(super) fn one_channel_direct(p: &ConvParams<'_>) -> bool {
+    let s = &p.geometry.spec;
+    p.geometry.output.c == 1 && !s.transposed && s.pad == 0 && s.dilation == 1
+}
+
+/// Four int8 values `s[i..i + 4]` as one little-endian word (one `LDR`).
+#[cfg(not(eca_grasp_dsp))]
+#[inline(always)]
+fn word(s: &[i8], i: usize) -> u32 {
+    u32::from_le_bytes([s[i] as u8, s[i + 1] as u8, s[i + 2] as u8, s[i + 3] as u8])
+}
+
+/// `[dot(x0, w), dot(x1, w)]` over runs of `n` int8 values, wrapping (one channel, two pixels,
+/// the int8 operands widened in registers).
+///
+/// The bulk (`n / 8` groups of eight values): on DSP targets one assembly loop, per four
+/// values one word load of each run, `SXTB16` and `SXTB16 .., ROR #8` (the even and the odd
+/// bytes as int16 pairs; the weights' lanes match the inputs', so no reordering is needed) and
+/// four `SMLAD`s: 28 instructions per 16 MACs with `SUBS` + `BNE`. Elsewhere the same loads,
+/// `sxtb16`s and `SMLAD`s in the same order, in Rust. The rest (at most 7 values) is plain
+/// Rust on every target.
+#[inline(always)]
+fn dot_i8_1x2(n: usize, x0: &[i8], x1: &[i8], w: &[i8]) -> [i32; 2] {
+    let (x0, x1, w) = (&x0[..n], &x1[..n], &w[..n]);
+    let (mut a0, mut a1) = (0i32, 0i32);
+    let groups = n / 8;
+    #[cfg(eca_grasp_dsp)]
+    if groups > 0 {
+        // SAFETY: the loop reads `2 * groups` words (`8 * groups <= n` bytes) from each of the
+        // three pointers, and each points to a slice of `n` int8 values, so every load is in
+        // bounds. The words need not be 4-aligned: Armv7-M's LDR allows unaligned access (as
+        // in `dot2x2`). The block only reads memory, writes no stack and clobbers the flags
+        // (not marked `preserves_flags`).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {c}, [{w}], #4",
+                "ldr {p0}, [{x0}], #4",
+                "ldr {p1}, [{x1}], #4",
+                "sxtb16 {ce}, {c}",
+                "sxtb16 {co}, {c}, ror #8",
+                "sxtb16 {t}, {p0}",
+                "smlad {a0}, {t}, {ce}, {a0}",
+                "sxtb16 {t}, {p0}, ror #8",
+                "smlad {a0}, {t}, {co}, {a0}",
+                "sxtb16 {t}, {p1}",
+                "smlad {a1}, {t}, {ce}, {a1}",
+                "sxtb16 {t}, {p1}, ror #8",
+                "smlad {a1}, {t}, {co}, {a1}",
+                "ldr {c}, [{w}], #4",
+                "ldr {p0}, [{x0}], #4",
+                "ldr {p1}, [{x1}], #4",
+                "sxtb16 {ce}, {c}",
+                "sxtb16 {co}, {c}, ror #8",
+                "sxtb16 {t}, {p0}",
+                "smlad {a0}, {t}, {ce}, {a0}",
+                "sxtb16 {t}, {p0}, ror #8",
+                "smlad {a0}, {t}, {co}, {a0}",
+                "sxtb16 {t}, {p1}",
+                "smlad {a1}, {t}, {ce}, {a1}",
+                "sxtb16 {t}, {p1}, ror #8",
+                "smlad {a1}, {t}, {co}, {a1}",
+                "subs {k}, {k}, #1",
+                "bne 2b",
+                x0 = inout(reg) x0.as_ptr() => _,
+                x1 = inout(reg) x1.as_ptr() => _,
+                w = inout(reg) w.as_ptr() => _,
+                k = inout(reg) groups => _,
+                a0 = inout(reg) a0,
+                a1 = inout(reg) a1,
+                p0 = out(reg) _,
+                p1 = out(reg) _,
+                c = out(reg) _,
+                ce = out(reg) _,
+                co = out(reg) _,
+                t = out(reg) _,
+                options(readonly, nostack),
+            );
+        }
+    }
+    // The assembly's loads, `SXTB16`s and `SMLAD`s, in the same order.
+    #[cfg(not(eca_grasp_dsp))]
+    for k in (0..8 * groups).step_by(4) {
+        let (c, p0, p1) = (word(w, k), word(x0, k), word(x1, k));
+        let (ce, co) = (sxtb16(c), sxtb16(c.rotate_right(8)));
+        a0 = smlad(a0, sxtb16(p0), ce);
+        a0 = smlad(a0, sxtb16(p0.rotate_right(8)), co);
+        a1 = smlad(a1, sxtb16(p1), ce);
+        a1 = smlad(a1, sxtb16(p1.rotate_right(8)), co);
+    }
+    for k in 8 * groups..n {
+        let c = i32::from(w[k]);
+        a0 = a0.wrapping_add(i32::from(x0[k]) * c);
+        a1 = a1.wrapping_add(i32::from(x1[k]) * c);
+    }
+    [a0, a1]
+}
+
+/// Output row `oy` of a layer [`one_channel_direct`] accepts, straight from the int8 input
+/// rows (no tile, no buffer): two pixels at a time, each of the `k` kernel rows one
+/// [`dot_i8_1x2`] over the `k * in_c` contiguous input values it reads and the matching
+/// contiguous weights. The input zero point is folded into the bias: without padding every
+/// pixel reads every tap, so `sum (x - zp) w = sum x w - zp sum w` (modulo 2^32, as the
+/// reference's wrapping accumulation), bit-identical. Not inlined, so that it leaves the
+/// register allocation of the tile path it branches off from as it was.
+#[inline(never)]
+pub(super) fn conv_row_1ch(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
+    let g = p.geometry;
+    let (k, s, ic, ow) = (g.spec.k, g.spec.stride, g.input.c, g.output.w);
+    let run = k * ic;
+    let data = input.data();
+    let weights = &p.weights[..k * run];
+    let wsum = weights
+        .iter()
+        .fold(0i32, |a, &w| a.wrapping_add(i32::from(w)));
+    let bias = p
+        .bias
+        .get(0)
+        .wrapping_sub(p.input_zero_point.wrapping_mul(wsum));
+    let rescale = p.rescale(0);
+    let step = s * ic;
+    let mut ox = 0;
+    while ox + 1 < ow {
+        let mut acc = [bias, bias];
+        for (ky, w) in weights.chunks_exact(run).enumerate() {
+            let o = input.start(oy * s + ky) + ox * step;
+            let d = dot_i8_1x2(run, &data[o..], &data[o + step..], w);
+            acc = [acc[0].wrapping_add(d[0]), acc[1].wrapping_add(d[1])];
+        }
+        row[ox] = p.output.requantize(acc[0], rescale);
+        row[ox + 1] = p.output.requantize(acc[1], rescale);
+        ox += 2;
+    }
+    if ox < ow {
+        let mut acc = bias;
+        for (ky, w) in weights.chunks_exact(run).enumerate() {
+            let o = input.start(oy * s + ky) + ox * step;
+            for (&x, &w) in data[o..o + run].iter().zip(w) {
+                acc = acc.wrapping_add(i32::from(x) * i32::from(w));
+            }
+        }
+        row[ox] = p.output.requantize(acc, rescale);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The one-channel int8 micro-kernel (the portable model of its assembly off DSP targets)
+    /// equals plain wrapping dot products, every length and extreme values included.
+    #[test]
+    fn dot_i8_1x2_matches_plain_sums() {
+        let mut state = 0x2545_f491_u32;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as i8
+        };
+        for n in 0..70 {
+            for round in 0..4 {
+                let gen = |next: &mut dyn FnMut() -> i8| -> std::vec::Vec<i8> {
+                    (0..n)
+                        .map(|i| match round {
+                            0 => -128,
+                            1 => [127, -128][i % 2],
+                            _ => next(),
+                        })
+                        .collect()
+                };
+                let (x0, x1, w) = (gen(&mut next), gen(&mut next), gen(&mut next));
+                let plain = |x: &[i8]| {
+                    x.iter().zip(&w).fold(0i32, |a, (&x, &w)| {
+                        a.wrapping_add(i32::from(x) * i32::from(w))
+                    })
+                };
+                assert_eq!(
+                    dot_i8_1x2(n, &x0, &x1, &w),
+                    [plain(&x0), plain(&x1)],
+                    "n {n}"
+                );
+            }
+        }
+    }
+
+    /// `sxtb16` (and with the rotation, the odd bytes) against per-byte sign extension.
+    #[cfg(not(eca_grasp_dsp))]
+    #[test]
+    fn sxtb16_extends_the_even_bytes() {
+        for x in [
+            0u32,
+            0x8000_0080,
+            0x7f7f_7f7f,
+            0x80ff_7f01,
+            0x1234_5678,
+            u32::MAX,
+        ] {
+            let b = x.to_le_bytes().map(|b| b as i8 as i16 as u16 as u32);
+            assert_eq!(sxtb16(x), b[0] | (b[2] << 16));
+            assert_eq!(sxtb16(x.rotate_right(8)), b[1] | (b[3] << 16));
+        }
     }
 }

@@ -8,9 +8,11 @@
 //!   turns that loop into `pmaddwd` on x86 (`vpmaddwd` with AVX2). On Cortex-M7, `arm.rs`
 //!   computes 2 channels x 2 pixels (of the same stride phase) per inner loop with inline-asm
 //!   `SMLAD`s, each loaded word of inputs or weights feeding two of them (18 instructions per
-//!   16 MACs; a tail pixel or channel takes the one-channel path). Tiles of [`StackTiles`]
-//!   are balanced across the row and, where they fit, a multiple of twice the phase count, so
-//!   that pixels pair up.
+//!   16 MACs; a tail pixel or channel takes the one-channel path). One-channel convolutions
+//!   without padding (the grasp heads) skip the tiles there: `arm::conv_row_1ch` reads the
+//!   int8 rows directly (`SXTB16` + `SMLAD`, the input zero point folded into the bias).
+//!   Tiles of [`StackTiles`] are balanced across the row and, where they fit, a multiple of
+//!   twice the phase count, so that pixels pair up.
 //! * ConvTranspose2d is evaluated per output pixel through its stride phase: output row `oy`
 //!   only meets the taps `ky = (oy + p) mod s, + s, ...` (k / s of them), each reading input row
 //!   `(oy + p - ky) / s`; stride 1 is the same walk, a convolution with flipped taps. No int32
@@ -174,7 +176,11 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         return;
     }
     for (oy, row) in output.chunks_mut(row_len).enumerate() {
-        serial_row(p, &rows, oy, row, mode);
+        if one_channel_direct(p, mode) {
+            arm::conv_row_1ch(p, &rows, oy, row);
+        } else {
+            serial_row(p, &rows, oy, row, mode);
+        }
     }
 }
 
@@ -199,7 +205,9 @@ fn tiles_row(
 }
 
 /// One output row from input rows `rows`, serially: stack tiles where they fit (unless
-/// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops.
+/// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops. Not inlined: its callers'
+/// code does not then change its register allocation.
+#[inline(never)]
 fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     // Helium: int8 operands, `VMLADAVA` (every dense layer whose strip fits its stack buffer;
     // dilated ones take the int16 tiles below).
@@ -232,7 +240,19 @@ fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode:
         tiles_row(p, rows, oy, row, tile, &mut x, &mut w, smlad);
         return;
     }
-    serial_row(p, rows, oy, row, mode);
+    if one_channel_direct(p, mode) {
+        arm::conv_row_1ch(p, rows, oy, row);
+    } else {
+        serial_row(p, rows, oy, row, mode);
+    }
+}
+
+/// Whether the serial rows of `mode` compute layer `p` with [`arm::conv_row_1ch`] (the
+/// one-channel heads, straight from the int8 rows with `SXTB16` + `SMLAD`): wherever they use
+/// the `SMLAD` micro-kernel, except in [`Mode::Int8`] and on Helium targets (whose kernels
+/// keep every dense layer).
+fn one_channel_direct(p: &ConvParams<'_>, mode: Mode) -> bool {
+    mode.smlad() && mode != Mode::Int8 && !cfg!(eca_grasp_mve) && arm::one_channel_direct(p)
 }
 
 /// Output pixels per tile of [`Mode::Stack`] (0: not even one pixel's input tile fits
