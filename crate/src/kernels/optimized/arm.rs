@@ -437,13 +437,8 @@ mod tests {
     /// equals plain wrapping dot products, every length and extreme values included.
     #[test]
     fn dot_i8_1x2_matches_plain_sums() {
-        let mut state = 0x2545_f491_u32;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            state as i8
-        };
+        let mut rng = crate::rng::Rng::new(0x2545_f491);
+        let mut next = || rng.i8();
         for n in 0..70 {
             for round in 0..4 {
                 let gen = |next: &mut dyn FnMut() -> i8| -> std::vec::Vec<i8> {
