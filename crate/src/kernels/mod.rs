@@ -610,23 +610,37 @@ impl ConvParams<'_> {
     ) -> Result<(), KernelError> {
         let g = &self.geometry;
         self.validate(g.spec.transposed, g.input_len(), g.output_len())?;
-        check_len(Buffer::Input, input.row_len(), g.input.w * g.input.c)?;
-        check_len(Buffer::Output, row_len, g.output.w * g.output.c)?;
-        if oy >= g.output.h {
-            return Err(KernelError::Row {
-                row: oy,
-                rows: g.output.h,
-            });
-        }
-        let need = row_span(g.spec).min(g.input.h);
-        if input.slots() < need {
-            return Err(KernelError::RingTooShort {
-                slots: input.slots(),
-                need,
-            });
-        }
-        Ok(())
+        check_row_view(input, oy, row_len, g.input, g.output, row_span(g.spec))
     }
+}
+
+/// What every row kernel checks of its view and output row (after its own parameters): whole
+/// input rows of `input` shape, an output row of `output` shape, `oy` inside the output, and
+/// a view of at least `span` rows (or the whole input, if shorter).
+fn check_row_view(
+    view: &Rows<'_>,
+    oy: usize,
+    row_len: usize,
+    input: Shape,
+    output: Shape,
+    span: usize,
+) -> Result<(), KernelError> {
+    check_len(Buffer::Input, view.row_len(), input.w * input.c)?;
+    check_len(Buffer::Output, row_len, output.w * output.c)?;
+    if oy >= output.h {
+        return Err(KernelError::Row {
+            row: oy,
+            rows: output.h,
+        });
+    }
+    let need = span.min(input.h);
+    if view.slots() < need {
+        return Err(KernelError::RingTooShort {
+            slots: view.slots(),
+            need,
+        });
+    }
+    Ok(())
 }
 
 /// Most input rows one output row of a (transposed) convolution reads: `(k - 1) d + 1` for a

@@ -15,7 +15,7 @@
 
 use core::fmt;
 
-use super::{check_len, Buffer, KernelError, Rows};
+use super::{check_len, check_row_view, Buffer, KernelError, Rows};
 use crate::graph::{Graph, Op, Shape};
 
 /// A resolution-changing operation without weights.
@@ -162,22 +162,7 @@ impl ResampleGeometry {
         row_len: usize,
     ) -> Result<(), KernelError> {
         self.validate(self.input_len(), self.output_len())?;
-        check_len(Buffer::Input, input.row_len(), self.input.w * self.input.c)?;
-        check_len(Buffer::Output, row_len, self.output.w * self.output.c)?;
-        if oy >= self.output.h {
-            return Err(KernelError::Row {
-                row: oy,
-                rows: self.output.h,
-            });
-        }
-        let need = self.row_span();
-        if input.slots() < need {
-            return Err(KernelError::RingTooShort {
-                slots: input.slots(),
-                need,
-            });
-        }
-        Ok(())
+        check_row_view(input, oy, row_len, self.input, self.output, self.row_span())
     }
 }
 
