@@ -16,6 +16,7 @@ use crate::calibrate::Method;
 use crate::demo::{self, shown, DemoConfig, DEFAULT_DATA, DEFAULT_WEIGHTS};
 use crate::detect::{self, DetectConfig, FrameSource};
 use crate::eval::{self, EvalConfig, MAX_GRASPS};
+use crate::export::{self, ExportConfig};
 use crate::inspect;
 use crate::overlay::MAX_SCALE;
 use crate::pipeline::{self, CalibSource, QuantizeConfig};
@@ -53,6 +54,20 @@ pub enum Command {
     /// Quantize the shipped model on generated scenes, evaluate float and int8, print the
     /// accuracy / memory / flash table and write the blob and a grasp overlay (no data needed).
     Demo(DemoArgs),
+    /// Write a blob's int8 model as a TFLite flatbuffer with the same quantization (for
+    /// Vela / Ethos-U, TFLite Micro, ST Edge AI, eIQ).
+    Export(ExportArgs),
+}
+
+/// Arguments of `quantize export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// The int8 model blob (.egq).
+    #[arg(long)]
+    pub blob: PathBuf,
+    /// The TFLite file to write (atomically).
+    #[arg(long, value_name = "MODEL.tflite")]
+    pub tflite: PathBuf,
 }
 
 /// Network architecture (`--arch`).
@@ -219,6 +234,23 @@ pub struct DetectArgs {
     /// with the smaller arena for the blob's graph].
     #[arg(long, value_enum)]
     pub schedule: Option<ScheduleArg>,
+    /// Write the four int8 output maps here (atomically): raw bytes, planar pos, cos, sin,
+    /// width, each H x W row-major (the layout --maps-raw reads).
+    #[arg(long, value_name = "MAPS.bin")]
+    pub save_maps: Option<PathBuf>,
+    /// Do not run the network: decode the grasps from these four int8 output maps (the
+    /// layout --save-maps writes, 4 x H x W bytes), e.g. another engine's, with the blob's
+    /// output quantization.
+    #[arg(long, value_name = "MAPS.bin")]
+    pub maps_raw: Option<PathBuf>,
+    /// Another engine's four int8 output maps for the same input (the layout of
+    /// --save-maps): print per-map differences from the runtime's and whether the top-1
+    /// grasps agree (with --json, also there).
+    #[arg(long, value_name = "MAPS.bin")]
+    pub compare_maps: Option<PathBuf>,
+    /// Also write the result (model, input, crop, maps-crc32, grasps) as JSON here.
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
 }
 
 /// Arguments of `quantize inspect`.
@@ -362,6 +394,13 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             detect::write_outputs(&cfg, &result)?;
             to_stdout(|w| detect::write_result(w, &result))
         }
+        Some(Command::Export(a)) => {
+            let report = export::run(&ExportConfig {
+                blob: a.blob,
+                tflite: a.tflite,
+            })?;
+            to_stdout(|w| export::write_report(w, &report))
+        }
         Some(Command::Inspect(a)) => {
             let report = inspect::inspect_file(&a.blob)?;
             to_stdout(|w| inspect::write_report(w, &report))
@@ -479,14 +518,43 @@ impl DemoConfig {
 }
 
 impl DetectConfig {
-    /// Validates the parsed arguments.
+    /// Validates the parsed arguments. `--maps-raw` replaces the frame and the network run,
+    /// so it goes with no frame source and with none of the options that need a frame or a
+    /// run (`--save-frame`, `--save-camera`, `--png`, `--heatmap`, `--schedule`).
     pub fn from_args(a: DetectArgs) -> Result<Self> {
+        if a.maps_raw.is_some() {
+            let frame_options = [
+                ("--rgb", a.rgb.is_some()),
+                ("--depth", a.depth.is_some()),
+                ("--camera", a.camera.is_some()),
+                ("--input-raw", a.input_raw.is_some()),
+            ];
+            if let Some((flag, _)) = frame_options.iter().find(|(_, given)| *given) {
+                bail!("--maps-raw and {flag} are mutually exclusive: --maps-raw gives the output maps in place of a frame");
+            }
+            let run_options = [
+                ("--save-frame", a.save_frame.is_some()),
+                ("--save-camera", a.save_camera.is_some()),
+                ("--png", a.png.is_some()),
+                ("--heatmap", a.heatmap),
+                ("--schedule", a.schedule.is_some()),
+            ];
+            let run_options = [
+                run_options.as_slice(),
+                &[("--compare-maps", a.compare_maps.is_some())],
+            ]
+            .concat();
+            if let Some((flag, _)) = run_options.iter().find(|(_, given)| *given) {
+                bail!("--maps-raw and {flag} are mutually exclusive: with --maps-raw there is no frame and no network run");
+            }
+        }
         let source = match (a.input_raw, a.camera, a.rgb, a.depth) {
             (Some(raw), None, None, None) => FrameSource::Raw(raw),
             (None, Some(cam), None, None) => FrameSource::CameraFile(cam),
-            (None, None, None, None) => {
-                bail!("give the frame: --rgb R.png and/or --depth D.tiff|D.png, --camera FRAME.egcf, or --input-raw FRAME.bin")
-            }
+            (None, None, None, None) => match a.maps_raw {
+                Some(maps) => FrameSource::Maps(maps),
+                None => bail!("give the frame: --rgb R.png and/or --depth D.tiff|D.png, --camera FRAME.egcf, or --input-raw FRAME.bin"),
+            },
             (None, None, rgb, depth) => FrameSource::Camera {
                 rgb,
                 depth,
@@ -522,21 +590,29 @@ impl DetectConfig {
             scale: a.scale,
             max_grasps: a.grasps,
             schedule: a.schedule.map(Schedule::from),
+            save_maps: a.save_maps,
+            json: a.json,
+            compare_maps: a.compare_maps,
         };
         let outputs: Vec<&Path> = cfg
             .save_frame
             .iter()
             .chain(cfg.save_camera.iter())
             .chain(cfg.png.iter())
+            .chain(cfg.save_maps.iter())
+            .chain(cfg.json.iter())
             .map(PathBuf::as_path)
             .collect();
         let mut inputs = vec![cfg.blob.clone()];
         match &cfg.source {
-            FrameSource::Raw(p) | FrameSource::CameraFile(p) => inputs.push(p.clone()),
+            FrameSource::Raw(p) | FrameSource::CameraFile(p) | FrameSource::Maps(p) => {
+                inputs.push(p.clone())
+            }
             FrameSource::Camera { rgb, depth, .. } => {
                 inputs.extend(rgb.iter().chain(depth.iter()).cloned())
             }
         }
+        inputs.extend(cfg.compare_maps.iter().cloned());
         fsutil::refuse_overwrite(&outputs, &inputs)?;
         Ok(cfg)
     }

@@ -9,6 +9,12 @@
 //! with the blob's input parameters. `--save-frame` writes exactly those bytes, so
 //! `detect --input-raw` of a saved frame reproduces the run bit for bit.
 //!
+//! To compare the runtime with another engine on the same input, `--save-maps` writes the
+//! four int8 output maps the runtime computed ([`maps_bytes`]: planar pos, cos, sin, width,
+//! each `H x W` row-major), `--maps-raw` decodes maps in that layout instead of running the
+//! network ([`FrameSource::Maps`], [`read_maps`]), and `--json` writes the result as JSON
+//! ([`DetectJson`]).
+//!
 //! Everything (inference, decoding, the PNG encoding) is computed before the first file is
 //! written; the files are then written all or nothing, and a failure keeps the files that
 //! were there before ([`fsutil::write_all_atomic`]).
@@ -20,14 +26,16 @@ use eca_grasp::graph::{Graph, Head, NetSpec};
 use eca_grasp::grasp::{decode_int8, decode_scratch_len, DecodeConfig, Grasp, QuantMap};
 use eca_grasp::preprocess::Crop;
 use eca_grasp::quant::QuantParams;
+use serde::Serialize;
 
 use crate::cornell::{self, CornellError, Prepared, RawImages, RgbImage};
-use crate::eval::MAX_GRASPS;
+use crate::eval::{GraspJson, MAX_GRASPS};
 use crate::fsutil;
 use crate::overlay::{self, Overlay};
 use crate::quantize::{Int8Engine, Int8Frame, Schedule};
 
-/// Where the frame comes from.
+/// Where the frame comes from (or, with [`FrameSource::Maps`], the output maps in place of a
+/// network run).
 #[derive(Clone, Debug, PartialEq)]
 pub enum FrameSource {
     /// A camera frame: RGB PNG and/or depth (float32 TIFF in metres or 16-bit PNG), what the
@@ -44,6 +52,9 @@ pub enum FrameSource {
     CameraFile(PathBuf),
     /// `--input-raw`: the quantized HWC int8 network input.
     Raw(PathBuf),
+    /// `--maps-raw`: no frame and no network run; the four int8 output maps (the layout
+    /// `--save-maps` writes, [`read_maps`]) are decoded with the blob's output quantization.
+    Maps(PathBuf),
 }
 
 /// Validated configuration of `quantize detect`.
@@ -67,6 +78,81 @@ pub struct DetectConfig {
     pub max_grasps: usize,
     /// Execution schedule; `None`: the one with the smaller arena ([`Schedule::smallest`]).
     pub schedule: Option<Schedule>,
+    /// Where to write the four int8 output maps (`--save-maps`, [`maps_bytes`]).
+    pub save_maps: Option<PathBuf>,
+    /// Where to write the result as JSON (`--json`, [`DetectJson`]).
+    pub json: Option<PathBuf>,
+    /// Another engine's four int8 maps for the same input (`--compare-maps`, the layout of
+    /// [`maps_bytes`]), compared with the runtime's ([`MapsComparison`]).
+    pub compare_maps: Option<PathBuf>,
+}
+
+/// One output map of another engine against the runtime's.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
+pub struct MapDiff {
+    /// `pos`, `cos`, `sin` or `width`.
+    pub name: &'static str,
+    /// Largest `|other - ours|` in int8 steps.
+    pub max_abs_diff: u32,
+    /// Pixels where the two differ.
+    pub differing: usize,
+    /// Pixels of the map.
+    pub pixels: usize,
+}
+
+/// `--compare-maps`: another engine's maps (LiteRT, an NPU) against the runtime's on the same
+/// network input, and the grasps decoded from them.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct MapsComparison {
+    /// The file compared.
+    pub file: String,
+    /// All four maps byte-identical.
+    pub identical: bool,
+    /// Per map, in [`Head::ALL`] order.
+    pub maps: Vec<MapDiff>,
+    /// The top-1 grasps agree ([`crate::eval::top1_agree`]: the other engine's top-1 is
+    /// correct against the runtime's by the Cornell rectangle metric, or both have none).
+    pub agree: bool,
+    /// The grasps decoded from the other maps, best first.
+    pub grasps: Vec<DetectGraspJson>,
+}
+
+/// Compares `other` with the runtime's `ours` maps; `theirs` are the grasps decoded from
+/// `other`, `our_grasps` the runtime's.
+pub fn compare_maps(
+    file: &Path,
+    ours: &[Vec<i8>; 4],
+    other: &[Vec<i8>; 4],
+    our_grasps: &[Grasp],
+    theirs: &[Grasp],
+) -> MapsComparison {
+    let maps: Vec<MapDiff> = Head::ALL
+        .iter()
+        .zip(ours.iter().zip(other.iter()))
+        .map(|(h, (a, b))| MapDiff {
+            name: match h {
+                Head::Pos => "pos",
+                Head::Cos => "cos",
+                Head::Sin => "sin",
+                Head::Width => "width",
+            },
+            max_abs_diff: a
+                .iter()
+                .zip(b)
+                .map(|(&x, &y)| (i32::from(x) - i32::from(y)).unsigned_abs())
+                .max()
+                .unwrap_or(0),
+            differing: a.iter().zip(b).filter(|(x, y)| x != y).count(),
+            pixels: a.len(),
+        })
+        .collect();
+    MapsComparison {
+        file: file.display().to_string(),
+        identical: maps.iter().all(|m| m.differing == 0),
+        maps,
+        agree: crate::eval::top1_agree(our_grasps, theirs),
+        grasps: theirs.iter().map(DetectGraspJson::from).collect(),
+    }
 }
 
 /// A camera frame pre-processed for the network, with the RGB image for pictures.
@@ -218,20 +304,24 @@ pub struct DetectResult {
     pub source: String,
     /// Crop origin `(top, left)` in the camera image (camera frames only).
     pub crop: Option<(usize, usize)>,
-    /// The quantized HWC input that was run.
+    /// The quantized HWC input that was run (empty with [`FrameSource::Maps`]).
     pub frame: Vec<i8>,
     /// The raw camera frame as a camera-frame file (camera inputs only).
     pub camera: Option<Vec<u8>>,
-    /// The int8 maps and the top-1 grasp as the runtime decoded them.
+    /// The int8 maps and the top-1 grasp as the runtime decoded them (with
+    /// [`FrameSource::Maps`]: the maps read from the file and their top-1 grasp).
     pub output: Int8Frame,
     /// The grasps, best first (up to `max_grasps`; the first is the runtime's top-1).
     pub grasps: Vec<Grasp>,
     /// The PNG overlay, encoded (with `--png`).
     pub png: Option<Vec<u8>>,
-    /// The execution schedule that ran (the maps do not depend on it).
-    pub schedule: Schedule,
-    /// Arena bytes of that schedule.
+    /// The execution schedule that ran (the maps do not depend on it); `None` when the
+    /// network was not run ([`FrameSource::Maps`]).
+    pub schedule: Option<Schedule>,
+    /// Arena bytes of that schedule (0 when the network was not run).
     pub arena_bytes: usize,
+    /// With `--compare-maps`: the other engine's maps against these.
+    pub compare: Option<MapsComparison>,
 }
 
 impl DetectResult {
@@ -239,6 +329,116 @@ impl DetectResult {
     pub fn maps_crc32(&self) -> u32 {
         self.output.maps_crc32()
     }
+
+    /// The result as `--json` writes it.
+    pub fn json(&self) -> DetectJson {
+        let s = self.spec;
+        DetectJson {
+            blob: self.blob.display().to_string(),
+            arch: s.arch.name().to_string(),
+            channels: s.channels,
+            in_channels: s.in_channels,
+            height: s.height,
+            width: s.width,
+            source: self.source.clone(),
+            crop: self.crop.map(|(top, left)| [top, left]),
+            maps_crc32: format!("{:08x}", self.maps_crc32()),
+            grasps: self.grasps.iter().map(DetectGraspJson::from).collect(),
+            compare: self.compare.clone(),
+        }
+    }
+}
+
+/// One grasp as `--json` writes it: [`GraspJson`] (crop coordinates, angle in radians) and
+/// the quality.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct DetectGraspJson {
+    /// Centre, angle, opening and jaw width, as in `eval`'s JSON.
+    #[serde(flatten)]
+    pub grasp: GraspJson,
+    /// Smoothed quality at the centre.
+    pub quality: f64,
+}
+
+impl From<&Grasp> for DetectGraspJson {
+    fn from(g: &Grasp) -> Self {
+        DetectGraspJson {
+            grasp: GraspJson::from(g),
+            quality: g.quality as f64,
+        }
+    }
+}
+
+/// The result of `detect` as `--json` writes it: `{"blob", "arch", "channels",
+/// "in_channels", "height", "width", "source", "crop", "maps_crc32", "grasps"}`.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct DetectJson {
+    /// The blob file, as given.
+    pub blob: String,
+    /// Architecture name (`eca-graspnet`, ...).
+    pub arch: String,
+    /// Channel size C of the model.
+    pub channels: usize,
+    /// Input channels (1 depth, 3 RGB, 4 depth + RGB).
+    pub in_channels: usize,
+    /// Input height in pixels.
+    pub height: usize,
+    /// Input width in pixels.
+    pub width: usize,
+    /// The `input:` line: what was run (or which maps were decoded).
+    pub source: String,
+    /// Crop origin `[top, left]` in the camera image; `null` without a camera frame.
+    pub crop: Option<[usize; 2]>,
+    /// [`DetectResult::maps_crc32`] as 8 lowercase hex digits (the `maps-crc32:` line).
+    pub maps_crc32: String,
+    /// The grasps, best first.
+    pub grasps: Vec<DetectGraspJson>,
+    /// With `--compare-maps`: the comparison ([`MapsComparison`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub compare: Option<MapsComparison>,
+}
+
+/// The four int8 output maps as `--save-maps` writes them: planar, in [`Head::ALL`] order
+/// (pos, cos, sin, width), each `H x W` row-major; `4 * H * W` bytes, what [`read_maps`]
+/// reads and what [`Int8Frame::maps_crc32`] is computed over.
+pub fn maps_bytes(maps: &[Vec<i8>; 4]) -> Vec<u8> {
+    maps.iter()
+        .flat_map(|m| bytemuck::cast_slice::<i8, u8>(m).iter().copied())
+        .collect()
+}
+
+/// Reads `--maps-raw`: exactly `4 * H * W` bytes (`H x W` the output shape of `graph`) in
+/// the layout of [`maps_bytes`]. The read is bounded (one byte more than that, to tell a
+/// longer file); a file of another length is a one-line error naming the file, the length
+/// found and the length expected.
+pub fn read_maps(path: &Path, graph: &Graph) -> Result<[Vec<i8>; 4]> {
+    let out = graph.output_shape();
+    let len = out.h * out.w;
+    let want = 4 * len;
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|f| {
+            use std::io::Read;
+            f.take(want as u64 + 1).read_to_end(&mut bytes)
+        })
+        .with_context(|| format!("reading {}", path.display()))?;
+    if bytes.len() != want {
+        let found = if bytes.len() > want {
+            format!("more than {want}")
+        } else {
+            bytes.len().to_string()
+        };
+        bail!(
+            "{}: {found} bytes, but the model's output maps are 4 x {} x {} (pos, cos, sin, width; int8) = {want} bytes",
+            path.display(),
+            out.h,
+            out.w
+        );
+    }
+    let maps: &[i8] = bytemuck::cast_slice(&bytes);
+    Ok(std::array::from_fn(|k| {
+        maps[k * len..(k + 1) * len].to_vec()
+    }))
 }
 
 /// Reads ([`fsutil::read_blob_file`], bounded) and validates a blob file (one-line errors
@@ -291,6 +491,9 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     let blob = read_blob(&cfg.blob)?;
     let not_usable = || format!("{} is not a usable model blob", cfg.blob.display());
     let model = eca_grasp::blob::Model::from_bytes(&blob).with_context(not_usable)?;
+    if let FrameSource::Maps(path) = &cfg.source {
+        return run_maps(cfg, &model, path);
+    }
     let schedule = Schedule::choose(cfg.schedule, model.graph());
     let mut engine = Int8Engine::with_schedule(&blob, schedule).with_context(not_usable)?;
     let graph = *engine.model().graph();
@@ -350,7 +553,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
                         .collect();
                     (f, files.join(" + "))
                 }
-                FrameSource::CameraFile(p) | FrameSource::Raw(p) => (
+                FrameSource::CameraFile(p) | FrameSource::Raw(p) | FrameSource::Maps(p) => (
                     load_camera_file(p, spec.in_channels, spec.height)?,
                     format!("camera frame {}", p.display()),
                 ),
@@ -368,6 +571,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
             let camera = f.prepared.raw.camera_file().to_vec();
             (frame, source, Some((top, left)), background, Some(camera))
         }
+        FrameSource::Maps(_) => unreachable!("--maps-raw returned above"),
     };
     let output = engine
         .run_raw::<eca_grasp::kernels::Active>(&frame, |_, _| {})
@@ -375,6 +579,16 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     let grasps = decode_maps(&graph, &output.maps, |t| engine.quant(t), cfg.max_grasps)
         .context("decoding the grasps")?;
     check_finite(&grasps, &format!("{}", cfg.blob.display()))?;
+    let compare = match &cfg.compare_maps {
+        None => None,
+        Some(path) => {
+            let other = read_maps(path, &graph)?;
+            let theirs = decode_maps(&graph, &other, |t| engine.quant(t), cfg.max_grasps)
+                .with_context(|| format!("decoding the grasps of {}", path.display()))?;
+            check_finite(&theirs, &format!("{}", path.display()))?;
+            Some(compare_maps(path, &output.maps, &other, &grasps, &theirs))
+        }
+    };
     let png = match &cfg.png {
         None => None,
         Some(_) => {
@@ -408,8 +622,52 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         output,
         grasps,
         png,
-        schedule,
+        schedule: Some(schedule),
         arena_bytes: engine.arena_bytes(),
+        compare,
+    })
+}
+
+/// `--maps-raw`: decodes the maps of `path` ([`read_maps`]) with the output quantization of
+/// `model`, without running the network.
+fn run_maps(
+    cfg: &DetectConfig,
+    model: &eca_grasp::blob::Model<'_>,
+    path: &Path,
+) -> Result<DetectResult> {
+    let graph = *model.graph();
+    let maps = read_maps(path, &graph)?;
+    // As `Int8Engine::quant`.
+    let quant = |t| {
+        model.tensor_quant(t).map_or(QuantParams::new(1.0, 0), |q| {
+            QuantParams::new(q.scale, q.zero_point)
+        })
+    };
+    let grasps =
+        decode_maps(&graph, &maps, quant, cfg.max_grasps).context("decoding the grasps")?;
+    check_finite(&grasps, &format!("{}", cfg.blob.display()))?;
+    // The runtime's top-1 (`Runner::detect` with the reference settings).
+    let top1 = decode_maps(&graph, &maps, quant, 1).context("decoding the grasps")?;
+    let out = graph.output_shape();
+    let source = format!(
+        "output maps {} (4 x {} x {} int8, pos/cos/sin/width; network not run)",
+        path.display(),
+        out.h,
+        out.w
+    );
+    Ok(DetectResult {
+        spec: graph.spec(),
+        blob: cfg.blob.clone(),
+        source,
+        crop: None,
+        frame: Vec::new(),
+        camera: None,
+        output: Int8Frame { maps, grasps: top1 },
+        grasps,
+        png: None,
+        schedule: None,
+        arena_bytes: 0,
+        compare: None,
     })
 }
 
@@ -435,9 +693,15 @@ pub fn check_finite(grasps: &[Grasp], origin: &str) -> Result<()> {
     Ok(())
 }
 
-/// Writes `--save-frame`, `--save-camera` and `--png`, all or nothing
-/// ([`fsutil::write_all_atomic`]: on a failure the files that were there before are kept).
+/// Writes `--save-frame`, `--save-camera`, `--png`, `--save-maps` and `--json`, all or
+/// nothing ([`fsutil::write_all_atomic`]: on a failure the files that were there before are
+/// kept).
 pub fn write_outputs(cfg: &DetectConfig, r: &DetectResult) -> Result<()> {
+    let maps = cfg.save_maps.as_ref().map(|_| maps_bytes(&r.output.maps));
+    let json = match &cfg.json {
+        Some(_) => Some(serde_json::to_string_pretty(&r.json())?),
+        None => None,
+    };
     let mut files: Vec<(&Path, &[u8])> = Vec::new();
     if let Some(p) = &cfg.save_frame {
         files.push((p, bytemuck::cast_slice(&r.frame)));
@@ -448,24 +712,32 @@ pub fn write_outputs(cfg: &DetectConfig, r: &DetectResult) -> Result<()> {
     if let (Some(p), Some(png)) = (&cfg.png, &r.png) {
         files.push((p, png));
     }
+    if let (Some(p), Some(m)) = (&cfg.save_maps, &maps) {
+        files.push((p, m));
+    }
+    if let (Some(p), Some(j)) = (&cfg.json, &json) {
+        files.push((p, j.as_bytes()));
+    }
     fsutil::write_all_atomic(&files)
 }
 
 /// Writes the grasps and the `maps-crc32:` line (to stdout in the CLI).
 pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::Result<()> {
     let s = r.spec;
-    writeln!(
+    write!(
         w,
-        "model: {} C={} input {} x {} x {} ({}), schedule {} (arena {} bytes)",
+        "model: {} C={} input {} x {} x {} ({}), ",
         s.arch,
         s.channels,
         s.in_channels,
         s.height,
         s.width,
         r.blob.display(),
-        r.schedule,
-        r.arena_bytes
     )?;
+    match r.schedule {
+        Some(schedule) => writeln!(w, "schedule {schedule} (arena {} bytes)", r.arena_bytes)?,
+        None => writeln!(w, "network not run")?,
+    }
     writeln!(w, "input: {}", r.source)?;
     if r.grasps.is_empty() {
         writeln!(
@@ -499,6 +771,35 @@ pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::R
                 write!(w, " {:>8} {:>8}", g.row + top as f32, g.col + left as f32)?;
             }
             writeln!(w)?;
+        }
+    }
+    if let Some(c) = &r.compare {
+        let diffs: Vec<String> = c
+            .maps
+            .iter()
+            .map(|m| format!("{} {} ({} px)", m.name, m.max_abs_diff, m.differing))
+            .collect();
+        writeln!(
+            w,
+            "compare: {}: {}; max |diff| {}; top-1 {}",
+            c.file,
+            if c.identical {
+                "byte-identical maps"
+            } else {
+                "maps differ"
+            },
+            diffs.join(", "),
+            if c.agree { "agrees" } else { "disagrees" }
+        )?;
+        if let Some(g) = c.grasps.first() {
+            writeln!(
+                w,
+                "compare: its top-1 row {} col {} angle {:.2} deg length {:.2}",
+                g.grasp.row,
+                g.grasp.col,
+                g.grasp.angle.to_degrees(),
+                g.grasp.length
+            )?;
         }
     }
     writeln!(w, "maps-crc32: {:08x}", r.maps_crc32())?;

@@ -1425,3 +1425,361 @@ fn unknown_architecture_is_a_one_line_error() {
     assert_one_line_error(&o, &["resnet", "eca-graspnet", "grconvnet3"]);
     assert_absent(&[&out]);
 }
+
+// ---- comparing the runtime with another engine: --save-maps, --maps-raw, --json ----
+
+/// CRC-32/ISO-HDLC of `bytes`: `maps-crc32` of a `--save-maps` file.
+fn crc32_of(bytes: &[u8]) -> String {
+    format!(
+        "{:08x}",
+        crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC).checksum(bytes)
+    )
+}
+
+/// Asserts that the `grasps` of a `--json` file are the grasp table rows `printed` (crop
+/// coordinates; the table's angle is in degrees, the JSON's in radians), with `crop` the
+/// table's image-coordinate offset when it has those columns.
+#[track_caller]
+fn assert_json_grasps(json: &serde_json::Value, printed: &[String], crop: Option<(f64, f64)>) {
+    let grasps = json["grasps"].as_array().expect("a grasps array");
+    assert_eq!(grasps.len(), printed.len(), "{json} vs {printed:?}");
+    for (i, (g, line)) in grasps.iter().zip(printed).enumerate() {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(f.len(), if crop.is_some() { 9 } else { 7 }, "{line:?}");
+        assert_eq!(f[0], (i + 1).to_string(), "{line:?}");
+        let num = |k: &str| {
+            g[k].as_f64()
+                .unwrap_or_else(|| panic!("grasp {i}: no number {k:?} in {g}"))
+        };
+        assert_eq!(
+            g["row"].as_i64().map(|r| r.to_string()).as_deref(),
+            Some(f[1])
+        );
+        assert_eq!(
+            g["col"].as_i64().map(|c| c.to_string()).as_deref(),
+            Some(f[2])
+        );
+        let deg: f64 = f[3].parse().unwrap();
+        assert!(
+            (num("angle").to_degrees() - deg).abs() <= 0.0051,
+            "angle {} rad vs {deg} deg",
+            num("angle")
+        );
+        assert_eq!(format!("{:.2}", num("length")), f[4], "{line:?}");
+        assert_eq!(format!("{:.2}", num("width")), f[5], "{line:?}");
+        assert_eq!(format!("{:.4}", num("quality")), f[6], "{line:?}");
+        if let Some((top, left)) = crop {
+            assert_eq!(format!("{}", num("row") + top), f[7], "{line:?}");
+            assert_eq!(format!("{}", num("col") + left), f[8], "{line:?}");
+        }
+    }
+}
+
+/// `--save-maps` writes the 4 x H x W maps the `maps-crc32` line is computed over, and
+/// `--maps-raw` of them prints the same grasps and CRC without running the network; `--json`
+/// holds what the text says.
+#[test]
+fn saved_maps_reproduce_the_run_and_json_matches_the_text() {
+    let dir = tempfile::tempdir().unwrap();
+    // 224: the centred crop of the generated scene holds the object, so there are grasps.
+    let blob = shipped_blob(dir.path(), 224);
+    let out = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224))
+        .unwrap()
+        .output_shape();
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[
+        &"synth", &"--out", &scenes, &"--count", &"1", &"--seed", &"3",
+    ]);
+    assert!(o.status.success(), "synth failed: {}", stderr(&o));
+    let (rgb, depth) = (scenes.join("pcd0000r.png"), scenes.join("pcd0000d.tiff"));
+    let p = |name: &str| dir.path().join(name);
+    let (frame, maps, json) = (p("frame.bin"), p("maps.bin"), p("camera.json"));
+    let camera_args: [&dyn AsRef<std::ffi::OsStr>; 9] = [
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--rgb",
+        &rgb,
+        &"--depth",
+        &depth,
+        &"--grasps",
+        &"8",
+    ];
+    let mut args = camera_args.to_vec();
+    args.extend_from_slice(&[
+        &"--save-frame",
+        &frame,
+        &"--save-maps",
+        &maps,
+        &"--json",
+        &json,
+    ]);
+    let o = quantize(&args);
+    assert!(o.status.success(), "detect failed: {}", stderr(&o));
+    let camera = stdout(&o);
+    // The new outputs leave the text as it was.
+    let o = quantize(&camera_args);
+    assert!(o.status.success(), "detect failed: {}", stderr(&o));
+    assert_eq!(stdout(&o), camera);
+    let crc = crc_line(&camera);
+    let grasps = grasp_lines(&camera);
+    assert!(!grasps.is_empty(), "no grasp in {camera}");
+
+    // (a) 4 x H x W bytes whose CRC is the printed one.
+    let bytes = std::fs::read(&maps).unwrap();
+    assert_eq!(bytes.len(), 4 * out.h * out.w);
+    assert_eq!(crc32_of(&bytes), crc);
+
+    // (d) The JSON says what the text says.
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(j["blob"].as_str(), Some(blob.to_str().unwrap()), "{j}");
+    assert_eq!(j["arch"], "eca-graspnet", "{j}");
+    assert_eq!(j["channels"], 16, "{j}");
+    assert_eq!(j["in_channels"], 4, "{j}");
+    assert_eq!(
+        (j["height"].as_u64(), j["width"].as_u64()),
+        (Some(224), Some(224))
+    );
+    assert_eq!(j["maps_crc32"].as_str(), Some(crc.as_str()), "{j}");
+    let input_line = camera.lines().find(|l| l.starts_with("input: ")).unwrap();
+    assert_eq!(
+        j["source"].as_str(),
+        input_line.strip_prefix("input: "),
+        "{j}"
+    );
+    let crop = j["crop"].as_array().expect("a crop [top, left]");
+    let (top, left) = (crop[0].as_f64().unwrap(), crop[1].as_f64().unwrap());
+    assert!(
+        input_line.contains(&format!("at row {top}, col {left}")),
+        "{input_line}"
+    );
+    assert_json_grasps(&j, &grasps, Some((top, left)));
+
+    // (b) The maps fed back: the same grasps (crop coordinates) and CRC, without a network
+    // run, and exactly the text of the same frame run through --input-raw.
+    let maps_json = p("maps.json");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--maps-raw",
+        &maps,
+        &"--grasps",
+        &"8",
+        &"--json",
+        &maps_json,
+    ]);
+    assert!(
+        o.status.success(),
+        "detect --maps-raw failed: {}",
+        stderr(&o)
+    );
+    let from_maps = stdout(&o);
+    assert_eq!(crc_line(&from_maps), crc);
+    let input_line = from_maps
+        .lines()
+        .find(|l| l.starts_with("input: "))
+        .unwrap();
+    assert!(
+        input_line.contains("maps.bin") && input_line.contains("network not run"),
+        "{from_maps}"
+    );
+    assert!(!from_maps.contains("schedule"), "{from_maps}");
+    let crop_only = |l: &String| l.split_whitespace().take(7).collect::<Vec<_>>().join(" ");
+    assert_eq!(
+        grasp_lines(&from_maps)
+            .iter()
+            .map(crop_only)
+            .collect::<Vec<_>>(),
+        grasps.iter().map(crop_only).collect::<Vec<_>>()
+    );
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &frame,
+        &"--grasps",
+        &"8",
+        &"--save-maps",
+        &p("maps2.bin"),
+    ]);
+    assert!(
+        o.status.success(),
+        "detect --input-raw failed: {}",
+        stderr(&o)
+    );
+    let from_frame = stdout(&o);
+    assert_eq!(std::fs::read(p("maps2.bin")).unwrap(), bytes);
+    let table = |t: &str| {
+        t.lines()
+            .filter(|l| !l.starts_with("model: ") && !l.starts_with("input: "))
+            .map(str::to_string)
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(table(&from_maps), table(&from_frame));
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&maps_json).unwrap()).unwrap();
+    assert!(j["crop"].is_null(), "{j}");
+    assert_eq!(j["maps_crc32"].as_str(), Some(crc.as_str()), "{j}");
+    assert_eq!(
+        j["source"].as_str(),
+        input_line.strip_prefix("input: "),
+        "{j}"
+    );
+    assert_json_grasps(&j, &grasp_lines(&from_maps), None);
+}
+
+/// `--save-maps` of a run on the small random model, and `--maps-raw` of those bytes.
+#[test]
+fn maps_of_the_small_model_round_trip() {
+    let (dir, blob) = with_blob();
+    let out = Graph::new(spec()).unwrap().output_shape();
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![3u8; 4 * SIZE * SIZE]).unwrap();
+    let maps = dir.path().join("maps.bin");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &raw,
+        &"--save-maps",
+        &maps,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&maps).unwrap();
+    assert_eq!(bytes.len(), 4 * out.h * out.w);
+    let from_frame = stdout(&o);
+    let crc = crc_line(&from_frame);
+    assert_eq!(crc32_of(&bytes), crc);
+    let o = quantize(&[&"detect", &"--blob", &blob, &"--maps-raw", &maps]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let from_maps = stdout(&o);
+    assert_eq!(crc_line(&from_maps), crc);
+    // Everything after the `model:` and `input:` lines is the same ("no grasp" here: a
+    // 32 x 32 map lies within the decoder's 20-pixel border).
+    let rest = |t: &str| t.lines().skip(2).map(str::to_string).collect::<Vec<_>>();
+    assert_eq!(rest(&from_maps), rest(&from_frame));
+    assert!(from_maps.contains("network not run"), "{from_maps}");
+}
+
+/// (c) `--maps-raw` of the wrong length, or with a frame source or an option that needs a
+/// frame or a run: one line, status 2, nothing written, no input overwritten.
+#[test]
+fn bad_maps_raw_is_a_one_line_error() {
+    let (dir, blob) = with_blob();
+    let out = Graph::new(spec()).unwrap().output_shape();
+    let n = 4 * out.h * out.w;
+    let p = |name: &str| dir.path().join(name);
+    let (saved, json) = (p("saved.bin"), p("out.json"));
+    let maps_raw = |maps: &Path, extra: &[&dyn AsRef<std::ffi::OsStr>]| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"detect",
+            &"--blob",
+            &blob,
+            &"--maps-raw",
+            &maps,
+            &"--save-maps",
+            &saved,
+            &"--json",
+            &json,
+        ];
+        args.extend_from_slice(extra);
+        quantize(&args)
+    };
+    let (short, long) = (p("short.bin"), p("long.bin"));
+    std::fs::write(&short, vec![0u8; n - 1]).unwrap();
+    std::fs::write(&long, vec![0u8; n + 1]).unwrap();
+    let (expected, found) = (format!("{n} bytes"), format!("{} bytes", n - 1));
+    let o = maps_raw(&short, &[]);
+    assert_one_line_error(&o, &["short.bin", &found, &expected]);
+    let o = maps_raw(&long, &[]);
+    assert_one_line_error(
+        &o,
+        &["long.bin", &format!("more than {n} bytes"), &expected],
+    );
+    if Path::new("/dev/zero").exists() {
+        let o = maps_raw(Path::new("/dev/zero"), &[]);
+        assert_one_line_error(&o, &["/dev/zero", &format!("more than {n} bytes")]);
+    }
+    let o = maps_raw(&p("absent.bin"), &[]);
+    assert_one_line_error(&o, &["absent.bin"]);
+    assert_absent(&[&saved, &json]);
+
+    let maps = p("maps.bin");
+    std::fs::write(&maps, vec![0u8; n]).unwrap();
+    let frame = p("frame.bin");
+    std::fs::write(&frame, vec![0u8; 4 * SIZE * SIZE]).unwrap();
+    let png = p("o.png");
+    for extra in [
+        vec![&"--input-raw" as &dyn AsRef<std::ffi::OsStr>, &frame],
+        vec![&"--rgb", &frame],
+        vec![&"--depth", &frame],
+        vec![&"--camera", &frame],
+        vec![&"--save-frame", &p("f.bin")],
+        vec![&"--save-camera", &p("f.egcf")],
+        vec![&"--png", &png],
+        vec![&"--png", &png, &"--heatmap"],
+        vec![&"--heatmap"],
+        vec![&"--schedule", &"tensors"],
+    ] {
+        let flag = extra[0].as_ref().to_str().unwrap().to_string();
+        let o = maps_raw(&maps, &extra);
+        assert_one_line_error(&o, &["--maps-raw", &flag]);
+        assert!(stdout(&o).is_empty(), "{}", stdout(&o));
+    }
+    assert_absent(&[&saved, &json, &png, &p("f.bin"), &p("f.egcf")]);
+
+    // An output that names an input is refused, and the input is left as it was.
+    let blob_before = std::fs::read(&blob).unwrap();
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--maps-raw",
+        &maps,
+        &"--save-maps",
+        &maps,
+    ]);
+    assert_one_line_error(&o, &["maps.bin", "overwrite"]);
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--maps-raw",
+        &maps,
+        &"--json",
+        &blob,
+    ]);
+    assert_one_line_error(&o, &["m.egq", "overwrite"]);
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &frame,
+        &"--save-maps",
+        &frame,
+    ]);
+    assert_one_line_error(&o, &["frame.bin", "overwrite"]);
+    assert_eq!(std::fs::read(&maps).unwrap(), vec![0u8; n]);
+    assert_eq!(std::fs::read(&frame).unwrap(), vec![0u8; 4 * SIZE * SIZE]);
+    assert_eq!(std::fs::read(&blob).unwrap(), blob_before);
+
+    // A failed write of the JSON keeps no maps file either (all or nothing).
+    std::fs::create_dir(&json).unwrap();
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &frame,
+        &"--save-maps",
+        &saved,
+        &"--json",
+        &json,
+    ]);
+    assert_one_line_error(&o, &["out.json"]);
+    assert_absent(&[&saved]);
+    assert!(!stdout(&o).contains("maps-crc32"), "{}", stdout(&o));
+}

@@ -1,0 +1,272 @@
+//! `quantize export`: the TFLite file read back (through planus's verifying reader, which
+//! is independent of the writer's code path) holds the blob's numbers, for all four
+//! architectures, on random weights and on the shipped weights; forged blobs are refused.
+//!
+//! The numerical check against TFLite's own kernels (LiteRT) is `tools/npu/litert_check.py`,
+//! run by `.ci/litert.sh`; it needs Python, which `cargo test` does not.
+
+use eca_grasp::blob::{reseal, LayerParams, Model};
+use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
+use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
+use eca_grasp::quant::{quantize_multiplier, Rescale};
+use quantize_tool::calibrate::DEFAULT_METHOD;
+use quantize_tool::export::export_bytes;
+use quantize_tool::pipeline::quantize_model;
+use quantize_tool::tflite::model::{DType, OpKind, TfModel};
+
+fn blob_for(spec: NetSpec, seed: u64) -> Vec<u8> {
+    let graph = Graph::new(spec).unwrap();
+    let sd = StateDict::random(&graph, seed);
+    let model = FloatModel::new(graph, &sd).unwrap();
+    let inputs: Vec<Tensor> = (0..3)
+        .map(|i| Tensor::random(graph.input_shape(), seed * 10 + i, -1.0, 1.0))
+        .collect();
+    quantize_model(&model, &inputs, DEFAULT_METHOD, "export test")
+        .unwrap()
+        .0
+}
+
+fn tensor<'a>(m: &'a TfModel, name: &str) -> &'a quantize_tool::tflite::model::Tensor {
+    let hits: Vec<_> = m.tensors.iter().filter(|t| t.name == name).collect();
+    assert_eq!(hits.len(), 1, "tensor {name}: {} matches", hits.len());
+    hits[0]
+}
+
+/// The blob's weights of output channel `o` at `(ky, kx, i)` (OHWI).
+fn w(c: &eca_grasp::blob::ConvLayer<'_>, o: usize, ky: usize, kx: usize, i: usize) -> i8 {
+    let (k, n) = (c.spec.k, c.spec.in_c);
+    c.weights[((o * k + ky) * k + kx) * n + i]
+}
+
+/// Checks the read-back file against the blob, with code of its own (not the exporter's).
+fn check(blob: &[u8]) -> TfModel {
+    let model = Model::from_bytes(blob).unwrap();
+    let graph = *model.graph();
+    let (bytes, _) = export_bytes(blob).unwrap();
+    assert_eq!(&bytes[4..8], b"TFL3");
+    let back = TfModel::from_bytes(&bytes).unwrap();
+    // Input and outputs.
+    let s = graph.input_shape();
+    let input = &back.tensors[back.inputs[0] as usize];
+    assert_eq!(back.inputs.len(), 1);
+    assert_eq!(input.shape, [1, s.h as i32, s.w as i32, s.c as i32]);
+    let q0 = model.tensor_quant(0).unwrap();
+    let iq = input.quant.as_ref().unwrap();
+    assert_eq!(
+        (iq.scale.as_slice(), iq.zero_point.as_slice()),
+        (&[q0.scale][..], &[i64::from(q0.zero_point)][..])
+    );
+    let outs: Vec<&str> = back
+        .outputs
+        .iter()
+        .map(|&t| back.tensors[t as usize].name.as_str())
+        .collect();
+    assert_eq!(
+        outs,
+        ["pos_output", "cos_output", "sin_output", "width_output"]
+    );
+    // Every graph tensor by its label: shape, scale, zero point.
+    for (i, node) in graph.nodes().iter().enumerate() {
+        let t = tensor(&back, node.label);
+        let s = node.out_shape;
+        assert_eq!(
+            t.shape,
+            [1, s.h as i32, s.w as i32, s.c as i32],
+            "{}",
+            node.label
+        );
+        assert_eq!(t.dtype, DType::Int8);
+        let q = model.tensor_quant(i + 1).unwrap();
+        let tq = t.quant.as_ref().unwrap();
+        assert_eq!(tq.scale, [q.scale], "{}", node.label);
+        assert_eq!(tq.zero_point, [i64::from(q.zero_point)], "{}", node.label);
+        // Weights, biases and the multipliers TFLite derives from the scales.
+        let (Op::Conv { spec, .. }, LayerParams::Conv(c)) =
+            (node.op, model.layer(i).unwrap().params())
+        else {
+            continue;
+        };
+        let in_q = model.tensor_quant(node.inputs[0]).unwrap();
+        let bias: Vec<u8> = c.bias.iter().flat_map(|b| b.to_le_bytes()).collect();
+        let filters: Vec<_> = back
+            .tensors
+            .iter()
+            .filter(|t| {
+                t.name.starts_with(&format!("{}/", node.label)) && t.name.ends_with("/filter")
+            })
+            .collect();
+        for f in &filters {
+            let fq = f.quant.as_ref().unwrap();
+            assert_eq!(fq.axis, 0);
+            assert_eq!(fq.scale.len(), spec.out_c);
+            for o in 0..spec.out_c {
+                let m = quantize_multiplier(
+                    f64::from(in_q.scale) * f64::from(fq.scale[o]) / f64::from(q.scale),
+                );
+                assert_eq!(
+                    Rescale::new(m.0, m.1),
+                    Rescale::new(c.multiplier.get(o), c.shift.get(o)),
+                    "{} channel {o}",
+                    f.name
+                );
+            }
+            let b = tensor(&back, &f.name.replace("/filter", "/bias"));
+            assert_eq!(b.data.as_deref(), Some(bias.as_slice()), "{}", b.name);
+            assert_eq!(b.dtype, DType::Int32);
+        }
+        let data = |name: &str| -> Vec<i8> {
+            tensor(&back, name)
+                .data
+                .as_ref()
+                .unwrap()
+                .iter()
+                .map(|&b| b as i8)
+                .collect()
+        };
+        let (k, o_n, i_n) = (spec.k, spec.out_c, spec.in_c);
+        if !spec.transposed || spec.stride == 2 {
+            assert_eq!(filters.len(), 1, "{}", node.label);
+            assert_eq!(
+                data(&format!("{}/filter", node.label)),
+                c.weights,
+                "{}",
+                node.label
+            );
+        } else if spec.stride == 1 {
+            // Flipped kernel.
+            let f = data(&format!("{}/filter", node.label));
+            for o in 0..o_n {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        for i in 0..i_n {
+                            assert_eq!(
+                                f[((o * k + ky) * k + kx) * i_n + i],
+                                w(&c, o, k - 1 - ky, k - 1 - kx, i)
+                            );
+                        }
+                    }
+                }
+            }
+        } else {
+            // Stride phases: every blob tap appears in exactly one phase's sub-kernel.
+            let st = spec.stride;
+            let kp = k.div_ceil(st);
+            assert_eq!(filters.len(), st * st, "{}", node.label);
+            for ry in 0..st {
+                for rx in 0..st {
+                    let f = data(&format!("{}/phase{ry}{rx}/filter", node.label));
+                    for o in 0..o_n {
+                        for ty in 0..kp {
+                            for tx in 0..kp {
+                                for i in 0..i_n {
+                                    let (ky, kx) =
+                                        (ry + st * (kp - 1 - ty), rx + st * (kp - 1 - tx));
+                                    let want = if ky < k && kx < k {
+                                        w(&c, o, ky, kx, i)
+                                    } else {
+                                        0
+                                    };
+                                    assert_eq!(f[((o * kp + ty) * kp + tx) * i_n + i], want);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    back
+}
+
+fn op_count(m: &TfModel, name: &str) -> usize {
+    m.operators.iter().filter(|o| o.kind.name() == name).count()
+}
+
+#[test]
+fn random_weights_of_every_architecture_round_trip() {
+    for (arch, n, c, size) in [
+        (Arch::EcaGraspNet, 4, 8, 32),
+        (Arch::GrConvNet3, 4, 8, 32),
+        (Arch::GgCnn, 1, 8, 48),
+        (Arch::GgCnn2, 1, 4, 32),
+    ] {
+        let back = check(&blob_for(NetSpec::new(arch, n, c, size, size), 3));
+        let convs = op_count(&back, "CONV_2D");
+        match arch {
+            Arch::EcaGraspNet => {
+                // 16 convolutions (conv6 as a flipped CONV_2D) + 4 ECA Conv1ds, 2
+                // TRANSPOSE_CONVs, 4 ECAs of MEAN / LOGISTIC / MUL, 6 additions.
+                assert_eq!(convs, 20);
+                assert_eq!(op_count(&back, "TRANSPOSE_CONV"), 2);
+                for op in ["MEAN", "LOGISTIC", "MUL"] {
+                    assert_eq!(op_count(&back, op), 4, "{op}");
+                }
+                assert_eq!(op_count(&back, "ADD"), 6);
+            }
+            Arch::GrConvNet3 => {
+                // conv4 (113) and conv5 (225) crop PyTorch's way: VALID + STRIDED_SLICE.
+                assert_eq!(op_count(&back, "TRANSPOSE_CONV"), 2);
+                assert_eq!(op_count(&back, "STRIDED_SLICE"), 2);
+                assert_eq!(op_count(&back, "ADD"), 5);
+                assert_eq!(convs, 3 + 10 + 1 + 4);
+            }
+            Arch::GgCnn => {
+                // The stride-3 ConvTranspose2d as 9 phase CONV_2Ds.
+                assert_eq!(op_count(&back, "TRANSPOSE_CONV"), 2);
+                assert_eq!(convs, 3 + 9 + 4);
+                assert_eq!(op_count(&back, "CONCATENATION"), 4);
+            }
+            Arch::GgCnn2 => {
+                assert_eq!(op_count(&back, "MAX_POOL_2D"), 2);
+                assert_eq!(op_count(&back, "RESIZE_BILINEAR"), 2);
+                assert!(back
+                    .operators
+                    .iter()
+                    .any(|o| matches!(o.kind, OpKind::Conv2d { dilation: 4, .. })));
+            }
+        }
+    }
+}
+
+#[test]
+fn the_shipped_weights_round_trip() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../models/eca-graspnet-c16.safetensors"
+    );
+    let sd = quantize_tool::weights::load_state_dict(std::path::Path::new(path)).unwrap();
+    let model = FloatModel::from_state_dict(&sd, 64, 64).unwrap();
+    let inputs: Vec<Tensor> = (0..2)
+        .map(|i| Tensor::random(model.graph().input_shape(), 40 + i, -1.0, 1.0))
+        .collect();
+    let blob = quantize_model(&model, &inputs, DEFAULT_METHOD, "shipped")
+        .unwrap()
+        .0;
+    let back = check(&blob);
+    assert_eq!(back.tensors[back.inputs[0] as usize].shape, [1, 64, 64, 4]);
+}
+
+#[test]
+fn forged_blobs_are_refused() {
+    let blob = blob_for(NetSpec::new(Arch::GrConvNet3, 4, 4, 32, 32), 5);
+    let model = Model::from_bytes(&blob).unwrap();
+    // A multiplier no f32 filter scale gives: the exporter cannot express it.
+    let layer = model.layer(0).unwrap();
+    let mult = layer.section(2);
+    let off = mult.as_ptr() as usize - blob.as_ptr() as usize;
+    let mut forged = blob.clone();
+    let m = i32::from_le_bytes(forged[off..off + 4].try_into().unwrap());
+    forged[off..off + 4].copy_from_slice(&(m ^ 1).to_le_bytes());
+    reseal(&mut forged);
+    assert!(
+        Model::from_bytes(&forged).is_ok(),
+        "the forged blob must parse"
+    );
+    let e = export_bytes(&forged).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(msg.contains("multiplier") && !msg.contains('\n'), "{msg}");
+    // A corrupt blob.
+    let mut bad = blob.clone();
+    bad[40] ^= 0x55;
+    assert!(export_bytes(&bad).is_err());
+}
