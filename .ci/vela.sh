@@ -9,6 +9,9 @@
 #      scenes (no external data) and exported with `quantize export --tflite`;
 #   4. tools/npu/vela_report.py --config ethos-u55-256 --require-npu-only: fails on any Vela
 #      error and on any CPU fallback, and prints the estimate table.
+# With VELA_ALL=1 it also exports the published GR-ConvNet3, GG-CNN and GG-CNN2 (from ../shared
+# or $ECA_GRASP_SHARED, calibrated on its 50 images) and reports every network on all four
+# configurations (the README's NPU table; only ECA-GraspNet must be CPU-free).
 # Outputs in ${NPU_WORK:-target/npu}: the blobs, the .tflite files, vela/ (Vela's outputs and
 # logs), vela.json. Called from .ci/run; runs from anywhere.
 set -euo pipefail
@@ -57,4 +60,19 @@ rm -rf "$WORK/vela"
 "$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" --config ethos-u55-256 --require-npu-only \
     --output-dir "$WORK/vela" --json "$WORK/vela.json" \
     "$WORK/eca-graspnet-c16.tflite" "$WORK/eca-graspnet-c32.tflite"
+if [ -n "${VELA_ALL:-}" ]; then
+    SHARED="${ECA_GRASP_SHARED:-$ROOT/../shared}"
+    [ -d "$SHARED/models" ] && [ -d "$SHARED/cornell" ] || { echo "FAIL: VELA_ALL needs $SHARED/models and $SHARED/cornell" >&2; exit 1; }
+    for m in grconvnet3:grconvnet3_cornell_rgbd_ch16 ggcnn:ggcnn_cornell_depth ggcnn2:ggcnn2_cornell_depth; do
+        name="${m%%:*}"; weights="$SHARED/models/${m#*:}.safetensors"
+        step "quantize-$name" "$QUANTIZE" --weights "$weights" --calib "$SHARED/cornell" --out "$WORK/$name.egq"
+        step "export-$name" "$QUANTIZE" export --blob "$WORK/$name.egq" --tflite "$WORK/$name.tflite"
+    done
+    echo "== vela: every network on the four configurations"
+    rm -rf "$WORK/vela-all"
+    "$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" \
+        --output-dir "$WORK/vela-all" --json "$WORK/vela-all.json" \
+        "$WORK/eca-graspnet-c32.tflite" "$WORK/eca-graspnet-c16.tflite" "$WORK/grconvnet3.tflite" \
+        "$WORK/ggcnn.tflite" "$WORK/ggcnn2.tflite"
+fi
 echo "== vela: OK in $(( $(date +%s) - t_all )) s (results in $WORK/vela.json)"

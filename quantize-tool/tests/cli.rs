@@ -1783,3 +1783,77 @@ fn bad_maps_raw_is_a_one_line_error() {
     assert_absent(&[&saved]);
     assert!(!stdout(&o).contains("maps-crc32"), "{}", stdout(&o));
 }
+
+#[test]
+fn export_writes_a_verified_tflite_file_and_refuses_bad_input() {
+    let (dir, blob) = with_blob();
+    let out = dir.path().join("m.tflite");
+    let o = quantize(&[&"export", &"--blob", &blob, &"--tflite", &out]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&out).unwrap();
+    assert_eq!(&bytes[4..8], b"TFL3");
+    let back = quantize_tool::tflite::model::TfModel::from_bytes(&bytes).unwrap();
+    assert_eq!(back.inputs.len(), 1);
+    assert_eq!(back.outputs.len(), 4);
+    assert!(stdout(&o).contains("CONV_2D"), "{}", stdout(&o));
+
+    // A file already at the target survives every failed export.
+    let kept = dir.path().join("kept.tflite");
+    std::fs::write(&kept, b"keep me").unwrap();
+    let flipped = edited_blob(&blob, "flipped.egq", |b| {
+        let i = b.len() / 2;
+        b[i] ^= 0x40;
+    });
+    let truncated = edited_blob(&blob, "short.egq", |b| b.truncate(b.len() - 100));
+    // A forged blob: valid CRC, every parameter in range, but a requantization multiplier
+    // that no f32 filter scale gives, so TFLite would compute other numbers.
+    let forged = edited_blob(&blob, "forged.egq", |b| {
+        let model = eca_grasp::blob::Model::from_bytes(b).unwrap();
+        let off = model.layer(0).unwrap().section(2).as_ptr() as usize - b.as_ptr() as usize;
+        b[off] ^= 1;
+        eca_grasp::blob::reseal(b);
+    });
+    assert!(eca_grasp::blob::Model::from_bytes(&std::fs::read(&forged).unwrap()).is_ok());
+    for (bad, what) in [
+        (&flipped, "CRC"),
+        (&truncated, "truncated"),
+        (&forged, "multiplier"),
+    ] {
+        let name = bad.file_name().unwrap().to_str().unwrap();
+        let fresh = dir.path().join(format!("{name}.tflite"));
+        let o = quantize(&[&"export", &"--blob", bad, &"--tflite", &fresh]);
+        assert_one_line_error(&o, &[name, what]);
+        assert_absent(&[&fresh]);
+        let o = quantize(&[&"export", &"--blob", bad, &"--tflite", &kept]);
+        assert_one_line_error(&o, &[name, what]);
+        assert_eq!(std::fs::read(&kept).unwrap(), b"keep me");
+    }
+    // Onto its own input, onto a folder, from a missing blob.
+    let before = std::fs::read(&blob).unwrap();
+    let o = quantize(&[&"export", &"--blob", &blob, &"--tflite", &blob]);
+    assert_one_line_error(&o, &["m.egq"]);
+    assert_eq!(std::fs::read(&blob).unwrap(), before);
+    let o = quantize(&[&"export", &"--blob", &blob, &"--tflite", &dir.path()]);
+    assert_one_line_error(&o, &["folder"]);
+    let missing = dir.path().join("absent.egq");
+    let o = quantize(&[&"export", &"--blob", &missing, &"--tflite", &out]);
+    assert_one_line_error(&o, &["absent.egq"]);
+    let names: Vec<String> = entries(dir.path())
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "flipped.egq",
+            "forged.egq",
+            "kept.tflite",
+            "m.egq",
+            "m.egq.report.json",
+            "m.tflite",
+            "short.egq",
+            "w.safetensors"
+        ],
+        "a failed export left a file behind"
+    );
+}

@@ -270,3 +270,29 @@ fn forged_blobs_are_refused() {
     bad[40] ^= 0x55;
     assert!(export_bytes(&bad).is_err());
 }
+
+#[test]
+fn every_small_geometry_the_graph_accepts_exports() {
+    let mut exported = 0;
+    for arch in Arch::ALL {
+        let n = if matches!(arch, Arch::GgCnn | Arch::GgCnn2) {
+            1
+        } else {
+            4
+        };
+        for size in [8, 12, 16, 20, 24, 28, 36, 44] {
+            for (h, w) in [(size, size), (size, size + 4)] {
+                let spec = NetSpec::new(arch, n, 4, h, w);
+                if Graph::new(spec).is_err() {
+                    continue;
+                }
+                let blob = blob_for(spec, 7);
+                let (bytes, _) =
+                    export_bytes(&blob).unwrap_or_else(|e| panic!("{arch} {h}x{w}: {e:#}"));
+                assert!(TfModel::from_bytes(&bytes).is_ok());
+                exported += 1;
+            }
+        }
+    }
+    assert!(exported >= 40, "only {exported} geometries");
+}

@@ -90,13 +90,13 @@ def one(args):
         if os.path.exists(p):
             os.remove(p)
     cmd = [quantize, "detect", "--blob", blob, "--rgb", stem + "r.png",
-           "--depth", stem + "d.tiff", "--save-frame", frame]
+           "--depth", stem + "d.tiff", "--save-frame", frame, "--schedule", "tensors"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}: {r.stderr.strip()}")
     run_litert(frame, maps)
     cmd = [quantize, "detect", "--blob", blob, "--input-raw", frame,
-           "--compare-maps", maps, "--json", out_json]
+           "--compare-maps", maps, "--json", out_json, "--schedule", "tensors"]
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)}: {r.stderr.strip()}")

@@ -333,6 +333,9 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
                     qo,
                     act,
                 };
+                if spec.transposed && spec.stride == 1 && spec.pad >= spec.k {
+                    bail!("{name}: a stride-1 transposed convolution with padding {} >= kernel {} has no TFLite form here", spec.pad, spec.k);
+                }
                 if !spec.transposed {
                     conv2d(&mut l, args)
                 } else if spec.stride == 1 {

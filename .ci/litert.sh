@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# CI step: the exported TFLite files run by TFLite's own int8 reference kernels (LiteRT,
+# OpResolverType.BUILTIN_REF) on the 50 shared Cornell images, against the eca-grasp runtime
+# on the same network inputs (tools/npu/litert_check.py; inputs from `quantize detect
+# --save-frame`, comparison by `quantize detect --compare-maps`):
+#   GR-ConvNet3 and GG-CNN (convolutions, transposed convolutions, additions; GG-CNN's
+#   stride-3 transposed convolution as stride phases): every map byte-identical (--exact);
+#   ECA-GraspNet C = 16 (shipped) and GG-CNN2 (ECA, resp. bilinear upsampling, computed by
+#   TFLite's own arithmetic): top-1 grasps agree on at least 48 of 50 images.
+# Needs ../shared (or $ECA_GRASP_SHARED); without it: NOT RUN locally, a failure under CI.
+# A missing interpreter is a failure (litert_check.py exits 2). Runs from anywhere.
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$ROOT"
+TARGET="${CARGO_TARGET_DIR:-target}"
+WORK="${NPU_WORK:-$TARGET/npu}/litert"
+SHARED="${ECA_GRASP_SHARED:-$ROOT/../shared}"
+t_all=$(date +%s)
+if [ ! -f "$SHARED/cornell/01/pcd0100r.png" ] || [ ! -f "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" ]; then
+    if [ -n "${CI:-}" ]; then
+        echo "FAIL: $SHARED/cornell or $SHARED/models not found; CI must have the shared data" >&2
+        exit 1
+    fi
+    echo "NOT RUN: $SHARED/cornell or $SHARED/models not found (set ECA_GRASP_SHARED)"
+    exit 0
+fi
+mkdir -p "$WORK"
+
+echo "== litert: the pinned Vela / LiteRT venv"
+VENV="$(bash .ci/npu-venv.sh)"
+cargo build --release -p quantize-tool
+QUANTIZE="$TARGET/release/quantize"
+JOBS="$(nproc 2>/dev/null || echo 2)"
+
+# check NAME WEIGHTS REQUIREMENT...: quantize (calibrated on the 50 images), export, compare.
+check() {
+    local name="$1" weights="$2"; shift 2
+    local t0; t0=$(date +%s)
+    "$QUANTIZE" --weights "$weights" --calib "$SHARED/cornell" --out "$WORK/$name.egq" >"$WORK/$name.quantize.log" 2>&1 \
+        || { echo "FAIL: quantize $name:"; tail -n 5 "$WORK/$name.quantize.log"; exit 1; }
+    "$QUANTIZE" export --blob "$WORK/$name.egq" --tflite "$WORK/$name.tflite"
+    "$VENV/bin/python" tools/npu/litert_check.py --quantize "$QUANTIZE" --blob "$WORK/$name.egq" \
+        --tflite "$WORK/$name.tflite" --data "$SHARED/cornell" --name "$name" --jobs "$JOBS" \
+        --work "$WORK/$name" --json "$WORK/$name.json" "$@"
+    echo "   $name: $(( $(date +%s) - t0 )) s"
+}
+
+echo "== litert: GR-ConvNet3 (published): every map byte-identical"
+check grconvnet3 "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" --exact
+echo "== litert: GG-CNN (published): every map byte-identical"
+check ggcnn "$SHARED/models/ggcnn_cornell_depth.safetensors" --exact
+echo "== litert: ECA-GraspNet C = 16 (shipped): top-1 agreement at least 48/50"
+check eca-graspnet-c16 models/eca-graspnet-c16.safetensors --min-agree 48
+echo "== litert: GG-CNN2 (published): top-1 agreement at least 48/50"
+check ggcnn2 "$SHARED/models/ggcnn2_cornell_depth.safetensors" --min-agree 48
+echo "== litert: OK in $(( $(date +%s) - t_all )) s"
