@@ -156,6 +156,7 @@ fn check(
 }
 
 #[test]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test --workspace -- --ignored"]
 fn grconvnet3_cornell_int8_matches_float() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
@@ -172,6 +173,7 @@ fn grconvnet3_cornell_int8_matches_float() {
 }
 
 #[test]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test --workspace -- --ignored"]
 fn eca_graspnet_c16_cornell_int8_matches_float() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;

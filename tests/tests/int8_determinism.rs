@@ -162,6 +162,7 @@ fn check_real(name: &str, weights: &Path) {
 }
 
 #[test]
+#[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test --workspace -- --ignored"]
 fn grconvnet3_224_is_deterministic() {
     let Some(shared) = shared_dir("int8_determinism") else {
         return;
@@ -173,6 +174,7 @@ fn grconvnet3_224_is_deterministic() {
 }
 
 #[test]
+#[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test --workspace -- --ignored"]
 fn eca_graspnet_c16_224_is_deterministic() {
     let weights = workspace_root().join("models/eca-graspnet-c16.safetensors");
     if !weights.is_file() {

@@ -442,16 +442,23 @@ struct ConvArgs<'a> {
     act: Activation,
 }
 
-fn conv2d(l: &mut Lowering<'_>, a: ConvArgs<'_>) -> i32 {
+/// The node's whole kernel as one filter (OHWI) and its bias.
+fn whole_kernel(l: &mut Lowering<'_>, a: &mut ConvArgs<'_>) -> (i32, i32) {
     let s = a.spec;
-    let (f, b) = l.filter_bias(
+    let weights = std::mem::take(&mut a.weights);
+    l.filter_bias(
         a.name,
-        a.weights,
+        weights,
         [s.out_c, s.k, s.k, s.in_c],
         a.bias,
         a.scales,
         a.qi.scale,
-    );
+    )
+}
+
+fn conv2d(l: &mut Lowering<'_>, mut a: ConvArgs<'_>) -> i32 {
+    let s = a.spec;
+    let (f, b) = whole_kernel(l, &mut a);
     let (input, padding) = match conv_padding(&s, a.hwc[0], a.hwc[1], a.ohw.0, a.ohw.1) {
         Pad::Same => (a.x, Padding::Same),
         Pad::Valid => (a.x, Padding::Valid),
@@ -502,18 +509,11 @@ fn flipped_conv(l: &mut Lowering<'_>, a: ConvArgs<'_>) -> i32 {
 
 /// `TRANSPOSE_CONV`; `SAME` when TFLite's crop is PyTorch's (and the output is `stride x`
 /// the input, as Vela needs), else the full `VALID` output and a crop.
-fn transpose_conv(l: &mut Lowering<'_>, a: ConvArgs<'_>) -> i32 {
+fn transpose_conv(l: &mut Lowering<'_>, mut a: ConvArgs<'_>) -> i32 {
     let s = a.spec;
     let (h, w) = (a.hwc[0], a.hwc[1]);
     let (oh, ow) = a.ohw;
-    let (f, b) = l.filter_bias(
-        a.name,
-        a.weights,
-        [s.out_c, s.k, s.k, s.in_c],
-        a.bias,
-        a.scales,
-        a.qi.scale,
-    );
+    let (f, b) = whole_kernel(l, &mut a);
     let same = oh == h * s.stride
         && ow == w * s.stride
         && same_padding(oh, s.stride, s.k).1 == s.pad
