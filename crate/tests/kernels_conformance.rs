@@ -408,14 +408,18 @@ fn eca_conforms<B: Backend>(p: &EcaProblem) -> Result<(), TestCaseError> {
 }
 
 /// True when a backend can run here; otherwise prints `NOT RUN: ...` (the run's output then
-/// says which backend was not checked) or, under CI (`CI` set), fails: CI machines have every
-/// backend's instructions.
+/// says which backend was not checked) or, under CI (`CI` set), fails: CI must run every
+/// backend its machine has instructions for. `.ci/run` reads the CPU's flags and sets
+/// `ECA_GRASP_CPU_LACKS` (e.g. `avx512_vnni`) only on a machine that really lacks them, and says
+/// so in its log; then the backend is `NOT RUN` there too, never silently passed.
 fn available(backend: &str, here: bool, why: &str) -> bool {
     if here {
         return true;
     }
     let msg = format!("conformance of backend {backend:?}: {why}");
-    if std::env::var_os("CI").is_some() {
+    let lacks = std::env::var("ECA_GRASP_CPU_LACKS").unwrap_or_default();
+    let excused = backend.contains("vnni") && lacks.split(',').any(|f| f == "avx512_vnni");
+    if std::env::var_os("CI").is_some() && !excused {
         panic!("{msg}; CI must run it");
     }
     eprintln!("NOT RUN: {msg}");
