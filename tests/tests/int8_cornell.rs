@@ -156,7 +156,7 @@ fn check(
 }
 
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test --workspace -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
 fn grconvnet3_cornell_int8_matches_float() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
@@ -173,7 +173,7 @@ fn grconvnet3_cornell_int8_matches_float() {
 }
 
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test --workspace -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
 fn eca_graspnet_c16_cornell_int8_matches_float() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
