@@ -139,18 +139,15 @@ pub fn check_round_trip(model: &Model<'_>, lowered: &Lowered, back: &TfModel) ->
         if filters.is_empty() {
             bail!("{}: no filter in the file", node.label);
         }
-        let mut seen = 0usize;
         for f in &filters {
             let q = f.quant.as_ref().context("filter without quantization")?;
             if q.scale != *scales || q.zero_point.iter().any(|&z| z != 0) || q.axis != 0 {
                 bail!("{}: filter quantization differs from the blob's", f.name);
             }
-            let data = f.data.as_ref().context("filter without data")?;
-            seen += data.iter().filter(|&&b| b != 0).count();
+            f.data.as_ref().context("filter without data")?;
         }
-        let nonzero = c.weights.iter().filter(|&&w| w != 0).count();
         // Each blob weight appears exactly once across the node's filters (flipped or split
-        // by phase), so the non-zero counts and the sorted multisets agree.
+        // by phase), so the sorted multisets of their non-zero weights agree.
         let mut have: Vec<i8> = filters
             .iter()
             .flat_map(|f| f.data.as_deref().unwrap_or(&[]).iter().map(|&b| b as i8))
@@ -159,7 +156,7 @@ pub fn check_round_trip(model: &Model<'_>, lowered: &Lowered, back: &TfModel) ->
         let mut want: Vec<i8> = c.weights.iter().copied().filter(|&w| w != 0).collect();
         have.sort_unstable();
         want.sort_unstable();
-        if seen != nonzero || have != want {
+        if have != want {
             bail!("{}: the file's weights are not the blob's", node.label);
         }
         if filters.len() == 1 && !spec.transposed {

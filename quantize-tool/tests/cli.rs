@@ -1857,3 +1857,75 @@ fn export_writes_a_verified_tflite_file_and_refuses_bad_input() {
         "a failed export left a file behind"
     );
 }
+
+#[test]
+fn compare_maps_reports_identical_and_differing_maps_and_refuses_bad_ones() {
+    let (dir, blob) = with_blob();
+    let frame = dir.path().join("frame.bin");
+    std::fs::write(&frame, vec![0u8; 4 * SIZE * SIZE]).unwrap();
+    let maps = dir.path().join("maps.bin");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--input-raw",
+        &frame,
+        &"--save-maps",
+        &maps,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let compare = |other: &Path, json: &Path| {
+        quantize(&[
+            &"detect",
+            &"--blob",
+            &blob,
+            &"--input-raw",
+            &frame,
+            &"--compare-maps",
+            &other,
+            &"--json",
+            &json,
+        ])
+    };
+    // The runtime's own maps: identical, agreeing.
+    let json = dir.path().join("same.json");
+    let o = compare(&maps, &json);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("byte-identical maps"), "{}", stdout(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["compare"]["identical"], true);
+    assert_eq!(v["compare"]["agree"], true);
+    // One byte of the cos map changed by 3 steps.
+    let mut bytes = std::fs::read(&maps).unwrap();
+    let i = SIZE * SIZE + 5;
+    bytes[i] = (bytes[i] as i8).wrapping_add(3) as u8;
+    let other = dir.path().join("other.bin");
+    std::fs::write(&other, &bytes).unwrap();
+    let json = dir.path().join("other.json");
+    let o = compare(&other, &json);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("maps differ"), "{}", stdout(&o));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["compare"]["identical"], false);
+    assert_eq!(v["compare"]["maps"][1]["differing"], 1);
+    assert_eq!(v["compare"]["maps"][1]["max_abs_diff"], 3);
+    assert_eq!(v["compare"]["maps"][0]["differing"], 0);
+    // A file of the wrong length: one line, nothing written.
+    let short = dir.path().join("short.bin");
+    std::fs::write(&short, &bytes[..100]).unwrap();
+    let json = dir.path().join("short.json");
+    let o = compare(&short, &json);
+    assert_one_line_error(&o, &["short.bin", "100 bytes"]);
+    assert_absent(&[&json]);
+    // With --maps-raw it has nothing to compare with.
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--maps-raw",
+        &maps,
+        &"--compare-maps",
+        &maps,
+    ]);
+    assert_one_line_error(&o, &["--maps-raw", "--compare-maps"]);
+}
