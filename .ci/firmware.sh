@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # CI step for firmware-example/: installs what it needs on a clean machine (QEMU, the
 # Cortex-M target, defmt-print), runs the firmware under QEMU and checks it against the host
-# (firmware-example/run-qemu.sh: exit status 0 and maps-crc32 equal to `quantize detect`'s),
+# (firmware-example/run-qemu.sh: exit status 0 and maps-crc32 equal to `quantize detect`'s and
+# to the value the README pins for that run, EXPECT_CRC),
 # runs the per-layer kernel bench (firmware-example/layer-bench.sh: every shape's output equal
 # to the Reference backend's on the device), then checks that the real-board build (STM32H743) still builds and fits.
 # Called from .ci/run; runs from anywhere.
@@ -33,18 +34,18 @@ done
 
 echo "== firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
 echo "   a generated scene's raw camera frame, pre-processed on the device)"
-"$FW/run-qemu.sh"
+EXPECT_CRC=efda7f8c "$FW/run-qemu.sh"
 
 echo "== firmware: Cortex-M55 (Helium kernels) on QEMU mps3-an547, C = 16 at 112 x 112, the same app,"
 echo "   blob and camera frame as the M7 run: maps-crc32 and grasps equal to the host's"
-CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
+EXPECT_CRC=efda7f8c CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
 
 echo "== firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
 echo "   pre-processed on the device, streamed C = 16 at 224 x 224: maps-crc32 and grasps"
 echo "   equal to quantize detect --rgb pcd0100r.png --depth pcd0100d.tiff"
 SHARED="${ECA_GRASP_SHARED:-$ROOT/../shared}"
 if [ -f "$SHARED/cornell/01/pcd0100r.png" ]; then
-    SCHEDULE=streamed SIZE=224 IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+    EXPECT_CRC=c18532a8 SCHEDULE=streamed SIZE=224 IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
 elif [ -n "${CI:-}" ]; then
     echo "FAIL: $SHARED/cornell/01/pcd0100r.png not found; CI must have the shared data" >&2
     exit 1
@@ -57,8 +58,9 @@ echo "   streamed, on a real Cornell depth image (pcd0100) as a raw f32 depth ca
 echo "   pre-processed on the device (depth only): maps-crc32 and grasps equal to quantize detect's"
 if [ -f "$SHARED/cornell/01/pcd0100d.tiff" ] && [ -f "$SHARED/models/ggcnn_cornell_depth.safetensors" ] \
     && [ -f "$SHARED/models/ggcnn2_cornell_depth.safetensors" ]; then
-    for arch in ggcnn ggcnn2; do
-        ARCH=$arch SCHEDULE=streamed SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+    for arch_crc in ggcnn:dabac4fd ggcnn2:b3100275; do
+        arch=${arch_crc%%:*}
+        EXPECT_CRC=${arch_crc#*:} ARCH=$arch SCHEDULE=streamed SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
     done
 elif [ -n "${CI:-}" ]; then
     echo "FAIL: $SHARED/cornell/01/pcd0100d.tiff or $SHARED/models/ggcnn{,2}_cornell_depth.safetensors not found; CI must have the shared data" >&2
@@ -68,11 +70,11 @@ else
 fi
 
 echo "== firmware: streamed schedule on the STM32H743 memory map, shipped C = 16 at 224 x 224"
-SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"
+EXPECT_CRC=705e33e4 SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"
 
 echo "== firmware: streamed schedule on the STM32H743 memory map, the paper's C = 32 at 224 x 224"
 echo "   (seeded random weights with BatchNorm statistics from generated scenes: C = 32 is untrained)"
-SCHEDULE=streamed MEMORY=h743 SIZE=224 CHANNELS=32 "$FW/run-qemu.sh"
+EXPECT_CRC=a9055b63 SCHEDULE=streamed MEMORY=h743 SIZE=224 CHANNELS=32 "$FW/run-qemu.sh"
 
 echo "== firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
 (cd "$FW" && cargo fmt --check)

@@ -38,6 +38,8 @@
 #   IMAGE          a Cornell-format sample path without suffix, e.g. ../shared/cornell/pcd0100
 #                  (reads IMAGEr.png and IMAGEd.tiff)  (default: generated scene 0)
 #   SHARED_DIR     shared data folder        (default: $ECA_GRASP_SHARED, else ../shared)
+#   EXPECT_CRC     the maps-crc32 the README states for this run (8 hex digits; default: none):
+#                  the host's and the firmware's must both equal it, not only each other
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
 #                  (one more build and QEMU run)
@@ -139,6 +141,11 @@ rm -f assets/frame.bin
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
 [ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
 echo "host maps-crc32: $HOST_CRC"
+if [ -n "${EXPECT_CRC:-}" ]; then
+    [ "$HOST_CRC" = "$EXPECT_CRC" ] \
+        || fail "maps-crc32 $HOST_CRC is not the README's pinned $EXPECT_CRC (re-measure and re-pin both with the reason)"
+    echo "host maps-crc32 equals the README's pinned value $EXPECT_CRC"
+fi
 
 # The instruction-count plugin (optional).
 PLUGIN="$WORK/libinsn_count.so"

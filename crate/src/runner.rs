@@ -58,6 +58,21 @@ pub enum RunError {
     },
     /// The graph has no streamed schedule.
     Stream(crate::stream::StreamError),
+    /// A tensor index past the graph's last tensor ([`Runner::tensor`]).
+    Tensor {
+        /// The index given.
+        tensor: TensorId,
+        /// Tensors the graph has (valid indices are `0..count`).
+        count: usize,
+    },
+    /// An output buffer of another length than an output map's `h * w` values
+    /// ([`StreamRunner::copy_output`](crate::stream::StreamRunner::copy_output)).
+    OutputLength {
+        /// Values the buffer has.
+        found: usize,
+        /// Values an output map has.
+        expected: usize,
+    },
     /// The plan was computed for another graph than the model's.
     PlanMismatch {
         /// The model's graph.
@@ -81,6 +96,14 @@ impl fmt::Display for RunError {
                 )
             }
             RunError::Stream(e) => write!(f, "streamed schedule: {e}"),
+            RunError::Tensor { tensor, count } => write!(
+                f,
+                "tensor {tensor} does not exist (the graph has tensors 0..{count})"
+            ),
+            RunError::OutputLength { found, expected } => write!(
+                f,
+                "output buffer holds {found} values, an output map has {expected}"
+            ),
             RunError::PlanMismatch { model, plan } => write!(
                 f,
                 "the plan is for {} C={} {}x{} ({} inputs), the model is {} C={} {}x{} ({} inputs)",
@@ -171,15 +194,28 @@ impl<'m, 'a> Runner<'m, 'a> {
     }
 
     /// Tensor `t` as the last run left it (meaningful for tensors still live at its end:
-    /// the four outputs).
-    pub fn tensor(&self, t: TensorId) -> &[i8] {
-        bytemuck::cast_slice(&self.arena[self.plan.tensor_range(t)])
+    /// the four outputs); [`RunError::Tensor`] for an index past the graph's last tensor.
+    pub fn tensor(&self, t: TensorId) -> Result<&[i8], RunError> {
+        let count = self.plan.tensor_count();
+        if t >= count {
+            return Err(RunError::Tensor { tensor: t, count });
+        }
+        Ok(self.tensor_in_range(t))
+    }
+
+    /// Tensor `t < tensor_count` (the plan's range lies inside the arena: [`Runner::new`]
+    /// checked the arena holds the plan, so the fallback never shows).
+    fn tensor_in_range(&self, t: TensorId) -> &[i8] {
+        self.arena
+            .get(self.plan.tensor_range(t))
+            .map(bytemuck::cast_slice)
+            .unwrap_or(&[])
     }
 
     /// The int8 map of output `head` (`1 x H x W`).
     pub fn output(&self, head: Head) -> &[i8] {
         let t = self.model.graph().outputs()[head as usize];
-        self.tensor(t)
+        self.tensor_in_range(t)
     }
 
     /// Runs the whole graph with the compile-time [`Active`] backend.
@@ -241,7 +277,7 @@ impl<'m, 'a> Runner<'m, 'a> {
                 // Parse-time validation makes every record's op match its node.
                 _ => return Err(RunError::Layer { node: i }),
             }
-            observer(out_t, self.tensor(out_t));
+            observer(out_t, self.tensor_in_range(out_t));
         }
         Ok(())
     }

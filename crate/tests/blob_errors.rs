@@ -7,9 +7,10 @@ mod blob_common;
 use blob_common::*;
 use eca_grasp::blob::{
     header as h, layer_table_offset, metadata_offset, record as r, reseal, write_blob, BlobError,
-    LayerOp, Model, CRC_LEN, FORMAT_VERSION, HEADER_LEN, TENSOR_QUANT_LEN,
+    LayerOp, Model, CRC_LEN, FORMAT_VERSION, HEADER_LEN, MAX_FRAME_MACS, MAX_INPUT_SIDE,
+    TENSOR_QUANT_LEN,
 };
-use eca_grasp::graph::{Graph, Op, SpecError};
+use eca_grasp::graph::{Arch, Graph, NetSpec, Op, SpecError};
 use eca_grasp::kernels::{Buffer, KernelError, RescaleOf};
 use eca_grasp::quant::{SCALE_MAX, SCALE_MIN};
 use std::collections::BTreeSet;
@@ -72,45 +73,55 @@ fn zero_point(of: Buffer, found: i32) -> KernelError {
     KernelError::ZeroPoint { of, found }
 }
 
-fn variant(e: &BlobError) -> String {
-    let d = format!("{e:?}");
-    d.split(|c: char| !c.is_alphanumeric())
-        .next()
-        .unwrap()
-        .to_string()
+/// Defines [`variant`], an exhaustive `match` over `BlobError` (no wildcard arm: the enum is
+/// not `#[non_exhaustive]`) naming each variant, and [`ALL_VARIANTS`], the same names. A new
+/// variant does not compile until it is listed here, and then the coverage check of
+/// `every_variant_is_produced_precisely` fails until a malformed blob below produces it.
+macro_rules! blob_error_variants {
+    ($($v:ident),* $(,)?) => {
+        /// The name of `e`'s variant.
+        fn variant(e: &BlobError) -> &'static str {
+            match e {
+                $(BlobError::$v { .. } => stringify!($v),)*
+            }
+        }
+        /// Every variant of `BlobError`; the test fails when one of them is never produced.
+        const ALL_VARIANTS: &[&str] = &[$(stringify!($v)),*];
+    };
 }
 
-/// Every variant of `BlobError`; the test fails when one of them is never produced.
-const ALL_VARIANTS: [&str; 28] = [
-    "Truncated",
-    "BadMagic",
-    "UnsupportedVersion",
-    "DeclaredLengthTooSmall",
-    "TrailingBytes",
-    "CrcMismatch",
-    "ReservedNonZero",
-    "UnknownArch",
-    "Spec",
-    "NodeCount",
-    "MetadataNotUtf8",
-    "BadScale",
-    "BadZeroPoint",
-    "UnknownOp",
-    "OpMismatch",
-    "LayerMismatch",
-    "ScalarCount",
-    "SectionCount",
-    "Parameter",
-    "ZeroPointMismatch",
-    "QuantMismatch",
-    "ReluFloor",
-    "SectionMisaligned",
-    "SectionLength",
-    "SectionOutOfBounds",
-    "SectionOverlap",
-    "BadWeight",
-    "WriterInput",
-];
+blob_error_variants!(
+    Truncated,
+    BadMagic,
+    UnsupportedVersion,
+    DeclaredLengthTooSmall,
+    TrailingBytes,
+    CrcMismatch,
+    ReservedNonZero,
+    UnknownArch,
+    InputTooLarge,
+    TooManyMacs,
+    Spec,
+    NodeCount,
+    MetadataNotUtf8,
+    BadScale,
+    BadZeroPoint,
+    UnknownOp,
+    OpMismatch,
+    LayerMismatch,
+    ScalarCount,
+    SectionCount,
+    Parameter,
+    ZeroPointMismatch,
+    QuantMismatch,
+    ReluFloor,
+    SectionMisaligned,
+    SectionLength,
+    SectionOutOfBounds,
+    SectionOverlap,
+    BadWeight,
+    WriterInput,
+);
 
 #[test]
 fn every_variant_is_produced_precisely() {
@@ -236,6 +247,49 @@ fn every_variant_is_produced_precisely() {
             width: 16,
         }),
     );
+    // The work of one frame: sides over MAX_INPUT_SIDE (before the graph is built, so a side
+    // over Graph's own 4096 is this error too), then the MACs.
+    for (height, width) in [
+        (1028u16, 16u16),
+        (16, 1028),
+        (4096, 4096),
+        (4100, 16),
+        (u16::MAX, 1),
+    ] {
+        check(
+            e.sealed(|b, _| {
+                set_u16(b, h::HEIGHT, height);
+                set_u16(b, h::WIDTH, width);
+            }),
+            BlobError::InputTooLarge {
+                height: height as usize,
+                width: width as usize,
+                max: MAX_INPUT_SIDE,
+            },
+        );
+    }
+    {
+        // ECA-GraspNet C = 16 (2.64 G at 224 x 224) at 1024 x 1024: 55.2 G.
+        let spec = NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224);
+        let big = Case {
+            bytes: random_blob(spec, 15),
+            graph: Graph::new(spec).unwrap(),
+        };
+        let macs = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 1024, 1024))
+            .unwrap()
+            .macs();
+        assert_eq!(macs, 55_163_486_208);
+        check(
+            big.sealed(|b, _| {
+                set_u16(b, h::HEIGHT, 1024);
+                set_u16(b, h::WIDTH, 1024);
+            }),
+            BlobError::TooManyMacs {
+                macs,
+                max: MAX_FRAME_MACS,
+            },
+        );
+    }
     check(
         e.sealed(|b, _| set_u16(b, h::NODE_COUNT, n as u16 - 1)),
         BlobError::NodeCount {
@@ -837,8 +891,8 @@ fn every_variant_is_produced_precisely() {
     );
 
     // Coverage: every variant came up at least once.
-    let produced: BTreeSet<String> = seen.iter().map(|(g, _)| variant(g)).collect();
-    let expected: BTreeSet<String> = ALL_VARIANTS.iter().map(|s| s.to_string()).collect();
+    let produced: BTreeSet<&str> = seen.iter().map(|(g, _)| variant(g)).collect();
+    let expected: BTreeSet<&str> = ALL_VARIANTS.iter().copied().collect();
     assert_eq!(produced, expected);
     eprintln!("{} precise corruptions checked", seen.len());
 }

@@ -2,7 +2,10 @@
 //! make the reader panic: it either returns a typed error or yields a model whose accessors
 //! all work and keep the reader's promises, and which both runners (tensor and streamed
 //! schedule) run on random and extreme frames without any error, with equal output maps and
-//! finite grasps ([`run_both`]): a blob that parses never fails on a parameter.
+//! finite grasps ([`run_both`]): a blob that parses never fails on a parameter. The header's
+//! size fields are mutated too ([`Mutation::HeaderSize`]): whatever parses keeps the work
+//! bounds of one frame (input sides at most `MAX_INPUT_SIDE`, at most `MAX_FRAME_MACS`), and
+//! is run when its input is at most [`MAX_RUN_SIDE`] square.
 //!
 //! `BLOB_MUTATION_CASES` sets the proptest case count (default [`DEFAULT_CASES`]).
 #![cfg(feature = "std")] // the writer builds the test blobs
@@ -10,7 +13,10 @@
 mod blob_common;
 
 use blob_common::*;
-use eca_grasp::blob::{record, reseal, Model, HEADER_LEN, TENSOR_QUANT_LEN};
+use eca_grasp::blob::{
+    header as h, record, reseal, Model, HEADER_LEN, MAX_FRAME_MACS, MAX_INPUT_SIDE,
+    TENSOR_QUANT_LEN,
+};
 use eca_grasp::graph::{Graph, Op};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, TestRunner};
@@ -80,7 +86,36 @@ enum Mutation {
     Truncate { keep: f64 },
     /// Append bytes.
     Extend { bytes: Vec<u8> },
+    /// Set a size field of the header (input channels, C, height, width) to a `u16`: the
+    /// section lengths do not depend on the resolution, so a resealed blob can ask for any
+    /// size, and the reader's work bounds must hold.
+    HeaderSize { field: usize, value: u16 },
 }
+
+/// Header size values next to the bounds' and the graphs' boundaries.
+const BOUNDARY_SIZES: [u16; 16] = [
+    0,
+    1,
+    3,
+    4,
+    8,
+    12,
+    16,
+    24,
+    1020,
+    1024,
+    1028,
+    1032,
+    4092,
+    4096,
+    4100,
+    u16::MAX,
+];
+
+/// Largest input side the mutation test runs the runners at: a mutated header within the
+/// reader's bounds can still ask for a frame of seconds (up to 1024 x 1024); such a blob is
+/// parsed, its accessors and the bounds checked, but not run.
+const MAX_RUN_SIDE: usize = 32;
 
 /// Words that sit on or next to a validation boundary (shifts, left shifts, zero points,
 /// multipliers, scales as f32 bits, lengths and offsets).
@@ -106,6 +141,11 @@ fn mutation() -> impl Strategy<Value = Mutation> {
         3 => (pos.clone(), word()).prop_map(|(pos, value)| Mutation::TableWord { pos, value }),
         1 => (0.0f64..1.0).prop_map(|keep| Mutation::Truncate { keep }),
         1 => proptest::collection::vec(any::<u8>(), 1..40).prop_map(|bytes| Mutation::Extend { bytes }),
+        1 => (
+            prop::sample::select(vec![h::IN_CHANNELS, h::CHANNELS, h::HEIGHT, h::WIDTH]),
+            prop_oneof![prop::sample::select(BOUNDARY_SIZES.to_vec()), any::<u16>(), 1u16..=64],
+        )
+            .prop_map(|(field, value)| Mutation::HeaderSize { field, value }),
     ]
 }
 
@@ -138,6 +178,11 @@ fn apply(b: &mut Vec<u8>, g: &Graph, m: &Mutation) {
         }
         Mutation::Truncate { keep } => b.truncate(at(keep, len)),
         Mutation::Extend { ref bytes } => b.extend_from_slice(bytes),
+        Mutation::HeaderSize { field, value } => {
+            if len >= field + 2 {
+                b[field..field + 2].copy_from_slice(&value.to_le_bytes());
+            }
+        }
     }
 }
 
@@ -172,14 +217,25 @@ fn mutated_blobs_never_panic() {
             let key = match Model::from_bytes(&b) {
                 Ok(model) => {
                     exercise(&model);
-                    // Parsed, so it must run: any runner error panics inside.
-                    run_both(&model, &frame(&model, kind, seed));
-                    if b == *orig {
-                        "Ok (unchanged), ran"
+                    let s = model.spec();
+                    // The work of one frame is bounded (blob module docs, "Work per frame").
+                    assert!(
+                        s.height <= MAX_INPUT_SIDE && s.width <= MAX_INPUT_SIDE,
+                        "{s:?}"
+                    );
+                    assert!(model.graph().macs() <= MAX_FRAME_MACS, "{s:?}");
+                    if s.height > MAX_RUN_SIDE || s.width > MAX_RUN_SIDE {
+                        "Ok (changed), too large to run".to_string()
                     } else {
-                        "Ok (changed), ran"
+                        // Parsed, so it must run: any runner error panics inside.
+                        run_both(&model, &frame(&model, kind, seed));
+                        if b == *orig {
+                            "Ok (unchanged), ran"
+                        } else {
+                            "Ok (changed), ran"
+                        }
+                        .to_string()
                     }
-                    .to_string()
                 }
                 Err(e) => {
                     assert!(!e.to_string().is_empty());
@@ -293,6 +349,13 @@ fn every_structural_byte_every_value_class() {
                 parsed += 1;
                 if let Ok(m) = Model::from_bytes(&b) {
                     exercise(&m);
+                    let s = m.spec();
+                    assert!(
+                        s.height <= MAX_INPUT_SIDE && s.width <= MAX_INPUT_SIDE,
+                        "{s:?}"
+                    );
+                    assert!(m.graph().macs() <= MAX_FRAME_MACS, "{s:?}");
+                    // One byte changes one side (the other stays 16): cheap to run.
                     run_both(&m, &frame(&m, v, i as u64));
                     accepted += 1;
                 }

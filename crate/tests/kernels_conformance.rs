@@ -93,10 +93,15 @@ fn conv_conforms<B: Backend>(p: &ConvProblem) -> Result<(), TestCaseError> {
     let want = run_conv::<Reference>(p).unwrap();
     let got = run_conv::<B>(p).unwrap();
     prop_assert_eq!(&got, &want, "{} differs on {:?}", B::NAME, p.geometry);
+    conv_rows_equal::<B>(p, &want)
+}
+
+/// `B`'s row-by-row convolution through a ring ([`conv_rows`]) equals `want`.
+fn conv_rows_equal<B: Backend>(p: &ConvProblem, want: &[i8]) -> Result<(), TestCaseError> {
     let rows = conv_rows::<B>(p, p.input_zero_point as u64);
     prop_assert_eq!(
-        &rows,
-        &want,
+        &rows[..],
+        want,
         "{} conv_row differs on {:?}",
         B::NAME,
         p.geometry
@@ -264,14 +269,25 @@ fn resample_conforms<B: Backend>(p: &ResampleProblem) -> Result<(), TestCaseErro
     let want = run_resample::<Reference>(p);
     let got = run_resample::<B>(p);
     prop_assert_eq!(&got, &want, "{} resample on {:?}", B::NAME, p.geometry);
+    resample_paths_equal::<B>(p, &want)
+}
+
+/// `B`'s row-by-row resampling and (pooling) its in-place pooling equal `want`.
+fn resample_paths_equal<B: Backend>(p: &ResampleProblem, want: &[i8]) -> Result<(), TestCaseError> {
     let rows = resample_rows::<B>(p, want.len() as u64);
-    prop_assert_eq!(&rows, &want, "{} resample_row on {:?}", B::NAME, p.geometry);
+    prop_assert_eq!(
+        &rows[..],
+        want,
+        "{} resample_row on {:?}",
+        B::NAME,
+        p.geometry
+    );
     if let Resample::MaxPool { .. } = p.geometry.op {
         let mut data = p.input.clone();
         B::max_pool_in_place(&p.geometry, &mut data).unwrap();
         prop_assert_eq!(
             &data[..want.len()],
-            &want[..],
+            want,
             "{} max_pool_in_place on {:?}",
             B::NAME,
             p.geometry
@@ -335,9 +351,14 @@ fn add_conforms<B: Backend>(p: &AddProblem) -> Result<(), TestCaseError> {
     let mut got = vec![0; p.a.len()];
     B::add(&p.params, &p.a, &p.b, &mut got).unwrap();
     prop_assert_eq!(&got, &want, "{} add", B::NAME);
+    add_in_place_equals::<B>(p, &want)
+}
+
+/// `B`'s in-place addition equals `want`.
+fn add_in_place_equals<B: Backend>(p: &AddProblem, want: &[i8]) -> Result<(), TestCaseError> {
     let mut in_place = p.a.clone();
     B::add_in_place(&p.params, &mut in_place, &p.b).unwrap();
-    prop_assert_eq!(&in_place, &want, "{} add_in_place", B::NAME);
+    prop_assert_eq!(&in_place[..], want, "{} add_in_place", B::NAME);
     Ok(())
 }
 
@@ -399,11 +420,16 @@ fn eca_conforms<B: Backend>(p: &EcaProblem) -> Result<(), TestCaseError> {
     let want = run_eca::<Reference>(p);
     let got = run_eca::<B>(p);
     prop_assert_eq!(&got, &want, "{} eca", B::NAME);
+    eca_in_place_equals::<B>(p, &want)
+}
+
+/// `B`'s in-place ECA equals `want`.
+fn eca_in_place_equals<B: Backend>(p: &EcaProblem, want: &[i8]) -> Result<(), TestCaseError> {
     let bytes = p.quant.table_bytes();
     let params = p.quant.params(&bytes);
     let mut in_place = p.input.clone();
     B::eca_in_place(&params, p.shape, &mut in_place).unwrap();
-    prop_assert_eq!(&in_place, &want, "{} eca_in_place", B::NAME);
+    prop_assert_eq!(&in_place[..], want, "{} eca_in_place", B::NAME);
     Ok(())
 }
 
@@ -531,7 +557,88 @@ fn optimized_avx512_vnni_runs_here() {
         "not an x86_64 host: the AVX-512 VNNI backend is not compiled",
     );
 }
-backend_conformance!(reference, Reference);
+// The reference is what every backend above is compared with, so it is not instantiated with
+// `backend_conformance!` (`backend_conformance!(reference, Reference)` compared its whole-tensor
+// conv, resample, add and ECA with themselves, a check that cannot fail). Its whole-tensor
+// results are checked against independent expectations instead: float arithmetic for the
+// convolutions (`reference_matches_float_on_every_graph_geometry`; microflow's engine in
+// tests/kernels_microflow.rs), ECA with the float weights (`eca_reference_matches_float`) and
+// the TFLite addition (`reference::add_matches_float`), and the definitions of max-pooling and
+// bilinear upsampling (`max_pool_reference_matches_definition`, `bilinear_reference_is_exact`).
+// What `reference` keeps: its row-by-row and in-place paths against its own whole-tensor ones
+// (different code), and its error paths.
+mod reference {
+    use super::*;
+
+    proptest! {
+        #![proptest_config(config())]
+        #[test]
+        fn conv2d_rows_equal_whole_tensor(p in conv_problem(false)) {
+            conv_rows_equal::<Reference>(&p, &run_conv::<Reference>(&p).unwrap())?;
+        }
+        #[test]
+        fn conv_transpose2d_rows_equal_whole_tensor(p in conv_problem(true)) {
+            conv_rows_equal::<Reference>(&p, &run_conv::<Reference>(&p).unwrap())?;
+        }
+        #[test]
+        fn conv2d_free_rows_equal_whole_tensor(p in free_conv(false, 1..=3, 1..=4)) {
+            conv_rows_equal::<Reference>(&p, &run_conv::<Reference>(&p).unwrap())?;
+        }
+        #[test]
+        fn conv_transpose2d_free_rows_equal_whole_tensor(p in free_conv(true, 1..=3, 1..=1)) {
+            conv_rows_equal::<Reference>(&p, &run_conv::<Reference>(&p).unwrap())?;
+        }
+        #[test]
+        fn resample_rows_and_in_place_equal_whole_tensor(p in resample_problem()) {
+            resample_paths_equal::<Reference>(&p, &run_resample::<Reference>(&p))?;
+        }
+        #[test]
+        fn add_in_place_equals_add(p in add_problem()) {
+            let mut want = vec![0; p.a.len()];
+            Reference::add(&p.params, &p.a, &p.b, &mut want).unwrap();
+            add_in_place_equals::<Reference>(&p, &want)?;
+        }
+        #[test]
+        fn eca_in_place_equals_eca(p in eca_problem()) {
+            eca_in_place_equals::<Reference>(&p, &run_eca::<Reference>(&p))?;
+        }
+        /// The TFLite-recipe addition ([`AddParams::from_quant`]) against the float sum of
+        /// the dequantized inputs, requantized: within one output step (the recipe rounds
+        /// each input term at 2^-20 of the larger scale, then the sum once).
+        #[test]
+        fn add_matches_float(n in 1usize..=500, seed in any::<u64>()) {
+            let mut rng = Rng::new(seed);
+            let q = |rng: &mut Rng| {
+                QuantParams::new((0.001 + rng.unit() * 0.2) as f32, rng.range(-128, 127) as i32)
+            };
+            let (qa, qb, qo) = (q(&mut rng), q(&mut rng), q(&mut rng));
+            let params = AddParams::from_quant(qa, qb, qo);
+            let (a, b) = (rng.i8s(n), rng.i8s(n));
+            let mut got = vec![0i8; n];
+            Reference::add(&params, &a, &b, &mut got).unwrap();
+            let deq = |q: QuantParams, v: i8| f64::from(q.scale) * f64::from(i32::from(v) - q.zero_point);
+            for i in 0..n {
+                let real = deq(qa, a[i]) + deq(qb, b[i]);
+                let want = ((real / f64::from(qo.scale)).round() + f64::from(qo.zero_point))
+                    .clamp(-128.0, 127.0) as i32;
+                prop_assert!(
+                    (i32::from(got[i]) - want).abs() <= 1,
+                    "int8 {} vs float {} (real {})", got[i], want, real
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn bad_sizes_are_errors_not_panics() {
+        bad_sizes::<Reference>();
+    }
+
+    #[test]
+    fn bad_geometries_are_errors_not_panics() {
+        bad_geometries::<Reference>();
+    }
+}
 
 fn bad_sizes<B: Backend>() {
     let spec = ConvSpec {
@@ -722,8 +829,15 @@ fn reference_matches_float_on_every_graph_geometry() {
     assert!(total.0 * 20 < total.1, "{total:?}");
 }
 
-/// Float ECA on dequantized values (quantized Conv1d weights, exact sigmoid).
-fn float_eca(p: &EcaProblem) -> Vec<f64> {
+/// Float ECA on dequantized values with the *float* Conv1d weights and an exact sigmoid, so
+/// that the weight quantization is checked against an independent value. Returns the outputs
+/// and, per channel, the bound on the gate error weight quantization can cause: with the
+/// symmetric per-tensor scale `max|w| / 127` (computed here from the float weights, not taken
+/// from the quantizer), each rounded weight is off by at most half a step, so the Conv1d
+/// output `a` by at most `da` = that times the sum of the |means| it reads, and the gate by
+/// `da` times the sigmoid's largest slope on `[a - da, a + da]` (mean value theorem; the
+/// slope `s (1 - s)` is largest at the point nearest 0).
+fn float_eca(p: &EcaProblem) -> (Vec<f64>, Vec<f64>) {
     let Shape { c, h, w } = p.shape;
     let n = h * w;
     let x: Vec<f64> = p
@@ -734,42 +848,60 @@ fn float_eca(p: &EcaProblem) -> Vec<f64> {
     let means: Vec<f64> = (0..c)
         .map(|ch| (0..n).map(|px| x[px * c + ch]).sum::<f64>() / n as f64)
         .collect();
-    let k = p.quant.weights.len();
+    let wf = &p.float_weights;
+    let k = wf.len();
     let r = (k - 1) / 2;
-    let gates: Vec<f64> = (0..c)
-        .map(|ch| {
-            let mut a = 0.0;
-            for j in 0..k {
-                let src = ch as isize + j as isize - r as isize;
-                if src >= 0 && (src as usize) < c {
-                    a += f64::from(p.quant.weights[j])
-                        * f64::from(p.quant.weight_scale)
-                        * means[src as usize];
-                }
+    let max_abs = wf.iter().fold(0f64, |m, &v| m.max(f64::from(v).abs()));
+    let half_step = max_abs / 127.0 / 2.0;
+    let (mut gates, mut gate_err) = (Vec::with_capacity(c), Vec::with_capacity(c));
+    for ch in 0..c {
+        let (mut a, mut reach) = (0.0, 0.0);
+        for (j, &wj) in wf.iter().enumerate() {
+            let src = ch as isize + j as isize - r as isize;
+            if src >= 0 && (src as usize) < c {
+                a += f64::from(wj) * means[src as usize];
+                reach += means[src as usize].abs();
             }
-            1.0 / (1.0 + (-a).exp())
-        })
-        .collect();
-    x.iter()
+        }
+        let sigmoid = |t: f64| 1.0 / (1.0 + (-t).exp());
+        let da = half_step * reach;
+        let nearest_zero = if a.abs() <= da {
+            0.0
+        } else {
+            a - da * a.signum()
+        };
+        let slope = sigmoid(nearest_zero) * (1.0 - sigmoid(nearest_zero));
+        gates.push(sigmoid(a));
+        gate_err.push(slope * da);
+    }
+    let out = x
+        .iter()
         .enumerate()
         .map(|(i, v)| v * gates[i % c])
-        .collect()
+        .collect();
+    (out, gate_err)
 }
 
 proptest! {
     #![proptest_config(config())]
+    /// The int8 ECA against the float one with float weights: within the table and rounding
+    /// bound ([`eca_tolerance`]) plus what the weights' rounding can move an output (|x| times
+    /// the gate bound of [`float_eca`], in output steps).
     #[test]
     fn eca_reference_matches_float(p in eca_problem()) {
-        let _ = &p.float_weights;
         let got = run_eca::<Reference>(&p);
-        let real = float_eca(&p);
+        let (real, gate_err) = float_eca(&p);
         let tol = eca_tolerance(p.in_q, p.out_q);
-        for (&q, &r) in got.iter().zip(&real) {
-            let want = ((r / f64::from(p.out_q.scale)).round() + f64::from(p.out_q.zero_point))
+        let c = p.shape.c;
+        let out_scale = f64::from(p.out_q.scale);
+        for (i, (&q, &r)) in got.iter().zip(&real).enumerate() {
+            let x = f64::from(p.in_q.dequantize(p.input[i]));
+            let weight_tol = (x.abs() * gate_err[i % c] / out_scale).ceil() as i32;
+            let want = ((r / out_scale).round() + f64::from(p.out_q.zero_point))
                 .clamp(-128.0, 127.0) as i32;
             prop_assert!(
-                (i32::from(q) - want).abs() <= tol,
-                "int8 {} vs float {} (real {}), bound {} LSB", q, want, r, tol
+                (i32::from(q) - want).abs() <= tol + weight_tol,
+                "int8 {} vs float {} (real {}), bound {} + {} LSB", q, want, r, tol, weight_tol
             );
         }
     }

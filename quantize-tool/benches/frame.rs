@@ -11,8 +11,9 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
 use eca_grasp::graph::{Arch, Graph, NetSpec};
 use eca_grasp::kernels::{Optimized, Reference};
-use quantize_tool::calibrate::Method;
-use quantize_tool::quantize::{build_blob, calibrate, tensor_qparams, Int8Engine};
+use quantize_tool::blob_build::build_blob;
+use quantize_tool::calibrate::{calibrate, tensor_qparams, Method};
+use quantize_tool::engine::Int8Engine;
 
 fn env_usize(name: &str, default: usize) -> usize {
     std::env::var(name)

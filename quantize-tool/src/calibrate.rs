@@ -1,5 +1,7 @@
 //! Activation-range calibration: observe every stored tensor of the float reference over a
-//! set of inputs and turn the observed values into int8 (scale, zero point) pairs.
+//! set of inputs ([`calibrate`], into an [`Observer`]) and turn the observed values into int8
+//! (scale, zero point) pairs ([`tensor_qparams`], by a [`Method`]), the tensor parameters
+//! [`crate::blob_build::build_blob`] writes.
 //!
 //! The observed tensors are exactly the ones the int8 runtime stores: convolution outputs
 //! after folded BatchNorm and fused ReLU (never a pre-ReLU tensor), ECA outputs, sums and
@@ -15,8 +17,12 @@
 
 use std::fmt;
 
-use eca_grasp::graph::TensorId;
+use anyhow::{bail, Result};
+use eca_grasp::float_ref::{FloatModel, Tensor};
+use eca_grasp::graph::{Graph, Op, TensorId};
 use eca_grasp::quant::QuantParams;
+
+use crate::naming::tensor_name;
 
 /// How activation ranges are chosen.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -140,6 +146,55 @@ impl Observer {
             }
         }
     }
+}
+
+/// Observes every tensor of the float model over `inputs`. A non-finite value in any tensor
+/// (finite weights whose products overflow, say) is an error naming the tensor and the
+/// input, never a silently unusable range.
+pub fn calibrate<'a>(
+    model: &FloatModel,
+    inputs: impl IntoIterator<Item = &'a Tensor>,
+) -> Result<Observer> {
+    let graph = model.graph();
+    let mut obs = Observer::new(graph.tensor_count());
+    for (i, input) in inputs.into_iter().enumerate() {
+        let mut bad: Option<(TensorId, f32)> = None;
+        model.forward_with(input, |t, x| {
+            if bad.is_none() {
+                if let Some(&v) = x.data.iter().find(|v| !v.is_finite()) {
+                    bad = Some((t, v));
+                }
+            }
+            obs.observe(t, &x.data)
+        })?;
+        if let Some((t, v)) = bad {
+            bail!(
+                "tensor {}: the float reference gives a non-finite value ({v}) on calibration input {} (weights too large?)",
+                tensor_name(graph, t),
+                i + 1
+            );
+        }
+    }
+    if obs.inputs() == 0 {
+        bail!("no calibration input");
+    }
+    Ok(obs)
+}
+
+/// The int8 parameters of every tensor.
+///
+/// A max-pooling or upsampling output takes its input's parameters (its values lie within its
+/// input's range, and the int8 kernels need both equal: `BlobError::QuantMismatch`).
+pub fn tensor_qparams(obs: &Observer, graph: &Graph, method: Method) -> Vec<QuantParams> {
+    let mut qp: Vec<QuantParams> = (0..graph.tensor_count())
+        .map(|t| obs.qparams(t, method))
+        .collect();
+    for (i, n) in graph.nodes().iter().enumerate() {
+        if matches!(n.op, Op::MaxPool { .. } | Op::Upsample { .. }) {
+            qp[i + 1] = qp[n.inputs[0]];
+        }
+    }
+    qp
 }
 
 #[cfg(test)]

@@ -15,12 +15,13 @@ use eca_grasp::graph::Arch;
 use crate::calibrate::Method;
 use crate::demo::{self, shown, DemoConfig, DEFAULT_DATA, DEFAULT_WEIGHTS};
 use crate::detect::{self, DetectConfig, FrameSource};
-use crate::eval::{self, EvalConfig, MAX_GRASPS};
+use crate::engine::MAX_GRASPS;
+use crate::eval::{self, EvalConfig};
 use crate::export::{self, ExportConfig};
 use crate::inspect;
 use crate::overlay::MAX_SCALE;
 use crate::pipeline::{self, CalibSource, QuantizeConfig};
-use crate::quantize::Schedule;
+use crate::schedule::Schedule;
 use crate::{fsutil, synth};
 
 /// `quantize`: PyTorch safetensors in, a calibrated int8 blob out; evaluation and detection.
@@ -178,12 +179,13 @@ pub struct EvalArgs {
     /// Architecture; inferred from the state_dict keys when absent.
     #[arg(long, value_enum)]
     pub arch: Option<ArchArg>,
-    /// Network input size (square crop), a multiple of 4 [default: the architecture's, 224;
-    /// 300 for GG-CNN and GG-CNN2].
+    /// Network input size (square crop), a multiple of 4 [default: the blob's with --blob,
+    /// else the architecture's, 224; 300 for GG-CNN and GG-CNN2].
     #[arg(long)]
     pub size: Option<usize>,
-    /// Execution schedule of the int8 runtime (same maps either way) [default: the one
-    /// with the smaller arena for the blob's graph].
+    /// With --blob: execution schedule of the int8 runtime (same maps either way; the
+    /// summary and the JSON name the one that ran) [default: tensors, the faster one on the
+    /// host].
     #[arg(long, value_enum)]
     pub schedule: Option<ScheduleArg>,
 }
@@ -230,8 +232,8 @@ pub struct DetectArgs {
     /// Most grasps to print and draw (1 to 8).
     #[arg(long, default_value_t = 5)]
     pub grasps: usize,
-    /// Execution schedule of the int8 runtime (same maps either way) [default: the one
-    /// with the smaller arena for the blob's graph].
+    /// Execution schedule of the int8 runtime (same maps either way; the output names the
+    /// one that ran) [default: tensors, the faster one on the host].
     #[arg(long, value_enum)]
     pub schedule: Option<ScheduleArg>,
     /// Write the four int8 output maps here (atomically): raw bytes, planar pos, cos, sin,
@@ -635,11 +637,27 @@ fn input_size(size: Option<usize>, arch: Option<Arch>, weights: &std::path::Path
     Ok(size)
 }
 
+/// The input size of the blob at `blob` (square), when it can be read; `None` otherwise (the
+/// command then says why the blob is not usable).
+fn blob_size(blob: &Path) -> Option<usize> {
+    let bytes = fsutil::read_blob_file(blob).ok()?;
+    let spec = eca_grasp::blob::Model::from_bytes(&bytes).ok()?.spec();
+    (spec.height == spec.width).then_some(spec.height)
+}
+
 impl EvalConfig {
-    /// Validates the parsed arguments.
+    /// Validates the parsed arguments. `--schedule` needs `--blob` (it says how the int8
+    /// runtime runs); without `--size`, the input size is the blob's, or without a blob the
+    /// architecture's ([`Arch::default_size`]).
     pub fn from_args(a: EvalArgs) -> Result<Self> {
+        if a.schedule.is_some() && a.blob.is_none() {
+            bail!("--schedule needs --blob MODEL.egq (it chooses how the int8 runtime runs)");
+        }
         let arch = a.arch.map(Arch::from);
-        let size = input_size(a.size, arch, &a.weights)?;
+        let size = match (a.size, a.blob.as_deref().and_then(blob_size)) {
+            (None, Some(size)) => size,
+            _ => input_size(a.size, arch, &a.weights)?,
+        };
         Ok(EvalConfig {
             weights: a.weights,
             blob: a.blob,

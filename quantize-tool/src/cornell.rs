@@ -145,6 +145,20 @@ pub enum CornellError {
         /// What is wrong.
         error: PreprocessError,
     },
+    /// An image whose header gives a size over [`MAX_FRAME_SIDE`] on a side (refused before
+    /// it is decoded).
+    #[error(
+        "{}: a {width} x {height} image, larger than the {MAX_FRAME_SIDE} x {MAX_FRAME_SIDE} frames this tool reads",
+        path.display()
+    )]
+    FrameTooLarge {
+        /// The file.
+        path: PathBuf,
+        /// Width from the header.
+        width: u64,
+        /// Height from the header.
+        height: u64,
+    },
     /// A camera-frame file that is not one.
     #[error("{}: {error}", path.display())]
     Camera {
@@ -216,13 +230,33 @@ pub const MAX_IMAGE_FILE: u64 = 128 << 20;
 /// The largest rectangle file read (Cornell's hold a few hundred bytes).
 pub const MAX_RECT_FILE: u64 = 16 << 20;
 
-/// Reads `path`, at most `max` bytes (a longer or endless file is an error naming it).
-fn read_file(path: &Path, max: u64) -> Result<Vec<u8>, CornellError> {
-    use io::Read;
-    let f = fs::File::open(path).map_err(io_err(path))?;
-    let mut bytes = Vec::new();
-    f.take(max + 1)
-        .read_to_end(&mut bytes)
+/// The largest image side read (width or height, in pixels): the camera-frame limit, 4096 x
+/// 4096. An image's header is read first, and a larger image is refused before it is
+/// decoded ([`CornellError::FrameTooLarge`]).
+pub const MAX_FRAME_SIDE: usize = 4096;
+
+/// The most the PNG decoder may allocate: a 4096 x 4096 image of the widest pixel type
+/// (16-bit RGBA, 8 bytes) is 128 MiB; twice that leaves room for the decoder's own buffers.
+const MAX_DECODE_ALLOC: u64 = 2 * (MAX_FRAME_SIDE as u64 * MAX_FRAME_SIDE as u64 * 8);
+
+/// Refuses an image of `width x height` pixels (from its header) larger than
+/// [`MAX_FRAME_SIDE`] on either side.
+pub fn check_frame_size(path: &Path, width: u64, height: u64) -> Result<(), CornellError> {
+    let max = MAX_FRAME_SIDE as u64;
+    if width > max || height > max {
+        return Err(CornellError::FrameTooLarge {
+            path: path.to_path_buf(),
+            width,
+            height,
+        });
+    }
+    Ok(())
+}
+
+/// Reads `path`, opened once ([`crate::fsutil::read_once`]: a pipe works), at most `max`
+/// bytes (a longer or endless file is an error naming it).
+pub(crate) fn read_file(path: &Path, max: u64) -> Result<Vec<u8>, CornellError> {
+    let bytes = crate::fsutil::read_once(path, |f| crate::fsutil::read_up_to(f, max))
         .map_err(io_err(path))?;
     if bytes.len() as u64 > max {
         return Err(CornellError::Io {
@@ -391,21 +425,42 @@ pub struct DepthImage {
     pub data: Vec<f32>,
 }
 
-/// Reads (bounded) and decodes the PNG at `path`.
-fn decode_png(path: &Path) -> Result<image::DynamicImage, CornellError> {
-    let bytes = read_file(path, MAX_IMAGE_FILE)?;
-    image::load_from_memory_with_format(&bytes, image::ImageFormat::Png).map_err(|e| {
-        CornellError::Png {
-            path: path.to_path_buf(),
-            msg: e.to_string(),
-        }
-    })
+/// Whether `bytes` start with the PNG signature (else a depth image is taken for a TIFF).
+pub fn is_png(bytes: &[u8]) -> bool {
+    bytes.starts_with(b"\x89PNG\r\n\x1a\n")
+}
+
+/// Decodes the PNG `bytes` (`path` names it in errors): its header first, refusing an image
+/// larger than [`MAX_FRAME_SIDE`] before anything is decoded, then the image, with the
+/// decoder's limits set to the same size.
+fn decode_png(bytes: &[u8], path: &Path) -> Result<image::DynamicImage, CornellError> {
+    let png_err = |e: image::ImageError| CornellError::Png {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    };
+    let reader =
+        || image::ImageReader::with_format(io::Cursor::new(bytes), image::ImageFormat::Png);
+    let (w, h) = reader().into_dimensions().map_err(png_err)?;
+    check_frame_size(path, w.into(), h.into())?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_FRAME_SIDE as u32);
+    limits.max_image_height = Some(MAX_FRAME_SIDE as u32);
+    limits.max_alloc = Some(MAX_DECODE_ALLOC);
+    let mut r = reader();
+    r.limits(limits);
+    r.decode().map_err(png_err)
 }
 
 /// Loads a PNG as RGB8 (RGBA8 is accepted and its alpha dropped; other pixel types are
-/// errors).
+/// errors), read once and bounded; an image larger than [`MAX_FRAME_SIDE`] is refused
+/// before it is decoded.
 pub fn load_rgb(path: &Path) -> Result<RgbImage, CornellError> {
-    let img = decode_png(path)?;
+    decode_rgb(&read_file(path, MAX_IMAGE_FILE)?, path)
+}
+
+/// [`load_rgb`] on the file's bytes (`path` names it in errors).
+pub fn decode_rgb(bytes: &[u8], path: &Path) -> Result<RgbImage, CornellError> {
+    let img = decode_png(bytes, path)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     let data = match img {
         image::DynamicImage::ImageRgb8(b) => b.into_raw(),
@@ -430,15 +485,21 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage, CornellError> {
 }
 
 /// Loads a single-channel float32 TIFF depth image (other sample formats, several channels
-/// or a truncated file are errors).
+/// or a truncated file are errors), read once and bounded; an image larger than
+/// [`MAX_FRAME_SIDE`] is refused before it is decoded.
 pub fn load_depth(path: &Path) -> Result<DepthImage, CornellError> {
-    let file = fs::File::open(path).map_err(io_err(path))?;
+    decode_depth(&read_file(path, MAX_IMAGE_FILE)?, path)
+}
+
+/// [`load_depth`] on the file's bytes (`path` names it in errors).
+pub fn decode_depth(bytes: &[u8], path: &Path) -> Result<DepthImage, CornellError> {
     let terr = |e: tiff::TiffError| CornellError::Tiff {
         path: path.to_path_buf(),
         msg: e.to_string(),
     };
-    let mut dec = tiff::decoder::Decoder::new(io::BufReader::new(file)).map_err(terr)?;
+    let mut dec = tiff::decoder::Decoder::new(io::Cursor::new(bytes)).map_err(terr)?;
     let (w, h) = dec.dimensions().map_err(terr)?;
+    check_frame_size(path, w.into(), h.into())?;
     let ct = dec.colortype().map_err(terr)?;
     let fmt_err = |found: String| CornellError::Format {
         path: path.to_path_buf(),
@@ -516,15 +577,28 @@ pub struct DepthUnits {
     pub data: Vec<u16>,
 }
 
-/// Loads a 16-bit single-channel PNG depth image (counts of a depth scale; 0 = no reading).
+/// Loads a 16-bit single-channel PNG depth image (counts of a depth scale; 0 = no reading),
+/// read once and bounded; an image larger than [`MAX_FRAME_SIDE`] is refused before it is
+/// decoded. A transparency (a `tRNS` chunk, which the decoder turns into an alpha channel,
+/// or a grey + alpha image) is ignored: the grey values are the depth.
 pub fn load_depth_png16(path: &Path) -> Result<DepthUnits, CornellError> {
-    let img = decode_png(path)?;
+    decode_depth_png16(&read_file(path, MAX_IMAGE_FILE)?, path)
+}
+
+/// [`load_depth_png16`] on the file's bytes (`path` names it in errors).
+pub fn decode_depth_png16(bytes: &[u8], path: &Path) -> Result<DepthUnits, CornellError> {
+    let img = decode_png(bytes, path)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     match img {
         image::DynamicImage::ImageLuma16(b) => Ok(DepthUnits {
             width,
             height,
             data: b.into_raw(),
+        }),
+        image::DynamicImage::ImageLumaA16(b) => Ok(DepthUnits {
+            width,
+            height,
+            data: b.into_raw().chunks_exact(2).map(|p| p[0]).collect(),
         }),
         other => Err(CornellError::Format {
             path: path.to_path_buf(),

@@ -19,10 +19,10 @@ use eca_grasp::graph::Head;
 use serde::Serialize;
 
 use crate::calibrate::Method;
+use crate::engine::Int8Engine;
 use crate::eval::{self, EvalReport, Summary};
 use crate::overlay::{self, Overlay};
 use crate::pipeline::{self, CalibSource, QuantizeConfig, QuantizeReport};
-use crate::quantize::Int8Engine;
 use crate::{progress, synth};
 
 /// The shipped ECA-GraspNet C = 16 weights (`models/eca-graspnet-c16.safetensors` of the
@@ -259,11 +259,18 @@ pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &str) -> std:
     writeln!(w, "flash       blob {} bytes", q.blob_bytes)?;
     writeln!(
         w,
-        "ram         arena {} bytes planned (keep-all {} bytes, {:.1}x less)",
+        "ram         arena {} bytes planned, tensor schedule (keep-all {} bytes, {:.1}x less)",
         q.arena_bytes,
         q.keep_all_bytes,
         q.keep_all_bytes as f64 / q.arena_bytes.max(1) as f64
     )?;
+    match q.streamed_arena_bytes {
+        Some(b) => writeln!(
+            w,
+            "            arena {b} bytes planned, streamed schedule (the input frame apart)"
+        )?,
+        None => writeln!(w, "            no streamed plan for this graph")?,
+    }
     writeln!(w, "compute     {:.3} GMAC per frame", q.macs as f64 / 1e9)?;
     let frames: usize = r.rows.iter().map(|row| row.eval.images.len()).sum();
     writeln!(

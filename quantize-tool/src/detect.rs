@@ -24,15 +24,16 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use eca_grasp::graph::{Graph, Head, NetSpec};
 use eca_grasp::grasp::{decode_int8, decode_scratch_len, DecodeConfig, Grasp, QuantMap};
-use eca_grasp::preprocess::Crop;
+use eca_grasp::preprocess::{Crop, CAMERA_FILE_HEADER};
 use eca_grasp::quant::QuantParams;
 use serde::Serialize;
 
 use crate::cornell::{self, CornellError, Prepared, RawImages, RgbImage};
-use crate::eval::{GraspJson, MAX_GRASPS};
+use crate::engine::{check_finite, Int8Engine, Int8Frame, MAX_GRASPS};
+use crate::eval::GraspJson;
 use crate::fsutil;
 use crate::overlay::{self, Overlay};
-use crate::quantize::{Int8Engine, Int8Frame, Schedule};
+use crate::schedule::Schedule;
 
 /// Where the frame comes from (or, with [`FrameSource::Maps`], the output maps in place of a
 /// network run).
@@ -76,7 +77,8 @@ pub struct DetectConfig {
     pub scale: u32,
     /// Most grasps to report.
     pub max_grasps: usize,
-    /// Execution schedule; `None`: the one with the smaller arena ([`Schedule::smallest`]).
+    /// Execution schedule; `None`: the host default ([`Schedule::HOST_DEFAULT`], the tensor
+    /// schedule).
     pub schedule: Option<Schedule>,
     /// Where to write the four int8 output maps (`--save-maps`, [`maps_bytes`]).
     pub save_maps: Option<PathBuf>,
@@ -170,27 +172,14 @@ pub struct CameraFrame {
 /// The z16 depth scale `detect` assumes for a 16-bit PNG depth image: millimetres.
 pub const DEFAULT_DEPTH_SCALE: f32 = 0.001;
 
-/// Whether `path` starts with the PNG signature (a 16-bit depth PNG rather than a TIFF).
-fn is_png(path: &Path) -> Result<bool, CornellError> {
-    use std::io::Read;
-    let mut head = [0u8; 8];
-    let mut f = std::fs::File::open(path).map_err(|source| CornellError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let n = f.read(&mut head).map_err(|source| CornellError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(n == 8 && head == *b"\x89PNG\r\n\x1a\n")
-}
-
 /// Loads a live camera frame (DESIGN 4, "for a live camera frame: the image centre"): the
 /// `size x size` crop centred on the image ([`Crop::Centre`]), pre-processed by the crate's
 /// one definition ([`eca_grasp::preprocess`]). `depth` is a float32 TIFF in metres or a
 /// 16-bit PNG in counts of `depth_scale` metres (default [`DEFAULT_DEPTH_SCALE`]; giving a
 /// scale with a TIFF is an error). `channels` 1 needs `depth`, 3 needs `rgb`, 4 both (the
-/// other one is not read).
+/// other one is not read). Each file is opened once and its format told from the bytes
+/// read ([`fsutil::read_once`]), so a pipe (`--depth /dev/stdin`, `<(...)`) works; an image
+/// larger than [`cornell::MAX_FRAME_SIDE`] on a side is refused before it is decoded.
 pub fn load_frame(
     rgb: Option<&Path>,
     depth: Option<&Path>,
@@ -221,13 +210,16 @@ pub fn load_frame(
         None
     };
     let c = rgb_path.map(cornell::load_rgb).transpose()?;
-    let raw = match depth_path {
-        Some(p) if is_png(p)? => {
-            let d = cornell::load_depth_png16(p)?;
+    let depth_bytes = depth_path
+        .map(|p| cornell::read_file(p, cornell::MAX_IMAGE_FILE).map(|b| (p, b)))
+        .transpose()?;
+    let raw = match &depth_bytes {
+        Some((p, bytes)) if cornell::is_png(bytes) => {
+            let d = cornell::decode_depth_png16(bytes, p)?;
             let scale = depth_scale.unwrap_or(DEFAULT_DEPTH_SCALE);
             RawImages::with_units(&stem, c.as_ref(), Some(&d), scale, channels)?
         }
-        Some(p) => {
+        Some((p, bytes)) => {
             if depth_scale.is_some() {
                 return Err(CornellError::Format {
                     path: p.to_path_buf(),
@@ -235,7 +227,7 @@ pub fn load_frame(
                     expected: "--depth-scale only with a 16-bit PNG depth image",
                 });
             }
-            let d = cornell::load_depth(p)?;
+            let d = cornell::decode_depth(bytes, p)?;
             RawImages::new(&stem, c.as_ref(), Some(&d), channels)?
         }
         None => RawImages::new(&stem, c.as_ref(), None, channels)?,
@@ -270,18 +262,45 @@ fn centred_frame(
 
 /// Loads a camera-frame file (`--camera`: raw RGB888 / RGB565 and f32 / z16 buffers behind a
 /// header, as a camera's DMA buffers are recorded; [`eca_grasp::preprocess`]) and
-/// pre-processes it as [`load_frame`] does. The file may not be larger than
-/// [`MAX_CAMERA_FILE`].
+/// pre-processes it as [`load_frame`] does. The file is opened once ([`fsutil::read_once`]:
+/// a pipe works); a header whose frame is larger than [`cornell::MAX_FRAME_SIDE`] on a side
+/// is refused before the rest is read, and the file may not be larger than
+/// [`MAX_CAMERA_FILE`], the size of the largest frame of that side: the limits `--save-camera`
+/// is held to as well.
 pub fn load_camera_file(
     path: &Path,
     channels: usize,
     size: usize,
 ) -> Result<CameraFrame, CornellError> {
-    let bytes = fsutil::read_bounded(path, MAX_CAMERA_FILE).map_err(|e| CornellError::Format {
+    let bytes = fsutil::read_once(path, |f| {
+        use std::io::Read;
+        let mut head = Vec::with_capacity(CAMERA_FILE_HEADER);
+        (&mut *f)
+            .take(CAMERA_FILE_HEADER as u64)
+            .read_to_end(&mut head)?;
+        if camera_header_size(&head)
+            .is_some_and(|(w, h)| cornell::check_frame_size(path, w, h).is_err())
+        {
+            return Ok(head);
+        }
+        let mut rest = fsutil::read_up_to(f, MAX_CAMERA_FILE - head.len() as u64)?;
+        head.append(&mut rest);
+        Ok(head)
+    })
+    .map_err(|source| CornellError::Io {
         path: path.to_path_buf(),
-        found: format!("{e:#}"),
-        expected: "a camera frame file",
+        source,
     })?;
+    if let Some((w, h)) = camera_header_size(&bytes) {
+        cornell::check_frame_size(path, w, h)?;
+    }
+    if bytes.len() as u64 > MAX_CAMERA_FILE {
+        return Err(CornellError::Format {
+            path: path.to_path_buf(),
+            found: format!("more than {MAX_CAMERA_FILE} bytes"),
+            expected: "a camera frame file of at most 4096 x 4096 pixels",
+        });
+    }
     let raw = RawImages::from_camera_file(path, bytes)?;
     let stem = path
         .file_stem()
@@ -289,9 +308,33 @@ pub fn load_camera_file(
     centred_frame(&stem, path, raw, None, channels, size)
 }
 
-/// The largest camera-frame file `detect --camera` reads (a 4096 x 4096 RGB888 + f32 frame
-/// is 112 MiB).
-pub const MAX_CAMERA_FILE: u64 = 128 << 20;
+/// Width and height from a camera-frame file header (`None` without a whole header with the
+/// `EGCF` magic; the parser then names what is wrong).
+fn camera_header_size(bytes: &[u8]) -> Option<(u64, u64)> {
+    use eca_grasp::preprocess::CAMERA_FILE_MAGIC;
+    if bytes.len() < CAMERA_FILE_HEADER || bytes[..4] != CAMERA_FILE_MAGIC {
+        return None;
+    }
+    let u32_at =
+        |at: usize| u32::from_le_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]]);
+    Some((u32_at(8).into(), u32_at(12).into()))
+}
+
+/// The length of the camera-frame file of a `width x height` frame in the widest formats
+/// (RGB888 colour and f32 depth): the header, the colour rows padded to 4 bytes, the depth.
+pub const fn camera_file_len(width: u64, height: u64) -> u64 {
+    let pixels = width * height;
+    CAMERA_FILE_HEADER as u64 + ((3 * pixels + 3) & !3) + 4 * pixels
+}
+
+/// The largest camera-frame file `detect --camera` reads and `--save-camera` writes: the
+/// file of a [`cornell::MAX_FRAME_SIDE`]-square frame in the widest formats
+/// ([`camera_file_len`]: 117,440,544 bytes), so that every frame the tool reads can be
+/// saved and read back, and nothing is saved that `--camera` refuses.
+pub const MAX_CAMERA_FILE: u64 = camera_file_len(
+    cornell::MAX_FRAME_SIDE as u64,
+    cornell::MAX_FRAME_SIDE as u64,
+);
 
 /// What `detect` found.
 #[derive(Clone, Debug)]
@@ -318,6 +361,9 @@ pub struct DetectResult {
     /// The execution schedule that ran (the maps do not depend on it); `None` when the
     /// network was not run ([`FrameSource::Maps`]).
     pub schedule: Option<Schedule>,
+    /// True when that schedule is the default ([`Schedule::HOST_DEFAULT`]), not one chosen
+    /// with `--schedule`.
+    pub schedule_default: bool,
     /// Arena bytes of that schedule (0 when the network was not run).
     pub arena_bytes: usize,
     /// With `--compare-maps`: the other engine's maps against these.
@@ -408,19 +454,14 @@ pub fn maps_bytes(maps: &[Vec<i8>; 4]) -> Vec<u8> {
 }
 
 /// Reads `--maps-raw`: exactly `4 * H * W` bytes (`H x W` the output shape of `graph`) in
-/// the layout of [`maps_bytes`]. The read is bounded (one byte more than that, to tell a
-/// longer file); a file of another length is a one-line error naming the file, the length
-/// found and the length expected.
+/// the layout of [`maps_bytes`], opened once ([`fsutil::read_once`]). The read is bounded
+/// (one byte more than that, to tell a longer file); a file of another length is a one-line
+/// error naming the file, the length found and the length expected.
 pub fn read_maps(path: &Path, graph: &Graph) -> Result<[Vec<i8>; 4]> {
     let out = graph.output_shape();
     let len = out.h * out.w;
     let want = 4 * len;
-    let mut bytes = Vec::new();
-    std::fs::File::open(path)
-        .and_then(|f| {
-            use std::io::Read;
-            f.take(want as u64 + 1).read_to_end(&mut bytes)
-        })
+    let bytes = fsutil::read_once(path, |f| fsutil::read_up_to(f, want as u64))
         .with_context(|| format!("reading {}", path.display()))?;
     if bytes.len() != want {
         let found = if bytes.len() > want {
@@ -494,7 +535,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     if let FrameSource::Maps(path) = &cfg.source {
         return run_maps(cfg, &model, path);
     }
-    let schedule = Schedule::choose(cfg.schedule, model.graph());
+    let schedule = Schedule::choose(cfg.schedule);
     let mut engine = Int8Engine::with_schedule(&blob, schedule).with_context(not_usable)?;
     let graph = *engine.model().graph();
     let spec = graph.spec();
@@ -503,12 +544,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
     let (frame, source, crop, background, camera) = match &cfg.source {
         FrameSource::Raw(path) => {
             // One byte more than the input: enough to tell a longer file, never unbounded.
-            let mut bytes = Vec::new();
-            std::fs::File::open(path)
-                .and_then(|f| {
-                    use std::io::Read;
-                    f.take(in_shape.len() as u64 + 1).read_to_end(&mut bytes)
-                })
+            let bytes = fsutil::read_once(path, |f| fsutil::read_up_to(f, in_shape.len() as u64))
                 .with_context(|| format!("reading {}", path.display()))?;
             if bytes.len() != in_shape.len() {
                 let found = if bytes.len() > in_shape.len() {
@@ -569,6 +605,13 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
                 _ => None,
             };
             let camera = f.prepared.raw.camera_file().to_vec();
+            // Never saved when `--camera` would refuse it (the image decoders already hold
+            // frames to the same side).
+            let (w, h) = f.image_size;
+            cornell::check_frame_size(Path::new(&files), w as u64, h as u64)?;
+            if camera.len() as u64 > MAX_CAMERA_FILE {
+                bail!("{files}: the camera frame file would be {} bytes, more than the {MAX_CAMERA_FILE} --camera reads", camera.len());
+            }
             (frame, source, Some((top, left)), background, Some(camera))
         }
         FrameSource::Maps(_) => unreachable!("--maps-raw returned above"),
@@ -623,6 +666,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         grasps,
         png,
         schedule: Some(schedule),
+        schedule_default: cfg.schedule.is_none(),
         arena_bytes: engine.arena_bytes(),
         compare,
     })
@@ -666,31 +710,10 @@ fn run_maps(
         grasps,
         png: None,
         schedule: None,
+        schedule_default: false,
         arena_bytes: 0,
         compare: None,
     })
-}
-
-/// Refuses grasps with a non-finite field (a blob whose output scales overflow would
-/// otherwise print `inf` lengths as a success): the error names `origin`.
-pub fn check_finite(grasps: &[Grasp], origin: &str) -> Result<()> {
-    for (i, g) in grasps.iter().enumerate() {
-        let fields = [
-            ("row", g.row),
-            ("col", g.col),
-            ("angle", g.angle),
-            ("length", g.length),
-            ("width", g.width),
-            ("quality", g.quality),
-        ];
-        if let Some((name, v)) = fields.iter().find(|(_, v)| !v.is_finite()) {
-            bail!(
-                "{origin}: grasp {} has a non-finite {name} ({v}); the blob's output scales are not usable",
-                i + 1
-            );
-        }
-    }
-    Ok(())
 }
 
 /// Writes `--save-frame`, `--save-camera`, `--png`, `--save-maps` and `--json`, all or
@@ -721,7 +744,9 @@ pub fn write_outputs(cfg: &DetectConfig, r: &DetectResult) -> Result<()> {
     fsutil::write_all_atomic(&files)
 }
 
-/// Writes the grasps and the `maps-crc32:` line (to stdout in the CLI).
+/// Writes the model and schedule line (`schedule tensors (default; arena N bytes)`, without
+/// `default; ` when `--schedule` chose it; `network not run` with `--maps-raw`), the input,
+/// the grasps and the `maps-crc32:` line (to stdout in the CLI).
 pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::Result<()> {
     let s = r.spec;
     write!(
@@ -735,7 +760,12 @@ pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::R
         r.blob.display(),
     )?;
     match r.schedule {
-        Some(schedule) => writeln!(w, "schedule {schedule} (arena {} bytes)", r.arena_bytes)?,
+        Some(schedule) => writeln!(
+            w,
+            "schedule {schedule} ({}arena {} bytes)",
+            if r.schedule_default { "default; " } else { "" },
+            r.arena_bytes
+        )?,
         None => writeln!(w, "network not run")?,
     }
     writeln!(w, "input: {}", r.source)?;

@@ -11,13 +11,10 @@ use eca_grasp::metric;
 use serde::Serialize;
 
 use crate::cornell::{self, Prepared, Sample};
-use crate::detect::check_finite;
-use crate::quantize::{Int8Engine, Int8Frame, Schedule};
+use crate::engine::{check_finite, Int8Engine, Int8Frame, MAX_GRASPS};
+use crate::schedule::Schedule;
 use crate::weights::load_state_dict;
 use crate::{fsutil, progress};
-
-/// Most grasps reported per image (the metric scores the first).
-pub const MAX_GRASPS: usize = 8;
 
 /// Validated configuration of `quantize eval`.
 #[derive(Clone, Debug)]
@@ -34,8 +31,8 @@ pub struct EvalConfig {
     pub arch: Option<Arch>,
     /// Input size (square).
     pub size: usize,
-    /// Execution schedule of the int8 runtime; `None`: the one with the smaller arena
-    /// ([`Schedule::smallest`]). The figures do not depend on it.
+    /// Execution schedule of the int8 runtime; `None`: the host default
+    /// ([`Schedule::HOST_DEFAULT`], the tensor schedule). The figures do not depend on it.
     pub schedule: Option<Schedule>,
 }
 
@@ -132,17 +129,61 @@ pub struct EvalReport {
     /// metric (with a blob).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub agreement: Option<f64>,
+    /// The int8 runtime's execution schedule (set by [`run`] with a blob; the figures do not
+    /// depend on it).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub schedule: Option<Schedule>,
+    /// True when `schedule` is the default ([`Schedule::HOST_DEFAULT`]), false when
+    /// `--schedule` chose it (set with `schedule`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub schedule_default: Option<bool>,
     /// Per image.
     pub images: Vec<ImageReport>,
 }
 
-/// Loads the weights and builds the float model for `size x size` inputs.
+/// A network spec in words: `eca-graspnet C=16, 4 input channels (depth, R, G, B), 224 x
+/// 224`.
+pub fn describe_spec(s: &NetSpec) -> String {
+    let inputs = match s.in_channels {
+        1 => " (depth)",
+        3 => " (R, G, B)",
+        4 => " (depth, R, G, B)",
+        _ => "",
+    };
+    format!(
+        "{} C={}, {} input channel{}{inputs}, {} x {}",
+        s.arch,
+        s.channels,
+        s.in_channels,
+        if s.in_channels == 1 { "" } else { "s" },
+        s.height,
+        s.width
+    )
+}
+
+/// The architecture the keys of `sd` name (at a resolution every architecture maps onto
+/// itself), when they name one.
+fn weights_arch(sd: &eca_grasp::float_ref::StateDict) -> Option<Arch> {
+    sd.infer_spec(300, 300).ok().map(|s| s.arch)
+}
+
+/// Loads the weights and builds the float model for `size x size` inputs. With `arch`, the
+/// weights must be that architecture's: weights whose keys name another one are refused
+/// with a one-line error naming both.
 pub fn load_float_model(
     weights: &std::path::Path,
     arch: Option<Arch>,
     size: usize,
 ) -> Result<FloatModel> {
     let sd = load_state_dict(weights)?;
+    if let (Some(want), Some(have)) = (arch, weights_arch(&sd)) {
+        if want != have {
+            bail!(
+                "{}: these are {have} weights (by their keys), not {want} weights as --arch {want} asks",
+                weights.display()
+            );
+        }
+    }
     let mut spec = sd
         .infer_spec(size, size)
         .with_context(|| format!("{}", weights.display()))?;
@@ -209,18 +250,27 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
             };
             let m = eca_grasp::blob::Model::from_bytes(b).with_context(not_usable)?;
             if m.spec() != model.graph().spec() {
+                let p = cfg.blob.as_deref().unwrap_or(std::path::Path::new("?"));
                 bail!(
-                    "the blob is for {:?}, the weights give {:?}",
-                    m.spec(),
-                    model.graph().spec()
+                    "the blob {} is for {}, but the weights {} at --size {} give {}",
+                    p.display(),
+                    describe_spec(&m.spec()),
+                    cfg.weights.display(),
+                    cfg.size,
+                    describe_spec(&model.graph().spec())
                 );
             }
-            let schedule = Schedule::choose(cfg.schedule, m.graph());
+            let schedule = Schedule::choose(cfg.schedule);
             Some(Int8Engine::with_schedule(b, schedule).with_context(not_usable)?)
         }
         None => None,
     };
-    evaluate_dir(&model, engine.as_mut(), &cfg.data, cfg.size)
+    let mut report = evaluate_dir(&model, engine.as_mut(), &cfg.data, cfg.size)?;
+    if let Some(e) = &engine {
+        report.schedule = Some(e.schedule());
+        report.schedule_default = Some(cfg.schedule.is_none());
+    }
+    Ok(report)
 }
 
 /// Evaluates every Cornell-format sample under `dir` (searched recursively) with the float
@@ -285,7 +335,8 @@ pub fn evaluate_one(
 }
 
 /// The accuracy summaries of per-image results; `with_int8` when an int8 engine ran (its
-/// summary and the agreement are then present, also for an empty list).
+/// summary and the agreement are then present, also for an empty list). The schedule is
+/// left unset ([`run`] sets it).
 pub fn summarize(images: Vec<ImageReport>, with_int8: bool) -> EvalReport {
     let int8 = with_int8.then(|| {
         Summary::of(
@@ -302,11 +353,15 @@ pub fn summarize(images: Vec<ImageReport>, with_int8: bool) -> EvalReport {
         float: Summary::of(images.iter().map(|i| i.float.success)),
         int8,
         agreement,
+        schedule: None,
+        schedule_default: None,
         images,
     }
 }
 
-/// Writes the summary table (to stdout in the CLI).
+/// Writes the summary table (to stdout in the CLI), then, when the report names the int8
+/// runtime's schedule, `schedule: tensors (default)` (without ` (default)` when
+/// `--schedule` chose it).
 pub fn write_summary(w: &mut impl std::io::Write, r: &EvalReport) -> std::io::Result<()> {
     writeln!(
         w,
@@ -333,6 +388,14 @@ pub fn write_summary(w: &mut impl std::io::Write, r: &EvalReport) -> std::io::Re
     }
     if let Some(a) = r.agreement {
         writeln!(w, "int8/float top-1 agreement: {:.1}%", 100.0 * a)?;
+    }
+    if let Some(s) = r.schedule {
+        let default = if r.schedule_default == Some(true) {
+            " (default)"
+        } else {
+            ""
+        };
+        writeln!(w, "schedule: {s}{default}")?;
     }
     Ok(())
 }

@@ -17,7 +17,7 @@ use eca_grasp::graph::{NetSpec, Op, Shape};
 use eca_grasp::plan::{keep_all_bytes, plan};
 use serde::Serialize;
 
-use crate::quantize::Schedule;
+use crate::schedule::Schedule;
 
 /// One layer record.
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -229,15 +229,14 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
     })
 }
 
-/// Reads (bounded, [`crate::fsutil::read_blob_file`]) and inspects a blob file; a blob whose
-/// tensor scales are unusable ([`crate::quantize::check_tensor_scales`]) is an error too.
-/// Errors name the file.
+/// Reads (bounded, [`crate::fsutil::read_blob_file`]) and inspects a blob file; a blob the
+/// reader refuses ([`Model::from_bytes`]: a tensor scale outside
+/// [`SCALE_MIN`](eca_grasp::quant::SCALE_MIN)`..=`[`SCALE_MAX`](eca_grasp::quant::SCALE_MAX),
+/// say) is an error. Errors name the file.
 pub fn inspect_file(path: &Path) -> Result<InspectReport> {
     let bytes = crate::fsutil::read_blob_file(path)?;
     let not_usable = || format!("{} is not a usable model blob", path.display());
     let mut r = inspect(&bytes).with_context(not_usable)?;
-    let model = Model::from_bytes(&bytes).with_context(not_usable)?;
-    crate::quantize::check_tensor_scales(&model).with_context(not_usable)?;
     r.path = PathBuf::from(path).display().to_string();
     Ok(r)
 }

@@ -3,19 +3,25 @@
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
+pub mod blob_build;
+pub mod bn_calib;
 pub mod calibrate;
 pub mod cli;
 pub mod cornell;
 pub mod demo;
 pub mod detect;
+pub mod engine;
 pub mod eval;
 pub mod export;
 pub mod fsutil;
 pub mod inspect;
+pub mod naming;
 pub mod overlay;
 pub mod pipeline;
 pub mod progress;
 pub mod quantize;
+pub mod schedule;
+pub mod sqnr;
 pub mod synth;
 pub mod tflite;
 pub mod weights;

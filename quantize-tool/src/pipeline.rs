@@ -8,9 +8,11 @@ use eca_grasp::graph::{Arch, Op};
 use eca_grasp::plan::{keep_all_bytes, plan};
 use serde::Serialize;
 
+use crate::blob_build::build_blob;
 use crate::calibrate::Method;
+use crate::calibrate::{calibrate, tensor_qparams};
 use crate::eval::load_float_model;
-use crate::quantize::{build_blob, calibrate, measure_sqnr, tensor_qparams};
+use crate::sqnr::measure_sqnr;
 use crate::{cornell, fsutil, progress};
 
 /// Where the calibration inputs come from.
@@ -91,8 +93,11 @@ pub struct QuantizeReport {
     pub layers: Vec<LayerReport>,
     /// Blob (flash) bytes.
     pub blob_bytes: usize,
-    /// Planned arena bytes.
+    /// Planned arena bytes of the tensor schedule.
     pub arena_bytes: usize,
+    /// Planned arena bytes of the streamed schedule (the input frame apart); `None` when the
+    /// graph has no streamed plan.
+    pub streamed_arena_bytes: Option<usize>,
     /// Arena bytes if every tensor were kept.
     pub keep_all_bytes: usize,
     /// MACs per frame.
@@ -252,7 +257,7 @@ pub fn quantize_loaded(
             (v, format!("{} ({count} images)", cfg.calib))
         }
     };
-    let weights_bytes = fsutil::read_bounded(&cfg.weights, crate::weights::MAX_WEIGHTS_FILE)?;
+    let weights_bytes = crate::weights::read_weights_file(&cfg.weights)?;
     let metadata = format!(
         "weights={} (crc64 {:016x}); calib={calib}; method={}",
         cfg.weights
@@ -274,6 +279,11 @@ pub fn quantize_loaded(
         layers,
         blob_bytes: blob.len(),
         arena_bytes: plan(&graph).bytes(),
+        streamed_arena_bytes: crate::inspect::SchedulePlan::of(
+            crate::schedule::Schedule::Streamed,
+            &graph,
+        )
+        .arena_bytes,
         keep_all_bytes: keep_all_bytes(&graph),
         macs: graph.macs(),
         out: cfg.out.display().to_string(),

@@ -80,23 +80,26 @@ pub const MAX_WEIGHTS_FILE: u64 = 1 << 30;
 /// The largest safetensors header (the format's own limit).
 const MAX_HEADER: u64 = 100_000_000;
 
-/// How many bytes of the safetensors file `f` to read: the length its header declares
-/// (8 + header + the end of the last tensor's data); where the header cannot be read, just
-/// the bytes that show it, for the parser to name what is wrong.
-fn declared_len(f: &mut std::fs::File) -> std::io::Result<u64> {
+/// Reads the safetensors stream `f` from its start, in one pass (so that a pipe works):
+/// the 8-byte header length, the header, then the rest up to the length the header
+/// declares (8 + header + the end of the last tensor's data) and one byte more, so that a
+/// longer file is the parser's error. Where the header cannot be read, just the bytes that
+/// show it, for the parser to name what is wrong. A declared length over
+/// [`MAX_WEIGHTS_FILE`] is an error before anything more is read.
+fn read_declared(f: &mut impl std::io::Read) -> std::io::Result<Vec<u8>> {
     use std::io::Read;
-    let mut n8 = Vec::with_capacity(8);
-    f.take(8).read_to_end(&mut n8)?;
-    let Ok(n8) = <[u8; 8]>::try_from(n8.as_slice()) else {
-        return Ok(n8.len() as u64);
+    let mut bytes = Vec::with_capacity(8);
+    (&mut *f).take(8).read_to_end(&mut bytes)?;
+    let Ok(n8) = <[u8; 8]>::try_from(bytes.as_slice()) else {
+        return Ok(bytes);
     };
     let n = u64::from_le_bytes(n8);
     if n > MAX_HEADER {
-        return Ok(8);
+        return Ok(bytes);
     }
-    let mut header = Vec::new();
-    f.take(n).read_to_end(&mut header)?;
-    let end = serde_json::from_slice::<serde_json::Value>(&header)
+    (&mut *f).take(n).read_to_end(&mut bytes)?;
+    let header = &bytes[8..];
+    let end = serde_json::from_slice::<serde_json::Value>(header)
         .ok()
         .and_then(|v| {
             let o = v.as_object()?;
@@ -108,39 +111,37 @@ fn declared_len(f: &mut std::fs::File) -> std::io::Result<u64> {
                     .unwrap_or(0),
             )
         });
-    Ok(match end {
-        Some(e) => (8 + n).saturating_add(e),
-        None => 8 + header.len() as u64,
-    })
-}
-
-/// Reads a safetensors state dict from `path`: the bytes its header declares (one more, so
-/// that a longer file is the parser's error), at most [`MAX_WEIGHTS_FILE`]; an endless file
-/// such as `/dev/zero` is never read without bound.
-pub fn load_state_dict(path: &Path) -> Result<StateDict, WeightsError> {
-    use std::io::{Read, Seek};
-    let io = |source| WeightsError::Io {
-        path: path.to_path_buf(),
-        source,
+    let Some(end) = end else {
+        return Ok(bytes);
     };
-    let mut f = std::fs::File::open(path).map_err(io)?;
-    let declared = declared_len(&mut f).map_err(io)?;
+    let declared = (8 + n).saturating_add(end);
     if declared > MAX_WEIGHTS_FILE {
-        return Err(io(std::io::Error::new(
+        return Err(std::io::Error::new(
             std::io::ErrorKind::InvalidData,
             format!("its header declares {declared} bytes, more than {MAX_WEIGHTS_FILE}"),
-        )));
+        ));
     }
-    let mut bytes = Vec::new();
-    match f.rewind() {
-        Ok(()) => f,
-        // Not seekable (a pipe): open again.
-        Err(_) => std::fs::File::open(path).map_err(io)?,
-    }
-    .take(declared + 1)
-    .read_to_end(&mut bytes)
-    .map_err(io)?;
+    let have = bytes.len() as u64;
+    f.take(declared - have + 1).read_to_end(&mut bytes)?;
+    Ok(bytes)
+}
+
+/// Reads a safetensors state dict from `path`, opened once ([`crate::fsutil::read_once`]: a
+/// pipe or `<(...)` works): the bytes its header declares (one more, so that a longer file
+/// is the parser's error), at most [`MAX_WEIGHTS_FILE`]; an endless file such as
+/// `/dev/zero` is never read without bound.
+pub fn load_state_dict(path: &Path) -> Result<StateDict, WeightsError> {
+    let bytes = read_weights_file(path)?;
     parse_state_dict(&bytes, path)
+}
+
+/// The bytes of the safetensors file `path` as [`load_state_dict`] reads them (once,
+/// bounded), e.g. for its checksum.
+pub fn read_weights_file(path: &Path) -> Result<Vec<u8>, WeightsError> {
+    crate::fsutil::read_once(path, read_declared).map_err(|source| WeightsError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// Parses safetensors `bytes`; `origin` names the source in errors.

@@ -687,10 +687,14 @@ fn detect_gives_the_same_maps_and_grasps_with_both_schedules() {
     let tensors = camera(Some("tensors"), &ft);
     let streamed = camera(Some("streamed"), &fs);
     let default = camera(None, &fd);
-    assert!(tensors.contains("schedule tensors"), "{tensors}");
-    assert!(streamed.contains("schedule streamed"), "{streamed}");
-    // The streamed arena is the smaller one at 224, so it is the default.
-    assert!(default.contains("schedule streamed"), "{default}");
+    // A chosen schedule is named as such; without --schedule the tensor schedule runs (the
+    // faster on the host, although the streamed arena is the smaller one at 224).
+    assert!(tensors.contains("schedule tensors (arena "), "{tensors}");
+    assert!(streamed.contains("schedule streamed (arena "), "{streamed}");
+    assert!(
+        default.contains("schedule tensors (default; arena "),
+        "{default}"
+    );
     let crc = crc_line(&tensors);
     assert_eq!(crc_line(&streamed), crc);
     assert_eq!(crc_line(&default), crc);
@@ -768,12 +772,118 @@ fn eval_gives_the_same_int8_figures_with_both_schedules() {
             serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         (stdout(&o), report)
     };
-    let (t_out, t_json) = eval("tensors");
-    let (s_out, s_json) = eval("streamed");
+    let (t_out, mut t_json) = eval("tensors");
+    let (s_out, mut s_json) = eval("streamed");
     assert!(t_out.lines().any(|l| l.starts_with("int8 ")), "{t_out}");
     assert_eq!(t_json["int8"]["total"], 2, "{t_json}");
-    assert_eq!(s_out, t_out);
+    // Each names the schedule it ran, chosen; everything else is the same.
+    assert!(t_out.lines().any(|l| l == "schedule: tensors"), "{t_out}");
+    assert!(s_out.lines().any(|l| l == "schedule: streamed"), "{s_out}");
+    assert_eq!(t_json["schedule"], "tensors", "{t_json}");
+    assert_eq!(s_json["schedule"], "streamed", "{s_json}");
+    assert_eq!(t_json["schedule_default"], false, "{t_json}");
+    assert_eq!(s_json["schedule_default"], false, "{s_json}");
+    fn without_schedule(out: &str) -> Vec<&str> {
+        out.lines()
+            .filter(|l| !l.starts_with("schedule: "))
+            .collect()
+    }
+    assert_eq!(without_schedule(&s_out), without_schedule(&t_out));
+    for j in [&mut t_json, &mut s_json] {
+        let o = j.as_object_mut().unwrap();
+        o.remove("schedule");
+        o.remove("schedule_default");
+    }
     assert_eq!(s_json, t_json);
+}
+
+/// Issue 21 item 8: without `--schedule`, `eval` and `detect` run the tensor schedule (the
+/// faster on the host) and say so, "(default)"; the figures and maps are those of
+/// `--schedule tensors`.
+#[test]
+fn eval_and_detect_default_to_the_tensor_schedule_and_say_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let size = 112;
+    let blob = shipped_blob(dir.path(), size);
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[
+        &"synth", &"--out", &scenes, &"--count", &"1", &"--seed", &"3",
+    ]);
+    assert!(o.status.success(), "synth failed: {}", stderr(&o));
+    let size = size.to_string();
+    let weights = shipped_weights();
+    let eval = |schedule: Option<&str>| {
+        let json = dir
+            .path()
+            .join(format!("eval-{}.json", schedule.unwrap_or("default")));
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"eval",
+            &"--weights",
+            &weights,
+            &"--blob",
+            &blob,
+            &"--data",
+            &scenes,
+            &"--size",
+            &size,
+            &"--json",
+            &json,
+        ];
+        if let Some(s) = &schedule {
+            args.push(&"--schedule");
+            args.push(s);
+        }
+        let o = quantize(&args);
+        assert!(o.status.success(), "eval failed: {}", stderr(&o));
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        (stdout(&o), report)
+    };
+    let (d_out, d_json) = eval(None);
+    let (t_out, t_json) = eval(Some("tensors"));
+    assert!(
+        d_out.lines().any(|l| l == "schedule: tensors (default)"),
+        "{d_out}"
+    );
+    assert_eq!(d_json["schedule"], "tensors", "{d_json}");
+    assert_eq!(d_json["schedule_default"], true, "{d_json}");
+    assert_eq!(
+        d_out.replace("schedule: tensors (default)", "schedule: tensors"),
+        t_out
+    );
+    assert_eq!(d_json["images"], t_json["images"]);
+    assert_eq!(d_json["int8"], t_json["int8"]);
+
+    // detect: the same default on its model line, and the same maps as --schedule tensors.
+    let (rgb, depth) = (scenes.join("pcd0000r.png"), scenes.join("pcd0000d.tiff"));
+    let detect = |schedule: Option<&str>| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"detect", &"--blob", &blob, &"--rgb", &rgb, &"--depth", &depth,
+        ];
+        if let Some(s) = &schedule {
+            args.push(&"--schedule");
+            args.push(s);
+        }
+        let o = quantize(&args);
+        assert!(o.status.success(), "detect failed: {}", stderr(&o));
+        stdout(&o)
+    };
+    let d = detect(None);
+    let t = detect(Some("tensors"));
+    let model_line = |out: &str| {
+        out.lines()
+            .find(|l| l.starts_with("model: "))
+            .unwrap_or_else(|| panic!("no model line in {out}"))
+            .to_string()
+    };
+    assert!(
+        model_line(&d).contains(", schedule tensors (default; arena "),
+        "{d}"
+    );
+    assert!(!model_line(&t).contains("default"), "{t}");
+    assert_eq!(model_line(&d).replace("default; ", ""), model_line(&t));
+    assert_eq!(crc_line(&d), crc_line(&t));
+    assert_eq!(grasp_lines(&d), grasp_lines(&t));
 }
 
 #[test]
@@ -1252,6 +1362,30 @@ fn infinite_results_are_refused() {
     ]);
     assert_one_line_error(&o, &["huge.egq"]);
     assert_absent(&[&json]);
+}
+
+/// Tensor scales are the blob reader's to check (`SCALE_MIN..=SCALE_MAX`): a valid-CRC blob
+/// with a scale below the minimum or above the maximum is refused by `inspect` and `detect`
+/// with the reader's one-line error, which names the tensor and the range.
+#[test]
+fn out_of_range_tensor_scales_are_refused_by_the_reader() {
+    let (dir, blob) = with_blob();
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![3u8; 4 * SIZE * SIZE]).unwrap();
+    let t = Graph::new(spec()).unwrap().outputs()[0];
+    for (name, scale) in [
+        ("tiny.egq", eca_grasp::quant::SCALE_MIN / 2.0),
+        ("big.egq", eca_grasp::quant::SCALE_MAX * 2.0),
+    ] {
+        let forged = forged_scales(&blob, name, &[t], scale);
+        let range = "is outside [1e-12, 1e6]";
+        let tensor = format!("tensor {t}: scale");
+        let o = quantize(&[&"inspect", &forged]);
+        assert_one_line_error(&o, &[name, &tensor, range]);
+        let o = quantize(&[&"detect", &"--blob", &forged, &"--input-raw", &raw]);
+        assert_one_line_error(&o, &[name, &tensor, range]);
+        assert!(stdout(&o).is_empty(), "{}", stdout(&o));
+    }
 }
 
 /// Defect 7: finite weights whose products overflow are refused, naming the tensor.
@@ -1928,4 +2062,592 @@ fn compare_maps_reports_identical_and_differing_maps_and_refuses_bad_ones() {
         &maps,
     ]);
     assert_one_line_error(&o, &["--maps-raw", "--compare-maps"]);
+}
+
+// ---- issue 24: device nodes, pipes, image sizes, camera files, modes, messages ----
+
+/// Runs `quantize args` with `input` fed to its stdin through a pipe (by a writer thread, so
+/// that a child that stops reading early cannot block the test).
+fn quantize_stdin(args: &[&dyn AsRef<std::ffi::OsStr>], input: Vec<u8>) -> Output {
+    use std::io::Write;
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quantize"));
+    for a in args {
+        c.arg(a);
+    }
+    let mut child = c
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("running the quantize binary");
+    let mut stdin = child.stdin.take().unwrap();
+    let writer = std::thread::spawn(move || {
+        // A child that stops reading closes the pipe: not the test's failure.
+        let _ = stdin.write_all(&input);
+    });
+    let o = child.wait_with_output().expect("waiting for quantize");
+    writer.join().unwrap();
+    o
+}
+
+/// Runs `sh -c 'umask UMASK; exec quantize ARGS'`.
+fn quantize_with_umask(umask: &str, args: &[&dyn AsRef<std::ffi::OsStr>]) -> Output {
+    let mut c = Command::new("sh");
+    c.arg("-c")
+        .arg(format!("umask {umask}; exec \"$0\" \"$@\""))
+        .arg(env!("CARGO_BIN_EXE_quantize"));
+    for a in args {
+        c.arg(a);
+    }
+    c.output().expect("running sh")
+}
+
+/// The file type of `path` (not following a link).
+#[cfg(unix)]
+fn kind(path: &Path) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    let ft = std::fs::symlink_metadata(path).unwrap().file_type();
+    if ft.is_char_device() {
+        "char device"
+    } else if ft.is_fifo() {
+        "fifo"
+    } else if ft.is_symlink() {
+        "symlink"
+    } else if ft.is_file() {
+        "file"
+    } else {
+        "other"
+    }
+}
+
+/// `mknod PATH c MAJOR MINOR`; false where this user may not make device nodes.
+fn mknod(path: &Path, major: u32, minor: u32) -> bool {
+    Command::new("mknod")
+        .arg(path)
+        .arg("c")
+        .arg(major.to_string())
+        .arg(minor.to_string())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// Defect 1: a character device or a FIFO named as an output is written through, never
+/// replaced by a regular file; `/dev/full` (made here with mknod, never the real one) is a
+/// one-line out-of-space error that replaces no regular file; a link to a regular file has
+/// that file written and stays a link.
+#[cfg(unix)]
+#[test]
+fn device_nodes_and_fifos_named_as_outputs_are_written_through() {
+    let (dir, blob) = with_blob();
+    let frame = dir.path().join("frame.bin");
+    std::fs::write(&frame, vec![0u8; 4 * SIZE * SIZE]).unwrap();
+    let detect = |extra: &[&dyn AsRef<std::ffi::OsStr>]| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> =
+            vec![&"detect", &"--blob", &blob, &"--input-raw", &frame];
+        args.extend_from_slice(extra);
+        quantize(&args)
+    };
+    let nodes = dir.path().join("dev");
+    std::fs::create_dir(&nodes).unwrap();
+    let (null, full) = (nodes.join("null"), nodes.join("full"));
+    if mknod(&null, 1, 3) && mknod(&full, 1, 7) {
+        for flag in ["--png", "--json", "--save-frame", "--save-maps"] {
+            let o = detect(&[&flag, &null]);
+            assert!(o.status.success(), "{flag}: {}", stderr(&o));
+            assert_eq!(kind(&null), "char device", "{flag} replaced the node");
+        }
+        // Two outputs on the same device are both written through.
+        let o = detect(&[&"--png", &null, &"--json", &null]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(kind(&null), "char device");
+        // --out of the quantize command (its report is a file beside it).
+        let w = dir.path().join("w.safetensors");
+        let o = quantize_synthetic(&w, &null);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(kind(&null), "char device");
+        // A full device: out of space, exit 2, and the regular output is not written.
+        let saved = dir.path().join("saved.bin");
+        let o = detect(&[&"--save-frame", &saved, &"--json", &full]);
+        assert_one_line_error(&o, &["full", "No space left"]);
+        assert_eq!(kind(&full), "char device");
+        assert_absent(&[&saved]);
+    } else {
+        eprintln!("mknod not permitted here: device nodes checked through a FIFO only");
+    }
+    // A FIFO (what `>(...)` gives): its reader gets the JSON, the FIFO stays a FIFO.
+    let fifo = nodes.join("fifo");
+    let made = Command::new("mkfifo").arg(&fifo).status().unwrap();
+    assert!(made.success());
+    let reader = {
+        let fifo = fifo.clone();
+        std::thread::spawn(move || std::fs::read(&fifo).unwrap())
+    };
+    let o = detect(&[&"--json", &fifo]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json: serde_json::Value = serde_json::from_slice(&reader.join().unwrap()).unwrap();
+    assert!(json["maps_crc32"].is_string(), "{json}");
+    assert_eq!(kind(&fifo), "fifo");
+    // A link to a regular file: the file is replaced, the link stays a link.
+    let real = dir.path().join("real.json");
+    std::fs::write(&real, b"old").unwrap();
+    let link = dir.path().join("link.json");
+    std::os::unix::fs::symlink(&real, &link).unwrap();
+    let o = detect(&[&"--json", &link]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(kind(&link), "symlink");
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&real).unwrap()).unwrap();
+    assert!(json["maps_crc32"].is_string(), "{json}");
+}
+
+/// Defect 2: every input is opened once and its format told from the bytes read, so a pipe
+/// works: a 16-bit PNG and a float TIFF depth, the weights, the blob, a camera-frame file and
+/// a raw frame given as `/dev/stdin` give what the files give.
+#[test]
+fn inputs_given_as_pipes_are_read_once() {
+    let (dir, blob) = with_blob();
+    let (rgb, tiff, metres, (w, h)) = scene_files(dir.path());
+    let units: Vec<u16> = metres
+        .iter()
+        .map(|&m| (m * 1000.0).round() as u16)
+        .collect();
+    let png16 = dir.path().join("d16.png");
+    write_png16(&png16, w, h, &units);
+    let cam = dir.path().join("frame.egcf");
+    for depth in [&png16, &tiff] {
+        let from_file = quantize(&[
+            &"detect",
+            &"--blob",
+            &blob,
+            &"--rgb",
+            &rgb,
+            &"--depth",
+            depth,
+            &"--save-camera",
+            &cam,
+        ]);
+        assert!(from_file.status.success(), "{}", stderr(&from_file));
+        let piped = quantize_stdin(
+            &[
+                &"detect",
+                &"--blob",
+                &blob,
+                &"--rgb",
+                &rgb,
+                &"--depth",
+                &"/dev/stdin",
+            ],
+            std::fs::read(depth).unwrap(),
+        );
+        assert!(
+            piped.status.success(),
+            "{}: {}",
+            depth.display(),
+            stderr(&piped)
+        );
+        assert_eq!(crc_line(&stdout(&piped)), crc_line(&stdout(&from_file)));
+        // The camera-frame file through a pipe.
+        let piped = quantize_stdin(
+            &[&"detect", &"--blob", &blob, &"--camera", &"/dev/stdin"],
+            std::fs::read(&cam).unwrap(),
+        );
+        assert!(piped.status.success(), "{}", stderr(&piped));
+        assert_eq!(crc_line(&stdout(&piped)), crc_line(&stdout(&from_file)));
+    }
+    // The blob and a raw frame through a pipe.
+    let frame = dir.path().join("frame.bin");
+    std::fs::write(&frame, vec![3u8; 4 * SIZE * SIZE]).unwrap();
+    let from_file = quantize(&[&"detect", &"--blob", &blob, &"--input-raw", &frame]);
+    assert!(from_file.status.success(), "{}", stderr(&from_file));
+    let piped = quantize_stdin(
+        &[&"detect", &"--blob", &"/dev/stdin", &"--input-raw", &frame],
+        std::fs::read(&blob).unwrap(),
+    );
+    assert!(piped.status.success(), "{}", stderr(&piped));
+    assert_eq!(crc_line(&stdout(&piped)), crc_line(&stdout(&from_file)));
+    let piped = quantize_stdin(
+        &[&"detect", &"--blob", &blob, &"--input-raw", &"/dev/stdin"],
+        std::fs::read(&frame).unwrap(),
+    );
+    assert!(piped.status.success(), "{}", stderr(&piped));
+    assert_eq!(crc_line(&stdout(&piped)), crc_line(&stdout(&from_file)));
+    // The weights through a pipe (read for the model and again for the blob's checksum):
+    // the same blob bytes as from the file, but for the weights' name in the metadata.
+    let weights = dir.path().join("w.safetensors");
+    let size = SIZE.to_string();
+    let out = dir.path().join("piped.egq");
+    let o = quantize_stdin(
+        &[
+            &"--weights",
+            &"/dev/stdin",
+            &"--calib-synthetic",
+            &"2",
+            &"--size",
+            &size,
+            &"--out",
+            &out,
+        ],
+        std::fs::read(&weights).unwrap(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report = quantize(&[&"inspect", &out]);
+    assert!(report.status.success(), "{}", stderr(&report));
+    let text = stdout(&report);
+    let crc = quantize_tool::pipeline::crc64(&std::fs::read(&weights).unwrap());
+    assert!(
+        text.contains(&format!("weights=stdin (crc64 {crc:016x})")),
+        "{text}"
+    );
+    // And eval, which reads the weights for its default size as well.
+    let o = quantize_stdin(
+        &[
+            &"eval",
+            &"--weights",
+            &"/dev/stdin",
+            &"--blob",
+            &blob,
+            &"--data",
+            &dir.path().join("scenes"),
+        ],
+        std::fs::read(&weights).unwrap(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+/// A PNG of `w x h` pixels of one value (compresses to a few KB whatever its size).
+fn write_flat_png(path: &Path, w: u32, h: u32, grey16: Option<u16>) {
+    match grey16 {
+        Some(v) => write_png16(path, w, h, &vec![v; (w * h) as usize]),
+        None => image::RgbImage::from_pixel(w, h, image::Rgb([90, 120, 150]))
+            .save_with_format(path, image::ImageFormat::Png)
+            .unwrap(),
+    }
+}
+
+/// Defect 3: an image larger than 4096 x 4096 is refused from its header, before it is
+/// decoded and before anything is written.
+#[test]
+fn images_over_4096_are_refused_before_decoding() {
+    let (dir, blob) = with_blob();
+    let (rgb, depth) = (dir.path().join("r.png"), dir.path().join("d.png"));
+    write_flat_png(&rgb, 5000, 5000, None);
+    write_flat_png(&depth, 5000, 5000, Some(700));
+    let cam = dir.path().join("big.egcf");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--rgb",
+        &rgb,
+        &"--depth",
+        &depth,
+        &"--save-camera",
+        &cam,
+    ]);
+    assert_one_line_error(&o, &["5000 x 5000", "4096 x 4096"]);
+    assert_absent(&[&cam]);
+    // One side over is enough.
+    let tall = dir.path().join("tall.png");
+    write_flat_png(&tall, 64, 4097, None);
+    let o = quantize(&[
+        &"detect", &"--blob", &blob, &"--rgb", &tall, &"--depth", &depth,
+    ]);
+    assert_one_line_error(&o, &["tall.png", "64 x 4097"]);
+}
+
+/// Defect 4: one limit for `--camera` and `--save-camera`: a camera-frame file whose header
+/// gives a frame over 4096 x 4096 is refused, and a 4096 x 4096 frame (the largest)
+/// round-trips through --save-camera and --camera, its file being the byte limit.
+#[test]
+fn save_camera_and_camera_share_one_limit() {
+    let (dir, blob) = with_blob();
+    // A camera-frame file of a 4100 x 32 frame (small, valid otherwise) is refused too.
+    let (fw, fh) = (4100usize, 32usize);
+    let colour = vec![100u8; fw * fh * 3];
+    let metres: Vec<u8> = (0..fw * fh).flat_map(|_| 0.7f32.to_le_bytes()).collect();
+    use eca_grasp::preprocess::{
+        encode_camera_file, ColourFormat, ColourImage, DepthFormat, DepthImage, Frame,
+    };
+    let bytes = encode_camera_file(&Frame {
+        colour: Some(ColourImage::new(&colour, fw, fh, ColourFormat::Rgb888).unwrap()),
+        depth: Some(DepthImage::new(&metres, fw, fh, DepthFormat::F32Le).unwrap()),
+    })
+    .unwrap();
+    let wide = dir.path().join("wide.egcf");
+    std::fs::write(&wide, &bytes).unwrap();
+    let o = quantize(&[&"detect", &"--blob", &blob, &"--camera", &wide]);
+    assert_one_line_error(&o, &["wide.egcf", "4100 x 32", "4096 x 4096"]);
+    // The largest frame, 4096 x 4096 RGB888 + f32 depth, is saved and read back: the one
+    // byte limit of both sides is that file's length.
+    let n = 4096u32;
+    let (rgb, tiff) = (dir.path().join("r4096.png"), dir.path().join("d4096.tiff"));
+    write_flat_png(&rgb, n, n, None);
+    write_tiff(&tiff, n, n, &vec![0.7f32; (n * n) as usize]);
+    let cam = dir.path().join("max.egcf");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--rgb",
+        &rgb,
+        &"--depth",
+        &tiff,
+        &"--save-camera",
+        &cam,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let len = std::fs::metadata(&cam).unwrap().len();
+    assert_eq!(len, 32 + 3 * 4096 * 4096 + 4 * 4096 * 4096);
+    assert_eq!(len, quantize_tool::detect::MAX_CAMERA_FILE);
+    let back = quantize(&[&"detect", &"--blob", &blob, &"--camera", &cam]);
+    assert!(back.status.success(), "{}", stderr(&back));
+    assert_eq!(crc_line(&stdout(&back)), crc_line(&stdout(&o)));
+    // One byte more is refused, naming the limit.
+    let mut f = std::fs::OpenOptions::new().append(true).open(&cam).unwrap();
+    std::io::Write::write_all(&mut f, &[0]).unwrap();
+    drop(f);
+    let o = quantize(&[&"detect", &"--blob", &blob, &"--camera", &cam]);
+    assert_one_line_error(&o, &["max.egcf", &len.to_string()]);
+}
+
+/// Defect 5: a camera-frame file whose section size field is wrong (the file length right)
+/// is named by that field, with both values, not as "N bytes, its header describes N".
+#[test]
+fn a_wrong_camera_section_size_names_the_field() {
+    let (dir, blob) = with_blob();
+    let (rgb, depth, _, _) = scene_files(dir.path());
+    let cam = dir.path().join("f.egcf");
+    let o = quantize(&[
+        &"detect",
+        &"--blob",
+        &blob,
+        &"--rgb",
+        &rgb,
+        &"--depth",
+        &depth,
+        &"--save-camera",
+        &cam,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&cam).unwrap();
+    let field = |b: &[u8], at: usize| u32::from_le_bytes(b[at..at + 4].try_into().unwrap());
+    for (at, name) in [(20, "colour bytes field"), (24, "depth bytes field")] {
+        let mut bad = bytes.clone();
+        let right = field(&bad, at);
+        bad[at..at + 4].copy_from_slice(&(right + 4).to_le_bytes());
+        let p = dir.path().join("bad.egcf");
+        std::fs::write(&p, &bad).unwrap();
+        let o = quantize(&[&"detect", &"--blob", &blob, &"--camera", &p]);
+        let (said, want) = ((right + 4).to_string(), right.to_string());
+        assert_one_line_error(&o, &["bad.egcf", name, &said, &want]);
+        let len = bytes.len();
+        assert!(
+            !stderr(&o).contains(&format!("{len} bytes, its header describes {len}")),
+            "{}",
+            stderr(&o)
+        );
+    }
+}
+
+/// `png` with a tRNS chunk (a transparent grey value) inserted after its IHDR chunk.
+fn with_trns(png: &[u8], grey: u16) -> Vec<u8> {
+    const CRC: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    // Signature (8) + IHDR (4 length + 4 type + 13 data + 4 CRC).
+    let at = 8 + 25;
+    assert_eq!(&png[12..16], b"IHDR");
+    let mut chunk = Vec::new();
+    chunk.extend_from_slice(&2u32.to_be_bytes());
+    let mut body = b"tRNS".to_vec();
+    body.extend_from_slice(&grey.to_be_bytes());
+    chunk.extend_from_slice(&body);
+    chunk.extend_from_slice(&CRC.checksum(&body).to_be_bytes());
+    [&png[..at], &chunk, &png[at..]].concat()
+}
+
+/// Defect 6: a valid 16-bit greyscale depth PNG with a tRNS chunk is accepted, its
+/// transparency ignored: the same maps as without the chunk.
+#[test]
+fn a_png16_depth_with_a_transparency_chunk_is_accepted() {
+    let (dir, blob) = with_blob();
+    let (rgb, _, metres, (w, h)) = scene_files(dir.path());
+    let units: Vec<u16> = metres
+        .iter()
+        .map(|&m| (m * 1000.0).round() as u16)
+        .collect();
+    let plain = dir.path().join("d16.png");
+    write_png16(&plain, w, h, &units);
+    let trns = dir.path().join("d16t.png");
+    std::fs::write(&trns, with_trns(&std::fs::read(&plain).unwrap(), units[0])).unwrap();
+    let decoded = image::open(&trns).unwrap();
+    assert_eq!(decoded.color(), image::ColorType::La16, "the chunk is read");
+    let run = |depth: &Path| {
+        let o = quantize(&[
+            &"detect", &"--blob", &blob, &"--rgb", &rgb, &"--depth", &depth,
+        ]);
+        assert!(o.status.success(), "{}: {}", depth.display(), stderr(&o));
+        crc_line(&stdout(&o))
+    };
+    assert_eq!(run(&trns), run(&plain));
+}
+
+/// Defect 7: `eval --blob` of another input size says so in words (no `NetSpec { .. }`), and
+/// without `--size` the blob's size is taken.
+#[test]
+fn eval_takes_the_size_from_the_blob_and_names_a_mismatch_in_words() {
+    let (dir, blob) = with_blob();
+    let w = dir.path().join("w.safetensors");
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[&"synth", &"--out", &scenes, &"--count", &"2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let eval = |extra: &[&dyn AsRef<std::ffi::OsStr>]| {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"eval",
+            &"--weights",
+            &w,
+            &"--blob",
+            &blob,
+            &"--data",
+            &scenes,
+        ];
+        args.extend_from_slice(extra);
+        quantize(&args)
+    };
+    let o = eval(&[&"--size", &"64"]);
+    assert_one_line_error(
+        &o,
+        &["m.egq", "32 x 32", "64 x 64", "eca-graspnet C=4", "--size"],
+    );
+    assert!(!stderr(&o).contains("NetSpec"), "{}", stderr(&o));
+    let o = eval(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("int8"), "{}", stdout(&o));
+}
+
+/// Defect 8: GG-CNN weights with `--arch eca-graspnet` are named as GG-CNN's.
+#[test]
+fn weights_of_another_architecture_than_arch_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = Graph::new(NetSpec::new(Arch::GgCnn, 1, 8, 24, 24)).unwrap();
+    let w = dir.path().join("g.safetensors");
+    save_state_dict(&StateDict::random(&g, 1), &w).unwrap();
+    let out = dir.path().join("m.egq");
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"2",
+        &"--arch",
+        &"eca-graspnet",
+        &"--out",
+        &out,
+    ]);
+    assert_one_line_error(
+        &o,
+        &["g.safetensors", "ggcnn weights", "--arch eca-graspnet"],
+    );
+    assert!(!stderr(&o).contains("multiples of 12"), "{}", stderr(&o));
+    assert_absent(&[&out]);
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[&"synth", &"--out", &scenes, &"--count", &"1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &w,
+        &"--arch",
+        &"grconvnet3",
+        &"--data",
+        &scenes,
+    ]);
+    assert_one_line_error(&o, &["g.safetensors", "ggcnn weights", "--arch grconvnet3"]);
+}
+
+/// Defect 9: a new output follows the umask (0666 less it); a replaced file keeps its mode.
+#[cfg(unix)]
+#[test]
+fn outputs_follow_the_umask_and_replaced_files_keep_their_mode() {
+    use std::os::unix::fs::PermissionsExt;
+    let (dir, blob) = with_blob();
+    let frame = dir.path().join("frame.bin");
+    std::fs::write(&frame, vec![0u8; 4 * SIZE * SIZE]).unwrap();
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o7777;
+    for (umask, want) in [("022", 0o644), ("077", 0o600), ("002", 0o664)] {
+        let json = dir.path().join(format!("new{umask}.json"));
+        let o = quantize_with_umask(
+            umask,
+            &[
+                &"detect",
+                &"--blob",
+                &blob,
+                &"--input-raw",
+                &frame,
+                &"--json",
+                &json,
+            ],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(mode(&json), want, "umask {umask}: {:o}", mode(&json));
+    }
+    // The quantize command's blob and report, too.
+    let w = dir.path().join("w.safetensors");
+    let out = dir.path().join("new.egq");
+    let size = SIZE.to_string();
+    let o = quantize_with_umask(
+        "022",
+        &[
+            &"--weights",
+            &w,
+            &"--calib-synthetic",
+            &"2",
+            &"--size",
+            &size,
+            &"--out",
+            &out,
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(mode(&out), 0o644);
+    assert_eq!(mode(&report_of(&out)), 0o644);
+    // Replacing a 0644 file (umask 077) and a 0640 one (umask 000) keeps each mode.
+    for (umask, before) in [("077", 0o644), ("000", 0o640)] {
+        let json = dir.path().join(format!("old{umask}.json"));
+        std::fs::write(&json, b"old").unwrap();
+        std::fs::set_permissions(&json, std::fs::Permissions::from_mode(before)).unwrap();
+        let o = quantize_with_umask(
+            umask,
+            &[
+                &"detect",
+                &"--blob",
+                &blob,
+                &"--input-raw",
+                &frame,
+                &"--json",
+                &json,
+            ],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_ne!(std::fs::read(&json).unwrap(), b"old");
+        assert_eq!(mode(&json), before, "{:o}", mode(&json));
+    }
+}
+
+/// Defect 10: `eval --schedule` without `--blob` is refused, as `--heatmap` without `--png`.
+#[test]
+fn eval_schedule_needs_a_blob() {
+    let (dir, w) = with_weights();
+    let scenes = dir.path().join("scenes");
+    let o = quantize(&[&"synth", &"--out", &scenes, &"--count", &"1"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let size = SIZE.to_string();
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &w,
+        &"--data",
+        &scenes,
+        &"--size",
+        &size,
+        &"--schedule",
+        &"streamed",
+    ]);
+    assert_one_line_error(&o, &["--schedule", "--blob"]);
 }

@@ -138,6 +138,18 @@ fn demo_prints_the_table_and_writes_blob_report_and_overlay() {
     );
     let arena = number_after(&out, "ram", "arena");
     assert_eq!(json["arena_bytes"].as_u64(), Some(arena as u64));
+    // Both schedules' arenas: the streamed one on the line below, from the same report.
+    let streamed = out
+        .lines()
+        .find(|l| l.contains("streamed schedule"))
+        .unwrap_or_else(|| panic!("no streamed arena line in\n{out}"));
+    let streamed_bytes: u64 = streamed
+        .split_whitespace()
+        .nth(1)
+        .and_then(|w| w.parse().ok())
+        .unwrap_or_else(|| panic!("{streamed:?}"));
+    assert_eq!(json["streamed_arena_bytes"].as_u64(), Some(streamed_bytes));
+    assert!(streamed_bytes <= arena as u64, "{out}");
     assert!(
         arena <= json["keep_all_bytes"].as_u64().unwrap() as usize,
         "{out}"
@@ -202,5 +214,63 @@ fn demo_bad_arguments_fail_with_one_line_and_write_nothing() {
         assert_eq!(lines.len(), 1, "{err:?}");
         assert!(lines[0].contains(&culprit), "{culprit:?} not in {err:?}");
         assert!(!out_dir.exists(), "{} was created", out_dir.display());
+    }
+}
+
+/// The README's "demo's output" block, verbatim but for the `time` line (wall-clock figures):
+/// `quantize demo` with its defaults (the shipped weights, 8 generated scenes, and the shared
+/// Cornell images beside the workspace), run from the workspace root as the README says.
+#[test]
+#[ignore = "heavy: the shipped model quantized and evaluated on 54 images (about a minute); CI runs it: cargo test -p quantize-tool --test demo -- --ignored"]
+fn the_readme_demo_block_is_what_demo_prints() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    if !Path::new(quantize_tool::demo::DEFAULT_DATA).is_dir() {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "{} is absent; CI must have the shared data",
+            quantize_tool::demo::DEFAULT_DATA
+        );
+        eprintln!(
+            "NOT RUN: the_readme_demo_block_is_what_demo_prints: {} is absent",
+            quantize_tool::demo::DEFAULT_DATA
+        );
+        return;
+    }
+    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
+    let after = readme
+        .split_once("The demo's output")
+        .expect("the README's demo section")
+        .1;
+    let block = after
+        .split_once("```text\n")
+        .and_then(|(_, b)| b.split_once("```"))
+        .expect("a text block after \"The demo's output\"")
+        .0;
+    let out_dir = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_quantize"))
+        .current_dir(&root)
+        .arg("demo")
+        .arg("--out-dir")
+        .arg(out_dir.path())
+        .output()
+        .unwrap();
+    assert_ok(&o);
+    let out = stdout(&o);
+    let printed: Vec<&str> = out
+        .lines()
+        .take_while(|l| !l.starts_with("overlay"))
+        .collect();
+    let stated: Vec<&str> = block.lines().collect();
+    assert_eq!(
+        printed.len(),
+        stated.len(),
+        "printed:\n{out}\nREADME:\n{block}"
+    );
+    for (p, r) in printed.iter().zip(&stated) {
+        if r.starts_with("time") {
+            assert!(p.starts_with("time"), "{p:?} against {r:?}");
+        } else {
+            assert_eq!(p, r, "printed:\n{out}\nREADME:\n{block}");
+        }
     }
 }

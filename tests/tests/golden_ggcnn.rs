@@ -38,6 +38,9 @@ struct Net {
     float_correct: usize,
     /// The int8 figure the README's table states (default MSE calibration on the 50 images).
     int8_correct: usize,
+    /// Images (of 50) whose int8 top-1 grasp matches the float top-1 grasp, as the README's
+    /// accuracy table states it (94% and 92%).
+    int8_agree: usize,
 }
 
 const GGCNN: Net = Net {
@@ -48,6 +51,7 @@ const GGCNN: Net = Net {
     golden: "golden/ggcnn",
     float_correct: 32,
     int8_correct: 33,
+    int8_agree: 47,
 };
 
 const GGCNN2: Net = Net {
@@ -58,6 +62,7 @@ const GGCNN2: Net = Net {
     golden: "golden/ggcnn2",
     float_correct: 22,
     int8_correct: 22,
+    int8_agree: 46,
 };
 
 /// int8 may lose at most one image against float (the bound).
@@ -378,6 +383,12 @@ fn int8_matches_float_on_cornell() {
             "{}: agreement {:.3}",
             net.name,
             cmp.agreement()
+        );
+        assert_eq!(
+            (cmp.agree, cmp.images),
+            (net.int8_agree, 50),
+            "{}: top-1 agreement differs from the README's figure",
+            net.name
         );
     }
 }

@@ -1,8 +1,10 @@
 //! The int8 runtime against the float reference on the 50 real Cornell images of
 //! `../shared/cornell`: the published GR-ConvNet3 (RGB-D, C = 16) and, when the repository
 //! ships it, the project's own ECA-GraspNet C = 16. Each model is quantized exactly as the
-//! `quantize` command does it (`pipeline::quantize_model`, percentile 99.99, calibrated on
-//! the 50 images), then both engines are scored with the rectangle metric (top-1 grasp).
+//! `quantize` command does it (`pipeline::quantize_model`, the default MSE calibration on
+//! the 50 images; GR-ConvNet3 also with min-max and percentile 99.99), then both engines are
+//! scored with the rectangle metric (top-1 grasp). Every count is the README accuracy
+//! table's figure.
 //!
 //! Run with `--nocapture` to see the measured figures.
 
@@ -33,6 +35,17 @@ const GRCONVNET_INT8_CORRECT: usize = 41;
 const ECA_C16_FLOAT_CORRECT: usize = 43;
 /// See [`ECA_C16_FLOAT_CORRECT`].
 const ECA_C16_INT8_CORRECT: usize = 43;
+/// Images of 50 whose int8 top-1 grasp matches the float one, as the README's accuracy
+/// table states it (96% for both models with the default calibration).
+const GRCONVNET_INT8_AGREE: usize = 48;
+/// See [`GRCONVNET_INT8_AGREE`].
+const ECA_C16_INT8_AGREE: usize = 48;
+/// GR-ConvNet3 with the other two calibrations (README: min-max 41/50 and 96%, percentile
+/// 99.99 39/50 and 94%): (method, int8 correct, agreeing images).
+const GRCONVNET_OTHER_METHODS: [(Method, usize, usize); 2] = [
+    (Method::MinMax, 41, 48),
+    (Method::Percentile(99.99), 39, 47),
+];
 /// int8 may lose at most one image against float (the issue's acceptance bound).
 const MAX_IMAGES_LOST: usize = 1;
 /// Fraction of images whose int8 top-1 grasp matches the float top-1 grasp (rectangle
@@ -81,13 +94,14 @@ fn quantize_and_compare(
     name: &str,
     weights: &Path,
     shared: &Path,
+    method: Method,
 ) -> (Vec<LayerReport>, Comparison) {
     let t0 = Instant::now();
     let model = load_float_model(weights, None, 224).expect("load the model");
     let prepared = load_prepared(shared, model.graph().spec().in_channels);
     let inputs: Vec<_> = prepared.iter().map(|p| p.input.clone()).collect();
     let (blob, layers) =
-        quantize_model(&model, &inputs, METHOD, "int8_cornell test").expect("quantize");
+        quantize_model(&model, &inputs, method, "int8_cornell test").expect("quantize");
     let t_quant = t0.elapsed();
     let cmp = compare_int8(&model, &blob, &prepared).expect("compare int8 with float");
     eprintln!(
@@ -116,6 +130,7 @@ fn check(
     cmp: &Comparison,
     float_correct: usize,
     int8_correct: usize,
+    int8_agree: usize,
     floors: &Floors,
 ) {
     assert_eq!(
@@ -139,6 +154,11 @@ fn check(
         a >= MIN_AGREEMENT,
         "{name}: top-1 agreement {a:.3} < {MIN_AGREEMENT}"
     );
+    assert_eq!(
+        (cmp.agree, cmp.images),
+        (int8_agree, 50),
+        "{name}: top-1 agreement differs from the README's figure"
+    );
     let heads: Vec<&str> = Head::ALL.iter().map(|h| h.name()).collect();
     for l in layers {
         let floor = if heads.contains(&l.label.as_str()) {
@@ -161,38 +181,62 @@ fn grconvnet3_cornell_int8_matches_float() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
     };
-    let (layers, cmp) = quantize_and_compare("grconvnet3-ch16", &shared.join(GRCONVNET), &shared);
+    let (layers, cmp) =
+        quantize_and_compare("grconvnet3-ch16", &shared.join(GRCONVNET), &shared, METHOD);
     check(
         "grconvnet3-ch16",
         &layers,
         &cmp,
         GRCONVNET_FLOAT_CORRECT,
         GRCONVNET_INT8_CORRECT,
+        GRCONVNET_INT8_AGREE,
         &GRCONVNET_FLOORS,
     );
+}
+
+/// The README's min-max and percentile rows for GR-ConvNet3 (accuracy and agreement; the
+/// SQNR floors are the default calibration's business).
+#[test]
+#[ignore = "heavy: the 50 real images through float and int8, twice (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
+fn grconvnet3_cornell_other_calibrations_as_stated() {
+    let Some(shared) = shared_dir("int8_cornell") else {
+        return;
+    };
+    for (method, int8_correct, agree) in GRCONVNET_OTHER_METHODS {
+        let name = format!("grconvnet3-ch16 {method:?}");
+        let (_, cmp) = quantize_and_compare(&name, &shared.join(GRCONVNET), &shared, method);
+        assert_eq!(cmp.float_correct, GRCONVNET_FLOAT_CORRECT, "{name}");
+        assert_eq!(
+            (cmp.int8_correct, cmp.agree, cmp.images),
+            (int8_correct, agree, 50),
+            "{name}: int8 correct and agreeing images differ from the README's row"
+        );
+    }
 }
 
 #[test]
 #[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
 fn eca_graspnet_c16_cornell_int8_matches_float() {
+    // The weights are committed in models/: their absence is a broken checkout, a failure
+    // (only the ../shared data, which is not in the repository, may be absent: NOT RUN).
+    let weights = workspace_root().join(ECA_C16);
+    assert!(
+        weights.is_file(),
+        "eca_graspnet_c16_cornell_int8_matches_float: {} is missing; it is committed in the \
+         repository (models/README.md), so the checkout is incomplete",
+        weights.display()
+    );
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
     };
-    let weights = workspace_root().join(ECA_C16);
-    if !weights.is_file() {
-        eprintln!(
-            "NOT RUN: eca_graspnet_c16_cornell_int8_matches_float: {} is absent (trained by training/)",
-            weights.display()
-        );
-        return;
-    }
-    let (layers, cmp) = quantize_and_compare("eca-graspnet-c16", &weights, &shared);
+    let (layers, cmp) = quantize_and_compare("eca-graspnet-c16", &weights, &shared, METHOD);
     check(
         "eca-graspnet-c16",
         &layers,
         &cmp,
         ECA_C16_FLOAT_CORRECT,
         ECA_C16_INT8_CORRECT,
+        ECA_C16_INT8_AGREE,
         &ECA_C16_FLOORS,
     );
 }

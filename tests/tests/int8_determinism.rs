@@ -176,13 +176,13 @@ fn grconvnet3_224_is_deterministic() {
 #[test]
 #[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test -p eca-grasp-tests --test int8_determinism -- --ignored"]
 fn eca_graspnet_c16_224_is_deterministic() {
+    // The weights are committed in models/: their absence is a broken checkout, a failure.
     let weights = workspace_root().join("models/eca-graspnet-c16.safetensors");
-    if !weights.is_file() {
-        eprintln!(
-            "NOT RUN: eca_graspnet_c16_224_is_deterministic: {} is absent (trained by training/)",
-            weights.display()
-        );
-        return;
-    }
+    assert!(
+        weights.is_file(),
+        "eca_graspnet_c16_224_is_deterministic: {} is missing; it is committed in the \
+         repository (models/README.md), so the checkout is incomplete",
+        weights.display()
+    );
     check_real("eca-graspnet-c16 224", &weights);
 }

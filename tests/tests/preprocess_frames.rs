@@ -155,6 +155,7 @@ fn check_frame(
         };
         let want = old_input(rgb, depth, w.top, w.left, size, channels)
             .unwrap_or_else(|| panic!("{what}: the old code found no valid depth"));
+        assert_eq!(f.len(), want.len(), "{what}, {channels} channels: lengths");
         let same = f
             .iter()
             .zip(&want)
@@ -202,12 +203,18 @@ fn cornell_images_equal_the_old_preprocessing() {
         // And the tool's loader gives the same tensor.
         let p = cornell::load_input(s, 4, 224).unwrap();
         let want = old_input(&rgb, &depth, w.0, w.1, 224, 4).unwrap();
-        assert!(p
-            .input
-            .data
-            .iter()
-            .zip(&want)
-            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        // The lengths first: `zip` stops at the shorter, so a short tensor would pass.
+        assert_eq!(p.input.data.len(), want.len(), "{}", s.stem);
+        assert_eq!(want.len(), 4 * 224 * 224, "{}", s.stem);
+        assert!(
+            p.input
+                .data
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{}",
+            s.stem
+        );
     }
 }
 

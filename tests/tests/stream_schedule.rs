@@ -87,7 +87,7 @@ fn streamed_maps<B: Backend>(blob: &[u8], frame: &[i8], fill: u8) -> [Vec<i8>; 4
     let out = model.graph().output_shape();
     Head::ALL.map(|h| {
         let mut m = vec![0i8; out.len()];
-        r.copy_output(h, &mut m);
+        r.copy_output(h, &mut m).unwrap();
         m
     })
 }

@@ -17,7 +17,10 @@
 //! successful parse panics, which the fuzzer reports as a crash.
 
 use eca_grasp::arena::align_arena;
-use eca_grasp::blob::{reseal, write_blob, LayerParams, LayerRecord, Model, TensorQuant};
+use eca_grasp::blob::{
+    reseal, write_blob, LayerParams, LayerRecord, Model, TensorQuant, MAX_FRAME_MACS,
+    MAX_INPUT_SIDE,
+};
 use eca_grasp::graph::{Arch, Graph, Head, NetSpec, Op};
 use eca_grasp::grasp::DecodeConfig;
 use eca_grasp::kernels::{EcaScalars, ADD_LEFT_SHIFT};
@@ -179,10 +182,22 @@ pub const TINY_DECODE: DecodeConfig = DecodeConfig {
     ..DecodeConfig::DEFAULT
 };
 
-/// Checks every accessor of an accepted model against the reader's promises.
+/// Checks every accessor of an accepted model against the reader's promises, the work bounds
+/// of one frame included (input sides at most [`MAX_INPUT_SIDE`], at most [`MAX_FRAME_MACS`]
+/// multiply-accumulates: a forged header must not ask for minutes of work).
 pub fn exercise(m: &Model<'_>) {
     let g = m.graph();
     assert_eq!(Graph::new(m.spec()).unwrap(), *g);
+    let s = m.spec();
+    assert!(
+        s.height <= MAX_INPUT_SIDE && s.width <= MAX_INPUT_SIDE,
+        "accepted a blob over the size bound: {s:?}"
+    );
+    assert!(
+        g.macs() <= MAX_FRAME_MACS,
+        "accepted a blob over the MAC bound: {s:?}, {} MACs",
+        g.macs()
+    );
     let _ = m.metadata().len();
     for t in 0..g.tensor_count() {
         let q = m.tensor_quant(t).unwrap();
@@ -299,10 +314,12 @@ pub fn forge(data: &[u8]) -> Option<(Vec<u8>, u8, u64)> {
     Some((b, kind, seed))
 }
 
-/// Largest input height and width the runners are run at. A patched header can ask for up
-/// to 4096 x 4096 (section lengths do not depend on the resolution), whose run takes seconds
-/// and hundreds of MB; such a blob is parsed and its accessors checked, but not run. The
-/// kernels' tiling and tails are all reached at these sizes.
+/// Largest input height and width the runners are run at. A patched header can ask for any
+/// size (section lengths do not depend on the resolution); the reader refuses one over
+/// [`MAX_INPUT_SIDE`] x [`MAX_INPUT_SIDE`] or [`MAX_FRAME_MACS`] ([`exercise`] checks it of
+/// every accepted blob), but a frame within those bounds can still take seconds, so such a
+/// blob is parsed and its accessors checked, but not run. The kernels' tiling and tails are
+/// all reached at these sizes.
 pub const MAX_RUN_SIDE: usize = 32;
 
 /// One fuzz input: forge, parse, and run what parses (panics on any broken promise).

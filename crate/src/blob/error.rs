@@ -10,9 +10,12 @@ use core::fmt;
 /// `node` is a graph node index, `section` a section index inside its record (see the
 /// format tables in [the module docs](super)), `tensor` a graph tensor index, offsets are
 /// absolute byte offsets in the file.
+///
+/// The enum is deliberately not `#[non_exhaustive]`: `crate/tests/blob_errors.rs` names every
+/// variant in an exhaustive `match` (no wildcard arm), so a new variant without a
+/// malformed-blob test there does not compile.
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
-#[non_exhaustive]
 pub enum BlobError {
     /// The slice ends before the blob does (a short read, not corruption): the header up to
     /// the field being read, or the whole `total_len` the header declares.
@@ -64,6 +67,26 @@ pub enum BlobError {
     UnknownArch {
         /// Code found.
         code: u8,
+    },
+    /// The header's input height or width exceeds [`MAX_INPUT_SIDE`](super::MAX_INPUT_SIDE)
+    /// (1024): one of the two bounds on the work of one frame (see
+    /// [the module docs](super#work-per-frame)).
+    InputTooLarge {
+        /// Input height in the header.
+        height: usize,
+        /// Input width in the header.
+        width: usize,
+        /// The largest height and width a blob may declare.
+        max: usize,
+    },
+    /// The header's graph takes more multiply-accumulates per frame than
+    /// [`MAX_FRAME_MACS`](super::MAX_FRAME_MACS) (16 G): the other bound on the work of one
+    /// frame (see [the module docs](super#work-per-frame)).
+    TooManyMacs {
+        /// The graph's MACs per frame ([`Graph::macs`](crate::graph::Graph::macs)).
+        macs: u64,
+        /// The most a blob's graph may take.
+        max: u64,
     },
     /// The header's spec is not a supported graph.
     Spec(SpecError),
@@ -283,6 +306,14 @@ impl fmt::Display for BlobError {
                 write!(f, "reserved / padding byte at offset {offset} is not zero")
             }
             UnknownArch { code } => write!(f, "unknown architecture code {code}"),
+            InputTooLarge { height, width, max } => write!(
+                f,
+                "blob header: input {height} x {width} is larger than the {max} x {max} a blob may declare (a bound on the work of one frame)"
+            ),
+            TooManyMacs { macs, max } => write!(
+                f,
+                "blob header: the graph takes {macs} multiply-accumulates per frame, more than the {max} a blob may take"
+            ),
             Spec(e) => write!(f, "blob header: {e}"),
             NodeCount { found, expected } => write!(
                 f,

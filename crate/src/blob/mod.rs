@@ -162,13 +162,32 @@
 //!
 //! Length and framing come first, so that a short read is told apart from corruption:
 //! [`BlobError::Truncated`] means "the header is intact but the slice ends early"; then the
-//! CRC; then the contents: the header, the tensor table, every record's structure (op,
+//! CRC; then the contents: the header (its spec within the work bounds of
+//! [Work per frame](#work-per-frame)), the tensor table, every record's structure (op,
 //! geometry, counts, sections) and last every record's parameters. A blob embedded with `include_bytes!` has alignment 1; to get the
 //! sections 16-aligned in memory wrap it, e.g.
 //! `#[repr(C, align(16))] struct Aligned<T: ?Sized>(T);`
 //! `static BLOB: &Aligned<[u8]> = &Aligned(*include_bytes!("model.bin"));`
 //! (the runtime itself never relies on alignment: it reads `i32`s with `from_le_bytes`).
 //! A blob stored in a larger flash partition can be cut to size with [`Model::peek_len`].
+//!
+//! ## Work per frame
+//!
+//! A blob's header names the graph, and the section lengths depend on the channel size but
+//! not on the resolution, so a small forged blob with a valid CRC could ask for a graph that
+//! takes minutes and gigabytes per frame (GG-CNN at 4092 x 4092: 98 G MACs, a 603 MB tensor
+//! arena). The reader therefore bounds the work of one frame of any blob it accepts, right
+//! after the framing checks: input height and width at most [`MAX_INPUT_SIDE`] (1024;
+//! [`BlobError::InputTooLarge`]) and at most [`MAX_FRAME_MACS`] (16 G) multiply-accumulates
+//! per frame ([`BlobError::TooManyMacs`]). Every network the project runs is far inside both
+//! (the largest, GR-ConvNet3 C = 32 at 224 x 224, takes 11.02 G). Within them, over every
+//! architecture, input channel count and channel size, the tensor schedule's arena is at most
+//! 58.4 MB (GG-CNN, C = 52 at 1020 x 1020) and the streamed schedule executes at most 27.2 G
+//! MACs, recomputation included (ECA-GraspNet, C = 9 at 944 x 944), in an arena of at most
+//! 8.6 MB: `crate/tests/blob_budget.rs` checks both figures (against 64 MiB and 28 G) and
+//! times the largest accepted graphs (`slowest_accepted_frames`: on a 2-core x86_64 without
+//! AVX-512, the slowest frame, run and decode, is that ECA-GraspNet streamed, 6.7 s; with
+//! the tensor schedule at most 2.5 s).
 
 mod error;
 mod params;
@@ -203,8 +222,21 @@ pub const SECTION_ALIGN: usize = 16;
 pub const MAX_SCALARS: usize = 8;
 /// Most sections a layer record holds.
 pub const MAX_SECTIONS: usize = 4;
-/// Length of an ECA sigmoid table section (256 `u16`).
-pub const ECA_TABLE_LEN: usize = 512;
+/// Bytes of an ECA sigmoid table section: [`ECA_TABLE_LEN`](crate::kernels::ECA_TABLE_LEN)
+/// (256) `u16` entries.
+pub const ECA_TABLE_BYTES: usize = 2 * crate::kernels::ECA_TABLE_LEN;
+/// The largest input height and width a blob may declare: 1024 for ECA-GraspNet,
+/// GR-ConvNet3 and GG-CNN2, so 1020 for GG-CNN (whose sizes are multiples of 12). A larger
+/// header is [`BlobError::InputTooLarge`]. [`Graph::new`](crate::graph::Graph::new) itself
+/// accepts up to 4096; the blob reader bounds what a (possibly forged) blob can make one
+/// frame cost, see [the module docs](self#work-per-frame).
+pub const MAX_INPUT_SIDE: usize = 1024;
+/// The most multiply-accumulates one frame of a blob's graph may take
+/// ([`Graph::macs`](crate::graph::Graph::macs)): 16 G, 1.45 times the largest network the
+/// project runs (GR-ConvNet3 at C = 32, 224 x 224: 11.02 G; the paper's ECA-GraspNet, C = 32
+/// at 224 x 224: 10.03 G). A larger graph is [`BlobError::TooManyMacs`]. See
+/// [the module docs](self#work-per-frame).
+pub const MAX_FRAME_MACS: u64 = 16_000_000_000;
 /// Value of the second input field of a record whose node has one input.
 pub const NO_INPUT: u16 = 0xFFFF;
 

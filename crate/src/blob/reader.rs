@@ -3,8 +3,9 @@
 use super::params::validate_params;
 use super::{
     align16, crc32, header as h, layer_table_offset, metadata_offset, record as r, BlobError,
-    LayerOp, TensorQuant, CRC_LEN, ECA_TABLE_LEN, FORMAT_VERSION, HEADER_LEN, MAGIC, MAX_SCALARS,
-    MAX_SECTIONS, NO_INPUT, RECORD_LEN, SECTION_ALIGN, TENSOR_QUANT_LEN,
+    LayerOp, TensorQuant, CRC_LEN, ECA_TABLE_BYTES, FORMAT_VERSION, HEADER_LEN, MAGIC,
+    MAX_FRAME_MACS, MAX_INPUT_SIDE, MAX_SCALARS, MAX_SECTIONS, NO_INPUT, RECORD_LEN, SECTION_ALIGN,
+    TENSOR_QUANT_LEN,
 };
 use crate::graph::{Arch, ConvSpec, Graph, NetSpec, Node, Op, TensorId};
 use crate::kernels::Resample;
@@ -285,7 +286,7 @@ fn expected_section_lens(node: &Node) -> [u64; MAX_SECTIONS] {
                 4 * oc,
             ]
         }
-        Op::Eca { k, .. } => [k as u64, ECA_TABLE_LEN as u64, 0, 0],
+        Op::Eca { k, .. } => [k as u64, ECA_TABLE_BYTES as u64, 0, 0],
         Op::Add | Op::MaxPool { .. } | Op::Upsample { .. } => [0; MAX_SECTIONS],
     }
 }
@@ -334,7 +335,9 @@ impl<'a> Model<'a> {
         Ok(declared as usize)
     }
 
-    /// Parses and fully validates a blob, without copying it.
+    /// Parses and fully validates a blob, without copying it. This includes the bounds on the
+    /// work of one frame ([module docs](super#work-per-frame)): a header asking for an input
+    /// over [`MAX_INPUT_SIDE`] or a graph over [`MAX_FRAME_MACS`] is refused.
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Model<'a>, BlobError> {
         // Framing: magic, version, length, CRC.
         let total = Self::peek_len(bytes)?;
@@ -375,7 +378,24 @@ impl<'a> Model<'a> {
             u16_at(bytes, h::HEIGHT) as usize,
             u16_at(bytes, h::WIDTH) as usize,
         );
+        // The work of one frame (module docs, "Work per frame"): the side before the graph is
+        // built (a side over 4096 would otherwise be a `SpecError` that names Graph's limit,
+        // not the blob's), the MACs once it is.
+        if spec.height > MAX_INPUT_SIDE || spec.width > MAX_INPUT_SIDE {
+            return Err(BlobError::InputTooLarge {
+                height: spec.height,
+                width: spec.width,
+                max: MAX_INPUT_SIDE,
+            });
+        }
         let graph = Graph::new(spec)?;
+        let macs = graph.macs();
+        if macs > MAX_FRAME_MACS {
+            return Err(BlobError::TooManyMacs {
+                macs,
+                max: MAX_FRAME_MACS,
+            });
+        }
         let n = u16_at(bytes, h::NODE_COUNT) as usize;
         if n != graph.len() {
             return Err(BlobError::NodeCount {

@@ -4,8 +4,8 @@
 //!
 //! # Data
 //!
-//! * Activations: int8, NHWC with batch 1, so element `(y, x, c)` of an `h x w x c` tensor is
-//!   at `(y * w + x) * c + c`; asymmetric per tensor (`real = scale * (q - zero_point)`).
+//! * Activations: int8, NHWC with batch 1, so element `(y, x, ch)` of an `h x w x c` tensor
+//!   is at `(y * w + x) * c + ch`; asymmetric per tensor (`real = scale * (q - zero_point)`).
 //! * Conv2d and ConvTranspose2d weights: int8 OHWI `[out_c][ky][kx][in_c]`, symmetric per
 //!   output channel. Transposed weights use the same layout (the quantizer transposes
 //!   PyTorch's `[in][out][k][k]`), and `(ky, kx)` keeps PyTorch's meaning:
@@ -24,10 +24,12 @@
 //! innermost loop of every convolution is therefore a dot product of two contiguous int8 runs.
 //! On Cortex-M4/M7 that is what the DSP extension wants: two int8 pairs are sign-extended into
 //! packed int16 halves and multiplied-accumulated two at a time with `SMLAD` over adjacent input
-//! channels, which is why CMSIS-NN chose NHWC/OHWI for `arm_convolve_s8`. On x86 the same
-//! contiguous runs are widened to int16 and fed to `pmaddwd` (AVX-512 VNNI: `vpdpwssd`), the
-//! pattern LLVM's vectorizer recognises in a plain widening dot-product loop. In CHW order the
-//! reduction axis would be strided by `h * w` and neither would apply.
+//! channels, which is why CMSIS-NN chose NHWC/OHWI for `arm_convolve_s8`. On x86 the portable
+//! kernels widen the same contiguous runs to int16 and LLVM's vectorizer turns the plain
+//! widening dot-product loop into `pmaddwd`; the AVX-512 VNNI kernel
+//! ([`optimized`], x86_64 with `std`) instead feeds groups of four bytes straight to
+//! `vpdpbusd` (unsigned input bytes, offset by 128, times signed weights). In CHW order the
+//! reduction axis would be strided by `h * w` and none of these would apply.
 //!
 //! # Memory
 //!

@@ -17,7 +17,7 @@
 //! | 20     | 4    | colour bytes (`width * height * bytes per pixel`, or 0)     |
 //! | 24     | 4    | depth bytes (likewise)                                      |
 //! | 28     | 4    | reserved, 0                                                 |
-//! | 32     | ...  | colour rows, tightly packed; zero padding to a multiple of 4 |
+//! | 32     | ...  | colour rows, tightly packed; then 0 to 3 padding bytes to a multiple of 4, which must be 0 ([`CameraFileError::Padding`]) |
 //! | ...    | ...  | depth rows, tightly packed; nothing after                   |
 
 use core::fmt;
@@ -56,8 +56,25 @@ pub enum CameraFileError {
     },
     /// A reserved field or a scale that should be 0 is not.
     Reserved,
-    /// A section size that does not match width, height and format, or a file whose length
-    /// is not the header plus the sections.
+    /// A section size field (`colour bytes` at offset 20, `depth bytes` at offset 24) that
+    /// does not match width, height and format.
+    SectionSize {
+        /// `"colour"` or `"depth"`.
+        section: &'static str,
+        /// The header field's value.
+        declared: u64,
+        /// What width, height and format give.
+        expected: u64,
+    },
+    /// A padding byte after the colour rows (the 0 to 3 bytes that align the depth section
+    /// to a multiple of 4) is not zero.
+    Padding {
+        /// Offset of the first nonzero padding byte in the file.
+        offset: usize,
+        /// Its value.
+        value: u8,
+    },
+    /// A file whose length is not the header plus the sections.
     Length {
         /// Bytes the header implies.
         expected: u64,
@@ -85,9 +102,21 @@ impl fmt::Display for CameraFileError {
                 "camera frame file: colour format {colour}, depth format {depth} (colour 0..=3, depth 0..=2, not both 0)"
             ),
             CameraFileError::Reserved => f.write_str("camera frame file: a reserved header field is not 0"),
+            CameraFileError::SectionSize {
+                section,
+                declared,
+                expected,
+            } => write!(
+                f,
+                "camera frame file: the header's {section} bytes field says {declared}, but its width, height and {section} format give {expected}"
+            ),
+            CameraFileError::Padding { offset, value } => write!(
+                f,
+                "camera frame file: padding byte at offset {offset} after the colour rows is {value:#04x}, not 0"
+            ),
             CameraFileError::Length { expected, found } => write!(
                 f,
-                "camera frame file: {found} bytes, its header describes {expected}"
+                "camera frame file: {found} bytes, but its header describes {expected} (header, colour and depth sections)"
             ),
             CameraFileError::Image(e) => write!(f, "camera frame file: {e}"),
         }
@@ -158,7 +187,19 @@ pub fn parse_camera_file(bytes: &[u8]) -> Result<Frame<'_>, CameraFileError> {
     let total = (CAMERA_FILE_HEADER as u64)
         .saturating_add(pad4(want_c.min(u64::MAX - 3)))
         .saturating_add(want_d);
-    if colour_bytes != want_c || depth_bytes != want_d || total != bytes.len() as u64 {
+    for (section, declared, expected) in [
+        ("colour", colour_bytes, want_c),
+        ("depth", depth_bytes, want_d),
+    ] {
+        if declared != expected {
+            return Err(CameraFileError::SectionSize {
+                section,
+                declared,
+                expected,
+            });
+        }
+    }
+    if total != bytes.len() as u64 {
         return Err(CameraFileError::Length {
             expected: total,
             found: bytes.len(),
@@ -167,6 +208,13 @@ pub fn parse_camera_file(bytes: &[u8]) -> Result<Frame<'_>, CameraFileError> {
     // Every size now fits in `bytes.len()`, so the casts below are exact.
     let c_at = CAMERA_FILE_HEADER;
     let d_at = c_at + pad4(want_c) as usize;
+    let pad_at = c_at + want_c as usize;
+    if let Some(p) = bytes[pad_at..d_at].iter().position(|&b| b != 0) {
+        return Err(CameraFileError::Padding {
+            offset: pad_at + p,
+            value: bytes[pad_at + p],
+        });
+    }
     let colour = colour
         .map(|f| ColourImage::new(&bytes[c_at..c_at + want_c as usize], width, height, f))
         .transpose()

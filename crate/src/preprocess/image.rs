@@ -68,9 +68,11 @@ fn check_layout(
     if width == 0 || height == 0 {
         return Err(PreprocessError::EmptyImage { what });
     }
-    let row = width
-        .checked_mul(bpp)
-        .ok_or(PreprocessError::EmptyImage { what })?;
+    let row = width.checked_mul(bpp).ok_or(PreprocessError::RowTooLong {
+        what,
+        width,
+        bytes_per_pixel: bpp,
+    })?;
     if stride < row {
         return Err(PreprocessError::StrideTooSmall {
             what,
@@ -104,18 +106,20 @@ pub struct ColourImage<'a> {
 }
 
 impl<'a> ColourImage<'a> {
-    /// A `width x height` image with tightly packed rows (`stride = width * bytes per pixel`).
+    /// A `width x height` image with tightly packed rows (`stride = width * bytes per pixel`;
+    /// a width whose row overflows `usize` is [`PreprocessError::RowTooLong`]).
     pub fn new(
         data: &'a [u8],
         width: usize,
         height: usize,
         format: ColourFormat,
     ) -> Result<Self, PreprocessError> {
+        // Saturating: an overflowing row is refused by `check_layout` (RowTooLong).
         Self::with_stride(
             data,
             width,
             height,
-            width * format.bytes_per_pixel(),
+            width.saturating_mul(format.bytes_per_pixel()),
             format,
         )
     }
@@ -212,18 +216,20 @@ pub struct DepthImage<'a> {
 }
 
 impl<'a> DepthImage<'a> {
-    /// A `width x height` image with tightly packed rows.
+    /// A `width x height` image with tightly packed rows (a width whose row overflows
+    /// `usize` is [`PreprocessError::RowTooLong`]).
     pub fn new(
         data: &'a [u8],
         width: usize,
         height: usize,
         format: DepthFormat,
     ) -> Result<Self, PreprocessError> {
+        // Saturating: an overflowing row is refused by `check_layout` (RowTooLong).
         Self::with_stride(
             data,
             width,
             height,
-            width * format.bytes_per_pixel(),
+            width.saturating_mul(format.bytes_per_pixel()),
             format,
         )
     }

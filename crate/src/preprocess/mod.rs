@@ -112,6 +112,15 @@ pub enum PreprocessError {
         /// The image.
         what: ImageKind,
     },
+    /// An image whose row of pixels, `width * bytes per pixel`, does not fit a `usize`.
+    RowTooLong {
+        /// The image.
+        what: ImageKind,
+        /// The width given, in pixels.
+        width: usize,
+        /// Bytes per pixel of its format.
+        bytes_per_pixel: usize,
+    },
     /// A row stride smaller than a row of pixels.
     StrideTooSmall {
         /// The image.
@@ -179,7 +188,11 @@ impl fmt::Display for PreprocessError {
                 "the network's input has {channels} channels; pre-processing gives 1 (depth), 3 (RGB) or 4 (RGB-D)"
             ),
             MissingImage { what } => write!(f, "the network reads a {what} image the frame does not have"),
-            EmptyImage { what } => write!(f, "the {what} image has no pixels (width or height 0, or too large)"),
+            EmptyImage { what } => write!(f, "the {what} image has no pixels (width or height 0)"),
+            RowTooLong { what, width, bytes_per_pixel } => write!(
+                f,
+                "the {what} image's rows of {width} pixels of {bytes_per_pixel} bytes do not fit in memory"
+            ),
             StrideTooSmall { what, stride, min } => write!(
                 f,
                 "the {what} image's row stride {stride} is smaller than a row of pixels ({min} bytes)"

@@ -117,6 +117,47 @@ fn layouts_are_checked_once() {
         ColourImage::with_stride(&buf, usize::MAX, 2, usize::MAX, ColourFormat::Rgb888).is_err()
     );
     assert!(DepthImage::with_stride(&buf, 2, usize::MAX, 8, DepthFormat::F32Le).is_err());
+    // A width whose row overflows: `new` computed `width * bytes per pixel` unchecked (a
+    // panic with overflow checks) before the layout check; now a typed error.
+    for (width, bpp) in [(usize::MAX, 3usize), (usize::MAX / 2, 3)] {
+        assert_eq!(
+            ColourImage::new(&buf, width, 2, ColourFormat::Rgb888),
+            Err(PreprocessError::RowTooLong {
+                what: ImageKind::Colour,
+                width,
+                bytes_per_pixel: bpp
+            })
+        );
+    }
+    assert_eq!(
+        ColourImage::new(&buf, usize::MAX / 2 + 1, 1, ColourFormat::Rgb565Le),
+        Err(PreprocessError::RowTooLong {
+            what: ImageKind::Colour,
+            width: usize::MAX / 2 + 1,
+            bytes_per_pixel: 2
+        })
+    );
+    for (format, bpp) in [
+        (DepthFormat::F32Le, 4usize),
+        (
+            DepthFormat::Z16Le {
+                metres_per_unit: 0.001,
+            },
+            2,
+        ),
+    ] {
+        let width = usize::MAX / 2 + 1;
+        let e = DepthImage::new(&buf, width, 1, format).unwrap_err();
+        assert_eq!(
+            e,
+            PreprocessError::RowTooLong {
+                what: ImageKind::Depth,
+                width,
+                bytes_per_pixel: bpp
+            }
+        );
+        assert!(std::format!("{e}").contains("do not fit"), "{e}");
+    }
     for s in [0.0, -0.001, f32::NAN, f32::INFINITY, 1e35] {
         assert_eq!(
             DepthImage::new(&buf, 2, 2, DepthFormat::Z16Le { metres_per_unit: s }),
@@ -458,15 +499,95 @@ fn camera_files_round_trip_and_reject_forgeries() {
     );
     let mut bad = bytes.clone();
     bad[8] = 6; // width 6: the sections no longer match
+    let e = parse_camera_file(&bad).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            CameraFileError::SectionSize {
+                section: "colour",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    // The message names the field and both values, never the same figure twice.
+    let text = std::format!("{e}");
+    if let CameraFileError::SectionSize {
+        declared, expected, ..
+    } = e
+    {
+        assert_ne!(declared, expected);
+        assert!(text.contains("colour bytes field"), "{text}");
+        assert!(text.contains(&std::format!("says {declared}")), "{text}");
+        assert!(text.contains(&std::format!("give {expected}")), "{text}");
+    }
+    // A wrong depth section size, with the file length right, names the depth field.
+    let mut bad = bytes.clone();
+    let d = u32::from_le_bytes([bad[24], bad[25], bad[26], bad[27]]);
+    bad[24..28].copy_from_slice(&(d + 4).to_le_bytes());
     assert!(matches!(
         parse_camera_file(&bad),
-        Err(CameraFileError::Length { .. })
+        Err(CameraFileError::SectionSize {
+            section: "depth",
+            ..
+        })
     ));
     // Huge dimensions do not overflow.
     let mut bad = bytes.clone();
     bad[8..16].copy_from_slice(&[0xff; 8]);
     assert!(matches!(
         parse_camera_file(&bad),
-        Err(CameraFileError::Length { .. })
+        Err(CameraFileError::SectionSize { .. })
     ));
+}
+
+/// Defect 12 of issue 24: the padding after the colour rows (0 to 3 bytes, so that the depth
+/// section starts at a multiple of 4) must be zero, as the format says; a 113 x 113 frame with
+/// 0xFF there was accepted.
+#[test]
+fn camera_file_padding_must_be_zero() {
+    let (w, h) = (113usize, 113usize);
+    let rgb = rgb888(w, h, 3);
+    let depth = le_bytes(&depth_f32(w, h, 4));
+    let c565: Vec<u8> = (0..w * h * 2).map(|i| (i * 7) as u8).collect();
+    let rgb_d = Frame {
+        colour: Some(ColourImage::new(&rgb, w, h, ColourFormat::Rgb888).unwrap()),
+        depth: Some(DepthImage::new(&depth, w, h, DepthFormat::F32Le).unwrap()),
+    };
+    let colour_only = Frame {
+        colour: Some(ColourImage::new(&c565, w, h, ColourFormat::Rgb565Le).unwrap()),
+        depth: None,
+    };
+    // RGB888: 38,307 colour bytes and 1 padding byte; RGB565: 25,538 and 2.
+    for (frame, pad) in [(rgb_d, 1usize), (colour_only, 2)] {
+        let bytes = encode_camera_file(&frame).unwrap();
+        let bpp = frame.colour.unwrap().format().bytes_per_pixel();
+        let pad_at = CAMERA_FILE_HEADER + w * h * bpp;
+        assert_eq!((pad_at + pad) % 4, 0);
+        assert!(bytes[pad_at..pad_at + pad].iter().all(|&b| b == 0));
+        assert_eq!(parse_camera_file(&bytes), Ok(frame));
+        for i in 0..pad {
+            for value in [0xFFu8, 1, 0x80] {
+                let mut bad = bytes.clone();
+                bad[pad_at + i] = value;
+                let e = parse_camera_file(&bad).unwrap_err();
+                assert_eq!(
+                    e,
+                    CameraFileError::Padding {
+                        offset: pad_at + i,
+                        value
+                    }
+                );
+                let text = std::format!("{e}");
+                assert!(
+                    text.contains("padding") && text.contains(&std::format!("{}", pad_at + i)),
+                    "{text}"
+                );
+            }
+        }
+        // The byte before the padding is colour data: any value parses.
+        let mut last = bytes.clone();
+        last[pad_at - 1] ^= 0xFF;
+        assert!(parse_camera_file(&last).is_ok());
+    }
 }

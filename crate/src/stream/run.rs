@@ -341,12 +341,32 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             .unwrap_or(&[])
     }
 
-    /// Copies output map `head` (`h * w` values, row-major) into `out`.
-    pub fn copy_output(&self, head: Head, out: &mut [i8]) {
-        let w = self.model.graph().output_shape().w.max(1);
-        for (y, dst) in out.chunks_exact_mut(w).enumerate() {
-            dst.copy_from_slice(self.output_row(head, y));
+    /// Copies output map `head` (`h * w` values, row-major) into `out`, which must hold
+    /// exactly `h * w` values ([`RunError::OutputLength`] otherwise; nothing is copied then).
+    pub fn copy_output(&self, head: Head, out: &mut [i8]) -> Result<(), RunError> {
+        let shape = self.model.graph().output_shape();
+        let expected = shape.h * shape.w;
+        if out.len() != expected {
+            return Err(RunError::OutputLength {
+                found: out.len(),
+                expected,
+            });
         }
+        for (y, dst) in out.chunks_exact_mut(shape.w.max(1)).enumerate() {
+            let row = self.output_row(head, y);
+            // The staging holds every row (StreamRunner::new checked the arena holds the
+            // plan), so `row` is `w` values; a short one could only come from a plan bug.
+            if row.len() != dst.len() {
+                return Err(ArenaError::OutOfBounds {
+                    start: self.plan.staging_offset(),
+                    end: self.plan.staging_offset() + 4 * expected,
+                    len: self.arena.len(),
+                }
+                .into());
+            }
+            dst.copy_from_slice(row);
+        }
+        Ok(())
     }
 
     /// CRC-32/ISO-HDLC of the four output maps in [`Head::ALL`] order, each row-major: the

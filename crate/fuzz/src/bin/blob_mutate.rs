@@ -80,7 +80,7 @@ fn mutate(rng: &mut Mix, input: &mut Vec<u8>, other: &[u8]) {
 /// own layout).
 fn write_seeds(dir: &std::path::Path) {
     use eca_grasp::blob::{
-        layer_table_offset, record, Model, HEADER_LEN, RECORD_LEN, TENSOR_QUANT_LEN,
+        header, layer_table_offset, record, Model, HEADER_LEN, RECORD_LEN, TENSOR_QUANT_LEN,
     };
     use eca_grasp::graph::Op;
     std::fs::create_dir_all(dir).expect("seed folder");
@@ -142,6 +142,19 @@ fn write_seeds(dir: &std::path::Path) {
                 }
             }
         }
+        // The header's size fields: the work bounds (sides over MAX_INPUT_SIDE, the largest
+        // accepted and the next GG-CNN size, the 4092 x 4092) and a channel size.
+        for (name, hw) in [
+            ("hw-1020", 1020u16),
+            ("hw-1024", 1024),
+            ("hw-1032", 1032),
+            ("hw-4092", 4092),
+            ("hw-4096", 4096),
+        ] {
+            let v = hw.to_le_bytes();
+            patch(name, header::HEIGHT, &[v[0], v[1], v[0], v[1]]);
+        }
+        patch("c-64", header::CHANNELS, &64u16.to_le_bytes());
         let out = g.tensor_count() - 1;
         patch(
             "scale-3.4e38",

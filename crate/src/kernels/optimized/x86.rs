@@ -33,7 +33,9 @@
 //!
 //! # Safety
 //!
-//! This is the only module of the crate that uses `unsafe` (the crate root denies it): the
+//! The crate root denies `unsafe`; this module is one of the three that allow it, and the only
+//! one compiled on x86_64 (the others are Cortex-M only: `arm`, the `SMLAD` inline assembly, under
+//! `cfg(eca_grasp_dsp)`, and `mve_asm`, the Helium assembly, under `cfg(eca_grasp_mve)`). The
 //! `#[target_feature]` functions are only called after [`available`] detected AVX-512F and
 //! AVX-512 VNNI at run time, and the micro-kernel checks, once per tile, that every offset it
 //! reads through raw pointers lies inside the slices it was given.
