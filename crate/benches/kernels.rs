@@ -6,7 +6,7 @@
 //! C = 32 frame, GG-CNN2's dilated layers and its resampling nodes; `-- --summary` /
 //! `-- --frame` / `-- --dilated` / `-- --resample` print only those.
 
-#[path = "../tests/kernels_common/mod.rs"]
+#[path = "../tests/all/kernels_common/mod.rs"]
 mod kernels_common;
 
 use std::time::{Duration, Instant};

@@ -44,7 +44,7 @@
 //!
 //! # Figures (4 input channels)
 //!
-//! Printed by the `plan_figures` test (`cargo test -p eca-grasp --test blob_plan -- --nocapture`).
+//! Printed by the `plan_figures` test (`cargo test -p eca-grasp --test all blob_plan::plan_figures -- --nocapture`).
 //! At the time of writing the kernels' scratch ([`crate::kernels::scratch_bytes`]) is 0 for
 //! every node and the decoding scratch is `2 * H * W * 4` bytes (live only after the last
 //! node, so it does not raise the peak); activations alone give the same numbers. Re-run the

@@ -11,7 +11,7 @@ use core::fmt;
 /// format tables in [the module docs](super)), `tensor` a graph tensor index, offsets are
 /// absolute byte offsets in the file.
 ///
-/// The enum is deliberately not `#[non_exhaustive]`: `crate/tests/blob_errors.rs` names every
+/// The enum is deliberately not `#[non_exhaustive]`: `crate/tests/all/blob_errors.rs` names every
 /// variant in an exhaustive `match` (no wildcard arm), so a new variant without a
 /// malformed-blob test there does not compile.
 #[derive(Clone, Copy, Debug, PartialEq)]

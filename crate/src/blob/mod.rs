@@ -22,7 +22,7 @@
 //! [`StreamRunner::run`](crate::stream::StreamRunner::run) can fail on a parameter, whatever
 //! the input frame; their only errors are about the caller's arena, plan and frame length.
 //! Every parameter is stored once, except an ECA record's two zero points, which must equal
-//! the tensor table's ([`BlobError::ZeroPointMismatch`]). `crate/tests/blob_mutation.rs` and
+//! the tensor table's ([`BlobError::ZeroPointMismatch`]). `crate/tests/all/blob_mutation.rs` and
 //! the fuzz target in `crate/fuzz/` run both runners on every mutated blob that parses.
 //!
 //! ```
@@ -184,7 +184,7 @@
 //! architecture, input channel count and channel size, the tensor schedule's arena is at most
 //! 58.4 MB (GG-CNN, C = 52 at 1020 x 1020) and the streamed schedule executes at most 27.2 G
 //! MACs, recomputation included (ECA-GraspNet, C = 9 at 944 x 944), in an arena of at most
-//! 8.6 MB: `crate/tests/blob_budget.rs` checks both figures (against 64 MiB and 28 G) and
+//! 8.6 MB: `crate/tests/all/blob_budget.rs` checks both figures (against 64 MiB and 28 G) and
 //! times the largest accepted graphs (`slowest_accepted_frames`: on a 2-core x86_64 without
 //! AVX-512, the slowest frame, run and decode, is that ECA-GraspNet streamed, 6.7 s; with
 //! the tensor schedule at most 2.5 s).

@@ -222,7 +222,7 @@ impl<'a> LayerView<'a> {
                 scalars: s,
             }),
             Op::Upsample { factor } => LayerParams::Resample(ResampleLayer {
-                op: Resample::Bilinear { factor },
+                op: Resample::Upsample { factor },
                 scalars: s,
             }),
         }

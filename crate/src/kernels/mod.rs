@@ -1130,7 +1130,7 @@ fn clamp_rescale(r: Rescale) -> Rescale {
 }
 
 /// The int8 operations, implemented by [`Reference`] and [`Optimized`]; every backend passes
-/// the same conformance tests (`crate/tests/kernels_conformance.rs`).
+/// the same conformance tests (`crate/tests/all/kernels_conformance.rs`).
 pub trait Backend {
     /// Name for reports.
     const NAME: &'static str;

@@ -27,8 +27,9 @@ pub enum Resample {
         /// Window and stride.
         k: usize,
     },
-    /// Bilinear upsampling by `factor`, `align_corners = true`.
-    Bilinear {
+    /// Bilinear upsampling by `factor`, `align_corners = true` (named `Upsample` as in
+    /// [`Op::Upsample`](crate::graph::Op::Upsample) and the blob's `LayerOp::Upsample`).
+    Upsample {
         /// Scale factor.
         factor: usize,
     },
@@ -38,7 +39,7 @@ impl fmt::Display for Resample {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Resample::MaxPool { k } => write!(f, "{k} x {k} max-pooling"),
-            Resample::Bilinear { factor } => write!(f, "bilinear x{factor} upsampling"),
+            Resample::Upsample { factor } => write!(f, "bilinear x{factor} upsampling"),
         }
     }
 }
@@ -73,7 +74,7 @@ impl ResampleGeometry {
                 }
                 (input.h / k, input.w / k)
             }
-            Resample::Bilinear { factor } => {
+            Resample::Upsample { factor } => {
                 if factor == 0 || factor > LIMIT / input.h || factor > LIMIT / input.w {
                     return bad;
                 }
@@ -98,7 +99,7 @@ impl ResampleGeometry {
         let n = graph.node(node);
         let op = match n.op {
             Op::MaxPool { k } => Resample::MaxPool { k },
-            Op::Upsample { factor } => Resample::Bilinear { factor },
+            Op::Upsample { factor } => Resample::Upsample { factor },
             _ => return None,
         };
         Some(Self::new(op, graph.shape(n.inputs[0])))
@@ -119,7 +120,7 @@ impl ResampleGeometry {
     pub const fn row_span(&self) -> usize {
         match self.op {
             Resample::MaxPool { k } => k,
-            Resample::Bilinear { .. } => {
+            Resample::Upsample { .. } => {
                 if self.input.h > 1 {
                     2
                 } else {
@@ -133,7 +134,7 @@ impl ResampleGeometry {
     pub const fn reads(&self, y: usize) -> (usize, usize) {
         match self.op {
             Resample::MaxPool { k } => (y * k, y * k + k - 1),
-            Resample::Bilinear { .. } => {
+            Resample::Upsample { .. } => {
                 let (i, r) = source(y, self.input.h, self.output.h);
                 let hi = if r > 0 { i + 1 } else { i };
                 (i, hi)
@@ -195,7 +196,7 @@ pub fn resample_row(g: &ResampleGeometry, input: &Rows<'_>, oy: usize, row: &mut
                 }
             }
         }
-        Resample::Bilinear { .. } => {
+        Resample::Upsample { .. } => {
             let (n_y, n_x) = (g.input.h, g.input.w);
             let (dy, dx) = (
                 (g.output.h - 1).max(1) as i64,

@@ -17,7 +17,7 @@ const U32_DEN_MAX: u64 = u32::MAX as u64 / 256;
 
 /// Output row `oy` of the validated `g` from `input` (byte-identical to [`resample_row`]).
 pub(super) fn row(g: &ResampleGeometry, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
-    let Resample::Bilinear { .. } = g.op else {
+    let Resample::Upsample { .. } = g.op else {
         return resample_row(g, input, oy, row);
     };
     let (dy, dx) = ((g.output.h - 1).max(1), (g.output.w - 1).max(1));

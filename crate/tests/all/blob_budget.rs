@@ -11,9 +11,7 @@
 //! accepted graphs and prints the figures the README quotes.
 #![cfg(feature = "std")] // the writer builds the test blobs
 
-mod blob_common;
-
-use blob_common::*;
+use crate::blob_common::*;
 use eca_grasp::arena::align_arena;
 use eca_grasp::blob::{header as h, reseal, BlobError, Model, MAX_FRAME_MACS, MAX_INPUT_SIDE};
 use eca_grasp::graph::{Arch, Graph, NetSpec, SpecError};

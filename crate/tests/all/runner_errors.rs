@@ -3,9 +3,7 @@
 //! [`StreamRunner::copy_output`] on a buffer of another length than an output map.
 #![cfg(feature = "std")] // the writer builds the test blob
 
-mod blob_common;
-
-use blob_common::*;
+use crate::blob_common::*;
 use eca_grasp::arena::align_arena;
 use eca_grasp::blob::Model;
 use eca_grasp::graph::Head;

@@ -10,9 +10,7 @@
 //! `BLOB_MUTATION_CASES` sets the proptest case count (default [`DEFAULT_CASES`]).
 #![cfg(feature = "std")] // the writer builds the test blobs
 
-mod blob_common;
-
-use blob_common::*;
+use crate::blob_common::*;
 use eca_grasp::blob::{
     header as h, record, reseal, Model, HEADER_LEN, MAX_FRAME_MACS, MAX_INPUT_SIDE,
     TENSOR_QUANT_LEN,

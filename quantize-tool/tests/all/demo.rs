@@ -221,7 +221,7 @@ fn demo_bad_arguments_fail_with_one_line_and_write_nothing() {
 /// `quantize demo` with its defaults (the shipped weights, 8 generated scenes, and the shared
 /// Cornell images beside the workspace), run from the workspace root as the README says.
 #[test]
-#[ignore = "heavy: the shipped model quantized and evaluated on 54 images (about a minute); CI runs it: cargo test -p quantize-tool --test demo -- --ignored"]
+#[ignore = "heavy: the shipped model quantized and evaluated on 54 images (about a minute); CI runs it: cargo test -p quantize-tool --test all -- --ignored demo::"]
 fn the_readme_demo_block_is_what_demo_prints() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     if !Path::new(quantize_tool::demo::DEFAULT_DATA).is_dir() {

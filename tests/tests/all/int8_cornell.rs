@@ -176,7 +176,7 @@ fn check(
 }
 
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored int8_cornell::"]
 fn grconvnet3_cornell_int8_matches_float() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
@@ -197,7 +197,7 @@ fn grconvnet3_cornell_int8_matches_float() {
 /// The README's min-max and percentile rows for GR-ConvNet3 (accuracy and agreement; the
 /// SQNR floors are the default calibration's business).
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8, twice (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8, twice (minutes); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored int8_cornell::"]
 fn grconvnet3_cornell_other_calibrations_as_stated() {
     let Some(shared) = shared_dir("int8_cornell") else {
         return;
@@ -215,7 +215,7 @@ fn grconvnet3_cornell_other_calibrations_as_stated() {
 }
 
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test int8_cornell -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored int8_cornell::"]
 fn eca_graspnet_c16_cornell_int8_matches_float() {
     // The weights are committed in models/: their absence is a broken checkout, a failure
     // (only the ../shared data, which is not in the repository, may be absent: NOT RUN).

@@ -270,7 +270,7 @@ fn outputs_and_filtered_maps_match_golden() {
 /// `quantize eval` (float) over the 50 images: the same success flag, top-1 grasp (centre,
 /// angle, length, width) or none, image by image, as `golden.json`, and its total.
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test golden_ggcnn -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored golden_ggcnn::"]
 fn float_eval_matches_golden_image_by_image() {
     let Some(shared) = shared_dir("golden_ggcnn") else {
         return;
@@ -336,7 +336,7 @@ fn float_eval_matches_golden_image_by_image() {
 
 /// int8 (the `quantize` command's default calibration on the 50 images) against float.
 #[test]
-#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test golden_ggcnn -- --ignored"]
+#[ignore = "heavy: the 50 real images through float and int8 (minutes); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored golden_ggcnn::"]
 fn int8_matches_float_on_cornell() {
     let Some(shared) = shared_dir("golden_ggcnn") else {
         return;

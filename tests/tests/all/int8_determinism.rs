@@ -162,7 +162,7 @@ fn check_real(name: &str, weights: &Path) {
 }
 
 #[test]
-#[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test -p eca-grasp-tests --test int8_determinism -- --ignored"]
+#[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored int8_determinism::"]
 fn grconvnet3_224_is_deterministic() {
     let Some(shared) = shared_dir("int8_determinism") else {
         return;
@@ -174,7 +174,7 @@ fn grconvnet3_224_is_deterministic() {
 }
 
 #[test]
-#[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test -p eca-grasp-tests --test int8_determinism -- --ignored"]
+#[ignore = "heavy: a published or shipped model at 224 x 224, many runs (tens of seconds); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored int8_determinism::"]
 fn eca_graspnet_c16_224_is_deterministic() {
     // The weights are committed in models/: their absence is a broken checkout, a failure.
     let weights = workspace_root().join("models/eca-graspnet-c16.safetensors");

@@ -1,15 +1,13 @@
 //! Conformance of every kernel backend against the reference (byte-identical outputs on random
 //! shapes, data and parameters), and of the reference against float arithmetic.
 
-mod kernels_common;
-
+use crate::kernels_common::{graph_geometries, ConvProblem, I8s, QuantizedConv, Rng};
 use eca_grasp::graph::{ConvSpec, Shape};
 use eca_grasp::kernels::{
     row_span, AddParams, Backend, Buffer, ConvGeometry, EcaQuant, KernelError, Optimized,
     OutputStage, Reference, Resample, ResampleGeometry, RescaleOf, Rows,
 };
 use eca_grasp::quant::{QuantParams, Rescale};
-use kernels_common::{graph_geometries, ConvProblem, I8s, QuantizedConv, Rng};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 
@@ -230,7 +228,7 @@ fn resample_problem() -> impl Strategy<Value = ResampleProblem> {
                 let op = if pool {
                     Resample::MaxPool { k: n }
                 } else {
-                    Resample::Bilinear { factor: n }
+                    Resample::Upsample { factor: n }
                 };
                 let geometry = ResampleGeometry::new(op, Shape::new(c, h, w)).ok()?;
                 let mut rng = Rng::new(seed);
@@ -1113,7 +1111,7 @@ fn bad_geometries<B: Backend>() {
 
     // resampling
     let shape = Shape::new(3, 5, 7);
-    for op in [Resample::MaxPool { k: 0 }, Resample::Bilinear { factor: 0 }] {
+    for op in [Resample::MaxPool { k: 0 }, Resample::Upsample { factor: 0 }] {
         assert_eq!(
             ResampleGeometry::new(op, shape),
             Err(KernelError::ResampleGeometry { op, input: shape })
@@ -1123,7 +1121,7 @@ fn bad_geometries<B: Backend>() {
     assert!(ResampleGeometry::new(Resample::MaxPool { k: 2 }, Shape::new(0, 4, 4)).is_err());
     let pool = ResampleGeometry::new(Resample::MaxPool { k: 2 }, shape).unwrap();
     assert_eq!(pool.output, Shape::new(3, 2, 3));
-    let up = ResampleGeometry::new(Resample::Bilinear { factor: 2 }, shape).unwrap();
+    let up = ResampleGeometry::new(Resample::Upsample { factor: 2 }, shape).unwrap();
     let input = Rng::new(5).i8s(shape.len());
     for g in [pool, up] {
         let mut o = vec![0i8; g.output_len()];
@@ -1261,7 +1259,7 @@ proptest! {
     #[test]
     fn bilinear_reference_is_exact(p in resample_problem()) {
         let g = p.geometry;
-        if let Resample::Bilinear { .. } = g.op {
+        if let Resample::Upsample { .. } = g.op {
             let got = run_resample::<Reference>(&p);
             let (c, nh, nw, mh, mw) = (g.input.c, g.input.h, g.input.w, g.output.h, g.output.w);
             let q = |y: usize, x: usize, ch: usize| p.input[(y * nw + x) * c + ch];

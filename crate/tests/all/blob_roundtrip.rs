@@ -1,9 +1,7 @@
 //! Writer -> reader round trips: every value written is read back unchanged.
 #![cfg(feature = "std")] // the writer builds the test blobs
 
-mod blob_common;
-
-use blob_common::*;
+use crate::blob_common::*;
 use eca_grasp::blob::{
     crc32, write_blob, BlobError, LayerParams, Model, CRC_LEN, FORMAT_VERSION, MAGIC, SECTION_ALIGN,
 };

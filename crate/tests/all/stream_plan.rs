@@ -1,10 +1,8 @@
 //! Figures and start-up errors of the streamed schedule (`eca_grasp::stream`).
 //!
-//! `cargo test -p eca-grasp --test stream_plan -- --nocapture` prints the memory table.
+//! `cargo test -p eca-grasp --test all stream_plan:: -- --nocapture` prints the memory table.
 
-mod blob_common;
-
-use blob_common::{frame, random_blob, run_both};
+use crate::blob_common::{frame, random_blob, run_both};
 use eca_grasp::blob::Model;
 use eca_grasp::graph::{Arch, Graph, NetSpec};
 use eca_grasp::plan::plan;

@@ -26,7 +26,7 @@ const STATED: [(&str, bool, usize, usize); 4] = [
 ];
 
 #[test]
-#[ignore = "heavy: four models quantized (about a minute); CI runs it: cargo test -p eca-grasp-tests --test readme_blob_sizes -- --ignored"]
+#[ignore = "heavy: four models quantized (about a minute); CI runs it: cargo test -p eca-grasp-tests --test all -- --ignored readme_blob_sizes::"]
 fn blob_sizes_are_the_readme_figures() {
     let Some(shared) = shared_dir("readme_blob_sizes") else {
         return;

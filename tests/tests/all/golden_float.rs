@@ -244,7 +244,7 @@ fn cpu_ms() -> Option<f64> {
 }
 
 /// Speed of the float reference at 224 x 224 with random weights (median of 5 frames):
-/// `cargo test --release -p eca-grasp-tests --test golden_float -- --ignored --nocapture`.
+/// `cargo test --release -p eca-grasp-tests --test all golden_float:: -- --ignored --nocapture`.
 /// Prints wall time and CPU time per frame (on a shared machine, CPU / threads is the better
 /// estimate of the unloaded wall time).
 #[test]

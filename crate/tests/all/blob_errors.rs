@@ -2,9 +2,7 @@
 //! variant covers several): each must give exactly the expected error.
 #![cfg(feature = "std")] // the writer builds the test blobs
 
-mod blob_common;
-
-use blob_common::*;
+use crate::blob_common::*;
 use eca_grasp::blob::{
     header as h, layer_table_offset, metadata_offset, record as r, reseal, write_blob, BlobError,
     LayerOp, Model, CRC_LEN, FORMAT_VERSION, HEADER_LEN, MAX_FRAME_MACS, MAX_INPUT_SIDE,

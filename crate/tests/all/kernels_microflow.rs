@@ -8,13 +8,11 @@
 //! Its padding modes are TensorFlow's `SAME` (top/left pad `(k - 1) / 2`) and `VALID`: these
 //! express k9 s1 p4, k4 s2 p1, k3 s1 p1 (SAME) and the k1 / k2 valid heads exactly.
 
-mod kernels_common;
-
 use core::array;
 
+use crate::kernels_common::{graph_geometries_of, QuantizedConv};
 use eca_grasp::graph::{Arch, ConvSpec, Shape};
 use eca_grasp::kernels::{Backend, Reference};
-use kernels_common::{graph_geometries_of, QuantizedConv};
 use microflow::activation::FusedActivation;
 use microflow::buffer::Buffer2D;
 use microflow::ops::{conv_2d, Conv2DOptions};

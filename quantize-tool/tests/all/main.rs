@@ -1,0 +1,6 @@
+//! The `quantize` binary's integration tests, one binary (one link instead of one per file);
+//! `cargo test -p quantize-tool --test all MODULE::` runs one file's tests.
+
+mod cli;
+mod demo;
+mod tflite_export;
