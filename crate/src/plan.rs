@@ -25,7 +25,8 @@
 //! - tensor `t` (int8, `shape.len()` bytes) from its producer's step (`t - 1`; the input from
 //!   step 0) to [`Graph::last_use`]`(t)`; the four output maps to step `n`. So the encoder
 //!   outputs `e1` / `e2` stay live until the skip additions read them;
-//! - node `i`'s kernel scratch ([`crate::kernels::scratch_bytes`]) during step `i` only;
+//! - node `i`'s kernel scratch during step `i` only (none today: no kernel needs arena
+//!   scratch, see [`crate::kernels`]; [`plan_with_scratch`] takes explicit sizes);
 //! - the grasp-decoding scratch ([`crate::grasp::decode_scratch_bytes`]) during step `n`,
 //!   together with the output maps.
 //!
@@ -45,10 +46,10 @@
 //! # Figures (4 input channels)
 //!
 //! Printed by the `plan_figures` test (`cargo test -p eca-grasp --test all blob_plan::plan_figures -- --nocapture`).
-//! At the time of writing the kernels' scratch ([`crate::kernels::scratch_bytes`]) is 0 for
-//! every node and the decoding scratch is `2 * H * W * 4` bytes (live only after the last
-//! node, so it does not raise the peak); activations alone give the same numbers. Re-run the
-//! test when the kernels' scratch changes.
+//! No kernel needs arena scratch, so [`plan`] gives every node 0 bytes of it, and the
+//! decoding scratch is `2 * H * W * 4` bytes (live only after the last node, so it does not
+//! raise the peak); activations alone give the same numbers. Re-run the test if a kernel
+//! ever needs scratch.
 //!
 //! | arch | C | input | planned arena | peak live (lower bound) | every tensor kept | saving |
 //! |---|---|---|---|---|---|---|
@@ -235,27 +236,25 @@ pub(crate) const fn place_best<const M: usize>(bufs: &[Buf; M], count: usize) ->
     (best, best_bytes)
 }
 
-/// Computes the memory plan of `graph` with the kernels' scratch sizes
-/// ([`crate::kernels::scratch_bytes`]) and the decoder's
-/// ([`crate::grasp::decode_scratch_bytes`]); const-evaluable. Sizes saturate instead of
-/// overflowing, so an impossible plan shows as a huge [`Plan::bytes`].
+/// Computes the memory plan of `graph` with no kernel scratch (no kernel needs any, see
+/// [`crate::kernels`]) and the decoder's ([`crate::grasp::decode_scratch_bytes`]);
+/// const-evaluable. Sizes saturate instead of overflowing, so an impossible plan shows as a
+/// huge [`Plan::bytes`].
 pub const fn plan(graph: &Graph) -> Plan {
-    let mut scratch = [0usize; MAX_NODES];
-    let mut i = 0;
-    while i < graph.len() {
-        scratch[i] = crate::kernels::scratch_bytes(graph, i);
-        i += 1;
-    }
     let out = graph.output_shape();
     plan_with_scratch(
         graph,
-        &scratch,
+        &[0; MAX_NODES],
         crate::grasp::decode_scratch_bytes(out.h, out.w),
     )
 }
 
 /// [`plan`] with explicit scratch sizes: `scratch[i]` bytes live during node `i`,
 /// `decode_scratch` bytes during decoding (entries past the graph's nodes are ignored).
+///
+/// No kernel needs arena scratch today, so [`plan`] passes zeros; this entry point keeps the
+/// planner general (a kernel that needed scratch would size it here) and is what the planner
+/// tests exercise with random scratch sizes.
 pub const fn plan_with_scratch(
     graph: &Graph,
     scratch: &[usize; MAX_NODES],

@@ -21,9 +21,22 @@
 //! Per-channel int32 arrays (bias, multiplier, shift) and the ECA gate table are read
 //! zero-copy from a little-endian blob that need not be 4-aligned, so kernels receive them as
 //! [`I32s`] / [`U16s`], thin views over `&[u8]`.
+//!
+//! The host-side quantizers of the op recipes live here too: [`AddParams::from_quant`]
+//! (`quant/add.rs`) and [`EcaQuant`] with its gate table [`eca_sigmoid_table`]
+//! (`quant/eca.rs`), which turn float scales and weights into the int32 scalars and tables a
+//! blob stores. They are plain `core` + `libm` code, so a device may call them too (the
+//! firmware's layer bench does); [`crate::kernels`] re-exports them under their old paths.
+//!
+//! [`AddParams::from_quant`]: crate::kernels::AddParams::from_quant
 
 use core::fmt;
 use fixed::types::I1F31;
+
+mod add;
+mod eca;
+
+pub use eca::{eca_sigmoid_table, EcaQuant, ECA_TABLE_RANGE};
 
 /// Smallest shift kernels accept (a smaller one would shift every bit out; TFLite flushes such
 /// multipliers to zero instead, see [`quantize_multiplier`]).

@@ -15,7 +15,8 @@
 
 use core::fmt;
 
-use super::{check_len, check_row_view, Buffer, KernelError, Rows};
+use super::error::{check_len, Buffer, KernelError};
+use super::rows::{check_row_view, Rows};
 use crate::graph::{Graph, Op, Shape};
 
 /// A resolution-changing operation without weights.

@@ -6,7 +6,8 @@
 //! `slots == h`. Every row kernel reads its input through [`Rows`], so both schedules run the
 //! same code on the same values.
 
-use super::{Buffer, KernelError};
+use super::error::{check_len, Buffer, KernelError};
+use crate::graph::Shape;
 
 /// Read-only rows of an NHWC tensor (`row_len = w * c` int8 values each): row `y` is
 /// `data[(y % slots) * row_len..][..row_len]`.
@@ -68,4 +69,33 @@ impl<'a> Rows<'a> {
     pub const fn data(&self) -> &'a [i8] {
         self.data
     }
+}
+
+/// What every row kernel checks of its view and output row (after its own parameters): whole
+/// input rows of `input` shape, an output row of `output` shape, `oy` inside the output, and
+/// a view of at least `span` rows (or the whole input, if shorter).
+pub(super) fn check_row_view(
+    view: &Rows<'_>,
+    oy: usize,
+    row_len: usize,
+    input: Shape,
+    output: Shape,
+    span: usize,
+) -> Result<(), KernelError> {
+    check_len(Buffer::Input, view.row_len(), input.w * input.c)?;
+    check_len(Buffer::Output, row_len, output.w * output.c)?;
+    if oy >= output.h {
+        return Err(KernelError::Row {
+            row: oy,
+            rows: output.h,
+        });
+    }
+    let need = span.min(input.h);
+    if view.slots() < need {
+        return Err(KernelError::RingTooShort {
+            slots: view.slots(),
+            need,
+        });
+    }
+    Ok(())
 }

@@ -8,7 +8,7 @@
 //! computed exactly once per step and as late as possible, so a ring only holds the rows
 //! between the lowest one a consumer still reads and the newest.
 
-use super::plan::{Step, StepKind};
+use super::step::{Step, StepKind};
 use crate::graph::{Graph, Op, MAX_TENSORS};
 use crate::kernels::ResampleGeometry;
 

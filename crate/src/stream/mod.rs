@@ -56,6 +56,8 @@
 mod cursor;
 mod plan;
 mod run;
+mod step;
 
-pub use plan::{stream_plan, Step, StepKind, StreamError, StreamPlan, MAX_STEPS};
+pub use plan::{stream_plan, StreamError, StreamPlan, MAX_STEPS};
 pub use run::StreamRunner;
+pub use step::{Step, StepKind};

@@ -5,7 +5,8 @@ use core::fmt;
 use core::ops::Range;
 
 use super::cursor::Cursor;
-use super::plan::{Step, StepKind, StreamPlan};
+use super::plan::StreamPlan;
+use super::step::{Step, StepKind};
 use crate::arena::{carve, ArenaError};
 use crate::blob::{
     add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,

@@ -21,8 +21,10 @@ use proptest::test_runner::{Config, TestRunner};
 use std::collections::BTreeMap;
 use std::sync::OnceLock;
 
-/// Enough cases to hit every check many times (each case is a few microseconds).
-const DEFAULT_CASES: u32 = 20_000;
+/// Enough cases to hit every check many times in the default test run (a case that parses
+/// runs both schedules: about a millisecond); CI's heavy step runs 20,000
+/// (`BLOB_MUTATION_CASES=20000`).
+const DEFAULT_CASES: u32 = 5_000;
 
 /// Valid blobs to mutate: both architectures, two seeds each, with and without metadata.
 fn bases() -> &'static [(Vec<u8>, Graph)] {

@@ -173,9 +173,8 @@ fn no_live_buffers_overlap_with_current_scratch() {
     for spec in specs() {
         let g = Graph::new(spec).unwrap();
         let p = plan(&g);
-        let scratch: Vec<usize> = (0..g.len())
-            .map(|i| eca_grasp::kernels::scratch_bytes(&g, i))
-            .collect();
+        // No kernel needs arena scratch: `plan` gives every node 0 bytes.
+        let scratch = vec![0usize; g.len()];
         let out = g.output_shape();
         let decode = eca_grasp::grasp::decode_scratch_bytes(out.h, out.w);
         let lower = check_plan(&g, &p, &scratch, decode);
@@ -192,7 +191,8 @@ fn no_live_buffers_overlap_with_current_scratch() {
 
 #[test]
 fn no_live_buffers_overlap_with_random_scratch() {
-    // Deterministic pseudo-random scratch sizes (the kernels' are placeholders for now).
+    // Deterministic pseudo-random scratch sizes (the kernels need none; this keeps
+    // `plan_with_scratch` honest for one that would).
     let mut rng = eca_grasp::rng::Rng::new(0x1234_5678_9abc_def0);
     let mut next = move |m: usize| rng.below(m);
     let mut worst: f64 = 1.0;
@@ -341,17 +341,13 @@ fn plan_figures() {
                         keep as f64 / p.bytes() as f64
                     );
                 }
-                let max_scratch = (0..g.len())
-                    .map(|i| eca_grasp::kernels::scratch_bytes(&g, i))
-                    .max()
-                    .unwrap();
                 let out = g.output_shape();
                 eprintln!(
-                    "|   (largest kernel scratch {max_scratch}, decode scratch {}) |",
+                    "|   (kernel scratch 0, decode scratch {}) |",
                     eca_grasp::grasp::decode_scratch_bytes(out.h, out.w)
                 );
             }
         }
     }
-    eprintln!("(\"none\": activations only; \"current\": kernels::scratch_bytes and grasp::decode_scratch_bytes as they are now)");
+    eprintln!("(\"none\": activations only; \"current\": `plan`, no kernel scratch and grasp::decode_scratch_bytes as it is now)");
 }

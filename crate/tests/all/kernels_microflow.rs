@@ -176,19 +176,19 @@ fn reference_conv2d_matches_microflow() {
         "differences beyond {MAX_ABS_DIFF}"
     );
     assert_eq!(covered.len(), 5, "every Conv2d geometry of the graphs");
-    // The README's figure: over 18,594 outputs 18,587 equal and 7 differ by +1 LSB (ours one
-    // above microflow's f32 requantization), none by more. The seeds are fixed, so a change in
+    // The README's figure: over 18,594 outputs 18,587 equal, 6 one LSB above microflow's f32
+    // requantization and 1 one below, none further. The seeds are fixed, so a change in
     // either kernel's rounding moves these counts.
     let zero = MAX_ABS_DIFF as usize + 1;
     assert_eq!(total, README_OUTPUTS, "{hist:?}");
     assert_eq!(
-        (hist[zero], hist[zero + 1]),
-        (README_EQUAL, README_OUTPUTS - README_EQUAL),
-        "equal and +1 counts differ from the README's: {hist:?}"
+        (hist[zero - 1], hist[zero], hist[zero + 1]),
+        README_MINUS_EQUAL_PLUS,
+        "-1 / equal / +1 counts differ from the README's: {hist:?}"
     );
 }
 
 /// Outputs compared in [`reference_conv2d_matches_microflow`], as the README states it.
 const README_OUTPUTS: usize = 18_594;
-/// Of those, equal to microflow's (the README's figure; the rest are +1).
-const README_EQUAL: usize = 18_587;
+/// Of those, one LSB below microflow's, equal, and one LSB above (the README's figures).
+const README_MINUS_EQUAL_PLUS: (usize, usize, usize) = (1, 18_587, 6);

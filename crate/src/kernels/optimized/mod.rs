@@ -44,7 +44,7 @@ use super::{
     AddParams, Backend, ConvParams, EcaParams, KernelError, ResampleGeometry, Rows,
     ECA_MAX_CHANNELS,
 };
-use crate::graph::{ConvSpec, Shape};
+use crate::graph::Shape;
 
 mod arm;
 mod conv;
@@ -78,34 +78,6 @@ const ADD_CHUNK: usize = 1 << 16;
 /// The optimized backend.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Optimized;
-
-/// Arena scratch of the optimized Conv2d: none (its int16 tiles are per-thread heap buffers
-/// with `std`, stack arrays without).
-pub const fn conv2d_scratch_bytes(spec: &ConvSpec, input: Shape) -> usize {
-    let _ = (spec, input);
-    0
-}
-
-/// Arena scratch of the optimized ConvTranspose2d: none (per-pixel phase decomposition; tiles
-/// as for Conv2d).
-pub const fn conv_transpose2d_scratch_bytes(spec: &ConvSpec, input: Shape) -> usize {
-    let _ = (spec, input);
-    0
-}
-
-/// Arena scratch of the optimized addition: none (its two 1 KiB tables are on the stack).
-pub const fn add_scratch_bytes(shape: Shape) -> usize {
-    let _ = shape;
-    0
-}
-
-/// Arena scratch of the optimized ECA: none (means of at most
-/// [`super::ECA_MAX_CHANNELS`] channels, 2 bytes each, plus [`ECA_BLOCK`] int32 sums and gates
-/// are on the stack: 2.5 KiB).
-pub const fn eca_scratch_bytes(shape: Shape) -> usize {
-    let _ = shape;
-    0
-}
 
 /// How the rows of a convolution are computed.
 #[derive(Clone, Copy, PartialEq, Eq)]

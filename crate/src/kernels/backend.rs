@@ -1,0 +1,104 @@
+//! The [`Backend`] trait every set of int8 kernels implements, and [`Active`], the one the
+//! runtime uses.
+
+use super::{
+    max_pool_in_place, resample_row, AddParams, ConvParams, EcaParams, KernelError, Optimized,
+    ResampleGeometry, Rows,
+};
+use crate::graph::Shape;
+
+/// The backend the runtime uses (chosen at compile time).
+pub type Active = Optimized;
+
+/// The int8 operations, implemented by [`Reference`](super::Reference) and [`Optimized`]; every backend passes
+/// the same conformance tests (`crate/tests/all/kernels_conformance.rs`).
+pub trait Backend {
+    /// Name for reports.
+    const NAME: &'static str;
+
+    /// Conv2d: `out[oy][ox][o] = stage(bias[o] + sum (in[oy*s-p+ky][ox*s-p+kx][i] - in_zp) *
+    /// w[o][ky][kx][i])`, zero padding (padded taps contribute nothing).
+    fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError>;
+
+    /// ConvTranspose2d: `out[iy*s-p+ky][ix*s-p+kx][o] += (in[iy][ix][i] - in_zp) *
+    /// w[o][ky][kx][i]`, plus bias, then the output stage (output padding only adds bias).
+    fn conv_transpose2d(
+        p: &ConvParams<'_>,
+        input: &[i8],
+        output: &mut [i8],
+    ) -> Result<(), KernelError>;
+
+    /// [`Backend::conv2d`] or [`Backend::conv_transpose2d`] as the spec says.
+    fn conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+        if p.geometry.spec.transposed {
+            Self::conv_transpose2d(p, input, output)
+        } else {
+            Self::conv2d(p, input, output)
+        }
+    }
+
+    /// Output row `oy` of [`Backend::conv`] (`row` holds `out_w * out_c` values), its input
+    /// rows read from `input` (a ring or the whole tensor): the same bytes as row `oy` of the
+    /// whole-tensor call, provided the rows it reads are in the view (the caller's duty; the
+    /// kernel checks the view's row length and that it holds enough rows).
+    fn conv_row(
+        p: &ConvParams<'_>,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [i8],
+    ) -> Result<(), KernelError>;
+
+    /// Element-wise `a + b` ([`AddParams`]).
+    fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError>;
+
+    /// `a = a + b` in place.
+    fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8]) -> Result<(), KernelError>;
+
+    /// ECA of an HWC `shape` tensor ([`EcaScalars`](super::EcaScalars) gives the recipe).
+    fn eca(
+        p: &EcaParams<'_>,
+        shape: Shape,
+        input: &[i8],
+        output: &mut [i8],
+    ) -> Result<(), KernelError>;
+
+    /// ECA in place (output buffer = input buffer).
+    fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError>;
+
+    /// Output row `oy` of a max-pooling or a bilinear upsampling ([`Resample`](super::Resample)), its input rows
+    /// read from `input` (a ring or the whole tensor). Input and output share one
+    /// quantization, so the kernel works on the int8 values directly. The default is the
+    /// scalar definition ([`resample_row`]); a backend may override it.
+    fn resample_row(
+        g: &ResampleGeometry,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [i8],
+    ) -> Result<(), KernelError> {
+        g.validate_row(&input, oy, row.len())?;
+        resample_row(g, &input, oy, row);
+        Ok(())
+    }
+
+    /// The whole-tensor [`Backend::resample_row`].
+    fn resample(g: &ResampleGeometry, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+        g.validate(input.len(), output.len())?;
+        let rows = Rows::whole(input, g.input.w * g.input.c, g.input.h)?;
+        let row_len = g.output.w * g.output.c;
+        if row_len == 0 {
+            return Ok(());
+        }
+        for (oy, row) in output.chunks_mut(row_len).enumerate() {
+            resample_row(g, &rows, oy, row);
+        }
+        Ok(())
+    }
+
+    /// Max-pooling in place: `data` holds the input; the output is written over its first
+    /// `output.len()` values (safe in raster order: every value is written at or before the
+    /// lowest position any later value reads). Only [`Resample::MaxPool`](super::Resample::MaxPool).
+    fn max_pool_in_place(g: &ResampleGeometry, data: &mut [i8]) -> Result<(), KernelError> {
+        g.validate(data.len(), g.output_len())?;
+        max_pool_in_place(g, data)
+    }
+}
