@@ -45,9 +45,14 @@ use core::fmt;
 pub mod peaks;
 pub mod rect;
 pub mod smooth;
+pub mod stream;
 
 pub use peaks::{peak_local_max, peak_scratch_len, PeakParams};
 pub use smooth::{gaussian_filter, GaussKernel, Precision};
+pub use stream::{
+    stream_raw_len, stream_scratch_bytes, stream_scratch_len, GraspStream, RowQuant, StreamError,
+    StreamLayout, StreamSample,
+};
 
 /// A decoded grasp, in the pixel coordinates of the output map.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -304,7 +309,7 @@ pub struct QuantMap<'a> {
 }
 
 #[inline(always)]
-fn dequant(v: i8, scale: f32, zero_point: i32) -> f32 {
+pub(crate) fn dequant(v: i8, scale: f32, zero_point: i32) -> f32 {
     scale * ((v as i32 - zero_point) as f32)
 }
 
@@ -475,9 +480,9 @@ impl MapInput for QuantRows<'_> {
 }
 
 /// `atan2(sin, cos) / 2` (atan2 in f64, rounded to f32: within an ulp of torch's float atan2).
-struct AngleMap<'a, S> {
-    cos: &'a S,
-    sin: &'a S,
+pub(crate) struct AngleMap<'a, S> {
+    pub(crate) cos: &'a S,
+    pub(crate) sin: &'a S,
 }
 
 impl<S: MapSource> MapSource for AngleMap<'_, S> {
@@ -488,9 +493,9 @@ impl<S: MapSource> MapSource for AngleMap<'_, S> {
 }
 
 /// `width * scale` in f32 (NumPy: float32 array times a Python float stays float32).
-struct ScaledMap<'a, S> {
-    map: &'a S,
-    scale: f32,
+pub(crate) struct ScaledMap<'a, S> {
+    pub(crate) map: &'a S,
+    pub(crate) scale: f32,
 }
 
 impl<S: MapSource> MapSource for ScaledMap<'_, S> {
@@ -528,7 +533,7 @@ pub(crate) fn check_finite(map: MapKind, data: &[f32]) -> Result<(), DecodeError
     }
 }
 
-fn check_quant(map: MapKind, scale: f32, zero_point: i32) -> Result<(), DecodeError> {
+pub(crate) fn check_quant(map: MapKind, scale: f32, zero_point: i32) -> Result<(), DecodeError> {
     if !scale.is_finite() || scale <= 0.0 || !(-128..=127).contains(&zero_point) {
         return Err(DecodeError::BadQuant {
             map,
@@ -790,7 +795,7 @@ mod tests {
     /// Decoding as it was before the ring: two full maps (the old smoothing and the old peak
     /// finder, copied verbatim in their test modules), then the per-peak angle and width.
     #[allow(clippy::too_many_arguments)]
-    fn old_decode<const N: usize>(
+    pub(super) fn old_decode<const N: usize>(
         q: &[f32],
         cos: &[f32],
         sin: &[f32],

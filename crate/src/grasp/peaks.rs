@@ -71,7 +71,7 @@ pub const fn peak_scratch_len(h: usize, w: usize, params: &PeakParams) -> usize 
 /// The row maximum over the clamped window `[c - d, c + d]` of every column of `row`, into
 /// `out` (the same length).
 #[inline(always)]
-fn row_maxima(row: &[f32], d: usize, out: &mut [f32]) {
+pub(crate) fn row_maxima(row: &[f32], d: usize, out: &mut [f32]) {
     let w = row.len();
     for (c, out) in out.iter_mut().enumerate() {
         let lo = c.saturating_sub(d);

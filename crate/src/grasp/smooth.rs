@@ -165,16 +165,33 @@ pub(crate) fn smooth_map<S: MapSource>(
     out: &mut [f32],
     row: &mut [f32],
 ) {
-    let row = &mut row[..w];
     for (r, orow) in out[..h * w].chunks_exact_mut(w).enumerate() {
-        for (c, v) in row.iter_mut().enumerate() {
-            *v = vertical(src, h, w, k, p, r, c);
-        }
-        let row = &*row;
-        for (c, o) in orow.iter_mut().enumerate() {
-            let ci = c as isize;
-            *o = k.apply(p, |d| row[clamp(ci + d, w)]);
-        }
+        smooth_row(src, h, w, k, p, r, row, orow);
+    }
+}
+
+/// Row `r` of [`smooth_map`]'s output into `out` (`w` elements), with `row` (at least `w`
+/// elements) holding the axis-0 pass of that row: the same arithmetic, value for value.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(crate) fn smooth_row<S: MapSource>(
+    src: &S,
+    h: usize,
+    w: usize,
+    k: &GaussKernel,
+    p: Precision,
+    r: usize,
+    row: &mut [f32],
+    out: &mut [f32],
+) {
+    let row = &mut row[..w];
+    for (c, v) in row.iter_mut().enumerate() {
+        *v = vertical(src, h, w, k, p, r, c);
+    }
+    let row = &*row;
+    for (c, o) in out[..w].iter_mut().enumerate() {
+        let ci = c as isize;
+        *o = k.apply(p, |d| row[clamp(ci + d, w)]);
     }
 }
 

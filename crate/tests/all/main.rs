@@ -10,6 +10,7 @@ mod blob_errors;
 mod blob_mutation;
 mod blob_plan;
 mod blob_roundtrip;
+mod grasp_stream;
 mod kernels_conformance;
 mod kernels_microflow;
 mod runner_errors;
