@@ -82,6 +82,13 @@ fn target(path: &Path) -> Result<Target> {
     Ok(Target::Through)
 }
 
+/// Whether `path` names an existing character device or FIFO (also through a symlink):
+/// an output that [`write_all_atomic`] writes through instead of replacing, and beside which
+/// no companion file (a blob's report) should be created.
+pub fn is_device_or_fifo(path: &Path) -> bool {
+    matches!(target(path), Ok(Target::Through))
+}
+
 /// `bytes` in a temporary file beside `path`, on disk (not yet at `path`), with the mode
 /// `mode` (the replaced file's), else the mode a new file gets (0666 less the umask).
 fn stage(path: &Path, bytes: &[u8], mode: Option<&std::fs::Permissions>) -> Result<NamedTempFile> {

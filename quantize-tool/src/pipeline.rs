@@ -176,7 +176,12 @@ pub fn run(cfg: &QuantizeConfig) -> Result<QuantizeReport> {
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
     let (blob, report) = quantize_loaded(cfg, &model)?;
     let json = serde_json::to_string_pretty(&report)?;
-    fsutil::write_all_atomic(&[(&cfg.out, &blob), (&report_path, json.as_bytes())])?;
+    if fsutil::is_device_or_fifo(&cfg.out) {
+        // `--out /dev/null` or a pipe: the blob goes through; no `/dev/null.report.json`.
+        fsutil::write_atomic(&cfg.out, &blob)?;
+    } else {
+        fsutil::write_all_atomic(&[(&cfg.out, &blob), (&report_path, json.as_bytes())])?;
+    }
     Ok(report)
 }
 
@@ -325,11 +330,19 @@ pub fn write_report(w: &mut impl std::io::Write, r: &QuantizeReport) -> std::io:
         r.keep_all_bytes,
         r.macs as f64 / 1e9
     )?;
-    writeln!(
-        w,
-        "wrote {} and {}",
-        r.out,
-        report_path(Path::new(&r.out)).display()
-    )?;
+    if fsutil::is_device_or_fifo(Path::new(&r.out)) {
+        writeln!(
+            w,
+            "wrote {} (a device or pipe: no report file beside it)",
+            r.out
+        )?;
+    } else {
+        writeln!(
+            w,
+            "wrote {} and {}",
+            r.out,
+            report_path(Path::new(&r.out)).display()
+        )?;
+    }
     Ok(())
 }

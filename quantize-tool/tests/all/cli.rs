@@ -2160,11 +2160,18 @@ fn device_nodes_and_fifos_named_as_outputs_are_written_through() {
         let o = detect(&[&"--png", &null, &"--json", &null]);
         assert!(o.status.success(), "{}", stderr(&o));
         assert_eq!(kind(&null), "char device");
-        // --out of the quantize command (its report is a file beside it).
+        // --out of the quantize command: the blob goes through, and no report file is
+        // created beside the device (no `null.report.json` in the nodes' folder).
         let w = dir.path().join("w.safetensors");
         let o = quantize_synthetic(&w, &null);
         assert!(o.status.success(), "{}", stderr(&o));
         assert_eq!(kind(&null), "char device");
+        assert!(
+            stdout(&o).contains("no report file beside it"),
+            "{}",
+            stdout(&o)
+        );
+        assert_absent(&[&nodes.join("null.report.json")]);
         // A full device: out of space, exit 2, and the regular output is not written.
         let saved = dir.path().join("saved.bin");
         let o = detect(&[&"--save-frame", &saved, &"--json", &full]);
