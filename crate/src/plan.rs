@@ -27,8 +27,8 @@
 //!   outputs `e1` / `e2` stay live until the skip additions read them;
 //! - node `i`'s kernel scratch during step `i` only (none today: no kernel needs arena
 //!   scratch, see [`crate::kernels`]; [`plan_with_scratch`] takes explicit sizes);
-//! - the grasp-decoding scratch ([`crate::grasp::decode_scratch_bytes`]) during step `n`,
-//!   together with the output maps.
+//! - the grasp-decoding scratch (the streaming decoder's,
+//!   [`crate::grasp::stream_scratch_bytes`]) during step `n`, together with the output maps.
 //!
 //! In-place nodes: an ECA whose input dies at the ECA writes its output into the input's
 //! buffer, and so does an Add into one of its inputs (the first that dies there). The runner
@@ -237,7 +237,8 @@ pub(crate) const fn place_best<const M: usize>(bufs: &[Buf; M], count: usize) ->
 }
 
 /// Computes the memory plan of `graph` with no kernel scratch (no kernel needs any, see
-/// [`crate::kernels`]) and the decoder's ([`crate::grasp::decode_scratch_bytes`]);
+/// [`crate::kernels`]) and the streaming grasp decoder's
+/// ([`crate::grasp::stream_scratch_bytes`] with [`crate::grasp::DecodeConfig::DEFAULT`]);
 /// const-evaluable. Sizes saturate instead of overflowing, so an impossible plan shows as a
 /// huge [`Plan::bytes`].
 pub const fn plan(graph: &Graph) -> Plan {
@@ -245,7 +246,11 @@ pub const fn plan(graph: &Graph) -> Plan {
     plan_with_scratch(
         graph,
         &[0; MAX_NODES],
-        crate::grasp::decode_scratch_bytes(out.h, out.w),
+        crate::grasp::stream_scratch_bytes::<i8>(
+            out.h,
+            out.w,
+            &crate::grasp::DecodeConfig::DEFAULT,
+        ),
     )
 }
 

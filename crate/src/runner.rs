@@ -24,7 +24,7 @@ use crate::blob::{
     add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
 };
 use crate::graph::{Head, Op, TensorId};
-use crate::grasp::{decode_int8, DecodeConfig, DecodeError, Grasp, QuantMap};
+use crate::grasp::{stream_scratch_len, DecodeConfig, DecodeError, Grasp, GraspStream, RowQuant};
 use crate::kernels::{self, Active, Backend, KernelError};
 use crate::plan::{plan, Plan};
 
@@ -44,6 +44,8 @@ pub enum RunError {
     },
     /// Grasp decoding failed.
     Decode(DecodeError),
+    /// The streaming grasp decoder refused a configuration, its scratch or a row.
+    GraspStream(crate::grasp::StreamError),
     /// The model has no record for node `node`, or one of another kind.
     Layer {
         /// Node index.
@@ -65,14 +67,6 @@ pub enum RunError {
         /// Tensors the graph has (valid indices are `0..count`).
         count: usize,
     },
-    /// An output buffer of another length than an output map's `h * w` values
-    /// ([`StreamRunner::copy_output`](crate::stream::StreamRunner::copy_output)).
-    OutputLength {
-        /// Values the buffer has.
-        found: usize,
-        /// Values an output map has.
-        expected: usize,
-    },
     /// The plan was computed for another graph than the model's.
     PlanMismatch {
         /// The model's graph.
@@ -88,6 +82,7 @@ impl fmt::Display for RunError {
             RunError::Arena(e) => write!(f, "arena: {e}"),
             RunError::Kernel { node, error } => write!(f, "node {node}: {error}"),
             RunError::Decode(e) => write!(f, "grasp decoding: {e}"),
+            RunError::GraspStream(e) => write!(f, "grasp decoding: {e}"),
             RunError::Layer { node } => write!(f, "node {node}: no matching layer record"),
             RunError::Input { found, expected } => {
                 write!(
@@ -99,10 +94,6 @@ impl fmt::Display for RunError {
             RunError::Tensor { tensor, count } => write!(
                 f,
                 "tensor {tensor} does not exist (the graph has tensors 0..{count})"
-            ),
-            RunError::OutputLength { found, expected } => write!(
-                f,
-                "output buffer holds {found} values, an output map has {expected}"
             ),
             RunError::PlanMismatch { model, plan } => write!(
                 f,
@@ -123,6 +114,12 @@ impl fmt::Display for RunError {
 }
 
 impl core::error::Error for RunError {}
+
+impl From<crate::grasp::StreamError> for RunError {
+    fn from(e: crate::grasp::StreamError) -> Self {
+        RunError::GraspStream(e)
+    }
+}
 
 impl From<ArenaError> for RunError {
     fn from(e: ArenaError) -> Self {
@@ -292,8 +289,11 @@ impl<'m, 'a> Runner<'m, 'a> {
         )
     }
 
-    /// Decodes the outputs of the last run into at most `N` grasps (best first), using the
-    /// arena's planned decoding scratch.
+    /// Decodes the outputs of the last run into at most `N` grasps (best first): the maps'
+    /// rows fed in order to the streaming decoder ([`crate::grasp::GraspStream`], the same
+    /// decoder as the streamed schedule's), with the arena's planned decoding scratch (sized
+    /// for [`DecodeConfig::DEFAULT`]; a configuration needing more is
+    /// [`crate::grasp::StreamError::ScratchTooSmall`]).
     pub fn detect<const N: usize>(
         &mut self,
         config: &DecodeConfig,
@@ -301,8 +301,13 @@ impl<'m, 'a> Runner<'m, 'a> {
         let graph = *self.model.graph();
         let shape = graph.output_shape();
         let outs = graph.outputs();
-        let q = |t| self.quant(t);
-        let qs = [q(outs[0]), q(outs[1]), q(outs[2]), q(outs[3])];
+        let quant = outs.map(|t| {
+            let q = self.quant(t);
+            RowQuant {
+                scale: q.scale,
+                zero_point: q.zero_point,
+            }
+        });
         let ranges = [
             self.plan.decode_scratch_range(),
             self.plan.tensor_range(outs[0]),
@@ -311,19 +316,20 @@ impl<'m, 'a> Runner<'m, 'a> {
             self.plan.tensor_range(outs[3]),
         ];
         let [scratch, p, c, s, w] = carve(self.arena, ranges)?;
-        let address_mod_16 = scratch.as_ptr() as usize % 16;
-        let scratch: &mut [f32] = bytemuck::try_cast_slice_mut(scratch)
+        let float_bytes = 4 * stream_scratch_len(shape.h, shape.w, config);
+        let (f, raw) = scratch.split_at_mut(float_bytes.min(scratch.len()));
+        let address_mod_16 = f.as_ptr() as usize % 16;
+        let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f)
             .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
-        Ok(decode_int8(
-            map(p, qs[0]),
-            map(c, qs[1]),
-            map(s, qs[2]),
-            map(w, qs[3]),
-            shape.h,
-            shape.w,
-            scratch,
-            config,
-        )?)
+        let raw: &mut [i8] = bytemuck::cast_slice_mut(raw);
+        let mut dec = GraspStream::<i8, N>::new_int8(shape.h, shape.w, config, quant, floats, raw)?;
+        let maps = [&*p, &*c, &*s, &*w].map(bytemuck::cast_slice::<u8, i8>);
+        let wd = shape.w;
+        for y in 0..shape.h {
+            let row = |m: usize| maps[m].get(y * wd..(y + 1) * wd).unwrap_or(&[]);
+            dec.push_row(y, row(0), row(1), row(2), row(3))?;
+        }
+        Ok(dec.finish()?)
     }
 }
 
@@ -388,12 +394,4 @@ pub fn maps_crc32_rows<'x>(row: impl Fn(Head, usize) -> &'x [i8], h: usize) -> u
         }
     }
     digest.finalize()
-}
-
-fn map(d: &[u8], tq: TensorQuant) -> QuantMap<'_> {
-    QuantMap {
-        data: bytemuck::cast_slice::<u8, i8>(d),
-        scale: tq.scale,
-        zero_point: tq.zero_point,
-    }
 }

@@ -22,12 +22,9 @@ pub trait Engine<'m> {
     fn model(&self) -> &Model<'m>;
     /// The buffer the frame source fills (NHWC int8 network input).
     fn input_mut(&mut self) -> &mut [i8];
-    /// Runs the network on that input.
-    fn run(&mut self) -> Result<(), RunError>;
-    /// Decodes the grasps of the last run.
-    fn detect(&mut self) -> Result<heapless::Vec<Grasp, MAX_GRASPS>, RunError>;
-    /// CRC-32/ISO-HDLC of the four output maps.
-    fn maps_crc32(&self) -> u32;
+    /// Runs the network and decodes its grasps (`decode` false: the network only, no grasps;
+    /// the `skip-decode` baseline), with the maps' CRC.
+    fn run_detect(&mut self, decode: bool) -> Result<Report, RunError>;
 }
 
 #[cfg(not(feature = "streamed"))]
@@ -38,14 +35,19 @@ impl<'m> Engine<'m> for Runner<'m, '_> {
     fn input_mut(&mut self) -> &mut [i8] {
         Runner::input_mut(self)
     }
-    fn run(&mut self) -> Result<(), RunError> {
-        Runner::run(self)
-    }
-    fn detect(&mut self) -> Result<heapless::Vec<Grasp, MAX_GRASPS>, RunError> {
-        Runner::detect::<MAX_GRASPS>(self, &DecodeConfig::DEFAULT)
-    }
-    fn maps_crc32(&self) -> u32 {
-        Runner::maps_crc32(self)
+    fn run_detect(&mut self, decode: bool) -> Result<Report, RunError> {
+        Runner::run(self)?;
+        if !decode {
+            // The `skip-decode` baseline: no decoding, no maps' CRC.
+            return Ok(Report {
+                grasps: heapless::Vec::new(),
+                maps_crc32: 0,
+            });
+        }
+        Ok(Report {
+            grasps: Runner::detect::<MAX_GRASPS>(self, &DecodeConfig::DEFAULT)?,
+            maps_crc32: Runner::maps_crc32(self),
+        })
     }
 }
 
@@ -64,14 +66,23 @@ impl<'m> Engine<'m> for Streamed<'m, '_, '_, '_> {
     fn input_mut(&mut self) -> &mut [i8] {
         self.frame
     }
-    fn run(&mut self) -> Result<(), RunError> {
-        self.runner.run(self.frame)
-    }
-    fn detect(&mut self) -> Result<heapless::Vec<Grasp, MAX_GRASPS>, RunError> {
-        self.runner.detect::<MAX_GRASPS>(&DecodeConfig::DEFAULT)
-    }
-    fn maps_crc32(&self) -> u32 {
-        self.runner.maps_crc32()
+    fn run_detect(&mut self, decode: bool) -> Result<Report, RunError> {
+        if decode {
+            let d = self
+                .runner
+                .run_detect::<MAX_GRASPS>(self.frame, &DecodeConfig::DEFAULT)?;
+            return Ok(Report {
+                grasps: d.grasps,
+                maps_crc32: d.maps_crc32,
+            });
+        }
+        // The network alone (the `skip-decode` baseline: no decoding, no maps' CRC).
+        self.runner
+            .run_rows(self.frame, |_, _| Ok::<(), RunError>(()))?;
+        Ok(Report {
+            grasps: heapless::Vec::new(),
+            maps_crc32: 0,
+        })
     }
 }
 
@@ -229,23 +240,21 @@ where
     source
         .read_frame(shape, quant, runner.input_mut())
         .map_err(AppError::Frame)?;
-    let grasps = if cfg!(feature = "skip-inference") {
+    let report = if cfg!(feature = "skip-inference") {
         defmt::warn!("skip-inference: the network and the decoding are not run");
-        heapless::Vec::new()
-    } else {
-        runner.run().map_err(AppError::Run)?;
-        if cfg!(feature = "skip-decode") {
-            defmt::warn!("skip-decode: the grasps are not decoded");
-            heapless::Vec::new()
-        } else {
-            runner.detect().map_err(AppError::Run)?
+        Report {
+            grasps: heapless::Vec::new(),
+            maps_crc32: 0,
         }
+    } else {
+        let decode = !cfg!(feature = "skip-decode");
+        if !decode {
+            defmt::warn!("skip-decode: the grasps are not decoded, the maps' CRC not computed");
+        }
+        runner.run_detect(decode).map_err(AppError::Run)?
     };
     led.set_low().map_err(led_err)?;
-    Ok(Report {
-        grasps,
-        maps_crc32: runner.maps_crc32(),
-    })
+    Ok(report)
 }
 
 /// Logs a frame's result in the format the run script checks.

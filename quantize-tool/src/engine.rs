@@ -193,17 +193,18 @@ impl<'b> Int8Engine<'b> {
             }
             Some(sp) => {
                 let mut runner = StreamRunner::new(self.model, sp, align_arena(&mut self.arena))?;
-                runner.run_with::<B>(frame)?;
                 let out = graph.output_shape();
-                let mut maps = Head::ALL.map(|_| vec![0i8; out.h * out.w]);
-                for (h, m) in Head::ALL.into_iter().zip(maps.iter_mut()) {
-                    runner.copy_output(h, m)?;
-                }
-                let grasps = runner
-                    .detect::<MAX_GRASPS>(&DecodeConfig::DEFAULT)?
-                    .into_iter()
-                    .collect();
-                (maps, grasps)
+                let mut maps = Head::ALL.map(|_| Vec::with_capacity(out.h * out.w));
+                let det = runner.run_detect_tapped::<B, MAX_GRASPS>(
+                    frame,
+                    &DecodeConfig::DEFAULT,
+                    |_, rows| {
+                        for (m, row) in maps.iter_mut().zip(rows) {
+                            m.extend_from_slice(row);
+                        }
+                    },
+                )?;
+                (maps, det.grasps.into_iter().collect())
             }
         };
         Ok(Int8Frame { maps, grasps })

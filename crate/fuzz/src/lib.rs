@@ -276,18 +276,11 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) {
     let mut sbuf = vec![0u8; sp.bytes() + 16];
     let mut streamed = StreamRunner::new(*model, &sp, align_arena(&mut sbuf))
         .unwrap_or_else(|e| fail("StreamRunner::new", &e));
-    streamed
-        .run(frame)
-        .unwrap_or_else(|e| fail("StreamRunner::run", &e));
-    assert_eq!(
-        streamed.maps_crc32(),
-        runner.maps_crc32(),
-        "schedules differ"
-    );
-    let sgrasps = streamed
-        .detect::<4>(&TINY_DECODE)
-        .unwrap_or_else(|e| fail("StreamRunner::detect", &e));
-    assert_eq!(sgrasps, grasps, "schedules decode differently");
+    let det = streamed
+        .run_detect::<4>(frame, &TINY_DECODE)
+        .unwrap_or_else(|e| fail("StreamRunner::run_detect", &e));
+    assert_eq!(det.maps_crc32, runner.maps_crc32(), "schedules differ");
+    assert_eq!(det.grasps, grasps, "schedules decode differently");
     for gr in &grasps {
         for v in [gr.row, gr.col, gr.angle, gr.length, gr.width, gr.quality] {
             assert!(v.is_finite(), "non-finite grasp {gr:?}");

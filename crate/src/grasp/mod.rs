@@ -51,7 +51,7 @@ pub use peaks::{peak_local_max, peak_scratch_len, PeakParams};
 pub use smooth::{gaussian_filter, GaussKernel, Precision};
 pub use stream::{
     stream_raw_len, stream_scratch_bytes, stream_scratch_len, GraspStream, RowQuant, StreamError,
-    StreamLayout, StreamSample,
+    StreamLayout, StreamSample, StreamState,
 };
 
 /// A decoded grasp, in the pixel coordinates of the output map.

@@ -33,6 +33,25 @@ pub enum Precision {
     F32,
 }
 
+/// The radius scipy's `gaussian_filter` gives a kernel of `sigma` truncated at `truncate`
+/// standard deviations: `int(truncate * sigma + 0.5)`, 0 for "no smoothing" (a sigma of at
+/// most 1e-15, an axis scipy skips); `None` for a negative or NaN sigma, a negative or
+/// non-finite truncation, or a radius over [`MAX_RADIUS`]. [`GaussKernel::new`] and the
+/// streaming decoder's ring sizes both use it.
+pub(crate) const fn scipy_radius(sigma: f64, truncate: f64) -> Option<usize> {
+    if sigma.is_nan() || sigma < 0.0 || !truncate.is_finite() || truncate < 0.0 {
+        return None;
+    }
+    if sigma <= 1e-15 {
+        return Some(0);
+    }
+    let rf = truncate * sigma + 0.5;
+    if rf.is_nan() || rf >= (MAX_RADIUS + 1) as f64 {
+        return None;
+    }
+    Some(rf as usize) // Python int(): truncation of a positive value
+}
+
 /// A normalised, symmetric 1-D Gaussian kernel (the half `w[0..=radius]`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GaussKernel {
@@ -53,24 +72,19 @@ impl GaussKernel {
             truncate,
             max_radius: MAX_RADIUS,
         };
-        if sigma.is_nan() || sigma < 0.0 || !truncate.is_finite() || truncate < 0.0 {
+        let Some(radius) = scipy_radius(sigma, truncate) else {
             return Err(bad);
-        }
+        };
         let mut k = GaussKernel {
             radius: 0,
             w64: [0.0; MAX_RADIUS + 1],
             w32: [0.0; MAX_RADIUS + 1],
         };
-        if sigma <= 1e-15 {
+        if radius == 0 {
             k.w64[0] = 1.0;
             k.w32[0] = 1.0;
             return Ok(k);
         }
-        let rf = truncate * sigma + 0.5;
-        if rf.is_nan() || rf >= (MAX_RADIUS + 1) as f64 {
-            return Err(bad);
-        }
-        let radius = rf as usize; // Python int(): truncation of a positive value
         let n = 2 * radius + 1;
         let mut phi = [0f64; 2 * MAX_RADIUS + 1];
         let c = -0.5 / (sigma * sigma);

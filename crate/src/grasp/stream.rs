@@ -224,20 +224,13 @@ impl fmt::Display for StreamError {
 
 impl core::error::Error for StreamError {}
 
-/// `int(truncate * sigma + 0.5)` as [`GaussKernel::new`] computes it (0 for "no smoothing";
-/// an invalid sigma gives some radius, and the constructor then refuses it).
+/// The kernel radius [`GaussKernel::new`] uses; an invalid sigma gives some radius (the
+/// constructor then refuses it).
 const fn kernel_radius(sigma: f64, truncate: f64) -> usize {
-    if sigma.is_nan() || sigma < 0.0 || !truncate.is_finite() || truncate < 0.0 {
-        return 0;
+    match smooth::scipy_radius(sigma, truncate) {
+        Some(r) => r,
+        None => MAX_RADIUS,
     }
-    if sigma <= 1e-15 {
-        return 0;
-    }
-    let rf = truncate * sigma + 0.5;
-    if rf.is_nan() || rf >= (MAX_RADIUS + 1) as f64 {
-        return MAX_RADIUS;
-    }
-    rf as usize
 }
 
 const fn max(a: usize, b: usize) -> usize {
@@ -393,6 +386,19 @@ impl<T: StreamSample> MapSource for Ring<'_, T> {
 /// [`stream_raw_len`] elements of the input type `T`. [`GraspStream::reset`] starts a new
 /// frame with the same buffers.
 pub struct GraspStream<'a, T: StreamSample, const N: usize> {
+    /// Everything but the scratch.
+    s: StreamState<T, N>,
+    /// `[row maxima | pending smoothed rows | axis-0 row]`.
+    floats: &'a mut [f32],
+    /// `[quality | cos | sin | width]` raw rings.
+    raw: &'a mut [T],
+}
+
+/// A [`GraspStream`]'s state without its scratch: what a caller that cannot lend the scratch
+/// for a whole frame (the streamed runner, whose arena the network's rows share) keeps
+/// between rows, re-attaching the same scratch with [`GraspStream::resume`] for each row.
+#[derive(Clone, Debug)]
+pub struct StreamState<T: StreamSample, const N: usize> {
     h: usize,
     w: usize,
     cfg: DecodeConfig,
@@ -402,10 +408,6 @@ pub struct GraspStream<'a, T: StreamSample, const N: usize> {
     kw: GaussKernel,
     /// Quality, cos, sin, width.
     quant: [RowQuant; 4],
-    /// `[row maxima | pending smoothed rows | axis-0 row]`.
-    floats: &'a mut [f32],
-    /// `[quality | cos | sin | width]` raw rings.
-    raw: &'a mut [T],
     /// Raw rows pushed.
     pushed: usize,
     /// Smoothed quality rows computed.
@@ -416,6 +418,7 @@ pub struct GraspStream<'a, T: StreamSample, const N: usize> {
     trivial: bool,
     /// The best accepted peaks, in rank order (at most `min(N, num_peaks)`).
     peaks: heapless::Vec<Peak, N>,
+    _sample: core::marker::PhantomData<T>,
 }
 
 impl<'a, const N: usize> GraspStream<'a, f32, N> {
@@ -502,41 +505,82 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
             });
         }
         Ok(GraspStream {
-            h,
-            w,
-            cfg: *config,
-            layout,
-            kq,
-            ka,
-            kw,
-            quant,
+            s: StreamState {
+                h,
+                w,
+                cfg: *config,
+                layout,
+                kq,
+                ka,
+                kw,
+                quant,
+                pushed: 0,
+                smoothed: 0,
+                finalized: 0,
+                trivial: true,
+                peaks: heapless::Vec::new(),
+                _sample: core::marker::PhantomData,
+            },
             floats: &mut floats[..need],
             raw: &mut raw[..need_raw],
-            pushed: 0,
-            smoothed: 0,
-            finalized: 0,
-            trivial: true,
-            peaks: heapless::Vec::new(),
+        })
+    }
+
+    /// Detaches the scratch: the state to [`GraspStream::resume`] later with the same
+    /// scratch (its contents are part of the state and must not change in between).
+    pub fn suspend(self) -> StreamState<T, N> {
+        self.s
+    }
+
+    /// Re-attaches the scratch of a [`GraspStream::suspend`]ed decoder. `floats` and `raw`
+    /// must be the buffers it had, unchanged: the rings in them carry the rows pushed so
+    /// far (other buffers of the right length give wrong grasps, never a panic). Too short
+    /// buffers are [`StreamError::ScratchTooSmall`] / [`StreamError::RawScratchTooSmall`].
+    pub fn resume(
+        state: StreamState<T, N>,
+        floats: &'a mut [f32],
+        raw: &'a mut [T],
+    ) -> Result<Self, StreamError> {
+        let (need, need_raw) = (
+            state.layout.float_len(state.w),
+            state.layout.raw_len(state.w),
+        );
+        if floats.len() < need {
+            return Err(StreamError::ScratchTooSmall {
+                need,
+                have: floats.len(),
+            });
+        }
+        if raw.len() < need_raw {
+            return Err(StreamError::RawScratchTooSmall {
+                need: need_raw,
+                have: raw.len(),
+            });
+        }
+        Ok(GraspStream {
+            s: state,
+            floats: &mut floats[..need],
+            raw: &mut raw[..need_raw],
         })
     }
 
     /// Starts a new frame: forgets the rows pushed and the peaks found.
     pub fn reset(&mut self) {
-        self.pushed = 0;
-        self.smoothed = 0;
-        self.finalized = 0;
-        self.trivial = true;
-        self.peaks.clear();
+        self.s.pushed = 0;
+        self.s.smoothed = 0;
+        self.s.finalized = 0;
+        self.s.trivial = true;
+        self.s.peaks.clear();
     }
 
     /// Rows pushed so far (the next row to push).
     pub fn rows_pushed(&self) -> usize {
-        self.pushed
+        self.s.pushed
     }
 
     /// The ring sizes in use.
     pub fn layout(&self) -> StreamLayout {
-        self.layout
+        self.s.layout
     }
 
     /// Pushes output row `y` of the four heads (`w` elements each). Rows must come in order,
@@ -550,27 +594,27 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
         sin: &[T],
         width: &[T],
     ) -> Result<(), StreamError> {
-        if self.pushed == self.h {
-            return Err(StreamError::TooManyRows { h: self.h });
+        if self.s.pushed == self.s.h {
+            return Err(StreamError::TooManyRows { h: self.s.h });
         }
-        if y != self.pushed {
+        if y != self.s.pushed {
             return Err(StreamError::RowOutOfOrder {
-                expected: self.pushed,
+                expected: self.s.pushed,
                 found: y,
             });
         }
         let rows = [q, cos, sin, width];
         let maps = [MapKind::Quality, MapKind::Cos, MapKind::Sin, MapKind::Width];
         for (m, row) in maps.iter().zip(rows.iter()) {
-            if row.len() != self.w {
+            if row.len() != self.s.w {
                 return Err(StreamError::RowLength {
                     map: *m,
-                    expected: self.w,
+                    expected: self.s.w,
                     found: row.len(),
                 });
             }
         }
-        for ((m, row), quant) in maps.iter().zip(rows.iter()).zip(self.quant.iter()) {
+        for ((m, row), quant) in maps.iter().zip(rows.iter()).zip(self.s.quant.iter()) {
             if let Some(col) = row.iter().position(|v| !v.real(quant).is_finite()) {
                 return Err(StreamError::NonFinite {
                     map: *m,
@@ -579,8 +623,8 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
                 });
             }
         }
-        let w = self.w;
-        let l = self.layout;
+        let w = self.s.w;
+        let l = self.s.layout;
         let (qr, rest) = self.raw.split_at_mut(l.q_rows * w);
         let (cr, rest) = rest.split_at_mut(l.angle_rows * w);
         let (sr, wr) = rest.split_at_mut(l.angle_rows * w);
@@ -592,24 +636,24 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
         put(cr, l.angle_rows, cos);
         put(sr, l.angle_rows, sin);
         put(wr, l.width_rows, width);
-        self.pushed += 1;
+        self.s.pushed += 1;
         self.advance();
         Ok(())
     }
 
     /// The grasps, best first, once all `h` rows are in: at most `min(N, config.num_peaks)`.
     pub fn finish(&self) -> Result<heapless::Vec<Grasp, N>, StreamError> {
-        if self.pushed < self.h {
+        if self.s.pushed < self.s.h {
             return Err(StreamError::TooFewRows {
-                expected: self.h,
-                pushed: self.pushed,
+                expected: self.s.h,
+                pushed: self.s.pushed,
             });
         }
         let mut out = heapless::Vec::new();
-        if self.window_mode() && self.trivial {
+        if self.window_mode() && self.s.trivial {
             return Ok(out);
         }
-        for p in &self.peaks {
+        for p in &self.s.peaks {
             // Capacity: `peaks` holds at most N.
             let _ = out.push(Grasp {
                 row: p.r as f32,
@@ -626,31 +670,31 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
     /// Candidates must be window maxima (else: plain thresholding, as `peak_local_max` with
     /// `min_distance` 0 or a one-pixel image).
     fn window_mode(&self) -> bool {
-        self.cfg.min_distance != 0 && self.h * self.w != 1
+        self.s.cfg.min_distance != 0 && self.s.h * self.s.w != 1
     }
 
     /// Smooths and finalizes every row the rows pushed so far allow, finalizing first so the
     /// rings never drop a row still needed.
     fn advance(&mut self) {
-        let h = self.h;
-        let done = self.pushed == h;
-        let rq = self.kq.radius();
-        let reach_raw = self.ka.radius().max(self.kw.radius());
-        let d = self.cfg.min_distance;
+        let h = self.s.h;
+        let done = self.s.pushed == h;
+        let rq = self.s.kq.radius();
+        let reach_raw = self.s.ka.radius().max(self.s.kw.radius());
+        let d = self.s.cfg.min_distance;
         loop {
-            let r = self.finalized;
+            let r = self.s.finalized;
             if r < h
-                && self.smoothed >= r.saturating_add(d).saturating_add(1).min(h)
-                && (done || r + reach_raw < self.pushed)
+                && self.s.smoothed >= r.saturating_add(d).saturating_add(1).min(h)
+                && (done || r + reach_raw < self.s.pushed)
             {
                 self.finalize_row(r);
-                self.finalized += 1;
+                self.s.finalized += 1;
                 continue;
             }
-            let s = self.smoothed;
-            if s < h && (done || s + rq < self.pushed) {
+            let s = self.s.smoothed;
+            if s < h && (done || s + rq < self.s.pushed) {
                 self.smooth_row(s);
-                self.smoothed += 1;
+                self.s.smoothed += 1;
                 continue;
             }
             break;
@@ -659,27 +703,27 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
 
     /// Smoothed quality row `s` into the pending ring, its row maxima into the maxima ring.
     fn smooth_row(&mut self, s: usize) {
-        let (h, w, l) = (self.h, self.w, self.layout);
+        let (h, w, l) = (self.s.h, self.s.w, self.s.layout);
         let src = Ring {
             data: &self.raw[..l.q_rows * w],
             rows: l.q_rows,
-            quant: self.quant[0],
+            quant: self.s.quant[0],
         };
         let (maxima, rest) = self.floats.split_at_mut(l.max_rows * w);
         let (pending, tmp) = rest.split_at_mut(l.pending_rows * w);
         let ps = (s % l.pending_rows) * w;
         let prow = &mut pending[ps..ps + w];
-        smooth::smooth_row(&src, h, w, &self.kq, self.cfg.precision, s, tmp, prow);
+        smooth::smooth_row(&src, h, w, &self.s.kq, self.s.cfg.precision, s, tmp, prow);
         let ms = (s % l.max_rows) * w;
-        peaks::row_maxima(prow, self.cfg.min_distance, &mut maxima[ms..ms + w]);
+        peaks::row_maxima(prow, self.s.cfg.min_distance, &mut maxima[ms..ms + w]);
     }
 
     /// Decides the candidates of row `r` and offers them to the peak list.
     fn finalize_row(&mut self, r: usize) {
-        let (h, w, l) = (self.h, self.w, self.layout);
-        let d = self.cfg.min_distance;
-        let thr = self.cfg.threshold_abs;
-        let eb = self.cfg.exclude_border;
+        let (h, w, l) = (self.s.h, self.s.w, self.s.layout);
+        let d = self.s.cfg.min_distance;
+        let thr = self.s.cfg.threshold_abs;
+        let eb = self.s.cfg.exclude_border;
         let window = self.window_mode();
         let lo = r.saturating_sub(d);
         let hi = r.saturating_add(d).min(h - 1);
@@ -702,7 +746,7 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
                     }
                 }
                 let is_max = v == m;
-                self.trivial &= is_max;
+                self.s.trivial &= is_max;
                 is_max
             } else {
                 true
@@ -716,14 +760,14 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
     /// A candidate, in row-major order: rejected if an accepted peak lies within Chebyshev
     /// distance `< d`, else ranked into the list (after equal values) if it makes it.
     fn offer(&mut self, r: usize, c: usize, v: f32) {
-        let limit = self.cfg.num_peaks.min(N);
+        let limit = self.s.cfg.num_peaks.min(N);
         if limit == 0 {
             return;
         }
-        let d = self.cfg.min_distance;
+        let d = self.s.cfg.min_distance;
         if d > 0 {
             let reach = d - 1;
-            let near = self.peaks.iter().any(|p| {
+            let near = self.s.peaks.iter().any(|p| {
                 (p.r as usize).abs_diff(r) <= reach && (p.c as usize).abs_diff(c) <= reach
             });
             if near {
@@ -731,17 +775,18 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
             }
         }
         let at = self
+            .s
             .peaks
             .iter()
             .position(|p| v > p.v)
-            .unwrap_or(self.peaks.len());
+            .unwrap_or(self.s.peaks.len());
         if at >= limit {
             return;
         }
-        if self.peaks.len() >= limit {
-            self.peaks.pop();
+        if self.s.peaks.len() >= limit {
+            self.s.peaks.pop();
         }
-        let (h, w, l) = (self.h, self.w, self.layout);
+        let (h, w, l) = (self.s.h, self.s.w, self.s.layout);
         let a0 = l.q_rows * w;
         let a1 = a0 + l.angle_rows * w;
         let a2 = a1 + l.angle_rows * w;
@@ -750,28 +795,28 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
             rows,
             quant,
         };
-        let cos = ring(a0, a1, l.angle_rows, self.quant[1]);
-        let sin = ring(a1, a2, l.angle_rows, self.quant[2]);
-        let width = ring(a2, self.raw.len(), l.width_rows, self.quant[3]);
+        let cos = ring(a0, a1, l.angle_rows, self.s.quant[1]);
+        let sin = ring(a1, a2, l.angle_rows, self.s.quant[2]);
+        let width = ring(a2, self.raw.len(), l.width_rows, self.s.quant[3]);
         let angle = AngleMap {
             cos: &cos,
             sin: &sin,
         };
         let width_px = ScaledMap {
             map: &width,
-            scale: self.cfg.width_scale,
+            scale: self.s.cfg.width_scale,
         };
-        let p = self.cfg.precision;
+        let p = self.s.cfg.precision;
         let peak = Peak {
             // h, w <= 65535 (checked by the constructor).
             r: r as u16,
             c: c as u16,
             v,
-            angle: smooth::smooth_at(&angle, h, w, &self.ka, p, r, c),
-            length: smooth::smooth_at(&width_px, h, w, &self.kw, p, r, c),
+            angle: smooth::smooth_at(&angle, h, w, &self.s.ka, p, r, c),
+            length: smooth::smooth_at(&width_px, h, w, &self.s.kw, p, r, c),
         };
         // Room: one was popped if the list was full.
-        let _ = self.peaks.insert(at, peak);
+        let _ = self.s.peaks.insert(at, peak);
     }
 }
 

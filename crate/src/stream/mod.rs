@@ -44,10 +44,17 @@
 //!   the rows its consumers need next. The planner runs the same order without data and sizes
 //!   each ring as the largest distance between the newest row and the lowest row a consumer
 //!   still reads.
-//! * **Outputs and decoding.** The four maps are written row-interleaved (row `y` of each
-//!   head together) into a staging area; where the simulation shows it, the staging lies in
-//!   rows of the bottleneck the final pass no longer reads (its rows die twice as fast as the
-//!   maps grow at C = 32). Decoding then needs only the staging and its scratch.
+//! * **Outputs and decoding.** The grasps are decoded by the streaming decoder
+//!   ([`crate::grasp::GraspStream`]), in one of two ways; the planner keeps the one of fewer
+//!   bytes ([`StreamPlan::rows_decoded`] says which). *Rows decoded*: the final pass stages
+//!   one row per head, and as soon as row `y` of all four heads is made it goes into the
+//!   decoder, whose scratch (a few dozen rows) is live during the final pass; nothing the
+//!   size of a map is kept. *Maps staged*: the four maps are written row-interleaved (row `y`
+//!   of each head together) into a staging area, which, where the simulation shows it, lies
+//!   in rows of the bottleneck the final pass no longer reads (its rows die twice as fast as
+//!   the maps grow at C = 32); the rows go into the decoder after the final pass, with only
+//!   the staging live. Either way [`StreamRunner::run_detect`] gives the same grasps and
+//!   `maps-crc32`, and [`StreamRunner::run_rows`] hands the rows to a caller's sink.
 //!
 //! Every output value is computed by the same int8 kernels ([`crate::kernels::Backend`]'s
 //! row entry points) on the same values, so the four maps are byte-identical to the tensor
@@ -59,5 +66,5 @@ mod run;
 mod step;
 
 pub use plan::{stream_plan, StreamError, StreamPlan, MAX_STEPS};
-pub use run::StreamRunner;
+pub use run::{Detection, StreamRunner};
 pub use step::{Step, StepKind};

@@ -60,6 +60,11 @@ pub struct StreamPlan {
     gates_offset: [usize; MAX_NODES],
     staging_offset: usize,
     staging_pinned: bool,
+    /// The final step hands each output row to the decoder as it is made (one staged row
+    /// per head); else the maps are staged whole and decoded after the final step.
+    rows_decoded: bool,
+    out_h: usize,
+    out_w: usize,
     decode_offset: usize,
     decode_bytes: usize,
     bytes: usize,
@@ -332,6 +337,9 @@ const fn tail(g: &Graph, s: &Step, c: &Cursor, x: TensorId, except: usize) -> us
 struct Sim {
     alias_ok: bool,
     pin_ok: bool,
+    /// No output row `r` is made before every head has its row `r - 1` (so one staged row
+    /// per head suffices when rows are decoded as they come).
+    rows_ok: bool,
 }
 
 /// Runs step `s`'s pull order without data: sizes its rings, counts rows, and checks that an
@@ -341,6 +349,7 @@ const fn simulate(g: &Graph, s: &mut Step, alias_src: usize, host: usize) -> Sim
     let mut sim = Sim {
         alias_ok: true,
         pin_ok: true,
+        rows_ok: true,
     };
     let mut c = Cursor::new(g, s);
     while let Some((n, r)) = c.next(g, s) {
@@ -370,13 +379,31 @@ const fn simulate(g: &Graph, s: &mut Step, alias_src: usize, host: usize) -> Sim
                     sim.alias_ok = false;
                 }
             }
-        } else if host != NONE && is_output(g, t) {
-            // This output row lands on host rows `..= last / row_bytes`: they must be dead.
-            let w = g.shape(t).w;
-            let last = (4 * r + head_index(g, t)) * w + w - 1;
-            let tl = tail(g, s, &c, host, NONE);
-            if tl != usize::MAX && tl <= last / row_bytes(g, host) {
-                sim.pin_ok = false;
+        } else if is_output(g, t) {
+            let o = g.outputs();
+            let mut m = 0;
+            while m < 4 {
+                if c.done(o[m]) < r {
+                    sim.rows_ok = false;
+                }
+                let mut k = 0;
+                while k < g.len() {
+                    if s.is_member(k) && reads_tensor(g, k, o[m]) {
+                        sim.rows_ok = false;
+                    }
+                    k += 1;
+                }
+                m += 1;
+            }
+            if host != NONE {
+                // This output row lands on host rows `..= last / row_bytes`: they must be
+                // dead.
+                let w = g.shape(t).w;
+                let last = (4 * r + head_index(g, t)) * w + w - 1;
+                let tl = tail(g, s, &c, host, NONE);
+                if tl != usize::MAX && tl <= last / row_bytes(g, host) {
+                    sim.pin_ok = false;
+                }
             }
         }
     }
@@ -518,6 +545,7 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         host = NONE;
     }
     let mut pin = host != NONE;
+    let mut rows_ok = false;
 
     let mut s = 0;
     while s < n_steps {
@@ -543,8 +571,9 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
                         whole_root[tensor] = whole_root[alias];
                     }
                 }
-                if s == final_step && !sim.pin_ok {
-                    pin = false;
+                if s == final_step {
+                    pin &= sim.pin_ok;
+                    rows_ok = sim.rows_ok;
                 }
             }
         }
@@ -667,8 +696,31 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         }
         s += 1;
     }
-    // The staging: inside its host when the simulation allowed it, else a buffer of its own
-    // from the final step to decoding.
+    // Two ways to end the frame; the planner keeps the one of fewer bytes.
+    // Rows decoded: one staged row per head and the streaming decoder's scratch, both live
+    // during the final step.
+    let dec_bytes = crate::grasp::stream_scratch_bytes::<i8>(
+        out.h,
+        out.w,
+        &crate::grasp::DecodeConfig::DEFAULT,
+    );
+    let row_base = count;
+    let mut row_bufs = bufs;
+    row_bufs[count] = Buf {
+        size: 4 * out.w,
+        first: final_step,
+        last: final_step,
+        offset: 0,
+    };
+    row_bufs[count + 1] = Buf {
+        size: dec_bytes,
+        first: final_step,
+        last: final_step,
+        offset: 0,
+    };
+    let (row_bufs, row_bytes_total) = place_best(&row_bufs, count + 2);
+    // Maps staged whole: inside their host when the simulation allowed it, else a buffer of
+    // their own from the final step to decoding; the decoder's scratch after the final step.
     let decode_step = n_steps;
     let staging_buf = if pin {
         NONE
@@ -682,8 +734,30 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         count += 1;
         count - 1
     };
-
-    let (bufs, best_bytes) = place_best(&bufs, count);
+    let (staged_bufs, mut staged_total) = place_best(&bufs, count);
+    let staging_offset = if pin {
+        staged_bufs[whole_buf[whole_root[host]]].offset
+    } else {
+        staged_bufs[staging_buf].offset
+    };
+    // Decoding runs with only the staging live: below it if it fits, else above it.
+    let staged_decode = if dec_bytes <= staging_offset {
+        0
+    } else {
+        align_up(staging_offset + staging_bytes)
+    };
+    if staged_decode + dec_bytes > staged_total {
+        staged_total = staged_decode + dec_bytes;
+    }
+    if staging_offset + staging_bytes > staged_total {
+        staged_total = staging_offset + staging_bytes;
+    }
+    let rows_decoded = rows_ok && row_bytes_total <= staged_total;
+    let (bufs, best_bytes) = if rows_decoded {
+        (row_bufs, row_bytes_total)
+    } else {
+        (staged_bufs, staged_total)
+    };
 
     let mut plan = StreamPlan {
         spec: g.spec(),
@@ -695,9 +769,12 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         whole_root,
         gates_offset: [0; MAX_NODES],
         staging_offset: 0,
-        staging_pinned: pin,
+        staging_pinned: pin && !rows_decoded,
+        rows_decoded,
+        out_h: out.h,
+        out_w: out.w,
         decode_offset: 0,
-        decode_bytes: crate::grasp::decode_scratch_bytes(out.h, out.w),
+        decode_bytes: dec_bytes,
         bytes: best_bytes,
         graph_macs: g.macs(),
         executed_macs: 0,
@@ -736,23 +813,12 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         }
         s += 1;
     }
-    plan.staging_offset = if pin {
-        plan.whole_offset[host]
+    if rows_decoded {
+        plan.staging_offset = bufs[row_base].offset;
+        plan.decode_offset = bufs[row_base + 1].offset;
     } else {
-        bufs[staging_buf].offset
-    };
-    // Decoding runs with only the staging live: below it if it fits, else above it.
-    let dec = plan.decode_bytes;
-    plan.decode_offset = if dec <= plan.staging_offset {
-        0
-    } else {
-        align_up(plan.staging_offset + staging_bytes)
-    };
-    if plan.decode_offset + dec > plan.bytes {
-        plan.bytes = plan.decode_offset + dec;
-    }
-    if plan.staging_offset + staging_bytes > plan.bytes {
-        plan.bytes = plan.staging_offset + staging_bytes;
+        plan.staging_offset = staging_offset;
+        plan.decode_offset = staged_decode;
     }
     // Executed MACs: each node's MACs times the fraction of its rows each step computes.
     let mut macs = 0u64;
@@ -832,7 +898,26 @@ impl StreamPlan {
     pub const fn staging_pinned(&self) -> bool {
         self.staging_pinned
     }
-    /// Arena range of the grasp-decoding scratch.
+    /// True when the final step hands each output row to the grasp decoder as it makes it
+    /// (the staging then holds one row per head: row `y` of head `m` at `offset + m w`);
+    /// false when the maps are staged whole (row `y` of head `m` at `offset + (4 y + m) w`)
+    /// and decoded after the final step. The planner picks whichever needs fewer bytes.
+    pub const fn rows_decoded(&self) -> bool {
+        self.rows_decoded
+    }
+    /// Arena bytes of the output staging (`4 w` when [`StreamPlan::rows_decoded`], else
+    /// `4 h w`).
+    pub const fn staging_bytes(&self) -> usize {
+        let (h, w) = (self.out_h, self.out_w);
+        if self.rows_decoded {
+            4 * w
+        } else {
+            4 * h * w
+        }
+    }
+    /// Arena range of the grasp-decoding scratch: the streaming decoder's
+    /// ([`crate::grasp::GraspStream`]) with [`crate::grasp::DecodeConfig::DEFAULT`], its f32
+    /// scratch first, then its int8 rings.
     pub const fn decode_scratch_range(&self) -> Range<usize> {
         self.decode_offset..self.decode_offset + self.decode_bytes
     }

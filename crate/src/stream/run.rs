@@ -11,8 +11,8 @@ use crate::arena::{carve, ArenaError};
 use crate::blob::{
     add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
 };
-use crate::graph::{Graph, Head, Op, TensorId};
-use crate::grasp::{decode_int8_rows, DecodeConfig, Grasp, QuantRows};
+use crate::graph::{Graph, Op, TensorId};
+use crate::grasp::{stream_scratch_len, DecodeConfig, Grasp, GraspStream, RowQuant};
 use crate::kernels::{Active, Backend, KernelError, Rows};
 use crate::plan::ALIGN;
 use crate::runner::{add_ranges, RunError};
@@ -34,6 +34,10 @@ impl fmt::Debug for StreamRunner<'_, '_, '_> {
             .finish()
     }
 }
+
+/// What the executor hands each output row to: the arena, the row, and the arena ranges of
+/// that row of the four heads.
+type RowSink<'s, E> = dyn FnMut(&mut [u8], usize, [Range<usize>; 4]) -> Result<(), E> + 's;
 
 /// Where the rows of a tensor are read from in one step.
 #[derive(Clone)]
@@ -92,22 +96,158 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
     }
 
     /// Runs the graph on `input` (the quantized NHWC frame, [`Graph::input_shape`]'s length)
-    /// with the compile-time [`Active`] backend.
-    pub fn run(&mut self, input: &[i8]) -> Result<(), RunError> {
-        self.run_with::<Active>(input)
+    /// with the compile-time [`Active`] backend, handing `sink` each output row as `(y,
+    /// [quality, cos 2θ, sin 2θ, width])` (int8, `w` values each, with the output tensors'
+    /// quantization), `y = 0, 1, .., h - 1` in order. The rows are not kept: a caller that
+    /// wants the maps copies them. An error of the sink ends the run and is returned.
+    ///
+    /// ```
+    /// # use eca_grasp::{blob::Model, stream::{stream_plan, StreamRunner}, runner::RunError};
+    /// # fn f(model: Model<'_>, frame: &[i8]) -> Result<(), RunError> {
+    /// let plan = stream_plan(model.graph())?;
+    /// let mut arena = vec![0u8; plan.bytes() + 16];
+    /// let mut runner = StreamRunner::new(model, &plan, eca_grasp::arena::align_arena(&mut arena))?;
+    /// let w = model.graph().output_shape().w;
+    /// let mut quality = Vec::new();
+    /// runner.run_rows(frame, |_y, [q, _cos, _sin, _width]| {
+    ///     quality.extend_from_slice(q);
+    ///     Ok::<(), RunError>(())
+    /// })?;
+    /// assert_eq!(quality.len(), model.graph().output_shape().h * w);
+    /// # Ok(()) }
+    /// ```
+    pub fn run_rows<E: From<RunError>>(
+        &mut self,
+        input: &[i8],
+        mut sink: impl FnMut(usize, [&[i8]; 4]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        self.run_rows_with::<Active, E>(input, &mut sink)
     }
 
-    /// [`StreamRunner::run`] with backend `B`.
-    pub fn run_with<B: Backend>(&mut self, input: &[i8]) -> Result<(), RunError> {
+    /// [`StreamRunner::run_rows`] with backend `B`.
+    pub fn run_rows_with<B: Backend, E: From<RunError>>(
+        &mut self,
+        input: &[i8],
+        mut sink: impl FnMut(usize, [&[i8]; 4]) -> Result<(), E>,
+    ) -> Result<(), E> {
+        self.execute::<B, E>(input, &mut |arena, y, ranges| {
+            let [q, c, s, w] = carve(arena, ranges).map_err(RunError::from)?;
+            let rows = [&*q, &*c, &*s, &*w].map(bytemuck::cast_slice::<u8, i8>);
+            sink(y, rows)
+        })
+    }
+
+    /// Runs the graph on `input` and decodes its grasps as the output rows come
+    /// ([`crate::grasp::GraspStream`], scratch in the plan's decoding range), with the
+    /// compile-time [`Active`] backend: at most `N` grasps (best first) and the maps' CRC.
+    /// A `config` whose smoothing or `min_distance` needs more scratch than
+    /// [`DecodeConfig::DEFAULT`] (what the plan budgets) is
+    /// [`crate::grasp::StreamError::ScratchTooSmall`].
+    pub fn run_detect<const N: usize>(
+        &mut self,
+        input: &[i8],
+        config: &DecodeConfig,
+    ) -> Result<Detection<N>, RunError> {
+        self.run_detect_with::<Active, N>(input, config)
+    }
+
+    /// [`StreamRunner::run_detect`] with backend `B`.
+    pub fn run_detect_with<B: Backend, const N: usize>(
+        &mut self,
+        input: &[i8],
+        config: &DecodeConfig,
+    ) -> Result<Detection<N>, RunError> {
+        self.run_detect_tapped::<B, N>(input, config, |_, _| {})
+    }
+
+    /// [`StreamRunner::run_detect_with`] that also shows `tap` each output row as it goes
+    /// into the decoder (as [`StreamRunner::run_rows`]'s sink sees it): for a host that keeps
+    /// the maps of the same run, e.g. to compare them with the float model's.
+    pub fn run_detect_tapped<B: Backend, const N: usize>(
+        &mut self,
+        input: &[i8],
+        config: &DecodeConfig,
+        mut tap: impl FnMut(usize, [&[i8]; 4]),
+    ) -> Result<Detection<N>, RunError> {
+        let graph = *self.model.graph();
+        let shape = graph.output_shape();
+        let outs = graph.outputs();
+        let quant = outs.map(|t| {
+            let q = self.quant(t);
+            RowQuant {
+                scale: q.scale,
+                zero_point: q.zero_point,
+            }
+        });
+        let dr = self.plan.decode_scratch_range();
+        let float_bytes = 4 * stream_scratch_len(shape.h, shape.w, config);
+        let state = {
+            let [dec] = carve(self.arena, [dr.clone()])?;
+            let (floats, raw) = decoder_scratch(dec, float_bytes)?;
+            GraspStream::<i8, N>::new_int8(shape.h, shape.w, config, quant, floats, raw)?.suspend()
+        };
+        let mut state = Some(state);
+        let mut crcs: [crc32fast::Hasher; 4] = core::array::from_fn(|_| crc32fast::Hasher::new());
+        self.execute::<B, RunError>(input, &mut |arena, y, ranges| {
+            let [dec, q, c, s, w] = carve(
+                arena,
+                [
+                    dr.clone(),
+                    ranges[0].clone(),
+                    ranges[1].clone(),
+                    ranges[2].clone(),
+                    ranges[3].clone(),
+                ],
+            )?;
+            for (h, r) in crcs.iter_mut().zip([&*q, &*c, &*s, &*w]) {
+                h.update(r);
+            }
+            let (floats, raw) = decoder_scratch(dec, float_bytes)?;
+            let st = state.take().ok_or(RunError::Layer { node: graph.len() })?;
+            let mut gs = GraspStream::resume(st, floats, raw)?;
+            let [q, c, s, w] = [&*q, &*c, &*s, &*w].map(bytemuck::cast_slice::<u8, i8>);
+            tap(y, [q, c, s, w]);
+            gs.push_row(y, q, c, s, w)?;
+            state = Some(gs.suspend());
+            Ok(())
+        })?;
+        let st = state.ok_or(RunError::Layer { node: graph.len() })?;
+        let [dec] = carve(self.arena, [dr])?;
+        let (floats, raw) = decoder_scratch(dec, float_bytes)?;
+        let grasps = GraspStream::resume(st, floats, raw)?.finish()?;
+        let [mut all, c, s, w] = crcs;
+        for h in [c, s, w] {
+            all.combine(&h);
+        }
+        Ok(Detection {
+            grasps,
+            maps_crc32: all.finalize(),
+        })
+    }
+
+    /// Executes the plan's steps; `sink(arena, y, ranges)` gets the arena ranges of output
+    /// row `y` of the four heads as soon as all four are made (rows decoded) or after the
+    /// final step (maps staged whole).
+    fn execute<B: Backend, E: From<RunError>>(
+        &mut self,
+        input: &[i8],
+        sink: &mut RowSink<'_, E>,
+    ) -> Result<(), E> {
         let graph = *self.model.graph();
         let expected = graph.input_shape().len();
         if input.len() != expected {
             return Err(RunError::Input {
                 found: input.len(),
                 expected,
-            });
+            }
+            .into());
         }
         let plan = self.plan;
+        let outs = graph.outputs();
+        let out_h = graph.output_shape().h;
+        let heads = |y: usize, me: &Self, step: &Step| {
+            [0, 1, 2, 3].map(|m| me.row_range(&graph, step, outs[m], y))
+        };
         for step in plan.steps() {
             match step.kind() {
                 StepKind::WholeEca { node } => self.whole_eca::<B>(&graph, node)?,
@@ -120,9 +260,12 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                                 start: r.start,
                                 end: r.end,
                                 len: plan.bytes(),
-                            })?
+                            })
+                            .map_err(RunError::from)?
                             .fill(0);
                     }
+                    let rows_now = kind == StepKind::Outputs && plan.rows_decoded();
+                    let mut next_y = 0;
                     let mut cursor = Cursor::new(&graph, step);
                     while let Some((n, row)) = cursor.next(&graph, step) {
                         self.row::<B>(&graph, step, n, row, input)?;
@@ -131,9 +274,21 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                                 self.accumulate(&graph, step, eca, row)?;
                             }
                         }
+                        while rows_now
+                            && next_y < out_h
+                            && outs.iter().all(|&o| cursor.done(o) > next_y)
+                        {
+                            sink(self.arena, next_y, heads(next_y, self, step))?;
+                            next_y += 1;
+                        }
                     }
                     if let StepKind::Sums { eca } = kind {
                         self.finish_gates(&graph, eca)?;
+                    }
+                    if kind == StepKind::Outputs && !plan.rows_decoded() {
+                        for y in 0..out_h {
+                            sink(self.arena, y, heads(y, self, step))?;
+                        }
                     }
                 }
             }
@@ -166,7 +321,12 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         let outs = graph.outputs();
         if step.kind() == StepKind::Outputs && step.ring(t).is_none() {
             if let Some(m) = outs.iter().position(|&o| o == t) {
-                let start = self.plan.staging_offset() + (4 * r + m) * s.w;
+                let slot = if self.plan.rows_decoded() {
+                    m
+                } else {
+                    4 * r + m
+                };
+                let start = self.plan.staging_offset() + slot * s.w;
                 return start..start + len;
             }
         }
@@ -331,87 +491,31 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             .map_err(err)
         }
     }
+}
 
-    /// Row `y` of output map `head` as the last run left it (`w` values).
-    pub fn output_row(&self, head: Head, y: usize) -> &[i8] {
-        let out = self.model.graph().output_shape();
-        let start = self.plan.staging_offset() + (4 * y + head as usize) * out.w;
-        self.arena
-            .get(start..start + out.w)
-            .map(bytemuck::cast_slice)
-            .unwrap_or(&[])
-    }
+/// What [`StreamRunner::run_detect`] gives for a frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Detection<const N: usize> {
+    /// The grasps, best first (at most `min(N, num_peaks)`).
+    pub grasps: heapless::Vec<Grasp, N>,
+    /// CRC-32/ISO-HDLC of the four int8 output maps in [`crate::graph::Head::ALL`] order,
+    /// each row-major: the same figure as [`crate::runner::Runner::maps_crc32`] for the
+    /// same outputs, computed as the rows pass (the maps are not kept).
+    pub maps_crc32: u32,
+}
 
-    /// Copies output map `head` (`h * w` values, row-major) into `out`, which must hold
-    /// exactly `h * w` values ([`RunError::OutputLength`] otherwise; nothing is copied then).
-    pub fn copy_output(&self, head: Head, out: &mut [i8]) -> Result<(), RunError> {
-        let shape = self.model.graph().output_shape();
-        let expected = shape.h * shape.w;
-        if out.len() != expected {
-            return Err(RunError::OutputLength {
-                found: out.len(),
-                expected,
-            });
-        }
-        for (y, dst) in out.chunks_exact_mut(shape.w.max(1)).enumerate() {
-            let row = self.output_row(head, y);
-            // The staging holds every row (StreamRunner::new checked the arena holds the
-            // plan), so `row` is `w` values; a short one could only come from a plan bug.
-            if row.len() != dst.len() {
-                return Err(ArenaError::OutOfBounds {
-                    start: self.plan.staging_offset(),
-                    end: self.plan.staging_offset() + 4 * expected,
-                    len: self.arena.len(),
-                }
-                .into());
-            }
-            dst.copy_from_slice(row);
-        }
-        Ok(())
-    }
-
-    /// CRC-32/ISO-HDLC of the four output maps in [`Head::ALL`] order, each row-major: the
-    /// same figure as [`crate::runner::Runner::maps_crc32`] for the same outputs.
-    pub fn maps_crc32(&self) -> u32 {
-        let h = self.model.graph().output_shape().h;
-        crate::runner::maps_crc32_rows(|head, y| self.output_row(head, y), h)
-    }
-
-    /// Decodes the outputs of the last run into at most `N` grasps (best first), with the
-    /// plan's decoding scratch.
-    pub fn detect<const N: usize>(
-        &mut self,
-        config: &DecodeConfig,
-    ) -> Result<heapless::Vec<Grasp, N>, RunError> {
-        let graph = *self.model.graph();
-        let shape = graph.output_shape();
-        let outs = graph.outputs();
-        let qs = outs.map(|t| self.quant(t));
-        let so = self.plan.staging_offset();
-        let staging = so..so + 4 * shape.h * shape.w;
-        let [scratch, maps] = carve(self.arena, [self.plan.decode_scratch_range(), staging])?;
-        let address_mod_16 = scratch.as_ptr() as usize % 16;
-        let scratch: &mut [f32] = bytemuck::try_cast_slice_mut(scratch)
-            .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
-        let maps: &[i8] = bytemuck::cast_slice(maps);
-        let rows = |m: usize| QuantRows {
-            data: maps,
-            offset: m * shape.w,
-            row_stride: 4 * shape.w,
-            scale: qs[m].scale,
-            zero_point: qs[m].zero_point,
-        };
-        Ok(decode_int8_rows(
-            rows(0),
-            rows(1),
-            rows(2),
-            rows(3),
-            shape.h,
-            shape.w,
-            scratch,
-            config,
-        )?)
-    }
+/// The streaming decoder's scratch in the plan's decoding range: `float_bytes` of f32, then
+/// the int8 rings.
+fn decoder_scratch(
+    dec: &mut [u8],
+    float_bytes: usize,
+) -> Result<(&mut [f32], &mut [i8]), RunError> {
+    let at = float_bytes.min(dec.len());
+    let (f, raw) = dec.split_at_mut(at);
+    let address_mod_16 = f.as_ptr() as usize % 16;
+    let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f)
+        .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
+    Ok((floats, bytemuck::cast_slice_mut(raw)))
 }
 
 fn as_i32(b: &mut [u8]) -> Result<&mut [i32], RunError> {

@@ -337,8 +337,7 @@ fn slowest_accepted_frames() {
             let mut sbuf = vec![0u8; sp.bytes() + 16];
             let t = Instant::now();
             let mut s = StreamRunner::new(m, &sp, align_arena(&mut sbuf)).unwrap();
-            s.run(&f).unwrap();
-            let _ = s.detect::<8>(&DecodeConfig::DEFAULT).unwrap();
+            let _ = s.run_detect::<8>(&f, &DecodeConfig::DEFAULT).unwrap();
             let streamed = t.elapsed().as_secs_f64();
             eprintln!(
                 "{arch} in {in_c} C={c} {side}x{side}: {:.2} G MACs; tensors {tensors:.2} s, arena {:.1} MB; streamed {streamed:.2} s, arena {:.1} MB",

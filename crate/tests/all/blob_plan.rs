@@ -176,7 +176,11 @@ fn no_live_buffers_overlap_with_current_scratch() {
         // No kernel needs arena scratch: `plan` gives every node 0 bytes.
         let scratch = vec![0usize; g.len()];
         let out = g.output_shape();
-        let decode = eca_grasp::grasp::decode_scratch_bytes(out.h, out.w);
+        let decode = eca_grasp::grasp::stream_scratch_bytes::<i8>(
+            out.h,
+            out.w,
+            &eca_grasp::grasp::DecodeConfig::DEFAULT,
+        );
         let lower = check_plan(&g, &p, &scratch, decode);
         let ratio = p.bytes() as f64 / lower as f64;
         if ratio > 1.05 {
@@ -344,10 +348,14 @@ fn plan_figures() {
                 let out = g.output_shape();
                 eprintln!(
                     "|   (kernel scratch 0, decode scratch {}) |",
-                    eca_grasp::grasp::decode_scratch_bytes(out.h, out.w)
+                    eca_grasp::grasp::stream_scratch_bytes::<i8>(
+                        out.h,
+                        out.w,
+                        &eca_grasp::grasp::DecodeConfig::DEFAULT
+                    )
                 );
             }
         }
     }
-    eprintln!("(\"none\": activations only; \"current\": `plan`, no kernel scratch and grasp::decode_scratch_bytes as it is now)");
+    eprintln!("(\"none\": activations only; \"current\": `plan`, no kernel scratch and the streaming decoder's scratch as it is now)");
 }

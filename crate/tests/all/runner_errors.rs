@@ -1,6 +1,6 @@
 //! The runners' accessors return typed errors where they used to panic (issue 24, reviewer
 //! finding 7): [`Runner::tensor`] on an index past the last tensor, and
-//! [`StreamRunner::copy_output`] on a buffer of another length than an output map.
+//! [`StreamRunner::run_rows`]: rows in order, a sink's error ends the run.
 #![cfg(feature = "std")] // the writer builds the test blob
 
 use crate::blob_common::*;
@@ -40,7 +40,7 @@ fn tensor_past_the_last_is_an_error() {
 }
 
 #[test]
-fn copy_output_of_another_length_is_an_error() {
+fn streamed_rows_come_in_order_and_a_sink_error_ends_the_run() {
     let spec = tiny_specs()[1];
     let blob = random_blob(spec, 5);
     let m = Model::from_bytes(&blob).unwrap();
@@ -53,25 +53,52 @@ fn copy_output_of_another_length_is_an_error() {
     let sp = stream_plan(&g).unwrap();
     let mut sbuf = vec![0u8; sp.bytes() + 16];
     let mut s = StreamRunner::new(m, &sp, align_arena(&mut sbuf)).unwrap();
-    s.run(&f).unwrap();
     let out = g.output_shape();
-    let n = out.h * out.w;
+    let mut maps = [vec![], vec![], vec![], vec![]];
+    let mut ys = vec![];
+    s.run_rows(&f, |y, rows| {
+        ys.push(y);
+        for (m, row) in maps.iter_mut().zip(rows) {
+            assert_eq!(row.len(), out.w);
+            m.extend_from_slice(row);
+        }
+        Ok::<(), RunError>(())
+    })
+    .unwrap();
+    assert_eq!(ys, (0..out.h).collect::<Vec<_>>());
     for head in Head::ALL {
-        let mut exact = vec![0i8; n];
-        s.copy_output(head, &mut exact).unwrap();
-        assert_eq!(exact, r.output(head));
-        // Longer than h * w panicked (the rows past the last were empty slices); shorter
-        // copied a part silently. Both are errors now, and leave the buffer alone.
-        for len in [n + 1, n + out.w, 2 * n, n - 1, out.w, 0] {
-            let mut wrong = vec![7i8; len];
-            assert_eq!(
-                s.copy_output(head, &mut wrong),
-                Err(RunError::OutputLength {
-                    found: len,
-                    expected: n
-                })
-            );
-            assert!(wrong.iter().all(|&v| v == 7));
+        assert_eq!(maps[head as usize], r.output(head), "{head:?}");
+    }
+    // A sink error stops the run at that row and comes back as it was.
+    #[derive(Debug, PartialEq)]
+    enum Mine {
+        Stop(usize),
+        Run(RunError),
+    }
+    impl From<RunError> for Mine {
+        fn from(e: RunError) -> Self {
+            Mine::Run(e)
         }
     }
+    let stop = out.h / 2;
+    let mut seen = 0;
+    let e = s.run_rows(&f, |y, _| {
+        seen += 1;
+        if y == stop {
+            Err(Mine::Stop(y))
+        } else {
+            Ok(())
+        }
+    });
+    assert_eq!(e, Err(Mine::Stop(stop)));
+    assert_eq!(seen, stop + 1);
+    // A frame of the wrong length is the runner's error, through the caller's type.
+    let e = s.run_rows(&f[1..], |_, _| Ok::<(), Mine>(()));
+    assert_eq!(
+        e,
+        Err(Mine::Run(RunError::Input {
+            found: f.len() - 1,
+            expected: f.len()
+        }))
+    );
 }

@@ -153,30 +153,22 @@ fn readme_memory_table() {
             16,
             224,
             2_007_040,
-            438_144,
+            284_928,
             4.04,
             9_232_384,
         ),
-        (
-            Arch::EcaGraspNet,
-            16,
-            112,
-            501_760,
-            118_720,
-            1.01,
-            2_308_096,
-        ),
+        (Arch::EcaGraspNet, 16, 112, 501_760, 92_288, 1.01, 2_308_096),
         (
             Arch::GrConvNet3,
             16,
             224,
             1_620_000,
-            438_144,
+            284_928,
             2.89,
             6_845_504,
         ),
-        (Arch::GgCnn, 32, 300, 3_259_232, 769_200, 0.53, 3_894_240),
-        (Arch::GgCnn2, 16, 300, 2_880_000, 769_200, 1.57, 8_820_000),
+        (Arch::GgCnn, 32, 300, 3_259_232, 144_272, 0.53, 3_894_240),
+        (Arch::GgCnn2, 16, 300, 2_880_000, 332_400, 1.57, 8_820_000),
     ];
     for (arch, c, size, tensors, streamed, gmacs, keep_all) in rows {
         let in_c = if matches!(arch, Arch::GgCnn | Arch::GgCnn2) {
@@ -255,5 +247,42 @@ fn ggcnn_streamed_maps_equal_tensor_maps_at_300() {
         for kind in 0..3 {
             run_both(&model, &frame(&model, kind, 7 + k as u64));
         }
+    }
+}
+
+/// Decoding that streams (issue 22): the bounds the streamed arenas must meet, and how each
+/// network ends its frame (rows into the decoder as they come, or the maps staged whole).
+#[test]
+fn streamed_arenas_meet_the_decoding_bounds() {
+    for (arch, in_c, c, side, bound, rows_decoded) in [
+        (Arch::GgCnn, 1, 32, 300, 524_288, true),
+        (Arch::GgCnn2, 1, 16, 300, 524_288, true),
+        (Arch::EcaGraspNet, 4, 16, 224, 327_680, false),
+        (Arch::EcaGraspNet, 4, 32, 224, 524_288, false),
+    ] {
+        let g = Graph::new(NetSpec::new(arch, in_c, c, side, side)).unwrap();
+        let p = stream_plan(&g).unwrap();
+        println!(
+            "{arch} C={c} {side}: {} bytes (bound {bound}), rows decoded: {}, staging {} bytes, decoder scratch {} bytes",
+            p.bytes(),
+            p.rows_decoded(),
+            p.staging_bytes(),
+            p.decode_scratch_range().len()
+        );
+        assert!(
+            p.bytes() <= bound,
+            "{arch} C={c} {side}: {} > {bound}",
+            p.bytes()
+        );
+        assert_eq!(p.rows_decoded(), rows_decoded, "{arch} C={c} {side}");
+        let out = g.output_shape();
+        assert_eq!(
+            p.decode_scratch_range().len(),
+            eca_grasp::grasp::stream_scratch_bytes::<i8>(
+                out.h,
+                out.w,
+                &eca_grasp::grasp::DecodeConfig::DEFAULT
+            )
+        );
     }
 }

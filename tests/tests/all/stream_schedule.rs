@@ -8,7 +8,7 @@ use eca_grasp::graph::{Arch, Graph, Head, NetSpec};
 use eca_grasp::kernels::optimized::StackTiles;
 use eca_grasp::kernels::{Backend, Optimized, Reference};
 use eca_grasp::plan::plan;
-use eca_grasp::runner::Runner;
+use eca_grasp::runner::{RunError, Runner};
 use eca_grasp::stream::{stream_plan, StreamRunner};
 use quantize_tool::calibrate::Method;
 use quantize_tool::pipeline::quantize_model;
@@ -83,13 +83,15 @@ fn streamed_maps<B: Backend>(blob: &[u8], frame: &[i8], fill: u8) -> [Vec<i8>; 4
     let sp = stream_plan(model.graph()).unwrap();
     let mut arena = vec![fill; sp.bytes() + 16];
     let mut r = StreamRunner::new(model, &sp, align_arena(&mut arena)).unwrap();
-    r.run_with::<B>(frame).unwrap();
-    let out = model.graph().output_shape();
-    Head::ALL.map(|h| {
-        let mut m = vec![0i8; out.len()];
-        r.copy_output(h, &mut m).unwrap();
-        m
+    let mut maps = [vec![], vec![], vec![], vec![]];
+    r.run_rows_with::<B, RunError>(frame, |_, rows| {
+        for (m, row) in maps.iter_mut().zip(rows) {
+            m.extend_from_slice(row);
+        }
+        Ok(())
     })
+    .unwrap();
+    maps
 }
 
 fn assert_maps(what: &str, a: &[Vec<i8>; 4], b: &[Vec<i8>; 4]) {

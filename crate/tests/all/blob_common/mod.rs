@@ -7,7 +7,7 @@ use eca_grasp::blob::{
     Model, TensorQuant, RECORD_LEN,
 };
 use eca_grasp::graph::{Arch, Graph, Head, NetSpec, Op};
-use eca_grasp::grasp::DecodeConfig;
+use eca_grasp::grasp::{decode_int8, decode_scratch_len_for, DecodeConfig, QuantMap};
 use eca_grasp::kernels::{EcaScalars, ResampleGeometry, ADD_LEFT_SHIFT};
 use eca_grasp::plan::plan;
 use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
@@ -110,20 +110,55 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) -> u32 {
     let mut sbuf = vec![0u8; sp.bytes() + 16];
     let mut streamed = StreamRunner::new(*model, &sp, align_arena(&mut sbuf))
         .unwrap_or_else(|e| fail("StreamRunner::new", &e));
-    streamed
-        .run(frame)
-        .unwrap_or_else(|e| fail("StreamRunner::run", &e));
-    assert_eq!(streamed.maps_crc32(), crc, "schedules differ ({spec:?})");
-    let sgrasps = streamed
-        .detect::<4>(&TINY_DECODE)
-        .unwrap_or_else(|e| fail("StreamRunner::detect", &e));
-    assert_eq!(sgrasps, grasps, "schedules decode differently ({spec:?})");
+    let det = streamed
+        .run_detect::<4>(frame, &TINY_DECODE)
+        .unwrap_or_else(|e| fail("StreamRunner::run_detect", &e));
+    assert_eq!(det.maps_crc32, crc, "schedules differ ({spec:?})");
+    assert_eq!(
+        det.grasps, grasps,
+        "schedules decode differently ({spec:?})"
+    );
+    // The whole-map decoder (the reference the streaming one replaced) on the same maps.
+    let out = g.output_shape();
+    let maps = Head::ALL.map(|h| {
+        let q = runner.quant(g.outputs()[h as usize]);
+        (runner.output(h).to_vec(), q)
+    });
+    let qm = |m: usize| QuantMap {
+        data: &maps[m].0,
+        scale: maps[m].1.scale,
+        zero_point: maps[m].1.zero_point,
+    };
+    let mut scratch = vec![0f32; decode_scratch_len_for(out.h, out.w, &TINY_DECODE)];
+    let old = decode_int8::<4>(
+        qm(0),
+        qm(1),
+        qm(2),
+        qm(3),
+        out.h,
+        out.w,
+        &mut scratch,
+        &TINY_DECODE,
+    )
+    .unwrap_or_else(|e| fail("decode_int8", &e));
+    assert_eq!(
+        grasp_bits(&grasps),
+        grasp_bits(&old),
+        "the streaming decoder differs from the whole-map one ({spec:?})"
+    );
     for gr in &grasps {
         for v in [gr.row, gr.col, gr.angle, gr.length, gr.width, gr.quality] {
             assert!(v.is_finite(), "non-finite grasp {gr:?} ({spec:?})");
         }
     }
     crc
+}
+
+/// Every field of every grasp, as bits (equal bits: the same grasps, -0.0 and NaN included).
+pub fn grasp_bits(g: &[eca_grasp::grasp::Grasp]) -> Vec<[u32; 6]> {
+    g.iter()
+        .map(|g| [g.row, g.col, g.angle, g.length, g.width, g.quality].map(f32::to_bits))
+        .collect()
 }
 
 /// A random model that satisfies every reader rule: what the writer is given.
