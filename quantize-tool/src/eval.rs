@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use eca_grasp::float_ref::{FloatModel, Outputs};
 use eca_grasp::graph::{Arch, Graph, NetSpec};
-use eca_grasp::grasp::{decode, decode_scratch_len, DecodeConfig, Grasp, GraspRect};
+use eca_grasp::grasp::{
+    decode, decode_scratch_len, stream_raw_len, stream_scratch_len, DecodeConfig, Grasp, GraspRect,
+    GraspStream,
+};
 use eca_grasp::metric;
 use serde::Serialize;
 
@@ -196,6 +199,22 @@ pub fn load_float_model(
 
 /// Decodes float head outputs into grasps.
 pub fn decode_float(out: &Outputs) -> Result<Vec<Grasp>> {
+    let s = out.pos.shape;
+    let cfg = DecodeConfig::DEFAULT;
+    let mut floats = vec![0f32; stream_scratch_len(s.h, s.w, &cfg)];
+    let mut raw = vec![0f32; stream_raw_len(s.h, s.w, &cfg)];
+    let mut dec = GraspStream::<f32, MAX_GRASPS>::new(s.h, s.w, &cfg, &mut floats, &mut raw)?;
+    let maps = [&out.pos, &out.cos, &out.sin, &out.width];
+    for y in 0..s.h {
+        let row = |m: usize| &maps[m].data[y * s.w..(y + 1) * s.w];
+        dec.push_row(y, row(0), row(1), row(2), row(3))?;
+    }
+    Ok(dec.finish()?.into_iter().collect())
+}
+
+/// [`decode_float`] with the whole-map decoder ([`eca_grasp::grasp::decode`]), the
+/// reference the streaming decoder must equal bit for bit.
+pub fn decode_float_whole_map(out: &Outputs) -> Result<Vec<Grasp>> {
     let s = out.pos.shape;
     let mut scratch = vec![0f32; decode_scratch_len(s.h, s.w)];
     let grasps = decode::<MAX_GRASPS>(

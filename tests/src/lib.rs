@@ -73,8 +73,10 @@ pub fn max_abs(a: &[f32], b: &[f32]) -> f64 {
 
 use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
 use eca_grasp::graph::{Arch, Graph, Head, NetSpec, TensorId};
+use eca_grasp::grasp::{decode_int8, decode_scratch_len, DecodeConfig, Grasp, QuantMap};
 use quantize_tool::cornell::Prepared;
-use quantize_tool::eval::{decode_float, outcome, top1_agree};
+use quantize_tool::engine::MAX_GRASPS;
+use quantize_tool::eval::{decode_float, decode_float_whole_map, outcome, top1_agree};
 use quantize_tool::quantize::{dequantize_hwc, Int8Engine, Sqnr};
 use quantize_tool::synth;
 
@@ -137,6 +139,9 @@ pub struct Comparison {
     pub float_found: usize,
     /// Images where both found a grasp and they agree.
     pub agree_found: usize,
+    /// Images whose float and int8 grasps (from the streaming decoder) were checked bit for
+    /// bit against the whole-map decoder on the same maps (a difference is an error).
+    pub decoder_checked: usize,
 }
 
 impl Comparison {
@@ -151,8 +156,17 @@ impl Comparison {
     }
 }
 
+/// Every field of every grasp, as bits.
+pub fn grasp_bits(g: &[Grasp]) -> Vec<[u32; 6]> {
+    g.iter()
+        .map(|g| [g.row, g.col, g.angle, g.length, g.width, g.quality].map(f32::to_bits))
+        .collect()
+}
+
 /// Runs the float model and the int8 blob on every input (one pass each per image): SQNR of
-/// every tensor, top-1 grasps against the ground truth and against each other.
+/// every tensor, top-1 grasps against the ground truth and against each other, and the
+/// streaming decoder's grasps (float and int8) against the whole-map decoder's on the same
+/// maps (an error where they differ in any bit).
 pub fn compare_int8(
     model: &FloatModel,
     blob: &[u8],
@@ -169,7 +183,10 @@ pub fn compare_int8(
         agree: 0,
         float_found: 0,
         agree_found: 0,
+        decoder_checked: 0,
     };
+    let outs = graph.outputs();
+    let out_shape = graph.output_shape();
     for p in inputs {
         let mut float = Vec::with_capacity(graph.tensor_count());
         let out = model.forward_with(&p.input, |_, t| float.push(t.data.clone()))?;
@@ -182,6 +199,38 @@ pub fn compare_int8(
         let q = engine.run_raw::<eca_grasp::kernels::Active>(&frame, |t, data| {
             sqnr.add(t, &float[t], &dequantize_hwc(data, graph.shape(t), qs[t]));
         })?;
+        // The streaming decoder against the whole-map one, on the float and the int8 maps.
+        let fg_whole = decode_float_whole_map(&out)?;
+        if grasp_bits(&fg) != grasp_bits(&fg_whole) {
+            anyhow::bail!(
+                "image {}: streaming decoder {fg:?} != whole-map decoder {fg_whole:?} (float)",
+                c.images
+            );
+        }
+        let qm = |m: usize| QuantMap {
+            data: &q.maps[m],
+            scale: qs[outs[m]].scale,
+            zero_point: qs[outs[m]].zero_point,
+        };
+        let mut scratch = vec![0f32; decode_scratch_len(out_shape.h, out_shape.w)];
+        let qg_whole = decode_int8::<MAX_GRASPS>(
+            qm(0),
+            qm(1),
+            qm(2),
+            qm(3),
+            out_shape.h,
+            out_shape.w,
+            &mut scratch,
+            &DecodeConfig::DEFAULT,
+        )?;
+        if grasp_bits(&q.grasps) != grasp_bits(&qg_whole) {
+            anyhow::bail!(
+                "image {}: streaming decoder {:?} != whole-map decoder {qg_whole:?} (int8)",
+                c.images,
+                q.grasps
+            );
+        }
+        c.decoder_checked += 1;
         c.images += 1;
         c.float_correct += outcome(&fg, &p.gt).success as usize;
         c.int8_correct += outcome(&q.grasps, &p.gt).success as usize;

@@ -14,7 +14,13 @@
 //! peak pixels only (bit-identical to smoothing the whole map and reading the peak, see
 //! [`smooth`]), which saves two full-map passes and two scratch maps.
 //!
-//! Scratch ([`decode_scratch_len`]) is one full map (the smoothed `q`) plus a ring of
+//! Two decoders give the same grasps, bit for bit. [`GraspStream`] ([`stream`]) takes the maps
+//! a row at a time with a few dozen rows of scratch (84,224 bytes at 224 x 224 for int8
+//! rows): both runners decode with it, the streamed schedule as its last pass makes the rows.
+//! The whole-map decoder ([`decode`], [`decode_int8`], [`decode_int8_rows`]) is the reference
+//! it is tested against, and stays for callers that hold whole maps.
+//!
+//! The whole-map decoder's scratch ([`decode_scratch_len`]) is one full map (the smoothed `q`) plus a ring of
 //! `min(h, 2 min_distance + 1)` rows (at least one): the smoothing's axis-0 pass goes one row
 //! at a time through its first row, and peak finding keeps the row maxima of the rows its
 //! current window spans there. At 224 x 224 with the reference's `min_distance` 20 that is

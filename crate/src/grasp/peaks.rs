@@ -86,6 +86,66 @@ pub(crate) fn row_maxima(row: &[f32], d: usize, out: &mut [f32]) {
     }
 }
 
+/// [`row_maxima`] in `O(w)` instead of `O(w d)` (van Herk / Gil-Werman: blocks of `2 d + 1`
+/// columns, prefix maxima into `out`, suffix maxima into `tmp`, then each window is the
+/// maximum of one suffix and one prefix). A maximum of finite values is the same value
+/// whatever the order it is taken in; only the sign of a zero maximum may differ from
+/// [`row_maxima`]'s, which no comparison the peak finder makes (`>`, `==`) can see.
+/// `tmp` needs at least `row.len()` elements.
+pub(crate) fn row_maxima_sliding(row: &[f32], d: usize, out: &mut [f32], tmp: &mut [f32]) {
+    let w = row.len();
+    if w == 0 {
+        return;
+    }
+    let k = d.saturating_mul(2).saturating_add(1);
+    if k >= 2 * w {
+        // Every window spans the whole row (clamped).
+        row_maxima(row, d, out);
+        return;
+    }
+    let (out, tmp) = (&mut out[..w], &mut tmp[..w]);
+    // Prefix maxima within each block into `out`, suffix maxima into `tmp`.
+    for (o, x) in out.chunks_mut(k).zip(row.chunks(k)) {
+        let mut m = x[0];
+        for (o, &v) in o.iter_mut().zip(x) {
+            if v > m {
+                m = v;
+            }
+            *o = m;
+        }
+    }
+    for (t, x) in tmp.chunks_mut(k).zip(row.chunks(k)) {
+        let mut m = x[x.len() - 1];
+        for (t, &v) in t.iter_mut().zip(x).rev() {
+            if v > m {
+                m = v;
+            }
+            *t = m;
+        }
+    }
+    // Window [lo, hi] (at most k columns, clamped to the row): within one block it starts
+    // at the block's first column or ends at the row's last, so a prefix or a suffix is the
+    // window; across two blocks it is suffix(lo) and prefix(hi). Going left to right, the
+    // prefix maxima read (at `hi >= c`) are not yet overwritten.
+    for c in 0..w {
+        let lo = c.saturating_sub(d);
+        let hi = c.saturating_add(d).min(w - 1);
+        let m = if lo / k != hi / k {
+            let (a, b) = (tmp[lo], out[hi]);
+            if b > a {
+                b
+            } else {
+                a
+            }
+        } else if lo % k == 0 {
+            out[hi]
+        } else {
+            tmp[lo]
+        };
+        out[c] = m;
+    }
+}
+
 /// Finds peaks of `a` (`h x w`, finite), overwriting `a` with the candidate map (non-candidates
 /// become -inf) and using `s` (at least [`ring_rows`]`(h, min_distance) * w` elements) as a
 /// ring of row-maximum rows. Returns `(row, col, value)`, best first.
@@ -254,6 +314,44 @@ pub(super) mod tests {
     use crate::grasp::tests::{random_map, Rng};
     use std::vec;
     use std::vec::Vec;
+
+    #[test]
+    fn sliding_row_maxima_equal_the_direct_ones() {
+        let mut rng = Rng(0x51d3);
+        let mut rows = 0;
+        for w in [1usize, 2, 3, 5, 8, 40, 41, 42, 83, 224, 300] {
+            for d in [0usize, 1, 2, 3, 7, 20, 40, 41, 200, usize::MAX / 4] {
+                for kind in 0..4 {
+                    // Noise, plateaus (few levels: many equal maxima), signed zeros, infinities.
+                    let row: Vec<f32> = (0..w)
+                        .map(|_| match kind {
+                            0 => rng.unit() * 2.0 - 1.0,
+                            1 => (rng.unit() * 3.0).floor(),
+                            2 => [0.0, -0.0, 1e-45, -1e-45][(rng.unit() * 4.0) as usize % 4],
+                            _ => [f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30]
+                                [(rng.unit() * 4.0) as usize % 4],
+                        })
+                        .collect();
+                    let mut direct = vec![f32::NAN; w];
+                    let mut sliding = vec![f32::NAN; w];
+                    let mut tmp = vec![f32::NAN; w];
+                    row_maxima(&row, d, &mut direct);
+                    row_maxima_sliding(&row, d, &mut sliding, &mut tmp);
+                    for c in 0..w {
+                        // Equal as values (a zero's sign may differ, which `>` / `==` ignore).
+                        assert!(
+                            direct[c] == sliding[c],
+                            "w {w} d {d} kind {kind} col {c}: {} vs {}",
+                            direct[c],
+                            sliding[c]
+                        );
+                    }
+                    rows += 1;
+                }
+            }
+        }
+        assert_eq!(rows, 11 * 10 * 4);
+    }
 
     fn run<const N: usize>(img: &[f32], h: usize, w: usize, p: &PeakParams) -> Vec<(u16, u16)> {
         let mut s = vec![f32::NAN; peak_scratch_len(h, w, p)];

@@ -209,6 +209,82 @@ pub(crate) fn smooth_row<S: MapSource>(
     }
 }
 
+/// [`smooth_row`] reading the source a row at a time: `row_of(i)` is source row `i` (at
+/// least `w` elements, read through `val`). Each output value comes from the same f32 inputs
+/// with the same operations in the same order as [`smooth_row`]'s (per column: centre tap,
+/// then the tap pairs from the outermost in), so the result is bit-identical; only the loop
+/// order differs (taps outside, columns inside, in chunks of [`CHUNK`] columns), which saves
+/// the per-tap row lookup of a ring.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn smooth_row_by_rows<'s, T: Copy + 's>(
+    row_of: impl Fn(usize) -> &'s [T],
+    val: impl Fn(T) -> f32,
+    h: usize,
+    w: usize,
+    k: &GaussKernel,
+    p: Precision,
+    r: usize,
+    row: &mut [f32],
+    out: &mut [f32],
+) {
+    let row = &mut row[..w];
+    let rad = k.radius as isize;
+    let ri = r as isize;
+    let mut c0 = 0;
+    while c0 < w {
+        let n = CHUNK.min(w - c0);
+        let centre = &row_of(r)[c0..c0 + n];
+        match p {
+            Precision::F64 => {
+                let mut acc = [0f64; CHUNK];
+                for (a, &x) in acc.iter_mut().zip(centre) {
+                    *a = val(x) as f64 * k.w64[0];
+                }
+                let mut t = rad;
+                while t > 0 {
+                    let lo = &row_of(clamp(ri - t, h))[c0..c0 + n];
+                    let hi = &row_of(clamp(ri + t, h))[c0..c0 + n];
+                    let wt = k.w64[t as usize];
+                    for ((a, &x), &y) in acc.iter_mut().zip(lo).zip(hi) {
+                        *a += (val(x) as f64 + val(y) as f64) * wt;
+                    }
+                    t -= 1;
+                }
+                for (o, &a) in row[c0..c0 + n].iter_mut().zip(&acc) {
+                    *o = a as f32;
+                }
+            }
+            Precision::F32 => {
+                let mut acc = [0f32; CHUNK];
+                for (a, &x) in acc.iter_mut().zip(centre) {
+                    *a = val(x) * k.w32[0];
+                }
+                let mut t = rad;
+                while t > 0 {
+                    let lo = &row_of(clamp(ri - t, h))[c0..c0 + n];
+                    let hi = &row_of(clamp(ri + t, h))[c0..c0 + n];
+                    let wt = k.w32[t as usize];
+                    for ((a, &x), &y) in acc.iter_mut().zip(lo).zip(hi) {
+                        *a += (val(x) + val(y)) * wt;
+                    }
+                    t -= 1;
+                }
+                row[c0..c0 + n].copy_from_slice(&acc[..n]);
+            }
+        }
+        c0 += n;
+    }
+    let row = &*row;
+    for (c, o) in out[..w].iter_mut().enumerate() {
+        let ci = c as isize;
+        *o = k.apply(p, |d| row[clamp(ci + d, w)]);
+    }
+}
+
+/// Columns [`smooth_row_by_rows`] accumulates at a time (its f64 accumulators live on the
+/// stack: 256 bytes).
+const CHUNK: usize = 32;
+
 /// The smoothed value at one pixel, bit-identical to `smooth_map(..)[r * w + c]` (same passes,
 /// same rounding), computed from a `(2 radius + 1)^2` neighbourhood only.
 pub(crate) fn smooth_at<S: MapSource>(

@@ -704,18 +704,34 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
     /// Smoothed quality row `s` into the pending ring, its row maxima into the maxima ring.
     fn smooth_row(&mut self, s: usize) {
         let (h, w, l) = (self.s.h, self.s.w, self.s.layout);
-        let src = Ring {
-            data: &self.raw[..l.q_rows * w],
-            rows: l.q_rows,
-            quant: self.s.quant[0],
-        };
+        let ring = &self.raw[..l.q_rows * w];
+        let quant = self.s.quant[0];
         let (maxima, rest) = self.floats.split_at_mut(l.max_rows * w);
         let (pending, tmp) = rest.split_at_mut(l.pending_rows * w);
         let ps = (s % l.pending_rows) * w;
         let prow = &mut pending[ps..ps + w];
-        smooth::smooth_row(&src, h, w, &self.s.kq, self.s.cfg.precision, s, tmp, prow);
+        smooth::smooth_row_by_rows(
+            |i| &ring[(i % l.q_rows) * w..][..w],
+            |x: T| x.real(&quant),
+            h,
+            w,
+            &self.s.kq,
+            self.s.cfg.precision,
+            s,
+            tmp,
+            prow,
+        );
         let ms = (s % l.max_rows) * w;
-        peaks::row_maxima(prow, self.s.cfg.min_distance, &mut maxima[ms..ms + w]);
+        let d = self.s.cfg.min_distance;
+        let out = &mut maxima[ms..ms + w];
+        if prow.iter().any(|v| v.is_nan()) {
+            // (Only f32 input near the f32 range's ends makes a NaN: +inf and -inf in one
+            // window of the axis-1 pass.) The whole-map decoder's NaN order exactly.
+            peaks::row_maxima(prow, d, out);
+        } else {
+            // The axis-0 row is free again: the sliding maximum's second buffer.
+            peaks::row_maxima_sliding(prow, d, out, tmp);
+        }
     }
 
     /// Decides the candidates of row `r` and offers them to the peak list.
@@ -732,20 +748,29 @@ impl<'a, T: StreamSample, const N: usize> GraspStream<'a, T, N> {
             let (maxima, rest) = self.floats.split_at(l.max_rows * w);
             let v = rest[(r % l.pending_rows) * w + c];
             let candidate = if window {
-                // The window maximum, in increasing row order as the whole-map decoder.
+                // The whole-map decoder takes `m`, the maximum of the window's row maxima in
+                // increasing row order (`x > m`: a NaN first value sticks, later NaNs are
+                // skipped), and tests `v == m`. The same answer without the whole maximum:
+                // false if `v` or the first value is NaN, else true exactly when no value
+                // exceeds `v` and one equals it; most pixels stop at the first larger value.
                 let mut slot = lo % l.max_rows;
-                let mut m = maxima[slot * w + c];
-                for _ in lo + 1..=hi {
-                    slot += 1;
-                    if slot == l.max_rows {
-                        slot = 0;
-                    }
-                    let x = maxima[slot * w + c];
-                    if x > m {
-                        m = x;
+                let mut is_max = !v.is_nan() && !maxima[slot * w + c].is_nan();
+                let mut equal = false;
+                if is_max {
+                    for _ in lo..=hi {
+                        let x = maxima[slot * w + c];
+                        if x > v {
+                            is_max = false;
+                            break;
+                        }
+                        equal |= x == v;
+                        slot += 1;
+                        if slot == l.max_rows {
+                            slot = 0;
+                        }
                     }
                 }
-                let is_max = v == m;
+                let is_max = is_max && equal;
                 self.s.trivial &= is_max;
                 is_max
             } else {

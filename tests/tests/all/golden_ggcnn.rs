@@ -390,5 +390,10 @@ fn int8_matches_float_on_cornell() {
             "{}: top-1 agreement differs from the README's figure",
             net.name
         );
+        assert_eq!(
+            cmp.decoder_checked, 50,
+            "{}: every image's grasps checked against the whole-map decoder",
+            net.name
+        );
     }
 }

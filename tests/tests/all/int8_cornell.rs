@@ -159,6 +159,10 @@ fn check(
         (int8_agree, 50),
         "{name}: top-1 agreement differs from the README's figure"
     );
+    assert_eq!(
+        cmp.decoder_checked, 50,
+        "{name}: every image's grasps checked against the whole-map decoder"
+    );
     let heads: Vec<&str> = Head::ALL.iter().map(|h| h.name()).collect();
     for l in layers {
         let floor = if heads.contains(&l.label.as_str()) {
