@@ -104,7 +104,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
     /// ```
     /// # use eca_grasp::{blob::Model, stream::{stream_plan, StreamRunner}, runner::RunError};
     /// # fn f(model: Model<'_>, frame: &[i8]) -> Result<(), RunError> {
-    /// let plan = stream_plan(model.graph())?;
+    /// let plan = stream_plan(model.graph()).map_err(RunError::Stream)?;
     /// let mut arena = vec![0u8; plan.bytes() + 16];
     /// let mut runner = StreamRunner::new(model, &plan, eca_grasp::arena::align_arena(&mut arena))?;
     /// let w = model.graph().output_shape().w;
