@@ -41,3 +41,6 @@ pub mod quant;
 pub mod rng;
 pub mod runner;
 pub mod stream;
+pub mod timing;
+#[cfg(feature = "wire")]
+pub mod wire;

@@ -19,6 +19,7 @@ use crate::engine::MAX_GRASPS;
 use crate::eval::{self, EvalConfig};
 use crate::export::{self, ExportConfig};
 use crate::inspect;
+use crate::listen::{self, ListenConfig, ListenSource};
 use crate::overlay::MAX_SCALE;
 use crate::pipeline::{self, CalibSource, QuantizeConfig};
 use crate::schedule::Schedule;
@@ -58,6 +59,32 @@ pub enum Command {
     /// Write a blob's int8 model as a TFLite flatbuffer with the same quantization (for
     /// Vela / Ethos-U, TFLite Micro, ST Edge AI, eIQ).
     Export(ExportArgs),
+    /// Read the firmware's grasp messages (the UART protocol, `eca_grasp::wire`) from a
+    /// serial port or a captured file and print one line per frame; exit status 2 when any
+    /// frame was bad.
+    Listen(ListenArgs),
+}
+
+/// Arguments of `quantize listen`.
+#[derive(Debug, Args)]
+pub struct ListenArgs {
+    /// Serial port of the board (e.g. /dev/ttyACM0, COM3).
+    #[arg(long, value_name = "PORT")]
+    pub port: Option<String>,
+    /// With --port: baud rate [default: 115200].
+    #[arg(long)]
+    pub baud: Option<u32>,
+    /// With --port: stop after N frames (good or bad) [default: read until interrupted].
+    #[arg(long, value_name = "N")]
+    pub count: Option<u64>,
+    /// A captured byte stream (e.g. QEMU's `-serial file:PATH`), read to its end, instead of
+    /// a port.
+    #[arg(long, value_name = "CAPTURE.bin")]
+    pub file: Option<PathBuf>,
+    /// Write one JSON object per good frame here (JSON lines: sequence, cycles, error,
+    /// grasps), atomically.
+    #[arg(long, value_name = "OUT.jsonl")]
+    pub json: Option<PathBuf>,
 }
 
 /// Arguments of `quantize export`.
@@ -403,6 +430,29 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             })?;
             to_stdout(|w| export::write_report(w, &report))
         }
+        Some(Command::Listen(a)) => {
+            let cfg = ListenConfig::from_args(a)?;
+            let mut out = std::io::stdout().lock();
+            let mut err = std::io::stderr().lock();
+            let summary = match listen::run(&cfg, &mut out, &mut err) {
+                Ok(s) => s,
+                // A closed stdout (`| head -1`) ends the output quietly.
+                Err(e)
+                    if e.chain().any(|c| {
+                        c.downcast_ref::<std::io::Error>()
+                            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+                    }) =>
+                {
+                    return Ok(ExitCode::SUCCESS)
+                }
+                Err(e) => return Err(e),
+            };
+            Ok(if summary.bad == 0 {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(2)
+            })
+        }
         Some(Command::Inspect(a)) => {
             let report = inspect::inspect_file(&a.blob)?;
             to_stdout(|w| inspect::write_report(w, &report))
@@ -516,6 +566,50 @@ impl DemoConfig {
     /// Scenes used for calibration (the first ones of the set).
     pub fn calib_scenes(&self) -> usize {
         self.scenes / 2
+    }
+}
+
+impl ListenConfig {
+    /// Validates the parsed arguments: exactly one of `--port` and `--file`; `--baud` and
+    /// `--count` go with `--port`; `--json` must not be the capture file.
+    pub fn from_args(a: ListenArgs) -> Result<Self> {
+        let source = match (a.port, a.file) {
+            (Some(_), Some(_)) => bail!("--port and --file are mutually exclusive"),
+            (None, None) => bail!("give the bytes: --port /dev/ttyACM0 or --file CAPTURE.bin"),
+            (Some(path), None) => {
+                let baud = a.baud.unwrap_or(listen::DEFAULT_BAUD);
+                if baud == 0 {
+                    bail!("--baud must be positive");
+                }
+                if a.count == Some(0) {
+                    bail!("--count must be at least 1");
+                }
+                ListenSource::Port {
+                    path,
+                    baud,
+                    count: a.count,
+                }
+            }
+            (None, Some(file)) => {
+                if a.baud.is_some() {
+                    bail!("--baud goes with --port (a file has no baud rate)");
+                }
+                if a.count.is_some() {
+                    bail!("--count goes with --port (a file is read to its end)");
+                }
+                ListenSource::File(file)
+            }
+        };
+        let inputs: Vec<PathBuf> = match &source {
+            ListenSource::File(f) => vec![f.clone()],
+            ListenSource::Port { path, .. } => vec![PathBuf::from(path)],
+        };
+        let outputs: Vec<&Path> = a.json.iter().map(PathBuf::as_path).collect();
+        fsutil::refuse_overwrite(&outputs, &inputs)?;
+        Ok(ListenConfig {
+            source,
+            json: a.json,
+        })
     }
 }
 

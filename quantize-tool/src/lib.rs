@@ -15,6 +15,7 @@ pub mod eval;
 pub mod export;
 pub mod fsutil;
 pub mod inspect;
+pub mod listen;
 pub mod naming;
 pub mod overlay;
 pub mod pipeline;

@@ -15,3 +15,4 @@ mod kernels_conformance;
 mod kernels_microflow;
 mod runner_errors;
 mod stream_plan;
+mod wire;

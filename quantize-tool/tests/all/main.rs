@@ -3,4 +3,5 @@
 
 mod cli;
 mod demo;
+mod listen;
 mod tflite_export;
