@@ -54,13 +54,14 @@ else
 fi
 
 echo "== firmware: the published depth-only GG-CNN (C = 32) and GG-CNN2 (C = 16) at their 300 x 300,"
-echo "   streamed, on a real Cornell depth image (pcd0100) as a raw f32 depth camera frame,"
+echo "   streamed on the STM32H743 memory map (arena in the 512 KiB AXI SRAM), on a real Cornell"
+echo "   depth image (pcd0100) as a raw f32 depth camera frame,"
 echo "   pre-processed on the device (depth only): maps-crc32 and grasps equal to quantize detect's"
 if [ -f "$SHARED/cornell/01/pcd0100d.tiff" ] && [ -f "$SHARED/models/ggcnn_cornell_depth.safetensors" ] \
     && [ -f "$SHARED/models/ggcnn2_cornell_depth.safetensors" ]; then
     for arch_crc in ggcnn:dabac4fd ggcnn2:b3100275; do
         arch=${arch_crc%%:*}
-        EXPECT_CRC=${arch_crc#*:} ARCH=$arch SCHEDULE=streamed SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+        EXPECT_CRC=${arch_crc#*:} ARCH=$arch SCHEDULE=streamed MEMORY=h743 SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
     done
 elif [ -n "${CI:-}" ]; then
     echo "FAIL: $SHARED/cornell/01/pcd0100d.tiff or $SHARED/models/ggcnn{,2}_cornell_depth.safetensors not found; CI must have the shared data" >&2

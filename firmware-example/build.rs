@@ -55,6 +55,17 @@ fn main() {
         num("FW_SIZE", 112)
     );
     fs::write(out.join("spec.rs"), spec).expect("writing spec.rs to OUT_DIR");
+    // FW_SYSCLK_MHZ: the STM32H743's core clock (src/stm32h7.rs): 64 stays on the HSI (the
+    // reset clock); 96..=480 in steps of 4 runs PLL1 (8 MHz reference x N / 2) from the HSE.
+    let sysclk = num("FW_SYSCLK_MHZ", 480);
+    if !(sysclk == 64 || (96..=480).contains(&sysclk) && sysclk % 4 == 0) {
+        panic!("FW_SYSCLK_MHZ={sysclk}: 64 (HSI) or 96..=480 in steps of 4 (PLL1)");
+    }
+    fs::write(
+        out.join("clock.rs"),
+        format!("/// FW_SYSCLK_MHZ at build time.\npub const SYSCLK_MHZ: u32 = {sysclk};\n"),
+    )
+    .expect("writing clock.rs to OUT_DIR");
     let src = format!("memory/{board}.x");
     let map = fs::read(&src).unwrap_or_else(|e| panic!("reading {src}: {e}"));
     fs::write(out.join("memory.x"), map).expect("writing memory.x to OUT_DIR");

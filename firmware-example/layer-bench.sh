@@ -98,7 +98,7 @@ bench() {
     rm -f "$WORK/$name.insns"
     local status=0
     timeout -k 10 "$QEMU_TIMEOUT" qemu-system-arm -machine "$MACHINE" -cpu "$CPU" -nographic \
-        -semihosting-config enable=on,target=native -kernel "$elf" \
+        -semihosting-config enable=on,target=native -serial null -kernel "$elf" \
         -plugin "$PLUGIN" -d plugin -D "$WORK/$name.insns" > "$WORK/$name.defmt" || status=$?
     [ "$status" -ne 124 ] && [ "$status" -ne 137 ] || fail "$name: QEMU ran past ${QEMU_TIMEOUT}s"
     CRC="" MACS=""

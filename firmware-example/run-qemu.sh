@@ -2,7 +2,9 @@
 # Builds the assets with the host tool, builds the firmware, boots it in QEMU (mps2-an500,
 # Cortex-M7), decodes its defmt log and checks it against the host:
 #   - the firmware must exit 0 (semihosting exit status),
-#   - its `maps-crc32` must equal the one `quantize detect` prints for the same blob and frame.
+#   - its `maps-crc32` must equal the one `quantize detect` prints for the same blob and frame,
+#   - (Cortex-M7) its grasp message on UART0 (captured with `-serial file:`, decoded by
+#     `quantize listen --file`) must carry exactly (f32 for f32) the host's grasps.
 # Then reports the instruction count of one frame (QEMU TCG plugin in ../shared/tools/qemu-insn;
 # QEMU has no cycle model, so instructions are the cost figure) and the memory figures.
 #
@@ -137,7 +139,7 @@ SAVE=(--save-frame assets/frame.bin)
 [ "$FRAME" = camera ] && SAVE=(--save-camera assets/frame.bin)
 rm -f assets/frame.bin
 "$QUANTIZE" detect --blob assets/model.egq --rgb "$RGB" --depth "$DEPTH" \
-    --schedule "$SCHEDULE" "${SAVE[@]}" | tee "$WORK/host-detect.txt"
+    --schedule "$SCHEDULE" "${SAVE[@]}" --json "$WORK/host-detect.json" | tee "$WORK/host-detect.txt"
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
 [ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
 echo "host maps-crc32: $HOST_CRC"
@@ -166,18 +168,21 @@ fw_build() {
     echo "$WORK/$ELF_NAME-$suffix.elf"
 }
 
-# qemu_run NAME FEATURES: builds, boots under QEMU through `cargo run` (the runner in
-# .cargo/config.toml), decodes the defmt log into $WORK/NAME.log, returns QEMU's status;
-# the instruction count (if any) lands in $WORK/NAME.insns.
+# qemu_run NAME FEATURES: builds, boots under QEMU through `cargo run` (the runner of
+# .cargo/config.toml, with UART0 captured into $WORK/NAME.uart instead of `-serial null`),
+# decodes the defmt log into $WORK/NAME.log, returns QEMU's status; the instruction count
+# (if any) lands in $WORK/NAME.insns.
+RUNNER_VAR="CARGO_TARGET_$(echo "$TRIPLE" | tr 'a-z.-' 'A-Z__')_RUNNER"
 qemu_run() {
     local name="$1" features="$2"
     [ "$SCHEDULE" = streamed ] && features="${features:+$features,}streamed"
     fw_build "$features" >/dev/null
     local plugin_args=()
-    rm -f "$WORK/$name.insns"
+    rm -f "$WORK/$name.insns" "$WORK/$name.uart"
     [ -n "$PLUGIN" ] && plugin_args=(-plugin "$PLUGIN" -d plugin -D "$WORK/$name.insns")
     local status=0
-    (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" timeout -k 10 "$QEMU_TIMEOUT" \
+    (cd "$FW" && export "$RUNNER_VAR=qemu-system-arm -machine $MACHINE -cpu $CPU -nographic -semihosting-config enable=on,target=native -serial file:$WORK/$name.uart -kernel" \
+        && CARGO_TARGET_DIR="$FW_TARGET" timeout -k 10 "$QEMU_TIMEOUT" \
         cargo run --release --target "$TRIPLE" ${features:+--features "$features"} -- "${plugin_args[@]}") \
         > "$WORK/$name.defmt" || status=$?
     defmt-print -e "$WORK/$ELF_NAME-${features:-full}.elf" < "$WORK/$name.defmt" > "$WORK/$name.log" || true
@@ -219,6 +224,31 @@ awk 'NR == FNR { h[$1] = $0; next }
 HOST_N=$(wc -l < "$WORK/host-grasps.txt")
 [ "$FW_N" -ge 1 ] || [ "$HOST_N" -eq 0 ] || fail "the host found $HOST_N grasps, the firmware none"
 echo "grasps match the host: $FW_N (host printed $HOST_N)"
+# The grasp message on UART0 (Cortex-M7; the AN547 build sends none): decoded by
+# `quantize listen` (COBS, CRC-32, version), one good frame, error 0, the firmware's grasp
+# count, and each grasp exactly the host's of the same rank (the f32 values through JSON).
+if [ "$CPU" = cortex-m7 ]; then
+    [ -s "$WORK/full.uart" ] || fail "the firmware sent nothing on UART0 ($WORK/full.uart)"
+    "$QUANTIZE" listen --file "$WORK/full.uart" --json "$WORK/uart.jsonl" | tee "$WORK/uart.txt" \
+        || fail "quantize listen found a bad frame in $WORK/full.uart"
+    [ "$(wc -l < "$WORK/uart.jsonl")" -eq 1 ] || fail "UART0 carried $(wc -l < "$WORK/uart.jsonl") messages, not 1"
+    grep -qE '"sequence":0,"cycles":0,"error":0,' "$WORK/uart.jsonl" \
+        || fail "the UART message is not sequence 0, cycles 0, error 0: $(cat "$WORK/uart.jsonl")"
+    # One "KEY VALUE" line per grasp field, in order, from each JSON file.
+    json_fields() { grep -oE '"(row|col|angle|length|width|quality)": ?[-0-9.eE+]+' "$1" | sed -E 's/^"([a-z]+)": ?/\1 /'; }
+    json_fields "$WORK/uart.jsonl" > "$WORK/uart-fields.txt"
+    # (the host's from its "grasps" list on: its top level has a "width" too)
+    sed -n '/"grasps"/,$p' "$WORK/host-detect.json" > "$WORK/host-grasps.json"
+    json_fields "$WORK/host-grasps.json" > "$WORK/host-fields.txt"
+    UART_N=$(( $(wc -l < "$WORK/uart-fields.txt") / 6 ))
+    [ "$UART_N" -eq "$FW_N" ] || fail "the UART message carries $UART_N grasps, the log $FW_N"
+    awk 'NR == FNR { hk[FNR] = $1; hv[FNR] = $2; next }
+         { if (hk[FNR] != $1 || hv[FNR] + 0 != $2 + 0) {
+             printf "grasp %d %s: UART %s, host %s\n", int((FNR - 1) / 6) + 1, $1, $2, hv[FNR]; bad = 1 } }
+         END { exit bad }' "$WORK/host-fields.txt" "$WORK/uart-fields.txt" \
+        || fail "the UART's grasps differ from the host's"
+    echo "UART grasps equal the host's exactly: $UART_N ($(stat -c %s "$WORK/full.uart") bytes on UART0)"
+fi
 
 step "figures"
 FULL_ELF="$WORK/$ELF_NAME-full.elf"

@@ -26,3 +26,18 @@ SECTIONS
   .arena (NOLOAD) : ALIGN(16) { *(.arena .arena.*); } > SRAM
   .frame (NOLOAD) : ALIGN(16) { *(.frame .frame.*); } > SRAM
 } INSERT BEFORE .bss;
+
+/* The hot kernels (section .itcm: eca-grasp's feature `itcm`) stay with the other code, which
+ * already runs from the ITCM here; __pre_init (src/main.rs) copies them onto themselves. */
+SECTIONS
+{
+  .itcm : ALIGN(8)
+  {
+    . = ALIGN(8);
+    __sitcm = .;
+    *(.itcm .itcm.*);
+    . = ALIGN(8);
+    __eitcm = .;
+  } > FLASH
+  __siitcm = LOADADDR(.itcm);
+} INSERT AFTER .text;

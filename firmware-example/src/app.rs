@@ -37,6 +37,9 @@ impl<'m> Engine<'m> for Runner<'m, '_> {
     }
     fn run_detect(&mut self, decode: bool) -> Result<Report, RunError> {
         Runner::run(self)?;
+        // The board's frame timer splits network and decoding here. (The streamed schedule
+        // may decode rows while the network runs: there the board logs the two as one share.)
+        crate::mark_network_done();
         if !decode {
             // The `skip-decode` baseline: no decoding, no maps' CRC.
             return Ok(Report {

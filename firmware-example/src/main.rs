@@ -28,6 +28,8 @@ mod app;
 mod frame;
 #[cfg(feature = "layer-bench")]
 pub mod layer_bench;
+#[cfg(not(feature = "layer-bench"))]
+mod link;
 #[cfg(feature = "qemu")]
 #[cfg_attr(feature = "layer-bench", allow(dead_code))]
 mod qemu;
@@ -76,8 +78,12 @@ const GRAPH: Graph = match Graph::new(SPEC) {
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 const PLAN: Plan = plan(&GRAPH);
 
-/// The streamed schedule of [`GRAPH`] (feature `streamed`), computed at compile time.
+/// The streamed schedule of [`GRAPH`] (feature `streamed`), computed at compile time. In
+/// `.data` (copied from flash at boot), so that on the STM32H743 the step table the runner
+/// reads at every step is in the zero-wait-state DTCM with the stack (13,672 bytes for
+/// ECA-GraspNet C = 16 at 224 x 224).
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
+#[link_section = ".data.stream_plan"]
 static STREAM_PLAN: StreamPlan = match stream_plan(&GRAPH) {
     Ok(p) => p,
     Err(_) => panic!("GRAPH has no streamed schedule"),
@@ -154,18 +160,33 @@ static FRAME: &Aligned<[u8]> = &FRAME_DATA;
 static FRAME_DATA: Aligned<[u8; include_bytes!("../assets/frame.bin").len()]> =
     Aligned(*include_bytes!("../assets/frame.bin"));
 
-/// Runs one frame with whatever LED, delay and frame source the board provides; returns the
-/// process exit code (0 on success).
+/// The sequence number of the frame's grasp message (the firmware runs one frame).
 #[cfg(not(feature = "layer-bench"))]
-fn run<L, D, F>(led: &mut L, delay: &mut D, source: &mut F) -> i32
+const SEQUENCE: u32 = 0;
+
+/// Runs one frame with whatever LED, delay, frame source and serial link the board provides;
+/// sends the frame's grasp message on `link` (`link.rs`: its grasps, or the exit code of the
+/// failure), with the core cycles `cycles` counts around the frame (`run_frame`: frame
+/// source, network, decoding; a board without a cycle counter, QEMU, passes one that says
+/// 0); returns the process exit code (0 on success).
+#[cfg(not(feature = "layer-bench"))]
+fn run<L, D, F, W>(
+    led: &mut L,
+    delay: &mut D,
+    source: &mut F,
+    link: &mut W,
+    cycles: fn() -> u64,
+) -> i32
 where
     L: embedded_hal::digital::OutputPin,
     D: embedded_hal::delay::DelayNs,
     F: app::FrameSource,
+    W: embedded_io::Write,
 {
     defmt::info!("eca-grasp firmware {=str}", env!("CARGO_PKG_VERSION"));
     let Some((arena, frame)) = take_buffers() else {
         defmt::error!("buffers taken twice");
+        link::report(link, SEQUENCE, 0, Err(1));
         return 1;
     };
     #[cfg(not(feature = "streamed"))]
@@ -181,18 +202,27 @@ where
         arena,
         bytemuck::cast_slice_mut(frame),
     );
+    let mut frame_cycles = 0u64;
     let result = engine.and_then(|mut engine| {
-        let report = app::run_frame(&mut engine, source, led)?;
+        let start = cycles();
+        let report = app::run_frame(&mut engine, source, led);
+        frame_cycles = cycles().wrapping_sub(start);
+        let report = report?;
         app::log_report(&report);
-        Ok(())
+        Ok(report.grasps)
     });
-    let code = match result {
-        Ok(()) => 0,
+    let code = match &result {
+        Ok(_) => 0,
         Err(e) => {
             defmt::error!("frame failed: {} (exit code {=i32})", e, e.exit_code());
             e.exit_code()
         }
     };
+    let outcome = match &result {
+        Ok(grasps) => Ok(grasps.as_slice()),
+        Err(_) => Err(code),
+    };
+    link::report(link, SEQUENCE, frame_cycles, outcome);
     if let Err(kind) = app::signal(led, delay, code == 0, 3) {
         defmt::error!("LED: {}", kind);
     }
@@ -213,7 +243,13 @@ fn main() -> ! {
     let mut led = qemu::NoLed::default();
     let mut delay = qemu::NoDelay::default();
     let mut source = frame::EmbeddedFrame::new(&FRAME.0);
-    let code = run(&mut led, &mut delay, &mut source);
+    #[cfg(not(fw_m55))]
+    let mut uart = qemu::Uart0::new();
+    // The AN547 (Cortex-M55) has its UARTs elsewhere; its messages are not sent.
+    #[cfg(fw_m55)]
+    let mut uart = link::NoLink;
+    // QEMU has no cycle model: the message's cycles are 0.
+    let code = run(&mut led, &mut delay, &mut source, &mut uart, || 0);
     defmt::info!(
         "led switched on {=u32} times; {=u64} ns of delay requested (not waited: QEMU has no cycle model)",
         led.switched_on,
@@ -227,14 +263,24 @@ fn main() -> ! {
 #[cortex_m_rt::entry]
 fn main() -> ! {
     let mut board = stm32h7::Board::init();
-    let mut source = frame::EmbeddedFrame::new(&FRAME.0);
-    let start = board.cycles();
-    let code = run(&mut board.led, &mut board.delay, &mut source);
-    let cycles = board.cycles().wrapping_sub(start);
+    board.log_clocks();
+    let mut source = stm32h7::Timed(frame::EmbeddedFrame::new(&FRAME.0));
+    stm32h7::arm_frame_timer();
+    let start = board.cycles64();
+    // The grasp message goes out on USART3 (the ST-LINK's virtual COM port).
+    let code = run(
+        &mut board.led,
+        &mut board.delay,
+        &mut source,
+        &mut board.uart,
+        stm32h7::cycles64,
+    );
+    let all = board.cycles64() - start;
+    stm32h7::log_frame_times(&stm32h7::frame_times(), board.core_hz());
     defmt::info!(
-        "frame + report: {=u32} cycles at {=u32} Hz",
-        cycles,
-        stm32h7::CORE_HZ
+        "frame + report (load, frame, logs, LED signal): {=u64} cycles at {=u32} Hz",
+        all,
+        board.core_hz()
     );
     // Keep showing the result: short blinks for success, long ones for failure.
     loop {
@@ -244,6 +290,43 @@ fn main() -> ! {
         embedded_hal::delay::DelayNs::delay_ms(&mut board.delay, 1000);
     }
 }
+
+/// Marks the end of the network in the board's frame timer (`stm32h7`: the 64-bit cycle
+/// count at this point splits network from grasp decoding; QEMU: nothing). For
+/// `app::run_frame`, between `runner.run()` and `runner.detect()`.
+#[cfg(not(feature = "layer-bench"))]
+#[allow(dead_code)]
+#[inline(always)]
+pub fn mark_network_done() {
+    #[cfg(feature = "stm32h7")]
+    stm32h7::mark(stm32h7::Stage::NetworkDone);
+}
+
+// Copies the hot kernels (section `.itcm`: `eca-grasp`'s feature `itcm`) from their load
+// address in flash (`__siitcm`) to the ITCM (`__sitcm..__eitcm`), before cortex-m-rt
+// initialises RAM and calls `main`: cortex-m-rt's `__pre_init` hook, in assembly because no
+// Rust may run before RAM is initialised. Every memory map defines the three symbols (the
+// AN547's code already runs from its ITCM there: the copy is onto itself).
+core::arch::global_asm!(
+    ".section .text.__pre_init, \"ax\", %progbits",
+    ".global __pre_init",
+    ".type __pre_init, %function",
+    ".thumb_func",
+    "__pre_init:",
+    "    ldr r0, =__sitcm",
+    "    ldr r1, =__eitcm",
+    "    ldr r2, =__siitcm",
+    "0:  cmp r0, r1",
+    "    bhs 1f",
+    "    ldr r3, [r2], #4",
+    "    str r3, [r0], #4",
+    "    b 0b",
+    "1:  dsb",
+    "    isb",
+    "    bx lr",
+    ".ltorg",
+    ".size __pre_init, . - __pre_init",
+);
 
 #[cfg(feature = "layer-bench")]
 #[cortex_m_rt::entry]

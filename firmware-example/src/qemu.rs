@@ -1,5 +1,6 @@
 //! The QEMU mps2-an500 board: no LED, no clock model (QEMU has no cycle model, so a delay
-//! cannot mean anything and is not waited), defmt over semihosting, exit through semihosting.
+//! cannot mean anything and is not waited), defmt over semihosting, exit through semihosting,
+//! and the CMSDK APB UART0 ([`Uart0`]) for the grasp messages (`link.rs`).
 
 use core::convert::Infallible;
 use cortex_m_semihosting::debug;
@@ -44,6 +45,70 @@ pub struct NoDelay {
 impl DelayNs for NoDelay {
     fn delay_ns(&mut self, ns: u32) {
         self.requested_ns += u64::from(ns);
+    }
+}
+
+/// The CMSDK APB UART0 of the MPS2 boards (AN385, AN500, ...; QEMU's `serial0`, which
+/// `-serial file:PATH` captures), transmit only, polled: [`embedded_io::Write`].
+///
+/// Registers (ARM DDI0479C, QEMU's `hw/char/cmsdk-apb-uart.c`): DATA at +0x0, STATE at
+/// +0x4 (bit 0: TX buffer full), CTRL at +0x8 (bit 0: TX enable), BAUDDIV at +0x10 (at
+/// least 16). QEMU writes each byte to the character backend at once and ignores the baud
+/// rate; a byte written while TX is disabled is dropped.
+#[cfg(not(fw_m55))]
+pub struct Uart0 {
+    _private: (),
+}
+
+#[cfg(not(fw_m55))]
+impl Uart0 {
+    const BASE: usize = 0x4000_4000;
+    const DATA: *mut u32 = Self::BASE as *mut u32;
+    const STATE: *mut u32 = (Self::BASE + 0x4) as *mut u32;
+    const CTRL: *mut u32 = (Self::BASE + 0x8) as *mut u32;
+    const BAUDDIV: *mut u32 = (Self::BASE + 0x10) as *mut u32;
+    const STATE_TX_FULL: u32 = 1 << 0;
+    const CTRL_TX_EN: u32 = 1 << 0;
+    /// 115,200 baud from the FPGA images' 25 MHz peripheral clock.
+    const DIVIDER: u32 = 25_000_000 / 115_200;
+
+    /// Sets the baud divider and enables the transmitter. Call once (the board's UART0
+    /// has no other user).
+    pub fn new() -> Self {
+        // SAFETY: UART0's BAUDDIV and CTRL registers, word-aligned MMIO on every MPS2 image;
+        // only this driver touches UART0.
+        unsafe {
+            core::ptr::write_volatile(Self::BAUDDIV, Self::DIVIDER);
+            core::ptr::write_volatile(Self::CTRL, Self::CTRL_TX_EN);
+        }
+        Uart0 { _private: () }
+    }
+
+    fn tx_full() -> bool {
+        // SAFETY: UART0's STATE register, word-aligned MMIO; reading has no side effect.
+        unsafe { core::ptr::read_volatile(Self::STATE) & Self::STATE_TX_FULL != 0 }
+    }
+}
+
+#[cfg(not(fw_m55))]
+impl embedded_io::ErrorType for Uart0 {
+    type Error = Infallible;
+}
+
+#[cfg(not(fw_m55))]
+impl embedded_io::Write for Uart0 {
+    fn write(&mut self, buf: &[u8]) -> Result<usize, Infallible> {
+        for &b in buf {
+            while Self::tx_full() {}
+            // SAFETY: UART0's DATA register, word-aligned MMIO; the TX buffer is not full.
+            unsafe { core::ptr::write_volatile(Self::DATA, u32::from(b)) };
+        }
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> Result<(), Infallible> {
+        while Self::tx_full() {}
+        Ok(())
     }
 }
 

@@ -275,9 +275,33 @@ pub(crate) fn smooth_row_by_rows<'s, T: Copy + 's>(
         c0 += n;
     }
     let row = &*row;
+    let rad = k.radius;
     for (c, o) in out[..w].iter_mut().enumerate() {
-        let ci = c as isize;
-        *o = k.apply(p, |d| row[clamp(ci + d, w)]);
+        *o = if c >= rad && c + rad < w {
+            // No clamping: the taps `c - rad ..= c + rad` as slices, the same sums in the
+            // same order as `apply` (centre, then the pairs from the outermost in).
+            let (left, right) = (&row[c - rad..c], &row[c + 1..=c + rad]);
+            let taps = left.iter().zip(right.iter().rev());
+            match p {
+                Precision::F64 => {
+                    let mut acc = row[c] as f64 * k.w64[0];
+                    for ((&a, &b), &wt) in taps.zip(k.w64[1..=rad].iter().rev()) {
+                        acc += (a as f64 + b as f64) * wt;
+                    }
+                    acc as f32
+                }
+                Precision::F32 => {
+                    let mut acc = row[c] * k.w32[0];
+                    for ((&a, &b), &wt) in taps.zip(k.w32[1..=rad].iter().rev()) {
+                        acc += (a + b) * wt;
+                    }
+                    acc
+                }
+            }
+        } else {
+            let ci = c as isize;
+            k.apply(p, |d| row[clamp(ci + d, w)])
+        };
     }
 }
 

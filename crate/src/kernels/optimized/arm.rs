@@ -390,6 +390,7 @@ fn dot_i8_1x2(n: usize, x0: &[i8], x1: &[i8], w: &[i8]) -> [i32; 2] {
 /// reference's wrapping accumulation), bit-identical. Not inlined, so that it leaves the
 /// register allocation of the tile path it branches off from as it was.
 #[inline(never)]
+#[cfg_attr(feature = "itcm", link_section = ".itcm.conv_row_1ch")]
 pub(super) fn conv_row_1ch(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
     let g = p.geometry;
     let (k, s, ic, ow) = (g.spec.k, g.spec.stride, g.input.c, g.output.w);

@@ -179,7 +179,13 @@ fn tiles_row(
 /// One output row from input rows `rows`, serially: stack tiles where they fit (unless
 /// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops. Not inlined: its callers'
 /// code does not then change its register allocation.
+/// With feature `itcm` it is linked into section `.itcm.serial_row` (with what it inlines: the
+/// int16 tile kernels), which the firmware places in the Cortex-M7's ITCM.
 #[inline(never)]
+// `link_section` counts as unsafe code (the linker script must place the section in memory
+// the core executes from: the firmware's memory maps do, and copy it there before `main`).
+#[cfg_attr(feature = "itcm", allow(unsafe_code))]
+#[cfg_attr(feature = "itcm", link_section = ".itcm.serial_row")]
 fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     // Helium: int8 operands, `VMLADAVA` (every dense layer whose strip fits its stack buffer;
     // dilated ones take the int16 tiles below).
