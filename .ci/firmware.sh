@@ -61,7 +61,7 @@ if [ -f "$SHARED/cornell/01/pcd0100d.tiff" ] && [ -f "$SHARED/models/ggcnn_corne
     && [ -f "$SHARED/models/ggcnn2_cornell_depth.safetensors" ]; then
     for arch_crc in ggcnn:dabac4fd ggcnn2:b3100275; do
         arch=${arch_crc%%:*}
-        EXPECT_CRC=${arch_crc#*:} ARCH=$arch SCHEDULE=streamed MEMORY=h743 SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+        EXPECT_CRC=${arch_crc#*:} ARCH=$arch SCHEDULE=streamed MEMORY=h743 FRAME=camera SHARED_DIR="$SHARED" IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
     done
 elif [ -n "${CI:-}" ]; then
     echo "FAIL: $SHARED/cornell/01/pcd0100d.tiff or $SHARED/models/ggcnn{,2}_cornell_depth.safetensors not found; CI must have the shared data" >&2

@@ -301,13 +301,7 @@ impl<'m, 'a> Runner<'m, 'a> {
         let graph = *self.model.graph();
         let shape = graph.output_shape();
         let outs = graph.outputs();
-        let quant = outs.map(|t| {
-            let q = self.quant(t);
-            RowQuant {
-                scale: q.scale,
-                zero_point: q.zero_point,
-            }
-        });
+        let quant = outs.map(|t| RowQuant::from(self.quant(t)));
         let ranges = [
             self.plan.decode_scratch_range(),
             self.plan.tensor_range(outs[0]),

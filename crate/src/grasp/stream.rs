@@ -94,6 +94,16 @@ pub struct RowQuant {
     pub zero_point: i32,
 }
 
+impl From<crate::blob::TensorQuant> for RowQuant {
+    /// A blob tensor's quantization (an output map's, for the runners' decoding).
+    fn from(q: crate::blob::TensorQuant) -> Self {
+        RowQuant {
+            scale: q.scale,
+            zero_point: q.zero_point,
+        }
+    }
+}
+
 impl RowQuant {
     /// The identity (scale 1, zero point 0), what f32 input uses.
     pub const IDENTITY: RowQuant = RowQuant {

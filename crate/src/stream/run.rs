@@ -172,13 +172,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         let graph = *self.model.graph();
         let shape = graph.output_shape();
         let outs = graph.outputs();
-        let quant = outs.map(|t| {
-            let q = self.quant(t);
-            RowQuant {
-                scale: q.scale,
-                zero_point: q.zero_point,
-            }
-        });
+        let quant = outs.map(|t| RowQuant::from(self.quant(t)));
         let dr = self.plan.decode_scratch_range();
         let float_bytes = 4 * stream_scratch_len(shape.h, shape.w, config);
         let state = {
