@@ -19,7 +19,7 @@
 //! the tensor table (one builder serves both). Every backend runs the same validation before
 //! it computes, so for a model that [`Model::from_bytes`] accepted, neither
 //! [`Runner::run`](crate::runner::Runner::run) nor
-//! [`StreamRunner::run`](crate::stream::StreamRunner::run) can fail on a parameter, whatever
+//! [`StreamRunner::run_rows`](crate::stream::StreamRunner::run_rows) can fail on a parameter, whatever
 //! the input frame; their only errors are about the caller's arena, plan and frame length.
 //! Every parameter is stored once, except an ECA record's two zero points, which must equal
 //! the tensor table's ([`BlobError::ZeroPointMismatch`]). `crate/tests/all/blob_mutation.rs` and

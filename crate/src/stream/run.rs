@@ -18,7 +18,8 @@ use crate::plan::ALIGN;
 use crate::runner::{add_ranges, RunError};
 
 /// A model bound to a streamed plan and an arena of at least [`StreamPlan::bytes`] bytes.
-/// The input frame is not in the arena: [`StreamRunner::run`] reads it from the caller.
+/// The input frame is not in the arena: [`StreamRunner::run_rows`] and
+/// [`StreamRunner::run_detect`] read it from the caller.
 pub struct StreamRunner<'m, 'p, 'a> {
     model: Model<'m>,
     plan: &'p StreamPlan,
