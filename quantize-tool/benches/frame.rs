@@ -1,9 +1,12 @@
 //! One full frame of ECA-GraspNet C = 32 at 224 x 224: the int8 runtime against the f32
-//! reference in the same run, with the ratio printed. Random (seeded) weights calibrated on
-//! two random inputs: the cost of a frame does not depend on the weights' values.
+//! reference in the same run, with the ratio printed, and the int8 runtime's two schedules
+//! (tensors and streamed, the same blob and frame) side by side, with their ratio. Random
+//! (seeded) weights calibrated on two random inputs: the cost of a frame does not depend on
+//! the weights' values.
 //!
 //! `cargo bench -p quantize-tool --bench frame` (set `FRAME_BENCH_C` / `FRAME_BENCH_SIZE` for
-//! other variants).
+//! other variants, `FRAME_BENCH_ARCH=grconvnet3` for GR-ConvNet3 instead of ECA-GraspNet, and
+//! `FRAME_BENCH_QUICK=1` for the medians only, without criterion's runs).
 
 use std::time::{Duration, Instant};
 
@@ -14,6 +17,7 @@ use eca_grasp::kernels::{Optimized, Reference};
 use quantize_tool::blob_build::build_blob;
 use quantize_tool::calibrate::{calibrate, tensor_qparams, Method};
 use quantize_tool::engine::Int8Engine;
+use quantize_tool::schedule::Schedule;
 
 fn env_usize(name: &str, default: usize) -> usize {
     std::env::var(name)
@@ -25,7 +29,12 @@ fn env_usize(name: &str, default: usize) -> usize {
 fn frame(c: &mut Criterion) {
     let channels = env_usize("FRAME_BENCH_C", 32);
     let size = env_usize("FRAME_BENCH_SIZE", 224);
-    let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, channels, size, size)).unwrap();
+    let arch = match std::env::var("FRAME_BENCH_ARCH").as_deref() {
+        Ok("grconvnet3") => Arch::GrConvNet3,
+        _ => Arch::EcaGraspNet,
+    };
+    let quick = std::env::var_os("FRAME_BENCH_QUICK").is_some();
+    let graph = Graph::new(NetSpec::new(arch, 4, channels, size, size)).unwrap();
     let model = FloatModel::new(graph, &StateDict::random(&graph, 7)).unwrap();
     let inputs: Vec<Tensor> = (0..2)
         .map(|s| Tensor::random(graph.input_shape(), s, -1.0, 1.0))
@@ -38,19 +47,35 @@ fn frame(c: &mut Criterion) {
     )
     .unwrap();
     let mut engine = Int8Engine::new(&blob).unwrap();
+    let mut streamed = Int8Engine::with_schedule(&blob, Schedule::Streamed).unwrap();
     let frame = engine.quantize_frame(&inputs[0]).unwrap();
+    // The two schedules give the same bytes (checked here too: a bench of a wrong result is
+    // no bench).
+    assert_eq!(
+        engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap().maps,
+        streamed
+            .run_raw::<Optimized>(&frame, |_, _| {})
+            .unwrap()
+            .maps,
+    );
 
-    let mut group = c.benchmark_group(format!("eca-graspnet C={channels} {size}x{size}"));
-    group
-        .sample_size(10)
-        .measurement_time(Duration::from_secs(20));
-    group.bench_function("f32 reference", |b| {
-        b.iter(|| model.forward(&inputs[0]).unwrap())
-    });
-    group.bench_function("int8 optimized", |b| {
-        b.iter(|| engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap())
-    });
-    group.finish();
+    let name = format!("{arch:?} C={channels} {size}x{size}");
+    if !quick {
+        let mut group = c.benchmark_group(name.clone());
+        group
+            .sample_size(10)
+            .measurement_time(Duration::from_secs(20));
+        group.bench_function("f32 reference", |b| {
+            b.iter(|| model.forward(&inputs[0]).unwrap())
+        });
+        group.bench_function("int8 optimized", |b| {
+            b.iter(|| engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap())
+        });
+        group.bench_function("int8 optimized, streamed", |b| {
+            b.iter(|| streamed.run_raw::<Optimized>(&frame, |_, _| {}).unwrap())
+        });
+        group.finish();
+    }
 
     // The ratio, from medians of the same run.
     let median = |f: &mut dyn FnMut()| {
@@ -74,12 +99,32 @@ fn frame(c: &mut Criterion) {
         engine.run_raw::<Reference>(&frame, |_, _| {}).unwrap();
     });
     println!(
-        "frame C={channels} {size}x{size} ({:.2} GMAC): f32 reference {:.1} ms | int8 optimized {:.1} ms | int8 reference kernels {:.1} ms | f32/int8 = {:.2}x",
+        "frame {name} ({:.2} GMAC): f32 reference {:.1} ms | int8 optimized {:.1} ms | int8 reference kernels {:.1} ms | f32/int8 = {:.2}x",
         graph.macs() as f64 / 1e9,
         f32_s * 1e3,
         int8_s * 1e3,
         ref_s * 1e3,
         f32_s / int8_s
+    );
+    // The schedules side by side: alternating frames, so that both see the same load.
+    let (mut t, mut s) = (Vec::new(), Vec::new());
+    for _ in 0..7 {
+        let start = Instant::now();
+        engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap();
+        t.push(start.elapsed().as_secs_f64());
+        let start = Instant::now();
+        streamed.run_raw::<Optimized>(&frame, |_, _| {}).unwrap();
+        s.push(start.elapsed().as_secs_f64());
+    }
+    t.sort_by(f64::total_cmp);
+    s.sort_by(f64::total_cmp);
+    let cost = Schedule::Streamed.cost(&graph).unwrap();
+    println!(
+        "schedules {name}, medians of 7 alternating frames: tensors {:.1} ms | streamed {:.1} ms ({:.2}x the MACs) | streamed/tensors = {:.2}x",
+        t[3] * 1e3,
+        s[3] * 1e3,
+        cost.macs_ratio(),
+        s[3] / t[3]
     );
 }
 

@@ -158,3 +158,17 @@ fn streamed_reads_no_stale_memory() {
         assert_maps(&format!("{arch}: streamed vs tensors"), &a, &t);
     }
 }
+
+/// Graphs wide enough that the host's row kernel splits its longer rows across rayon's
+/// threads (on a host with more than one): the streamed maps still equal the reference's
+/// tensor maps.
+#[test]
+fn streamed_equals_tensors_with_rows_split_across_threads() {
+    for (arch, c) in [(Arch::EcaGraspNet, 16), (Arch::GrConvNet3, 8)] {
+        let spec = NetSpec::new(arch, 4, c, 96, 96);
+        let (blob, frames) = case(spec, 11);
+        let want = tensors_maps::<Reference>(&blob, &frames[0]);
+        let got = streamed_maps::<Optimized>(&blob, &frames[0], 0x33);
+        assert_maps(&format!("{arch} C={c} 96x96"), &want, &got);
+    }
+}

@@ -113,6 +113,99 @@ fn dot_x86(x: &[i16], w: &[i16]) -> i32 {
     a
 }
 
+/// The body of [`conv_row`] and [`conv_row_pixels`]: output pixels `$start..$end` (within
+/// the row) of row `$oy`, in tiles of `$tile` from `$start`. A macro, so that [`conv_row`]
+/// (what the Cortex-M kernels inline) stays the one function it was, compiled as before.
+macro_rules! conv_row_body {
+    (
+        $smlad:ident, $p:ident, $input:ident, $oy:ident, $row:ident, $start:expr, $end:expr,
+        $tile:ident, $xbuf:ident, $wbuf:ident
+    ) => {{
+        let (p, input, oy, row, tile, xbuf, wbuf) = ($p, $input, $oy, $row, $tile, $xbuf, $wbuf);
+            let g = p.geometry;
+            let (k, ic, iw) = (g.spec.k, g.input.c, g.input.w);
+            let data = input.data();
+            let (ow, oc) = (g.output.w, g.output.c);
+            let (ay, ax) = axes(p);
+            let zp = p.input_zero_point as i16;
+            // Rows of this output row (`start + j d`), restricted to those inside the image (the
+            // others are zero).
+            let ry = ay.reach(oy);
+            let dil = ax.dilation();
+            let (jy0, jy1) = ry.inside(g.input.h, ay.dilation());
+            let rows = jy1 - jy0;
+            // Weights of one output channel in `wbuf`: [phase_x][row][tap_x][in_c].
+            let per_oc = rows * k * ic;
+            let end = ow.min($end);
+            let mut t0 = $start;
+            while t0 < end {
+                let t1 = end.min(t0 + tile);
+                // Columns the tile reads.
+                let mut lo = isize::MAX;
+                let mut hi = isize::MIN;
+                for ox in t0..t1 {
+                    let r = ax.reach(ox);
+                    if r.taps > 0 {
+                        lo = lo.min(r.start);
+                        hi = hi.max(r.start + ((r.taps - 1) * dil) as isize + 1);
+                    }
+                }
+                let cols = if hi > lo { (hi - lo) as usize } else { 0 };
+                let tc = TileCols { lo, cols, d: dil };
+                // Widen the input tile, column-major: [col][row][in_c], x - zp, zero outside the image,
+                // the columns by residue class modulo the dilation ([`TileCols`]). The `taps_x` columns
+                // a pixel reads are then one contiguous run of `taps_x * rows * in_c` values, matching
+                // the weights' [tap_x][row][in_c] order.
+                let col_len = rows * ic;
+                for (ix, dst) in tc
+                    .columns()
+                    .zip(xbuf[..cols * col_len].chunks_exact_mut(col_len.max(1)))
+                {
+                    if ix >= 0 && (ix as usize) < iw {
+                        for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
+                            let iy = (ry.start + ((jy0 + jr) * ay.dilation()) as isize) as usize;
+                            let o = input.start(iy) + ix as usize * ic;
+                            for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
+                                *d = i16::from(x) - zp;
+                            }
+                        }
+                    } else {
+                        dst.fill(0);
+                    }
+                }
+                let block_len = oc_block($smlad);
+                let mut ob = 0;
+                while ob < oc {
+                    let nb = block_len.min(oc - ob);
+                    widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
+                    if nb == SMLAD_OC_BLOCK && $smlad {
+                        super::arm::block2(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
+                    } else if nb == DOT_OC_BLOCK && !$smlad {
+                        block::<DOT_OC_BLOCK>(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
+                    } else {
+                        for j in 0..nb {
+                            block::<1>(
+                                p,
+                                &ax,
+                                ob + j,
+                                t0,
+                                t1,
+                                &tc,
+                                col_len,
+                                per_oc,
+                                xbuf,
+                                &wbuf[j * per_oc..],
+                                row,
+                            );
+                        }
+                    }
+                    ob += nb;
+                }
+                t0 = t1;
+            }
+    }};
+}
+
 /// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`, with the
 /// `SMLAD` micro-kernel or the dot-product one; `xbuf` holds at least [`tile_len`]`(tile)` and
 /// `wbuf` at least [`weights_len`]`(SMLAD)` values.
@@ -125,86 +218,49 @@ pub(super) fn conv_row<const SMLAD: bool>(
     xbuf: &mut [i16],
     wbuf: &mut [i16],
 ) {
-    let g = p.geometry;
-    let (k, ic, iw) = (g.spec.k, g.input.c, g.input.w);
-    let data = input.data();
-    let (ow, oc) = (g.output.w, g.output.c);
-    let (ay, ax) = axes(p);
-    let zp = p.input_zero_point as i16;
-    // Rows of this output row (`start + j d`), restricted to those inside the image (the
-    // others are zero).
-    let ry = ay.reach(oy);
-    let dil = ax.dilation();
-    let (jy0, jy1) = ry.inside(g.input.h, ay.dilation());
-    let rows = jy1 - jy0;
-    // Weights of one output channel in `wbuf`: [phase_x][row][tap_x][in_c].
-    let per_oc = rows * k * ic;
-    let mut t0 = 0;
-    while t0 < ow {
-        let t1 = ow.min(t0 + tile);
-        // Columns the tile reads.
-        let mut lo = isize::MAX;
-        let mut hi = isize::MIN;
-        for ox in t0..t1 {
-            let r = ax.reach(ox);
-            if r.taps > 0 {
-                lo = lo.min(r.start);
-                hi = hi.max(r.start + ((r.taps - 1) * dil) as isize + 1);
-            }
-        }
-        let cols = if hi > lo { (hi - lo) as usize } else { 0 };
-        let tc = TileCols { lo, cols, d: dil };
-        // Widen the input tile, column-major: [col][row][in_c], x - zp, zero outside the image,
-        // the columns by residue class modulo the dilation ([`TileCols`]). The `taps_x` columns
-        // a pixel reads are then one contiguous run of `taps_x * rows * in_c` values, matching
-        // the weights' [tap_x][row][in_c] order.
-        let col_len = rows * ic;
-        for (ix, dst) in tc
-            .columns()
-            .zip(xbuf[..cols * col_len].chunks_exact_mut(col_len.max(1)))
-        {
-            if ix >= 0 && (ix as usize) < iw {
-                for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
-                    let iy = (ry.start + ((jy0 + jr) * ay.dilation()) as isize) as usize;
-                    let o = input.start(iy) + ix as usize * ic;
-                    for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
-                        *d = i16::from(x) - zp;
-                    }
-                }
-            } else {
-                dst.fill(0);
-            }
-        }
-        let block_len = oc_block(SMLAD);
-        let mut ob = 0;
-        while ob < oc {
-            let nb = block_len.min(oc - ob);
-            widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
-            if nb == SMLAD_OC_BLOCK && SMLAD {
-                super::arm::block2(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
-            } else if nb == DOT_OC_BLOCK && !SMLAD {
-                block::<DOT_OC_BLOCK>(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
-            } else {
-                for j in 0..nb {
-                    block::<1>(
-                        p,
-                        &ax,
-                        ob + j,
-                        t0,
-                        t1,
-                        &tc,
-                        col_len,
-                        per_oc,
-                        xbuf,
-                        &wbuf[j * per_oc..],
-                        row,
-                    );
-                }
-            }
-            ob += nb;
-        }
-        t0 = t1;
-    }
+    conv_row_body!(
+        SMLAD,
+        p,
+        input,
+        oy,
+        row,
+        0,
+        p.geometry.output.w,
+        tile,
+        xbuf,
+        wbuf
+    )
+}
+
+/// [`conv_row`] for the output pixels `pixels` only (in tiles of `tile` from
+/// `pixels.start`; `row` is still the whole output row, and only those pixels' values are
+/// written): every pixel is computed by the same dot product as in the whole row, so a row
+/// split into pixel ranges gives the same bytes. Inlined into its callers (the x86 host
+/// compiles one copy for AVX2).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(super) fn conv_row_pixels<const SMLAD: bool>(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    pixels: core::ops::Range<usize>,
+    tile: usize,
+    xbuf: &mut [i16],
+    wbuf: &mut [i16],
+) {
+    conv_row_body!(
+        SMLAD,
+        p,
+        input,
+        oy,
+        row,
+        pixels.start,
+        pixels.end,
+        tile,
+        xbuf,
+        wbuf
+    )
 }
 
 /// Copies the taps of this row's phase for output channels `ob..ob + nb` into `wbuf` as int16:

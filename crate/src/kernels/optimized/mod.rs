@@ -50,6 +50,8 @@ mod arm;
 mod conv;
 mod conv_i8;
 mod dot;
+#[cfg(feature = "std")]
+mod host;
 pub mod mve;
 #[cfg(eca_grasp_mve)]
 pub mod mve_asm;
@@ -138,7 +140,14 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p, smlad));
         output.par_chunks_mut(row_len).enumerate().for_each_init(
             || (std::vec![0i16; xl], std::vec![0i16; wl]),
-            |(x, w), (oy, row)| tiles_row(p, &rows, oy, row, tile, x, w, smlad),
+            |(x, w), (oy, row)| {
+                // x86_64: the dot-product micro-kernel compiled for AVX2 where the CPU has it.
+                #[cfg(target_arch = "x86_64")]
+                if !smlad {
+                    return x86::tiles_row(p, &rows, oy, row, 0..tile, tile, x, w);
+                }
+                tiles_row(p, &rows, oy, row, tile, x, w, smlad)
+            },
         );
         return;
     }
@@ -207,15 +216,12 @@ fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mo
 }
 
 /// One output row for [`Backend::conv_row`]: serial; with `std` (unless `mode` asks for the
-/// stack or int8 forms) the int16 buffers are on the heap, sized for the whole row.
+/// stack or int8 forms) `host::conv_row`: per-thread int16 buffers on the heap, and a long
+/// row split into pixel ranges across threads.
 fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
     #[cfg(feature = "std")]
     if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
-        let tile = p.geometry.output.w;
-        let smlad = mode.smlad();
-        let mut x = std::vec![0i16; conv::tile_len(p, tile)];
-        let mut w = std::vec![0i16; conv::weights_len(p, smlad)];
-        tiles_row(p, rows, oy, row, tile, &mut x, &mut w, smlad);
+        host::conv_row(p, rows, oy, row, mode.smlad());
         return;
     }
     if one_channel_direct(p, mode) {

@@ -52,8 +52,11 @@ use core::arch::x86_64::{
 
 use core::arch::x86_64::{_mm512_cvtepi8_epi32, _mm_loadu_si128};
 
+use core::ops::Range;
+
+use super::conv::conv_row_pixels;
 use super::phase::{axes, Axis};
-use crate::kernels::{AddParams, ConvParams};
+use crate::kernels::{AddParams, ConvParams, Rows};
 use crate::quant::Rescale;
 
 /// Output channels per zmm register.
@@ -572,6 +575,52 @@ unsafe fn add16(p: &AddParams, a: &[i8], b: &[i8]) -> [i8; LANES] {
     // SAFETY: `out` is 16 bytes; unaligned store.
     unsafe { _mm_storeu_si128(out.as_mut_ptr().cast(), q) };
     out
+}
+
+/// True when the CPU has AVX2: the int16 tiles' dot products ([`tiles_row`]) then run as
+/// 256-bit `vpmaddwd`.
+pub(super) fn avx2() -> bool {
+    std::is_x86_feature_detected!("avx2")
+}
+
+/// Output pixels `pixels` of row `oy` on the int16 tiles with the dot-product micro-kernel
+/// ([`super::conv::conv_row_pixels`]; `row` is the whole output row), compiled for AVX2 where
+/// the CPU has it ([`avx2`]), else for the baseline: the same Rust code either way, hence the
+/// same bytes.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn tiles_row(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    pixels: Range<usize>,
+    tile: usize,
+    xbuf: &mut [i16],
+    wbuf: &mut [i16],
+) {
+    if avx2() {
+        // SAFETY: the CPU has AVX2 (detected at run time just above), the only target feature
+        // `tiles_row_avx2` is compiled for; it is otherwise safe Rust.
+        unsafe { tiles_row_avx2(p, input, oy, row, pixels, tile, xbuf, wbuf) }
+    } else {
+        conv_row_pixels::<false>(p, input, oy, row, pixels, tile, xbuf, wbuf);
+    }
+}
+
+/// [`tiles_row`]'s AVX2 copy (the kernel inlined, then compiled with AVX2 enabled).
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2")]
+fn tiles_row_avx2(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    pixels: Range<usize>,
+    tile: usize,
+    xbuf: &mut [i16],
+    wbuf: &mut [i16],
+) {
+    conv_row_pixels::<false>(p, input, oy, row, pixels, tile, xbuf, wbuf);
 }
 
 #[cfg(test)]

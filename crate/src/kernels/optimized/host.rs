@@ -1,0 +1,192 @@
+//! The host's (`std`) single output rows of [`Backend::conv_row`](crate::kernels::Backend::conv_row),
+//! what the streamed schedule runs: the int16 tiles (with AVX2 on an x86_64 CPU that has it),
+//! buffers that persist per thread instead of being allocated per row, and a row long
+//! enough split into pixel ranges computed in parallel on rayon's pool.
+//!
+//! A pixel's value is one dot product over the same int16 values whichever range (or tile)
+//! holds it, so the split gives the bytes of the serial row.
+
+use core::cell::RefCell;
+use core::ops::Range;
+use std::vec::Vec;
+
+use super::conv::{self, conv_row_pixels};
+use crate::kernels::{ConvParams, Rows};
+
+/// Fewest MACs for which a row is split across threads: below it, rayon's hand-over costs
+/// more than the second core saves.
+const MIN_PIECE_MACS: usize = 1 << 17;
+
+/// Per-thread int16 buffers (input tile, weight block) and an output row.
+#[derive(Default)]
+struct Scratch {
+    x: Vec<i16>,
+    w: Vec<i16>,
+    out: Vec<i8>,
+}
+
+std::thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// `v` grown (never shrunk) to at least `n` values.
+fn at_least<T: Copy + Default>(v: &mut Vec<T>, n: usize) -> &mut [T] {
+    if v.len() < n {
+        v.resize(n, T::default());
+    }
+    &mut v[..n]
+}
+
+/// Output row `oy` of a validated convolution (`row`: `out_w * out_c` values), with the
+/// `SMLAD` micro-kernel or the dot-product one.
+pub(super) fn conv_row(
+    p: &ConvParams<'_>,
+    rows: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    smlad: bool,
+) {
+    let g = p.geometry;
+    let (ow, oc) = (g.output.w, g.output.c);
+    if ow == 0 || oc == 0 {
+        return;
+    }
+    // MACs of the row (a transposed convolution reads about 1 / s^2 of the taps per pixel).
+    let s = if g.spec.transposed { g.spec.stride } else { 1 };
+    let macs = ow * oc * (g.spec.k * g.spec.k).div_ceil(s * s) * g.input.c;
+    let pieces = rayon::current_num_threads()
+        .min(macs / MIN_PIECE_MACS)
+        .min(ow)
+        .max(1);
+    if pieces == 1 {
+        SCRATCH.with(|s| {
+            let s = &mut *s.borrow_mut();
+            pixels(p, rows, oy, row, 0..ow, s, smlad);
+        });
+        return;
+    }
+    use rayon::prelude::*;
+    let per = ow.div_ceil(pieces);
+    row.par_chunks_mut(per * oc)
+        .enumerate()
+        .for_each(|(i, chunk)| {
+            let px = i * per..(i * per + per).min(ow);
+            SCRATCH.with(|s| {
+                let s = &mut *s.borrow_mut();
+                let mut out = core::mem::take(&mut s.out);
+                let full = at_least(&mut out, ow * oc);
+                pixels(p, rows, oy, full, px.clone(), s, smlad);
+                chunk.copy_from_slice(&full[px.start * oc..px.end * oc]);
+                s.out = out;
+            });
+        });
+}
+
+/// Pixels `px` of row `oy` into `row` (the whole row), one tile, buffers from `s`.
+fn pixels(
+    p: &ConvParams<'_>,
+    rows: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    px: Range<usize>,
+    s: &mut Scratch,
+    smlad: bool,
+) {
+    let tile = px.len();
+    let x = at_least(&mut s.x, conv::tile_len(p, tile));
+    let w = at_least(&mut s.w, conv::weights_len(p, smlad));
+    if smlad {
+        conv_row_pixels::<true>(p, rows, oy, row, px, tile, x, w);
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    super::x86::tiles_row(p, rows, oy, row, px, tile, x, w);
+    #[cfg(not(target_arch = "x86_64"))]
+    conv_row_pixels::<false>(p, rows, oy, row, px, tile, x, w);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::{ConvSpec, Shape};
+    use crate::kernels::{Backend, ConvGeometry, OutputStage, Reference};
+    use crate::quant::I32s;
+    use crate::rng::Rng;
+
+    /// Rows long enough to be split across the threads of a 3-thread pool, through a ring of
+    /// the rows one output row reads, against the reference's whole tensor: a plain, a
+    /// strided, a dilated and a transposed convolution, with the dot-product micro-kernel and
+    /// the `SMLAD` one.
+    #[test]
+    fn split_rows_equal_the_reference() {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        let specs = [
+            (false, 3, 1, 1, 1, 0),
+            (false, 4, 2, 1, 1, 0),
+            (false, 3, 1, 2, 2, 0),
+            (true, 4, 2, 1, 1, 1),
+        ];
+        let mut rng = Rng::new(0xC0FF_EE00);
+        for (transposed, k, stride, pad, dilation, out_pad) in specs {
+            let (in_c, out_c) = (24usize, 20usize);
+            let spec = ConvSpec {
+                transposed,
+                in_c,
+                out_c,
+                k,
+                stride,
+                pad,
+                out_pad,
+                dilation,
+            };
+            let input_shape = Shape::new(in_c, 7, 161);
+            let g = ConvGeometry::new(spec, input_shape).unwrap();
+            let input: Vec<i8> = (0..g.input_len()).map(|_| rng.i8()).collect();
+            let weights: Vec<i8> = (0..g.weight_len()).map(|_| rng.i8()).collect();
+            let bias: Vec<i32> = (0..out_c)
+                .map(|_| (rng.next_u64() % 4001) as i32 - 2000)
+                .collect();
+            let mult: Vec<i32> = (0..out_c)
+                .map(|_| (1 << 30) + (rng.next_u64() % (1 << 29)) as i32)
+                .collect();
+            let shift: Vec<i32> = (0..out_c)
+                .map(|_| -9 - (rng.next_u64() % 3) as i32)
+                .collect();
+            let [bias, mult, shift] = [&bias, &mult, &shift].map(|v| bytemuck::cast_slice(v));
+            let p = ConvParams {
+                geometry: g,
+                weights: &weights,
+                bias: I32s::new(bias).unwrap(),
+                multiplier: I32s::new(mult).unwrap(),
+                shift: I32s::new(shift).unwrap(),
+                input_zero_point: 3,
+                output: OutputStage {
+                    zero_point: -5,
+                    min: -128,
+                    max: 127,
+                },
+            };
+            let ol = g.output.w * g.output.c;
+            let s = if transposed { stride } else { 1 };
+            assert!(
+                ol * (k * k).div_ceil(s * s) * in_c >= 3 * MIN_PIECE_MACS,
+                "{spec:?}"
+            );
+            let mut want = vec![0i8; g.output_len()];
+            Reference::conv(&p, &input, &mut want).unwrap();
+            let rows = Rows::whole(&input, g.input.w * in_c, g.input.h).unwrap();
+            for smlad in [false, true] {
+                let mut got = vec![0x55i8; g.output_len()];
+                pool.install(|| {
+                    for (oy, row) in got.chunks_mut(ol).enumerate() {
+                        conv_row(&p, &rows, oy, row, smlad);
+                    }
+                });
+                assert_eq!(got, want, "{spec:?} smlad {smlad}");
+            }
+        }
+    }
+}
