@@ -292,8 +292,9 @@ fn main() -> ! {
 }
 
 /// Marks the end of the network in the board's frame timer (`stm32h7`: the 64-bit cycle
-/// count at this point splits network from grasp decoding; QEMU: nothing). For
-/// `app::run_frame`, between `runner.run()` and `runner.detect()`.
+/// count at this point splits network from grasp decoding; QEMU: nothing). Called by the
+/// tensor schedule's `app::Engine::run_detect` between `Runner::run` and `Runner::detect`
+/// (the streamed schedule may decode rows while its last pass runs: no mark there).
 #[cfg(not(feature = "layer-bench"))]
 #[allow(dead_code)]
 #[inline(always)]
