@@ -236,7 +236,8 @@ pub(super) fn conv_row<const SMLAD: bool>(
 /// `pixels.start`; `row` is still the whole output row, and only those pixels' values are
 /// written): every pixel is computed by the same dot product as in the whole row, so a row
 /// split into pixel ranges gives the same bytes. Inlined into its callers (the x86 host
-/// compiles one copy for AVX2).
+/// compiles one copy for AVX2). Only the host's code calls it (`host.rs`, `x86.rs`).
+#[cfg(feature = "std")]
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 pub(super) fn conv_row_pixels<const SMLAD: bool>(
