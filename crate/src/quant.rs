@@ -257,6 +257,60 @@ impl Rescale {
     }
 }
 
+/// A valid [`Rescale`] prepared for a kernel's inner loop: [`Rescale::apply`]'s result for
+/// every `x`, in fewer instructions.
+///
+/// With the multiplier 0 or in `[2^30, 2^31)` (never `i32::MIN`, so the doubling high
+/// multiply never saturates) `SaturatingRoundingDoublingHighMul(a, m)` is `(a m + 2^30) >> 31`
+/// for either sign of `a m` (for `a m < 0`, TFLite's truncating division of `a m + 1 - 2^30`
+/// by `2^31` is the floor of `a m + 2^30` divided by `2^31`), one 64-bit multiply-add; the
+/// shifts, the mask and the rounding threshold of `RoundingDivideByPOT` are computed once.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PreparedRescale {
+    multiplier: i32,
+    left: u32,
+    right: u32,
+    mask: i32,
+    half: i32,
+}
+
+impl PreparedRescale {
+    /// The zero factor (every `x` to 0).
+    pub const ZERO: PreparedRescale = PreparedRescale {
+        multiplier: 0,
+        left: 0,
+        right: 0,
+        mask: 0,
+        half: 0,
+    };
+
+    /// Prepares `r`; `None` unless [`Rescale::is_valid`] (what every kernel checks first).
+    pub const fn new(r: Rescale) -> Option<Self> {
+        if !r.is_valid() {
+            return None;
+        }
+        let left = if r.shift > 0 { r.shift as u32 } else { 0 };
+        let right = if r.shift < 0 { (-r.shift) as u32 } else { 0 };
+        let mask = ((1i64 << right) - 1) as i32;
+        Some(PreparedRescale {
+            multiplier: r.multiplier,
+            left,
+            right,
+            mask,
+            half: mask >> 1,
+        })
+    }
+
+    /// [`multiply_by_quantized_multiplier`]`(x, multiplier, shift)`, bit for bit.
+    #[inline(always)]
+    pub const fn apply(&self, x: i32) -> i32 {
+        let a = x.wrapping_shl(self.left);
+        let v = ((a as i64 * self.multiplier as i64 + (1 << 30)) >> 31) as i32;
+        let threshold = self.half + if v < 0 { 1 } else { 0 };
+        (v >> self.right) + if (v & self.mask) > threshold { 1 } else { 0 }
+    }
+}
+
 impl fmt::Display for Rescale {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{} * 2^{} / 2^31", self.multiplier, self.shift)
@@ -418,6 +472,56 @@ pub fn u16_le_bytes(values: &[u16]) -> std::vec::Vec<u8> {
 
 #[cfg(test)]
 mod tests {
+    /// [`super::PreparedRescale`] equals [`super::multiply_by_quantized_multiplier`] on every
+    /// valid shift, the extreme and random multipliers, and extreme and random inputs.
+    #[test]
+    fn prepared_rescale_is_bit_exact() {
+        use super::{multiply_by_quantized_multiplier, PreparedRescale, Rescale};
+        let mut rng = crate::rng::Rng::new(0x5eed_1234);
+        let mut xs = std::vec![
+            0,
+            1,
+            -1,
+            2,
+            -2,
+            i32::MAX,
+            i32::MIN,
+            i32::MAX - 1,
+            i32::MIN + 1
+        ];
+        for e in 0..31 {
+            for d in [-1i64, 0, 1] {
+                for sign in [1i64, -1] {
+                    let v = sign * ((1i64 << e) + d);
+                    xs.push(v.clamp(i32::MIN as i64, i32::MAX as i64) as i32);
+                }
+            }
+        }
+        for _ in 0..2000 {
+            xs.push(rng.next_u32() as i32);
+            xs.push((rng.next_u32() as i32) >> (rng.next_u32() % 31));
+        }
+        let mut ms = std::vec![0, 1 << 30, (1 << 30) + 1, i32::MAX, i32::MAX - 1];
+        for _ in 0..40 {
+            ms.push((1 << 30) + (rng.next_u32() >> 2) as i32);
+        }
+        for shift in super::SHIFT_MIN..=super::SHIFT_MAX {
+            for &m in &ms {
+                let p = PreparedRescale::new(Rescale::new(m, shift)).unwrap();
+                for &x in &xs {
+                    assert_eq!(
+                        p.apply(x),
+                        multiply_by_quantized_multiplier(x, m, shift),
+                        "x {x} m {m} shift {shift}"
+                    );
+                }
+            }
+        }
+        assert_eq!(PreparedRescale::new(Rescale::new(1 << 29, 0)), None);
+        assert_eq!(PreparedRescale::new(Rescale::new(1 << 30, 31)), None);
+        assert_eq!(PreparedRescale::new(Rescale::new(-(1 << 30), 0)), None);
+    }
+
     use super::*;
 
     #[test]

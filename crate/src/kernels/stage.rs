@@ -2,7 +2,7 @@
 //! and clamping for the reference and every optimized kernel.
 
 use super::error::{check_zero_point, Buffer, KernelError};
-use crate::quant::Rescale;
+use crate::quant::{PreparedRescale, Rescale};
 
 /// The output stage shared by every kernel: add the output zero point to the rescaled
 /// accumulator and clamp (the fused activation).
@@ -57,6 +57,21 @@ impl OutputStage {
             });
         }
         Ok(())
+    }
+
+    /// [`OutputStage::requantize`] with the rescale prepared ([`PreparedRescale`]): the same
+    /// value, for the inner loops of the optimized kernels.
+    #[inline(always)]
+    pub const fn requantize_prepared(&self, acc: i32, r: &PreparedRescale) -> i8 {
+        let v = self.zero_point.saturating_add(r.apply(acc));
+        let v = if v < self.min {
+            self.min
+        } else if v > self.max {
+            self.max
+        } else {
+            v
+        };
+        v as i8
     }
 
     /// `clamp(zero_point + r(acc), min, max)`: the one requantization every kernel ends in.

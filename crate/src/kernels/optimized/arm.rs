@@ -44,9 +44,9 @@
 
 #![cfg_attr(eca_grasp_dsp, allow(unsafe_code))]
 
-use super::phase::{Axis, TileCols};
+use super::phase::{Axis, Reach, TileCols};
 use crate::kernels::{ConvParams, Rows};
-use crate::quant::Rescale;
+use crate::quant::{PreparedRescale, Rescale};
 
 /// The instruction level on Cortex-M with the DSP extension: inline assembly.
 #[cfg(eca_grasp_dsp)]
@@ -67,6 +67,58 @@ mod isa {
             );
         }
         acc
+    }
+
+    /// Bytes 0 and 2 of `x`, sign-extended to the low and high int16 halves: one `SXTB16`.
+    #[inline(always)]
+    pub(super) fn sxtb16(x: u32) -> u32 {
+        let r;
+        // SAFETY: one register-only instruction; no memory, no stack, no flags.
+        unsafe {
+            core::arch::asm!(
+                "sxtb16 {r}, {x}",
+                r = lateout(reg) r,
+                x = in(reg) x,
+                options(pure, nomem, nostack, preserves_flags),
+            );
+        }
+        r
+    }
+
+    /// Bytes 1 and 3 of `x`, sign-extended to the low and high int16 halves: one
+    /// `SXTB16 .., ROR #8`.
+    #[inline(always)]
+    pub(super) fn sxtb16_ror8(x: u32) -> u32 {
+        let r;
+        // SAFETY: one register-only instruction; no memory, no stack, no flags.
+        unsafe {
+            core::arch::asm!(
+                "sxtb16 {r}, {x}, ror #8",
+                r = lateout(reg) r,
+                x = in(reg) x,
+                options(pure, nomem, nostack, preserves_flags),
+            );
+        }
+        r
+    }
+
+    /// `a - b` in each int16 half, wrapping: one `SSUB16` (it sets the GE flags only, which
+    /// no Rust code reads).
+    #[inline(always)]
+    pub(super) fn ssub16(a: u32, b: u32) -> u32 {
+        let r;
+        // SAFETY: one register-only instruction; no memory, no stack. It writes the APSR.GE
+        // bits, which the block does not promise to preserve (not `preserves_flags`).
+        unsafe {
+            core::arch::asm!(
+                "ssub16 {r}, {a}, {b}",
+                r = lateout(reg) r,
+                a = in(reg) a,
+                b = in(reg) b,
+                options(pure, nomem, nostack),
+            );
+        }
+        r
     }
 }
 
@@ -90,11 +142,24 @@ mod isa {
         let hi = (x >> 16) as u8 as i8 as i16 as u16 as u32;
         lo | (hi << 16)
     }
+
+    /// Bytes 1 and 3 of `x` as [`sxtb16`] makes them of bytes 0 and 2 (`SXTB16 .., ROR #8`).
+    #[inline(always)]
+    pub(super) fn sxtb16_ror8(x: u32) -> u32 {
+        sxtb16(x.rotate_right(8))
+    }
+
+    /// `a - b` in each int16 half, wrapping, as `SSUB16` computes it.
+    #[inline(always)]
+    pub(super) fn ssub16(a: u32, b: u32) -> u32 {
+        let lo = (a as u16).wrapping_sub(b as u16) as u32;
+        let hi = ((a >> 16) as u16).wrapping_sub((b >> 16) as u16) as u32;
+        lo | (hi << 16)
+    }
 }
 
 use isa::smlad;
-#[cfg(not(eca_grasp_dsp))]
-use isa::sxtb16;
+use isa::{ssub16, sxtb16, sxtb16_ror8};
 
 /// The int16 values `s[i]` (low half) and `s[i + 1]` (high half) as one word (LLVM makes this a
 /// single `LDR`).
@@ -281,6 +346,324 @@ pub(super) fn block2(
     }
 }
 
+/// Whether the `SMLAD` rows of a layer with `in_c` input channels use the packed quads
+/// (`in_c` a multiple of 4): every run of `in_c` values of the input tile and of the weights
+/// is then whole quads, which [`widen_quads`] and [`widen_weights_quads`] widen with
+/// `SXTB16`, each quad `[v0, v1, v2, v3]` stored as `[v0, v2, v1, v3]` (the even bytes' word,
+/// then the odd bytes'). Inputs and weights are permuted alike, and a wrapping int32 sum does
+/// not depend on the order of its terms, so the dot products are bit-identical to the
+/// reference's.
+pub(super) const fn quads(in_c: usize) -> bool {
+    in_c.is_multiple_of(4) && in_c > 0
+}
+
+/// Widens `src` (whole quads) into `dst` as `x - zp`, each quad permuted as [`quads`] says:
+/// per quad one word load, two `SXTB16` and two `SSUB16` on DSP targets.
+#[inline(always)]
+pub(super) fn widen_quads(src: &[i8], dst: &mut [i16], zp: i16) {
+    let z = u32::from(zp as u16) * 0x0001_0001;
+    for (s, d) in src.chunks_exact(4).zip(dst.chunks_exact_mut(4)) {
+        let w = word(s, 0);
+        let (e, o) = (ssub16(sxtb16(w), z), ssub16(sxtb16_ror8(w), z));
+        d[0] = e as i16;
+        d[1] = (e >> 16) as i16;
+        d[2] = o as i16;
+        d[3] = (o >> 16) as i16;
+    }
+}
+
+/// Output channels `ob..ob + nb` (`nb` 1 or 2) of the taps of this row's phase, widened in the
+/// quad order of [`quads`], in the order of `conv::widen_weights` (`[phase_x][tap_x][row]
+/// [in_c]`). One channel: that run, `per_oc` values. Two channels: interleaved by pairs, the
+/// words of channel `ob` and `ob + 1` for each pair of the run side by side (`2 per_oc`
+/// values), so that [`dot2x2_packed`] loads both channels' words with one `LDRD`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(super) fn widen_weights_quads(
+    p: &ConvParams<'_>,
+    ay: &Axis,
+    ax: &Axis,
+    ry: Reach,
+    jy0: usize,
+    rows: usize,
+    ob: usize,
+    nb: usize,
+    wbuf: &mut [i16],
+) {
+    let (k, ic) = (p.geometry.spec.k, p.geometry.input.c);
+    let w = p.weights;
+    let mut d = 0;
+    for fx in 0..ax.phases() {
+        let tx = ax.phase_taps(fx);
+        for jx in 0..tx {
+            let kx = ax.tap(fx, tx, jx);
+            for jr in 0..rows {
+                let ky = ay.tap(ry.phase, ry.taps, jy0 + jr);
+                let s0 = ((ob * k + ky) * k + kx) * ic;
+                if nb == 2 {
+                    let s1 = s0 + k * k * ic;
+                    let dst = &mut wbuf[d..d + 2 * ic];
+                    for ((a, b), d) in w[s0..s0 + ic]
+                        .chunks_exact(4)
+                        .zip(w[s1..s1 + ic].chunks_exact(4))
+                        .zip(dst.chunks_exact_mut(8))
+                    {
+                        let (a, b) = (word(a, 0), word(b, 0));
+                        let (ae, be, ao, bo) =
+                            (sxtb16(a), sxtb16(b), sxtb16_ror8(a), sxtb16_ror8(b));
+                        d[0] = ae as i16;
+                        d[1] = (ae >> 16) as i16;
+                        d[2] = be as i16;
+                        d[3] = (be >> 16) as i16;
+                        d[4] = ao as i16;
+                        d[5] = (ao >> 16) as i16;
+                        d[6] = bo as i16;
+                        d[7] = (bo >> 16) as i16;
+                    }
+                    d += 2 * ic;
+                } else {
+                    widen_quads(&w[s0..s0 + ic], &mut wbuf[d..d + ic], 0);
+                    d += ic;
+                }
+            }
+        }
+    }
+}
+
+/// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n` int16 values
+/// (`n` a multiple of 4), the weights of the two channels interleaved by pairs (`w` holds
+/// `2 n` values, 4-aligned), wrapping.
+///
+/// The bulk (`n / 8` groups of eight values): on DSP targets one assembly loop, per pair of
+/// values one word load of each pixel, one `LDRD` of both channels' words and four `SMLAD`s:
+/// 30 instructions per 32 MACs with `SUBS` + `BNE`, after the half group of the rest (4
+/// values, if any) in straight-line assembly; elsewhere the same loads and `SMLAD`s in Rust,
+/// the half group last. A wrapping sum does not depend on the order of its terms.
+#[inline(always)]
+fn dot2x2_packed(n: usize, x0: &[i16], x1: &[i16], w: &[i16]) -> [[i32; 2]; 2] {
+    let (x0, x1, w) = (&x0[..n], &x1[..n], &w[..2 * n]);
+    let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
+    let groups = n / 8;
+    // On DSP targets a half group (4 values: `n` is a multiple of 4) first, in assembly.
+    #[cfg(eca_grasp_dsp)]
+    let (x0, x1, w) = if n % 8 >= 4 {
+        debug_assert_eq!(w.as_ptr() as usize % 4, 0);
+        // SAFETY: the block reads 2 words from `x0` and from `x1` (4 of their `n >= 4` int16
+        // values) and 4 words from `w` (8 of its `2 n` values): in bounds. `w` is 4-aligned
+        // for `LDRD` (`align_words`, checked by the caller). It only reads memory, writes no
+        // stack and clobbers no flags.
+        unsafe {
+            core::arch::asm!(
+                "ldr {p0}, [{x0}]",
+                "ldr {p1}, [{x1}]",
+                "ldrd {c0}, {c1}, [{w}]",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldr {p0}, [{x0}, #4]",
+                "ldr {p1}, [{x1}, #4]",
+                "ldrd {c0}, {c1}, [{w}, #8]",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                x0 = in(reg) x0.as_ptr(),
+                x1 = in(reg) x1.as_ptr(),
+                w = in(reg) w.as_ptr(),
+                a00 = inout(reg) a00,
+                a01 = inout(reg) a01,
+                a10 = inout(reg) a10,
+                a11 = inout(reg) a11,
+                p0 = out(reg) _,
+                p1 = out(reg) _,
+                c0 = out(reg) _,
+                c1 = out(reg) _,
+                options(readonly, nostack, preserves_flags),
+            );
+        }
+        (&x0[4..], &x1[4..], &w[8..])
+    } else {
+        (x0, x1, w)
+    };
+    #[cfg(eca_grasp_dsp)]
+    if groups > 0 {
+        // `LDRD` needs a 4-aligned address (unaligned, it faults whatever CCR.UNALIGN_TRP):
+        // the caller aligns `w` (`align_words`), and every load is 8 bytes after the last.
+        debug_assert_eq!(w.as_ptr() as usize % 4, 0);
+        // SAFETY: the loop reads `4 * groups` words (`8 * groups <= n` int16 values) from `x0`
+        // and from `x1`, each a slice of `n` values, and `8 * groups` words (`16 * groups <=
+        // 2 n` values) from `w`, a slice of `2 n` values: every load is in bounds. The `LDR`s
+        // need no alignment (Armv7-M's LDR allows unaligned access); `w` is 4-aligned (checked
+        // by the caller: `align_words`), as `LDRD` requires. The block only reads memory,
+        // writes no stack and clobbers the flags (not marked `preserves_flags`).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {p0}, [{x0}], #4",
+                "ldr {p1}, [{x1}], #4",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldr {p0}, [{x0}], #4",
+                "ldr {p1}, [{x1}], #4",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldr {p0}, [{x0}], #4",
+                "ldr {p1}, [{x1}], #4",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldr {p0}, [{x0}], #4",
+                "ldr {p1}, [{x1}], #4",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "subs {k}, {k}, #1",
+                "bne 2b",
+                x0 = inout(reg) x0.as_ptr() => _,
+                x1 = inout(reg) x1.as_ptr() => _,
+                w = inout(reg) w.as_ptr() => _,
+                k = inout(reg) groups => _,
+                a00 = inout(reg) a00,
+                a01 = inout(reg) a01,
+                a10 = inout(reg) a10,
+                a11 = inout(reg) a11,
+                p0 = out(reg) _,
+                p1 = out(reg) _,
+                c0 = out(reg) _,
+                c1 = out(reg) _,
+                options(readonly, nostack),
+            );
+        }
+    }
+    // The assembly's loads and `SMLAD`s, in the same order.
+    #[cfg(not(eca_grasp_dsp))]
+    for k in (0..8 * groups).step_by(2) {
+        let (p0, p1) = (pair(x0, k), pair(x1, k));
+        let (c0, c1) = (pair(w, 2 * k), pair(w, 2 * k + 2));
+        a00 = smlad(a00, p0, c0);
+        a01 = smlad(a01, p1, c0);
+        a10 = smlad(a10, p0, c1);
+        a11 = smlad(a11, p1, c1);
+    }
+    // Off DSP targets, the rest (a half group) in Rust.
+    #[cfg(not(eca_grasp_dsp))]
+    let mut k = 8 * groups;
+    #[cfg(not(eca_grasp_dsp))]
+    while k + 1 < n {
+        let (p0, p1) = (pair(x0, k), pair(x1, k));
+        let (c0, c1) = (pair(w, 2 * k), pair(w, 2 * k + 2));
+        a00 = smlad(a00, p0, c0);
+        a01 = smlad(a01, p1, c0);
+        a10 = smlad(a10, p0, c1);
+        a11 = smlad(a11, p1, c1);
+        k += 2;
+    }
+    [[a00, a01], [a10, a11]]
+}
+
+/// `[dot(x, w0), dot(x, w1)]` over a run of `n` int16 values (`n` even), the weights
+/// interleaved by pairs as in [`dot2x2_packed`], wrapping.
+#[inline(always)]
+fn dot2x1_packed(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
+    let (x, w) = (&x[..n], &w[..2 * n]);
+    let (mut a0, mut a1) = (0i32, 0i32);
+    for k in (0..n).step_by(2) {
+        let p = pair(x, k);
+        a0 = smlad(a0, p, pair(w, 2 * k));
+        a1 = smlad(a1, p, pair(w, 2 * k + 2));
+    }
+    [a0, a1]
+}
+
+/// `buf` from its first 4-aligned element on (it skips at most one `i16`), so that the words
+/// [`dot2x2_packed`] loads with `LDRD` are aligned.
+#[inline(always)]
+pub(super) fn align_words(buf: &mut [i16]) -> &mut [i16] {
+    let skip = ((buf.as_ptr() as usize / 2) % 2).min(buf.len());
+    &mut buf[skip..]
+}
+
+/// [`block2`] on the packed quads: the tile and the weights widened by [`widen_quads`] and
+/// [`widen_weights_quads`] (two channels interleaved; phase `f` at `2 phase_offset(f)
+/// col_len`), `wbuf` 4-aligned.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(super) fn block2_packed(
+    p: &ConvParams<'_>,
+    ax: &Axis,
+    ob: usize,
+    t0: usize,
+    t1: usize,
+    tc: &TileCols,
+    col_len: usize,
+    xbuf: &[i16],
+    wbuf: &[i16],
+    row: &mut [i8],
+) {
+    let oc = p.geometry.output.c;
+    let bias = [p.bias.get(ob), p.bias.get(ob + 1)];
+    // Validated parameters (`ConvParams::validate`): every rescale is valid.
+    let prepared = |c: usize| PreparedRescale::new(p.rescale(c)).unwrap_or(PreparedRescale::ZERO);
+    let rescale = [prepared(ob), prepared(ob + 1)];
+    let stage = p.output;
+    let step = ax.phases();
+    #[inline(always)]
+    fn store(
+        row: &mut [i8],
+        at: usize,
+        acc: [i32; 2],
+        stage: &crate::kernels::OutputStage,
+        r: &[PreparedRescale; 2],
+    ) {
+        let out = &mut row[at..at + 2];
+        out[0] = stage.requantize_prepared(acc[0], &r[0]);
+        out[1] = stage.requantize_prepared(acc[1], &r[1]);
+    }
+    let mut base = t0;
+    while base < t1 {
+        for ox in base..t1.min(base + step) {
+            let r = ax.reach(ox);
+            let n = r.taps * col_len;
+            let xo = if n > 0 { tc.pos(r.start) * col_len } else { 0 };
+            let wo = 2 * ax.phase_offset(r.phase) * col_len;
+            let oy = ox + step;
+            if oy < t1 {
+                let mut acc = [bias, bias];
+                if n > 0 {
+                    let xo2 = tc.pos(ax.reach(oy).start) * col_len;
+                    let d = dot2x2_packed(n, &xbuf[xo..], &xbuf[xo2..], &wbuf[wo..]);
+                    for c in 0..2 {
+                        for q in 0..2 {
+                            acc[q][c] = acc[q][c].wrapping_add(d[c][q]);
+                        }
+                    }
+                }
+                store(row, ox * oc + ob, acc[0], &stage, &rescale);
+                store(row, oy * oc + ob, acc[1], &stage, &rescale);
+            } else {
+                let mut acc = bias;
+                if n > 0 {
+                    let d = dot2x1_packed(n, &xbuf[xo..], &wbuf[wo..]);
+                    acc = [acc[0].wrapping_add(d[0]), acc[1].wrapping_add(d[1])];
+                }
+                store(row, ox * oc + ob, acc, &stage, &rescale);
+            }
+        }
+        base += 2 * step;
+    }
+}
+
 /// Whether [`conv_row_1ch`] computes layer `p`: a convolution (not transposed) to one output
 /// channel without padding or dilation (the grasp heads: every tap of every output pixel is
 /// inside the image).
@@ -290,7 +673,6 @@ pub(super) fn one_channel_direct(p: &ConvParams<'_>) -> bool {
 }
 
 /// Four int8 values `s[i..i + 4]` as one little-endian word (one `LDR`).
-#[cfg(not(eca_grasp_dsp))]
 #[inline(always)]
 fn word(s: &[i8], i: usize) -> u32 {
     u32::from_le_bytes([s[i] as u8, s[i + 1] as u8, s[i + 2] as u8, s[i + 3] as u8])

@@ -53,7 +53,8 @@ pub(super) fn tile_len(p: &ConvParams<'_>, tile: usize) -> usize {
 /// The weights a row kernel widens per block of output channels (micro-kernel `smlad`).
 pub(super) fn weights_len(p: &ConvParams<'_>, smlad: bool) -> usize {
     let (ay, _) = axes(p);
-    oc_block(smlad) * ay.max_taps() * p.geometry.spec.k * p.geometry.input.c
+    // The `SMLAD` kernel may skip one value to align its words (`arm::align_words`).
+    oc_block(smlad) * ay.max_taps() * p.geometry.spec.k * p.geometry.input.c + usize::from(smlad)
 }
 
 /// `acc[j] += sum_i x[i] * w[j][i]` over contiguous int16 runs (`w[j]` at least as long).
@@ -157,6 +158,9 @@ macro_rules! conv_row_body {
                 // a pixel reads are then one contiguous run of `taps_x * rows * in_c` values, matching
                 // the weights' [tap_x][row][in_c] order.
                 let col_len = rows * ic;
+                // The `SMLAD` micro-kernel on whole quads of channels (`arm::quads`): the tile and
+                // the weights widened with `SXTB16`, permuted alike within each quad.
+                let quads = $smlad && super::arm::quads(ic);
                 for (ix, dst) in tc
                     .columns()
                     .zip(xbuf[..cols * col_len].chunks_exact_mut(col_len.max(1)))
@@ -165,8 +169,12 @@ macro_rules! conv_row_body {
                         for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
                             let iy = (ry.start + ((jy0 + jr) * ay.dilation()) as isize) as usize;
                             let o = input.start(iy) + ix as usize * ic;
-                            for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
-                                *d = i16::from(x) - zp;
+                            if quads {
+                                super::arm::widen_quads(&data[o..o + ic], d, zp);
+                            } else {
+                                for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
+                                    *d = i16::from(x) - zp;
+                                }
                             }
                         }
                     } else {
@@ -177,6 +185,17 @@ macro_rules! conv_row_body {
                 let mut ob = 0;
                 while ob < oc {
                     let nb = block_len.min(oc - ob);
+                    if quads {
+                        let wbuf = super::arm::align_words(wbuf);
+                        super::arm::widen_weights_quads(p, &ay, &ax, ry, jy0, rows, ob, nb, wbuf);
+                        if nb == SMLAD_OC_BLOCK {
+                            super::arm::block2_packed(p, &ax, ob, t0, t1, &tc, col_len, xbuf, wbuf, row);
+                        } else {
+                            block::<1>(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
+                        }
+                        ob += nb;
+                        continue;
+                    }
                     widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
                     if nb == SMLAD_OC_BLOCK && $smlad {
                         super::arm::block2(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);

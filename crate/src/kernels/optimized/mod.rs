@@ -156,11 +156,34 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
     if mode != Mode::Int8 && mve::conv_tensor::<mve_asm::Mve>(p, &rows, output) {
         return;
     }
-    for (oy, row) in output.chunks_mut(row_len).enumerate() {
-        if one_channel_direct(p, mode) {
+    if one_channel_direct(p, mode) {
+        for (oy, row) in output.chunks_mut(row_len).enumerate() {
             arm::conv_row_1ch(p, &rows, oy, row);
-        } else {
-            serial_row(p, &rows, oy, row, mode);
+        }
+        return;
+    }
+    // One set of stack tiles for the whole tensor (not zeroed again for every row).
+    let mut bufs = TileBufs::new();
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        serial_row(p, &rows, oy, row, mode, &mut bufs);
+    }
+}
+
+/// The int16 stack tiles of [`serial_row`]: an input tile of [`TILE_CAPACITY`] and a weight
+/// block of [`WEIGHT_CAPACITY`] values. Every value a row reads is written by that row first,
+/// so one set serves every row of a tensor.
+struct TileBufs {
+    x: [i16; TILE_CAPACITY],
+    w: [i16; WEIGHT_CAPACITY],
+}
+
+impl TileBufs {
+    /// Zeroed tiles.
+    #[inline(always)]
+    fn new() -> Self {
+        TileBufs {
+            x: [0; TILE_CAPACITY],
+            w: [0; WEIGHT_CAPACITY],
         }
     }
 }
@@ -195,7 +218,14 @@ fn tiles_row(
 // the core executes from: the firmware's memory maps do, and copy it there before `main`).
 #[cfg_attr(feature = "itcm", allow(unsafe_code))]
 #[cfg_attr(feature = "itcm", link_section = ".itcm.serial_row")]
-fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
+fn serial_row(
+    p: &ConvParams<'_>,
+    rows: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    mode: Mode,
+    bufs: &mut TileBufs,
+) {
     // Helium: int8 operands, `VMLADAVA` (every dense layer whose strip fits its stack buffer;
     // dilated ones take the int16 tiles below).
     #[cfg(eca_grasp_mve)]
@@ -205,9 +235,7 @@ fn serial_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mo
     let tile = balanced_tile(p);
     let smlad = mode.smlad();
     if mode != Mode::Int8 && tile > 0 && conv::weights_len(p, smlad) <= WEIGHT_CAPACITY {
-        let mut x = [0i16; TILE_CAPACITY];
-        let mut w = [0i16; WEIGHT_CAPACITY];
-        tiles_row(p, rows, oy, row, tile, &mut x, &mut w, smlad);
+        tiles_row(p, rows, oy, row, tile, &mut bufs.x, &mut bufs.w, smlad);
     } else if p.geometry.spec.transposed {
         conv_i8::conv_transpose2d_row(p, rows, oy, row);
     } else {
@@ -227,7 +255,7 @@ fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode:
     if one_channel_direct(p, mode) {
         arm::conv_row_1ch(p, rows, oy, row);
     } else {
-        serial_row(p, rows, oy, row, mode);
+        serial_row(p, rows, oy, row, mode, &mut TileBufs::new());
     }
 }
 
