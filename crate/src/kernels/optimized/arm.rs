@@ -618,18 +618,7 @@ pub(super) fn block2_packed(
     let rescale = [prepared(ob), prepared(ob + 1)];
     let stage = p.output;
     let step = ax.phases();
-    #[inline(always)]
-    fn store(
-        row: &mut [i8],
-        at: usize,
-        acc: [i32; 2],
-        stage: &crate::kernels::OutputStage,
-        r: &[PreparedRescale; 2],
-    ) {
-        let out = &mut row[at..at + 2];
-        out[0] = stage.requantize_prepared(acc[0], &r[0]);
-        out[1] = stage.requantize_prepared(acc[1], &r[1]);
-    }
+    let store = store2;
     let mut base = t0;
     while base < t1 {
         for ox in base..t1.min(base + step) {
@@ -662,6 +651,404 @@ pub(super) fn block2_packed(
         }
         base += 2 * step;
     }
+}
+
+/// Which widened weights a weight buffer holds for [`quads_tile`]: `Some` (every block of the
+/// layer being computed, for the kernel rows `[phase, taps, first row, rows]`) or `None`
+/// (nothing to reuse). Valid for one layer: a buffer that serves another layer starts from
+/// [`WeightCache::new`].
+#[derive(Clone, Copy, Debug, Default)]
+pub(super) struct WeightCache(Option<[usize; 4]>);
+
+impl WeightCache {
+    /// Nothing cached.
+    pub(super) const fn new() -> Self {
+        WeightCache(None)
+    }
+}
+
+/// Pixels `t0..t1` of output row `oy`, every output channel, of a layer whose input channels
+/// are whole quads ([`quads`]), from the int8 input rows.
+///
+/// Where the tile pairs pixels (`ox`, `ox + phases`, as [`block2`] does) whose first columns
+/// are `delta` tile positions apart, the input tile is stored with *paired columns*: column
+/// `c`'s words interleaved with column `c + delta`'s, `[c][word][c, c + delta]`, twice the
+/// plain tile. A pixel pair then reads one run of word pairs, and [`dot2x2_cols`] loads the
+/// two pixels' words with one `LDRD` and the two channels' words with another: 26 instructions
+/// per 32 MACs. Otherwise (one pixel per tile, or no such pairs) the plain tile and
+/// [`block2_packed`].
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(super) fn quads_tile(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    ay: &Axis,
+    ax: &Axis,
+    ry: Reach,
+    jy0: usize,
+    rows: usize,
+    tc: &TileCols,
+    t0: usize,
+    t1: usize,
+    xbuf: &mut [i16],
+    wbuf: &mut [i16],
+    cache: &mut WeightCache,
+    row: &mut [i8],
+) {
+    let g = p.geometry;
+    let (ic, iw, oc) = (g.input.c, g.input.w, g.output.c);
+    let col_len = rows * ic;
+    let zp = p.input_zero_point as i16;
+    let data = input.data();
+    let step = ax.phases();
+    let xbuf = align_words(xbuf);
+    let wbuf = align_words(wbuf);
+    // The tile distance of paired pixels' first columns (from the first pair).
+    let delta = if t0 + step < t1 {
+        let (a, b) = (ax.reach(t0), ax.reach(t0 + step));
+        if a.taps > 0 && b.taps > 0 {
+            let (pa, pb) = (tc.pos(a.start), tc.pos(b.start));
+            (pb > pa).then(|| pb - pa)
+        } else {
+            None
+        }
+    } else {
+        None
+    };
+    let cl2 = 2 * col_len;
+    for (c, ix) in tc.columns().enumerate() {
+        let inside = ix >= 0 && (ix as usize) < iw;
+        for jr in 0..rows {
+            let src = if inside {
+                let iy = (ry.start + ((jy0 + jr) * ay.dilation()) as isize) as usize;
+                let o = input.start(iy) + ix as usize * ic;
+                Some(&data[o..o + ic])
+            } else {
+                None
+            };
+            match delta {
+                Some(d) => {
+                    let at = c * cl2 + 2 * jr * ic;
+                    let (lo, hi) = xbuf.split_at_mut(at);
+                    let pair = c.checked_sub(d).map(|e| {
+                        let at1 = e * cl2 + 2 * jr * ic;
+                        &mut lo[at1..at1 + 2 * ic]
+                    });
+                    widen_quads_paired(src, &mut hi[..2 * ic], pair, zp);
+                }
+                None => {
+                    let at = c * col_len + jr * ic;
+                    let dst = &mut xbuf[at..at + ic];
+                    match src {
+                        Some(src) => widen_quads(src, dst, zp),
+                        None => dst.fill(0),
+                    }
+                }
+            }
+        }
+    }
+    // Every block's weights at once where they fit (block `ob` at `ob per_oc`), widened again
+    // only when this row reads other kernel rows than the last; else one block at a time.
+    let per_oc = rows * g.spec.k * ic;
+    let all = oc * per_oc <= wbuf.len();
+    let key = [ry.phase, ry.taps, jy0, rows];
+    let cached = all && cache.0 == Some(key);
+    cache.0 = if all { Some(key) } else { None };
+    let mut ob = 0;
+    while ob < oc {
+        let nb = 2.min(oc - ob);
+        let wbuf = if all {
+            &mut wbuf[ob * per_oc..(ob + nb) * per_oc]
+        } else {
+            &mut wbuf[..]
+        };
+        if !cached {
+            widen_weights_quads(p, ay, ax, ry, jy0, rows, ob, nb, wbuf);
+        }
+        let wbuf = &*wbuf;
+        match (delta, nb) {
+            (Some(d), 2) => block2_cols(p, ax, ob, t0, t1, tc, col_len, d, xbuf, wbuf, row),
+            (None, 2) => block2_packed(p, ax, ob, t0, t1, tc, col_len, xbuf, wbuf, row),
+            // One channel left (an odd number of output channels): plain dot products.
+            _ => {
+                let (xs, cs) = if delta.is_some() {
+                    (4, cl2)
+                } else {
+                    (2, col_len)
+                };
+                let r = PreparedRescale::new(p.rescale(ob)).unwrap_or(PreparedRescale::ZERO);
+                for ox in t0..t1 {
+                    let re = ax.reach(ox);
+                    let n = re.taps * col_len;
+                    let mut acc = p.bias.get(ob);
+                    if n > 0 {
+                        let xo = tc.pos(re.start) * cs;
+                        let wo = ax.phase_offset(re.phase) * col_len;
+                        acc = acc.wrapping_add(dot_strided(n, &xbuf[xo..], xs, &wbuf[wo..], 2));
+                    }
+                    row[ox * oc + ob] = p.output.requantize_prepared(acc, &r);
+                }
+            }
+        }
+        ob += nb;
+    }
+}
+
+/// `src` (whole quads; `None`: zeros) widened as `x - zp` in the quad order of [`quads`] into
+/// the first word of every word pair of `dst` (`2 len` values) and, if given, the second word
+/// of every pair of `pair`: the paired-column layout of [`quads_tile`].
+#[inline(always)]
+fn widen_quads_paired(src: Option<&[i8]>, dst: &mut [i16], pair: Option<&mut [i16]>, zp: i16) {
+    let z = u32::from(zp as u16) * 0x0001_0001;
+    let put = |d: &mut [i16], at: usize, e: u32, o: u32| {
+        d[at] = e as i16;
+        d[at + 1] = (e >> 16) as i16;
+        d[at + 4] = o as i16;
+        d[at + 5] = (o >> 16) as i16;
+    };
+    match (src, pair) {
+        (Some(src), Some(pair)) => {
+            for ((s, d), q) in src
+                .chunks_exact(4)
+                .zip(dst.chunks_exact_mut(8))
+                .zip(pair.chunks_exact_mut(8))
+            {
+                let w = word(s, 0);
+                let (e, o) = (ssub16(sxtb16(w), z), ssub16(sxtb16_ror8(w), z));
+                put(d, 0, e, o);
+                put(q, 2, e, o);
+            }
+        }
+        (Some(src), None) => {
+            for (s, d) in src.chunks_exact(4).zip(dst.chunks_exact_mut(8)) {
+                let w = word(s, 0);
+                put(d, 0, ssub16(sxtb16(w), z), ssub16(sxtb16_ror8(w), z));
+            }
+        }
+        (None, pair) => {
+            for d in dst.chunks_exact_mut(8) {
+                put(d, 0, 0, 0);
+            }
+            if let Some(pair) = pair {
+                for q in pair.chunks_exact_mut(8) {
+                    put(q, 2, 0, 0);
+                }
+            }
+        }
+    }
+}
+
+/// One dot product of `n` values (`n` even), the pairs of `x` `xs` and those of `w` `ws` values
+/// apart (2: contiguous), wrapping: the rare cases of [`quads_tile`] (an unpaired pixel, one
+/// channel left, a pair at another distance).
+#[inline(always)]
+fn dot_strided(n: usize, x: &[i16], xs: usize, w: &[i16], ws: usize) -> i32 {
+    let mut a = 0i32;
+    for j in 0..n / 2 {
+        a = smlad(a, pair(x, xs * j), pair(w, ws * j));
+    }
+    a
+}
+
+/// [`block2_packed`] on the paired-column tile of [`quads_tile`] (column distance `delta`):
+/// a pair of pixels whose first columns are `delta` apart takes [`dot2x2_cols`], any other
+/// pixel [`dot_strided`] on the first words of the word pairs.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn block2_cols(
+    p: &ConvParams<'_>,
+    ax: &Axis,
+    ob: usize,
+    t0: usize,
+    t1: usize,
+    tc: &TileCols,
+    col_len: usize,
+    delta: usize,
+    xbuf: &[i16],
+    wbuf: &[i16],
+    row: &mut [i8],
+) {
+    let oc = p.geometry.output.c;
+    let bias = [p.bias.get(ob), p.bias.get(ob + 1)];
+    // Validated parameters (`ConvParams::validate`): every rescale is valid.
+    let prepared = |c: usize| PreparedRescale::new(p.rescale(c)).unwrap_or(PreparedRescale::ZERO);
+    let rescale = [prepared(ob), prepared(ob + 1)];
+    let stage = p.output;
+    let step = ax.phases();
+    let cl2 = 2 * col_len;
+    // One pixel from the first words of the pairs: both channels.
+    let single = |xo: usize, wo: usize, n: usize| -> [i32; 2] {
+        [
+            dot_strided(n, &xbuf[xo..], 4, &wbuf[wo..], 4),
+            dot_strided(n, &xbuf[xo..], 4, &wbuf[wo + 2..], 4),
+        ]
+    };
+    let mut base = t0;
+    while base < t1 {
+        for ox in base..t1.min(base + step) {
+            let r = ax.reach(ox);
+            let n = r.taps * col_len;
+            let pos = if n > 0 { tc.pos(r.start) } else { 0 };
+            let wo = 2 * ax.phase_offset(r.phase) * col_len;
+            let oy = ox + step;
+            if oy < t1 {
+                let mut acc = [bias, bias];
+                if n > 0 {
+                    let pos2 = tc.pos(ax.reach(oy).start);
+                    let d = if pos2 == pos + delta {
+                        dot2x2_cols(n, &xbuf[pos * cl2..], &wbuf[wo..])
+                    } else {
+                        let (a, b) = (single(pos * cl2, wo, n), single(pos2 * cl2, wo, n));
+                        [[a[0], b[0]], [a[1], b[1]]]
+                    };
+                    for c in 0..2 {
+                        for q in 0..2 {
+                            acc[q][c] = acc[q][c].wrapping_add(d[c][q]);
+                        }
+                    }
+                }
+                store2(row, ox * oc + ob, acc[0], &stage, &rescale);
+                store2(row, oy * oc + ob, acc[1], &stage, &rescale);
+            } else {
+                let mut acc = bias;
+                if n > 0 {
+                    let d = single(pos * cl2, wo, n);
+                    acc = [acc[0].wrapping_add(d[0]), acc[1].wrapping_add(d[1])];
+                }
+                store2(row, ox * oc + ob, acc, &stage, &rescale);
+            }
+        }
+        base += 2 * step;
+    }
+}
+
+/// Two output channels of one pixel, requantized (`row[at]`, `row[at + 1]`).
+#[inline(always)]
+fn store2(
+    row: &mut [i8],
+    at: usize,
+    acc: [i32; 2],
+    stage: &crate::kernels::OutputStage,
+    r: &[PreparedRescale; 2],
+) {
+    let out = &mut row[at..at + 2];
+    out[0] = stage.requantize_prepared(acc[0], &r[0]);
+    out[1] = stage.requantize_prepared(acc[1], &r[1]);
+}
+
+/// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n` values (`n` a
+/// multiple of 4), the two pixels' words interleaved by pairs in `x` (the paired-column tile,
+/// `2 n` values) and the two channels' in `w` (`2 n` values), both 4-aligned, wrapping.
+///
+/// On DSP targets: a half group (4 values) if `n mod 8 = 4`, then `n / 8` loop passes of four
+/// `LDRD`s of pixel words, four `LDRD`s of weight words and 16 `SMLAD`s with `SUBS` + `BNE`:
+/// 26 instructions per 32 MACs. Elsewhere the same sums in Rust.
+#[inline(always)]
+fn dot2x2_cols(n: usize, x: &[i16], w: &[i16]) -> [[i32; 2]; 2] {
+    let (x, w) = (&x[..2 * n], &w[..2 * n]);
+    let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
+    let groups = n / 8;
+    #[cfg(eca_grasp_dsp)]
+    let (x, w) = if n % 8 >= 4 {
+        debug_assert_eq!(x.as_ptr() as usize % 4, 0);
+        debug_assert_eq!(w.as_ptr() as usize % 4, 0);
+        // SAFETY: the block reads 4 words of `x` and 4 of `w` (8 of their `2 n >= 8` int16
+        // values): in bounds. Both are 4-aligned, as `LDRD` requires (the caller's
+        // `align_words`; every offset is a multiple of 4 values). It only reads memory, writes
+        // no stack and clobbers no flags.
+        unsafe {
+            core::arch::asm!(
+                "ldrd {p0}, {p1}, [{x}]",
+                "ldrd {c0}, {c1}, [{w}]",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldrd {p0}, {p1}, [{x}, #8]",
+                "ldrd {c0}, {c1}, [{w}, #8]",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                x = in(reg) x.as_ptr(),
+                w = in(reg) w.as_ptr(),
+                a00 = inout(reg) a00,
+                a01 = inout(reg) a01,
+                a10 = inout(reg) a10,
+                a11 = inout(reg) a11,
+                p0 = out(reg) _,
+                p1 = out(reg) _,
+                c0 = out(reg) _,
+                c1 = out(reg) _,
+                options(readonly, nostack, preserves_flags),
+            );
+        }
+        (&x[8..], &w[8..])
+    } else {
+        (x, w)
+    };
+    #[cfg(eca_grasp_dsp)]
+    if groups > 0 {
+        // SAFETY: the loop reads `8 * groups` words of `x` and of `w` (`16 * groups <= 2 n`
+        // int16 values of what is left of each): in bounds. Both are 4-aligned (as above), as
+        // `LDRD` requires. The block only reads memory, writes no stack and clobbers the
+        // flags (not marked `preserves_flags`).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldrd {p0}, {p1}, [{x}], #8",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldrd {p0}, {p1}, [{x}], #8",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldrd {p0}, {p1}, [{x}], #8",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "ldrd {p0}, {p1}, [{x}], #8",
+                "ldrd {c0}, {c1}, [{w}], #8",
+                "smlad {a00}, {p0}, {c0}, {a00}",
+                "smlad {a01}, {p1}, {c0}, {a01}",
+                "smlad {a10}, {p0}, {c1}, {a10}",
+                "smlad {a11}, {p1}, {c1}, {a11}",
+                "subs {k}, {k}, #1",
+                "bne 2b",
+                x = inout(reg) x.as_ptr() => _,
+                w = inout(reg) w.as_ptr() => _,
+                k = inout(reg) groups => _,
+                a00 = inout(reg) a00,
+                a01 = inout(reg) a01,
+                a10 = inout(reg) a10,
+                a11 = inout(reg) a11,
+                p0 = out(reg) _,
+                p1 = out(reg) _,
+                c0 = out(reg) _,
+                c1 = out(reg) _,
+                options(readonly, nostack),
+            );
+        }
+    }
+    #[cfg(not(eca_grasp_dsp))]
+    for j in 0..n / 2 {
+        let (p0, p1) = (pair(x, 4 * j), pair(x, 4 * j + 2));
+        let (c0, c1) = (pair(w, 4 * j), pair(w, 4 * j + 2));
+        a00 = smlad(a00, p0, c0);
+        a01 = smlad(a01, p1, c0);
+        a10 = smlad(a10, p0, c1);
+        a11 = smlad(a11, p1, c1);
+    }
+    #[cfg(not(eca_grasp_dsp))]
+    let _ = groups;
+    [[a00, a01], [a10, a11]]
 }
 
 /// Whether [`conv_row_1ch`] computes layer `p`: a convolution (not transposed) to one output

@@ -44,10 +44,16 @@ pub(super) const fn oc_block(smlad: bool) -> usize {
 }
 
 /// The input tile a row kernel needs: `rows x cols x in_c` int16 values for `tile` pixels.
-pub(super) fn tile_len(p: &ConvParams<'_>, tile: usize) -> usize {
+pub(super) fn tile_len(p: &ConvParams<'_>, tile: usize, smlad: bool) -> usize {
     let g = p.geometry;
     let (ay, ax) = axes(p);
-    ay.max_taps() * ax.span_bound(tile) * g.input.c
+    let plain = ay.max_taps() * ax.span_bound(tile) * g.input.c;
+    if smlad && super::arm::quads(g.input.c) {
+        // The paired-column tile (`arm::quads_tile`), and one value to align its words.
+        2 * plain + 1
+    } else {
+        plain
+    }
 }
 
 /// The weights a row kernel widens per block of output channels (micro-kernel `smlad`).
@@ -120,7 +126,7 @@ fn dot_x86(x: &[i16], w: &[i16]) -> i32 {
 macro_rules! conv_row_body {
     (
         $smlad:ident, $p:ident, $input:ident, $oy:ident, $row:ident, $start:expr, $end:expr,
-        $tile:ident, $xbuf:ident, $wbuf:ident
+        $tile:ident, $xbuf:ident, $wbuf:ident, $cache:ident
     ) => {{
         let (p, input, oy, row, tile, xbuf, wbuf) = ($p, $input, $oy, $row, $tile, $xbuf, $wbuf);
             let g = p.geometry;
@@ -161,6 +167,13 @@ macro_rules! conv_row_body {
                 // The `SMLAD` micro-kernel on whole quads of channels (`arm::quads`): the tile and
                 // the weights widened with `SXTB16`, permuted alike within each quad.
                 let quads = $smlad && super::arm::quads(ic);
+                if quads {
+                    super::arm::quads_tile(
+                        p, input, &ay, &ax, ry, jy0, rows, &tc, t0, t1, xbuf, wbuf, $cache, row,
+                    );
+                    t0 = t1;
+                    continue;
+                }
                 for (ix, dst) in tc
                     .columns()
                     .zip(xbuf[..cols * col_len].chunks_exact_mut(col_len.max(1)))
@@ -169,12 +182,8 @@ macro_rules! conv_row_body {
                         for (jr, d) in dst.chunks_exact_mut(ic).enumerate() {
                             let iy = (ry.start + ((jy0 + jr) * ay.dilation()) as isize) as usize;
                             let o = input.start(iy) + ix as usize * ic;
-                            if quads {
-                                super::arm::widen_quads(&data[o..o + ic], d, zp);
-                            } else {
-                                for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
-                                    *d = i16::from(x) - zp;
-                                }
+                            for (d, &x) in d.iter_mut().zip(&data[o..o + ic]) {
+                                *d = i16::from(x) - zp;
                             }
                         }
                     } else {
@@ -185,17 +194,6 @@ macro_rules! conv_row_body {
                 let mut ob = 0;
                 while ob < oc {
                     let nb = block_len.min(oc - ob);
-                    if quads {
-                        let wbuf = super::arm::align_words(wbuf);
-                        super::arm::widen_weights_quads(p, &ay, &ax, ry, jy0, rows, ob, nb, wbuf);
-                        if nb == SMLAD_OC_BLOCK {
-                            super::arm::block2_packed(p, &ax, ob, t0, t1, &tc, col_len, xbuf, wbuf, row);
-                        } else {
-                            block::<1>(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
-                        }
-                        ob += nb;
-                        continue;
-                    }
                     widen_weights(p, &ay, &ax, ry, jy0, rows, ob, nb, per_oc, wbuf);
                     if nb == SMLAD_OC_BLOCK && $smlad {
                         super::arm::block2(p, &ax, ob, t0, t1, &tc, col_len, per_oc, xbuf, wbuf, row);
@@ -227,7 +225,11 @@ macro_rules! conv_row_body {
 
 /// Output row `oy` (`row` holds `out_w * out_c` values), pixels in tiles of `tile`, with the
 /// `SMLAD` micro-kernel or the dot-product one; `xbuf` holds at least [`tile_len`]`(tile)` and
-/// `wbuf` at least [`weights_len`]`(SMLAD)` values.
+/// `wbuf` at least [`weights_len`]`(SMLAD)` values. `cache` says which widened weights `wbuf`
+/// holds: fresh ([`super::arm::WeightCache::new`]) unless `wbuf` last served this layer.
+/// Inlined into its callers, so that on the Cortex-M7 it is part of `serial_row` (in ITCM).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
 pub(super) fn conv_row<const SMLAD: bool>(
     p: &ConvParams<'_>,
     input: &Rows<'_>,
@@ -236,6 +238,7 @@ pub(super) fn conv_row<const SMLAD: bool>(
     tile: usize,
     xbuf: &mut [i16],
     wbuf: &mut [i16],
+    cache: &mut super::arm::WeightCache,
 ) {
     conv_row_body!(
         SMLAD,
@@ -247,7 +250,8 @@ pub(super) fn conv_row<const SMLAD: bool>(
         p.geometry.output.w,
         tile,
         xbuf,
-        wbuf
+        wbuf,
+        cache
     )
 }
 
@@ -269,6 +273,8 @@ pub(super) fn conv_row_pixels<const SMLAD: bool>(
     xbuf: &mut [i16],
     wbuf: &mut [i16],
 ) {
+    // The buffers may have held another layer's weights: nothing cached.
+    let cache = &mut super::arm::WeightCache::new();
     conv_row_body!(
         SMLAD,
         p,
@@ -279,7 +285,8 @@ pub(super) fn conv_row_pixels<const SMLAD: bool>(
         pixels.end,
         tile,
         xbuf,
-        wbuf
+        wbuf,
+        cache
     )
 }
 

@@ -93,7 +93,7 @@ fn pixels(
     smlad: bool,
 ) {
     let tile = px.len();
-    let x = at_least(&mut s.x, conv::tile_len(p, tile));
+    let x = at_least(&mut s.x, conv::tile_len(p, tile, smlad));
     let w = at_least(&mut s.w, conv::weights_len(p, smlad));
     if smlad {
         conv_row_pixels::<true>(p, rows, oy, row, px, tile, x, w);

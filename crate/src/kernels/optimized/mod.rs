@@ -65,8 +65,8 @@ mod x86;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub const VNNI_MIN_OUT_C: usize = 8;
 
-/// int16 input-tile capacity of [`StackTiles`] (on the stack: 16 KiB).
-pub const TILE_CAPACITY: usize = 8192;
+/// int16 input-tile capacity of [`StackTiles`] (on the stack: 24 KiB).
+pub const TILE_CAPACITY: usize = 12288;
 /// int16 weight-block capacity of [`StackTiles`] (on the stack: 12 KiB).
 pub const WEIGHT_CAPACITY: usize = 6144;
 
@@ -137,16 +137,22 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         use rayon::prelude::*;
         let tile = g.output.w;
         let smlad = mode.smlad();
-        let (xl, wl) = (conv::tile_len(p, tile), conv::weights_len(p, smlad));
+        let (xl, wl) = (conv::tile_len(p, tile, smlad), conv::weights_len(p, smlad));
         output.par_chunks_mut(row_len).enumerate().for_each_init(
-            || (std::vec![0i16; xl], std::vec![0i16; wl]),
-            |(x, w), (oy, row)| {
+            || {
+                (
+                    std::vec![0i16; xl],
+                    std::vec![0i16; wl],
+                    arm::WeightCache::new(),
+                )
+            },
+            |(x, w, cache), (oy, row)| {
                 // x86_64: the dot-product micro-kernel compiled for AVX2 where the CPU has it.
                 #[cfg(target_arch = "x86_64")]
                 if !smlad {
                     return x86::tiles_row(p, &rows, oy, row, 0..tile, tile, x, w);
                 }
-                tiles_row(p, &rows, oy, row, tile, x, w, smlad)
+                tiles_row(p, &rows, oy, row, tile, x, w, cache, smlad)
             },
         );
         return;
@@ -175,15 +181,18 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
 struct TileBufs {
     x: [i16; TILE_CAPACITY],
     w: [i16; WEIGHT_CAPACITY],
+    /// Which widened weights `w` holds (for the tensor being computed only).
+    cache: arm::WeightCache,
 }
 
 impl TileBufs {
-    /// Zeroed tiles.
+    /// Zeroed tiles, nothing cached.
     #[inline(always)]
     fn new() -> Self {
         TileBufs {
             x: [0; TILE_CAPACITY],
             w: [0; WEIGHT_CAPACITY],
+            cache: arm::WeightCache::new(),
         }
     }
 }
@@ -199,12 +208,13 @@ fn tiles_row(
     tile: usize,
     x: &mut [i16],
     w: &mut [i16],
+    cache: &mut arm::WeightCache,
     smlad: bool,
 ) {
     if smlad {
-        conv::conv_row::<true>(p, rows, oy, row, tile, x, w);
+        conv::conv_row::<true>(p, rows, oy, row, tile, x, w, cache);
     } else {
-        conv::conv_row::<false>(p, rows, oy, row, tile, x, w);
+        conv::conv_row::<false>(p, rows, oy, row, tile, x, w, cache);
     }
 }
 
@@ -232,10 +242,20 @@ fn serial_row(
     if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
         return;
     }
-    let tile = balanced_tile(p);
     let smlad = mode.smlad();
+    let tile = balanced_tile(p, smlad);
     if mode != Mode::Int8 && tile > 0 && conv::weights_len(p, smlad) <= WEIGHT_CAPACITY {
-        tiles_row(p, rows, oy, row, tile, &mut bufs.x, &mut bufs.w, smlad);
+        tiles_row(
+            p,
+            rows,
+            oy,
+            row,
+            tile,
+            &mut bufs.x,
+            &mut bufs.w,
+            &mut bufs.cache,
+            smlad,
+        );
     } else if p.geometry.spec.transposed {
         conv_i8::conv_transpose2d_row(p, rows, oy, row);
     } else {
@@ -271,9 +291,9 @@ fn one_channel_direct(p: &ConvParams<'_>, mode: Mode) -> bool {
 /// [`TILE_CAPACITY`]): the fewest tiles per row that fit, of balanced size, rounded up to a
 /// multiple of twice the number of stride phases where that still fits (the Cortex-M
 /// micro-kernel computes pixels in pairs of equal phase; an unpaired pixel costs more).
-fn balanced_tile(p: &ConvParams<'_>) -> usize {
+fn balanced_tile(p: &ConvParams<'_>, smlad: bool) -> usize {
     let ow = p.geometry.output.w;
-    let most = largest_tile(p);
+    let most = largest_tile(p, smlad);
     if most == 0 {
         return 0;
     }
@@ -288,11 +308,11 @@ fn balanced_tile(p: &ConvParams<'_>) -> usize {
 }
 
 /// The most output pixels per tile whose input tile fits [`TILE_CAPACITY`] (0: not even one).
-fn largest_tile(p: &ConvParams<'_>) -> usize {
+fn largest_tile(p: &ConvParams<'_>, smlad: bool) -> usize {
     let (mut lo, mut hi) = (0usize, p.geometry.output.w);
     while lo < hi {
         let mid = (lo + hi).div_ceil(2);
-        if conv::tile_len(p, mid) <= TILE_CAPACITY {
+        if conv::tile_len(p, mid, smlad) <= TILE_CAPACITY {
             lo = mid;
         } else {
             hi = mid - 1;
