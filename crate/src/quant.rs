@@ -301,6 +301,26 @@ impl PreparedRescale {
         })
     }
 
+    /// The prepared values `(multiplier, left shift, right shift, mask, half)`: what
+    /// [`PreparedRescale::apply`] computes with (`mask = 2^right - 1`, `half = mask >> 1`), for
+    /// kernels that write the same steps in assembly.
+    pub const fn parts(&self) -> (i32, u32, u32, i32, i32) {
+        (self.multiplier, self.left, self.right, self.mask, self.half)
+    }
+
+    /// The inverse of [`PreparedRescale::parts`], for values `parts` gave.
+    #[cfg_attr(eca_grasp_dsp, allow(dead_code))]
+    pub(crate) const fn from_parts(parts: (i32, u32, u32, i32, i32)) -> Self {
+        let (multiplier, left, right, mask, half) = parts;
+        PreparedRescale {
+            multiplier,
+            left,
+            right,
+            mask,
+            half,
+        }
+    }
+
     /// [`multiply_by_quantized_multiplier`]`(x, multiplier, shift)`, bit for bit.
     #[inline(always)]
     pub const fn apply(&self, x: i32) -> i32 {

@@ -402,24 +402,7 @@ pub(super) fn widen_weights_quads(
                 let s0 = ((ob * k + ky) * k + kx) * ic;
                 if nb == 2 {
                     let s1 = s0 + k * k * ic;
-                    let dst = &mut wbuf[d..d + 2 * ic];
-                    for ((a, b), d) in w[s0..s0 + ic]
-                        .chunks_exact(4)
-                        .zip(w[s1..s1 + ic].chunks_exact(4))
-                        .zip(dst.chunks_exact_mut(8))
-                    {
-                        let (a, b) = (word(a, 0), word(b, 0));
-                        let (ae, be, ao, bo) =
-                            (sxtb16(a), sxtb16(b), sxtb16_ror8(a), sxtb16_ror8(b));
-                        d[0] = ae as i16;
-                        d[1] = (ae >> 16) as i16;
-                        d[2] = be as i16;
-                        d[3] = (be >> 16) as i16;
-                        d[4] = ao as i16;
-                        d[5] = (ao >> 16) as i16;
-                        d[6] = bo as i16;
-                        d[7] = (bo >> 16) as i16;
-                    }
+                    widen_pair_quads(&w[s0..s0 + ic], &w[s1..s1 + ic], &mut wbuf[d..d + 2 * ic]);
                     d += 2 * ic;
                 } else {
                     widen_quads(&w[s0..s0 + ic], &mut wbuf[d..d + ic], 0);
@@ -427,6 +410,66 @@ pub(super) fn widen_weights_quads(
                 }
             }
         }
+    }
+}
+
+/// Two channels' runs of int8 weights `a` and `b` (whole quads, equal lengths) widened into
+/// `dst` (`2 len` values, 4-aligned) in the quad order of [`quads`], interleaved by pairs:
+/// per quad `[a0, a2, b0, b2, a1, a3, b1, b3]`. On DSP targets one assembly loop: per quad two
+/// word loads, four `SXTB16` and two `STRD`, 10 instructions per 8 values with `SUBS` + `BNE`.
+#[inline(always)]
+fn widen_pair_quads(a: &[i8], b: &[i8], dst: &mut [i16]) {
+    let quads = a.len() / 4;
+    let (a, b, dst) = (&a[..4 * quads], &b[..4 * quads], &mut dst[..8 * quads]);
+    #[cfg(eca_grasp_dsp)]
+    if quads > 0 {
+        debug_assert_eq!(dst.as_ptr() as usize % 4, 0);
+        // SAFETY: the loop reads `quads` words from `a` and from `b` (their `4 quads` bytes;
+        // `LDR` allows unaligned access) and writes `4 quads` words to `dst` (its `8 quads`
+        // int16 values), which is 4-aligned as `STRD` requires (the caller's `align_words`;
+        // every run starts a multiple of 4 values in). It writes no stack and clobbers the
+        // flags (not marked `preserves_flags`).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {x}, [{a}], #4",
+                "ldr {y}, [{b}], #4",
+                "sxtb16 {xe}, {x}",
+                "sxtb16 {ye}, {y}",
+                "sxtb16 {x}, {x}, ror #8",
+                "sxtb16 {y}, {y}, ror #8",
+                "strd {xe}, {ye}, [{d}], #8",
+                "strd {x}, {y}, [{d}], #8",
+                "subs {k}, {k}, #1",
+                "bne 2b",
+                a = inout(reg) a.as_ptr() => _,
+                b = inout(reg) b.as_ptr() => _,
+                d = inout(reg) dst.as_mut_ptr() => _,
+                k = inout(reg) quads => _,
+                x = out(reg) _,
+                y = out(reg) _,
+                xe = out(reg) _,
+                ye = out(reg) _,
+                options(nostack),
+            );
+        }
+    }
+    #[cfg(not(eca_grasp_dsp))]
+    for ((a, b), d) in a
+        .chunks_exact(4)
+        .zip(b.chunks_exact(4))
+        .zip(dst.chunks_exact_mut(8))
+    {
+        let (a, b) = (word(a, 0), word(b, 0));
+        let (ae, be, ao, bo) = (sxtb16(a), sxtb16(b), sxtb16_ror8(a), sxtb16_ror8(b));
+        d[0] = ae as i16;
+        d[1] = (ae >> 16) as i16;
+        d[2] = be as i16;
+        d[3] = (be >> 16) as i16;
+        d[4] = ao as i16;
+        d[5] = (ao >> 16) as i16;
+        d[6] = bo as i16;
+        d[7] = (bo >> 16) as i16;
     }
 }
 
@@ -613,12 +656,9 @@ pub(super) fn block2_packed(
 ) {
     let oc = p.geometry.output.c;
     let bias = [p.bias.get(ob), p.bias.get(ob + 1)];
-    // Validated parameters (`ConvParams::validate`): every rescale is valid.
-    let prepared = |c: usize| PreparedRescale::new(p.rescale(c)).unwrap_or(PreparedRescale::ZERO);
-    let rescale = [prepared(ob), prepared(ob + 1)];
-    let stage = p.output;
+    let rq = [Requant::of(p, ob), Requant::of(p, ob + 1)];
     let step = ax.phases();
-    let store = store2;
+    let store = store2::<false>;
     let mut base = t0;
     while base < t1 {
         for ox in base..t1.min(base + step) {
@@ -638,15 +678,15 @@ pub(super) fn block2_packed(
                         }
                     }
                 }
-                store(row, ox * oc + ob, acc[0], &stage, &rescale);
-                store(row, oy * oc + ob, acc[1], &stage, &rescale);
+                store(row, ox * oc + ob, acc[0], &rq);
+                store(row, oy * oc + ob, acc[1], &rq);
             } else {
                 let mut acc = bias;
                 if n > 0 {
                     let d = dot2x1_packed(n, &xbuf[xo..], &wbuf[wo..]);
                     acc = [acc[0].wrapping_add(d[0]), acc[1].wrapping_add(d[1])];
                 }
-                store(row, ox * oc + ob, acc, &stage, &rescale);
+                store(row, ox * oc + ob, acc, &rq);
             }
         }
         base += 2 * step;
@@ -754,6 +794,76 @@ pub(super) fn quads_tile(
     let key = [ry.phase, ry.taps, jy0, rows];
     let cached = all && cache.0 == Some(key);
     cache.0 = if all { Some(key) } else { None };
+    // The pixels' runs, once per tile (at most `MAX_RUNS` pixels at a time) for every block.
+    let mut runs = [PixelRun::default(); MAX_RUNS];
+    let mut c0 = t0;
+    while c0 < t1 {
+        let c1 = t1.min(c0 + MAX_RUNS);
+        if let Some(d) = delta {
+            for (ox, run) in (c0..c1).zip(runs.iter_mut()) {
+                let r = ax.reach(ox);
+                let n = r.taps * col_len;
+                let pos = if n > 0 { tc.pos(r.start) } else { 0 };
+                let oy = ox + step;
+                *run = PixelRun {
+                    x: pos * cl2,
+                    n,
+                    w: 2 * ax.phase_offset(r.phase) * col_len,
+                    paired: n > 0 && oy < c1 && tc.pos(ax.reach(oy).start) == pos + d,
+                };
+            }
+        }
+        // Every block widened for the first part is still there for the next (if `all`).
+        let cached = cached || (all && c0 > t0);
+        quads_blocks(
+            p, ay, ax, ry, jy0, rows, tc, c0, c1, delta, &runs, cached, all, xbuf, wbuf, row,
+        );
+        c0 = c1;
+    }
+}
+
+/// What a pixel of [`quads_tile`]'s paired-column tile reads: its run (`n` values, slot 0 at
+/// `x`), its phase's weights (`w`, the two-channel interleaved offset), and whether the pixel
+/// `phases` to its right starts `delta` columns later (then the two share one
+/// [`dot2x2_cols`]).
+#[derive(Clone, Copy, Debug, Default)]
+struct PixelRun {
+    x: usize,
+    n: usize,
+    w: usize,
+    paired: bool,
+}
+
+/// Pixels per [`PixelRun`] table of [`quads_tile`] (a wider tile is done in parts).
+const MAX_RUNS: usize = 128;
+
+/// The blocks of output channels of [`quads_tile`] for pixels `t0..t1` (`runs[i]`: pixel
+/// `t0 + i`, where `delta` is `Some`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn quads_blocks(
+    p: &ConvParams<'_>,
+    ay: &Axis,
+    ax: &Axis,
+    ry: Reach,
+    jy0: usize,
+    rows: usize,
+    tc: &TileCols,
+    t0: usize,
+    t1: usize,
+    delta: Option<usize>,
+    runs: &[PixelRun; MAX_RUNS],
+    cached: bool,
+    all: bool,
+    xbuf: &[i16],
+    wbuf: &mut [i16],
+    row: &mut [i8],
+) {
+    let g = p.geometry;
+    let (ic, oc) = (g.input.c, g.output.c);
+    let col_len = rows * ic;
+    let cl2 = 2 * col_len;
+    let per_oc = rows * g.spec.k * ic;
     let mut ob = 0;
     while ob < oc {
         let nb = 2.min(oc - ob);
@@ -767,7 +877,10 @@ pub(super) fn quads_tile(
         }
         let wbuf = &*wbuf;
         match (delta, nb) {
-            (Some(d), 2) => block2_cols(p, ax, ob, t0, t1, tc, col_len, d, xbuf, wbuf, row),
+            (Some(_), 2) if p.output.max == i8::MAX as i32 => {
+                block2_cols::<true>(p, ax, ob, t0, t1, runs, xbuf, wbuf, row)
+            }
+            (Some(_), 2) => block2_cols::<false>(p, ax, ob, t0, t1, runs, xbuf, wbuf, row),
             (None, 2) => block2_packed(p, ax, ob, t0, t1, tc, col_len, xbuf, wbuf, row),
             // One channel left (an odd number of output channels): plain dot products.
             _ => {
@@ -776,7 +889,7 @@ pub(super) fn quads_tile(
                 } else {
                     (2, col_len)
                 };
-                let r = PreparedRescale::new(p.rescale(ob)).unwrap_or(PreparedRescale::ZERO);
+                let rq = Requant::of(p, ob);
                 for ox in t0..t1 {
                     let re = ax.reach(ox);
                     let n = re.taps * col_len;
@@ -786,7 +899,7 @@ pub(super) fn quads_tile(
                         let wo = ax.phase_offset(re.phase) * col_len;
                         acc = acc.wrapping_add(dot_strided(n, &xbuf[xo..], xs, &wbuf[wo..], 2));
                     }
-                    row[ox * oc + ob] = p.output.requantize_prepared(acc, &r);
+                    row[ox * oc + ob] = requant::<false>(acc, &rq);
                 }
             }
         }
@@ -850,90 +963,218 @@ fn dot_strided(n: usize, x: &[i16], xs: usize, w: &[i16], ws: usize) -> i32 {
     a
 }
 
-/// [`block2_packed`] on the paired-column tile of [`quads_tile`] (column distance `delta`):
-/// a pair of pixels whose first columns are `delta` apart takes [`dot2x2_cols`], any other
-/// pixel [`dot_strided`] on the first words of the word pairs.
+/// [`block2_packed`] on the paired-column tile of [`quads_tile`], from the pixels' runs: a
+/// pair of pixels whose first columns are `delta` apart takes [`dot2x2_cols`], any other pixel
+/// [`dot_strided`] on the first words of the word pairs.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn block2_cols(
+fn block2_cols<const SAT127: bool>(
     p: &ConvParams<'_>,
     ax: &Axis,
     ob: usize,
     t0: usize,
     t1: usize,
-    tc: &TileCols,
-    col_len: usize,
-    delta: usize,
+    runs: &[PixelRun; MAX_RUNS],
     xbuf: &[i16],
     wbuf: &[i16],
     row: &mut [i8],
 ) {
     let oc = p.geometry.output.c;
     let bias = [p.bias.get(ob), p.bias.get(ob + 1)];
-    // Validated parameters (`ConvParams::validate`): every rescale is valid.
-    let prepared = |c: usize| PreparedRescale::new(p.rescale(c)).unwrap_or(PreparedRescale::ZERO);
-    let rescale = [prepared(ob), prepared(ob + 1)];
-    let stage = p.output;
+    let rq = [Requant::of(p, ob), Requant::of(p, ob + 1)];
     let step = ax.phases();
-    let cl2 = 2 * col_len;
     // One pixel from the first words of the pairs: both channels.
-    let single = |xo: usize, wo: usize, n: usize| -> [i32; 2] {
+    let single = |x: usize, w: usize, n: usize| -> [i32; 2] {
         [
-            dot_strided(n, &xbuf[xo..], 4, &wbuf[wo..], 4),
-            dot_strided(n, &xbuf[xo..], 4, &wbuf[wo + 2..], 4),
+            dot_strided(n, &xbuf[x..], 4, &wbuf[w..], 4),
+            dot_strided(n, &xbuf[x..], 4, &wbuf[w + 2..], 4),
         ]
     };
-    let mut base = t0;
-    while base < t1 {
-        for ox in base..t1.min(base + step) {
-            let r = ax.reach(ox);
-            let n = r.taps * col_len;
-            let pos = if n > 0 { tc.pos(r.start) } else { 0 };
-            let wo = 2 * ax.phase_offset(r.phase) * col_len;
-            let oy = ox + step;
-            if oy < t1 {
-                let mut acc = [bias, bias];
-                if n > 0 {
-                    let pos2 = tc.pos(ax.reach(oy).start);
-                    let d = if pos2 == pos + delta {
-                        dot2x2_cols(n, &xbuf[pos * cl2..], &wbuf[wo..])
-                    } else {
-                        let (a, b) = (single(pos * cl2, wo, n), single(pos2 * cl2, wo, n));
-                        [[a[0], b[0]], [a[1], b[1]]]
-                    };
-                    for c in 0..2 {
-                        for q in 0..2 {
-                            acc[q][c] = acc[q][c].wrapping_add(d[c][q]);
-                        }
+    let runs = &runs[..t1 - t0];
+    let mut base = 0;
+    while base < runs.len() {
+        for i in base..runs.len().min(base + step) {
+            let r = runs[i];
+            let ox = t0 + i;
+            let mut acc = [bias, bias];
+            if r.paired {
+                let d = dot2x2_cols(r.n, &xbuf[r.x..], &wbuf[r.w..]);
+                for c in 0..2 {
+                    for q in 0..2 {
+                        acc[q][c] = acc[q][c].wrapping_add(d[c][q]);
                     }
                 }
-                store2(row, ox * oc + ob, acc[0], &stage, &rescale);
-                store2(row, oy * oc + ob, acc[1], &stage, &rescale);
             } else {
-                let mut acc = bias;
-                if n > 0 {
-                    let d = single(pos * cl2, wo, n);
-                    acc = [acc[0].wrapping_add(d[0]), acc[1].wrapping_add(d[1])];
+                if r.n > 0 {
+                    let d = single(r.x, r.w, r.n);
+                    acc[0] = [acc[0][0].wrapping_add(d[0]), acc[0][1].wrapping_add(d[1])];
                 }
-                store2(row, ox * oc + ob, acc, &stage, &rescale);
+                if let Some(r2) = runs.get(i + step).filter(|r2| r2.n > 0) {
+                    let d = single(r2.x, r2.w, r2.n);
+                    acc[1] = [acc[1][0].wrapping_add(d[0]), acc[1][1].wrapping_add(d[1])];
+                }
+            }
+            store2::<SAT127>(row, ox * oc + ob, acc[0], &rq);
+            if i + step < runs.len() {
+                store2::<SAT127>(row, (ox + step) * oc + ob, acc[1], &rq);
             }
         }
         base += 2 * step;
     }
 }
 
+/// One output channel's requantization, prepared: [`PreparedRescale::parts`] and the output
+/// stage's zero point and clamp, as words in the order the assembly of [`requant`] loads them.
+#[repr(C)]
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Requant {
+    multiplier: i32,
+    left: u32,
+    right: u32,
+    mask: i32,
+    half: i32,
+    zero_point: i32,
+    min: i32,
+    max: i32,
+    /// The rounding constant of the doubling high multiply, `2^30`, as the low and high words
+    /// of the 64-bit accumulator `SMLAL` starts from.
+    round: [u32; 2],
+}
+
+impl Requant {
+    /// Output channel `c` of `p` (validated parameters: every rescale is valid).
+    #[inline(always)]
+    pub(super) fn of(p: &ConvParams<'_>, c: usize) -> Self {
+        let r = PreparedRescale::new(p.rescale(c)).unwrap_or(PreparedRescale::ZERO);
+        let (multiplier, left, right, mask, half) = r.parts();
+        Requant {
+            multiplier,
+            left,
+            right,
+            mask,
+            half,
+            zero_point: p.output.zero_point,
+            min: p.output.min,
+            max: p.output.max,
+            round: [1 << 30, 0],
+        }
+    }
+
+    /// Whether the upper clamp is the int8 maximum (`SSAT` then does it).
+    #[inline(always)]
+    fn max_is_int8(&self) -> bool {
+        self.max == i8::MAX as i32
+    }
+}
+
+/// `clamp(zero_point + rescale(acc), min, max)` as int8: [`OutputStage::requantize`]'s value.
+/// On DSP targets 20 (`SAT127`: the upper clamp is 127, checked by the caller) or 23
+/// instructions of assembly (the 64-bit multiply-add of `SMLAL`, the rounding division by a
+/// power of two, `QADD` and the clamp); elsewhere [`PreparedRescale::apply`], the same steps
+/// in Rust.
+///
+/// [`OutputStage::requantize`]: crate::kernels::OutputStage::requantize
+#[inline(always)]
+fn requant<const SAT127: bool>(acc: i32, q: &Requant) -> i8 {
+    debug_assert!(!SAT127 || q.max_is_int8());
+    #[cfg(eca_grasp_dsp)]
+    if SAT127 {
+        let mut v = acc;
+        // SAFETY: as below; the last three instructions are one `SSAT` (the upper clamp is
+        // 127, so saturating to int8 is the clamp; the lower one is done before).
+        unsafe {
+            core::arch::asm!(
+                "ldrd {t1}, {t2}, [{q}]",
+                "lsl {v}, {v}, {t2}",
+                "ldrd {lo}, {hi}, [{q}, #32]",
+                "smlal {lo}, {hi}, {v}, {t1}",
+                "lsr {lo}, {lo}, #31",
+                "orr {v}, {lo}, {hi}, lsl #1",
+                "ldrd {t1}, {t2}, [{q}, #8]",
+                "ldr {hi}, [{q}, #16]",
+                "and {lo}, {v}, {t2}",
+                "add {hi}, {hi}, {v}, lsr #31",
+                "asr {v}, {v}, {t1}",
+                "cmp {lo}, {hi}",
+                "it gt",
+                "addgt {v}, {v}, #1",
+                "ldrd {t1}, {t2}, [{q}, #20]",
+                "qadd {v}, {v}, {t1}",
+                "cmp {v}, {t2}",
+                "it lt",
+                "movlt {v}, {t2}",
+                "ssat {v}, #8, {v}",
+                q = in(reg) q as *const Requant,
+                v = inout(reg) v,
+                t1 = out(reg) _,
+                t2 = out(reg) _,
+                lo = out(reg) _,
+                hi = out(reg) _,
+                options(readonly, nostack),
+            );
+        }
+        return v as i8;
+    }
+    #[cfg(eca_grasp_dsp)]
+    {
+        let mut v = acc;
+        // SAFETY: the block reads the 10 words of `*q` (a live `repr(C)` struct of 10 32-bit
+        // fields, 4-aligned as `LDRD` requires) and computes in registers; it writes no memory
+        // and no stack and clobbers the flags (not marked `preserves_flags`; `QADD` may set Q).
+        unsafe {
+            core::arch::asm!(
+                "ldrd {t1}, {t2}, [{q}]",
+                "lsl {v}, {v}, {t2}",
+                "ldrd {lo}, {hi}, [{q}, #32]",
+                "smlal {lo}, {hi}, {v}, {t1}",
+                "lsr {lo}, {lo}, #31",
+                "orr {v}, {lo}, {hi}, lsl #1",
+                "ldrd {t1}, {t2}, [{q}, #8]",
+                "ldr {hi}, [{q}, #16]",
+                "and {lo}, {v}, {t2}",
+                "add {hi}, {hi}, {v}, lsr #31",
+                "asr {v}, {v}, {t1}",
+                "cmp {lo}, {hi}",
+                "it gt",
+                "addgt {v}, {v}, #1",
+                "ldrd {t1}, {t2}, [{q}, #20]",
+                "qadd {v}, {v}, {t1}",
+                "cmp {v}, {t2}",
+                "it lt",
+                "movlt {v}, {t2}",
+                "ldr {t1}, [{q}, #28]",
+                "cmp {v}, {t1}",
+                "it gt",
+                "movgt {v}, {t1}",
+                q = in(reg) q as *const Requant,
+                v = inout(reg) v,
+                t1 = out(reg) _,
+                t2 = out(reg) _,
+                lo = out(reg) _,
+                hi = out(reg) _,
+                options(readonly, nostack),
+            );
+        }
+        v as i8
+    }
+    #[cfg(not(eca_grasp_dsp))]
+    {
+        let r = PreparedRescale::from_parts((q.multiplier, q.left, q.right, q.mask, q.half));
+        let stage = crate::kernels::OutputStage {
+            zero_point: q.zero_point,
+            min: q.min,
+            max: q.max,
+        };
+        stage.requantize_prepared(acc, &r)
+    }
+}
+
 /// Two output channels of one pixel, requantized (`row[at]`, `row[at + 1]`).
 #[inline(always)]
-fn store2(
-    row: &mut [i8],
-    at: usize,
-    acc: [i32; 2],
-    stage: &crate::kernels::OutputStage,
-    r: &[PreparedRescale; 2],
-) {
+fn store2<const SAT127: bool>(row: &mut [i8], at: usize, acc: [i32; 2], q: &[Requant; 2]) {
     let out = &mut row[at..at + 2];
-    out[0] = stage.requantize_prepared(acc[0], &r[0]);
-    out[1] = stage.requantize_prepared(acc[1], &r[1]);
+    out[0] = requant::<SAT127>(acc[0], &q[0]);
+    out[1] = requant::<SAT127>(acc[1], &q[1]);
 }
 
 /// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n` values (`n` a
