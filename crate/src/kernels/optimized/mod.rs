@@ -65,8 +65,8 @@ mod x86;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub const VNNI_MIN_OUT_C: usize = 8;
 
-/// int16 input-tile capacity of [`StackTiles`] (on the stack: 24 KiB).
-pub const TILE_CAPACITY: usize = 12288;
+/// int16 input-tile capacity of [`StackTiles`] (on the stack: 48 KiB).
+pub const TILE_CAPACITY: usize = 24576;
 /// int16 weight-block capacity of [`StackTiles`] (on the stack: 12 KiB).
 pub const WEIGHT_CAPACITY: usize = 6144;
 
