@@ -1,16 +1,41 @@
-//! The Cortex-M7 micro-kernel of the int16-tile convolution: 2 output channels x 2 output
+//! The Cortex-M7 micro-kernels of the int16-tile convolution: 2 output channels x 2 output
 //! pixels per inner loop, with `SMLAD` written out (inline assembly).
 //!
 //! LLVM's parallel-DSP pass only forms `SMLAD` from int16 loads with a single use, so a loop in
 //! which every loaded input pair feeds two channels (and every weight pair two pixels) would
-//! fall back to `SMLABB` / `SMLABT`, one MAC each. Here the four runs `x_p`, `x_q` (two pixels of
-//! the same phase) and `w_c`, `w_d` (two output channels) are read two int16 values (one 32-bit
-//! word) at a time, and every word is used by two `SMLAD`s: 4 loads feed 4 `SMLAD`s, 8 MACs (as
-//! in CMSIS-NN's `arm_nn_mat_mult_kernel_s8_s16`).
+//! fall back to `SMLABB` / `SMLABT`, one MAC each. Here two pixels of the same phase and two
+//! output channels are read two int16 values (one 32-bit word) at a time, and every word is
+//! used by two `SMLAD`s.
 //!
 //! `SMLAD` computes `Ra + a.lo * b.lo + a.hi * b.hi` modulo 2^32 (on overflow it only sets the
 //! sticky Q flag), which is exactly the reference's wrapping int32 accumulation, so the results
-//! stay bit-identical.
+//! stay bit-identical; a wrapping sum does not depend on the order of its terms either, which
+//! is what lets the packed layouts below permute and interleave them.
+//!
+//! # Packed quads (every layer whose input channels are a multiple of 4)
+//!
+//! [`quads_tile`] computes a tile of output pixels for every output channel:
+//!
+//! * The input tile is widened with `SXTB16` (each int8 quad `[v0, v1, v2, v3]` as the words
+//!   `(v0, v2)` and `(v1, v3)`, minus the zero point with `SSUB16`), the weights the same way
+//!   ([`quads`]), so the permutation cancels in every dot product.
+//! * *Paired columns*: where the tile pairs pixels whose first columns are `delta` apart (every
+//!   convolution but the degenerate ones), column `c`'s words are stored interleaved with column
+//!   `c + delta`'s. A pixel pair then reads one run of word pairs: one `LDRD` gives both
+//!   pixels' words.
+//! * The weights of two output channels are interleaved by pairs ([`widen_weights_quads`],
+//!   `SXTB16` + `STRD` in assembly): one `LDRD` gives both channels' words. Where every block
+//!   of the layer fits the weight buffer, they are widened once and kept across rows
+//!   ([`WeightCache`], keyed by the kernel rows a row reads).
+//! * [`dot2x2_cols`]: per pair of values two `LDRD`s and four `SMLAD`s, 26 instructions per 32
+//!   MACs with the loop's `SUBS` + `BNE`.
+//! * The requantization ([`requant`]): [`PreparedRescale`] (TFLite's double rounding as one
+//!   64-bit multiply-add, exact for every valid multiplier) in 20 instructions of assembly
+//!   (`SMLAL`, the rounding division, `QADD`, `SSAT` where the upper clamp is int8's).
+//!
+//! Layers of other channel counts (GG-CNN's one-channel depth input) take the plain tile of
+//! `conv.rs` and [`block2`] / [`dot2x2`]: the two channels' weights in separate runs, 18
+//! instructions per 16 MACs (as in CMSIS-NN's `arm_nn_mat_mult_kernel_s8_s16`).
 //!
 //! The one-output-channel convolutions without padding (the grasp heads) take a tile-free path
 //! instead, [`conv_row_1ch`]: with a single channel every widened input value would feed only
@@ -22,25 +47,28 @@
 //!
 //! # Where it runs
 //!
-//! The tiling, the pairing of pixels and every tail ([`block2`], [`dot2x1`], the remainder of
-//! [`dot2x2`]) are plain Rust, compiled on every target. Only the instruction level differs.
-//! On Cortex-M with the DSP extension (`cfg(eca_grasp_dsp)`, set by `build.rs`:
-//! `target_feature = "dsp"`, or an Armv7E-M target on stable rustc, which does not report Arm
-//! features; M4, M7) it is inline assembly: `smlad` in module `isa` and the unrolled bulk loop
-//! of [`dot2x2`]. Everywhere else it is a portable `smlad` (the same wrapping arithmetic in
-//! Rust) and a bulk loop of the same word loads and `SMLAD`s in the same order. The portable
-//! form is what the host's conformance suite runs byte for byte against the reference
-//! ([`super::SmladTiles`]); the assembly is checked against the reference on the device
-//! (`firmware-example/layer-bench.sh`). A Cortex-M3 / M0 build (no DSP) does not use this
-//! micro-kernel at all: its convolutions run the dot-product one of `conv.rs`.
+//! The tiling, the layouts, the pairing of pixels and every tail are plain Rust, compiled on
+//! every target. Only the instruction level differs. On Cortex-M with the DSP extension
+//! (`cfg(eca_grasp_dsp)`, set by `build.rs`: `target_feature = "dsp"`, or an Armv7E-M target
+//! on stable rustc, which does not report Arm features; M4, M7) it is inline assembly: the
+//! single instructions of module `isa`, the bulk loops of the dot products, the weight
+//! widening and the requantization. Everywhere else it is a portable model of each (the same
+//! wrapping arithmetic in Rust). The portable form is what the host's conformance suite runs
+//! byte for byte against the reference ([`super::SmladTiles`]); the assembly is checked
+//! against the reference on the device (`firmware-example/layer-bench.sh`, and every
+//! firmware run's `maps-crc32` against the host's). A Cortex-M3 / M0 build (no DSP) does not
+//! use these micro-kernels at all: its convolutions run the dot-product one of `conv.rs`.
 //!
 //! # Safety
 //!
-//! On DSP targets (only) the module holds three `asm!` blocks: `smlad` (one register-only
-//! instruction) and the bulk loops of [`dot2x2`] and [`dot_i8_1x2`], which read through raw
-//! pointers only within slices whose lengths were checked (by slicing) just before. Everything
-//! else is safe code. Off DSP targets `sxtb16` is modelled in Rust (like `smlad`) and the unit
-//! tests check the model and the one-channel micro-kernel against plain Rust sums.
+//! On DSP targets (only) the module holds `asm!` blocks: single register-only instructions
+//! (`smlad`, `sxtb16`, `ssub16`), the bulk loops of the dot products ([`dot2x2`],
+//! [`dot2x2_packed`], [`dot2x2_cols`], [`dot_i8_1x2`]) and of [`widen_pair_quads`], which read
+//! and write through raw pointers only within slices whose lengths were checked (by slicing)
+//! just before, with `LDRD` / `STRD` only on 4-aligned addresses ([`align_words`]), and
+//! [`requant`], which reads one `repr(C)` struct. Everything else is safe code. Off DSP targets
+//! the instructions are modelled in Rust and the unit tests check the models and the
+//! one-channel micro-kernel against plain Rust sums.
 
 #![cfg_attr(eca_grasp_dsp, allow(unsafe_code))]
 
@@ -743,8 +771,10 @@ pub(super) fn quads_tile(
     let step = ax.phases();
     let xbuf = align_words(xbuf);
     let wbuf = align_words(wbuf);
-    // The tile distance of paired pixels' first columns (from the first pair).
-    let delta = if t0 + step < t1 {
+    // The tile distance of paired pixels' first columns (from the first pair). A dilated
+    // convolution's tile groups its columns by residue class (`TileCols`), so that distance
+    // changes along the row: it keeps the plain tile.
+    let delta = if t0 + step < t1 && ax.dilation() == 1 {
         let (a, b) = (ax.reach(t0), ax.reach(t0 + step));
         if a.taps > 0 && b.taps > 0 {
             let (pa, pb) = (tc.pos(a.start), tc.pos(b.start));

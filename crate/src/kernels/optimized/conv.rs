@@ -48,7 +48,7 @@ pub(super) fn tile_len(p: &ConvParams<'_>, tile: usize, smlad: bool) -> usize {
     let g = p.geometry;
     let (ay, ax) = axes(p);
     let plain = ay.max_taps() * ax.span_bound(tile) * g.input.c;
-    if smlad && super::arm::quads(g.input.c) {
+    if smlad && super::arm::quads(g.input.c) && g.output.c > 1 {
         // The paired-column tile (`arm::quads_tile`), and one value to align its words.
         2 * plain + 1
     } else {
@@ -166,7 +166,8 @@ macro_rules! conv_row_body {
                 let col_len = rows * ic;
                 // The `SMLAD` micro-kernel on whole quads of channels (`arm::quads`): the tile and
                 // the weights widened with `SXTB16`, permuted alike within each quad.
-                let quads = $smlad && super::arm::quads(ic);
+                // (Not for one output channel: the plain tile's `dot` serves it better.)
+                let quads = $smlad && super::arm::quads(ic) && oc > 1;
                 if quads {
                     super::arm::quads_tile(
                         p, input, &ay, &ax, ry, jy0, rows, &tc, t0, t1, xbuf, wbuf, $cache, row,
