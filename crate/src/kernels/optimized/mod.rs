@@ -272,6 +272,11 @@ fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode:
         host::conv_row(p, rows, oy, row, mode.smlad());
         return;
     }
+    // Helium rows first: they need no int16 tiles, so none are made (and zeroed) for them.
+    #[cfg(eca_grasp_mve)]
+    if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
+        return;
+    }
     if one_channel_direct(p, mode) {
         arm::conv_row_1ch(p, rows, oy, row);
     } else {
