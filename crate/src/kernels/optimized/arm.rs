@@ -1107,82 +1107,61 @@ impl Requant {
 #[inline(always)]
 fn requant<const SAT127: bool>(acc: i32, q: &Requant) -> i8 {
     debug_assert!(!SAT127 || q.max_is_int8());
+    // The shared steps up to the lower clamp, then the upper clamp (`$clamp`: one `SSAT` when
+    // it is 127, else a compare with `max`).
     #[cfg(eca_grasp_dsp)]
-    if SAT127 {
-        let mut v = acc;
-        // SAFETY: as below; the last three instructions are one `SSAT` (the upper clamp is
-        // 127, so saturating to int8 is the clamp; the lower one is done before).
-        unsafe {
-            core::arch::asm!(
-                "ldrd {t1}, {t2}, [{q}]",
-                "lsl {v}, {v}, {t2}",
-                "ldrd {lo}, {hi}, [{q}, #32]",
-                "smlal {lo}, {hi}, {v}, {t1}",
-                "lsr {lo}, {lo}, #31",
-                "orr {v}, {lo}, {hi}, lsl #1",
-                "ldrd {t1}, {t2}, [{q}, #8]",
-                "ldr {hi}, [{q}, #16]",
-                "and {lo}, {v}, {t2}",
-                "add {hi}, {hi}, {v}, lsr #31",
-                "asr {v}, {v}, {t1}",
-                "cmp {lo}, {hi}",
-                "it gt",
-                "addgt {v}, {v}, #1",
-                "ldrd {t1}, {t2}, [{q}, #20]",
-                "qadd {v}, {v}, {t1}",
-                "cmp {v}, {t2}",
-                "it lt",
-                "movlt {v}, {t2}",
-                "ssat {v}, #8, {v}",
-                q = in(reg) q as *const Requant,
-                v = inout(reg) v,
-                t1 = out(reg) _,
-                t2 = out(reg) _,
-                lo = out(reg) _,
-                hi = out(reg) _,
-                options(readonly, nostack),
-            );
-        }
-        return v as i8;
+    macro_rules! requant_asm {
+        ($v:ident, $($clamp:literal),+) => {
+            // SAFETY: the block reads the 10 words of `*q` (a live `repr(C)` struct of 10
+            // 32-bit fields, 4-aligned as `LDRD` requires) and computes in registers; it
+            // writes no memory and no stack and clobbers the flags (not marked
+            // `preserves_flags`; `QADD` may set Q).
+            unsafe {
+                core::arch::asm!(
+                    "ldrd {t1}, {t2}, [{q}]",
+                    "lsl {v}, {v}, {t2}",
+                    "ldrd {lo}, {hi}, [{q}, #32]",
+                    "smlal {lo}, {hi}, {v}, {t1}",
+                    "lsr {lo}, {lo}, #31",
+                    "orr {v}, {lo}, {hi}, lsl #1",
+                    "ldrd {t1}, {t2}, [{q}, #8]",
+                    "ldr {hi}, [{q}, #16]",
+                    "and {lo}, {v}, {t2}",
+                    "add {hi}, {hi}, {v}, lsr #31",
+                    "asr {v}, {v}, {t1}",
+                    "cmp {lo}, {hi}",
+                    "it gt",
+                    "addgt {v}, {v}, #1",
+                    "ldrd {t1}, {t2}, [{q}, #20]",
+                    "qadd {v}, {v}, {t1}",
+                    "cmp {v}, {t2}",
+                    "it lt",
+                    "movlt {v}, {t2}",
+                    $($clamp,)+
+                    q = in(reg) q as *const Requant,
+                    v = inout(reg) $v,
+                    t1 = out(reg) _,
+                    t2 = out(reg) _,
+                    lo = out(reg) _,
+                    hi = out(reg) _,
+                    options(readonly, nostack),
+                );
+            }
+        };
     }
     #[cfg(eca_grasp_dsp)]
     {
         let mut v = acc;
-        // SAFETY: the block reads the 10 words of `*q` (a live `repr(C)` struct of 10 32-bit
-        // fields, 4-aligned as `LDRD` requires) and computes in registers; it writes no memory
-        // and no stack and clobbers the flags (not marked `preserves_flags`; `QADD` may set Q).
-        unsafe {
-            core::arch::asm!(
-                "ldrd {t1}, {t2}, [{q}]",
-                "lsl {v}, {v}, {t2}",
-                "ldrd {lo}, {hi}, [{q}, #32]",
-                "smlal {lo}, {hi}, {v}, {t1}",
-                "lsr {lo}, {lo}, #31",
-                "orr {v}, {lo}, {hi}, lsl #1",
-                "ldrd {t1}, {t2}, [{q}, #8]",
-                "ldr {hi}, [{q}, #16]",
-                "and {lo}, {v}, {t2}",
-                "add {hi}, {hi}, {v}, lsr #31",
-                "asr {v}, {v}, {t1}",
-                "cmp {lo}, {hi}",
-                "it gt",
-                "addgt {v}, {v}, #1",
-                "ldrd {t1}, {t2}, [{q}, #20]",
-                "qadd {v}, {v}, {t1}",
-                "cmp {v}, {t2}",
-                "it lt",
-                "movlt {v}, {t2}",
+        if SAT127 {
+            // The upper clamp is 127: saturating to int8 is the clamp (the lower one is done).
+            requant_asm!(v, "ssat {v}, #8, {v}");
+        } else {
+            requant_asm!(
+                v,
                 "ldr {t1}, [{q}, #28]",
                 "cmp {v}, {t1}",
                 "it gt",
-                "movgt {v}, {t1}",
-                q = in(reg) q as *const Requant,
-                v = inout(reg) v,
-                t1 = out(reg) _,
-                t2 = out(reg) _,
-                lo = out(reg) _,
-                hi = out(reg) _,
-                options(readonly, nostack),
+                "movgt {v}, {t1}"
             );
         }
         v as i8
