@@ -28,6 +28,7 @@
 
 pub mod arena;
 pub mod blob;
+mod exec;
 #[cfg(feature = "std")]
 pub mod float_ref;
 pub mod graph;
@@ -36,6 +37,7 @@ pub mod kernels;
 pub mod metric;
 pub mod pairwise;
 pub mod plan;
+pub mod prepare;
 pub mod preprocess;
 pub mod quant;
 pub mod rng;

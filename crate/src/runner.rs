@@ -20,13 +20,13 @@
 use core::fmt;
 
 use crate::arena::{carve, check_arena_aligned, ArenaError};
-use crate::blob::{
-    add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
-};
-use crate::graph::{Head, Op, TensorId};
+use crate::blob::{Model, TensorQuant};
+use crate::exec::{run_node, Extent, NodeIo, Src};
+use crate::graph::{Head, TensorId};
 use crate::grasp::{stream_scratch_len, DecodeConfig, DecodeError, Grasp, GraspStream, RowQuant};
-use crate::kernels::{self, Active, Backend, KernelError};
+use crate::kernels::{Active, Backend, KernelError};
 use crate::plan::{plan, Plan};
+use crate::prepare::Prepared;
 
 /// Why a run failed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -133,8 +133,9 @@ impl From<DecodeError> for RunError {
     }
 }
 
-/// A model bound to an arena.
+/// A prepared model bound to an arena.
 pub struct Runner<'m, 'a> {
+    prepared: Prepared<'m>,
     model: Model<'m>,
     plan: Plan,
     arena: &'a mut [u8],
@@ -153,10 +154,27 @@ impl fmt::Debug for Runner<'_, '_> {
 impl<'m, 'a> Runner<'m, 'a> {
     /// Binds `model` to `arena`, which must be 16-aligned and hold at least the plan's bytes
     /// ([`ArenaError::TooSmall`] otherwise).
+    /// The model is prepared for the compile-time [`Active`] backend ([`Prepared::new`]).
     pub fn new(model: Model<'m>, arena: &'a mut [u8]) -> Result<Self, RunError> {
+        Self::from_prepared(Prepared::new(model)?, arena)
+    }
+
+    /// [`Runner::new`] for a model already prepared (for any backend).
+    pub fn from_prepared(prepared: Prepared<'m>, arena: &'a mut [u8]) -> Result<Self, RunError> {
+        let model = *prepared.model();
         let plan = plan(model.graph());
         check_arena_aligned(&plan, arena)?;
-        Ok(Runner { model, plan, arena })
+        Ok(Runner {
+            prepared,
+            model,
+            plan,
+            arena,
+        })
+    }
+
+    /// The prepared kernels.
+    pub fn prepared(&self) -> &Prepared<'m> {
+        &self.prepared
     }
 
     /// The model.
@@ -229,51 +247,17 @@ impl<'m, 'a> Runner<'m, 'a> {
         let graph = *self.model.graph();
         for (i, node) in graph.nodes().iter().enumerate() {
             let out_t = i + 1;
-            let err = |error| RunError::Kernel { node: i, error };
-            let layer = self.model.layer(i).ok_or(RunError::Layer { node: i })?;
-            let in_place = self.plan.in_place(i).is_some();
-            let out_r = self.plan.tensor_range(out_t);
-            let a_r = self.plan.tensor_range(node.inputs[0]);
-            match (node.op, layer.params()) {
-                (Op::Conv { .. }, LayerParams::Conv(c)) => {
-                    let p = conv_params(&self.model, i, &c).map_err(err)?;
-                    let [out, inp] = carve(self.arena, [out_r, a_r])?;
-                    B::conv(&p, bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out))
-                        .map_err(err)?;
-                }
-                (Op::Eca { .. }, LayerParams::Eca(e)) => {
-                    let p = eca_params(&e);
-                    let shape = node.out_shape;
-                    if in_place {
-                        let [data] = carve(self.arena, [out_r])?;
-                        B::eca_in_place(&p, shape, bytemuck::cast_slice_mut(data)).map_err(err)?;
-                    } else {
-                        let [out, inp] = carve(self.arena, [out_r, a_r])?;
-                        B::eca(
-                            &p,
-                            shape,
-                            bytemuck::cast_slice(inp),
-                            bytemuck::cast_slice_mut(out),
-                        )
-                        .map_err(err)?;
-                    }
-                }
-                (Op::Add, LayerParams::Add(a)) => {
-                    let p = add_params(&self.model, i, &a);
-                    let b_r = self.plan.tensor_range(node.inputs[1]);
-                    // An in-place addition's output range is its input's (the plan groups
-                    // them), which is what `add_ranges` keys on.
-                    add_ranges::<B>(self.arena, &p, out_r, a_r, b_r).map_err(|e| e.at(i))?;
-                }
-                (Op::MaxPool { .. } | Op::Upsample { .. }, LayerParams::Resample(_)) => {
-                    let g = resample_geometry(&self.model, i).map_err(err)?;
-                    let [out, inp] = carve(self.arena, [out_r, a_r])?;
-                    B::resample(&g, bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out))
-                        .map_err(err)?;
-                }
-                // Parse-time validation makes every record's op match its node.
-                _ => return Err(RunError::Layer { node: i }),
-            }
+            let k = self.prepared.kernel(i)?;
+            let a = node.inputs[0];
+            let io = NodeIo {
+                out: self.plan.tensor_range(out_t),
+                a: Src::Arena(self.plan.tensor_range(a), graph.shape(a).h),
+                b: self.plan.tensor_range(node.inputs[1]),
+                gates: 0..0,
+            };
+            // An in-place node's output range is its input's (the plan groups them), which
+            // is what the executor keys on.
+            run_node::<B>(k, i, self.arena, &[], &io, Extent::Whole)?;
             observer(out_t, self.tensor_in_range(out_t));
         }
         Ok(())
@@ -324,46 +308,6 @@ impl<'m, 'a> Runner<'m, 'a> {
             dec.push_row(y, row(0), row(1), row(2), row(3))?;
         }
         Ok(dec.finish()?)
-    }
-}
-
-/// `out = a + b` over arena ranges, in place when `out` is `a`'s or `b`'s range (over `b`
-/// with the roles swapped: the recipe computes both terms alike, so `b + a` gives the same
-/// bytes). Shared by both schedules' runners; a kernel error is reported at node 0 (the
-/// caller re-labels it with [`RunError::at`]).
-pub(crate) fn add_ranges<B: kernels::Backend>(
-    arena: &mut [u8],
-    p: &kernels::AddParams,
-    out_r: core::ops::Range<usize>,
-    a_r: core::ops::Range<usize>,
-    b_r: core::ops::Range<usize>,
-) -> Result<(), RunError> {
-    let err = |error| RunError::Kernel { node: 0, error };
-    if out_r == a_r {
-        let [acc, other] = carve(arena, [out_r, b_r])?;
-        B::add_in_place(
-            p,
-            bytemuck::cast_slice_mut(acc),
-            bytemuck::cast_slice(other),
-        )
-        .map_err(err)
-    } else if out_r == b_r {
-        let [acc, other] = carve(arena, [out_r, a_r])?;
-        B::add_in_place(
-            &p.swapped(),
-            bytemuck::cast_slice_mut(acc),
-            bytemuck::cast_slice(other),
-        )
-        .map_err(err)
-    } else {
-        let [out, x, y] = carve(arena, [out_r, a_r, b_r])?;
-        B::add(
-            p,
-            bytemuck::cast_slice(x),
-            bytemuck::cast_slice(y),
-            bytemuck::cast_slice_mut(out),
-        )
-        .map_err(err)
     }
 }
 

@@ -2,8 +2,8 @@
 //! runtime uses.
 
 use super::{
-    max_pool_in_place, resample_row, AddParams, ConvParams, EcaParams, KernelError, Optimized,
-    ResampleGeometry, Rows,
+    max_pool_in_place, resample_row, AddParams, ConvKernel, ConvParams, EcaParams, KernelError,
+    Optimized, ResampleGeometry, Rows,
 };
 use crate::graph::Shape;
 
@@ -16,9 +16,40 @@ pub trait Backend {
     /// Name for reports.
     const NAME: &'static str;
 
+    /// Prepares convolution `p` once for this backend: checks every parameter
+    /// ([`ConvParams::validate`] with its geometry's buffer lengths) and chooses the
+    /// [`Route`](super::Route) its rows take. The default chooses none
+    /// ([`Route::Generic`](super::Route::Generic)).
+    fn prepare_conv<'a>(p: &ConvParams<'a>) -> Result<ConvKernel<'a>, KernelError> {
+        ConvKernel::new(*p)
+    }
+
+    /// The whole (transposed) convolution of a prepared kernel: only the buffers' lengths
+    /// are checked. A kernel another backend prepared gives the same bytes (its route is
+    /// chosen again).
+    fn conv_prepared(
+        k: &ConvKernel<'_>,
+        input: &[i8],
+        output: &mut [i8],
+    ) -> Result<(), KernelError>;
+
+    /// Output row `oy` of a prepared kernel (`row` holds `out_w * out_c` values), its input
+    /// rows read from `input` (a ring or the whole tensor): only the row view is checked
+    /// ([`ConvKernel::check_row`]), so a row costs no re-validation of the parameters.
+    fn conv_row_prepared(
+        k: &ConvKernel<'_>,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [i8],
+    ) -> Result<(), KernelError>;
+
     /// Conv2d: `out[oy][ox][o] = stage(bias[o] + sum (in[oy*s-p+ky][ox*s-p+kx][i] - in_zp) *
-    /// w[o][ky][kx][i])`, zero padding (padded taps contribute nothing).
-    fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError>;
+    /// w[o][ky][kx][i])`, zero padding (padded taps contribute nothing). Checks the
+    /// parameters on every call; a runner prepares once ([`Backend::prepare_conv`]).
+    fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
+        p.validate(false, input.len(), output.len())?;
+        Self::conv_prepared(&Self::prepare_conv(p)?, input, output)
+    }
 
     /// ConvTranspose2d: `out[iy*s-p+ky][ix*s-p+kx][o] += (in[iy][ix][i] - in_zp) *
     /// w[o][ky][kx][i]`, plus bias, then the output stage (output padding only adds bias).
@@ -26,7 +57,10 @@ pub trait Backend {
         p: &ConvParams<'_>,
         input: &[i8],
         output: &mut [i8],
-    ) -> Result<(), KernelError>;
+    ) -> Result<(), KernelError> {
+        p.validate(true, input.len(), output.len())?;
+        Self::conv_prepared(&Self::prepare_conv(p)?, input, output)
+    }
 
     /// [`Backend::conv2d`] or [`Backend::conv_transpose2d`] as the spec says.
     fn conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
@@ -40,13 +74,17 @@ pub trait Backend {
     /// Output row `oy` of [`Backend::conv`] (`row` holds `out_w * out_c` values), its input
     /// rows read from `input` (a ring or the whole tensor): the same bytes as row `oy` of the
     /// whole-tensor call, provided the rows it reads are in the view (the caller's duty; the
-    /// kernel checks the view's row length and that it holds enough rows).
+    /// kernel checks the view's row length and that it holds enough rows). Checks and
+    /// prepares the parameters on every call: [`Backend::conv_row_prepared`] does not.
     fn conv_row(
         p: &ConvParams<'_>,
         input: Rows<'_>,
         oy: usize,
         row: &mut [i8],
-    ) -> Result<(), KernelError>;
+    ) -> Result<(), KernelError> {
+        p.validate_row(&input, oy, row.len())?;
+        Self::conv_row_prepared(&Self::prepare_conv(p)?, input, oy, row)
+    }
 
     /// Element-wise `a + b` ([`AddParams`]).
     fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError>;
@@ -64,6 +102,25 @@ pub trait Backend {
 
     /// ECA in place (output buffer = input buffer).
     fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError>;
+
+    /// Step 4 of the ECA recipe over whole pixels, as the streamed schedule runs it row by
+    /// row: `out[px][c] = scale(input[px][c], gates[c])` ([`EcaParams::scale_pixels`], which
+    /// is the default), `gates.len()` channels per pixel.
+    fn eca_scale(p: &EcaParams<'_>, gates: &[i32], input: &[i8], out: &mut [i8]) {
+        p.scale_pixels(gates, input, out);
+    }
+
+    /// [`Backend::eca_scale`] in place.
+    fn eca_scale_in_place(p: &EcaParams<'_>, gates: &[i32], data: &mut [i8]) {
+        p.scale_pixels_in_place(gates, data);
+    }
+
+    /// Step 1 of the ECA recipe, a run of pixels at a time: `sums[c] += data[px][c]`
+    /// (wrapping) over the whole pixels of `data`, `sums.len()` channels per pixel. The
+    /// whole-tensor ECA and the streamed schedule's row sums both add through it.
+    fn channel_sums(sums: &mut [i32], data: &[i8]) {
+        add_channel_sums(sums, data);
+    }
 
     /// Output row `oy` of a max-pooling or a bilinear upsampling ([`Resample`](super::Resample)), its input rows
     /// read from `input` (a ring or the whole tensor). Input and output share one
@@ -100,5 +157,16 @@ pub trait Backend {
     fn max_pool_in_place(g: &ResampleGeometry, data: &mut [i8]) -> Result<(), KernelError> {
         g.validate(data.len(), g.output_len())?;
         max_pool_in_place(g, data)
+    }
+}
+
+/// `sums[c] += data[px][c]` (wrapping) over the whole pixels of `data`, `sums.len()`
+/// channels per pixel: the scalar channel sums.
+pub fn add_channel_sums(sums: &mut [i32], data: &[i8]) {
+    let c = sums.len().max(1);
+    for px in data.chunks_exact(c) {
+        for (s, &q) in sums.iter_mut().zip(px) {
+            *s = s.wrapping_add(q as i32);
+        }
     }
 }

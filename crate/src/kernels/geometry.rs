@@ -102,9 +102,29 @@ impl ConvGeometry {
     }
 }
 
-/// Most input rows one output row of a (transposed) convolution reads: `(k - 1) d + 1` for a
-/// convolution of dilation `d`, `ceil(k / s)` for a transposed one (the taps of its largest
-/// stride phase).
+/// The input rows `(lo, hi)` (inclusive, not clipped to the input; `lo > hi` when none) that
+/// output row `y` of a (transposed) convolution reads: rows `y s - p ..= y s - p + (k - 1) d`
+/// for a convolution, the taps of row `y`'s stride phase for a transposed one. The streamed
+/// schedule's pull order ([`crate::stream`]) and its ring sizes follow this rule; at most
+/// [`row_span`] rows.
+pub const fn input_rows(spec: ConvSpec, y: usize) -> (isize, isize) {
+    let (k, s, p) = (spec.k as isize, spec.stride as isize, spec.pad as isize);
+    let y = y as isize;
+    if spec.transposed {
+        let t = y + p;
+        let phase = t % s;
+        let taps = if phase < k { (k - phase + s - 1) / s } else { 0 };
+        let hi = t / s;
+        (hi - taps + 1, hi)
+    } else {
+        let lo = y * s - p;
+        (lo, lo + spec.span() as isize - 1)
+    }
+}
+
+/// Most input rows one output row of a (transposed) convolution reads ([`input_rows`]):
+/// `(k - 1) d + 1` for a convolution of dilation `d`, `ceil(k / s)` for a transposed one (the
+/// taps of its largest stride phase). What every row kernel checks its view holds.
 pub const fn row_span(spec: ConvSpec) -> usize {
     if spec.transposed {
         spec.k.div_ceil(spec.stride)
@@ -166,5 +186,45 @@ mod tests {
         };
         assert!(ConvGeometry::new(huge, Shape::new(3, 9, 9)).is_err());
         assert!(ConvGeometry::new(spec, Shape::new(3, usize::MAX, 9)).is_err());
+    }
+}
+
+#[cfg(test)]
+mod row_rule_tests {
+    use super::*;
+
+    /// [`row_span`] is the most rows [`input_rows`] gives, over every output row of a range
+    /// of specs (the rule the rings are sized by and the one the kernels check).
+    #[test]
+    fn row_span_bounds_input_rows() {
+        for transposed in [false, true] {
+            for k in 1..=9 {
+                for stride in 1..=4 {
+                    for dilation in [1, 2, 4] {
+                        if transposed && dilation > 1 {
+                            continue;
+                        }
+                        let spec = ConvSpec {
+                            transposed,
+                            in_c: 1,
+                            out_c: 1,
+                            k,
+                            stride,
+                            pad: k / 2,
+                            out_pad: 0,
+                            dilation,
+                        };
+                        let most = (0..64)
+                            .map(|y| {
+                                let (lo, hi) = input_rows(spec, y);
+                                (hi - lo + 1).max(0) as usize
+                            })
+                            .max()
+                            .unwrap_or(0);
+                        assert_eq!(most, row_span(spec), "{spec:?}");
+                    }
+                }
+            }
+        }
     }
 }

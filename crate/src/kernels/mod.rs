@@ -100,15 +100,15 @@ mod stage;
 pub use crate::quant::I32s;
 pub use crate::quant::{eca_sigmoid_table, EcaQuant, ECA_TABLE_RANGE};
 pub use add::{AddParams, ADD_LEFT_SHIFT};
-pub use backend::{Active, Backend};
-pub use conv::ConvParams;
+pub use backend::{add_channel_sums, Active, Backend};
+pub use conv::{ConvKernel, ConvParams, Route};
 pub use eca::{
     EcaParams, EcaScalars, ECA_GATE_ONE, ECA_MAX_CHANNELS, ECA_MAX_K, ECA_MAX_PIXELS,
     ECA_MEAN_FRAC_BITS, ECA_TABLE_LEN,
 };
 pub(crate) use error::check_zero_point;
 pub use error::{Buffer, KernelError, RescaleOf};
-pub use geometry::{row_span, ConvGeometry};
+pub use geometry::{input_rows, row_span, ConvGeometry};
 pub use optimized::Optimized;
 pub use reference::Reference;
 pub use resample::{max_pool_in_place, resample_row, Resample, ResampleGeometry};

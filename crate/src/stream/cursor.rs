@@ -17,25 +17,7 @@ use crate::kernels::ResampleGeometry;
 pub(crate) const fn reads(g: &Graph, n: usize, y: usize) -> (isize, isize) {
     let node = g.node(n);
     match node.op {
-        Op::Conv { spec, .. } => {
-            let (k, s, p) = (spec.k as isize, spec.stride as isize, spec.pad as isize);
-            let span = spec.span() as isize;
-            let y = y as isize;
-            if spec.transposed {
-                let t = y + p;
-                let phase = t % s;
-                let taps = if phase < k {
-                    (k - phase + s - 1) / s
-                } else {
-                    0
-                };
-                let hi = t / s;
-                (hi - taps + 1, hi)
-            } else {
-                let lo = y * s - p;
-                (lo, lo + span - 1)
-            }
-        }
+        Op::Conv { spec, .. } => crate::kernels::input_rows(spec, y),
         Op::Eca { .. } | Op::Add => (y as isize, y as isize),
         Op::MaxPool { .. } | Op::Upsample { .. } => match ResampleGeometry::for_node(g, n) {
             Some(Ok(r)) => {

@@ -8,19 +8,20 @@ use super::cursor::Cursor;
 use super::plan::StreamPlan;
 use super::step::{Step, StepKind};
 use crate::arena::{carve, ArenaError};
-use crate::blob::{
-    add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
-};
+use crate::blob::{Model, TensorQuant};
+use crate::exec::{finish_gates, run_node, sum_row, Extent, NodeIo, Src};
 use crate::graph::{Graph, Op, TensorId};
 use crate::grasp::{stream_scratch_len, DecodeConfig, Grasp, GraspStream, RowQuant};
-use crate::kernels::{Active, Backend, KernelError, Rows};
+use crate::kernels::{Active, Backend};
 use crate::plan::ALIGN;
-use crate::runner::{add_ranges, RunError};
+use crate::prepare::Prepared;
+use crate::runner::RunError;
 
 /// A model bound to a streamed plan and an arena of at least [`StreamPlan::bytes`] bytes.
 /// The input frame is not in the arena: [`StreamRunner::run_rows`] and
 /// [`StreamRunner::run_detect`] read it from the caller.
 pub struct StreamRunner<'m, 'p, 'a> {
+    prepared: Prepared<'m>,
     model: Model<'m>,
     plan: &'p StreamPlan,
     arena: &'a mut [u8],
@@ -40,24 +41,26 @@ impl fmt::Debug for StreamRunner<'_, '_, '_> {
 /// that row of the four heads.
 type RowSink<'s, E> = dyn FnMut(&mut [u8], usize, [Range<usize>; 4]) -> Result<(), E> + 's;
 
-/// Where the rows of a tensor are read from in one step.
-#[derive(Clone)]
-enum Src {
-    /// The caller's input frame.
-    Frame,
-    /// Arena bytes holding `slots` rows.
-    Arena(Range<usize>, usize),
-}
-
 impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
     /// Binds `model` to `plan` (which must be the plan of the model's graph:
     /// [`RunError::PlanMismatch`] otherwise) and to `arena` (16-aligned, at least
-    /// [`StreamPlan::bytes`] long: [`RunError::Arena`] otherwise).
+    /// [`StreamPlan::bytes`] long: [`RunError::Arena`] otherwise). The model is prepared for
+    /// the compile-time [`Active`] backend ([`Prepared::new`]).
     pub fn new(
         model: Model<'m>,
         plan: &'p StreamPlan,
         arena: &'a mut [u8],
     ) -> Result<Self, RunError> {
+        Self::from_prepared(Prepared::new(model)?, plan, arena)
+    }
+
+    /// [`StreamRunner::new`] for a model already prepared (for any backend).
+    pub fn from_prepared(
+        prepared: Prepared<'m>,
+        plan: &'p StreamPlan,
+        arena: &'a mut [u8],
+    ) -> Result<Self, RunError> {
+        let model = *prepared.model();
         if plan.spec() != model.spec() {
             return Err(RunError::PlanMismatch {
                 model: model.spec(),
@@ -75,7 +78,17 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             }
             .into());
         }
-        Ok(StreamRunner { model, plan, arena })
+        Ok(StreamRunner {
+            prepared,
+            model,
+            plan,
+            arena,
+        })
+    }
+
+    /// The prepared kernels.
+    pub fn prepared(&self) -> &Prepared<'m> {
+        &self.prepared
     }
 
     /// The model.
@@ -266,7 +279,10 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                         self.row::<B>(&graph, step, n, row, input)?;
                         if let StepKind::Sums { eca } = kind {
                             if graph.node(eca).inputs[0] == n + 1 {
-                                self.accumulate(&graph, step, eca, row)?;
+                                let row_r = self.row_range(&graph, step, n + 1, row);
+                                let c = graph.node(eca).out_shape.c;
+                                let sums = self.gates_range(&graph, eca);
+                                sum_row::<B>(self.arena, sums, row_r, c)?;
                             }
                         }
                         while rows_now
@@ -278,7 +294,8 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                         }
                     }
                     if let StepKind::Sums { eca } = kind {
-                        self.finish_gates(&graph, eca)?;
+                        let gates = self.gates_range(&graph, eca);
+                        finish_gates(self.prepared.kernel(eca)?, eca, self.arena, gates)?;
                     }
                     if kind == StepKind::Outputs && !plan.rows_decoded() {
                         for y in 0..out_h {
@@ -334,6 +351,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         }
     }
 
+    /// Row `r` of node `n` in `step`, through the node executor.
     fn row<B: Backend>(
         &mut self,
         graph: &Graph,
@@ -343,148 +361,46 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         input: &[i8],
     ) -> Result<(), RunError> {
         let node = graph.node(n);
-        let err = |error| RunError::Kernel { node: n, error };
-        let layer = self.model.layer(n).ok_or(RunError::Layer { node: n })?;
-        let out_r = self.row_range(graph, step, n + 1, r);
-        match (node.op, layer.params()) {
-            (Op::Conv { .. }, LayerParams::Conv(c)) => {
-                let p = conv_params(&self.model, n, &c).map_err(err)?;
-                self.windowed_row(graph, step, n, out_r, input, |rows, out| {
-                    B::conv_row(&p, rows, r, out)
-                })?;
+        let (a, b) = (node.inputs[0], node.inputs[1]);
+        // Convolutions and resampling read a window of input rows (the ring, or the frame);
+        // ECA and additions read the same row of their inputs, which are never the frame.
+        let windowed = matches!(
+            node.op,
+            Op::Conv { .. } | Op::MaxPool { .. } | Op::Upsample { .. }
+        );
+        let operand = |t: TensorId| {
+            if t == 0 {
+                Err(RunError::Layer { node: n })
+            } else {
+                Ok(self.row_range(graph, step, t, r))
             }
-            (Op::Eca { .. }, LayerParams::Eca(e)) => {
-                let p = eca_params(&e);
-                let u = node.inputs[0];
-                if u == 0 {
-                    return Err(RunError::Layer { node: n });
-                }
-                let in_r = self.row_range(graph, step, u, r);
-                let gates_r = self.gates_range(graph, n);
-                if in_r == out_r {
-                    let [data, gates] = carve(self.arena, [out_r, gates_r])?;
-                    let gates = as_i32(gates)?;
-                    p.scale_pixels_in_place(gates, bytemuck::cast_slice_mut(data));
-                } else {
-                    let [out, inp, gates] = carve(self.arena, [out_r, in_r, gates_r])?;
-                    let gates = as_i32(gates)?;
-                    p.scale_pixels(
-                        gates,
-                        bytemuck::cast_slice(inp),
-                        bytemuck::cast_slice_mut(out),
-                    );
-                }
-            }
-            (Op::Add, LayerParams::Add(a)) => {
-                let p = add_params(&self.model, n, &a);
-                let (ta, tb) = (node.inputs[0], node.inputs[1]);
-                if ta == 0 || tb == 0 {
-                    return Err(RunError::Layer { node: n });
-                }
-                let a_r = self.row_range(graph, step, ta, r);
-                let b_r = self.row_range(graph, step, tb, r);
-                add_ranges::<B>(self.arena, &p, out_r, a_r, b_r).map_err(|e| e.at(n))?;
-            }
-            (Op::MaxPool { .. } | Op::Upsample { .. }, LayerParams::Resample(_)) => {
-                let g = resample_geometry(&self.model, n).map_err(err)?;
-                self.windowed_row(graph, step, n, out_r, input, |rows, out| {
-                    B::resample_row(&g, rows, r, out)
-                })?;
-            }
-            _ => return Err(RunError::Layer { node: n }),
-        }
-        Ok(())
-    }
-
-    /// Runs `kernel` on the rows node `n` reads (the frame, or its input's ring in the arena)
-    /// and the output row `out_r`: what convolutions, pooling and upsampling share.
-    fn windowed_row(
-        &mut self,
-        graph: &Graph,
-        step: &Step,
-        n: usize,
-        out_r: Range<usize>,
-        input: &[i8],
-        kernel: impl FnOnce(Rows<'_>, &mut [i8]) -> Result<(), KernelError>,
-    ) -> Result<(), RunError> {
-        let err = |error| RunError::Kernel { node: n, error };
-        let u = graph.node(n).inputs[0];
-        let su = graph.shape(u);
-        match self.src(graph, step, u) {
-            Src::Frame => {
-                let rows = Rows::whole(input, su.w * su.c, su.h).map_err(err)?;
-                let [out] = carve(self.arena, [out_r])?;
-                kernel(rows, bytemuck::cast_slice_mut(out)).map_err(err)
-            }
-            Src::Arena(in_r, slots) => {
-                let [out, inp] = carve(self.arena, [out_r, in_r])?;
-                let rows =
-                    Rows::ring(bytemuck::cast_slice(inp), su.w * su.c, slots).map_err(err)?;
-                kernel(rows, bytemuck::cast_slice_mut(out)).map_err(err)
-            }
-        }
-    }
-
-    /// Adds row `r` of ECA node `eca`'s input to its channel sums.
-    fn accumulate(
-        &mut self,
-        graph: &Graph,
-        step: &Step,
-        eca: usize,
-        r: usize,
-    ) -> Result<(), RunError> {
-        let u = graph.node(eca).inputs[0];
-        let row_r = self.row_range(graph, step, u, r);
-        let gates_r = self.gates_range(graph, eca);
-        let [sums, row] = carve(self.arena, [gates_r, row_r])?;
-        let sums = as_i32(sums)?;
-        let c = sums.len().max(1);
-        for px in bytemuck::cast_slice::<u8, i8>(row).chunks_exact(c) {
-            for (s, &q) in sums.iter_mut().zip(px) {
-                *s = s.wrapping_add(q as i32);
-            }
-        }
-        Ok(())
-    }
-
-    /// Turns ECA node `eca`'s channel sums into its gates.
-    fn finish_gates(&mut self, graph: &Graph, eca: usize) -> Result<(), RunError> {
-        let layer = self.model.layer(eca).ok_or(RunError::Layer { node: eca })?;
-        let LayerParams::Eca(e) = layer.params() else {
-            return Err(RunError::Layer { node: eca });
         };
-        let p = eca_params(&e);
-        let shape = graph.node(eca).out_shape;
-        let gates_r = self.gates_range(graph, eca);
-        let [buf] = carve(self.arena, [gates_r])?;
-        p.sums_to_gates(as_i32(buf)?, shape.h * shape.w)
-            .map_err(|error| RunError::Kernel { node: eca, error })
+        let io = NodeIo {
+            out: self.row_range(graph, step, n + 1, r),
+            a: if windowed {
+                self.src(graph, step, a)
+            } else {
+                Src::Arena(operand(a)?, 1)
+            },
+            b: if node.op == Op::Add { operand(b)? } else { 0..0 },
+            gates: if matches!(node.op, Op::Eca { .. }) {
+                self.gates_range(graph, n)
+            } else {
+                0..0
+            },
+        };
+        run_node::<B>(self.prepared.kernel(n)?, n, self.arena, input, &io, Extent::Row(r))
     }
 
+    /// A whole-tensor ECA step (its input kept whole in the arena).
     fn whole_eca<B: Backend>(&mut self, graph: &Graph, n: usize) -> Result<(), RunError> {
-        let layer = self.model.layer(n).ok_or(RunError::Layer { node: n })?;
-        let LayerParams::Eca(e) = layer.params() else {
-            return Err(RunError::Layer { node: n });
-        };
-        let p = eca_params(&e);
-        let err = |error| RunError::Kernel { node: n, error };
         let shape = graph.node(n).out_shape;
         let u = graph.node(n).inputs[0];
-        let in_r = self.plan.whole_range(u, shape.len());
-        let out_r = self.plan.whole_range(n + 1, shape.len());
-        if in_r == out_r {
-            let [data] = carve(self.arena, [out_r])?;
-            B::eca_in_place(&p, shape, bytemuck::cast_slice_mut(data)).map_err(err)
-        } else {
-            let [out, inp] = carve(self.arena, [out_r, in_r])?;
-            B::eca(
-                &p,
-                shape,
-                bytemuck::cast_slice(inp),
-                bytemuck::cast_slice_mut(out),
-            )
-            .map_err(err)
-        }
+        let io = NodeIo::unary(
+            self.plan.whole_range(n + 1, shape.len()),
+            Src::Arena(self.plan.whole_range(u, shape.len()), shape.h),
+        );
+        run_node::<B>(self.prepared.kernel(n)?, n, self.arena, &[], &io, Extent::Whole)
     }
 }
 
@@ -511,10 +427,4 @@ fn decoder_scratch(
     let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f)
         .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
     Ok((floats, bytemuck::cast_slice_mut(raw)))
-}
-
-fn as_i32(b: &mut [u8]) -> Result<&mut [i32], RunError> {
-    let address_mod_16 = b.as_ptr() as usize % 16;
-    bytemuck::try_cast_slice_mut(b)
-        .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))
 }

@@ -91,7 +91,43 @@ fn conv_conforms<B: Backend>(p: &ConvProblem) -> Result<(), TestCaseError> {
     let want = run_conv::<Reference>(p).unwrap();
     let got = run_conv::<B>(p).unwrap();
     prop_assert_eq!(&got, &want, "{} differs on {:?}", B::NAME, p.geometry);
-    conv_rows_equal::<B>(p, &want)
+    conv_rows_equal::<B>(p, &want)?;
+    conv_prepared_equal::<B>(p, &want)
+}
+
+/// `B`'s prepared kernel ([`Backend::prepare_conv`], what the runners hold) gives `want`
+/// whole and row by row, and so does a kernel prepared by another backend (no route, or
+/// another configuration's route: `B` chooses again).
+fn conv_prepared_equal<B: Backend>(p: &ConvProblem, want: &[i8]) -> Result<(), TestCaseError> {
+    let params = p.params();
+    let mine = B::prepare_conv(&params).unwrap();
+    let kernels = [
+        (mine, "its own"),
+        (Reference::prepare_conv(&params).unwrap(), "the reference's"),
+        (
+            eca_grasp::kernels::optimized::SmladTiles::prepare_conv(&params).unwrap(),
+            "the Cortex-M tiles'",
+        ),
+        (Optimized::prepare_conv(&params).unwrap(), "the optimized"),
+    ];
+    let g = p.geometry;
+    let slots = row_span(g.spec).min(g.input.h);
+    let (rl, ol) = (g.input.w * g.input.c, g.output.w * g.output.c);
+    for (k, whose) in kernels {
+        let mut out = p.output_buffer();
+        B::conv_prepared(&k, &p.input, &mut out).unwrap();
+        prop_assert_eq!(&out[..], want, "{} conv_prepared, {} kernel", B::NAME, whose);
+        let mut ring = vec![0i8; slots * rl];
+        let mut rng = Rng::new(p.input_zero_point as u64 ^ 0x5eed);
+        let mut rows_out = p.output_buffer();
+        for oy in 0..g.output.h {
+            fill_ring(&mut ring, &p.input, rl, slots, conv_reads(&g, oy), &mut rng);
+            let rows = Rows::ring(&ring, rl, slots).unwrap();
+            B::conv_row_prepared(&k, rows, oy, &mut rows_out[oy * ol..][..ol]).unwrap();
+        }
+        prop_assert_eq!(&rows_out[..], want, "{} conv_row_prepared, {} kernel", B::NAME, whose);
+    }
+    Ok(())
 }
 
 /// `B`'s row-by-row convolution through a ring ([`conv_rows`]) equals `want`.
@@ -418,7 +454,36 @@ fn eca_conforms<B: Backend>(p: &EcaProblem) -> Result<(), TestCaseError> {
     let want = run_eca::<Reference>(p);
     let got = run_eca::<B>(p);
     prop_assert_eq!(&got, &want, "{} eca", B::NAME);
-    eca_in_place_equals::<B>(p, &want)
+    eca_in_place_equals::<B>(p, &want)?;
+    eca_rows_equal::<B>(p, &want)
+}
+
+/// The streamed schedule's row-wise ECA with `B`'s kernels equals `want`: channel sums
+/// accumulated row by row ([`Backend::channel_sums`]), the gates
+/// ([`eca_grasp::kernels::EcaParams::sums_to_gates`]), then each row scaled
+/// ([`Backend::eca_scale`], and in place).
+fn eca_rows_equal<B: Backend>(p: &EcaProblem, want: &[i8]) -> Result<(), TestCaseError> {
+    let bytes = p.quant.table_bytes();
+    let params = p.quant.params(&bytes);
+    let (c, row) = (p.shape.c, p.shape.w * p.shape.c);
+    let mut gates = vec![0i32; c];
+    for r in p.input.chunks(row) {
+        B::channel_sums(&mut gates, r);
+    }
+    params
+        .sums_to_gates(&mut gates, p.shape.h * p.shape.w)
+        .unwrap();
+    let mut out = vec![0; p.input.len()];
+    for (src, dst) in p.input.chunks(row).zip(out.chunks_mut(row)) {
+        B::eca_scale(&params, &gates, src, dst);
+    }
+    prop_assert_eq!(&out[..], want, "{} eca rows", B::NAME);
+    let mut in_place = p.input.clone();
+    for r in in_place.chunks_mut(row) {
+        B::eca_scale_in_place(&params, &gates, r);
+    }
+    prop_assert_eq!(&in_place[..], want, "{} eca rows in place", B::NAME);
+    Ok(())
 }
 
 /// `B`'s in-place ECA equals `want`.

@@ -41,8 +41,8 @@
 
 use super::reference::check_add;
 use super::{
-    AddParams, Backend, ConvParams, EcaParams, KernelError, ResampleGeometry, Rows,
-    ECA_MAX_CHANNELS,
+    AddParams, Backend, ConvKernel, ConvParams, EcaParams, KernelError, ResampleGeometry, Route,
+    Rows, ECA_MAX_CHANNELS,
 };
 use crate::graph::Shape;
 
@@ -105,35 +105,70 @@ impl Mode {
     }
 }
 
-/// A validated (transposed) convolution, row by row, in configuration `mode`.
-fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
+/// The [`Route`] the rows of convolution `p` take in configuration `mode`: chosen once, when
+/// the layer is prepared, and not again per row (the only place where the backends' choices
+/// are made).
+fn choose_route(p: &ConvParams<'_>, mode: Mode) -> Route {
+    let g = p.geometry;
+    let _ = g;
+    // The AVX-512 VNNI kernel runs dense convolutions only; dilated ones take the int16 tiles.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if g.spec.dilation == 1 && x86::available() {
+        match mode {
+            Mode::Best if g.output.c >= VNNI_MIN_OUT_C => return Route::Vnni,
+            Mode::Vnni => return Route::Vnni,
+            _ => {}
+        }
+    }
+    // `Mode::Best`, or `Mode::Vnni` on a CPU without VNNI.
+    #[cfg(feature = "std")]
+    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
+        return Route::HostRows;
+    }
+    // Helium: int8 operands, `VMLADAVA` (every dense layer whose strip fits its stack
+    // buffer; dilated ones take the int16 tiles).
+    #[cfg(eca_grasp_mve)]
+    if mode != Mode::Int8 && mve::fits(p) {
+        return Route::Helium;
+    }
+    if one_channel_direct(p, mode) {
+        return Route::OneChannel;
+    }
+    let smlad = mode.smlad();
+    let tile = balanced_tile(p, smlad);
+    if mode != Mode::Int8 && tile > 0 && conv::weights_len(p, smlad) <= WEIGHT_CAPACITY {
+        Route::Tiles { tile }
+    } else {
+        Route::Int8
+    }
+}
+
+/// The route of kernel `k` in configuration `mode` of backend `name`: the one chosen at
+/// prepare time, or chosen now for a kernel another backend prepared.
+fn route_of(k: &ConvKernel<'_>, name: &str, mode: Mode) -> Route {
+    k.route_for(name)
+        .unwrap_or_else(|| choose_route(k.params(), mode))
+}
+
+/// A prepared (transposed) convolution over whole tensors, row by row, along `route`.
+fn run_conv(p: &ConvParams<'_>, route: Route, input: &[i8], output: &mut [i8], mode: Mode) {
     let g = p.geometry;
     let row_len = g.output.w * g.output.c;
     if row_len == 0 {
         return;
     }
-    // The AVX-512 VNNI kernel runs dense convolutions only; dilated ones take the int16 tiles.
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    match mode {
-        _ if g.spec.dilation > 1 => {}
-        Mode::Best if g.output.c >= VNNI_MIN_OUT_C && x86::available() => {
-            x86::conv(p, input, output, true);
-            return;
-        }
-        Mode::Vnni if x86::available() => {
-            x86::conv(p, input, output, false);
-            return;
-        }
-        _ => {}
+    if route == Route::Vnni {
+        x86::conv(p, input, output, mode == Mode::Best);
+        return;
     }
-    // Validated: the input holds `h` rows of `w * c` values.
+    // Checked: the input holds `h` rows of `w * c` values.
     let Ok(rows) = Rows::whole(input, g.input.w * g.input.c, g.input.h) else {
         return;
     };
 
     #[cfg(feature = "std")]
-    // `Mode::Best`, or `Mode::Vnni` on a CPU without VNNI
-    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
+    if route == Route::HostRows {
         use rayon::prelude::*;
         let tile = g.output.w;
         let smlad = mode.smlad();
@@ -157,21 +192,30 @@ fn run_conv(p: &ConvParams<'_>, input: &[i8], output: &mut [i8], mode: Mode) {
         );
         return;
     }
+    let _ = mode;
     // Helium: the weights reordered once, one dot product per output pixel.
     #[cfg(eca_grasp_mve)]
-    if mode != Mode::Int8 && mve::conv_tensor::<mve_asm::Mve>(p, &rows, output) {
+    if route == Route::Helium && mve::conv_tensor::<mve_asm::Mve>(p, &rows, output) {
         return;
     }
-    if one_channel_direct(p, mode) {
-        for (oy, row) in output.chunks_mut(row_len).enumerate() {
-            arm::conv_row_1ch(p, &rows, oy, row);
+    match route {
+        Route::OneChannel => {
+            for (oy, row) in output.chunks_mut(row_len).enumerate() {
+                arm::conv_row_1ch(p, &rows, oy, row);
+            }
         }
-        return;
-    }
-    // One set of stack tiles for the whole tensor (not zeroed again for every row).
-    let mut bufs = TileBufs::new();
-    for (oy, row) in output.chunks_mut(row_len).enumerate() {
-        serial_row(p, &rows, oy, row, mode, &mut bufs);
+        Route::Tiles { tile } => {
+            // One set of stack tiles for the whole tensor (not zeroed again for every row).
+            let mut bufs = TileBufs::new();
+            for (oy, row) in output.chunks_mut(row_len).enumerate() {
+                serial_row(p, &rows, oy, row, tile, mode.smlad(), &mut bufs);
+            }
+        }
+        _ => {
+            for (oy, row) in output.chunks_mut(row_len).enumerate() {
+                plain_row(p, &rows, oy, row, route);
+            }
+        }
     }
 }
 
@@ -218,9 +262,8 @@ fn tiles_row(
     }
 }
 
-/// One output row from input rows `rows`, serially: stack tiles where they fit (unless
-/// `mode` is [`Mode::Int8`]), else the buffer-free int8 loops. Not inlined: its callers'
-/// code does not then change its register allocation.
+/// One output row of the int16 stack tiles ([`Route::Tiles`], `tile` pixels each). Not
+/// inlined: its callers' code does not then change its register allocation.
 /// With feature `itcm` it is linked into section `.itcm.serial_row` (with what it inlines: the
 /// int16 tile kernels), which the firmware places in the Cortex-M7's ITCM.
 #[inline(never)]
@@ -233,29 +276,33 @@ fn serial_row(
     rows: &Rows<'_>,
     oy: usize,
     row: &mut [i8],
-    mode: Mode,
+    tile: usize,
+    smlad: bool,
     bufs: &mut TileBufs,
 ) {
-    // Helium: int8 operands, `VMLADAVA` (every dense layer whose strip fits its stack buffer;
-    // dilated ones take the int16 tiles below).
+    tiles_row(
+        p,
+        rows,
+        oy,
+        row,
+        tile,
+        &mut bufs.x,
+        &mut bufs.w,
+        &mut bufs.cache,
+        smlad,
+    );
+}
+
+/// One output row of a route that needs no int16 tiles: Helium strips, the one-channel
+/// heads, or the buffer-free int8 loops (also where a route does not apply on this target).
+fn plain_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], route: Route) {
+    // Helium: int8 operands, `VMLADAVA`.
     #[cfg(eca_grasp_mve)]
-    if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
+    if route == Route::Helium && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
         return;
     }
-    let smlad = mode.smlad();
-    let tile = balanced_tile(p, smlad);
-    if mode != Mode::Int8 && tile > 0 && conv::weights_len(p, smlad) <= WEIGHT_CAPACITY {
-        tiles_row(
-            p,
-            rows,
-            oy,
-            row,
-            tile,
-            &mut bufs.x,
-            &mut bufs.w,
-            &mut bufs.cache,
-            smlad,
-        );
+    if route == Route::OneChannel {
+        arm::conv_row_1ch(p, rows, oy, row);
     } else if p.geometry.spec.transposed {
         conv_i8::conv_transpose2d_row(p, rows, oy, row);
     } else {
@@ -263,24 +310,17 @@ fn serial_row(
     }
 }
 
-/// One output row for [`Backend::conv_row`]: serial; with `std` (unless `mode` asks for the
-/// stack or int8 forms) `host::conv_row`: per-thread int16 buffers on the heap, and a long
-/// row split into pixel ranges across threads.
-fn one_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
-    #[cfg(feature = "std")]
-    if mode != Mode::Stack && mode != Mode::Int8 && mode != Mode::Smlad {
-        host::conv_row(p, rows, oy, row, mode.smlad());
-        return;
-    }
-    // Helium rows first: they need no int16 tiles, so none are made (and zeroed) for them.
-    #[cfg(eca_grasp_mve)]
-    if mode != Mode::Int8 && mve::conv_row::<mve_asm::Mve>(p, rows, oy, row) {
-        return;
-    }
-    if one_channel_direct(p, mode) {
-        arm::conv_row_1ch(p, rows, oy, row);
-    } else {
-        serial_row(p, rows, oy, row, mode, &mut TileBufs::new());
+/// One output row of a prepared convolution along `route` ([`Backend::conv_row_prepared`]):
+/// serial, except [`Route::HostRows`] and [`Route::Vnni`] (`std`): `host::conv_row`, with
+/// per-thread int16 buffers on the heap and a long row split into pixel ranges across
+/// threads.
+fn one_row(p: &ConvParams<'_>, route: Route, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
+    match route {
+        #[cfg(feature = "std")]
+        Route::HostRows | Route::Vnni => host::conv_row(p, rows, oy, row, mode.smlad()),
+        // The int16 tiles, made (and zeroed) for this row only: a row call keeps no state.
+        Route::Tiles { tile } => serial_row(p, rows, oy, row, tile, mode.smlad(), &mut TileBufs::new()),
+        _ => plain_row(p, rows, oy, row, route),
     }
 }
 
@@ -350,34 +390,32 @@ macro_rules! optimized_backend {
         impl Backend for $ty {
             const NAME: &'static str = $name;
 
-            fn conv2d(
-                p: &ConvParams<'_>,
+            fn prepare_conv<'a>(p: &ConvParams<'a>) -> Result<ConvKernel<'a>, KernelError> {
+                let g = p.geometry;
+                p.validate(g.spec.transposed, g.input_len(), g.output_len())?;
+                Ok(ConvKernel::checked(*p, choose_route(p, $mode), Self::NAME))
+            }
+
+            fn conv_prepared(
+                k: &ConvKernel<'_>,
                 input: &[i8],
                 output: &mut [i8],
             ) -> Result<(), KernelError> {
-                p.validate(false, input.len(), output.len())?;
-                run_conv(p, input, output, $mode);
+                k.check_tensor(input.len(), output.len())?;
+                let route = route_of(k, Self::NAME, $mode);
+                run_conv(k.params(), route, input, output, $mode);
                 Ok(())
             }
 
-            fn conv_transpose2d(
-                p: &ConvParams<'_>,
-                input: &[i8],
-                output: &mut [i8],
-            ) -> Result<(), KernelError> {
-                p.validate(true, input.len(), output.len())?;
-                run_conv(p, input, output, $mode);
-                Ok(())
-            }
-
-            fn conv_row(
-                p: &ConvParams<'_>,
+            fn conv_row_prepared(
+                k: &ConvKernel<'_>,
                 input: Rows<'_>,
                 oy: usize,
                 row: &mut [i8],
             ) -> Result<(), KernelError> {
-                p.validate_row(&input, oy, row.len())?;
-                one_row(p, &input, oy, row, $mode);
+                k.check_row(&input, oy, row.len())?;
+                let route = route_of(k, Self::NAME, $mode);
+                one_row(k.params(), route, &input, oy, row, $mode);
                 Ok(())
             }
 
@@ -409,6 +447,18 @@ macro_rules! optimized_backend {
                 data: &mut [i8],
             ) -> Result<(), KernelError> {
                 eca_in_place(p, shape, data)
+            }
+
+            fn eca_scale(p: &EcaParams<'_>, gates: &[i32], input: &[i8], out: &mut [i8]) {
+                eca_scale(p, gates, input, out);
+            }
+
+            fn eca_scale_in_place(p: &EcaParams<'_>, gates: &[i32], data: &mut [i8]) {
+                eca_scale_in_place(p, gates, data);
+            }
+
+            fn channel_sums(sums: &mut [i32], data: &[i8]) {
+                channel_sums(sums, data);
             }
 
             fn resample_row(
@@ -559,6 +609,9 @@ fn add_in_place(p: &AddParams, a: &mut [i8], b: &[i8], vector: bool) -> Result<(
     Ok(())
 }
 
+/// ECA over a whole tensor: the channel sums ([`channel_sums`]), the gates
+/// ([`EcaParams::sums_to_gates`], the one definition both schedules use), then the scaling
+/// ([`eca_scale`]).
 fn eca(
     p: &EcaParams<'_>,
     shape: Shape,
@@ -566,55 +619,98 @@ fn eca(
     output: &mut [i8],
 ) -> Result<(), KernelError> {
     p.validate(shape, input.len(), output.len())?;
-    let mut means = [0i16; ECA_MAX_CHANNELS];
-    eca_means(p, shape, input, &mut means);
-    let c = shape.c;
-    let mut c0 = 0;
-    while c0 < c {
-        let nb = ECA_BLOCK.min(c - c0);
-        let gates = eca_gates(p, c, &means, c0, nb);
-        // Helium: all channels in one block, four per vector.
-        #[cfg(eca_grasp_mve)]
-        if nb == c {
-            mve_asm::eca_scale(p, &gates[..nb], input, output);
-            break;
-        }
-        for (src, dst) in input.chunks_exact(c).zip(output.chunks_exact_mut(c)) {
-            for ((o, &q), &g) in dst[c0..c0 + nb]
-                .iter_mut()
-                .zip(&src[c0..c0 + nb])
-                .zip(&gates[..nb])
-            {
-                *o = p.scale(q, g);
-            }
-        }
-        c0 += nb;
-    }
+    let mut gates = [0i32; ECA_MAX_CHANNELS];
+    let gates = eca_gates(p, shape, input, &mut gates)?;
+    eca_scale(p, gates, input, output);
     Ok(())
 }
 
+/// [`eca`] in place (every sum is taken before anything is overwritten).
 fn eca_in_place(p: &EcaParams<'_>, shape: Shape, data: &mut [i8]) -> Result<(), KernelError> {
     p.validate(shape, data.len(), data.len())?;
-    let mut means = [0i16; ECA_MAX_CHANNELS];
-    eca_means(p, shape, data, &mut means);
-    let c = shape.c;
+    let mut gates = [0i32; ECA_MAX_CHANNELS];
+    let gates = eca_gates(p, shape, data, &mut gates)?;
+    eca_scale_in_place(p, gates, data);
+    Ok(())
+}
+
+/// The `shape.c` gates of a whole ECA input, in `buf`.
+fn eca_gates<'b>(
+    p: &EcaParams<'_>,
+    shape: Shape,
+    input: &[i8],
+    buf: &'b mut [i32; ECA_MAX_CHANNELS],
+) -> Result<&'b [i32], KernelError> {
+    let gates = buf.get_mut(..shape.c).ok_or(KernelError::TooManyChannels {
+        found: shape.c,
+        max: ECA_MAX_CHANNELS,
+    })?;
+    channel_sums(gates, input);
+    p.sums_to_gates(gates, shape.h * shape.w)?;
+    Ok(gates)
+}
+
+/// ECA's scaling of whole pixels: Helium 4 channels per instruction, else
+/// [`EcaParams::scale_pixels`].
+fn eca_scale(p: &EcaParams<'_>, gates: &[i32], input: &[i8], out: &mut [i8]) {
+    #[cfg(eca_grasp_mve)]
+    {
+        mve_asm::eca_scale(p, gates, input, out);
+    }
+    #[cfg(not(eca_grasp_mve))]
+    p.scale_pixels(gates, input, out);
+}
+
+/// [`eca_scale`] in place.
+fn eca_scale_in_place(p: &EcaParams<'_>, gates: &[i32], data: &mut [i8]) {
+    #[cfg(eca_grasp_mve)]
+    {
+        mve_asm::eca_scale_in_place(p, gates, data);
+    }
+    #[cfg(not(eca_grasp_mve))]
+    p.scale_pixels_in_place(gates, data);
+}
+
+/// `sums[c] += data[px][c]` over whole pixels ([`Backend::channel_sums`]): Helium 16
+/// channels per pass over the pixels where the channels come in sixteens, else
+/// [`ECA_BLOCK`] channels per pass.
+fn channel_sums(sums: &mut [i32], data: &[i8]) {
+    let c = sums.len();
+    if c == 0 {
+        return;
+    }
+    #[cfg(eca_grasp_mve)]
+    if c.is_multiple_of(16) {
+        let pixels = data.len() / c;
+        for c0 in (0..c).step_by(16) {
+            let block = &mut sums[c0..c0 + 16];
+            match mve_asm::eca_sums16(data, c, c0, pixels) {
+                Some(s16) => {
+                    for (s, v) in block.iter_mut().zip(s16) {
+                        *s = s.wrapping_add(v);
+                    }
+                }
+                None => {
+                    for px in data.chunks_exact(c) {
+                        for (s, &q) in block.iter_mut().zip(&px[c0..]) {
+                            *s = s.wrapping_add(q as i32);
+                        }
+                    }
+                }
+            }
+        }
+        return;
+    }
     let mut c0 = 0;
     while c0 < c {
         let nb = ECA_BLOCK.min(c - c0);
-        let gates = eca_gates(p, c, &means, c0, nb);
-        #[cfg(eca_grasp_mve)]
-        if nb == c {
-            mve_asm::eca_scale_in_place(p, &gates[..nb], data);
-            break;
-        }
-        for px in data.chunks_exact_mut(c) {
-            for (q, &g) in px[c0..c0 + nb].iter_mut().zip(&gates[..nb]) {
-                *q = p.scale(*q, g);
+        for px in data.chunks_exact(c) {
+            for (s, &q) in sums[c0..c0 + nb].iter_mut().zip(&px[c0..c0 + nb]) {
+                *s = s.wrapping_add(q as i32);
             }
         }
         c0 += nb;
     }
-    Ok(())
 }
 
 /// `term_a` / `term_b` for every int8 value, indexed by `q as u8`.
@@ -629,69 +725,3 @@ fn add_tables(p: &AddParams) -> ([i32; 256], [i32; 256]) {
     (ta, tb)
 }
 
-/// Channel means, summing [`ECA_BLOCK`] channels per pass over the pixels.
-fn eca_means(p: &EcaParams<'_>, shape: Shape, input: &[i8], means: &mut [i16]) {
-    let c = shape.c;
-    let pixels = shape.h * shape.w;
-    let mut c0 = 0;
-    while c0 < c {
-        let nb = ECA_BLOCK.min(c - c0);
-        let mut sums = [0i32; ECA_BLOCK];
-        // Helium: 16 channels per pass over the pixels, four vector accumulators.
-        #[cfg(eca_grasp_mve)]
-        if nb.is_multiple_of(16) {
-            for b in (0..nb).step_by(16) {
-                match mve_asm::eca_sums16(input, c, c0 + b, pixels) {
-                    Some(s16) => sums[b..b + 16].copy_from_slice(&s16),
-                    None => {
-                        for px in input.chunks_exact(c) {
-                            for (s, &q) in sums[b..b + 16].iter_mut().zip(&px[c0 + b..]) {
-                                *s = s.wrapping_add(q as i32);
-                            }
-                        }
-                    }
-                }
-            }
-            for (m, &s) in means[c0..c0 + nb].iter_mut().zip(&sums[..nb]) {
-                *m = p.channel_mean(s, pixels) as i16;
-            }
-            c0 += nb;
-            continue;
-        }
-        for px in input.chunks_exact(c) {
-            for (s, &q) in sums[..nb].iter_mut().zip(&px[c0..c0 + nb]) {
-                *s = s.wrapping_add(q as i32);
-            }
-        }
-        for (m, &s) in means[c0..c0 + nb].iter_mut().zip(&sums[..nb]) {
-            // |mean| <= 255 * 2^ECA_MEAN_FRAC_BITS fits an i16
-            *m = p.channel_mean(s, pixels) as i16;
-        }
-        c0 += nb;
-    }
-}
-
-/// Gates of channels `c0..c0 + nb` from the means (Conv1d with zero padding, then the table).
-fn eca_gates(
-    p: &EcaParams<'_>,
-    channels: usize,
-    means: &[i16],
-    c0: usize,
-    nb: usize,
-) -> [i32; ECA_BLOCK] {
-    let k = p.weights.len();
-    let r = (k - 1) / 2;
-    let mut gates = [0i32; ECA_BLOCK];
-    for (j, g) in gates[..nb].iter_mut().enumerate() {
-        let c = c0 + j;
-        // taps t with 0 <= c + t - r < channels
-        let t0 = r.saturating_sub(c);
-        let t1 = k.min(channels + r - c);
-        let mut acc = 0i32;
-        for t in t0..t1 {
-            acc += p.weights[t] as i32 * means[c + t - r] as i32;
-        }
-        *g = p.gate(acc);
-    }
-    gates
-}

@@ -6,7 +6,9 @@
 //! graph of the supported sizes comes near overflow, and wrapping keeps the sum independent
 //! of the order of terms, so an optimized backend can reorder it freely.
 
-use super::{AddParams, Backend, ConvParams, EcaParams, KernelError, Rows, ECA_MAX_CHANNELS};
+use super::{
+    AddParams, Backend, ConvKernel, ConvParams, EcaParams, KernelError, Rows, ECA_MAX_CHANNELS,
+};
 use crate::graph::Shape;
 
 /// The scalar reference backend.
@@ -25,27 +27,28 @@ fn coord(v: isize, n: usize) -> Option<usize> {
 impl Backend for Reference {
     const NAME: &'static str = "reference";
 
-    fn conv2d(p: &ConvParams<'_>, input: &[i8], output: &mut [i8]) -> Result<(), KernelError> {
-        p.validate(false, input.len(), output.len())?;
-        whole_rows(p, input, output, conv2d_row)
-    }
-
-    fn conv_transpose2d(
-        p: &ConvParams<'_>,
+    fn conv_prepared(
+        k: &ConvKernel<'_>,
         input: &[i8],
         output: &mut [i8],
     ) -> Result<(), KernelError> {
-        p.validate(true, input.len(), output.len())?;
-        whole_rows(p, input, output, conv_transpose2d_row)
+        k.check_tensor(input.len(), output.len())?;
+        let p = k.params();
+        if p.geometry.spec.transposed {
+            whole_rows(p, input, output, conv_transpose2d_row)
+        } else {
+            whole_rows(p, input, output, conv2d_row)
+        }
     }
 
-    fn conv_row(
-        p: &ConvParams<'_>,
+    fn conv_row_prepared(
+        k: &ConvKernel<'_>,
         input: Rows<'_>,
         oy: usize,
         row: &mut [i8],
     ) -> Result<(), KernelError> {
-        p.validate_row(&input, oy, row.len())?;
+        k.check_row(&input, oy, row.len())?;
+        let p = k.params();
         if p.geometry.spec.transposed {
             conv_transpose2d_row(p, &input, oy, row);
         } else {
