@@ -68,23 +68,31 @@ pub(crate) fn run_node<B: Backend>(
     match k {
         NodeKernel::Conv(c) => {
             let g = c.params().geometry;
-            windowed(arena, frame, &io.a, &io.out, g.input.w * g.input.c, |rows, out| {
-                match extent {
+            windowed(
+                arena,
+                frame,
+                &io.a,
+                &io.out,
+                g.input.w * g.input.c,
+                |rows, out| match extent {
                     Extent::Whole => B::conv_prepared(c, rows.data(), out),
                     Extent::Row(y) => B::conv_row_prepared(c, rows, y, out),
-                }
-            })
+                },
+            )
             .map_err(|e| e.at(n))
         }
-        NodeKernel::Resample(g) => {
-            windowed(arena, frame, &io.a, &io.out, g.input.w * g.input.c, |rows, out| {
-                match extent {
-                    Extent::Whole => B::resample(g, rows.data(), out),
-                    Extent::Row(y) => B::resample_row(g, rows, y, out),
-                }
-            })
-            .map_err(|e| e.at(n))
-        }
+        NodeKernel::Resample(g) => windowed(
+            arena,
+            frame,
+            &io.a,
+            &io.out,
+            g.input.w * g.input.c,
+            |rows, out| match extent {
+                Extent::Whole => B::resample(g, rows.data(), out),
+                Extent::Row(y) => B::resample_row(g, rows, y, out),
+            },
+        )
+        .map_err(|e| e.at(n)),
         NodeKernel::Eca { params, shape } => {
             let a = arena_range(&io.a, n)?;
             match extent {
@@ -103,10 +111,10 @@ pub(crate) fn run_node<B: Backend>(
                         let gates = gates_of(gates, shape.c)?;
                         B::eca_scale_in_place(params, gates, bytemuck::cast_slice_mut(data));
                     } else {
-                        let [out, inp, gates] = carve(arena, [io.out.clone(), a, io.gates.clone()])?;
+                        let [out, inp, gates] =
+                            carve(arena, [io.out.clone(), a, io.gates.clone()])?;
                         let gates = gates_of(gates, shape.c)?;
-                        let (inp, out) =
-                            (bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out));
+                        let (inp, out) = (bytemuck::cast_slice(inp), bytemuck::cast_slice_mut(out));
                         B::eca_scale(params, gates, inp, out);
                     }
                     Ok(())
@@ -232,9 +240,10 @@ fn gates_of(b: &mut [u8], c: usize) -> Result<&mut [i32], RunError> {
     let all: &mut [i32] = bytemuck::try_cast_slice_mut(b)
         .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
     let len = all.len();
-    all.get_mut(..c).ok_or(RunError::Arena(ArenaError::OutOfBounds {
-        start: 0,
-        end: 4 * c,
-        len: 4 * len,
-    }))
+    all.get_mut(..c)
+        .ok_or(RunError::Arena(ArenaError::OutOfBounds {
+            start: 0,
+            end: 4 * c,
+            len: 4 * len,
+        }))
 }

@@ -176,7 +176,12 @@ impl<'a> ConvKernel<'a> {
 
     /// Checks the row view and output row of a row call (what
     /// [`ConvParams::validate_row`] checks after the parameters).
-    pub fn check_row(&self, input: &Rows<'_>, oy: usize, row_len: usize) -> Result<(), KernelError> {
+    pub fn check_row(
+        &self,
+        input: &Rows<'_>,
+        oy: usize,
+        row_len: usize,
+    ) -> Result<(), KernelError> {
         let g = &self.params.geometry;
         check_row_view(input, oy, row_len, g.input, g.output, row_span(g.spec))
     }

@@ -113,7 +113,11 @@ pub const fn input_rows(spec: ConvSpec, y: usize) -> (isize, isize) {
     if spec.transposed {
         let t = y + p;
         let phase = t % s;
-        let taps = if phase < k { (k - phase + s - 1) / s } else { 0 };
+        let taps = if phase < k {
+            (k - phase + s - 1) / s
+        } else {
+            0
+        };
         let hi = t / s;
         (hi - taps + 1, hi)
     } else {

@@ -382,14 +382,25 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             } else {
                 Src::Arena(operand(a)?, 1)
             },
-            b: if node.op == Op::Add { operand(b)? } else { 0..0 },
+            b: if node.op == Op::Add {
+                operand(b)?
+            } else {
+                0..0
+            },
             gates: if matches!(node.op, Op::Eca { .. }) {
                 self.gates_range(graph, n)
             } else {
                 0..0
             },
         };
-        run_node::<B>(self.prepared.kernel(n)?, n, self.arena, input, &io, Extent::Row(r))
+        run_node::<B>(
+            self.prepared.kernel(n)?,
+            n,
+            self.arena,
+            input,
+            &io,
+            Extent::Row(r),
+        )
     }
 
     /// A whole-tensor ECA step (its input kept whole in the arena).
@@ -400,7 +411,14 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             self.plan.whole_range(n + 1, shape.len()),
             Src::Arena(self.plan.whole_range(u, shape.len()), shape.h),
         );
-        run_node::<B>(self.prepared.kernel(n)?, n, self.arena, &[], &io, Extent::Whole)
+        run_node::<B>(
+            self.prepared.kernel(n)?,
+            n,
+            self.arena,
+            &[],
+            &io,
+            Extent::Whole,
+        )
     }
 }
 

@@ -116,7 +116,13 @@ fn conv_prepared_equal<B: Backend>(p: &ConvProblem, want: &[i8]) -> Result<(), T
     for (k, whose) in kernels {
         let mut out = p.output_buffer();
         B::conv_prepared(&k, &p.input, &mut out).unwrap();
-        prop_assert_eq!(&out[..], want, "{} conv_prepared, {} kernel", B::NAME, whose);
+        prop_assert_eq!(
+            &out[..],
+            want,
+            "{} conv_prepared, {} kernel",
+            B::NAME,
+            whose
+        );
         let mut ring = vec![0i8; slots * rl];
         let mut rng = Rng::new(p.input_zero_point as u64 ^ 0x5eed);
         let mut rows_out = p.output_buffer();
@@ -125,7 +131,13 @@ fn conv_prepared_equal<B: Backend>(p: &ConvProblem, want: &[i8]) -> Result<(), T
             let rows = Rows::ring(&ring, rl, slots).unwrap();
             B::conv_row_prepared(&k, rows, oy, &mut rows_out[oy * ol..][..ol]).unwrap();
         }
-        prop_assert_eq!(&rows_out[..], want, "{} conv_row_prepared, {} kernel", B::NAME, whose);
+        prop_assert_eq!(
+            &rows_out[..],
+            want,
+            "{} conv_row_prepared, {} kernel",
+            B::NAME,
+            whose
+        );
     }
     Ok(())
 }

@@ -28,7 +28,10 @@ fn one_kernel_per_node_of_its_op() {
                 (Op::Conv { .. }, NodeKernel::Conv(_))
                     | (Op::Eca { .. }, NodeKernel::Eca { .. })
                     | (Op::Add, NodeKernel::Add(_))
-                    | (Op::MaxPool { .. } | Op::Upsample { .. }, NodeKernel::Resample(_))
+                    | (
+                        Op::MaxPool { .. } | Op::Upsample { .. },
+                        NodeKernel::Resample(_)
+                    )
             );
             assert!(ok, "node {i} ({}) got {k:?}", node.label);
         }
@@ -128,7 +131,10 @@ fn kernels_prepared_for_another_backend_give_the_same_bytes() {
 fn prepared_state_is_fixed_size() {
     let a = random_blob(small_specs()[0], 1);
     let b = random_blob(small_specs()[1], 1);
-    let (ma, mb) = (Model::from_bytes(&a).unwrap(), Model::from_bytes(&b).unwrap());
+    let (ma, mb) = (
+        Model::from_bytes(&a).unwrap(),
+        Model::from_bytes(&b).unwrap(),
+    );
     let sp = stream_plan(mb.graph()).unwrap();
     let mut buf = vec![0u8; sp.bytes() + 16];
     let e = StreamRunner::from_prepared(Prepared::new(ma).unwrap(), &sp, align_arena(&mut buf))

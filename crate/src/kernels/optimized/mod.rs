@@ -314,12 +314,21 @@ fn plain_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], rou
 /// serial, except [`Route::HostRows`] and [`Route::Vnni`] (`std`): `host::conv_row`, with
 /// per-thread int16 buffers on the heap and a long row split into pixel ranges across
 /// threads.
-fn one_row(p: &ConvParams<'_>, route: Route, rows: &Rows<'_>, oy: usize, row: &mut [i8], mode: Mode) {
+fn one_row(
+    p: &ConvParams<'_>,
+    route: Route,
+    rows: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    mode: Mode,
+) {
     match route {
         #[cfg(feature = "std")]
         Route::HostRows | Route::Vnni => host::conv_row(p, rows, oy, row, mode.smlad()),
         // The int16 tiles, made (and zeroed) for this row only: a row call keeps no state.
-        Route::Tiles { tile } => serial_row(p, rows, oy, row, tile, mode.smlad(), &mut TileBufs::new()),
+        Route::Tiles { tile } => {
+            serial_row(p, rows, oy, row, tile, mode.smlad(), &mut TileBufs::new())
+        }
         _ => plain_row(p, rows, oy, row, route),
     }
 }
@@ -724,4 +733,3 @@ fn add_tables(p: &AddParams) -> ([i32; 256], [i32; 256]) {
     }
     (ta, tb)
 }
-
