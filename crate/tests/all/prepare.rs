@@ -145,5 +145,7 @@ fn prepared_state_is_fixed_size() {
         core::mem::size_of_val(&Prepared::new(mb).unwrap())
     );
     assert_eq!(Prepared::BYTES, core::mem::size_of::<Prepared<'_>>());
-    eprintln!("Prepared::BYTES on this host: {}", Prepared::BYTES);
+    // The README's figure (x86_64): 32 node kernels of a few words and blob slices each.
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(Prepared::BYTES, 12_936);
 }
