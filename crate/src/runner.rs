@@ -136,7 +136,6 @@ impl From<DecodeError> for RunError {
 /// A prepared model bound to an arena.
 pub struct Runner<'m, 'a> {
     prepared: Prepared<'m>,
-    model: Model<'m>,
     plan: Plan,
     arena: &'a mut [u8],
 }
@@ -144,7 +143,7 @@ pub struct Runner<'m, 'a> {
 impl fmt::Debug for Runner<'_, '_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Runner")
-            .field("spec", &self.model.spec())
+            .field("spec", &self.prepared.model().spec())
             .field("arena_bytes", &self.arena.len())
             .field("planned_bytes", &self.plan.bytes())
             .finish()
@@ -166,7 +165,6 @@ impl<'m, 'a> Runner<'m, 'a> {
         check_arena_aligned(&plan, arena)?;
         Ok(Runner {
             prepared,
-            model,
             plan,
             arena,
         })
@@ -179,7 +177,7 @@ impl<'m, 'a> Runner<'m, 'a> {
 
     /// The model.
     pub fn model(&self) -> &Model<'m> {
-        &self.model
+        self.prepared.model()
     }
 
     /// The memory plan in use.
@@ -195,10 +193,13 @@ impl<'m, 'a> Runner<'m, 'a> {
     /// Quantization of tensor `t`.
     pub fn quant(&self, t: TensorId) -> TensorQuant {
         // Validated at parse time: every tensor has an entry.
-        self.model.tensor_quant(t).unwrap_or(TensorQuant {
-            scale: 1.0,
-            zero_point: 0,
-        })
+        self.prepared
+            .model()
+            .tensor_quant(t)
+            .unwrap_or(TensorQuant {
+                scale: 1.0,
+                zero_point: 0,
+            })
     }
 
     /// The input buffer (NHWC int8, quantized as [`Runner::quant`]`(0)`), to fill before
@@ -229,7 +230,7 @@ impl<'m, 'a> Runner<'m, 'a> {
 
     /// The int8 map of output `head` (`1 x H x W`).
     pub fn output(&self, head: Head) -> &[i8] {
-        let t = self.model.graph().outputs()[head as usize];
+        let t = self.prepared.model().graph().outputs()[head as usize];
         self.tensor_in_range(t)
     }
 
@@ -244,7 +245,7 @@ impl<'m, 'a> Runner<'m, 'a> {
         &mut self,
         mut observer: impl FnMut(TensorId, &[i8]),
     ) -> Result<(), RunError> {
-        let graph = *self.model.graph();
+        let graph = self.prepared.model().graph();
         for (i, node) in graph.nodes().iter().enumerate() {
             let out_t = i + 1;
             let k = self.prepared.kernel(i)?;
@@ -266,7 +267,7 @@ impl<'m, 'a> Runner<'m, 'a> {
     /// CRC-32/ISO-HDLC (the zlib / PNG CRC) of the four output maps in [`Head::ALL`] order:
     /// the `maps-crc32` figure the tool and the firmware print.
     pub fn maps_crc32(&self) -> u32 {
-        let out = self.model.graph().output_shape();
+        let out = self.prepared.model().graph().output_shape();
         maps_crc32_rows(
             |head, y| &self.output(head)[y * out.w..(y + 1) * out.w],
             out.h,
@@ -282,7 +283,7 @@ impl<'m, 'a> Runner<'m, 'a> {
         &mut self,
         config: &DecodeConfig,
     ) -> Result<heapless::Vec<Grasp, N>, RunError> {
-        let graph = *self.model.graph();
+        let graph = self.prepared.model().graph();
         let shape = graph.output_shape();
         let outs = graph.outputs();
         let quant = outs.map(|t| RowQuant::from(self.quant(t)));

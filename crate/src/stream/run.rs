@@ -22,7 +22,6 @@ use crate::runner::RunError;
 /// [`StreamRunner::run_detect`] read it from the caller.
 pub struct StreamRunner<'m, 'p, 'a> {
     prepared: Prepared<'m>,
-    model: Model<'m>,
     plan: &'p StreamPlan,
     arena: &'a mut [u8],
 }
@@ -30,7 +29,7 @@ pub struct StreamRunner<'m, 'p, 'a> {
 impl fmt::Debug for StreamRunner<'_, '_, '_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("StreamRunner")
-            .field("spec", &self.model.spec())
+            .field("spec", &self.prepared.model().spec())
             .field("arena_bytes", &self.arena.len())
             .field("planned_bytes", &self.plan.bytes())
             .finish()
@@ -80,7 +79,6 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         }
         Ok(StreamRunner {
             prepared,
-            model,
             plan,
             arena,
         })
@@ -93,7 +91,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
 
     /// The model.
     pub fn model(&self) -> &Model<'m> {
-        &self.model
+        self.prepared.model()
     }
 
     /// The plan in use.
@@ -103,10 +101,13 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
 
     fn quant(&self, t: TensorId) -> TensorQuant {
         // Validated at parse time: every tensor has an entry.
-        self.model.tensor_quant(t).unwrap_or(TensorQuant {
-            scale: 1.0,
-            zero_point: 0,
-        })
+        self.prepared
+            .model()
+            .tensor_quant(t)
+            .unwrap_or(TensorQuant {
+                scale: 1.0,
+                zero_point: 0,
+            })
     }
 
     /// Runs the graph on `input` (the quantized NHWC frame, [`Graph::input_shape`]'s length)
@@ -183,7 +184,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         config: &DecodeConfig,
         mut tap: impl FnMut(usize, [&[i8]; 4]),
     ) -> Result<Detection<N>, RunError> {
-        let graph = *self.model.graph();
+        let graph = *self.prepared.model().graph();
         let shape = graph.output_shape();
         let outs = graph.outputs();
         let quant = outs.map(|t| RowQuant::from(self.quant(t)));
@@ -241,7 +242,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         input: &[i8],
         sink: &mut RowSink<'_, E>,
     ) -> Result<(), E> {
-        let graph = *self.model.graph();
+        let graph = *self.prepared.model().graph();
         let expected = graph.input_shape().len();
         if input.len() != expected {
             return Err(RunError::Input {
