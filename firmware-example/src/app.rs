@@ -12,6 +12,7 @@ use eca_grasp::runner::Runner;
 use eca_grasp::stream::{StreamPlan, StreamRunner};
 use embedded_hal::delay::DelayNs;
 use embedded_hal::digital::{Error as _, ErrorKind, OutputPin};
+use static_cell::StaticCell;
 
 /// Most grasps one frame reports (the decoder's `num_peaks` caps it further).
 pub const MAX_GRASPS: usize = 4;
@@ -123,6 +124,8 @@ pub enum AppError<E> {
     Frame(E),
     /// The busy LED could not be driven.
     Led(ErrorKind),
+    /// The runner's static was already taken (the model loaded twice).
+    Loaded,
 }
 
 impl<E> AppError<E> {
@@ -134,6 +137,7 @@ impl<E> AppError<E> {
             AppError::Run(_) => 4,
             AppError::Frame(_) => 5,
             AppError::Led(_) => 6,
+            AppError::Loaded => 7,
         }
     }
 }
@@ -147,14 +151,25 @@ pub struct Report {
     pub maps_crc32: u32,
 }
 
-/// Parses `blob`, checks it is the network `expected` (the one the `arena` was sized for),
-/// binds the arena, logs the model, and returns the runner.
+/// The tensor schedule's runner: its prepared model (every node's kernel, 7,664 bytes with
+/// the runner on the Cortex-M7) lives in this static, not on the stack.
 #[cfg(not(feature = "streamed"))]
-pub fn load<'m, 'a, E>(
-    blob: &'m [u8],
+static RUNNER: StaticCell<Runner<'static, 'static>> = StaticCell::new();
+
+/// The streamed schedule's runner and frame, in a static as [`RUNNER`] is.
+#[cfg(feature = "streamed")]
+static STREAMED: StaticCell<Streamed<'static, 'static, 'static, 'static>> = StaticCell::new();
+
+/// Parses `blob`, checks it is the network `expected` (the one the `arena` was sized for),
+/// binds the arena, logs the model, and returns the runner, placed in a static. Not inlined:
+/// the runner is built in this function's frame, which is gone before the frame runs.
+#[cfg(not(feature = "streamed"))]
+#[inline(never)]
+pub fn load<E>(
+    blob: &'static [u8],
     expected: NetSpec,
-    arena: &'a mut [u8],
-) -> Result<Runner<'m, 'a>, AppError<E>> {
+    arena: &'static mut [u8],
+) -> Result<&'static mut Runner<'static, 'static>, AppError<E>> {
     let model = open(blob, expected)?;
     let arena_len = arena.len();
     let runner = Runner::new(model, arena).map_err(AppError::Run)?;
@@ -163,19 +178,20 @@ pub fn load<'m, 'a, E>(
         runner.arena_used(),
         arena_len
     );
-    Ok(runner)
+    RUNNER.try_init(runner).ok_or(AppError::Loaded)
 }
 
 /// [`load`] for the streamed schedule: `plan` is the firmware's compile-time plan (a blob
 /// of another graph is [`RunError::PlanMismatch`]), `frame` the input frame buffer.
 #[cfg(feature = "streamed")]
-pub fn load_streamed<'m, 'p, 'a, 'f, E>(
-    blob: &'m [u8],
+#[inline(never)]
+pub fn load_streamed<E>(
+    blob: &'static [u8],
     expected: NetSpec,
-    plan: &'p StreamPlan,
-    arena: &'a mut [u8],
-    frame: &'f mut [i8],
-) -> Result<Streamed<'m, 'p, 'a, 'f>, AppError<E>> {
+    plan: &'static StreamPlan,
+    arena: &'static mut [u8],
+    frame: &'static mut [i8],
+) -> Result<&'static mut Streamed<'static, 'static, 'static, 'static>, AppError<E>> {
     let model = open(blob, expected)?;
     let arena_len = arena.len();
     let runner = StreamRunner::new(model, plan, arena).map_err(AppError::Run)?;
@@ -186,7 +202,9 @@ pub fn load_streamed<'m, 'p, 'a, 'f, E>(
         plan.step_count(),
         plan.executed_macs()
     );
-    Ok(Streamed { runner, frame })
+    STREAMED
+        .try_init(Streamed { runner, frame })
+        .ok_or(AppError::Loaded)
 }
 
 /// Parses `blob`, checks it holds network `expected`, and logs the model.

@@ -203,9 +203,9 @@ where
         bytemuck::cast_slice_mut(frame),
     );
     let mut frame_cycles = 0u64;
-    let result = engine.and_then(|mut engine| {
+    let result = engine.and_then(|engine| {
         let start = cycles();
-        let report = app::run_frame(&mut engine, source, led);
+        let report = app::run_frame(engine, source, led);
         frame_cycles = cycles().wrapping_sub(start);
         let report = report?;
         app::log_report(&report);
