@@ -44,6 +44,7 @@ use eca_grasp::arena::ArenaError;
 use eca_grasp::blob::{BlobError, Model};
 use eca_grasp::grasp::{DecodeConfig, Grasp};
 use eca_grasp::plan::{plan, ALIGN};
+use eca_grasp::prepare::Prepared;
 use eca_grasp::preprocess::{
     parse_camera_file, to_int8, CameraFileError, ColourFormat, ColourImage, Crop, DepthFormat,
     DepthImage, Frame, PreprocessError,
@@ -352,7 +353,8 @@ enum Engine {
         arena_len: usize,
     },
     Streamed {
-        model: Model<'static>,
+        /// The model's kernels, prepared once by `eg_runner_init`.
+        prepared: Prepared<'static>,
         plan: StreamPlan,
         arena: *mut u8,
         arena_len: usize,
@@ -808,10 +810,13 @@ pub unsafe extern "C" fn eg_runner_init(
             {
                 return Err(EG_ERR_OVERLAP);
             }
-            // The runtime's own checks (plan, arena), once here rather than at the first run.
-            StreamRunner::new(m, &plan, &mut *arena_slice).map_err(run_status)?;
+            // The model prepared once, and the runtime's own checks (plan, arena), here rather
+            // than at the first run.
+            let prepared = Prepared::new(m).map_err(run_status)?;
+            StreamRunner::from_prepared(prepared.clone(), &plan, &mut *arena_slice)
+                .map_err(run_status)?;
             Engine::Streamed {
-                model: m,
+                prepared,
                 plan,
                 arena,
                 arena_len,
@@ -854,7 +859,7 @@ impl Engine {
     fn model(&self) -> Model<'static> {
         match self {
             Engine::Tensors { runner, .. } => *runner.model(),
-            Engine::Streamed { model, .. } => *model,
+            Engine::Streamed { prepared, .. } => *prepared.model(),
         }
     }
 
@@ -1219,7 +1224,7 @@ pub unsafe extern "C" fn eg_run(
                 (found, r.maps_crc32())
             }
             Engine::Streamed {
-                model,
+                prepared,
                 plan,
                 arena,
                 arena_len,
@@ -1235,7 +1240,8 @@ pub unsafe extern "C" fn eg_run(
                         core::slice::from_raw_parts(*input, *input_len),
                     )
                 };
-                let mut sr = StreamRunner::new(*model, plan, a).map_err(run_status)?;
+                let mut sr =
+                    StreamRunner::from_prepared(prepared.clone(), plan, a).map_err(run_status)?;
                 let d = sr
                     .run_detect::<EG_MAX_GRASPS>(i, &config)
                     .map_err(run_status)?;
