@@ -51,7 +51,7 @@ use eca_grasp::preprocess::{
 };
 use eca_grasp::quant::QuantParams;
 use eca_grasp::runner::{RunError, Runner};
-use eca_grasp::stream::{stream_plan, StreamPlan, StreamRunner};
+use eca_grasp::stream::{stream_plan, Detection, StreamPlan, StreamRunner};
 
 /// A status code: [`EG_OK`] (0) or one of the `EG_ERR_*` codes. [`eg_status_str`] gives
 /// its text.
@@ -1240,11 +1240,7 @@ pub unsafe extern "C" fn eg_run(
                         core::slice::from_raw_parts(*input, *input_len),
                     )
                 };
-                let mut sr =
-                    StreamRunner::from_prepared(prepared.clone(), plan, a).map_err(run_status)?;
-                let d = sr
-                    .run_detect::<EG_MAX_GRASPS>(i, &config)
-                    .map_err(run_status)?;
+                let d = run_streamed(prepared, plan, a, i, &config)?;
                 (d.grasps, d.maps_crc32)
             }
         };
@@ -1261,6 +1257,21 @@ pub unsafe extern "C" fn eg_run(
         unsafe { ptr::write_unaligned(detection, value) };
         Ok(())
     })())
+}
+
+/// One streamed frame with a runner over `prepared` (copied into this frame, which is not
+/// inlined into `eg_run`: the tensor schedule's calls keep no copy of it on their stack).
+#[inline(never)]
+fn run_streamed(
+    prepared: &Prepared<'static>,
+    plan: &StreamPlan,
+    arena: &mut [u8],
+    input: &[i8],
+    config: &DecodeConfig,
+) -> Result<Detection<EG_MAX_GRASPS>, eg_status> {
+    let mut sr = StreamRunner::from_prepared(prepared.clone(), plan, arena).map_err(run_status)?;
+    sr.run_detect::<EG_MAX_GRASPS>(input, config)
+        .map_err(run_status)
 }
 
 /// The Cortex-M panic handler. No call of this API is meant to reach it (every input is
