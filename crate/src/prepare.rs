@@ -26,8 +26,10 @@
 //! # Ok(()) }
 //! ```
 
-use crate::blob::{add_params, conv_params, eca_params, resample_geometry, LayerParams, Model};
-use crate::graph::{Op, Shape, MAX_NODES};
+use crate::blob::{
+    add_params, conv_params, eca_params, resample_geometry, LayerParams, Model, TensorQuant,
+};
+use crate::graph::{Op, Shape, TensorId, MAX_NODES};
 use crate::kernels::{
     Active, AddParams, Backend, ConvKernel, EcaParams, KernelError, ResampleGeometry,
 };
@@ -118,6 +120,15 @@ impl<'m> Prepared<'m> {
     /// The model.
     pub fn model(&self) -> &Model<'m> {
         &self.model
+    }
+
+    /// Quantization of tensor `t` (what both runners report).
+    pub(crate) fn quant(&self, t: TensorId) -> TensorQuant {
+        // Validated at parse time: every tensor has an entry.
+        self.model.tensor_quant(t).unwrap_or(TensorQuant {
+            scale: 1.0,
+            zero_point: 0,
+        })
     }
 
     /// The name of the backend it was prepared for ([`Backend::NAME`]).

@@ -192,14 +192,7 @@ impl<'m, 'a> Runner<'m, 'a> {
 
     /// Quantization of tensor `t`.
     pub fn quant(&self, t: TensorId) -> TensorQuant {
-        // Validated at parse time: every tensor has an entry.
-        self.prepared
-            .model()
-            .tensor_quant(t)
-            .unwrap_or(TensorQuant {
-                scale: 1.0,
-                zero_point: 0,
-            })
+        self.prepared.quant(t)
     }
 
     /// The input buffer (NHWC int8, quantized as [`Runner::quant`]`(0)`), to fill before

@@ -100,14 +100,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
     }
 
     fn quant(&self, t: TensorId) -> TensorQuant {
-        // Validated at parse time: every tensor has an entry.
-        self.prepared
-            .model()
-            .tensor_quant(t)
-            .unwrap_or(TensorQuant {
-                scale: 1.0,
-                zero_point: 0,
-            })
+        self.prepared.quant(t)
     }
 
     /// Runs the graph on `input` (the quantized NHWC frame, [`Graph::input_shape`]'s length)
