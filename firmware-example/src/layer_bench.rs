@@ -316,6 +316,7 @@ pub fn run() -> i32 {
     let p = ConvParams {
         geometry: g,
         weights,
+        layout: eca_grasp::kernels::WeightLayout::Ohwi,
         bias,
         multiplier,
         shift,

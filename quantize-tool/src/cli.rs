@@ -186,6 +186,30 @@ pub struct QuantizeArgs {
     /// Percentile for `--method percentile`.
     #[arg(long, default_value_t = 99.99)]
     pub percentile: f64,
+    /// Pack the weights offline for one target's kernels (the same values, reordered): `m55`
+    /// stores the dense convolutions the Cortex-M55 Helium kernels run as columns, so that the
+    /// board reorders nothing per call; such a blob runs on the M55 build, the reference
+    /// kernels and the host, and the other boards refuse it. `portable`: OHWI, every backend.
+    #[arg(long, value_enum, default_value_t = PackArg::Portable)]
+    pub pack: PackArg,
+}
+
+/// The target the weights are packed for (`--pack`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PackArg {
+    /// OHWI weights: every backend runs the blob.
+    Portable,
+    /// The Cortex-M55 Helium kernels' column order.
+    M55,
+}
+
+impl From<PackArg> for eca_grasp::blob::Packing {
+    fn from(a: PackArg) -> Self {
+        match a {
+            PackArg::Portable => eca_grasp::blob::Packing::Portable,
+            PackArg::M55 => eca_grasp::blob::Packing::M55,
+        }
+    }
 }
 
 /// Arguments of `quantize eval`.
@@ -793,6 +817,7 @@ impl QuantizeConfig {
             arch,
             size,
             method: a.method.method(a.percentile)?,
+            pack: a.pack.into(),
         })
     }
 }

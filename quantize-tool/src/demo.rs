@@ -131,6 +131,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         arch: None,
         size: cfg.size,
         method: Method::Mse,
+        pack: eca_grasp::blob::Packing::Portable,
     };
     let (blob, qreport) = pipeline::quantize_loaded(&qcfg, &model)?;
     let quantize_s = t0.elapsed();

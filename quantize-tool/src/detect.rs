@@ -483,12 +483,13 @@ pub fn read_maps(path: &Path, graph: &Graph) -> Result<[Vec<i8>; 4]> {
 }
 
 /// Reads ([`fsutil::read_blob_file`], bounded) and validates a blob file (one-line errors
-/// naming the file).
+/// naming the file), with its weights unpacked to the portable OHWI layout
+/// ([`eca_grasp::blob::unpack`]: a blob packed for a board, e.g. `--pack m55`, runs on the
+/// host's kernels with the same values).
 pub fn read_blob(path: &Path) -> Result<Vec<u8>> {
     let bytes = fsutil::read_blob_file(path)?;
-    eca_grasp::blob::Model::from_bytes(&bytes)
-        .with_context(|| format!("{} is not a usable model blob", path.display()))?;
-    Ok(bytes)
+    eca_grasp::blob::unpack(&bytes)
+        .with_context(|| format!("{} is not a usable model blob", path.display()))
 }
 
 /// Decodes up to `n` grasps from the int8 output maps of `graph` (quantized as `quant`

@@ -258,7 +258,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
     }
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
     let blob = match &cfg.blob {
-        Some(p) => Some(fsutil::read_blob_file(p)?),
+        Some(p) => Some(crate::detect::read_blob(p)?),
         None => None,
     };
     let mut engine = match &blob {

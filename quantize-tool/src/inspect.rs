@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use eca_grasp::blob::{header, BlobError, LayerOp, Model, TensorQuant};
 use eca_grasp::graph::{NetSpec, Op, Shape};
+use eca_grasp::kernels::WeightLayout;
 use eca_grasp::plan::{keep_all_bytes, plan};
 use serde::Serialize;
 
@@ -48,6 +49,9 @@ pub struct LayerInfo {
     pub weight_bytes: usize,
     /// Multiply-accumulates per frame.
     pub macs: u64,
+    /// The order of a convolution's weights (`ohwi`, or `columns` in a blob packed for the
+    /// Cortex-M55); `None` for the other ops.
+    pub weight_layout: Option<String>,
 }
 
 /// One execution schedule's figures for the blob's graph.
@@ -175,6 +179,9 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
                     if relu {
                         g.push_str(" +relu");
                     }
+                    if let Some(l) = model.layer(i).filter(|l| l.layout() != WeightLayout::Ohwi) {
+                        g.push_str(&format!(" w:{}", l.layout()));
+                    }
                     g
                 }
                 Op::Eca { k, .. } => format!("k{k} over {} ch", n.out_shape.c),
@@ -198,6 +205,12 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
                 out_zero_point: qo.zero_point,
                 weight_bytes,
                 macs: graph.node_macs(i),
+                weight_layout: matches!(n.op, Op::Conv { .. }).then(|| {
+                    model
+                        .layer(i)
+                        .map_or("ohwi", |l| l.layout().name())
+                        .to_string()
+                }),
             }
         })
         .collect();

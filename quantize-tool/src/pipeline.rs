@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use eca_grasp::blob::Packing;
 use eca_grasp::float_ref::{FloatModel, Tensor};
 use eca_grasp::graph::{Arch, Op};
 use eca_grasp::plan::{keep_all_bytes, plan};
@@ -55,6 +56,8 @@ pub struct QuantizeConfig {
     pub size: usize,
     /// Range method.
     pub method: Method,
+    /// The target the weights are packed for (`--pack`; portable: OHWI, every backend).
+    pub pack: Packing,
 }
 
 /// One line of the per-layer report.
@@ -93,6 +96,10 @@ pub struct QuantizeReport {
     pub layers: Vec<LayerReport>,
     /// Blob (flash) bytes.
     pub blob_bytes: usize,
+    /// The target the weights are packed for (`portable` or `m55`).
+    pub packing: String,
+    /// Layers whose weights are packed in a layout other than OHWI.
+    pub packed_layers: usize,
     /// Planned arena bytes of the tensor schedule.
     pub arena_bytes: usize,
     /// Planned arena bytes of the streamed schedule (the input frame apart); `None` when the
@@ -273,6 +280,8 @@ pub fn quantize_loaded(
         cfg.method
     );
     let (blob, layers) = quantize_model(model, &inputs, cfg.method, &metadata)?;
+    // The same values, the weights reordered for the target's kernels.
+    let (blob, packed_layers) = eca_grasp::blob::pack(&blob, cfg.pack)?;
     let report = QuantizeReport {
         weights: cfg.weights.display().to_string(),
         spec: format!(
@@ -283,6 +292,8 @@ pub fn quantize_loaded(
         calibration_images: inputs.len(),
         layers,
         blob_bytes: blob.len(),
+        packing: cfg.pack.name().to_string(),
+        packed_layers,
         arena_bytes: plan(&graph).bytes(),
         streamed_arena_bytes: crate::inspect::SchedulePlan::of(
             crate::schedule::Schedule::Streamed,
@@ -330,6 +341,14 @@ pub fn write_report(w: &mut impl std::io::Write, r: &QuantizeReport) -> std::io:
         r.keep_all_bytes,
         r.macs as f64 / 1e9
     )?;
+    if r.packed_layers > 0 {
+        writeln!(
+            w,
+            "weights packed for {}: {} layers in its layout (runs there, on the reference \
+             kernels and on the host; other boards refuse it)",
+            r.packing, r.packed_layers
+        )?;
+    }
     if fsutil::is_device_or_fifo(Path::new(&r.out)) {
         writeln!(
             w,

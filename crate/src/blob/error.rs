@@ -30,11 +30,12 @@ pub enum BlobError {
         /// The first eight bytes found.
         found: [u8; 8],
     },
-    /// The blob has another format version.
+    /// The blob has a format version this reader does not read (it reads 1 to
+    /// [`FORMAT_VERSION`](super::FORMAT_VERSION)).
     UnsupportedVersion {
         /// Version in the blob.
         found: u16,
-        /// The version this reader reads.
+        /// The newest version this reader reads.
         expected: u16,
     },
     /// The declared total length cannot hold the header, tables and metadata (plus CRC).
@@ -62,6 +63,15 @@ pub enum BlobError {
     ReservedNonZero {
         /// Offset of the first such byte (of the field holding it).
         offset: usize,
+    },
+    /// A record's weight-layout code (flags bits 1..=2, format version 2) is not one of
+    /// [`WeightLayout::code`](crate::kernels::WeightLayout::code), or names a layout its node
+    /// may not have (anything but OHWI on a node other than a dense Conv2d).
+    BadWeightLayout {
+        /// The node.
+        node: usize,
+        /// The code found.
+        code: u8,
     },
     /// The architecture code is not one of [`Arch::code`](crate::graph::Arch::code).
     UnknownArch {
@@ -287,8 +297,13 @@ impl fmt::Display for BlobError {
             }
             BadMagic { found } => write!(f, "not a model blob: magic {found:02x?}, expected \"ECAGRASP\""),
             UnsupportedVersion { found, expected } => {
-                write!(f, "unsupported blob format version {found}, expected {expected}")
+                write!(f, "unsupported blob format version {found}, expected 1 to {expected}")
             }
+            BadWeightLayout { node, code } => write!(
+                f,
+                "node {node}: weight layout code {code} is unknown or not allowed for its op \
+                 (only a dense Conv2d may store columns, code 1)"
+            ),
             DeclaredLengthTooSmall { declared, min } => write!(
                 f,
                 "declared blob length {declared} too small, the header implies at least {min}"

@@ -68,7 +68,7 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 //!
-//! # Format, version 1
+//! # Format, version 2
 //!
 //! All integers are little-endian; offsets are absolute byte offsets from the start of the
 //! file. `n` is the graph's node count, so there are `n + 1` tensors. `align16(x)` rounds up
@@ -94,7 +94,7 @@
 //! | offset | size | type | field |
 //! |---|---|---|---|
 //! | 0 | 8 | `[u8; 8]` | magic [`MAGIC`] = `b"ECAGRASP"` |
-//! | 8 | 2 | `u16` | format version, [`FORMAT_VERSION`] = 1 |
+//! | 8 | 2 | `u16` | format version, 1 or [`FORMAT_VERSION`] = 2 (version 1 is version 2 with every weight-layout code 0) |
 //! | 10 | 1 | `u8` | architecture, [`Arch::code`](crate::graph::Arch::code) (1 = eca-graspnet, 2 = grconvnet3, 3 = ggcnn, 4 = ggcnn2) |
 //! | 11 | 1 | `u8` | reserved, 0 |
 //! | 12 | 4 | `u32` | `total_len`: length of the whole file in bytes, CRC trailer included |
@@ -118,7 +118,7 @@
 //! | offset | size | type | field |
 //! |---|---|---|---|
 //! | 0 | 1 | `u8` | op code ([`LayerOp`]): 1 Conv2d, 2 ConvTranspose2d, 3 Eca, 4 Add, 5 MaxPool2d, 6 Upsample (bilinear, `align_corners`); must match the graph node |
-//! | 1 | 1 | `u8` | flags: bit 0 = ReLU fused (must match the graph), bits 4..=7 = dilation - 1 (Conv2d; must match the graph, 0 otherwise), other bits 0 |
+//! | 1 | 1 | `u8` | flags: bit 0 = ReLU fused (must match the graph), bits 1..=2 = weight layout (version 2, Conv2d only: [`WeightLayout::code`](crate::kernels::WeightLayout::code), 0 = OHWI, 1 = columns; 0 otherwise), bits 4..=7 = dilation - 1 (Conv2d; must match the graph, 0 otherwise), other bits 0 |
 //! | 2 | 1 | `u8` | scalar count (Conv: 2..=8, Eca: 6..=8, Add: 7..=8, MaxPool2d / Upsample: 0..=8; [`LayerOp::min_scalars`]) |
 //! | 3 | 1 | `u8` | section count (Conv: 4, Eca: 2, Add / MaxPool2d / Upsample: 0) |
 //! | 4 | 2 | `u16` | input tensor 0 |
@@ -138,7 +138,7 @@
 //!
 //! | op | section | content | exact length | checked |
 //! |---|---|---|---|---|
-//! | Conv2d / ConvTranspose2d | 0 | weights `i8`, OHWI `[out_c][k][k][in_c]`, symmetric | `out_c k k in_c` | no -128 |
+//! | Conv2d / ConvTranspose2d | 0 | weights `i8`, OHWI `[out_c][ky][kx][in_c]`, or with layout code 1 (a dense Conv2d only) `[out_c][kx][ky][in_c]`, symmetric | `out_c k k in_c` | no -128 |
 //! | | 1 | bias `i32 [out_c]` (scale = input scale * weight scale) | `4 out_c` | |
 //! | | 2 | requantization multiplier `i32 [out_c]`, Q31 | `4 out_c` | 0 or in [2^30, 2^31) |
 //! | | 3 | requantization shift `i32 [out_c]` (positive = left) | `4 out_c` | in [-31, 30] |
@@ -190,12 +190,16 @@
 //! the tensor schedule at most 2.5 s).
 
 mod error;
+#[cfg(feature = "std")]
+mod pack;
 mod params;
 mod reader;
 #[cfg(feature = "std")]
 mod writer;
 
 pub use error::BlobError;
+#[cfg(feature = "std")]
+pub use pack::{pack, packed_layers, unpack, Packing};
 pub(crate) use params::{add_params, conv_params, eca_params, resample_geometry};
 pub use reader::{AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, Model, Scalars};
 #[cfg(feature = "std")]
@@ -206,8 +210,9 @@ use core::fmt;
 
 /// The eight magic bytes every blob starts with.
 pub const MAGIC: [u8; 8] = *b"ECAGRASP";
-/// The format version this reader reads and the writer writes.
-pub const FORMAT_VERSION: u16 = 1;
+/// The format version the writer writes, and the newest this reader reads (it reads every
+/// version from 1: a version-1 blob is a version-2 blob whose layers all hold OHWI weights).
+pub const FORMAT_VERSION: u16 = 2;
 /// Length of the fixed header.
 pub const HEADER_LEN: usize = 32;
 /// Length of one tensor-quant entry.
@@ -304,6 +309,12 @@ pub mod record {
     pub const DILATION_SHIFT: u8 = 4;
     /// Mask of the dilation bits.
     pub const DILATION_MASK: u8 = 0xF0;
+    /// Flags bits 1..=2 (format version 2): the convolution's weight layout,
+    /// [`WeightLayout::code`](crate::kernels::WeightLayout::code) (0 in version 1 and for
+    /// every other op).
+    pub const LAYOUT_SHIFT: u8 = 1;
+    /// Mask of the weight-layout bits.
+    pub const LAYOUT_MASK: u8 = 0x06;
 }
 
 /// Offset of the layer table for a graph of `nodes` nodes.

@@ -35,6 +35,7 @@ pub(crate) fn conv_params<'m>(
     Ok(ConvParams {
         geometry: ConvGeometry::new(spec, graph.shape(node.inputs[0]))?,
         weights: c.weights,
+        layout: c.layout,
         bias: c.bias,
         multiplier: c.multiplier,
         shift: c.shift,

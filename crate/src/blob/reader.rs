@@ -8,7 +8,7 @@ use super::{
     TENSOR_QUANT_LEN,
 };
 use crate::graph::{Arch, ConvSpec, Graph, NetSpec, Node, Op, TensorId};
-use crate::kernels::Resample;
+use crate::kernels::{Resample, WeightLayout};
 use crate::quant::{scale_is_valid, zero_point_is_valid, I32s, U16s};
 use core::fmt;
 
@@ -68,8 +68,11 @@ pub struct ConvLayer<'a> {
     pub spec: ConvSpec,
     /// ReLU fused (also expressed by `act_min`).
     pub relu: bool,
-    /// Weights, OHWI `[out_c][k][k][in_c]`, in [-127, 127].
+    /// Weights, ordered as `layout` says (OHWI `[out_c][ky][kx][in_c]` unless the blob was
+    /// packed for a target), in [-127, 127].
     pub weights: &'a [i8],
+    /// The order of `weights` (format version 2; always OHWI in version 1).
+    pub layout: WeightLayout,
     /// Bias per output channel.
     pub bias: I32s<'a>,
     /// Q31 requantization multiplier per output channel (0 or in [2^30, 2^31)).
@@ -149,6 +152,7 @@ pub struct LayerView<'a> {
     op: LayerOp,
     node_op: Op,
     relu: bool,
+    layout: WeightLayout,
     scalars: Scalars,
     sections: [&'a [u8]; MAX_SECTIONS],
     n_sections: usize,
@@ -166,6 +170,10 @@ impl<'a> LayerView<'a> {
     /// ReLU fused (convolutions only).
     pub const fn relu(&self) -> bool {
         self.relu
+    }
+    /// The order of the weights (OHWI for every op but a packed Conv2d).
+    pub const fn layout(&self) -> WeightLayout {
+        self.layout
     }
     /// The record's scalars.
     pub fn scalars(&self) -> &[i32] {
@@ -194,6 +202,7 @@ impl<'a> LayerView<'a> {
                 spec,
                 relu,
                 weights: self.weights(),
+                layout: self.layout,
                 bias: I32s::truncating(self.section(1)),
                 multiplier: I32s::truncating(self.section(2)),
                 shift: I32s::truncating(self.section(3)),
@@ -314,7 +323,7 @@ impl<'a> Model<'a> {
             });
         }
         let version = u16_at(bytes, h::VERSION);
-        if version != FORMAT_VERSION {
+        if version == 0 || version > FORMAT_VERSION {
             return Err(BlobError::UnsupportedVersion {
                 found: version,
                 expected: FORMAT_VERSION,
@@ -341,6 +350,7 @@ impl<'a> Model<'a> {
     pub fn from_bytes(bytes: &'a [u8]) -> Result<Model<'a>, BlobError> {
         // Framing: magic, version, length, CRC.
         let total = Self::peek_len(bytes)?;
+        let version = u16_at(bytes, h::VERSION);
         let have = bytes.len();
         if have < total {
             return Err(BlobError::Truncated { need: total, have });
@@ -450,7 +460,9 @@ impl<'a> Model<'a> {
         // Layer records.
         for (i, node) in graph.nodes().iter().enumerate() {
             let rec = layer_off + RECORD_LEN * i;
-            validate_record(bytes, &graph, i, node, rec, data_start, end, layer_off)?;
+            validate_record(
+                bytes, &graph, i, node, rec, data_start, end, layer_off, version,
+            )?;
         }
 
         // Every record's kernel parameters, through the kernels' own validation.
@@ -506,6 +518,11 @@ impl<'a> Model<'a> {
             op,
             node_op: node.op,
             relu: matches!(node.op, Op::Conv { relu: true, .. }),
+            // Validated: a known code, allowed for the node (OHWI for every other op).
+            layout: WeightLayout::from_code(
+                (b[rec + r::FLAGS] & r::LAYOUT_MASK) >> r::LAYOUT_SHIFT,
+            )
+            .unwrap_or(WeightLayout::Ohwi),
             scalars,
             sections,
             n_sections,
@@ -535,6 +552,7 @@ fn validate_record(
     data_start: usize,
     end: usize,
     layer_off: usize,
+    version: u16,
 ) -> Result<(), BlobError> {
     let code = bytes[rec + r::OP];
     let found = LayerOp::from_code(code).ok_or(BlobError::UnknownOp { node: i, code })?;
@@ -547,9 +565,23 @@ fn validate_record(
         });
     }
     let flags = bytes[rec + r::FLAGS];
-    if flags & !(r::FLAG_RELU | r::DILATION_MASK) != 0 {
+    // Version 1 has no weight-layout bits: they are reserved there.
+    let layout_bits = if version >= 2 { r::LAYOUT_MASK } else { 0 };
+    if flags & !(r::FLAG_RELU | r::DILATION_MASK | layout_bits) != 0 {
         return Err(BlobError::ReservedNonZero {
             offset: rec + r::FLAGS,
+        });
+    }
+    let layout_code = (flags & r::LAYOUT_MASK) >> r::LAYOUT_SHIFT;
+    let layout_ok = match (WeightLayout::from_code(layout_code), node.op) {
+        (Some(l), Op::Conv { spec, .. }) => l.allowed_for(&spec),
+        (Some(WeightLayout::Ohwi), _) => true,
+        _ => false,
+    };
+    if !layout_ok {
+        return Err(BlobError::BadWeightLayout {
+            node: i,
+            code: layout_code,
         });
     }
     let relu = matches!(node.op, Op::Conv { relu: true, .. });

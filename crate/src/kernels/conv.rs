@@ -7,13 +7,90 @@ use super::rows::{check_row_view, Rows};
 use super::stage::OutputStage;
 use crate::quant::{I32s, Rescale};
 
+/// How a convolution's int8 weights are ordered (the blob's per-layer layout tag, format
+/// version 2; see [`crate::blob`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum WeightLayout {
+    /// OHWI, `[out_c][ky][kx][in_c]`: what every backend reads (every version-1 blob).
+    #[default]
+    Ohwi,
+    /// `[out_c][kx][ky][in_c]`, column-major taps: the order of the Cortex-M55 Helium kernels'
+    /// strips, where an output pixel is one dot product over `k * k * in_c` contiguous values.
+    /// Only a dense (not transposed, not dilated) convolution may have it. Read by
+    /// [`Reference`](super::Reference) and by the Helium route; the other board
+    /// configurations refuse it at prepare time ([`KernelError::WeightLayout`]), and the
+    /// host's [`Optimized`](super::Optimized) computes such a layer with the reference rows.
+    Columns,
+}
+
+impl WeightLayout {
+    /// The layout's code in a layer record (flags bits 1..=2).
+    pub const fn code(self) -> u8 {
+        match self {
+            WeightLayout::Ohwi => 0,
+            WeightLayout::Columns => 1,
+        }
+    }
+
+    /// The layout of record code `code`, if there is one.
+    pub const fn from_code(code: u8) -> Option<Self> {
+        match code {
+            0 => Some(WeightLayout::Ohwi),
+            1 => Some(WeightLayout::Columns),
+            _ => None,
+        }
+    }
+
+    /// Its name (`ohwi`, `columns`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            WeightLayout::Ohwi => "ohwi",
+            WeightLayout::Columns => "columns",
+        }
+    }
+
+    /// Index of weight `(o, ky, kx, i)` of a `k x k` kernel with `ic` input channels.
+    #[inline(always)]
+    pub const fn index(
+        self,
+        o: usize,
+        ky: usize,
+        kx: usize,
+        i: usize,
+        k: usize,
+        ic: usize,
+    ) -> usize {
+        match self {
+            WeightLayout::Ohwi => ((o * k + ky) * k + kx) * ic + i,
+            WeightLayout::Columns => ((o * k + kx) * k + ky) * ic + i,
+        }
+    }
+
+    /// Whether convolution `spec` may store its weights in this layout.
+    pub const fn allowed_for(self, spec: &crate::graph::ConvSpec) -> bool {
+        match self {
+            WeightLayout::Ohwi => true,
+            WeightLayout::Columns => !spec.transposed && spec.dilation == 1,
+        }
+    }
+}
+
+impl core::fmt::Display for WeightLayout {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Everything a (transposed) convolution needs besides its input and output buffers.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvParams<'a> {
     /// Validated shapes.
     pub geometry: ConvGeometry,
-    /// OHWI int8 weights, `out_c * k * k * in_c`.
+    /// int8 weights, `out_c * k * k * in_c`, ordered as `layout` says.
     pub weights: &'a [i8],
+    /// The order of `weights`.
+    pub layout: WeightLayout,
     /// Per output channel int32 bias (scale `input_scale * weight_scale[c]`).
     pub bias: I32s<'a>,
     /// Per output channel Q31 multiplier (`input_scale * weight_scale[c] / output_scale`).
@@ -58,6 +135,12 @@ impl ConvParams<'_> {
         check_len(Buffer::Input, input_len, g.input_len())?;
         check_len(Buffer::Output, output_len, g.output_len())?;
         check_len(Buffer::Weights, self.weights.len(), g.weight_len())?;
+        if !self.layout.allowed_for(&g.spec) {
+            return Err(KernelError::WeightLayout {
+                layout: self.layout,
+                backend: "any",
+            });
+        }
         let oc = g.spec.out_c;
         check_len(Buffer::Bias, self.bias.len(), oc)?;
         check_len(Buffer::Multiplier, self.multiplier.len(), oc)?;

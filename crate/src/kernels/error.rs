@@ -175,6 +175,16 @@ pub enum KernelError {
         /// Rows the output has.
         rows: usize,
     },
+    /// The weights are ordered in a layout this backend's kernels do not read (a blob packed
+    /// for another target; `quantize` writes the portable OHWI layout unless told to pack),
+    /// or in one the convolution may not have (`backend` "any": columns on a transposed or
+    /// dilated convolution).
+    WeightLayout {
+        /// The weights' layout.
+        layout: super::WeightLayout,
+        /// The backend that refused it.
+        backend: &'static str,
+    },
     /// A ring of input rows holds fewer rows than one output row reads.
     RingTooShort {
         /// Rows the ring holds.
@@ -242,6 +252,17 @@ impl fmt::Display for KernelError {
             KernelError::Row { row, rows } => {
                 write!(f, "output row {row} of a tensor of {rows} rows")
             }
+            KernelError::WeightLayout { layout, backend } if *backend == "any" => write!(
+                f,
+                "weights in the {layout} layout, which only a dense (not transposed, not \
+                 dilated) convolution may have"
+            ),
+            KernelError::WeightLayout { layout, backend } => write!(
+                f,
+                "weights packed in the {layout} layout, which the {backend} kernels do not \
+                 read (a blob packed for another target: re-quantize without --pack, or \
+                 unpack it on the host)"
+            ),
             KernelError::RingTooShort { slots, need } => write!(
                 f,
                 "a ring of {slots} input rows, one output row reads {need}"

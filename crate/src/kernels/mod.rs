@@ -45,7 +45,9 @@
 //!
 //! ```
 //! use eca_grasp::graph::{ConvSpec, Shape};
-//! use eca_grasp::kernels::{Backend, ConvGeometry, ConvParams, Optimized, OutputStage, Reference};
+//! use eca_grasp::kernels::{
+//!     Backend, ConvGeometry, ConvParams, Optimized, OutputStage, Reference, WeightLayout,
+//! };
 //! use eca_grasp::quant::{i32_le_bytes, I32s};
 //! let spec = ConvSpec::dense(false, 2, 1, 1, 1, 0, 0);
 //! let geometry = ConvGeometry::new(spec, Shape::new(2, 1, 2))?;
@@ -53,6 +55,7 @@
 //! let p = ConvParams {
 //!     geometry,
 //!     weights: &[1, 2],
+//!     layout: WeightLayout::Ohwi,
 //!     bias: I32s::new(&bias)?,
 //!     multiplier: I32s::new(&mult)?,
 //!     shift: I32s::new(&shift)?,
@@ -101,7 +104,7 @@ pub use crate::quant::I32s;
 pub use crate::quant::{eca_sigmoid_table, EcaQuant, ECA_TABLE_RANGE};
 pub use add::{AddParams, ADD_LEFT_SHIFT};
 pub use backend::{add_channel_sums, Active, Backend};
-pub use conv::{ConvKernel, ConvParams, Route};
+pub use conv::{ConvKernel, ConvParams, Route, WeightLayout};
 pub use eca::{
     EcaParams, EcaScalars, ECA_GATE_ONE, ECA_MAX_CHANNELS, ECA_MAX_K, ECA_MAX_PIXELS,
     ECA_MEAN_FRAC_BITS, ECA_TABLE_LEN,

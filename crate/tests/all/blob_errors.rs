@@ -105,6 +105,7 @@ blob_error_variants!(
     BadScale,
     BadZeroPoint,
     UnknownOp,
+    BadWeightLayout,
     OpMismatch,
     LayerMismatch,
     ScalarCount,
@@ -177,9 +178,9 @@ fn every_variant_is_produced_precisely() {
         },
     );
     check(
-        e.raw(|b, _| set_u16(b, h::VERSION, 2)),
+        e.raw(|b, _| set_u16(b, h::VERSION, 3)),
         BlobError::UnsupportedVersion {
-            found: 2,
+            found: 3,
             expected: FORMAT_VERSION,
         },
     );
@@ -390,6 +391,10 @@ fn every_variant_is_produced_precisely() {
     check(
         e.sealed(|b, g| b[rec(g, 1) + r::OP] = 0),
         BlobError::UnknownOp { node: 1, code: 0 },
+    );
+    check(
+        e.sealed(|b, g| b[rec(g, 0) + r::FLAGS] |= 2 << r::LAYOUT_SHIFT),
+        BlobError::BadWeightLayout { node: 0, code: 2 },
     );
     check(
         e.sealed(|b, g| b[rec(g, 0) + r::OP] = LayerOp::Add.code()),
@@ -838,10 +843,12 @@ fn every_variant_is_produced_precisely() {
             expected: 1,
         },
     );
+    // Weight-layout code 1 (columns) on a dilated convolution: a layout it may not have.
     check(
         g2.sealed(|b, g| b[rec(g, dilated) + r::FLAGS] |= 0x02),
-        BlobError::ReservedNonZero {
-            offset: rec(&g2.graph, dilated) + r::FLAGS,
+        BlobError::BadWeightLayout {
+            node: dilated,
+            code: 1,
         },
     );
     check(

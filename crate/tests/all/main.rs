@@ -13,6 +13,7 @@ mod blob_roundtrip;
 mod grasp_stream;
 mod kernels_conformance;
 mod kernels_microflow;
+mod packing;
 mod prepare;
 mod runner_errors;
 mod stream_plan;

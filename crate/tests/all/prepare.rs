@@ -147,5 +147,5 @@ fn prepared_state_is_fixed_size() {
     assert_eq!(Prepared::BYTES, core::mem::size_of::<Prepared<'_>>());
     // The README's figure (x86_64): 32 node kernels of a few words and blob slices each.
     #[cfg(target_arch = "x86_64")]
-    assert_eq!(Prepared::BYTES, 12_936);
+    assert_eq!(Prepared::BYTES, 13_192);
 }

@@ -47,6 +47,7 @@ fn blob_sizes_are_the_readme_figures() {
             arch: None,
             size,
             method: DEFAULT_METHOD,
+            pack: eca_grasp::blob::Packing::Portable,
         };
         let report = pipeline::run(&cfg).expect("quantize");
         let on_disk = std::fs::metadata(&cfg.out).unwrap().len() as usize;

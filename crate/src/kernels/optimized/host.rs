@@ -159,6 +159,7 @@ mod tests {
             let p = ConvParams {
                 geometry: g,
                 weights: &weights,
+                layout: crate::kernels::WeightLayout::Ohwi,
                 bias: I32s::new(bias).unwrap(),
                 multiplier: I32s::new(mult).unwrap(),
                 shift: I32s::new(shift).unwrap(),

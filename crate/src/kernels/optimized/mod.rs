@@ -41,8 +41,8 @@
 
 use super::reference::check_add;
 use super::{
-    AddParams, Backend, ConvKernel, ConvParams, EcaParams, KernelError, ResampleGeometry, Route,
-    Rows, ECA_MAX_CHANNELS,
+    AddParams, Backend, ConvKernel, ConvParams, EcaParams, KernelError, Reference,
+    ResampleGeometry, Route, Rows, WeightLayout, ECA_MAX_CHANNELS,
 };
 use crate::graph::Shape;
 
@@ -111,6 +111,15 @@ impl Mode {
 fn choose_route(p: &ConvParams<'_>, mode: Mode) -> Route {
     let g = p.geometry;
     let _ = g;
+    // Weights packed for the Helium strips: that route, or none of this target's (the
+    // caller refuses the layer, or on the host runs the reference rows).
+    if p.layout != WeightLayout::Ohwi {
+        #[cfg(eca_grasp_mve)]
+        if mode != Mode::Int8 && mve::fits(p) {
+            return Route::Helium;
+        }
+        return Route::Generic;
+    }
     // The AVX-512 VNNI kernel runs dense convolutions only; dilated ones take the int16 tiles.
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if g.spec.dilation == 1 && x86::available() {
@@ -155,6 +164,11 @@ fn run_conv(p: &ConvParams<'_>, route: Route, input: &[i8], output: &mut [i8], m
     let g = p.geometry;
     let row_len = g.output.w * g.output.c;
     if row_len == 0 {
+        return;
+    }
+    if route == Route::Generic {
+        // Only a layout none of this target's kernels reads (checked parameters: cannot fail).
+        let _ = Reference::conv_prepared(&ConvKernel::checked(*p, route, ""), input, output);
         return;
     }
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -323,6 +337,11 @@ fn one_row(
     mode: Mode,
 ) {
     match route {
+        // Only a layout none of this target's kernels reads (checked: cannot fail).
+        Route::Generic => {
+            let k = ConvKernel::checked(*p, route, "");
+            let _ = Reference::conv_row_prepared(&k, *rows, oy, row);
+        }
         #[cfg(feature = "std")]
         Route::HostRows | Route::Vnni => host::conv_row(p, rows, oy, row, mode.smlad()),
         // The int16 tiles, made (and zeroed) for this row only: a row call keeps no state.
@@ -402,7 +421,17 @@ macro_rules! optimized_backend {
             fn prepare_conv<'a>(p: &ConvParams<'a>) -> Result<ConvKernel<'a>, KernelError> {
                 let g = p.geometry;
                 p.validate(g.spec.transposed, g.input_len(), g.output_len())?;
-                Ok(ConvKernel::checked(*p, choose_route(p, $mode), Self::NAME))
+                let route = choose_route(p, $mode);
+                // A layer packed for another target: a board configuration refuses it; the
+                // host's `Optimized` computes it with the reference rows (the tool unpacks
+                // such blobs when it reads them, `blob::unpack`).
+                if route == Route::Generic && !(cfg!(feature = "std") && $mode == Mode::Best) {
+                    return Err(KernelError::WeightLayout {
+                        layout: p.layout,
+                        backend: Self::NAME,
+                    });
+                }
+                Ok(ConvKernel::checked(*p, route, Self::NAME))
             }
 
             fn conv_prepared(

@@ -37,7 +37,7 @@
 //! tails are tested against the reference kernels on the host.
 
 use super::phase::Axis;
-use crate::kernels::{ConvParams, Rows};
+use crate::kernels::{ConvParams, Rows, WeightLayout};
 
 /// Bytes of the strip (`J_y` padded input rows) the kernel keeps on the stack.
 pub const STRIP_CAPACITY: usize = 48 * 1024;
@@ -256,6 +256,11 @@ pub fn conv_row<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: 
         return false;
     }
     let mut strip = [0i8; STRIP_CAPACITY];
+    // Weights packed as columns (dense layers only): one dot product per pixel.
+    if p.layout == WeightLayout::Columns && !p.geometry.spec.transposed {
+        row_columns::<L>(p, p.weights, input, oy, row, &mut strip);
+        return true;
+    }
     let mut phase_w = [0i8; 2 * PHASE_WEIGHTS_CAPACITY];
     conv_row_with::<L>(p, input, oy, row, &mut strip, &mut phase_w);
     true
@@ -426,38 +431,81 @@ fn store(row: &mut [i8], oc: usize, ob: usize, px: [usize; 2], pair: bool, q: [i
     }
 }
 
-/// int8 weights of a whole convolution, reordered once per call for [`conv_tensor`].
+/// int8 weights of a whole convolution, reordered once per call for [`conv_tensor`] (OHWI
+/// weights only: weights packed as columns are read where they are).
 pub const WEIGHT_CACHE_CAPACITY: usize = 40 * 1024;
 
-/// The whole output of the validated, non-transposed convolution `p` (every row), with the
-/// weights reordered once per call so that every output pixel is **one** dot product: the
-/// strip of each row is stored column-major (`[col][ky][in_c]`) and the weights as
-/// `[o][kx][ky][in_c]`, so a pixel's `k` columns are one contiguous run of `k * k * in_c`
-/// values. `false` (nothing written) for a transposed convolution or when the weights or a
-/// strip do not fit ([`WEIGHT_CACHE_CAPACITY`], [`STRIP_CAPACITY`]); the caller then runs
-/// the rows one by one ([`conv_row`]).
-#[inline(never)]
+/// The whole output of the validated, non-transposed convolution `p` (every row), every
+/// output pixel **one** dot product: the strip of each row is stored column-major
+/// (`[col][ky][in_c]`) and the weights as `[o][kx][ky][in_c]`
+/// ([`WeightLayout::Columns`]), so a pixel's `k` columns are one contiguous run of
+/// `k * k * in_c` values. Weights packed that way (by `quantize --pack m55`) are read in
+/// place; OHWI weights are reordered once per call into a stack cache of
+/// [`WEIGHT_CACHE_CAPACITY`]. `false` (nothing written) for a transposed convolution or when
+/// the OHWI weights or a strip do not fit ([`WEIGHT_CACHE_CAPACITY`], [`STRIP_CAPACITY`]);
+/// the caller then runs the rows one by one ([`conv_row`]).
 pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut [i8]) -> bool {
+    let g = p.geometry;
+    if g.spec.transposed || !fits(p) {
+        return false;
+    }
+    if p.layout == WeightLayout::Columns {
+        tensor_columns::<L>(p, p.weights, input, output);
+        return true;
+    }
+    let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
+    if oc * k * k * ic > WEIGHT_CACHE_CAPACITY {
+        return false;
+    }
+    tensor_reordered::<L>(p, input, output);
+    true
+}
+
+/// [`conv_tensor`] of OHWI weights: reordered into columns in a stack cache first (its own
+/// frame, so that packed weights never reserve the cache's stack).
+#[inline(never)]
+fn tensor_reordered<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut [i8]) {
     let g = p.geometry;
     let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
     let kk = k * k * ic;
-    if g.spec.transposed || oc * kk > WEIGHT_CACHE_CAPACITY || !fits(p) {
-        return false;
-    }
     let mut wcache = [0i8; WEIGHT_CACHE_CAPACITY];
-    let mut strip = [0i8; STRIP_CAPACITY];
-    // [o][kx][ky][in_c] and the per-channel bias corrections.
     for o in 0..oc {
         for kx in 0..k {
             for ky in 0..k {
-                let src = ((o * k + ky) * k + kx) * ic;
-                L::copy(
-                    &mut wcache[o * kk + (kx * k + ky) * ic..][..ic],
-                    &p.weights[src..src + ic],
-                );
+                let src = WeightLayout::Ohwi.index(o, ky, kx, 0, k, ic);
+                let dst = WeightLayout::Columns.index(o, ky, kx, 0, k, ic);
+                L::copy(&mut wcache[dst..][..ic], &p.weights[src..src + ic]);
             }
         }
     }
+    tensor_columns::<L>(p, &wcache[..oc * kk], input, output);
+}
+
+/// Every output row of `p` with column-major weights `w`, one strip on the stack.
+#[inline(never)]
+fn tensor_columns<L: Lanes>(p: &ConvParams<'_>, w: &[i8], input: &Rows<'_>, output: &mut [i8]) {
+    let g = p.geometry;
+    let row_len = g.output.w * g.output.c;
+    let mut strip = [0i8; STRIP_CAPACITY];
+    for (oy, row) in output.chunks_mut(row_len).enumerate() {
+        row_columns::<L>(p, w, input, oy, row, &mut strip);
+    }
+}
+
+/// Output row `oy` of the dense convolution `p` with column-major weights `w`
+/// (`[o][kx][ky][in_c]`): the row's column-major strip (`[col][ky][in_c]`, zero point
+/// outside the image), then one dot product of `k * k * in_c` values per output pixel.
+fn row_columns<L: Lanes>(
+    p: &ConvParams<'_>,
+    w: &[i8],
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    strip: &mut [i8],
+) {
+    let g = p.geometry;
+    let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
+    let kk = k * k * ic;
     let zp = p.input_zero_point as i8;
     let stage = Stage {
         zero_point: p.output.zero_point,
@@ -465,59 +513,54 @@ pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut 
         max: p.output.max,
     };
     let (ow, iw, ih) = (g.output.w, g.input.w, g.input.h);
-    let row_len = ow * oc;
     let col_bytes = k * ic;
     let data = input.data();
     let (s, pad) = (g.spec.stride, g.spec.pad);
-    for (oy, row) in output.chunks_mut(row_len).enumerate() {
-        let plan = row_plan(p, oy);
-        // The column-major strip of this row: [col][ky][in_c].
-        for j in 0..k {
-            let iy = plan.y0 + j as isize;
-            let src =
-                (iy >= 0 && iy < ih as isize).then(|| &data[input.start(iy as usize)..][..iw * ic]);
-            for c in 0..plan.cols {
-                let dst = &mut strip[c * col_bytes + j * ic..][..ic];
-                let ix = plan.lo + c as isize;
-                match src {
-                    Some(src) if ix >= 0 && (ix as usize) < iw => {
-                        L::copy(dst, &src[ix as usize * ic..][..ic]);
-                    }
-                    _ => dst.fill(zp),
+    let plan = row_plan(p, oy);
+    // The column-major strip of this row: [col][ky][in_c].
+    for j in 0..k {
+        let iy = plan.y0 + j as isize;
+        let src =
+            (iy >= 0 && iy < ih as isize).then(|| &data[input.start(iy as usize)..][..iw * ic]);
+        for c in 0..plan.cols {
+            let dst = &mut strip[c * col_bytes + j * ic..][..ic];
+            let ix = plan.lo + c as isize;
+            match src {
+                Some(src) if ix >= 0 && (ix as usize) < iw => {
+                    L::copy(dst, &src[ix as usize * ic..][..ic]);
                 }
+                _ => dst.fill(zp),
             }
-        }
-        let mut ob = 0;
-        while ob < oc {
-            let pair = oc - ob >= 2;
-            let chans = [ob, if pair { ob + 1 } else { ob }];
-            let sum_w = chans.map(|o| L::sum(&wcache[o * kk..(o + 1) * kk]));
-            let lp = lane_params(p, chans, sum_w);
-            let w0 = &wcache[chans[0] * kk..][..kk];
-            let w1 = &wcache[chans[1] * kk..][..kk];
-            // Output pixel ox starts at strip column ox * s - pad - lo.
-            let base =
-                |ox: usize| ((ox * s) as isize - pad as isize - plan.lo) as usize * col_bytes;
-            let mut ox = 0;
-            while ox < ow {
-                let ox2 = if ox + 1 < ow { ox + 1 } else { ox };
-                let (s0, s1) = (base(ox), base(ox2));
-                let mut acc = [0i32; 4];
-                L::dot2x2(
-                    &mut acc,
-                    kk,
-                    &strip[s0..s0 + kk],
-                    &strip[s1..s1 + kk],
-                    w0,
-                    w1,
-                );
-                store(row, oc, ob, [ox, ox2], pair, L::requantize(acc, &lp, stage));
-                ox = ox2 + 1;
-            }
-            ob += if pair { 2 } else { 1 };
         }
     }
-    true
+    let mut ob = 0;
+    while ob < oc {
+        let pair = oc - ob >= 2;
+        let chans = [ob, if pair { ob + 1 } else { ob }];
+        let sum_w = chans.map(|o| L::sum(&w[o * kk..(o + 1) * kk]));
+        let lp = lane_params(p, chans, sum_w);
+        let w0 = &w[chans[0] * kk..][..kk];
+        let w1 = &w[chans[1] * kk..][..kk];
+        // Output pixel ox starts at strip column ox * s - pad - lo.
+        let base = |ox: usize| ((ox * s) as isize - pad as isize - plan.lo) as usize * col_bytes;
+        let mut ox = 0;
+        while ox < ow {
+            let ox2 = if ox + 1 < ow { ox + 1 } else { ox };
+            let (s0, s1) = (base(ox), base(ox2));
+            let mut acc = [0i32; 4];
+            L::dot2x2(
+                &mut acc,
+                kk,
+                &strip[s0..s0 + kk],
+                &strip[s1..s1 + kk],
+                w0,
+                w1,
+            );
+            store(row, oc, ob, [ox, ox2], pair, L::requantize(acc, &lp, stage));
+            ox = ox2 + 1;
+        }
+        ob += if pair { 2 } else { 1 };
+    }
 }
 
 #[cfg(test)]
@@ -614,6 +657,7 @@ mod tests {
         let p = ConvParams {
             geometry,
             weights: &weights,
+            layout: crate::kernels::WeightLayout::Ohwi,
             bias: I32s::new(&bias).unwrap(),
             multiplier: I32s::new(&mult).unwrap(),
             shift: I32s::new(&shift).unwrap(),
@@ -642,6 +686,45 @@ mod tests {
                 "{spec:?}: the whole-tensor path refused a convolution"
             );
         }
+        if spec.transposed {
+            return;
+        }
+        // The same weights packed as columns: the reference, the rows and the whole tensor
+        // read them in place and give the same bytes.
+        let (k, ic) = (spec.k, spec.in_c);
+        let mut packed = weights.clone();
+        for o in 0..spec.out_c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    for i in 0..ic {
+                        packed[WeightLayout::Columns.index(o, ky, kx, i, k, ic)] =
+                            weights[WeightLayout::Ohwi.index(o, ky, kx, i, k, ic)];
+                    }
+                }
+            }
+        }
+        let pc = ConvParams {
+            weights: &packed,
+            layout: WeightLayout::Columns,
+            ..p
+        };
+        let mut reference = std::vec![0x55i8; out.len()];
+        Reference::conv(&pc, &input, &mut reference).unwrap();
+        assert_eq!(reference, want, "{spec:?}: the reference on columns");
+        let mut rows_c = std::vec![0x55i8; out.len()];
+        for (oy, r) in rows_c.chunks_mut(row_len).enumerate() {
+            assert!(
+                conv_row::<Model>(&pc, &rows, oy, r),
+                "{spec:?} does not fit"
+            );
+        }
+        assert_eq!(rows_c, want, "{spec:?} on {h} x {w}, columns, row by row");
+        let mut whole_c = std::vec![0x55i8; out.len()];
+        assert!(conv_tensor::<Model>(&pc, &rows, &mut whole_c));
+        assert_eq!(
+            whole_c, want,
+            "{spec:?} on {h} x {w}, columns, whole tensor"
+        );
     }
 
     fn spec(
@@ -683,6 +766,7 @@ mod tests {
             let p = ConvParams {
                 geometry,
                 weights: &weights,
+                layout: crate::kernels::WeightLayout::Ohwi,
                 bias: I32s::new(&words).unwrap(),
                 multiplier: I32s::new(&mult).unwrap(),
                 shift: I32s::new(&words).unwrap(),

@@ -151,6 +151,7 @@ impl ConvProblem {
         ConvParams {
             geometry: self.geometry,
             weights: &self.weights,
+            layout: eca_grasp::kernels::WeightLayout::Ohwi,
             bias: I32s::new(&self.bias).unwrap(),
             multiplier: I32s::new(&self.multiplier).unwrap(),
             shift: I32s::new(&self.shift).unwrap(),
