@@ -37,8 +37,17 @@ echo "   a generated scene's raw camera frame, pre-processed on the device)"
 EXPECT_CRC=efda7f8c "$FW/run-qemu.sh"
 
 echo "== firmware: Cortex-M55 (Helium kernels) on QEMU mps3-an547, C = 16 at 112 x 112, the same app,"
-echo "   blob and camera frame as the M7 run: maps-crc32 and grasps equal to the host's"
+echo "   weights and camera frame as the M7 run, the blob packed for the M55 (quantize --pack m55):"
+echo "   maps-crc32 and grasps equal to the host's (which unpacks it)"
 EXPECT_CRC=efda7f8c CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
+
+echo "== firmware: Cortex-M55, streamed C = 16 at 224 x 224, packed blob: the streamed rows of a packed"
+echo "   layer (one dot product per pixel) checked against the host"
+EXPECT_CRC=705e33e4 CPU=cortex-m55 SCHEDULE=streamed SIZE=224 "$FW/run-qemu.sh"
+
+echo "== firmware: the Cortex-M7 given the blob packed for the M55 refuses it when it prepares it"
+echo "   (typed error KernelError::WeightLayout, exit status 4), before any frame"
+PACK=m55 EXPECT_REFUSED=1 "$FW/run-qemu.sh"
 
 echo "== firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
 echo "   pre-processed on the device, streamed C = 16 at 224 x 224: maps-crc32 and grasps"

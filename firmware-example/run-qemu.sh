@@ -42,6 +42,11 @@
 #   SHARED_DIR     shared data folder        (default: $ECA_GRASP_SHARED, else ../shared)
 #   EXPECT_CRC     the maps-crc32 the README states for this run (8 hex digits; default: none):
 #                  the host's and the firmware's must both equal it, not only each other
+#   PACK           portable | m55            (default: m55 on cortex-m55, else portable): the
+#                  blob's weight packing (`quantize --pack`); the host unpacks it for its run
+#   EXPECT_REFUSED=1  the firmware must refuse the blob when it prepares it (a blob packed for
+#                  another target: exit status 4 and a WeightLayout error in its log) instead
+#                  of running it
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
 #                  (one more build and QEMU run)
@@ -67,6 +72,8 @@ case "$CPU" in
     cortex-m55) TRIPLE=thumbv8m.main-none-eabihf; MACHINE=mps3-an547 ;;
     *) echo "FAIL: CPU=$CPU (cortex-m7 or cortex-m55)" >&2; exit 1 ;;
 esac
+if [ "$CPU" = cortex-m55 ]; then PACK="${PACK:-m55}"; else PACK="${PACK:-portable}"; fi
+case "$PACK" in portable | m55) ;; *) echo "FAIL: PACK=$PACK (portable or m55)" >&2; exit 1 ;; esac
 [ "$CPU" = cortex-m7 ] || [ "${MEMORY:-full}" = full ] || { echo "FAIL: MEMORY=$MEMORY is a Cortex-M7 (STM32H743) map" >&2; exit 1; }
 case "$SCHEDULE" in tensors | streamed) ;; *) echo "FAIL: SCHEDULE=$SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
@@ -115,7 +122,7 @@ if [ -z "${WEIGHTS:-}" ]; then
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME"
+echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -128,7 +135,7 @@ cd "$FW"
 rm -rf "$REL_WORK/synth"
 "$QUANTIZE" synth --out "$REL_WORK/synth" --count 4 --seed 7
 "$QUANTIZE" --weights "$WEIGHTS" --calib "${CALIB:-$REL_WORK/synth}" --size "$SIZE" \
-    --out assets/model.egq
+    --pack "$PACK" --out assets/model.egq
 if [ -n "${IMAGE:-}" ]; then
     RGB="${IMAGE}r.png"; DEPTH="${IMAGE}d.tiff"
     [ -f "$RGB" ] && [ -f "$DEPTH" ] || fail "IMAGE=$IMAGE: ${RGB} or ${DEPTH} not found"
@@ -198,6 +205,12 @@ qemu_run full "" || STATUS=$?
 END=$(date +%s.%N)
 cat "$WORK/full.log"
 [ "$STATUS" -ne 124 ] && [ "$STATUS" -ne 137 ] || fail "QEMU ran past ${QEMU_TIMEOUT}s"
+if [ -n "${EXPECT_REFUSED:-}" ]; then
+    [ "$STATUS" -eq 4 ] || fail "the firmware ran a blob packed for $PACK on $CPU (status $STATUS, expected 4: refused at prepare time)"
+    grep -q "WeightLayout" "$WORK/full.log" || fail "the firmware's log names no WeightLayout error"
+    echo "PASS: $CPU refused the blob packed for $PACK with a typed error (status 4, $(grep -oE 'WeightLayout[^}]*}' "$WORK/full.log" | head -n1))"
+    exit 0
+fi
 [ "$STATUS" -eq 0 ] || fail "firmware exited with status $STATUS"
 FW_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/full.log" | tail -n1 | cut -d' ' -f2)"
 [ -n "$FW_CRC" ] || fail "the firmware printed no maps-crc32"

@@ -72,7 +72,9 @@ impl<'m> Prepared<'m> {
 
     /// Prepares `model` for backend `B`. A kernel refusing a record is
     /// [`RunError::Kernel`] (a model that [`Model::from_bytes`] accepted passes: the parser
-    /// runs the same checks on the same values), a missing or mismatched record
+    /// runs the same checks on the same values; except where its weights are packed for
+    /// another target, [`KernelError::WeightLayout`]: a board build that does not read the
+    /// layout refuses it here, before any frame), a missing or mismatched record
     /// [`RunError::Layer`].
     pub fn for_backend<B: Backend>(model: Model<'m>) -> Result<Self, RunError> {
         let graph = *model.graph();

@@ -26,7 +26,8 @@ use std::sync::OnceLock;
 /// (`BLOB_MUTATION_CASES=20000`).
 const DEFAULT_CASES: u32 = 5_000;
 
-/// Valid blobs to mutate: both architectures, two seeds each, with and without metadata.
+/// Valid blobs to mutate: every architecture, two seeds each, with and without metadata, and
+/// one packed for the Cortex-M55.
 fn bases() -> &'static [(Vec<u8>, Graph)] {
     static B: OnceLock<Vec<(Vec<u8>, Graph)>> = OnceLock::new();
     B.get_or_init(|| {
@@ -38,7 +39,10 @@ fn bases() -> &'static [(Vec<u8>, Graph)] {
             }
             let m = random_model(spec, 3);
             let b = eca_grasp::blob::write_blob(spec, &m.quants, &m.records, "").unwrap();
+            // And packed for the Cortex-M55 (columns on the dense convolutions).
+            let (p, _) = eca_grasp::blob::pack(&b, eca_grasp::blob::Packing::M55).unwrap();
             v.push((b, Graph::new(spec).unwrap()));
+            v.push((p, Graph::new(spec).unwrap()));
         }
         v
     })
