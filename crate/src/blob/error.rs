@@ -66,7 +66,8 @@ pub enum BlobError {
     },
     /// A record's weight-layout code (flags bits 1..=2, format version 2) is not one of
     /// [`WeightLayout::code`](crate::kernels::WeightLayout::code), or names a layout its node
-    /// may not have (anything but OHWI on a node other than a dense Conv2d).
+    /// may not have (anything but OHWI on a node other than an undilated Conv2d or a stride-1
+    /// ConvTranspose2d).
     BadWeightLayout {
         /// The node.
         node: usize,
@@ -302,7 +303,8 @@ impl fmt::Display for BlobError {
             BadWeightLayout { node, code } => write!(
                 f,
                 "node {node}: weight layout code {code} is unknown or not allowed for its op \
-                 (only a dense Conv2d may store columns, code 1)"
+                 (only an undilated Conv2d or a stride-1 \
+                 ConvTranspose2d may store columns, code 1)"
             ),
             DeclaredLengthTooSmall { declared, min } => write!(
                 f,

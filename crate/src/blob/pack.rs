@@ -20,9 +20,9 @@ pub enum Packing {
     /// Every layer OHWI: the portable blob every backend runs.
     #[default]
     Portable,
-    /// The Cortex-M55 Helium kernels: every dense convolution they run (whose strip fits
-    /// their stack buffer, [`mve::fits`]) as columns, [`WeightLayout::Columns`]; the other
-    /// layers stay OHWI. Such a blob runs on the M55 build, on the reference kernels and on the
+    /// The Cortex-M55 Helium kernels: every undilated convolution and stride-1 transposed one
+    /// they run (whose strip fits their stack buffer, [`mve::fits`]) as columns,
+    /// [`WeightLayout::Columns`]; the other layers (stride-2 transposed, dilated) stay OHWI. Such a blob runs on the M55 build, on the reference kernels and on the
     /// host (which unpacks it, [`unpack`]); the other board builds refuse it when they prepare
     /// it ([`KernelError::WeightLayout`](crate::kernels::KernelError::WeightLayout)).
     M55,
@@ -79,8 +79,8 @@ pub fn pack(blob: &[u8], packing: Packing) -> Result<(Vec<u8>, usize), BlobError
         for o in 0..c.spec.out_c {
             for ky in 0..k {
                 for kx in 0..k {
-                    let from = c.layout.index(o, ky, kx, 0, k, ic);
-                    let into = to.index(o, ky, kx, 0, k, ic);
+                    let from = c.layout.index(&c.spec, o, ky, kx, 0);
+                    let into = to.index(&c.spec, o, ky, kx, 0);
                     for j in 0..ic {
                         dst[into + j] = c.weights[from + j] as u8;
                     }

@@ -17,7 +17,8 @@ pub enum WeightLayout {
     Ohwi,
     /// `[out_c][kx][ky][in_c]`, column-major taps: the order of the Cortex-M55 Helium kernels'
     /// strips, where an output pixel is one dot product over `k * k * in_c` contiguous values.
-    /// Only a dense (not transposed, not dilated) convolution may have it. Read by
+    /// Only an undilated convolution, or a stride-1 transposed one (as the convolution with
+    /// flipped taps it equals, [`WeightLayout::index`]), may have it. Read by
     /// [`Reference`](super::Reference) and by the Helium route; the other board
     /// configurations refuse it at prepare time ([`KernelError::WeightLayout`]), and the
     /// host's [`Optimized`](super::Optimized) computes such a layer with the reference rows.
@@ -50,28 +51,37 @@ impl WeightLayout {
         }
     }
 
-    /// Index of weight `(o, ky, kx, i)` of a `k x k` kernel with `ic` input channels.
+    /// Index of weight `(o, ky, kx, i)` (output channel, kernel row, kernel column, input
+    /// channel) of convolution `spec` in this layout. Columns of a stride-1 transposed
+    /// convolution are those of the convolution it equals (the taps flipped:
+    /// `[out_c][k-1-kx][k-1-ky][in_c]`), so that a pixel's strip is read in input order.
     #[inline(always)]
     pub const fn index(
         self,
+        spec: &crate::graph::ConvSpec,
         o: usize,
         ky: usize,
         kx: usize,
         i: usize,
-        k: usize,
-        ic: usize,
     ) -> usize {
+        let (k, ic) = (spec.k, spec.in_c);
         match self {
             WeightLayout::Ohwi => ((o * k + ky) * k + kx) * ic + i,
+            WeightLayout::Columns if spec.transposed => {
+                ((o * k + (k - 1 - kx)) * k + (k - 1 - ky)) * ic + i
+            }
             WeightLayout::Columns => ((o * k + kx) * k + ky) * ic + i,
         }
     }
 
-    /// Whether convolution `spec` may store its weights in this layout.
+    /// Whether convolution `spec` may store its weights in this layout: columns for an
+    /// undilated convolution, or a stride-1 transposed one (a convolution with flipped taps).
     pub const fn allowed_for(self, spec: &crate::graph::ConvSpec) -> bool {
         match self {
             WeightLayout::Ohwi => true,
-            WeightLayout::Columns => !spec.transposed && spec.dilation == 1,
+            WeightLayout::Columns => {
+                spec.dilation == 1 && (!spec.transposed || (spec.stride == 1 && spec.out_pad == 0))
+            }
         }
     }
 }

@@ -254,8 +254,8 @@ impl fmt::Display for KernelError {
             }
             KernelError::WeightLayout { layout, backend } if *backend == "any" => write!(
                 f,
-                "weights in the {layout} layout, which only a dense (not transposed, not \
-                 dilated) convolution may have"
+                "weights in the {layout} layout, which only an undilated convolution or a \
+                 stride-1 transposed one may have"
             ),
             KernelError::WeightLayout { layout, backend } => write!(
                 f,

@@ -39,8 +39,8 @@ fn crcs<B: Backend>(blob: &[u8], input: &[i8]) -> Vec<u32> {
     out
 }
 
-/// Packing for the Cortex-M55 stores every dense convolution as columns (GG-CNN2's dilated
-/// ones and every transposed one stay OHWI), the reference and the host's optimized backend
+/// Packing for the Cortex-M55 stores every undilated convolution and stride-1 transposed one
+/// as columns (GG-CNN2's dilated ones and the stride-2 transposed ones stay OHWI), the reference and the host's optimized backend
 /// give the portable blob's bytes on both schedules, and `unpack` gives the portable blob back
 /// byte for byte.
 #[test]
@@ -53,7 +53,7 @@ fn packed_blobs_compute_the_portable_bytes() {
         let mut dense = 0;
         for layer in model.layers() {
             if let LayerParams::Conv(c) = layer.params() {
-                let want = if !c.spec.transposed && c.spec.dilation == 1 {
+                let want = if WeightLayout::Columns.allowed_for(&c.spec) {
                     dense += 1;
                     WeightLayout::Columns
                 } else {
@@ -165,8 +165,8 @@ fn version_1_blobs_are_read_unchanged() {
     }
 }
 
-/// The layout tag's rules, checked at parse time: an unknown code, columns on a transposed or
-/// dilated convolution, and any layout bits on an op without convolution weights are
+/// The layout tag's rules, checked at parse time: an unknown code, columns on a stride-2
+/// transposed or a dilated convolution, and any layout bits on an op without convolution weights are
 /// [`BlobError::BadWeightLayout`].
 #[test]
 fn layout_tags_that_contradict_their_op_are_refused() {
@@ -182,7 +182,7 @@ fn layout_tags_that_contradict_their_op_are_refused() {
                 reseal(&mut b);
                 let allowed = code == 1
                     && matches!(g.node(i).op, Op::Conv { spec, .. }
-                        if !spec.transposed && spec.dilation == 1);
+                        if spec.dilation == 1 && (!spec.transposed || spec.stride == 1));
                 match Model::from_bytes(&b) {
                     Ok(m) => {
                         assert!(allowed, "{spec:?} node {i} code {code} accepted");

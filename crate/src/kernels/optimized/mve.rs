@@ -242,28 +242,57 @@ pub fn fits(p: &ConvParams<'_>) -> bool {
         return false;
     }
     let (ay, ax) = axes(p);
-    let strip = row_plan(p, 0).cols * ay.max_taps() * g.input.c;
+    let strip = strip_len(p);
     let phase_w = ay.max_taps() * ax.max_taps() * g.input.c;
     strip <= STRIP_CAPACITY && (!g.spec.transposed || phase_w <= PHASE_WEIGHTS_CAPACITY)
+}
+
+/// Bytes of the strip of layer `p` (its widest row's: `cols * J_y * in_c`).
+fn strip_len(p: &ConvParams<'_>) -> usize {
+    let (ay, _) = axes(p);
+    row_plan(p, 0).cols * ay.max_taps() * p.geometry.input.c
 }
 
 /// Output row `oy` of the validated (transposed) convolution `p` from input rows `input`,
 /// with the vector operations of `L`; `false` (nothing written) when the layer does not fit
 /// the stack buffers ([`fits`]).
+///
+/// A row call keeps no state, so its strip is a fresh (zeroed) stack array: of the smallest of
+/// a few sizes that holds the layer's strip, since zeroing the whole [`STRIP_CAPACITY`] for
+/// every row cost 6 % of the 224 x 224 streamed network.
 #[inline(never)]
 pub fn conv_row<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) -> bool {
     if !fits(p) {
         return false;
     }
-    let mut strip = [0i8; STRIP_CAPACITY];
-    // Weights packed as columns (dense layers only): one dot product per pixel.
-    if p.layout == WeightLayout::Columns && !p.geometry.spec.transposed {
-        row_columns::<L>(p, p.weights, input, oy, row, &mut strip);
-        return true;
+    match strip_len(p) {
+        n if n <= 4 * 1024 => conv_row_sized::<L, { 4 * 1024 }>(p, input, oy, row),
+        n if n <= 16 * 1024 => conv_row_sized::<L, { 16 * 1024 }>(p, input, oy, row),
+        n if n <= 36 * 1024 => conv_row_sized::<L, { 36 * 1024 }>(p, input, oy, row),
+        _ => conv_row_sized::<L, STRIP_CAPACITY>(p, input, oy, row),
     }
-    let mut phase_w = [0i8; 2 * PHASE_WEIGHTS_CAPACITY];
-    conv_row_with::<L>(p, input, oy, row, &mut strip, &mut phase_w);
     true
+}
+
+/// [`conv_row`] with a strip of `N` bytes (at least [`strip_len`]); the transposed
+/// convolutions of OHWI weights also get the phase-weight buffer.
+#[inline(never)]
+fn conv_row_sized<L: Lanes, const N: usize>(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+) {
+    let mut strip = [0i8; N];
+    // Weights packed as columns: one dot product per pixel.
+    if p.layout == WeightLayout::Columns {
+        row_columns::<L>(p, p.weights, input, oy, row, &mut strip);
+    } else if p.geometry.spec.transposed {
+        let mut phase_w = [0i8; 2 * PHASE_WEIGHTS_CAPACITY];
+        conv_row_with::<L>(p, input, oy, row, &mut strip, &mut phase_w);
+    } else {
+        conv_row_with::<L>(p, input, oy, row, &mut strip, &mut []);
+    }
 }
 
 /// [`conv_row`] with caller-provided buffers (`strip` and `phase_w` at least as large as
@@ -446,12 +475,17 @@ pub const WEIGHT_CACHE_CAPACITY: usize = 40 * 1024;
 /// the caller then runs the rows one by one ([`conv_row`]).
 pub fn conv_tensor<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut [i8]) -> bool {
     let g = p.geometry;
-    if g.spec.transposed || !fits(p) {
+    if !fits(p) {
         return false;
     }
+    // Packed as columns (a convolution, or a stride-1 transposed one as the convolution with
+    // flipped taps it equals): read in place.
     if p.layout == WeightLayout::Columns {
         tensor_columns::<L>(p, p.weights, input, output);
         return true;
+    }
+    if g.spec.transposed {
+        return false;
     }
     let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
     if oc * k * k * ic > WEIGHT_CACHE_CAPACITY {
@@ -472,8 +506,8 @@ fn tensor_reordered<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, output: &mut
     for o in 0..oc {
         for kx in 0..k {
             for ky in 0..k {
-                let src = WeightLayout::Ohwi.index(o, ky, kx, 0, k, ic);
-                let dst = WeightLayout::Columns.index(o, ky, kx, 0, k, ic);
+                let src = WeightLayout::Ohwi.index(&g.spec, o, ky, kx, 0);
+                let dst = WeightLayout::Columns.index(&g.spec, o, ky, kx, 0);
                 L::copy(&mut wcache[dst..][..ic], &p.weights[src..src + ic]);
             }
         }
@@ -492,9 +526,11 @@ fn tensor_columns<L: Lanes>(p: &ConvParams<'_>, w: &[i8], input: &Rows<'_>, outp
     }
 }
 
-/// Output row `oy` of the dense convolution `p` with column-major weights `w`
-/// (`[o][kx][ky][in_c]`): the row's column-major strip (`[col][ky][in_c]`, zero point
-/// outside the image), then one dot product of `k * k * in_c` values per output pixel.
+/// Output row `oy` of the undilated convolution `p` (or stride-1 transposed one: the
+/// convolution with flipped taps it equals) with column-major weights `w`
+/// ([`WeightLayout::Columns`]): the row's column-major strip (`[col][row][in_c]`, the `k`
+/// input rows and every column the row's pixels read, in input order, zero point outside the
+/// image), then one dot product of `k * k * in_c` values per output pixel.
 fn row_columns<L: Lanes>(
     p: &ConvParams<'_>,
     w: &[i8],
@@ -515,7 +551,7 @@ fn row_columns<L: Lanes>(
     let (ow, iw, ih) = (g.output.w, g.input.w, g.input.h);
     let col_bytes = k * ic;
     let data = input.data();
-    let (s, pad) = (g.spec.stride, g.spec.pad);
+    let (_, ax) = axes(p);
     let plan = row_plan(p, oy);
     // The column-major strip of this row: [col][ky][in_c].
     for j in 0..k {
@@ -541,8 +577,9 @@ fn row_columns<L: Lanes>(
         let lp = lane_params(p, chans, sum_w);
         let w0 = &w[chans[0] * kk..][..kk];
         let w1 = &w[chans[1] * kk..][..kk];
-        // Output pixel ox starts at strip column ox * s - pad - lo.
-        let base = |ox: usize| ((ox * s) as isize - pad as isize - plan.lo) as usize * col_bytes;
+        // Output pixel ox starts at strip column reach(ox).start - lo (ox * s - pad for a
+        // convolution).
+        let base = |ox: usize| (ax.reach(ox).start - plan.lo) as usize * col_bytes;
         let mut ox = 0;
         while ox < ow {
             let ox2 = if ox + 1 < ow { ox + 1 } else { ox };
@@ -686,7 +723,7 @@ mod tests {
                 "{spec:?}: the whole-tensor path refused a convolution"
             );
         }
-        if spec.transposed {
+        if !WeightLayout::Columns.allowed_for(&spec) {
             return;
         }
         // The same weights packed as columns: the reference, the rows and the whole tensor
@@ -697,8 +734,8 @@ mod tests {
             for ky in 0..k {
                 for kx in 0..k {
                     for i in 0..ic {
-                        packed[WeightLayout::Columns.index(o, ky, kx, i, k, ic)] =
-                            weights[WeightLayout::Ohwi.index(o, ky, kx, i, k, ic)];
+                        packed[WeightLayout::Columns.index(&spec, o, ky, kx, i)] =
+                            weights[WeightLayout::Ohwi.index(&spec, o, ky, kx, i)];
                     }
                 }
             }

@@ -155,7 +155,7 @@ fn conv2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) {
                     };
                     for i in 0..ic {
                         let x = in_row[ix * ic + i] as i32 - zp;
-                        let w = p.weights[p.layout.index(o, ky, kx, i, k, ic)] as i32;
+                        let w = p.weights[p.layout.index(&g.spec, o, ky, kx, i)] as i32;
                         acc = acc.wrapping_add(x * w);
                     }
                 }
@@ -195,7 +195,7 @@ fn conv_transpose2d_row(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &m
                     };
                     for i in 0..ic {
                         let x = in_row[ix * ic + i] as i32 - zp;
-                        let w = p.weights[((o * k + ky) * k + kx) * ic + i] as i32;
+                        let w = p.weights[p.layout.index(&g.spec, o, ky, kx, i)] as i32;
                         acc = acc.wrapping_add(x * w);
                     }
                 }
