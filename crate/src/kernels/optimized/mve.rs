@@ -208,7 +208,11 @@ fn row_plan(p: &ConvParams<'_>, oy: usize) -> RowPlan {
     let ry = ay.reach(oy);
     let mut lo = isize::MAX;
     let mut hi = isize::MIN;
-    for ox in 0..g.output.w {
+    // `reach(ox + s)` is `reach(ox)` one input column on (the same phase, the same taps), so
+    // the first column read is read by one of the first `s` pixels (of those with taps) and
+    // the last one by one of the last `s`: O(s) per row, not O(width).
+    let (w, s) = (g.output.w, ax.phases());
+    for ox in (0..w.min(s)).chain(w.saturating_sub(s).max(s.min(w))..w) {
         let r = ax.reach(ox);
         if r.taps > 0 {
             lo = lo.min(r.start);
@@ -785,6 +789,52 @@ mod tests {
         transposed: bool,
     ) -> ConvSpec {
         spec(in_c, out_c, k, stride, pad, transposed, 0)
+    }
+
+    /// The strip's columns, found from the first and last `s` pixels only, are those of a scan
+    /// over every pixel of the row, for every (transposed) geometry of small size.
+    #[test]
+    fn row_plan_columns_equal_a_full_scan() {
+        for transposed in [false, true] {
+            for k in 1..6 {
+                for stride in 1..4 {
+                    for pad in 0..k.min(3) {
+                        for w in 1..12 {
+                            let op = if transposed { stride - 1 } else { 0 };
+                            let spec = spec(3, 2, k, stride, pad, transposed, op);
+                            let Ok(geometry) = ConvGeometry::new(spec, Shape::new(3, 4, w)) else {
+                                continue;
+                            };
+                            let p = ConvParams {
+                                geometry,
+                                weights: &[],
+                                layout: WeightLayout::Ohwi,
+                                bias: I32s::new(&[]).unwrap(),
+                                multiplier: I32s::new(&[]).unwrap(),
+                                shift: I32s::new(&[]).unwrap(),
+                                input_zero_point: 0,
+                                output: OutputStage::none(0),
+                            };
+                            let (_, ax) = axes(&p);
+                            let (mut lo, mut hi) = (isize::MAX, isize::MIN);
+                            for ox in 0..geometry.output.w {
+                                let r = ax.reach(ox);
+                                if r.taps > 0 {
+                                    lo = lo.min(r.start);
+                                    hi = hi.max(r.start + r.taps as isize);
+                                }
+                            }
+                            let plan = row_plan(&p, 0);
+                            let cols = if hi > lo { (hi - lo) as usize } else { 0 };
+                            assert_eq!(plan.cols, cols, "{spec:?} w {w}");
+                            if cols > 0 {
+                                assert_eq!(plan.lo, lo, "{spec:?} w {w}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// GG-CNN2's dilated layers: the Helium driver declines them (writing nothing), both row
