@@ -45,13 +45,15 @@ pub struct Cli {
 /// The sub-commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Evaluate the float reference (and, with --blob, the int8 runtime) on a Cornell-format folder.
+    /// Evaluate the float reference (and, with --blob, the int8 runtime) on a Cornell-format
+    /// (default) or Jacquard-format (--format jacquard) folder.
     Eval(EvalArgs),
     /// Run the int8 runtime on one camera frame (or a raw quantized input) and print the grasps.
     Detect(DetectArgs),
     /// Print a blob's header, per-layer table, sizes and arena plan.
     Inspect(InspectArgs),
-    /// Write generated Cornell-format scenes (r.png, d.tiff, cpos.txt, cneg.txt) to a folder.
+    /// Write generated scenes to a folder: Cornell format (r.png, d.tiff, cpos.txt, cneg.txt),
+    /// or with --format jacquard Jacquard format (_RGB.png, _perfect_depth.tiff, _grasps.txt).
     Synth(SynthArgs),
     /// Quantize the shipped model on generated scenes, evaluate float and int8, print the
     /// accuracy / memory / flash table and write the blob and a grasp overlay (no data needed).
@@ -122,6 +124,27 @@ impl From<ArchArg> for Arch {
             ArchArg::Grconvnet3 => Arch::GrConvNet3,
             ArchArg::Ggcnn => Arch::GgCnn,
             ArchArg::Ggcnn2 => Arch::GgCnn2,
+        }
+    }
+}
+
+/// Dataset layout (`--format` of `eval` and `synth`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// Cornell: pcdXXXXr.png, pcdXXXXd.tiff, pcdXXXXcpos.txt; a crop centred on the
+    /// ground truth.
+    #[default]
+    Cornell,
+    /// Jacquard: ID_RGB.png, ID_perfect_depth.tiff, ID_grasps.txt (x;y;theta;w;h);
+    /// the whole 1024 x 1024 image resized to the input size.
+    Jacquard,
+}
+
+impl From<FormatArg> for eval::DataFormat {
+    fn from(a: FormatArg) -> Self {
+        match a {
+            FormatArg::Cornell => eval::DataFormat::Cornell,
+            FormatArg::Jacquard => eval::DataFormat::Jacquard,
         }
     }
 }
@@ -221,9 +244,12 @@ pub struct EvalArgs {
     /// Int8 blob to evaluate beside the float reference.
     #[arg(long)]
     pub blob: Option<PathBuf>,
-    /// Cornell-format data folder (searched recursively).
+    /// Data folder (searched recursively), in the layout --format names.
     #[arg(long)]
     pub data: PathBuf,
+    /// Layout of the --data folder.
+    #[arg(long, value_enum, default_value_t = FormatArg::Cornell)]
+    pub format: FormatArg,
     /// Write the per-image results as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -325,6 +351,10 @@ pub struct SynthArgs {
     /// Seed of the scene set.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Layout of the files written: Cornell (640 x 480) or Jacquard (1024 x 1024: the
+    /// 224-pixel window the Cornell evaluation crops, enlarged).
+    #[arg(long, value_enum, default_value_t = FormatArg::Cornell)]
+    pub format: FormatArg,
 }
 
 /// Arguments of `quantize demo`.
@@ -429,8 +459,9 @@ fn to_stdout(
 pub fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Some(Command::Eval(a)) => {
+            let format = eval::DataFormat::from(a.format);
             let cfg = EvalConfig::from_args(a)?;
-            let report = eval::run(&cfg)?;
+            let report = eval::run_format(&cfg, format)?;
             // The file first: a closed stdout (`| head -1`) must not lose it.
             if let Some(path) = &cfg.json {
                 crate::fsutil::write_atomic(
@@ -486,11 +517,17 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             if !(1..=max).contains(&a.count) {
                 bail!("--count must be in 1..={max}, got {}", a.count);
             }
-            let files = crate::synth::write_dataset(&a.out, a.count, a.seed)?;
+            let (files, what) = match a.format {
+                FormatArg::Cornell => (crate::synth::write_dataset(&a.out, a.count, a.seed)?, ""),
+                FormatArg::Jacquard => (
+                    crate::jacquard::write_dataset(&a.out, a.count, a.seed)?,
+                    " Jacquard-format",
+                ),
+            };
             to_stdout(|w| {
                 writeln!(
                     w,
-                    "wrote {} scenes ({} files, seed {}) to {}",
+                    "wrote {}{what} scenes ({} files, seed {}) to {}",
                     a.count,
                     files.len(),
                     a.seed,

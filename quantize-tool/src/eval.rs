@@ -1,5 +1,6 @@
 //! `quantize eval`: the float reference (and, with a blob, the int8 runtime) over a
-//! Cornell-format folder, scored with the rectangle metric (top-1 grasp).
+//! Cornell-format or Jacquard-format folder ([`DataFormat`]), scored with the rectangle
+//! metric (top-1 grasp).
 
 use std::path::{Path, PathBuf};
 
@@ -15,6 +16,7 @@ use serde::Serialize;
 
 use crate::cornell::{self, Prepared, Sample};
 use crate::engine::{check_finite, Int8Engine, Int8Frame, MAX_GRASPS};
+use crate::jacquard;
 use crate::schedule::Schedule;
 use crate::weights::load_state_dict;
 use crate::{fsutil, progress};
@@ -37,6 +39,35 @@ pub struct EvalConfig {
     /// Execution schedule of the int8 runtime; `None`: the host default
     /// ([`Schedule::HOST_DEFAULT`], the tensor schedule). The figures do not depend on it.
     pub schedule: Option<Schedule>,
+}
+
+/// The layout of an evaluation folder (`quantize eval --format`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DataFormat {
+    /// Cornell: `pcdXXXXr.png`, `pcdXXXXd.tiff`, `pcdXXXXcpos.txt` ([`crate::cornell`]); the
+    /// crop centred on the ground truth.
+    #[default]
+    Cornell,
+    /// Jacquard: `<id>_RGB.png`, `<id>_perfect_depth.tiff`, `<id>_grasps.txt`
+    /// ([`crate::jacquard`]); the whole 1024 x 1024 image resized to the input size.
+    Jacquard,
+}
+
+impl DataFormat {
+    /// Every file of every sample under `dir`, in this format.
+    pub fn files(self, dir: &Path) -> Result<Vec<PathBuf>> {
+        Ok(match self {
+            DataFormat::Cornell => cornell::discover(dir)?
+                .iter()
+                .flat_map(Sample::files)
+                .collect(),
+            DataFormat::Jacquard => jacquard::discover(dir)?
+                .iter()
+                .flat_map(jacquard::Sample::files)
+                .collect(),
+        })
+    }
 }
 
 /// Accuracy of one engine over the data set.
@@ -248,12 +279,18 @@ pub fn top1_agree(a: &[Grasp], b: &[Grasp]) -> bool {
     }
 }
 
-/// Runs the evaluation.
+/// Runs the evaluation on a Cornell-format folder ([`run_format`] with
+/// [`DataFormat::Cornell`]).
 pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
+    run_format(cfg, DataFormat::Cornell)
+}
+
+/// Runs the evaluation on a folder in `format`.
+pub fn run_format(cfg: &EvalConfig, format: DataFormat) -> Result<EvalReport> {
     if let Some(json) = &cfg.json {
         let mut inputs = vec![cfg.weights.clone()];
         inputs.extend(cfg.blob.iter().cloned());
-        inputs.extend(cornell::discover(&cfg.data)?.iter().flat_map(Sample::files));
+        inputs.extend(format.files(&cfg.data)?);
         fsutil::refuse_overwrite(&[json], &inputs)?;
     }
     let model = load_float_model(&cfg.weights, cfg.arch, cfg.size)?;
@@ -284,7 +321,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
         }
         None => None,
     };
-    let mut report = evaluate_dir(&model, engine.as_mut(), &cfg.data, cfg.size)?;
+    let mut report = evaluate_dir_format(&model, engine.as_mut(), &cfg.data, cfg.size, format)?;
     if let Some(e) = &engine {
         report.schedule = Some(e.schedule());
         report.schedule_default = Some(cfg.schedule.is_none());
@@ -297,21 +334,48 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport> {
 /// graph): the body of [`run`], shared with the `demo` command.
 pub fn evaluate_dir(
     model: &FloatModel,
-    mut engine: Option<&mut Int8Engine<'_>>,
+    engine: Option<&mut Int8Engine<'_>>,
     dir: &Path,
     size: usize,
 ) -> Result<EvalReport> {
+    evaluate_dir_format(model, engine, dir, size, DataFormat::Cornell)
+}
+
+/// [`evaluate_dir`] on a folder in `format`: every sample found (recursively) is
+/// pre-processed as its format says ([`cornell::load_input`], [`jacquard::load_input`]) and
+/// scored the same way. The report names Jacquard samples by their id.
+pub fn evaluate_dir_format(
+    model: &FloatModel,
+    mut engine: Option<&mut Int8Engine<'_>>,
+    dir: &Path,
+    size: usize,
+    format: DataFormat,
+) -> Result<EvalReport> {
     let with_int8 = engine.is_some();
-    let samples = cornell::discover(dir)?;
     let channels = model.graph().spec().in_channels;
-    let pb = progress::bar(samples.len() as u64, "eval");
-    let mut images = Vec::with_capacity(samples.len());
-    for s in &samples {
-        let prep = cornell::load_input(s, channels, size)?;
-        images.push(evaluate_one(model, engine.as_deref_mut(), &s.stem, &prep)?.0);
-        pb.inc(1);
+    let mut images = Vec::new();
+    match format {
+        DataFormat::Cornell => {
+            let samples = cornell::discover(dir)?;
+            let pb = progress::bar(samples.len() as u64, "eval");
+            for s in &samples {
+                let prep = cornell::load_input(s, channels, size)?;
+                images.push(evaluate_one(model, engine.as_deref_mut(), &s.stem, &prep)?.0);
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+        }
+        DataFormat::Jacquard => {
+            let samples = jacquard::discover(dir)?;
+            let pb = progress::bar(samples.len() as u64, "eval");
+            for s in &samples {
+                let prep = jacquard::load_input(s, channels, size)?;
+                images.push(evaluate_one(model, engine.as_deref_mut(), &s.id, &prep)?.0);
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+        }
     }
-    pb.finish_and_clear();
     Ok(summarize(images, with_int8))
 }
 

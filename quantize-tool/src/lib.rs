@@ -1,5 +1,5 @@
-//! Host side of the project: state-dict loading, Cornell I/O, calibration, quantization,
-//! evaluation and detection. `main.rs` is a thin CLI over this library.
+//! Host side of the project: state-dict loading, Cornell and Jacquard I/O, calibration,
+//! quantization, evaluation and detection. `main.rs` is a thin CLI over this library.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
@@ -15,6 +15,7 @@ pub mod eval;
 pub mod export;
 pub mod fsutil;
 pub mod inspect;
+pub mod jacquard;
 pub mod listen;
 pub mod naming;
 pub mod overlay;

@@ -502,7 +502,8 @@ pub fn rects_text(rects: &[RectPoints]) -> String {
     s
 }
 
-fn png(rgb: &RgbImage) -> Result<Vec<u8>> {
+/// `rgb` as an RGB8 PNG file's bytes.
+pub fn png(rgb: &RgbImage) -> Result<Vec<u8>> {
     let img = image::RgbImage::from_raw(rgb.width as u32, rgb.height as u32, rgb.data.clone())
         .context("RGB buffer does not match its size")?;
     let mut out = std::io::Cursor::new(Vec::new());

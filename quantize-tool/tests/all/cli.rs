@@ -283,8 +283,8 @@ fn edited_blob(blob: &Path, name: &str, edit: impl FnOnce(&mut Vec<u8>)) -> Path
 #[test]
 fn blob_of_another_version_or_corrupt() {
     let (dir, blob) = with_blob();
-    let v2 = edited_blob(&blob, "v2.egq", |b| {
-        b[header::VERSION..header::VERSION + 2].copy_from_slice(&2u16.to_le_bytes())
+    let v3 = edited_blob(&blob, "v3.egq", |b| {
+        b[header::VERSION..header::VERSION + 2].copy_from_slice(&3u16.to_le_bytes())
     });
     let flipped = edited_blob(&blob, "flipped.egq", |b| {
         let i = b.len() / 2;
@@ -301,7 +301,7 @@ fn blob_of_another_version_or_corrupt() {
     let json = dir.path().join("eval.json");
     let size = SIZE.to_string();
     for (bad, what) in [
-        (&v2, "version 2"),
+        (&v3, "version 3"),
         (&flipped, "CRC"),
         (&truncated, "truncated"),
     ] {
@@ -434,7 +434,7 @@ fn quantize_inspect_detect_round_trip() {
         text.contains(&format!("input 4 x {SIZE} x {SIZE}")),
         "{text}"
     );
-    assert!(text.contains("format version 1"), "{text}");
+    assert!(text.contains("format version 2"), "{text}");
     assert!(text.contains(&format!("{blob_len} bytes")), "{text}");
     assert!(text.contains("calib=2 synthetic scenes"), "{text}");
     for n in graph.nodes() {
@@ -2657,4 +2657,61 @@ fn eval_schedule_needs_a_blob() {
         &"streamed",
     ]);
     assert_one_line_error(&o, &["--schedule", "--blob"]);
+}
+
+/// `--pack m55` writes the same model with the dense layers' weights as columns: `inspect`
+/// shows them, the report counts them, and `detect` (which unpacks the blob for the host's
+/// kernels) prints the portable blob's `maps-crc32`; a bad `--pack` value is a one-line error.
+#[test]
+fn packed_blob_detects_the_portable_blobs_maps() {
+    let (dir, w) = with_weights();
+    let portable = dir.path().join("p.egq");
+    let packed = dir.path().join("m55.egq");
+    assert!(quantize_synthetic(&w, &portable).status.success());
+    let size = SIZE.to_string();
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"2",
+        &"--size",
+        &size,
+        &"--pack",
+        &"m55",
+        &"--out",
+        &packed,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("weights packed for m55"), "{}", stdout(&o));
+    let a = std::fs::read(&portable).unwrap();
+    let b = std::fs::read(&packed).unwrap();
+    assert_eq!(a.len(), b.len());
+    assert_ne!(a, b, "packing changed no byte");
+    let o = quantize(&[&"inspect", &packed]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("w:columns"), "{}", stdout(&o));
+    let o = quantize(&[&"inspect", &portable]);
+    assert!(!stdout(&o).contains("w:columns"), "{}", stdout(&o));
+    let raw = dir.path().join("frame.bin");
+    std::fs::write(&raw, vec![7u8; 4 * SIZE * SIZE]).unwrap();
+    let crcs: Vec<String> = [&portable, &packed]
+        .iter()
+        .map(|blob| {
+            let o = quantize(&[&"detect", &"--blob", blob, &"--input-raw", &raw]);
+            assert!(o.status.success(), "{}", stderr(&o));
+            crc_line(&stdout(&o))
+        })
+        .collect();
+    assert_eq!(crcs[0], crcs[1]);
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"2",
+        &"--pack",
+        &"m7",
+        &"--out",
+        &dir.path().join("x.egq"),
+    ]);
+    assert_one_line_error(&o, &["--pack"]);
 }

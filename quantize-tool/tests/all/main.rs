@@ -3,5 +3,6 @@
 
 mod cli;
 mod demo;
+mod jacquard;
 mod listen;
 mod tflite_export;
