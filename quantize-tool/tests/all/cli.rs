@@ -2682,7 +2682,11 @@ fn packed_blob_detects_the_portable_blobs_maps() {
         &packed,
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stdout(&o).contains("weights packed for m55"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("weights packed for m55"),
+        "{}",
+        stdout(&o)
+    );
     let a = std::fs::read(&portable).unwrap();
     let b = std::fs::read(&packed).unwrap();
     assert_eq!(a.len(), b.len());
