@@ -70,6 +70,16 @@ fn packed_blobs_compute_the_portable_bytes() {
         assert_eq!(crcs::<Reference>(&packed, &input), want, "{spec:?}");
         assert_eq!(crcs::<Optimized>(&packed, &input), want, "{spec:?}");
         assert_eq!(crcs::<Optimized>(&blob, &input), want, "{spec:?}");
+        // A packed model prepared by the reference, run by the backends that do not read the
+        // layout (with `std` they compute those layers with the reference rows).
+        let prepared = Prepared::for_backend::<Reference>(model).unwrap();
+        let mut buf = vec![0u8; plan(model.graph()).bytes() + 16];
+        let mut r = Runner::from_prepared(prepared, align_arena(&mut buf)).unwrap();
+        r.input_mut().copy_from_slice(&input);
+        r.run_with::<SmladTiles>(|_, _| {}).unwrap();
+        assert_eq!(r.maps_crc32(), want[0], "{spec:?}");
+        r.run_with::<Int8Rows>(|_, _| {}).unwrap();
+        assert_eq!(r.maps_crc32(), want[0], "{spec:?}");
     }
 }
 

@@ -159,16 +159,35 @@ fn route_of(k: &ConvKernel<'_>, name: &str, mode: Mode) -> Route {
         .unwrap_or_else(|| choose_route(k.params(), mode))
 }
 
+/// A kernel another backend prepared whose weights none of this target's kernels read
+/// ([`Route::Generic`] from [`choose_route`]: packed for another target): with `std` the
+/// reference computes it (`reference`); a board build refuses it, as its `prepare_conv` does,
+/// and links no reference kernel for it.
+fn foreign_layout(
+    k: &ConvKernel<'_>,
+    name: &'static str,
+    reference: impl FnOnce(&ConvKernel<'_>) -> Result<(), KernelError>,
+) -> Result<(), KernelError> {
+    #[cfg(feature = "std")]
+    {
+        let _ = name;
+        reference(k)
+    }
+    #[cfg(not(feature = "std"))]
+    {
+        let _ = reference;
+        Err(KernelError::WeightLayout {
+            layout: k.params().layout,
+            backend: name,
+        })
+    }
+}
+
 /// A prepared (transposed) convolution over whole tensors, row by row, along `route`.
 fn run_conv(p: &ConvParams<'_>, route: Route, input: &[i8], output: &mut [i8], mode: Mode) {
     let g = p.geometry;
     let row_len = g.output.w * g.output.c;
     if row_len == 0 {
-        return;
-    }
-    if route == Route::Generic {
-        // Only a layout none of this target's kernels reads (checked parameters: cannot fail).
-        let _ = Reference::conv_prepared(&ConvKernel::checked(*p, route, ""), input, output);
         return;
     }
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -337,11 +356,6 @@ fn one_row(
     mode: Mode,
 ) {
     match route {
-        // Only a layout none of this target's kernels reads (checked: cannot fail).
-        Route::Generic => {
-            let k = ConvKernel::checked(*p, route, "");
-            let _ = Reference::conv_row_prepared(&k, *rows, oy, row);
-        }
         #[cfg(feature = "std")]
         Route::HostRows | Route::Vnni => host::conv_row(p, rows, oy, row, mode.smlad()),
         // The int16 tiles, made (and zeroed) for this row only: a row call keeps no state.
@@ -441,6 +455,11 @@ macro_rules! optimized_backend {
             ) -> Result<(), KernelError> {
                 k.check_tensor(input.len(), output.len())?;
                 let route = route_of(k, Self::NAME, $mode);
+                if route == Route::Generic {
+                    return foreign_layout(k, Self::NAME, |k| {
+                        Reference::conv_prepared(k, input, output)
+                    });
+                }
                 run_conv(k.params(), route, input, output, $mode);
                 Ok(())
             }
@@ -453,6 +472,11 @@ macro_rules! optimized_backend {
             ) -> Result<(), KernelError> {
                 k.check_row(&input, oy, row.len())?;
                 let route = route_of(k, Self::NAME, $mode);
+                if route == Route::Generic {
+                    return foreign_layout(k, Self::NAME, |k| {
+                        Reference::conv_row_prepared(k, input, oy, row)
+                    });
+                }
                 one_row(k.params(), route, &input, oy, row, $mode);
                 Ok(())
             }
