@@ -25,7 +25,6 @@
 //! # Ok::<(), quantize_tool::cornell::CornellError>(())
 //! ```
 
-use std::fs;
 use std::io;
 use std::path::{Path, PathBuf};
 
@@ -277,30 +276,15 @@ pub(crate) fn read_file(path: &Path, max: u64) -> Result<Vec<u8>, CornellError> 
 /// errors.
 pub fn discover(root: &Path) -> Result<Vec<Sample>, CornellError> {
     let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    let mut walked = std::collections::HashSet::new();
-    while let Some(dir) = stack.pop() {
-        let real = fs::canonicalize(&dir).map_err(io_err(&dir))?;
-        if !walked.insert(real) {
-            continue;
-        }
-        let rd = fs::read_dir(&dir).map_err(io_err(&dir))?;
-        for entry in rd {
-            let entry = entry.map_err(io_err(&dir))?;
-            let path = entry.path();
-            let ft = entry.file_type().map_err(io_err(&path))?;
-            if ft.is_dir() || (ft.is_symlink() && path.is_dir()) {
-                stack.push(path);
-                continue;
-            }
-            let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
-                continue;
-            };
+    crate::fsutil::walk_files(
+        root,
+        |p, e| io_err(p)(e),
+        |dir, path, name| {
             let Some(stem) = name.strip_suffix("cpos.txt") else {
-                continue;
+                return Ok(());
             };
             if !stem.starts_with("pcd") {
-                continue;
+                return Ok(());
             }
             let sib = |suffix: &str| dir.join(format!("{stem}{suffix}"));
             let (rgb, depth, cneg) = (sib("r.png"), sib("d.tiff"), sib("cneg.txt"));
@@ -316,11 +300,12 @@ pub fn discover(root: &Path) -> Result<Vec<Sample>, CornellError> {
                 stem: stem.to_string(),
                 rgb,
                 depth,
-                cpos: path.clone(),
+                cpos: path.to_path_buf(),
                 cneg: cneg.is_file().then_some(cneg),
             });
-        }
-    }
+            Ok(())
+        },
+    )?;
     if out.is_empty() {
         return Err(CornellError::NoSamples(root.to_path_buf()));
     }

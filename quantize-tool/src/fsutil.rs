@@ -368,6 +368,38 @@ pub fn refuse_overwrite(outputs: &[&Path], inputs: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
+/// Visits every file under `root` (recursively, following links to folders) whose name is
+/// UTF-8, as `visit(folder, path, name)`. Each real folder is walked once, so links that lead
+/// back to a folder already walked (`d/loop -> .`) neither loop nor visit a file twice. An I/O
+/// error on a folder or entry is `io_err(path, error)`; `visit`'s errors end the walk.
+pub fn walk_files<E>(
+    root: &Path,
+    io_err: impl Fn(&Path, std::io::Error) -> E,
+    mut visit: impl FnMut(&Path, &Path, &str) -> Result<(), E>,
+) -> Result<(), E> {
+    let mut stack = vec![root.to_path_buf()];
+    let mut walked = std::collections::HashSet::new();
+    while let Some(dir) = stack.pop() {
+        let real = std::fs::canonicalize(&dir).map_err(|e| io_err(&dir, e))?;
+        if !walked.insert(real) {
+            continue;
+        }
+        for entry in std::fs::read_dir(&dir).map_err(|e| io_err(&dir, e))? {
+            let entry = entry.map_err(|e| io_err(&dir, e))?;
+            let path = entry.path();
+            let ft = entry.file_type().map_err(|e| io_err(&path, e))?;
+            if ft.is_dir() || (ft.is_symlink() && path.is_dir()) {
+                stack.push(path);
+                continue;
+            }
+            if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
+                visit(&dir, &path, name)?;
+            }
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

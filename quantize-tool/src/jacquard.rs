@@ -300,29 +300,15 @@ pub fn grasps_text(grasps: &[JacquardGrasp]) -> String {
 /// `perfect_depth.tiff` are errors.
 pub fn discover(root: &Path) -> Result<Vec<Sample>, JacquardError> {
     let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    let mut walked = std::collections::HashSet::new();
-    while let Some(dir) = stack.pop() {
-        let real = fs::canonicalize(&dir).map_err(io_err(&dir))?;
-        if !walked.insert(real) {
-            continue;
-        }
-        for entry in fs::read_dir(&dir).map_err(io_err(&dir))? {
-            let entry = entry.map_err(io_err(&dir))?;
-            let path = entry.path();
-            let ft = entry.file_type().map_err(io_err(&path))?;
-            if ft.is_dir() || (ft.is_symlink() && path.is_dir()) {
-                stack.push(path);
-                continue;
-            }
-            let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
-                continue;
-            };
+    crate::fsutil::walk_files(
+        root,
+        |p, e| io_err(p)(e),
+        |dir, path, name| {
             let Some(id) = name.strip_suffix("_grasps.txt") else {
-                continue;
+                return Ok(());
             };
             if id.is_empty() {
-                continue;
+                return Ok(());
             }
             let sib = |suffix: &str| dir.join(format!("{id}{suffix}"));
             let (rgb, depth) = (sib("_RGB.png"), sib("_perfect_depth.tiff"));
@@ -338,10 +324,11 @@ pub fn discover(root: &Path) -> Result<Vec<Sample>, JacquardError> {
                 id: id.to_string(),
                 rgb,
                 depth,
-                grasps: path.clone(),
+                grasps: path.to_path_buf(),
             });
-        }
-    }
+            Ok(())
+        },
+    )?;
     if out.is_empty() {
         return Err(JacquardError::NoSamples(root.to_path_buf()));
     }
