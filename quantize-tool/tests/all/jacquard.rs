@@ -139,6 +139,30 @@ fn eval_jacquard_on_generated_scenes_gives_the_pinned_accuracy() {
         .map(|i| i["float"]["success"].as_bool().unwrap())
         .collect();
     assert_eq!(success, [true, true, false, true]);
+    // The same generated scenes in Cornell form (seed 1), scored by the Cornell path: the
+    // Jacquard scenes are their crops enlarged, so each image must score the same.
+    let cornell = dir.path().join("cornell");
+    let o = quantize(&[&"synth", &"--out", &cornell, &"--count", &"4"]);
+    assert_ok(&o);
+    let cjson = dir.path().join("c.json");
+    let o = quantize(&[
+        &"eval",
+        &"--weights",
+        &weights,
+        &"--data",
+        &cornell,
+        &"--json",
+        &cjson,
+    ]);
+    assert_ok(&o);
+    let c: serde_json::Value = serde_json::from_slice(&std::fs::read(&cjson).unwrap()).unwrap();
+    let cornell_success: Vec<bool> = c["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i["float"]["success"].as_bool().unwrap())
+        .collect();
+    assert_eq!(success, cornell_success, "Jacquard form vs Cornell form");
     // The default format is Cornell: this folder holds no Cornell sample.
     let o = quantize(&[&"eval", &"--weights", &weights, &"--data", &data]);
     assert_one_line_error(&o, &["no Cornell samples", "jq"]);
