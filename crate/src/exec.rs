@@ -125,14 +125,12 @@ pub(crate) fn run_node<B: Backend>(
             let a = arena_range(&io.a, n)?;
             add_ranges::<B>(arena, p, io.out.clone(), a, io.b.clone()).map_err(|e| e.at(n))
         }
-        #[cfg(feature = "std")]
         NodeKernel::Wide(w) => run_wide(w, n, arena, io, extent),
     }
 }
 
 /// Runs a node with an int16 tensor on whole tensors ([`crate::kernels::wide`]; the tensor
 /// schedule only: the streamed schedule refuses such a model before it runs).
-#[cfg(feature = "std")]
 fn run_wide(
     w: &crate::kernels::wide::WideKernel<'_>,
     n: usize,
@@ -140,7 +138,7 @@ fn run_wide(
     io: &NodeIo,
     extent: Extent,
 ) -> Result<(), RunError> {
-    use crate::kernels::wide::{resample16, WideKernel};
+    use crate::kernels::wide::{maxpool16_in_place, resample16, WideKernel};
     let err = |error| RunError::Kernel { node: n, error };
     if extent != Extent::Whole {
         return Err(err(KernelError::Int16Unsupported {
@@ -183,18 +181,9 @@ fn run_wide(
         }
         WideKernel::Resample(g) => {
             if a == io.out {
-                // In place (a pooling the plan laid over its input): from a copy.
+                // In place (a pooling the plan laid over its input).
                 let [data] = carve(arena, [a])?;
-                let input = data.to_vec();
-                let out_len = g.output_len() * 2;
-                let out = data.get_mut(..out_len).ok_or(RunError::Arena(
-                    crate::arena::ArenaError::OutOfBounds {
-                        start: 0,
-                        end: out_len,
-                        len: input.len(),
-                    },
-                ))?;
-                return resample16(g, &input, out).map_err(err);
+                return maxpool16_in_place(g, data).map_err(err);
             }
             let [out, inp] = carve(arena, [io.out.clone(), a])?;
             resample16(g, inp, out).map_err(err)

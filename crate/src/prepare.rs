@@ -53,9 +53,7 @@ pub enum NodeKernel<'m> {
     Add(AddParams),
     /// A max-pooling or bilinear upsampling.
     Resample(ResampleGeometry),
-    /// A node with an int16 tensor, on the int16 kernels ([`crate::kernels::wide`]; with
-    /// `std`: a board build refuses such a model when it prepares it).
-    #[cfg(feature = "std")]
+    /// A node with an int16 tensor, on the int16 kernels ([`crate::kernels::wide`]).
     Wide(crate::kernels::wide::WideKernel<'m>),
 }
 
@@ -89,16 +87,13 @@ impl<'m> Prepared<'m> {
             let err = |error: KernelError| RunError::Kernel { node: i, error };
             let layer = model.layer(i).ok_or(RunError::Layer { node: i })?;
             if model.node_is_wide(i) {
-                #[cfg(feature = "std")]
-                {
-                    let k = crate::blob::wide_kernel(&model, i).map_err(err)?;
-                    kernels
-                        .push(NodeKernel::Wide(k))
-                        .map_err(|_| RunError::Layer { node: i })?;
-                    continue;
-                }
-                #[cfg(not(feature = "std"))]
-                return Err(err(KernelError::Int16Unsupported { backend: B::NAME }));
+                // The same int16 kernels on every backend (their sums are exact, so any
+                // order of them gives the same bytes).
+                let k = crate::blob::wide_kernel(&model, i).map_err(err)?;
+                kernels
+                    .push(NodeKernel::Wide(k))
+                    .map_err(|_| RunError::Layer { node: i })?;
+                continue;
             }
             let kernel = match (node.op, layer.params()) {
                 (Op::Conv { .. }, LayerParams::Conv(c)) => {

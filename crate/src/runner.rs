@@ -161,16 +161,12 @@ impl<'m, 'a> Runner<'m, 'a> {
     /// [`Runner::new`] for a model already prepared (for any backend).
     pub fn from_prepared(prepared: Prepared<'m>, arena: &'a mut [u8]) -> Result<Self, RunError> {
         let model = *prepared.model();
-        // An int16 model (host only: a board build refuses it when it prepares it) plans
-        // two bytes a value for its int16 tensors.
-        #[cfg(feature = "std")]
+        // A model with int16 tensors plans two bytes a value for them.
         let plan = if model.is_int8() {
             plan(model.graph())
         } else {
             crate::plan::plan_mixed(model.graph(), &model.wide_tensors())
         };
-        #[cfg(not(feature = "std"))]
-        let plan = plan(model.graph());
         check_arena_aligned(&plan, arena)?;
         Ok(Runner {
             prepared,
@@ -322,9 +318,7 @@ impl<'m, 'a> Runner<'m, 'a> {
         let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f)
             .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
         let wd = shape.w;
-        // int16 heads (host only: a board build never prepares an int16 model, and so links
-        // no int16 decoder).
-        #[cfg(feature = "std")]
+        // int16 heads.
         if self.prepared.model().precision(outs[0]) == Precision::Int16 {
             let misaligned = |b: &[u8]| {
                 RunError::Arena(ArenaError::Misaligned {

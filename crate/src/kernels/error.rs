@@ -209,8 +209,8 @@ pub enum KernelError {
         /// The one the operation needs.
         expected: super::Precision,
     },
-    /// An int16 tensor in a build whose kernels are int8 only (a board build: the int16
-    /// kernels run with `std`).
+    /// An int16 tensor where the kernels run int8 only (the streamed schedule's rows: the
+    /// int16 kernels run whole tensors).
     Int16Unsupported {
         /// The backend.
         backend: &'static str,
@@ -290,8 +290,8 @@ impl fmt::Display for KernelError {
             } => write!(f, "the {of} is {found}, the operation needs {expected}"),
             KernelError::Int16Unsupported { backend } => write!(
                 f,
-                "the model has int16 activations, which the {backend} kernels of this build \
-                 do not run (int16 kernels need the std feature)"
+                "the model has int16 activations, which the {backend} kernels do not run \
+                 (the int16 kernels run the tensor schedule)"
             ),
             KernelError::TooManyChannels { found, max } => {
                 write!(f, "{found} channels, at most {max} supported")

@@ -439,7 +439,102 @@ impl WideConv<'_> {
             });
         Ok(())
     }
+
+    /// The whole convolution on a board (no `std`): [`WideConv::run_direct`].
+    #[cfg(not(feature = "std"))]
+    pub fn run(&self, input: &[u8], output: &mut [u8]) -> Result<(), KernelError> {
+        self.run_direct(input, output)
+    }
+
+    /// The whole convolution without a heap (what a board runs; the host's gathering
+    /// [`WideConv::run`] gives the same bytes, both sums being exact): each output value is
+    /// its bias plus, for every tap it reads, the tap's dot product over the input channels,
+    /// summed in int32 over at most [`TAP_BLOCK`] channels (`|x * w| <= 2^22`) and added in
+    /// int64.
+    pub fn run_direct(&self, input: &[u8], output: &mut [u8]) -> Result<(), KernelError> {
+        self.validate()?;
+        let g = self.geometry;
+        check_bytes(Buffer::Input, input.len(), g.input_len(), self.input)?;
+        check_bytes(
+            Buffer::Output,
+            output.len(),
+            g.output_len(),
+            self.output.precision,
+        )?;
+        for oy in 0..g.output.h {
+            for ox in 0..g.output.w {
+                let at = (oy * g.output.w + ox) * g.output.c;
+                match self.input {
+                    Precision::Int8 => self.pixel_direct::<1>(input, oy, ox, output, at),
+                    Precision::Int16 => self.pixel_direct::<2>(input, oy, ox, output, at),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Output pixel `(oy, ox)`'s channels into `output` from value `at` on, for an input of
+    /// `B` bytes a value (its precision's; the caller matched it).
+    #[inline(always)]
+    fn pixel_direct<const B: usize>(
+        &self,
+        input: &[u8],
+        oy: usize,
+        ox: usize,
+        output: &mut [u8],
+        at: usize,
+    ) {
+        let g = &self.geometry;
+        let spec = &g.spec;
+        let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
+        let zp = self.input_zero_point;
+        for o in 0..g.output.c {
+            let mut acc = self.bias.get(o);
+            for ky in 0..spec.k {
+                let Some(iy) = tap_source(spec, oy, ky, ih) else {
+                    continue;
+                };
+                for kx in 0..spec.k {
+                    let Some(ix) = tap_source(spec, ox, kx, iw) else {
+                        continue;
+                    };
+                    let x = &input[(iy * iw + ix) * ic * B..][..ic * B];
+                    let w = &self.weights[self.layout.index(spec, o, ky, kx, 0)..][..ic];
+                    for (xb, wb) in x.chunks(TAP_BLOCK * B).zip(w.chunks(TAP_BLOCK)) {
+                        let mut s = 0i32;
+                        for (xv, &wv) in xb.chunks_exact(B).zip(wb) {
+                            let v = if B == 2 {
+                                i16::from_le_bytes([xv[0], xv[1]]) as i32
+                            } else {
+                                xv[0] as i8 as i32
+                            };
+                            s = s.wrapping_add((v - zp) * wv as i32);
+                        }
+                        acc += s as i64;
+                    }
+                }
+            }
+            let rescale = self.rescale(o);
+            let r = match self.input {
+                // The int8 recipe: wrapping int32, gemmlowp's rounding.
+                Precision::Int8 => rescale.apply(acc as i32),
+                Precision::Int16 => {
+                    multiply_by_quantized_multiplier_64(acc, rescale.multiplier, rescale.shift)
+                }
+            };
+            store(
+                output,
+                self.output.precision,
+                at + o,
+                self.output.finish(r),
+            );
+        }
+    }
 }
+
+/// Most input channels [`WideConv::run_direct`] sums in one int32: `|x - zp| <= 32768` and
+/// `|w| <= 128`, so 256 products stay within `2^30`.
+pub const TAP_BLOCK: usize = 256;
 
 /// Length of [`dot16`]'s int32 blocks: `|x * w| <= 2^15 * 2^7`, so a block's sum is at most
 /// `2^22 * 256 = 2^30` in magnitude.
@@ -456,7 +551,6 @@ const DOT_LANES: usize = 16;
 /// The input coordinate output `o` reads through tap `kk` on an axis of `n` inputs of a
 /// convolution `spec` (`None`: padding, or for a transposed convolution a tap that lands
 /// between inputs).
-#[cfg(feature = "std")]
 fn tap_source(spec: &crate::graph::ConvSpec, o: usize, kk: usize, n: usize) -> Option<usize> {
     let (s, pad, d) = (spec.stride, spec.pad as isize, spec.dilation);
     let t = if spec.transposed {
@@ -743,42 +837,80 @@ pub fn resample16(
         g.output_len(),
         Precision::Int16,
     )?;
-    let c = g.input.c;
-    let (iw, oh, ow) = (g.input.w, g.output.h, g.output.w);
-    let at = |y: usize, x: usize, ch: usize| value(input, Precision::Int16, (y * iw + x) * c + ch);
-    for oy in 0..oh {
-        for ox in 0..ow {
+    let (c, iw) = (g.input.c, g.input.w);
+    for oy in 0..g.output.h {
+        for ox in 0..g.output.w {
             for ch in 0..c {
-                let v = match g.op {
-                    Resample::MaxPool { k } => {
-                        let mut m = i16::MIN as i32;
-                        for ky in 0..k {
-                            for kx in 0..k {
-                                m = m.max(at(oy * k + ky, ox * k + kx, ch));
-                            }
-                        }
-                        m
-                    }
-                    Resample::Upsample { .. } => {
-                        let (dy, dx) = ((oh - 1).max(1) as i64, (ow - 1).max(1) as i64);
-                        let (iy, ry) = super::resample::source(oy, g.input.h, oh);
-                        let (ix, rx) = super::resample::source(ox, iw, ow);
-                        let iy1 = if iy + 1 < g.input.h { iy + 1 } else { iy };
-                        let ix1 = if ix + 1 < iw { ix + 1 } else { ix };
-                        let v = |y, x| at(y, x, ch) as i64 + 32768;
-                        let (wx0, wx1) = (dx - rx as i64, rx as i64);
-                        let (wy0, wy1) = (dy - ry as i64, ry as i64);
-                        let top = wx0 * v(iy, ix) + wx1 * v(iy, ix1);
-                        let bottom = wx0 * v(iy1, ix) + wx1 * v(iy1, ix1);
-                        let den = dy * dx;
-                        ((wy0 * top + wy1 * bottom + den / 2) / den - 32768) as i32
-                    }
-                };
-                store(output, Precision::Int16, (oy * ow + ox) * c + ch, v);
+                let at = |y: usize, x: usize| value(input, Precision::Int16, (y * iw + x) * c + ch);
+                let v = resampled(g, oy, ox, at);
+                store(output, Precision::Int16, (oy * g.output.w + ox) * c + ch, v);
             }
         }
     }
     Ok(())
+}
+
+/// Max-pooling of an int16 tensor in place: `data` holds the input, and its first
+/// `g.output_len()` values become the output. Values are written in order, and output value
+/// `v` reads input values at `v` and after only (a pooling window of stride `k` starts at
+/// `k` times its output's row and column), none of which an earlier output overwrote.
+/// An upsampling, whose output is larger, is [`KernelError::Length`].
+pub fn maxpool16_in_place(g: &ResampleGeometry, data: &mut [u8]) -> Result<(), KernelError> {
+    g.validate(g.input_len(), g.output_len())?;
+    check_bytes(Buffer::Input, data.len(), g.input_len(), Precision::Int16)?;
+    if !matches!(g.op, Resample::MaxPool { .. }) || g.output_len() > g.input_len() {
+        return Err(KernelError::Length {
+            buffer: Buffer::Output,
+            found: g.input_len(),
+            expected: g.output_len(),
+        });
+    }
+    let (c, iw) = (g.input.c, g.input.w);
+    for oy in 0..g.output.h {
+        for ox in 0..g.output.w {
+            for ch in 0..c {
+                let v = {
+                    let d = &*data;
+                    let at = |y: usize, x: usize| value(d, Precision::Int16, (y * iw + x) * c + ch);
+                    resampled(g, oy, ox, at)
+                };
+                store(data, Precision::Int16, (oy * g.output.w + ox) * c + ch, v);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Output value `(oy, ox)` of one channel of a max-pooling or upsampling, `at(y, x)` reading
+/// that channel's input.
+#[inline(always)]
+fn resampled(g: &ResampleGeometry, oy: usize, ox: usize, at: impl Fn(usize, usize) -> i32) -> i32 {
+    let (iw, oh, ow) = (g.input.w, g.output.h, g.output.w);
+    match g.op {
+        Resample::MaxPool { k } => {
+            let mut m = i16::MIN as i32;
+            for ky in 0..k {
+                for kx in 0..k {
+                    m = m.max(at(oy * k + ky, ox * k + kx));
+                }
+            }
+            m
+        }
+        Resample::Upsample { .. } => {
+            let (dy, dx) = ((oh - 1).max(1) as i64, (ow - 1).max(1) as i64);
+            let (iy, ry) = super::resample::source(oy, g.input.h, oh);
+            let (ix, rx) = super::resample::source(ox, iw, ow);
+            let iy1 = if iy + 1 < g.input.h { iy + 1 } else { iy };
+            let ix1 = if ix + 1 < iw { ix + 1 } else { ix };
+            let v = |y, x| at(y, x) as i64 + 32768;
+            let (wx0, wx1) = (dx - rx as i64, rx as i64);
+            let (wy0, wy1) = (dy - ry as i64, ry as i64);
+            let top = wx0 * v(iy, ix) + wx1 * v(iy, ix1);
+            let bottom = wx0 * v(iy1, ix) + wx1 * v(iy1, ix1);
+            let den = dy * dx;
+            ((wy0 * top + wy1 * bottom + den / 2) / den - 32768) as i32
+        }
+    }
 }
 
 /// One node's kernel when one of its tensors is int16.
@@ -1194,6 +1326,31 @@ mod tests {
         assert_eq!(i16::from_le_bytes(out), 32767);
     }
 
+    /// In-place max-pooling gives [`resample16`]'s values (odd sizes, pools 2 and 3), and an
+    /// upsampling in place is refused.
+    #[test]
+    fn int16_maxpool_in_place_equals_the_copying_one() {
+        let mut rng = Rng::new(78);
+        for (k, c, h, w) in [(2, 3, 5, 6), (3, 2, 7, 9), (2, 1, 8, 8), (2, 16, 4, 2)] {
+            let g = ResampleGeometry::new(Resample::MaxPool { k }, Shape::new(c, h, w)).unwrap();
+            let input: Vec<u8> = (0..g.input_len())
+                .flat_map(|_| (rng.range(-32768, 32767) as i16).to_le_bytes())
+                .collect();
+            let mut want = std::vec![0u8; 2 * g.output_len()];
+            resample16(&g, &input, &mut want).unwrap();
+            let mut data = input.clone();
+            maxpool16_in_place(&g, &mut data).unwrap();
+            assert_eq!(&data[..want.len()], &want[..], "k {k}, {c} x {h} x {w}");
+        }
+        let g = ResampleGeometry::new(Resample::Upsample { factor: 2 }, Shape::new(1, 2, 2))
+            .unwrap();
+        let mut data = std::vec![0u8; 2 * g.input_len()];
+        assert!(matches!(
+            maxpool16_in_place(&g, &mut data),
+            Err(KernelError::Length { .. })
+        ));
+    }
+
     /// The exact definition of a [`WideConv`], written independently of [`WideConv::run`]:
     /// each (input pixel, tap) pair scattered to the output pixel it reaches, `(q - zp) * w`
     /// summed in int64. The accumulators, before the bias.
@@ -1354,8 +1511,8 @@ mod tests {
     }
 
     impl Case {
-        /// Runs [`WideConv::run`], checks that its bytes are [`exact_conv`]'s and
-        /// [`per_tap_run`]'s, and returns the exact accumulators (before the bias).
+        /// Runs [`WideConv::run`], checks that its bytes are [`exact_conv`]'s,
+        /// [`per_tap_run`]'s and [`WideConv::run_direct`]'s, and returns the exact accumulators (before the bias).
         fn check(&self) -> Vec<i64> {
             let bias = match self.input {
                 Precision::Int8 => {
@@ -1397,6 +1554,9 @@ mod tests {
             let mut old = std::vec![0u8; len];
             per_tap_run(&p, &input, &mut old);
             assert_eq!(got, old, "per-tap kernel: {what}");
+            let mut direct = std::vec![0u8; len];
+            p.run_direct(&input, &mut direct).unwrap();
+            assert_eq!(got, direct, "the boards' kernel: {what}");
             exact_acc(&p, &input)
         }
     }
