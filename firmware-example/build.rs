@@ -54,6 +54,24 @@ fn main() {
         num("FW_CHANNELS", 16),
         num("FW_SIZE", 112)
     );
+    // FW_INT16: the int16 tensors of a mixed or int16 blob (`quantize --precision
+    // int16|auto`), as `quantize inspect --json` lists them in `int16_tensors`: comma- or
+    // space-separated tensor indices (0: the input frame). The tensor plan sizes the arena
+    // for them, and the firmware refuses a blob whose int16 tensors are others.
+    println!("cargo:rerun-if-env-changed=FW_INT16");
+    let int16: Vec<usize> = env::var("FW_INT16")
+        .unwrap_or_default()
+        .split([',', ' '])
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse()
+                .unwrap_or_else(|_| panic!("FW_INT16: {s} is not a tensor index"))
+        })
+        .collect();
+    let spec = format!(
+        "{spec}/// The int16 tensors (FW_INT16 at build time; none: an int8 blob).\n\
+         pub const INT16_TENSORS: &[usize] = &{int16:?};\n"
+    );
     fs::write(out.join("spec.rs"), spec).expect("writing spec.rs to OUT_DIR");
     // FW_SYSCLK_MHZ: the STM32H743's core clock (src/stm32h7.rs): 64 stays on the HSI (the
     // reset clock); 96..=480 in steps of 4 runs PLL1 (8 MHz reference x N / 2) from the HSE.

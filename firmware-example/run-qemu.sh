@@ -44,6 +44,12 @@
 #                  the host's and the firmware's must both equal it, not only each other
 #   PACK           portable | m55            (default: m55 on cortex-m55, else portable): the
 #                  blob's weight packing (`quantize --pack`); the host unpacks it for its run
+#   PRECISION      int8 | int16 | auto       (default: int8): the blob's activation precision
+#                  (`quantize --precision`); the firmware is built with FW_INT16 set to the
+#                  blob's int16 tensors (`quantize inspect`), so its arena is planned for them.
+#                  The tensor schedule only: the streamed one runs int8 blobs.
+#   ARENA_BUDGET   bytes                     (PRECISION=auto only; default: the quantizer's,
+#                  1.5 x the all-int8 tensor arena)
 #   EXPECT_REFUSED=1  the firmware must refuse the blob when it prepares it (a blob packed for
 #                  another target: exit status 4 and a WeightLayout error in its log) instead
 #                  of running it
@@ -76,6 +82,10 @@ if [ "$CPU" = cortex-m55 ]; then PACK="${PACK:-m55}"; else PACK="${PACK:-portabl
 case "$PACK" in portable | m55) ;; *) echo "FAIL: PACK=$PACK (portable or m55)" >&2; exit 1 ;; esac
 [ "$CPU" = cortex-m7 ] || [ "${MEMORY:-full}" = full ] || { echo "FAIL: MEMORY=$MEMORY is a Cortex-M7 (STM32H743) map" >&2; exit 1; }
 case "$SCHEDULE" in tensors | streamed) ;; *) echo "FAIL: SCHEDULE=$SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
+PRECISION="${PRECISION:-int8}"
+case "$PRECISION" in int8 | int16 | auto) ;; *) echo "FAIL: PRECISION=$PRECISION (int8, int16 or auto)" >&2; exit 1 ;; esac
+[ "$PRECISION" = int8 ] || [ "$SCHEDULE" = tensors ] || { echo "FAIL: PRECISION=$PRECISION runs the tensor schedule only" >&2; exit 1; }
+[ -z "${ARENA_BUDGET:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_BUDGET is for PRECISION=auto" >&2; exit 1; }
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
 if [ "$MEMORY" = full ]; then FRAME="${FRAME:-camera}"; else FRAME="${FRAME:-quantized}"; fi
 case "$FRAME" in camera | quantized) ;; *) echo "FAIL: FRAME=$FRAME (camera or quantized)" >&2; exit 1 ;; esac
@@ -122,7 +132,7 @@ if [ -z "${WEIGHTS:-}" ]; then
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK"
+echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK, precision $PRECISION${ARENA_BUDGET:+ (arena budget $ARENA_BUDGET)}"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -135,7 +145,18 @@ cd "$FW"
 rm -rf "$REL_WORK/synth"
 "$QUANTIZE" synth --out "$REL_WORK/synth" --count 4 --seed 7
 "$QUANTIZE" --weights "$WEIGHTS" --calib "${CALIB:-$REL_WORK/synth}" --size "$SIZE" \
-    --pack "$PACK" --out assets/model.egq
+    --pack "$PACK" --precision "$PRECISION" ${ARENA_BUDGET:+--arena-budget "$ARENA_BUDGET"} \
+    --out assets/model.egq
+# The blob's int16 tensors, for the firmware's arena plan (build.rs reads FW_INT16).
+"$QUANTIZE" inspect assets/model.egq > "$WORK/inspect.txt"
+FW_INT16="$(sed -n 's/^int16 tensors (a firmware.s FW_INT16; 0 is the input): //p' "$WORK/inspect.txt")"
+export FW_INT16
+case ",$FW_INT16," in *,0,*) INPUT_PRECISION=int16 ;; *) INPUT_PRECISION=int8 ;; esac
+if [ "$PRECISION" != int8 ]; then
+    [ -n "$FW_INT16" ] || fail "PRECISION=$PRECISION gave a blob without int16 tensors"
+    grep -E '^precision:' "$WORK/inspect.txt" || true
+    echo "int16 tensors: $FW_INT16"
+fi
 if [ -n "${IMAGE:-}" ]; then
     RGB="${IMAGE}r.png"; DEPTH="${IMAGE}d.tiff"
     [ -f "$RGB" ] && [ -f "$DEPTH" ] || fail "IMAGE=$IMAGE: ${RGB} or ${DEPTH} not found"
@@ -288,7 +309,7 @@ if [ -n "$PLUGIN" ]; then
         if [ -n "$NOFRAME_I" ]; then
             PRE_I=$((SKIP_I - NOFRAME_I))
             if [ "$FRAME" = camera ]; then
-                echo "  pre-processing on the device (camera frame to int8 input): $PRE_I instructions ($(ratio "$PRE_I" "$((SIZE * SIZE))") per input pixel)"
+                echo "  pre-processing on the device (camera frame to the $INPUT_PRECISION input): $PRE_I instructions ($(ratio "$PRE_I" "$((SIZE * SIZE))") per input pixel)"
             else
                 echo "  copying the quantized frame: $PRE_I instructions"
             fi

@@ -112,6 +112,13 @@ impl QuantParams {
         q.clamp(-128.0, 127.0) as i8
     }
 
+    /// Nearest int16 (round half away from zero, saturating): an int16 tensor's value, its
+    /// zero point 0 ([`QuantParams::symmetric_int16`]).
+    pub fn quantize16(&self, real: f32) -> i16 {
+        let q = libm::roundf(real / self.scale) + self.zero_point as f32;
+        q.clamp(-32768.0, 32767.0) as i16
+    }
+
     /// The real value `q` stands for.
     pub fn dequantize(&self, q: i8) -> f32 {
         self.scale * (q as i32 - self.zero_point) as f32

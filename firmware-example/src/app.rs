@@ -3,7 +3,8 @@
 //! QEMU and on a real board (see `qemu.rs` and `stm32h7.rs` for the implementations).
 
 use eca_grasp::blob::{BlobError, Model, TensorQuant};
-use eca_grasp::graph::{NetSpec, Shape};
+use eca_grasp::graph::{NetSpec, Shape, MAX_TENSORS};
+use eca_grasp::kernels::Precision;
 use eca_grasp::grasp::{DecodeConfig, Grasp};
 use eca_grasp::runner::RunError;
 #[cfg(not(feature = "streamed"))]
@@ -96,12 +97,14 @@ pub trait FrameSource {
     /// Why a frame could not be read.
     type Error: defmt::Format;
 
-    /// Fills `input` with the next frame: the quantized network input, NHWC int8 of
-    /// `shape` (`shape.len()` bytes), quantized with `quant` (the blob's input tensor).
+    /// Fills `input` with the next frame: the quantized network input, NHWC of `shape` in
+    /// `precision` (int8: `shape.len()` bytes; int16: twice that, little-endian), quantized
+    /// with `quant` (the blob's input tensor).
     fn read_frame(
         &mut self,
         shape: Shape,
         quant: TensorQuant,
+        precision: Precision,
         input: &mut [i8],
     ) -> Result<(), Self::Error>;
 }
@@ -117,6 +120,14 @@ pub enum AppError<E> {
         found: NetSpec,
         /// What the firmware was built for.
         expected: NetSpec,
+    },
+    /// The blob's tensor precisions are not the ones the firmware's arena was planned for
+    /// (`FW_INT16` at build time).
+    PrecisionMismatch {
+        /// The first tensor that differs.
+        tensor: usize,
+        /// Whether the blob has it int16.
+        blob_int16: bool,
     },
     /// The runtime failed (arena, kernel or grasp decoding).
     Run(RunError),
@@ -138,6 +149,7 @@ impl<E> AppError<E> {
             AppError::Frame(_) => 5,
             AppError::Led(_) => 6,
             AppError::Loaded => 7,
+            AppError::PrecisionMismatch { .. } => 8,
         }
     }
 }
@@ -168,9 +180,10 @@ static STREAMED: StaticCell<Streamed<'static, 'static, 'static, 'static>> = Stat
 pub fn load<E>(
     blob: &'static [u8],
     expected: NetSpec,
+    int16: &[bool; MAX_TENSORS],
     arena: &'static mut [u8],
 ) -> Result<&'static mut Runner<'static, 'static>, AppError<E>> {
-    let model = open(blob, expected)?;
+    let model = open(blob, expected, int16)?;
     let arena_len = arena.len();
     let runner = Runner::new(model, arena).map_err(AppError::Run)?;
     defmt::info!(
@@ -188,11 +201,12 @@ pub fn load<E>(
 pub fn load_streamed<E>(
     blob: &'static [u8],
     expected: NetSpec,
+    int16: &[bool; MAX_TENSORS],
     plan: &'static StreamPlan,
     arena: &'static mut [u8],
     frame: &'static mut [i8],
 ) -> Result<&'static mut Streamed<'static, 'static, 'static, 'static>, AppError<E>> {
-    let model = open(blob, expected)?;
+    let model = open(blob, expected, int16)?;
     let arena_len = arena.len();
     let runner = StreamRunner::new(model, plan, arena).map_err(AppError::Run)?;
     defmt::info!(
@@ -207,12 +221,33 @@ pub fn load_streamed<E>(
         .ok_or(AppError::Loaded)
 }
 
-/// Parses `blob`, checks it holds network `expected`, and logs the model.
-fn open<E>(blob: &[u8], expected: NetSpec) -> Result<Model<'_>, AppError<E>> {
+/// Parses `blob`, checks it holds network `expected` with the int16 tensors `int16`, and
+/// logs the model.
+fn open<'b, E>(
+    blob: &'b [u8],
+    expected: NetSpec,
+    int16: &[bool; MAX_TENSORS],
+) -> Result<Model<'b>, AppError<E>> {
     let model = Model::from_bytes(blob).map_err(AppError::Blob)?;
     let found = model.spec();
     if found != expected {
         return Err(AppError::SpecMismatch { found, expected });
+    }
+    let blob_int16 = model.wide_tensors();
+    if let Some(tensor) = (0..MAX_TENSORS).find(|&t| blob_int16[t] != int16[t]) {
+        return Err(AppError::PrecisionMismatch {
+            tensor,
+            blob_int16: blob_int16[tensor],
+        });
+    }
+    let wide = blob_int16.iter().filter(|&&w| w).count();
+    if wide > 0 {
+        defmt::info!(
+            "model: {=usize} of {=usize} tensors int16 (16x8), the input {=str}",
+            wide,
+            model.graph().tensor_count(),
+            if blob_int16[0] { "int16" } else { "int8" }
+        );
     }
     let graph = *model.graph();
     let input = graph.input_shape();
@@ -258,8 +293,9 @@ where
         scale: 1.0,
         zero_point: 0,
     });
+    let precision = runner.model().precision(0);
     source
-        .read_frame(shape, quant, runner.input_mut())
+        .read_frame(shape, quant, precision, runner.input_mut())
         .map_err(AppError::Frame)?;
     let report = if cfg!(feature = "skip-inference") {
         defmt::warn!("skip-inference: the network and the decoding are not run");

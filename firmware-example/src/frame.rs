@@ -4,23 +4,27 @@
 //! * a **camera-frame file** (`EGCF` header, `quantize detect --save-camera`): the raw RGB888
 //!   / RGB565 colour and f32 / z16 depth buffers of a whole camera frame. They are
 //!   pre-processed here, on the device, by the runtime's one definition of DESIGN 4
-//!   ([`eca_grasp::preprocess::to_int8`]: the crop centred on the frame, the depth and RGB
-//!   normalisation, the quantization), straight into the network input;
+//!   ([`eca_grasp::preprocess::to_int8`], or [`to_int16`] for a blob whose input is int16:
+//!   the crop centred on the frame, the depth and RGB normalisation, the quantization),
+//!   straight into the network input;
 //! * the **quantized network input** (`quantize detect --save-frame`): NHWC int8, exactly
-//!   `H * W * C` bytes, no header, copied as it is.
+//!   `H * W * C` bytes (int16: twice that, little-endian), no header, copied as it is.
 
 use crate::app::FrameSource;
 use eca_grasp::blob::TensorQuant;
 use eca_grasp::graph::Shape;
+use eca_grasp::kernels::Precision;
 use eca_grasp::preprocess::{
-    parse_camera_file, to_int8, CameraFileError, Crop, PreprocessError, CAMERA_FILE_MAGIC,
+    parse_camera_file, to_int16, to_int8, CameraFileError, Crop, PreprocessError,
+    CAMERA_FILE_MAGIC,
 };
 use eca_grasp::quant::QuantParams;
 
 /// Why the embedded frame cannot be used.
 #[derive(Clone, Copy, Debug, PartialEq, defmt::Format)]
 pub enum FrameError {
-    /// A quantized frame that is not `H * W * C` bytes for the model's input.
+    /// A quantized frame that is not the model input's bytes (`H * W * C` values in the
+    /// input's precision).
     Length {
         /// Bytes embedded.
         found: usize,
@@ -32,6 +36,9 @@ pub enum FrameError {
     /// A camera frame the pre-processing refuses (crop outside the frame, no valid depth,
     /// a missing image, ...).
     Preprocess(PreprocessError),
+    /// An int16 input buffer that is not 2-aligned (the runner's arena is 16-aligned, so
+    /// this is a caller's buffer).
+    Misaligned,
 }
 
 /// Serves the same embedded frame on every read.
@@ -53,6 +60,7 @@ impl FrameSource for EmbeddedFrame<'_> {
         &mut self,
         shape: Shape,
         quant: TensorQuant,
+        precision: Precision,
         input: &mut [i8],
     ) -> Result<(), FrameError> {
         if self.bytes.starts_with(&CAMERA_FILE_MAGIC) {
@@ -62,8 +70,15 @@ impl FrameSource for EmbeddedFrame<'_> {
                 return Ok(());
             }
             let q = QuantParams::new(quant.scale, quant.zero_point);
-            let w =
-                to_int8(&frame, Crop::Centre, shape, q, input).map_err(FrameError::Preprocess)?;
+            let w = match precision {
+                Precision::Int8 => to_int8(&frame, Crop::Centre, shape, q, input),
+                Precision::Int16 => {
+                    let input: &mut [i16] = bytemuck::try_cast_slice_mut(input)
+                        .map_err(|_| FrameError::Misaligned)?;
+                    to_int16(&frame, Crop::Centre, shape, q, input)
+                }
+            }
+            .map_err(FrameError::Preprocess)?;
             let (fw, fh) = frame
                 .colour
                 .map(|c| (c.width(), c.height()))
@@ -82,7 +97,7 @@ impl FrameSource for EmbeddedFrame<'_> {
             );
             return Ok(());
         }
-        let expected = shape.len();
+        let expected = shape.len() * precision.bytes();
         if self.bytes.len() != expected || input.len() != expected {
             return Err(FrameError::Length {
                 found: self.bytes.len(),

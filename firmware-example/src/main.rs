@@ -40,9 +40,9 @@ mod stm32h7;
 #[cfg(not(feature = "layer-bench"))]
 use eca_grasp::arena::Arena;
 #[cfg(not(feature = "layer-bench"))]
-use eca_grasp::graph::{Graph, NetSpec};
+use eca_grasp::graph::{Graph, NetSpec, MAX_TENSORS};
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
-use eca_grasp::plan::{plan, Plan};
+use eca_grasp::plan::{plan, plan_mixed, Plan};
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
 use eca_grasp::stream::{stream_plan, StreamPlan};
 
@@ -74,9 +74,38 @@ const GRAPH: Graph = match Graph::new(SPEC) {
     Err(_) => panic!("SPEC is not a supported network"),
 };
 
-/// The tensor schedule's memory plan of [`GRAPH`]: the arena size is a compile-time constant.
+/// Which tensors of [`GRAPH`] are int16 (`FW_INT16` at build time; all false for an int8
+/// blob). The embedded blob's must be these (checked at boot).
+#[cfg(not(feature = "layer-bench"))]
+const INT16: [bool; MAX_TENSORS] = {
+    let mut wide = [false; MAX_TENSORS];
+    let mut i = 0;
+    while i < spec::INT16_TENSORS.len() {
+        let t = spec::INT16_TENSORS[i];
+        if t >= GRAPH.tensor_count() {
+            panic!("FW_INT16 names a tensor past the graph's last");
+        }
+        wide[t] = true;
+        i += 1;
+    }
+    wide
+};
+
+/// The tensor schedule's memory plan of [`GRAPH`] (two bytes a value for the [`INT16`]
+/// tensors): the arena size is a compile-time constant.
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
-const PLAN: Plan = plan(&GRAPH);
+const PLAN: Plan = if spec::INT16_TENSORS.is_empty() {
+    plan(&GRAPH)
+} else {
+    plan_mixed(&GRAPH, &INT16)
+};
+
+// The streamed schedule runs int8 models only.
+#[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
+const _: () = assert!(
+    spec::INT16_TENSORS.is_empty(),
+    "FW_INT16: the streamed schedule runs int8 blobs only"
+);
 
 /// The streamed schedule of [`GRAPH`] (feature `streamed`), computed at compile time. In
 /// `.data` (copied from flash at boot), so that on the STM32H743 the step table the runner
@@ -192,12 +221,13 @@ where
     #[cfg(not(feature = "streamed"))]
     let engine = {
         let _ = frame;
-        app::load(&BLOB.0, SPEC, arena)
+        app::load(&BLOB.0, SPEC, &INT16, arena)
     };
     #[cfg(feature = "streamed")]
     let engine = app::load_streamed(
         &BLOB.0,
         SPEC,
+        &INT16,
         &STREAM_PLAN,
         arena,
         bytemuck::cast_slice_mut(frame),

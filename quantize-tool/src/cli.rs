@@ -224,8 +224,8 @@ pub struct QuantizeArgs {
     /// Activation precision: `int8` everywhere; `int16` everywhere, the input frame included
     /// (TFLite's 16x8: int8 weights, symmetric int16 activations); `auto`: the tensors whose
     /// int16 removes the most output error, promoted while the tensor schedule's arena stays
-    /// within `--arena-budget`. Int16 blobs run on the host's tensor schedule (the board
-    /// builds and the streamed schedule refuse them with a typed error).
+    /// within `--arena-budget`. Int16 blobs run on the tensor schedule, on the host and the
+    /// boards (the streamed schedule refuses them with a typed error).
     #[arg(long, value_enum, default_value_t = PrecisionArg::Int8)]
     pub precision: PrecisionArg,
     /// Arena budget in bytes of `--precision auto` [default: 1.5 x the all-int8 tensor

@@ -307,15 +307,14 @@ impl<'b> Int8Engine<'b> {
         if self.model.precision(0) == Precision::Int16 {
             // HWC int16, little-endian bytes.
             let q = self.quant(0);
+            let q = eca_grasp::quant::QuantParams::new(q.scale, q.zero_point);
             let s = input.shape;
             let mut bytes = Vec::with_capacity(2 * s.len());
             for y in 0..s.h {
                 for x in 0..s.w {
                     for c in 0..s.c {
-                        let v = (input.at(c, y, x) / q.scale)
-                            .round()
-                            .clamp(-32768.0, 32767.0);
-                        bytes.extend_from_slice(&(v as i16).to_le_bytes());
+                        let v = q.quantize16(input.at(c, y, x));
+                        bytes.extend_from_slice(&v.to_le_bytes());
                     }
                 }
             }

@@ -122,6 +122,11 @@ pub struct InspectReport {
     pub input_scale: f32,
     /// Input tensor zero point.
     pub input_zero_point: i32,
+    /// The input tensor's precision (`int8`, or `int16` in a format-version-3 blob).
+    pub input_precision: String,
+    /// The int16 tensors (the input is tensor 0, node `i`'s output tensor `i + 1`): what a
+    /// firmware build is told to plan its arena for (`FW_INT16`).
+    pub int16_tensors: Vec<usize>,
     /// Free-form metadata.
     pub metadata: String,
     /// One per node.
@@ -231,6 +236,10 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
         width: spec.width,
         input_scale: tq(0).scale,
         input_zero_point: tq(0).zero_point,
+        input_precision: model.precision(0).to_string(),
+        int16_tensors: (0..graph.tensor_count())
+            .filter(|&t| model.precision(t) == eca_grasp::kernels::Precision::Int16)
+            .collect(),
         metadata: model.metadata().to_string(),
         weight_bytes: layers.iter().map(|l| l.weight_bytes).sum(),
         layers,
@@ -242,7 +251,7 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
         ),
         keep_all_bytes: keep_all_bytes(&graph),
         macs: graph.macs(),
-        input_frame_bytes: graph.input_shape().len(),
+        input_frame_bytes: graph.input_shape().len() * model.precision(0).bytes(),
         schedules: Schedule::ALL
             .iter()
             .map(|&s| SchedulePlan::of(s, &graph))
@@ -361,10 +370,19 @@ pub fn write_report(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::
     if !wide.is_empty() {
         writeln!(
             w,
-            "precision: {} of {} node outputs int16 (16x8; the input frame int8): {}",
+            "precision: {} of {} node outputs int16 (16x8; the input frame {}): {}",
             wide.len(),
             r.layers.len(),
+            r.input_precision,
             wide.join(" ")
+        )?;
+    }
+    if !r.int16_tensors.is_empty() {
+        let list: Vec<String> = r.int16_tensors.iter().map(|t| t.to_string()).collect();
+        writeln!(
+            w,
+            "int16 tensors (a firmware's FW_INT16; 0 is the input): {}",
+            list.join(",")
         )?;
     }
     let saved = 100.0 * (1.0 - r.arena_bytes as f64 / r.keep_all_bytes.max(1) as f64);

@@ -522,12 +522,7 @@ impl WideConv<'_> {
                     multiply_by_quantized_multiplier_64(acc, rescale.multiplier, rescale.shift)
                 }
             };
-            store(
-                output,
-                self.output.precision,
-                at + o,
-                self.output.finish(r),
-            );
+            store(output, self.output.precision, at + o, self.output.finish(r));
         }
     }
 }
@@ -1342,8 +1337,8 @@ mod tests {
             maxpool16_in_place(&g, &mut data).unwrap();
             assert_eq!(&data[..want.len()], &want[..], "k {k}, {c} x {h} x {w}");
         }
-        let g = ResampleGeometry::new(Resample::Upsample { factor: 2 }, Shape::new(1, 2, 2))
-            .unwrap();
+        let g =
+            ResampleGeometry::new(Resample::Upsample { factor: 2 }, Shape::new(1, 2, 2)).unwrap();
         let mut data = std::vec![0u8; 2 * g.input_len()];
         assert!(matches!(
             maxpool16_in_place(&g, &mut data),

@@ -168,7 +168,8 @@ pub enum PreprocessError {
     /// A z16 depth scale that is zero, negative, NaN, infinite, or makes 65535 counts
     /// overflow.
     DepthScale,
-    /// Input quantization with a scale that is not finite and positive.
+    /// Input quantization with a scale that is not finite and positive, or a zero point
+    /// outside the input precision's (int8: -128..=127; int16: 0).
     InputQuant,
     /// The output buffer is not the network input's size.
     OutputLength {
@@ -215,7 +216,9 @@ impl fmt::Display for PreprocessError {
             DepthScale => f.write_str(
                 "the depth scale must be a finite positive number of metres per unit (65535 units finite)",
             ),
-            InputQuant => f.write_str("the input quantization scale is not finite and positive"),
+            InputQuant => f.write_str(
+                "the input quantization scale is not finite and positive, or its zero point is outside the precision (int16: 0)",
+            ),
             OutputLength { needed, found } => write!(
                 f,
                 "the input buffer holds {found} values, the network's input {needed}"
@@ -516,15 +519,49 @@ pub fn to_int8(
         });
     }
     check_quant(q)?;
+    quantized(frame, crop, input, out, |v| q.quantize(v))
+}
+
+/// [`to_int8`] for a model whose input is int16 (TFLite's 16x8 scheme: `q`'s zero point is
+/// 0): every value equals `q.quantize16` of the [`to_f32`] value at the same place.
+pub fn to_int16(
+    frame: &Frame<'_>,
+    crop: Crop,
+    input: Shape,
+    q: QuantParams,
+    out: &mut [i16],
+) -> Result<Window, PreprocessError> {
+    if out.len() != input.len() {
+        return Err(PreprocessError::OutputLength {
+            needed: input.len(),
+            found: out.len(),
+        });
+    }
+    if !(q.scale.is_finite() && q.scale > 0.0 && q.zero_point == 0) {
+        return Err(PreprocessError::InputQuant);
+    }
+    quantized(frame, crop, input, out, |v| q.quantize16(v))
+}
+
+/// What [`to_int8`] and [`to_int16`] share: each normalised value of the window, through
+/// `quantize`, into `out` (of the input's length, checked by the callers) in HWC order.
+#[inline(always)]
+fn quantized<T: Copy + Default>(
+    frame: &Frame<'_>,
+    crop: Crop,
+    input: Shape,
+    out: &mut [T],
+    quantize: impl Fn(f32) -> T,
+) -> Result<Window, PreprocessError> {
     let st = stats(frame, crop, input)?;
     let w = st.window;
     let c = input.c;
     let depth = frame.depth.as_ref().zip(st.depth_mean);
     let colour = frame.colour.as_ref().zip(st.rgb_mean);
-    let mut lut = [0i8; 256];
+    let mut lut = [T::default(); 256];
     if let Some((_, mean)) = colour {
         for (v, l) in lut.iter_mut().enumerate() {
-            *l = q.quantize(colour_value(v as u8, mean));
+            *l = quantize(colour_value(v as u8, mean));
         }
     }
     let off = usize::from(depth.is_some());
@@ -532,7 +569,7 @@ pub fn to_int8(
         let row = &mut out[y * w.width * c..][..w.width * c];
         for (x, px) in row.chunks_exact_mut(c).enumerate() {
             if let Some((d, mean)) = depth {
-                px[0] = q.quantize(depth_value(d.metres(w.top + y, w.left + x), mean));
+                px[0] = quantize(depth_value(d.metres(w.top + y, w.left + x), mean));
             }
             if let Some((img, _)) = colour {
                 let rgb = img.rgb(w.top + y, w.left + x);

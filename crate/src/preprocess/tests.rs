@@ -343,7 +343,7 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]
 
     /// Every channel set, crop placement and stride: `to_f32` equals the plain formula to the
-    /// bit, and `to_int8` equals its quantization byte for byte.
+    /// bit, and `to_int8` (`to_int16`) equals its quantization byte for byte (value for value).
     #[test]
     fn int8_is_the_quantized_f32_and_f32_is_the_formula(
         fw in 4usize..40, fh in 4usize..40, seed in 0u32..1000, channels in prop::sample::select(vec![1usize, 3, 4]),
@@ -387,6 +387,20 @@ proptest! {
         let mut qf = vec![0i8; shape.len()];
         quantize_chw(&f, shape, Q, &mut qf).unwrap();
         prop_assert_eq!(q, qf);
+        // int16 (zero point 0): each value is the HWC value's quantize16.
+        let q16 = QuantParams::new(1.0 / 16384.0, 0);
+        let mut v16 = vec![0i16; shape.len()];
+        prop_assert_eq!(to_int16(&frame, crop, shape, q16, &mut v16), Ok(win));
+        for c in 0..channels {
+            for p in 0..h * w {
+                let want = (f[c * h * w + p] * 16384.0).round().clamp(-32768.0, 32767.0) as i16;
+                prop_assert_eq!(v16[p * channels + c], want);
+            }
+        }
+        prop_assert_eq!(
+            to_int16(&frame, crop, shape, QuantParams::new(1.0 / 16384.0, 3), &mut v16),
+            Err(PreprocessError::InputQuant)
+        );
     }
 
     /// RGB565 and z16 frames are pre-processed exactly as the RGB888 and f32 frames of the
