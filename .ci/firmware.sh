@@ -41,6 +41,17 @@ echo "   weights and camera frame as the M7 run, the blob packed for the M55 (qu
 echo "   maps-crc32 and grasps equal to the host's (which unpacks it)"
 EXPECT_CRC=efda7f8c CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
 
+echo "== firmware: a mixed int8/int16 blob (quantize --precision auto, default budget: 15 of 29 tensors"
+echo "   int16, TFLite's 16x8) on the Cortex-M7 and the Cortex-M55, tensor schedule, C = 16 at 112 x 112,"
+echo "   the same camera frame: maps-crc32 and grasps equal to the host's; then the all-int16 blob on the"
+echo "   M7, its int16 input pre-processed on the device"
+EXPECT_CRC=9a23d246 PRECISION=auto "$FW/run-qemu.sh"
+EXPECT_CRC=9a23d246 PRECISION=auto CPU=cortex-m55 "$FW/run-qemu.sh"
+EXPECT_CRC=14025008 PRECISION=int16 "$FW/run-qemu.sh"
+echo "== firmware: an int8 build given the mixed blob refuses it at boot (typed error"
+echo "   AppError::PrecisionMismatch, exit status 8): its arena was not planned for int16 tensors"
+PRECISION=auto FW_INT16_BUILD=none EXPECT_REFUSED=precision "$FW/run-qemu.sh"
+
 echo "== firmware: Cortex-M55, streamed C = 16 at 224 x 224, packed blob: the streamed rows of a packed"
 echo "   layer (one dot product per pixel) checked against the host"
 EXPECT_CRC=705e33e4 CPU=cortex-m55 SCHEDULE=streamed SIZE=224 "$FW/run-qemu.sh"

@@ -52,7 +52,11 @@
 #                  1.5 x the all-int8 tensor arena)
 #   EXPECT_REFUSED=1  the firmware must refuse the blob when it prepares it (a blob packed for
 #                  another target: exit status 4 and a WeightLayout error in its log) instead
-#                  of running it
+#                  of running it; EXPECT_REFUSED=precision: refuse it at boot because its
+#                  int16 tensors are not the ones the arena was planned for (exit status 8, a
+#                  PrecisionMismatch error; with FW_INT16_BUILD)
+#   FW_INT16_BUILD the int16 tensors to build the firmware for, in place of the blob's
+#                  (`none` for none): to check that a mismatched blob is refused
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
 #                  (one more build and QEMU run)
@@ -150,13 +154,18 @@ rm -rf "$REL_WORK/synth"
 # The blob's int16 tensors, for the firmware's arena plan (build.rs reads FW_INT16).
 "$QUANTIZE" inspect assets/model.egq > "$WORK/inspect.txt"
 FW_INT16="$(sed -n 's/^int16 tensors (a firmware.s FW_INT16; 0 is the input): //p' "$WORK/inspect.txt")"
-export FW_INT16
 case ",$FW_INT16," in *,0,*) INPUT_PRECISION=int16 ;; *) INPUT_PRECISION=int8 ;; esac
 if [ "$PRECISION" != int8 ]; then
     [ -n "$FW_INT16" ] || fail "PRECISION=$PRECISION gave a blob without int16 tensors"
     grep -E '^precision:' "$WORK/inspect.txt" || true
     echo "int16 tensors: $FW_INT16"
 fi
+if [ -n "${FW_INT16_BUILD:-}" ]; then
+    echo "the blob's int16 tensors: ${FW_INT16:-none}; the firmware is built for: $FW_INT16_BUILD"
+    FW_INT16="$FW_INT16_BUILD"
+    [ "$FW_INT16" != none ] || FW_INT16=""
+fi
+export FW_INT16
 if [ -n "${IMAGE:-}" ]; then
     RGB="${IMAGE}r.png"; DEPTH="${IMAGE}d.tiff"
     [ -f "$RGB" ] && [ -f "$DEPTH" ] || fail "IMAGE=$IMAGE: ${RGB} or ${DEPTH} not found"
@@ -226,6 +235,12 @@ qemu_run full "" || STATUS=$?
 END=$(date +%s.%N)
 cat "$WORK/full.log"
 [ "$STATUS" -ne 124 ] && [ "$STATUS" -ne 137 ] || fail "QEMU ran past ${QEMU_TIMEOUT}s"
+if [ "${EXPECT_REFUSED:-}" = precision ]; then
+    [ "$STATUS" -eq 8 ] || fail "the firmware ran a blob whose int16 tensors are not its arena's (status $STATUS, expected 8: refused at boot)"
+    grep -q "PrecisionMismatch" "$WORK/full.log" || fail "the firmware's log names no PrecisionMismatch error"
+    echo "PASS: $CPU refused the blob with a typed error (status 8, $(grep -oE 'PrecisionMismatch[^}]*}' "$WORK/full.log" | head -n1))"
+    exit 0
+fi
 if [ -n "${EXPECT_REFUSED:-}" ]; then
     [ "$STATUS" -eq 4 ] || fail "the firmware ran a blob packed for $PACK on $CPU (status $STATUS, expected 4: refused at prepare time)"
     grep -q "WeightLayout" "$WORK/full.log" || fail "the firmware's log names no WeightLayout error"
