@@ -125,13 +125,13 @@ pub(crate) fn run_node<B: Backend>(
             let a = arena_range(&io.a, n)?;
             add_ranges::<B>(arena, p, io.out.clone(), a, io.b.clone()).map_err(|e| e.at(n))
         }
-        NodeKernel::Wide(w) => run_wide(w, n, arena, io, extent),
+        NodeKernel::Wide(w) => run_wide::<B>(w, n, arena, io, extent),
     }
 }
 
 /// Runs a node with an int16 tensor on whole tensors ([`crate::kernels::wide`]; the tensor
 /// schedule only: the streamed schedule refuses such a model before it runs).
-fn run_wide(
+fn run_wide<B: Backend>(
     w: &crate::kernels::wide::WideKernel<'_>,
     n: usize,
     arena: &mut [u8],
@@ -149,7 +149,7 @@ fn run_wide(
     match w {
         WideKernel::Conv(c) => {
             let [out, inp] = carve(arena, [io.out.clone(), a])?;
-            c.run(inp, out).map_err(err)
+            B::wide_conv(c, inp, out).map_err(err)
         }
         WideKernel::Eca { params, shape } => {
             if a != io.out {

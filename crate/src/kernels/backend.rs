@@ -1,6 +1,7 @@
 //! The [`Backend`] trait every set of int8 kernels implements, and [`Active`], the one the
 //! runtime uses.
 
+use super::wide::WideConv;
 use super::{
     max_pool_in_place, resample_row, AddParams, ConvKernel, ConvParams, EcaParams, KernelError,
     Optimized, ResampleGeometry, Rows,
@@ -84,6 +85,13 @@ pub trait Backend {
     ) -> Result<(), KernelError> {
         p.validate_row(&input, oy, row.len())?;
         Self::conv_row_prepared(&Self::prepare_conv(p)?, input, oy, row)
+    }
+
+    /// A (transposed) convolution with an int16 input or output, TFLite's 16x8 scheme
+    /// ([`WideConv`]; `input` and `output` hold their precisions' bytes): every backend
+    /// gives [`WideConv::run_direct`]'s bytes. The default is [`WideConv::run`].
+    fn wide_conv(p: &WideConv<'_>, input: &[u8], output: &mut [u8]) -> Result<(), KernelError> {
+        p.run(input, output)
     }
 
     /// Element-wise `a + b` ([`AddParams`]).

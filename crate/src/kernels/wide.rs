@@ -92,7 +92,7 @@ pub fn value(bytes: &[u8], p: Precision, i: usize) -> i32 {
 
 /// Stores `v` (already in `p`'s range) as value `i`.
 #[inline(always)]
-fn store(bytes: &mut [u8], p: Precision, i: usize, v: i32) {
+pub(crate) fn store(bytes: &mut [u8], p: Precision, i: usize, v: i32) {
     match p {
         Precision::Int8 => bytes[i] = v as i8 as u8,
         Precision::Int16 => bytes[2 * i..2 * i + 2].copy_from_slice(&(v as i16).to_le_bytes()),
@@ -440,6 +440,19 @@ impl WideConv<'_> {
         Ok(())
     }
 
+    /// Checks that buffers of `input` and `output` bytes hold the input and output tensors in
+    /// their precisions.
+    pub fn check_buffers(&self, input: usize, output: usize) -> Result<(), KernelError> {
+        let g = self.geometry;
+        check_bytes(Buffer::Input, input, g.input_len(), self.input)?;
+        check_bytes(
+            Buffer::Output,
+            output,
+            g.output_len(),
+            self.output.precision,
+        )
+    }
+
     /// The whole convolution on a board (no `std`): [`WideConv::run_direct`].
     #[cfg(not(feature = "std"))]
     pub fn run(&self, input: &[u8], output: &mut [u8]) -> Result<(), KernelError> {
@@ -453,14 +466,8 @@ impl WideConv<'_> {
     /// int64.
     pub fn run_direct(&self, input: &[u8], output: &mut [u8]) -> Result<(), KernelError> {
         self.validate()?;
+        self.check_buffers(input.len(), output.len())?;
         let g = self.geometry;
-        check_bytes(Buffer::Input, input.len(), g.input_len(), self.input)?;
-        check_bytes(
-            Buffer::Output,
-            output.len(),
-            g.output_len(),
-            self.output.precision,
-        )?;
         for oy in 0..g.output.h {
             for ox in 0..g.output.w {
                 let at = (oy * g.output.w + ox) * g.output.c;
@@ -1552,6 +1559,21 @@ mod tests {
             let mut direct = std::vec![0u8; len];
             p.run_direct(&input, &mut direct).unwrap();
             assert_eq!(got, direct, "the boards' kernel: {what}");
+            // The SMLAD kernels (their portable model here), from a 2-aligned input.
+            let aligned: Vec<u16> = input
+                .chunks(2)
+                .map(|b| u16::from_le_bytes([b[0], *b.get(1).unwrap_or(&0)]))
+                .collect();
+            let aligned = &bytemuck::cast_slice::<u16, u8>(&aligned)[..input.len()];
+            let mut dsp = std::vec![0u8; len];
+            <crate::kernels::optimized::SmladTiles as crate::kernels::Backend>::wide_conv(
+                &p, aligned, &mut dsp,
+            )
+            .unwrap();
+            assert_eq!(got, dsp, "the SMLAD kernel: {what}");
+            if crate::kernels::optimized::wide_dsp_eligible(&p) {
+                DSP_CASES.fetch_add(1, core::sync::atomic::Ordering::Relaxed);
+            }
             exact_acc(&p, &input)
         }
     }
@@ -1656,7 +1678,16 @@ mod tests {
             }
         }
         assert!(cases >= 90, "{cases} cases");
+        // A quarter of them (an int16 input) take the SMLAD kernel.
+        let dsp = DSP_CASES.load(core::sync::atomic::Ordering::Relaxed);
+        assert!(
+            dsp >= cases / 5,
+            "{dsp} of {cases} cases on the SMLAD kernel"
+        );
     }
+
+    /// Cases that [`WideConv`]'s SMLAD kernel computed (an int16 input).
+    static DSP_CASES: core::sync::atomic::AtomicUsize = core::sync::atomic::AtomicUsize::new(0);
 
     /// Extreme weights (-128 everywhere in one channel, 127 in another, either at random in a
     /// third) on extreme int16 inputs (-32768, with some 32767): every interior pixel's

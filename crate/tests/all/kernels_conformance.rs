@@ -3,11 +3,13 @@
 
 use crate::kernels_common::{graph_geometries, ConvProblem, I8s, QuantizedConv, Rng};
 use eca_grasp::graph::{ConvSpec, Shape};
+use eca_grasp::kernels::wide::{ConvBias, WideConv, WideStage};
 use eca_grasp::kernels::{
     row_span, AddParams, Backend, Buffer, ConvGeometry, EcaQuant, KernelError, Optimized,
     OutputStage, Reference, Resample, ResampleGeometry, RescaleOf, Rows,
 };
-use eca_grasp::quant::{QuantParams, Rescale};
+use eca_grasp::kernels::{Precision, WeightLayout};
+use eca_grasp::quant::{I32s, I64s, QuantParams, Rescale};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
 
@@ -527,6 +529,154 @@ fn available(backend: &str, here: bool, why: &str) -> bool {
     false
 }
 
+/// A random 16x8 convolution ([`WideConv`]): plain, strided, dilated or transposed, each pair
+/// of input and output precisions, odd and multiple-of-4 channel counts, both weight layouts
+/// where allowed, parameters in the ranges the blob reader accepts (it validates), from
+/// `seed`. The buffers: the weights, the bias, multiplier and shift bytes, and the input.
+struct WideProblem {
+    spec: ConvSpec,
+    shape: Shape,
+    layout: WeightLayout,
+    input: Precision,
+    input_zero_point: i32,
+    output: WideStage,
+    weights: Vec<i8>,
+    bias: Vec<u8>,
+    multiplier: Vec<u8>,
+    shift: Vec<u8>,
+    x: Vec<i16>,
+}
+
+impl WideProblem {
+    fn new(seed: u64) -> Option<Self> {
+        let mut rng = eca_grasp::rng::Rng::new(seed);
+        let transposed = rng.below(3) == 0;
+        let k = 1 + rng.below(4);
+        let stride = 1 + rng.below(if transposed { 2 } else { 3 });
+        let dilation = if transposed { 1 } else { 1 + rng.below(2) };
+        let chans = [1, 3, 4, 8, 16, 20];
+        let spec = ConvSpec {
+            transposed,
+            in_c: chans[rng.below(chans.len())],
+            out_c: chans[rng.below(chans.len())],
+            k,
+            stride,
+            pad: rng.below(k),
+            out_pad: if transposed { rng.below(stride) } else { 0 },
+            dilation,
+        };
+        let shape = Shape::new(spec.in_c, 1 + rng.below(9), 1 + rng.below(9));
+        let geometry = ConvGeometry::new(spec, shape).ok()?;
+        let layout = if WeightLayout::Columns.allowed_for(&spec) && rng.below(2) == 0 {
+            WeightLayout::Columns
+        } else {
+            WeightLayout::Ohwi
+        };
+        let (input, out) = (Precision::ALL[rng.below(2)], Precision::ALL[rng.below(2)]);
+        let input_zero_point = match input {
+            Precision::Int8 => rng.range(-128, 127) as i32,
+            Precision::Int16 => 0,
+        };
+        let out_zp = match out {
+            Precision::Int8 => rng.range(-128, 127) as i32,
+            Precision::Int16 => 0,
+        };
+        let x: Vec<i16> = (0..geometry.input_len())
+            .map(|_| rng.range(input.min() as i64, input.max() as i64) as i16)
+            .collect();
+        let weights: Vec<i8> = (0..geometry.weight_len()).map(|_| rng.i8()).collect();
+        let taps = (k * k * spec.in_c) as f64 / (stride * stride) as f64;
+        let typical = taps.sqrt() * 74.0 * (input.max() as f64 / 2.0 + 1.0);
+        let target = (out.max() as f64 + 1.0) / 8.0;
+        let top = if input == Precision::Int16 { 7 } else { 30 };
+        let mut bias = Vec::new();
+        let (mut multiplier, mut shift) = (Vec::new(), Vec::new());
+        for _ in 0..spec.out_c {
+            let b = rng.range(-2 * typical as i64, 2 * typical as i64);
+            match input {
+                Precision::Int8 => bias.extend_from_slice(&(b as i32).to_le_bytes()),
+                Precision::Int16 => bias.extend_from_slice(&b.to_le_bytes()),
+            }
+            let sh = ((target / typical).log2().round() as i32 + rng.range(-1, 1) as i32)
+                .clamp(-31, top);
+            multiplier
+                .extend_from_slice(&(rng.range(1 << 30, i32::MAX as i64) as i32).to_le_bytes());
+            shift.extend_from_slice(&sh.to_le_bytes());
+        }
+        Some(WideProblem {
+            spec,
+            shape,
+            layout,
+            input,
+            input_zero_point,
+            output: WideStage::with_relu(out, out_zp, rng.below(2) == 0),
+            weights,
+            bias,
+            multiplier,
+            shift,
+            x,
+        })
+    }
+
+    fn conv(&self) -> WideConv<'_> {
+        WideConv {
+            geometry: ConvGeometry::new(self.spec, self.shape).unwrap(),
+            weights: &self.weights,
+            layout: self.layout,
+            bias: match self.input {
+                Precision::Int8 => ConvBias::Int32(I32s::new(&self.bias).unwrap()),
+                Precision::Int16 => ConvBias::Int64(I64s::new(&self.bias).unwrap()),
+            },
+            multiplier: I32s::new(&self.multiplier).unwrap(),
+            shift: I32s::new(&self.shift).unwrap(),
+            input: self.input,
+            input_zero_point: self.input_zero_point,
+            output: self.output,
+        }
+    }
+
+    /// The input in its precision's bytes (int16: the `x` buffer itself, 2-aligned).
+    fn input_bytes(&self) -> Vec<u8> {
+        match self.input {
+            Precision::Int8 => self.x.iter().map(|&v| v as i8 as u8).collect(),
+            Precision::Int16 => bytemuck::cast_slice(&self.x).to_vec(),
+        }
+    }
+}
+
+/// `B::wide_conv` gives [`WideConv::run_direct`]'s bytes (the definition the unit tests check
+/// against exact sums), from a 2-aligned input.
+fn wide_conv_conforms<B: Backend>(seed: u64) -> Result<(), TestCaseError> {
+    let Some(p) = WideProblem::new(seed) else {
+        return Ok(());
+    };
+    let conv = p.conv();
+    if conv.validate().is_err() {
+        return Ok(());
+    }
+    let bytes = p.input_bytes();
+    // 2-aligned: the arena's tensors are 16-aligned.
+    let words: Vec<u16> = bytes
+        .chunks(2)
+        .map(|b| u16::from_le_bytes([b[0], *b.get(1).unwrap_or(&0)]))
+        .collect();
+    let input = &bytemuck::cast_slice::<u16, u8>(&words)[..bytes.len()];
+    let len = conv.geometry.output_len() * conv.output.precision.bytes();
+    let mut want = vec![0u8; len];
+    conv.run_direct(input, &mut want).unwrap();
+    let mut got = vec![0u8; len];
+    B::wide_conv(&conv, input, &mut got).unwrap();
+    prop_assert_eq!(
+        got,
+        want,
+        "{:?} {} -> {}",
+        p.spec,
+        p.input,
+        conv.output.precision
+    );
+    Ok(())
+}
+
 /// Instantiates the whole conformance suite for one backend: every backend must pass it.
 /// `$here` says whether the backend runs on this machine (a backend that would silently fall
 /// back to another one is skipped: its `runs_here` test reports `NOT RUN`, or fails under CI).
@@ -581,6 +731,10 @@ macro_rules! backend_conformance {
                 #[test]
                 fn eca(p in eca_problem()) {
                     if here() { eca_conforms::<$backend>(&p)?; }
+                }
+                #[test]
+                fn wide_conv(seed in any::<u64>()) {
+                    if here() { wide_conv_conforms::<$backend>(seed)?; }
                 }
             }
 

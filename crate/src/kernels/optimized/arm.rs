@@ -205,7 +205,7 @@ fn pair(s: &[i16], i: usize) -> u32 {
 /// 18 instructions per 16 MACs; elsewhere the same word loads and `SMLAD`s in the same order,
 /// in Rust. The rest (at most 3 values) is done in Rust on every target.
 #[inline(always)]
-fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]; 2] {
+pub(super) fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]; 2] {
     let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
     let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
     let groups = n / 4;
@@ -289,7 +289,7 @@ fn dot2x2(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]
 /// `[dot(x, w0), dot(x, w1)]` over runs of `n` int16 values, wrapping (one pixel, two
 /// channels: 3 loads per 2 `SMLAD`s).
 #[inline(always)]
-fn dot2x1(n: usize, x: &[i16], w0: &[i16], w1: &[i16]) -> [i32; 2] {
+pub(super) fn dot2x1(n: usize, x: &[i16], w0: &[i16], w1: &[i16]) -> [i32; 2] {
     let (x, w0, w1) = (&x[..n], &w0[..n], &w1[..n]);
     let (mut a0, mut a1) = (0i32, 0i32);
     for i in 0..n / 2 {

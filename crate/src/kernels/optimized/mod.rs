@@ -40,6 +40,7 @@
 //! addition). A Cortex-M3 or M0 (no DSP extension) runs the dot-product micro-kernel instead.
 
 use super::reference::check_add;
+use super::wide::WideConv;
 use super::{
     AddParams, Backend, ConvKernel, ConvParams, EcaParams, KernelError, Reference,
     ResampleGeometry, Route, Rows, WeightLayout, ECA_MAX_CHANNELS,
@@ -59,6 +60,12 @@ pub mod mve;
 pub mod mve_asm;
 mod phase;
 mod upsample;
+mod wide_dsp;
+/// Whether the SMLAD kernels compute a 16x8 convolution (for the unit tests' counts).
+#[cfg(test)]
+pub(crate) fn wide_dsp_eligible(p: &WideConv<'_>) -> bool {
+    wide_dsp::eligible(p) || wide_dsp::eligible8(p)
+}
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod x86;
 
@@ -536,6 +543,30 @@ macro_rules! optimized_backend {
                 }
                 run_conv(k.params(), route, input, output, $mode);
                 Ok(())
+            }
+
+            fn wide_conv(
+                p: &WideConv<'_>,
+                input: &[u8],
+                output: &mut [u8],
+            ) -> Result<(), KernelError> {
+                // The `SMLAD` kernels where they are this configuration's (an int16 input,
+                // 2-aligned in memory as the arena's tensors are).
+                if $mode.smlad() && wide_dsp::eligible(p) {
+                    if let Ok(x) = bytemuck::try_cast_slice::<u8, i16>(input) {
+                        p.check_buffers(input.len(), output.len())?;
+                        p.validate()?;
+                        wide_dsp::conv16(p, x, output);
+                        return Ok(());
+                    }
+                }
+                if $mode.smlad() && wide_dsp::eligible8(p) {
+                    p.check_buffers(input.len(), output.len())?;
+                    p.validate()?;
+                    wide_dsp::conv8(p, bytemuck::cast_slice(input), output);
+                    return Ok(());
+                }
+                p.run(input, output)
             }
 
             fn conv_row_prepared(

@@ -570,3 +570,58 @@ pub fn eca_sums16(input: &[i8], c: usize, c0: usize, pixels: usize) -> Option<[i
     }
     Some(sums)
 }
+
+/// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n` int16 values
+/// (two pixels, two channels; wrapping int32 sums, exact for the at most 256 values a caller
+/// of the 16x8 convolution passes): the int16 form of [`Mve::dot2x2`], eight lanes a load,
+/// for `wide_dsp`'s int16-input convolutions.
+#[inline(always)]
+pub(crate) fn dot2x2_s16(
+    n: usize,
+    x0: &[i16],
+    x1: &[i16],
+    w0: &[i16],
+    w1: &[i16],
+) -> [[i32; 2]; 2] {
+    if n == 0 {
+        return [[0; 2]; 2];
+    }
+    let (x0, x1, w0, w1) = (&x0[..n], &x1[..n], &w0[..n], &w1[..n]);
+    let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
+    // SAFETY: DLSTP.16 sets up `ceil(n / 8)` iterations whose last one is predicated to the
+    // remaining `n mod 8` lanes, so each of the four post-incrementing VLDRH.16s reads exactly
+    // the `n` int16 values of its slice (checked above; VLDRH needs 2-aligned addresses, which
+    // `&[i16]` are). VMLADAVA needs even registers for its accumulators (r0, r2, r4, r8). No
+    // stack, no writes to memory.
+    unsafe {
+        core::arch::asm!(
+            "dlstp.16 lr, {n}",
+            "2:",
+            "vldrh.16 q0, [{x0}], #16",
+            "vldrh.16 q1, [{x1}], #16",
+            "vldrh.16 q2, [{w0}], #16",
+            "vldrh.16 q3, [{w1}], #16",
+            "vmladava.s16 r0, q0, q2",
+            "vmladava.s16 r2, q1, q2",
+            "vmladava.s16 r4, q0, q3",
+            "vmladava.s16 r8, q1, q3",
+            "letp lr, 2b",
+            n = in(reg) n,
+            x0 = inout(reg) x0.as_ptr() => _,
+            x1 = inout(reg) x1.as_ptr() => _,
+            w0 = inout(reg) w0.as_ptr() => _,
+            w1 = inout(reg) w1.as_ptr() => _,
+            inout("r0") a00,
+            inout("r2") a01,
+            inout("r4") a10,
+            inout("r8") a11,
+            out("lr") _,
+            out("q0") _,
+            out("q1") _,
+            out("q2") _,
+            out("q3") _,
+            options(readonly, nostack),
+        );
+    }
+    [[a00, a01], [a10, a11]]
+}

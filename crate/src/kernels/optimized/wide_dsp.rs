@@ -1,0 +1,449 @@
+//! The int16-input convolutions of TFLite's 16x8 scheme ([`WideConv`] with an int16 input) on
+//! the `SMLAD` micro-kernels of `arm.rs`: what a Cortex-M with the DSP extension runs (M7,
+//! M55), and on any other target the same code over their portable model (the host's
+//! [`SmladTiles`](super::SmladTiles), which the conformance suite checks byte for byte).
+//!
+//! An int16 input needs no widening: its values are the int16 lanes `SMLAD` multiplies. The
+//! weights of two output channels are widened to int16 once per layer, on the stack, each
+//! channel's taps grouped by output phase (one phase for a convolution, `stride^2` for a
+//! transposed one) and ordered by the input position they read. An output pixel then reads,
+//! in each kernel row, one contiguous run of input values (all the row's taps inside the
+//! image, `k * in_c` values for an undilated convolution or a transposed one) against one
+//! contiguous run of weights, and two pixels of the same phase share the weight run:
+//! [`dot2x2`](super::arm) takes both pixels and both channels, 18 instructions per 16 MACs in
+//! its loop; on Helium (Cortex-M55) `mve_asm::dot2x2_s16`, four `VLDRH.16` and four
+//! `VMLADAVA.S16` per 32 MACs, tail-predicated.
+//!
+//! Exactness: a run is summed in int32 over at most [`TAP_BLOCK`] values (`|x * w| <=
+//! 2^22`, so a block's sum is within `2^30` and `SMLAD`'s wrapping sum is the exact one),
+//! and the blocks are added in int64, so every output value is the exact accumulator the
+//! reference ([`WideConv::run_direct`]) computes, requantized the same way.
+
+use super::arm::dot2x1;
+#[cfg(not(eca_grasp_mve))]
+use super::arm::dot2x2;
+/// On Helium, the 2 x 2 dot products take eight int16 lanes a load.
+#[cfg(eca_grasp_mve)]
+use super::mve_asm::dot2x2_s16 as dot2x2;
+use crate::graph::ConvSpec;
+use crate::kernels::wide::{multiply_by_quantized_multiplier_64, store, WideConv, TAP_BLOCK};
+use crate::kernels::Precision;
+
+/// Most weights of one output channel (`k * k * in_c`) the kernel widens: two channels'
+/// take `2 * 2 * 2304` bytes of stack (every layer of the four networks at C = 32 fits:
+/// the largest is ECA-GraspNet's 4 x 4 x 128 transposed convolution, 2,048).
+pub(crate) const CHANNEL_WEIGHTS_MAX: usize = 2304;
+
+/// Most output phases on one axis (a transposed convolution's stride).
+const MAX_PHASES: usize = 4;
+
+/// Whether [`conv16`] computes `p`: an int16 input, a kernel whose widened weights fit
+/// [`CHANNEL_WEIGHTS_MAX`], at most [`MAX_PHASES`] phases an axis.
+pub(crate) fn eligible(p: &WideConv<'_>) -> bool {
+    let spec = &p.geometry.spec;
+    p.input == Precision::Int16
+        && spec.k * spec.k * spec.in_c <= CHANNEL_WEIGHTS_MAX
+        && (!spec.transposed || (spec.stride <= MAX_PHASES && spec.dilation == 1))
+}
+
+/// One axis of a convolution: which taps an output reads, in the order of the input
+/// positions they read.
+#[derive(Clone, Copy)]
+struct AxisTaps {
+    k: usize,
+    stride: usize,
+    pad: isize,
+    dilation: usize,
+    transposed: bool,
+    /// Input positions on the axis.
+    n: usize,
+}
+
+impl AxisTaps {
+    fn new(spec: &ConvSpec, n: usize) -> Self {
+        AxisTaps {
+            k: spec.k,
+            stride: spec.stride,
+            pad: spec.pad as isize,
+            dilation: spec.dilation,
+            transposed: spec.transposed,
+            n,
+        }
+    }
+
+    /// Output phases: a transposed convolution's output `o` reads the taps `kk` with
+    /// `o + pad - kk` a multiple of the stride, which depend on `o % stride` alone.
+    fn phases(&self) -> usize {
+        if self.transposed {
+            self.stride
+        } else {
+            1
+        }
+    }
+
+    fn phase(&self, o: usize) -> usize {
+        o % self.phases()
+    }
+
+    /// The first kernel index of phase `f` (a transposed convolution's; 0 otherwise).
+    fn first(&self, f: usize) -> usize {
+        if self.transposed {
+            (f + self.pad as usize) % self.stride
+        } else {
+            0
+        }
+    }
+
+    /// Taps of phase `f`.
+    fn count(&self, f: usize) -> usize {
+        if self.transposed {
+            let r = self.first(f);
+            if r >= self.k {
+                0
+            } else {
+                (self.k - r).div_ceil(self.stride)
+            }
+        } else {
+            self.k
+        }
+    }
+
+    /// The kernel index of tap `j` of phase `f` (taps in increasing input position: a
+    /// transposed convolution's in decreasing kernel index).
+    fn kernel_index(&self, f: usize, j: usize) -> usize {
+        if self.transposed {
+            self.first(f) + (self.count(f) - 1 - j) * self.stride
+        } else {
+            j
+        }
+    }
+
+    /// Input positions between consecutive taps.
+    fn step(&self) -> usize {
+        if self.transposed {
+            1
+        } else {
+            self.dilation
+        }
+    }
+
+    /// The input position tap 0 of output `o` reads (before the image when negative).
+    fn base(&self, o: usize) -> isize {
+        if self.transposed {
+            let f = self.phase(o);
+            let t = o as isize + self.pad - self.first(f) as isize;
+            t / self.stride as isize - (self.count(f) as isize - 1)
+        } else {
+            (o * self.stride) as isize - self.pad
+        }
+    }
+
+    /// The taps `j0..j1` of output `o` that read inside the image.
+    #[inline(always)]
+    fn valid(&self, o: usize) -> (usize, usize) {
+        let (b, d, count) = (
+            self.base(o),
+            self.step() as isize,
+            self.count(self.phase(o)),
+        );
+        let j0 = if b < 0 { (-b + d - 1) / d } else { 0 };
+        let last = self.n as isize - 1 - b;
+        let j1 = if last < 0 {
+            0
+        } else {
+            ((last / d + 1) as usize).min(count)
+        };
+        let j0 = j0 as usize;
+        (j0, j1.max(j0))
+    }
+}
+
+/// What every output row of one layer shares: the axes, and where each phase's block of a
+/// channel's widened weights starts.
+struct Layer {
+    ay: AxisTaps,
+    ax: AxisTaps,
+    offsets: [usize; MAX_PHASES * MAX_PHASES],
+    /// Widened weights of one channel.
+    per_oc: usize,
+}
+
+impl Layer {
+    fn new(p: &WideConv<'_>) -> Self {
+        let g = p.geometry;
+        let (ay, ax) = (
+            AxisTaps::new(&g.spec, g.input.h),
+            AxisTaps::new(&g.spec, g.input.w),
+        );
+        let mut offsets = [0usize; MAX_PHASES * MAX_PHASES];
+        let mut at = 0;
+        for fy in 0..ay.phases() {
+            for fx in 0..ax.phases() {
+                offsets[fy * ax.phases() + fx] = at;
+                at += ay.count(fy) * ax.count(fx) * g.input.c;
+            }
+        }
+        Layer {
+            ay,
+            ax,
+            offsets,
+            per_oc: at,
+        }
+    }
+}
+
+/// The whole convolution of `p` ([`eligible`]; validated by the caller) from the int16
+/// input `x` into `output` (its precision's bytes): the same bytes as
+/// [`WideConv::run_direct`]. Each pair of output channels is widened once for the layer.
+pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
+    let g = p.geometry;
+    let l = Layer::new(p);
+    let row_len = g.input.w * g.input.c;
+    let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
+    let mut o = 0;
+    while o < g.output.c {
+        let nc = if o + 1 < g.output.c { 2 } else { 1 };
+        widen(p, o, &l, &mut w0[..l.per_oc]);
+        if nc == 2 {
+            widen(p, o + 1, &l, &mut w1[..l.per_oc]);
+        }
+        for oy in 0..g.output.h {
+            out_row(
+                p,
+                &l,
+                oy,
+                o,
+                nc,
+                [&w0, &w1],
+                x,
+                |_, iy| iy * row_len,
+                output,
+            );
+        }
+        o += nc;
+    }
+}
+
+/// Most int16 values of the input rows one output row reads that [`conv8`] widens (on the
+/// stack: 16 KiB).
+pub(crate) const ROWS_MAX: usize = 8192;
+
+/// Whether [`conv8`] computes `p`: an int8 input whose rows one output row reads fit
+/// [`ROWS_MAX`], widened weights within [`CHANNEL_WEIGHTS_MAX`].
+pub(crate) fn eligible8(p: &WideConv<'_>) -> bool {
+    let g = &p.geometry;
+    let spec = &g.spec;
+    let rows = if spec.transposed {
+        spec.k.div_ceil(spec.stride)
+    } else {
+        spec.k
+    };
+    p.input == Precision::Int8
+        && spec.k * spec.k * spec.in_c <= CHANNEL_WEIGHTS_MAX
+        && rows * g.input.w * g.input.c <= ROWS_MAX
+        && (!spec.transposed || (spec.stride <= MAX_PHASES && spec.dilation == 1))
+}
+
+/// [`conv16`] for an int8 input (the int8 recipe: int32 accumulator, gemmlowp's rescale;
+/// an int16 output): per output row, the input rows it reads are widened to int16 less the
+/// zero point once, and each pair of channels' weights once (`1 / out_w` of the row's MACs).
+pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
+    let g = p.geometry;
+    let l = Layer::new(p);
+    let row_len = g.input.w * g.input.c;
+    let zp = p.input_zero_point;
+    let mut rows = [0i16; ROWS_MAX];
+    let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
+    for oy in 0..g.output.h {
+        let (jy0, jy1) = l.ay.valid(oy);
+        let by = l.ay.base(oy);
+        for jy in jy0..jy1 {
+            let iy = (by + (jy * l.ay.step()) as isize) as usize;
+            let src = &x[iy * row_len..][..row_len];
+            let dst = &mut rows[(jy - jy0) * row_len..][..row_len];
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = (i32::from(v) - zp) as i16;
+            }
+        }
+        let mut o = 0;
+        while o < g.output.c {
+            let nc = if o + 1 < g.output.c { 2 } else { 1 };
+            widen(p, o, &l, &mut w0[..l.per_oc]);
+            if nc == 2 {
+                widen(p, o + 1, &l, &mut w1[..l.per_oc]);
+            }
+            let at = |jy: usize, _| (jy - jy0) * row_len;
+            out_row(p, &l, oy, o, nc, [&w0, &w1], &rows, at, output);
+            o += nc;
+        }
+    }
+}
+
+/// Output row `oy` of channels `o..o + nc` (widened weights `w`), the input rows read from
+/// `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase, input row `iy`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn out_row(
+    p: &WideConv<'_>,
+    l: &Layer,
+    oy: usize,
+    o: usize,
+    nc: usize,
+    w: [&[i16]; 2],
+    x: &[i16],
+    row_at: impl Fn(usize, usize) -> usize,
+    output: &mut [u8],
+) {
+    let g = p.geometry;
+    let ic = g.input.c;
+    let (ow, oc) = (g.output.w, g.output.c);
+    let (ay, ax) = (&l.ay, &l.ax);
+    let px = ax.phases();
+    let bias = [p.bias.get(o), p.bias.get(o + nc - 1)];
+    let rescale = [p.rescale(o), p.rescale(o + nc - 1)];
+    let fy = ay.phase(oy);
+    let (jy0, jy1) = ay.valid(oy);
+    let by = ay.base(oy);
+    for fx in 0..px {
+        let ntx = ax.count(fx);
+        let woff = l.offsets[fy * px + fx];
+        let mut ox = fx;
+        while ox < ow {
+            let ox2 = ox + px;
+            let (j0, j1) = ax.valid(ox);
+            let np = if ox2 < ow && ax.valid(ox2) == (j0, j1) {
+                2
+            } else {
+                1
+            };
+            let pixels = [ox, if np == 2 { ox2 } else { ox }];
+            // Where each pixel's first tap inside the image reads, in its row.
+            let first = pixels.map(|o| (ax.base(o) + (j0 * ax.step()) as isize) as usize);
+            let mut acc = [[0i64; 2]; 2];
+            if j1 > j0 {
+                for jy in jy0..jy1 {
+                    let iy = (by + (jy * ay.step()) as isize) as usize;
+                    let ws = woff + (jy * ntx + j0) * ic;
+                    let row = row_at(jy, iy);
+                    let xs = first.map(|ix| row + ix * ic);
+                    if ax.step() == 1 {
+                        // One run: every tap of the row inside the image.
+                        let n = (j1 - j0) * ic;
+                        run(np, nc, n, x, xs, &w[0][ws..], &w[1][ws..], &mut acc);
+                    } else {
+                        // Dilated: a run per tap.
+                        for j in 0..j1 - j0 {
+                            let xj = xs.map(|s| s + j * ax.step() * ic);
+                            let wj = ws + j * ic;
+                            run(np, nc, ic, x, xj, &w[0][wj..], &w[1][wj..], &mut acc);
+                        }
+                    }
+                }
+            }
+            for c in 0..nc {
+                for (q, &opx) in pixels.iter().enumerate().take(np) {
+                    let a = bias[c] + acc[c][q];
+                    let r = match p.input {
+                        // The int8 recipe: wrapping int32, gemmlowp's rounding.
+                        Precision::Int8 => rescale[c].apply(a as i32),
+                        Precision::Int16 => multiply_by_quantized_multiplier_64(
+                            a,
+                            rescale[c].multiplier,
+                            rescale[c].shift,
+                        ),
+                    };
+                    let i = (oy * ow + opx) * oc + o + c;
+                    store(output, p.output.precision, i, p.output.finish(r));
+                }
+            }
+            ox += np * px;
+        }
+    }
+}
+
+/// Adds to `acc[c][q]` the dot products of the `n` input values from `xs[q]` (pixel `q` of
+/// `np`) with the `n` weights of channel `c` of `nc` (`w0`, `w1`), in int32 blocks of at
+/// most [`TAP_BLOCK`] values.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn run(
+    np: usize,
+    nc: usize,
+    n: usize,
+    x: &[i16],
+    xs: [usize; 2],
+    w0: &[i16],
+    w1: &[i16],
+    acc: &mut [[i64; 2]; 2],
+) {
+    let mut s = 0;
+    while s < n {
+        let len = (n - s).min(TAP_BLOCK);
+        let (x0, x1) = (&x[xs[0] + s..], &x[xs[1] + s..]);
+        let (v0, v1) = (&w0[s..], &w1[s..]);
+        match (np, nc) {
+            (2, 2) => {
+                let d = dot2x2(len, x0, x1, v0, v1);
+                for (a, d) in acc.iter_mut().zip(d) {
+                    a[0] += i64::from(d[0]);
+                    a[1] += i64::from(d[1]);
+                }
+            }
+            #[cfg(eca_grasp_mve)]
+            (1, 2) => {
+                let d = dot2x2(len, x0, x0, v0, v1);
+                acc[0][0] += i64::from(d[0][0]);
+                acc[1][0] += i64::from(d[1][0]);
+            }
+            #[cfg(not(eca_grasp_mve))]
+            (1, 2) => {
+                let d = dot2x1(len, x0, v0, v1);
+                acc[0][0] += i64::from(d[0]);
+                acc[1][0] += i64::from(d[1]);
+            }
+            // One channel: the weights take the role of the pixel (a dot product is
+            // symmetric). Helium: the 2 x 2 lanes, the channel twice.
+            #[cfg(eca_grasp_mve)]
+            (2, _) => {
+                let d = dot2x2(len, x0, x1, v0, v0);
+                acc[0][0] += i64::from(d[0][0]);
+                acc[0][1] += i64::from(d[0][1]);
+            }
+            #[cfg(not(eca_grasp_mve))]
+            (2, _) => {
+                let d = dot2x1(len, v0, x0, x1);
+                acc[0][0] += i64::from(d[0]);
+                acc[0][1] += i64::from(d[1]);
+            }
+            _ => {
+                let d = dot2x1(len, x0, v0, v0);
+                acc[0][0] += i64::from(d[0]);
+            }
+        }
+        s += len;
+    }
+}
+
+/// Channel `o`'s weights as int16 into `w`: per phase `(fy, fx)` (row-major), `[jy][jx][i]`
+/// over its taps in input order.
+fn widen(p: &WideConv<'_>, o: usize, l: &Layer, w: &mut [i16]) {
+    let (ay, ax) = (&l.ay, &l.ax);
+    let spec = &p.geometry.spec;
+    let ic = spec.in_c;
+    let mut at = 0;
+    for fy in 0..ay.phases() {
+        for fx in 0..ax.phases() {
+            for jy in 0..ay.count(fy) {
+                let ky = ay.kernel_index(fy, jy);
+                for jx in 0..ax.count(fx) {
+                    let kx = ax.kernel_index(fx, jx);
+                    let src = &p.weights[p.layout.index(spec, o, ky, kx, 0)..][..ic];
+                    for (d, &v) in w[at..at + ic].iter_mut().zip(src) {
+                        *d = i16::from(v);
+                    }
+                    at += ic;
+                }
+            }
+        }
+    }
+}
