@@ -48,9 +48,11 @@ echo "   M7, its int16 input pre-processed on the device"
 EXPECT_CRC=9a23d246 PRECISION=auto "$FW/run-qemu.sh"
 EXPECT_CRC=9a23d246 PRECISION=auto CPU=cortex-m55 "$FW/run-qemu.sh"
 EXPECT_CRC=14025008 PRECISION=int16 "$FW/run-qemu.sh"
-echo "== firmware: an int8 build given the mixed blob refuses it at boot (typed error"
-echo "   AppError::PrecisionMismatch, exit status 8): its arena was not planned for int16 tensors"
-PRECISION=auto FW_INT16_BUILD=none EXPECT_REFUSED=precision "$FW/run-qemu.sh"
+echo "== firmware: the mixed blob given to a build planned for other int16 tensors is refused at boot"
+echo "   (typed error AppError::PrecisionMismatch, exit status 8), and given to an int8 build (no int16"
+echo "   kernels linked) when it is prepared (KernelError::Int16Unsupported, exit status 4)"
+PRECISION=auto FW_INT16_BUILD=2,3 EXPECT_REFUSED=precision "$FW/run-qemu.sh"
+PRECISION=auto FW_INT16_BUILD=none EXPECT_REFUSED=int16 "$FW/run-qemu.sh"
 
 echo "== firmware: Cortex-M55, streamed C = 16 at 224 x 224, packed blob: the streamed rows of a packed"
 echo "   layer (one dot product per pixel) checked against the host"
@@ -103,6 +105,9 @@ echo "== firmware: format and lints (its own workspace; needs the assets run-qem
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_CHANNELS=32 FW_SIZE=224 FW_MEMORY=h743 \
     cargo clippy --release -q --features streamed -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --features layer-bench -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_INT16=0,2,3 cargo clippy --release -q --features int16 -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" LAYER_BENCH_PRECISION=int16 \
+    cargo clippy --release -q --features layer-bench -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --target thumbv8m.main-none-eabihf -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --target thumbv8m.main-none-eabihf \
     --features layer-bench -- -D warnings)
@@ -113,6 +118,12 @@ echo "== firmware: per-layer kernels under QEMU (each checked against Reference 
 echo "== firmware: per-layer kernels on the Cortex-M55 (Helium; the assembly lanes checked against"
 echo "   their portable model, every output against Reference, on the device)"
 CPU=cortex-m55 "$FW/layer-bench.sh"
+
+echo "== firmware: the same shapes as 16x8 convolutions (int16 activations) on the Cortex-M7 (SMLAD)"
+echo "   and the Cortex-M55 (Helium VMLADAVA.S16), each output checked on the device against"
+echo "   WideConv::run_direct"
+PRECISION=int16 "$FW/layer-bench.sh"
+PRECISION=int16 CPU=cortex-m55 "$FW/layer-bench.sh"
 
 echo "== firmware: real-board build (STM32H743, defmt over RTT): streamed C = 32 at 224 x 224 in the"
 echo "   board's regions (arena in the AXI SRAM, frame in SRAM1..3, stack in the DTCM)"

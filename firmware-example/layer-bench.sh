@@ -28,6 +28,10 @@
 #                       gg9x9s3 ggT9x9s3 gghead2x2 ggdil5x5d4, GG-CNN's layer kinds)
 #   LAYER_BENCH_CHECK_SHAPES  odd shapes run once against the reference, not timed
 #                       (default: tails3x3 tailsT3x3s2; empty: none)
+#   PRECISION           int8 (default) | int16: the shapes as 16x8 convolutions (int16 input
+#                       and output, int8 weights, int64 bias; TFLite's scheme), each checked on
+#                       the device against WideConv::run_direct; CMSIS-NN's column is then its
+#                       s8 figure, for scale (qemu-insn gives no s16 one)
 set -euo pipefail
 
 FW="$(cd "$(dirname "$0")" && pwd)"
@@ -46,7 +50,9 @@ case "$CPU" in
 esac
 ELF_NAME=eca-grasp-firmware
 FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
-WORK="$FW_TARGET/layer-bench-$CPU"
+PRECISION="${PRECISION:-int8}"
+case "$PRECISION" in int8 | int16) ;; *) echo "FAIL: PRECISION=$PRECISION (int8 or int16)" >&2; exit 1 ;; esac
+WORK="$FW_TARGET/layer-bench-$CPU-$PRECISION"
 
 fail() { echo "FAIL: $*" >&2; exit 1; }
 commas() { sed ':a;s/\B[0-9]\{3\}\>/,&/;ta' <<<"$1"; }
@@ -92,6 +98,7 @@ microflow() {
 bench() {
     local shape="$1" repeat="$2" name="$1-r$2"
     (cd "$FW" && CARGO_TARGET_DIR="$FW_TARGET" LAYER_BENCH_SHAPE="$shape" LAYER_BENCH_REPEAT="$repeat" \
+        LAYER_BENCH_PRECISION="$PRECISION" \
         cargo build --release --target "$TRIPLE" --features layer-bench) >&2
     local elf="$WORK/$name.elf"
     cp "$FW_TARGET/$TRIPLE/release/$ELF_NAME" "$elf"
@@ -164,6 +171,7 @@ for shape in $SHAPES; do
 done
 
 echo
+[ "$PRECISION" = int8 ] || echo "16x8 convolutions (int16 activations); the reference columns are int8 figures"
 if [ "$CPU" = cortex-m55 ]; then
     echo "| layer | MACs | eca-grasp \`Optimized\` (Helium), Cortex-M55 (insn/MAC) | CMSIS-NN, Cortex-M55 Helium | eca-grasp / CMSIS-NN | microflow 0.1.3, Cortex-M7 |"
 else

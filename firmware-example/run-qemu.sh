@@ -54,7 +54,10 @@
 #                  another target: exit status 4 and a WeightLayout error in its log) instead
 #                  of running it; EXPECT_REFUSED=precision: refuse it at boot because its
 #                  int16 tensors are not the ones the arena was planned for (exit status 8, a
-#                  PrecisionMismatch error; with FW_INT16_BUILD)
+#                  PrecisionMismatch error; with FW_INT16_BUILD naming other tensors);
+#                  EXPECT_REFUSED=int16: an int8 build (FW_INT16_BUILD=none: no int16
+#                  kernels linked) refuses an int16 blob when it prepares it (exit status 4,
+#                  an Int16Unsupported error)
 #   FW_INT16_BUILD the int16 tensors to build the firmware for, in place of the blob's
 #                  (`none` for none): to check that a mismatched blob is refused
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
@@ -213,6 +216,7 @@ RUNNER_VAR="CARGO_TARGET_$(echo "$TRIPLE" | tr 'a-z.-' 'A-Z__')_RUNNER"
 qemu_run() {
     local name="$1" features="$2"
     [ "$SCHEDULE" = streamed ] && features="${features:+$features,}streamed"
+    [ -n "$FW_INT16" ] && features="${features:+$features,}int16"
     fw_build "$features" >/dev/null
     local plugin_args=()
     rm -f "$WORK/$name.insns" "$WORK/$name.uart"
@@ -235,6 +239,12 @@ qemu_run full "" || STATUS=$?
 END=$(date +%s.%N)
 cat "$WORK/full.log"
 [ "$STATUS" -ne 124 ] && [ "$STATUS" -ne 137 ] || fail "QEMU ran past ${QEMU_TIMEOUT}s"
+if [ "${EXPECT_REFUSED:-}" = int16 ]; then
+    [ "$STATUS" -eq 4 ] || fail "the int8 build ran an int16 blob (status $STATUS, expected 4: refused at prepare time)"
+    grep -q "Int16Unsupported" "$WORK/full.log" || fail "the firmware's log names no Int16Unsupported error"
+    echo "PASS: the $CPU build without int16 kernels refused the blob with a typed error (status 4, $(grep -oE 'Int16Unsupported[^}]*}' "$WORK/full.log" | head -n1))"
+    exit 0
+fi
 if [ "${EXPECT_REFUSED:-}" = precision ]; then
     [ "$STATUS" -eq 8 ] || fail "the firmware ran a blob whose int16 tensors are not its arena's (status $STATUS, expected 8: refused at boot)"
     grep -q "PrecisionMismatch" "$WORK/full.log" || fail "the firmware's log names no PrecisionMismatch error"
@@ -302,6 +312,7 @@ fi
 step "figures"
 FULL_ELF="$WORK/$ELF_NAME-full.elf"
 [ "$SCHEDULE" = streamed ] && FULL_ELF="$WORK/$ELF_NAME-streamed.elf"
+[ -n "$FW_INT16" ] && FULL_ELF="$WORK/$ELF_NAME-int16.elf"
 "$FW/elf-sizes.sh" "$FULL_ELF"
 echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (section .assets, $FRAME frame)"
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
@@ -340,6 +351,6 @@ if [ -n "$PLUGIN" ]; then
         echo "note: the plugin printed no instruction count; skipped"
     fi
     # Leave the normal build as the last one, so a plain `cargo run --release` needs no rebuild.
-    if [ "$SCHEDULE" = streamed ]; then fw_build streamed >/dev/null; else fw_build "" >/dev/null; fi
+    if [ "$SCHEDULE" = streamed ]; then fw_build streamed >/dev/null; else fw_build "${FW_INT16:+int16}" >/dev/null; fi
 fi
 echo "firmware OK"

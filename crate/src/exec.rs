@@ -125,12 +125,14 @@ pub(crate) fn run_node<B: Backend>(
             let a = arena_range(&io.a, n)?;
             add_ranges::<B>(arena, p, io.out.clone(), a, io.b.clone()).map_err(|e| e.at(n))
         }
+        #[cfg(feature = "int16")]
         NodeKernel::Wide(w) => run_wide::<B>(w, n, arena, io, extent),
     }
 }
 
 /// Runs a node with an int16 tensor on whole tensors ([`crate::kernels::wide`]; the tensor
 /// schedule only: the streamed schedule refuses such a model before it runs).
+#[cfg(feature = "int16")]
 fn run_wide<B: Backend>(
     w: &crate::kernels::wide::WideKernel<'_>,
     n: usize,

@@ -53,7 +53,9 @@ pub enum NodeKernel<'m> {
     Add(AddParams),
     /// A max-pooling or bilinear upsampling.
     Resample(ResampleGeometry),
-    /// A node with an int16 tensor, on the int16 kernels ([`crate::kernels::wide`]).
+    /// A node with an int16 tensor, on the int16 kernels ([`crate::kernels::wide`]; feature
+    /// `int16`).
+    #[cfg(feature = "int16")]
     Wide(crate::kernels::wide::WideKernel<'m>),
 }
 
@@ -87,13 +89,17 @@ impl<'m> Prepared<'m> {
             let err = |error: KernelError| RunError::Kernel { node: i, error };
             let layer = model.layer(i).ok_or(RunError::Layer { node: i })?;
             if model.node_is_wide(i) {
-                // The same int16 kernels on every backend (their sums are exact, so any
-                // order of them gives the same bytes).
-                let k = crate::blob::wide_kernel(&model, i).map_err(err)?;
-                kernels
-                    .push(NodeKernel::Wide(k))
-                    .map_err(|_| RunError::Layer { node: i })?;
-                continue;
+                // The int16 kernels (the backend's 16x8 convolution, the shared others).
+                #[cfg(feature = "int16")]
+                {
+                    let k = crate::blob::wide_kernel(&model, i).map_err(err)?;
+                    kernels
+                        .push(NodeKernel::Wide(k))
+                        .map_err(|_| RunError::Layer { node: i })?;
+                    continue;
+                }
+                #[cfg(not(feature = "int16"))]
+                return Err(err(KernelError::Int16Unsupported { backend: B::NAME }));
             }
             let kernel = match (node.op, layer.params()) {
                 (Op::Conv { .. }, LayerParams::Conv(c)) => {

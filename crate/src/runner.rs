@@ -161,12 +161,16 @@ impl<'m, 'a> Runner<'m, 'a> {
     /// [`Runner::new`] for a model already prepared (for any backend).
     pub fn from_prepared(prepared: Prepared<'m>, arena: &'a mut [u8]) -> Result<Self, RunError> {
         let model = *prepared.model();
-        // A model with int16 tensors plans two bytes a value for them.
+        // A model with int16 tensors plans two bytes a value for them (without feature
+        // `int16` it was refused when it was prepared).
+        #[cfg(feature = "int16")]
         let plan = if model.is_int8() {
             plan(model.graph())
         } else {
             crate::plan::plan_mixed(model.graph(), &model.wide_tensors())
         };
+        #[cfg(not(feature = "int16"))]
+        let plan = plan(model.graph());
         check_arena_aligned(&plan, arena)?;
         Ok(Runner {
             prepared,
@@ -318,7 +322,8 @@ impl<'m, 'a> Runner<'m, 'a> {
         let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f)
             .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
         let wd = shape.w;
-        // int16 heads.
+        // int16 heads (feature `int16`).
+        #[cfg(feature = "int16")]
         if self.prepared.model().precision(outs[0]) == Precision::Int16 {
             let misaligned = |b: &[u8]| {
                 RunError::Arena(ArenaError::Misaligned {

@@ -4,8 +4,8 @@
 
 use eca_grasp::blob::{BlobError, Model, TensorQuant};
 use eca_grasp::graph::{NetSpec, Shape, MAX_TENSORS};
-use eca_grasp::kernels::Precision;
 use eca_grasp::grasp::{DecodeConfig, Grasp};
+use eca_grasp::kernels::Precision;
 use eca_grasp::runner::RunError;
 #[cfg(not(feature = "streamed"))]
 use eca_grasp::runner::Runner;
@@ -122,7 +122,8 @@ pub enum AppError<E> {
         expected: NetSpec,
     },
     /// The blob's tensor precisions are not the ones the firmware's arena was planned for
-    /// (`FW_INT16` at build time).
+    /// (`FW_INT16` at build time; feature `int16`).
+    #[cfg(feature = "int16")]
     PrecisionMismatch {
         /// The first tensor that differs.
         tensor: usize,
@@ -149,6 +150,7 @@ impl<E> AppError<E> {
             AppError::Frame(_) => 5,
             AppError::Led(_) => 6,
             AppError::Loaded => 7,
+            #[cfg(feature = "int16")]
             AppError::PrecisionMismatch { .. } => 8,
         }
     }
@@ -233,15 +235,18 @@ fn open<'b, E>(
     if found != expected {
         return Err(AppError::SpecMismatch { found, expected });
     }
-    let blob_int16 = model.wide_tensors();
-    if let Some(tensor) = (0..MAX_TENSORS).find(|&t| blob_int16[t] != int16[t]) {
-        return Err(AppError::PrecisionMismatch {
-            tensor,
-            blob_int16: blob_int16[tensor],
-        });
-    }
-    let wide = blob_int16.iter().filter(|&&w| w).count();
-    if wide > 0 {
+    // (A build without feature `int16` links no int16 kernel: preparing the model refuses
+    // an int16 blob, KernelError::Int16Unsupported.)
+    #[cfg(feature = "int16")]
+    {
+        let blob_int16 = model.wide_tensors();
+        if let Some(tensor) = (0..MAX_TENSORS).find(|&t| blob_int16[t] != int16[t]) {
+            return Err(AppError::PrecisionMismatch {
+                tensor,
+                blob_int16: blob_int16[tensor],
+            });
+        }
+        let wide = blob_int16.iter().filter(|&&w| w).count();
         defmt::info!(
             "model: {=usize} of {=usize} tensors int16 (16x8), the input {=str}",
             wide,
@@ -249,6 +254,8 @@ fn open<'b, E>(
             if blob_int16[0] { "int16" } else { "int8" }
         );
     }
+    #[cfg(not(feature = "int16"))]
+    let _ = int16;
     let graph = *model.graph();
     let input = graph.input_shape();
     let out = graph.output_shape();

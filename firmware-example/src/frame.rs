@@ -14,9 +14,10 @@ use crate::app::FrameSource;
 use eca_grasp::blob::TensorQuant;
 use eca_grasp::graph::Shape;
 use eca_grasp::kernels::Precision;
+#[cfg(feature = "int16")]
+use eca_grasp::preprocess::to_int16;
 use eca_grasp::preprocess::{
-    parse_camera_file, to_int16, to_int8, CameraFileError, Crop, PreprocessError,
-    CAMERA_FILE_MAGIC,
+    parse_camera_file, to_int8, CameraFileError, Crop, PreprocessError, CAMERA_FILE_MAGIC,
 };
 use eca_grasp::quant::QuantParams;
 
@@ -38,7 +39,11 @@ pub enum FrameError {
     Preprocess(PreprocessError),
     /// An int16 input buffer that is not 2-aligned (the runner's arena is 16-aligned, so
     /// this is a caller's buffer).
+    #[cfg(feature = "int16")]
     Misaligned,
+    /// An int16 input in a build without feature `int16`.
+    #[cfg(not(feature = "int16"))]
+    Int16Unsupported,
 }
 
 /// Serves the same embedded frame on every read.
@@ -72,11 +77,15 @@ impl FrameSource for EmbeddedFrame<'_> {
             let q = QuantParams::new(quant.scale, quant.zero_point);
             let w = match precision {
                 Precision::Int8 => to_int8(&frame, Crop::Centre, shape, q, input),
+                // (A build without feature `int16` refuses an int16 blob at boot.)
+                #[cfg(feature = "int16")]
                 Precision::Int16 => {
-                    let input: &mut [i16] = bytemuck::try_cast_slice_mut(input)
-                        .map_err(|_| FrameError::Misaligned)?;
+                    let input: &mut [i16] =
+                        bytemuck::try_cast_slice_mut(input).map_err(|_| FrameError::Misaligned)?;
                     to_int16(&frame, Crop::Centre, shape, q, input)
                 }
+                #[cfg(not(feature = "int16"))]
+                Precision::Int16 => return Err(FrameError::Int16Unsupported),
             }
             .map_err(FrameError::Preprocess)?;
             let (fw, fh) = frame

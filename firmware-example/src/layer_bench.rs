@@ -10,7 +10,11 @@
 //! * `LAYER_BENCH_SHAPE`: `conv3x3` (default), `conv4x4s2`, `conv9x9`, `convT4x4s2`, the
 //!   check-only `tails3x3` and `tailsT3x3s2`, or the GG-CNN kinds `gg9x9s3`, `ggT9x9s3`,
 //!   `gghead2x2` and `ggdil5x5d4` (see [`LAYERS`]);
-//! * `LAYER_BENCH_REPEAT`: a decimal count, at least 1 (default 1).
+//! * `LAYER_BENCH_REPEAT`: a decimal count, at least 1 (default 1);
+//! * `LAYER_BENCH_PRECISION`: `int8` (default) or `int16`: the same shape as a 16x8
+//!   convolution (TFLite's scheme: int16 input and output, int8 weights, int64 bias), run
+//!   with [`Backend::wide_conv`] and checked against [`WideConv::run_direct`] (the heap-free
+//!   definition the host's tests check against exact sums).
 //!
 //! Anything else fails the build. The instruction cost of one layer call is the difference
 //! between the QEMU instruction counts of a build with `REPEAT = N` and one with `2N`
@@ -30,9 +34,11 @@
 use core::hint::black_box;
 
 use eca_grasp::graph::{ConvSpec, Shape};
+use eca_grasp::kernels::wide::{ConvBias, WideConv, WideStage};
 use eca_grasp::kernels::{
-    Backend, ConvGeometry, ConvParams, I32s, Optimized, OutputStage, Reference,
+    Backend, ConvGeometry, ConvParams, I32s, Optimized, OutputStage, Precision, Reference,
 };
+use eca_grasp::quant::I64s;
 use static_cell::ConstStaticCell;
 
 /// One benchmarked layer shape.
@@ -203,6 +209,14 @@ pub const LAYER: Layer = select_layer(option_env!("LAYER_BENCH_SHAPE"));
 /// How many times this build runs it (`LAYER_BENCH_REPEAT`).
 pub const REPEAT: u32 = parse_repeat(option_env!("LAYER_BENCH_REPEAT"));
 
+/// Whether this build runs the 16x8 form (`LAYER_BENCH_PRECISION=int16`).
+pub const WIDE: bool = match option_env!("LAYER_BENCH_PRECISION") {
+    None => false,
+    Some(p) if str_eq(p, "int8") => false,
+    Some(p) if str_eq(p, "int16") => true,
+    Some(_) => panic!("LAYER_BENCH_PRECISION must be int8 or int16"),
+};
+
 /// [`REPEAT`] as data: read through [`black_box`], so the builds for two repeat counts
 /// compile to the same code and differ in this one word of `.rodata`.
 static REPEAT_WORD: u32 = REPEAT;
@@ -239,6 +253,15 @@ static WEIGHTS: ConstStaticCell<[i8; W_LEN]> = ConstStaticCell::new([0; W_LEN]);
 static BIAS: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
 static MULTIPLIER: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
 static SHIFT: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
+
+/// The 16x8 form's buffers (empty in an int8 build).
+const IN16: usize = if WIDE { IN_LEN } else { 0 };
+const OUT16: usize = if WIDE { 2 * OUT_LEN } else { 0 };
+const OC16: usize = if WIDE { OC } else { 0 };
+static INPUT16: ConstStaticCell<[i16; IN16]> = ConstStaticCell::new([0; IN16]);
+static OUTPUT16: ConstStaticCell<[u8; OUT16]> = ConstStaticCell::new([0; OUT16]);
+static EXPECTED16: ConstStaticCell<[u8; OUT16]> = ConstStaticCell::new([0; OUT16]);
+static BIAS64: ConstStaticCell<[u8; 8 * OC16]> = ConstStaticCell::new([0; 8 * OC16]);
 
 /// The workspace's one deterministic generator, with the two draws this bench makes.
 struct Rng(eca_grasp::rng::Rng);
@@ -291,6 +314,9 @@ pub fn run() -> i32 {
 
     if let Some(code) = lanes::check() {
         return code;
+    }
+    if WIDE {
+        return run16(repeat);
     }
     let input = INPUT.take();
     let output = OUTPUT.take();
@@ -364,6 +390,79 @@ pub fn run() -> i32 {
     0
 }
 
+/// The 16x8 form of the layer: int16 input uniform over the whole range, the int8 weights as
+/// the int8 bench draws them, an int64 bias in `-2^20..=2^20`, shifts `-20..=-18` (most
+/// outputs inside the int16 range), output unclamped.
+fn run16(repeat: u32) -> i32 {
+    let input = INPUT16.take();
+    let output = OUTPUT16.take();
+    let expected = EXPECTED16.take();
+    let weights = WEIGHTS.take();
+    let (bias, multiplier, shift) = (BIAS64.take(), MULTIPLIER.take(), SHIFT.take());
+    let mut rng = Rng::new(0x1608_2545);
+    input.iter_mut().for_each(|x| *x = rng.next() as u16 as i16);
+    weights
+        .iter_mut()
+        .for_each(|w| *w = rng.range(-127, 127) as i8);
+    for b in bias.chunks_exact_mut(8) {
+        b.copy_from_slice(&i64::from(rng.range(-(1 << 20), 1 << 20)).to_le_bytes());
+    }
+    fill_i32(multiplier, || (1 << 30) | (rng.next() >> 2) as i32);
+    fill_i32(shift, || rng.range(-20, -18));
+    let (Ok(bias), Ok(multiplier), Ok(shift)) =
+        (I64s::new(bias), I32s::new(multiplier), I32s::new(shift))
+    else {
+        return 4;
+    };
+    let p = WideConv {
+        geometry: GEOMETRY,
+        weights,
+        layout: eca_grasp::kernels::WeightLayout::Ohwi,
+        bias: ConvBias::Int64(bias),
+        multiplier,
+        shift,
+        input: Precision::Int16,
+        input_zero_point: 0,
+        output: WideStage::none(Precision::Int16, 0),
+    };
+    let in_bytes: &[u8] = bytemuck::cast_slice(&input[..]);
+    for _ in 0..repeat {
+        if let Err(e) = Optimized::wide_conv(
+            black_box(&p),
+            black_box(in_bytes),
+            black_box(&mut output[..]),
+        ) {
+            defmt::error!("layer-bench: optimized 16x8 kernel failed: {}", e);
+            return 4;
+        }
+    }
+    let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    let clamped = output
+        .chunks_exact(2)
+        .filter(|b| matches!(i16::from_le_bytes([b[0], b[1]]), i16::MIN | i16::MAX))
+        .count();
+    defmt::info!(
+        "layer-bench: 16x8: output crc32 {=u32:08x}, {=usize} of {=usize} outputs clamped to the int16 range",
+        crc.checksum(&output[..]),
+        clamped,
+        OUT_LEN
+    );
+    if let Err(e) = p.run_direct(in_bytes, &mut expected[..]) {
+        defmt::error!("layer-bench: the 16x8 definition failed: {}", e);
+        return 4;
+    }
+    if output[..] != expected[..] {
+        let first = output.iter().zip(expected.iter()).position(|(a, b)| a != b);
+        defmt::error!(
+            "layer-bench: optimized 16x8 output differs from the definition (first byte at {=usize})",
+            first.unwrap_or(0)
+        );
+        return 7;
+    }
+    defmt::info!("layer-bench: output matches the reference backend (16x8: WideConv::run_direct)");
+    0
+}
+
 /// On a Helium core: the assembly lanes against their portable model (`mve::Model`) on
 /// every run length 0..=70 and on edge values, before the layer runs (exit 8 on a mismatch).
 mod lanes {
@@ -412,6 +511,26 @@ mod lanes {
             Mve::copy(&mut copied[..n], &buf[1][..n]);
             if copied[..n] != buf[1][..n] || copied[n..].iter().any(|&v| v != 0) {
                 defmt::error!("lanes: copy of {=usize} bytes differs", n);
+                return Some(8);
+            }
+            // The int16 lanes of the 16x8 convolutions against plain sums.
+            let mut h = [[0i16; 80]; 4];
+            for b in h.iter_mut() {
+                b.iter_mut().for_each(|v| *v = rng.next() as u16 as i16);
+            }
+            let d =
+                eca_grasp::kernels::optimized::mve_asm::dot2x2_s16(n, &h[0], &h[1], &h[2], &h[3]);
+            let dot = |x: &[i16], w: &[i16]| {
+                x[..n].iter().zip(&w[..n]).fold(0i32, |s, (&a, &b)| {
+                    s.wrapping_add(i32::from(a) * i32::from(b))
+                })
+            };
+            let want = [
+                [dot(&h[0], &h[2]), dot(&h[1], &h[2])],
+                [dot(&h[0], &h[3]), dot(&h[1], &h[3])],
+            ];
+            if d != want {
+                defmt::error!("lanes: dot2x2_s16 n {=usize}: asm {}, sums {}", n, d, want);
                 return Some(8);
             }
             let (sa, sm) = (Mve::sum(&buf[0][..n]), Model::sum(&buf[0][..n]));
@@ -516,7 +635,7 @@ mod lanes {
                 return Some(8);
             }
         }
-        defmt::info!("lanes: the Helium assembly equals its model (dot2x2, dot2x2_rows, copy and sum on lengths 0..=70, 400 requantizations, 8 vector additions)");
+        defmt::info!("lanes: the Helium assembly equals its model (dot2x2, dot2x2_rows, copy and sum on lengths 0..=70, dot2x2_s16 against plain sums on the same lengths, 400 requantizations, 8 vector additions)");
         None
     }
 

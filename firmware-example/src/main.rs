@@ -100,6 +100,13 @@ const PLAN: Plan = if spec::INT16_TENSORS.is_empty() {
     plan_mixed(&GRAPH, &INT16)
 };
 
+// An arena planned for int16 tensors needs the int16 kernels.
+#[cfg(all(not(feature = "layer-bench"), not(feature = "int16")))]
+const _: () = assert!(
+    spec::INT16_TENSORS.is_empty(),
+    "FW_INT16 names int16 tensors: build with --features int16"
+);
+
 // The streamed schedule runs int8 models only.
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
 const _: () = assert!(

@@ -216,7 +216,9 @@ mod writer;
 pub use error::BlobError;
 #[cfg(feature = "std")]
 pub use pack::{pack, packed_layers, unpack, Packing};
-pub(crate) use params::{add_params, conv_params, eca_params, resample_geometry, wide_kernel};
+#[cfg(feature = "int16")]
+pub(crate) use params::wide_kernel;
+pub(crate) use params::{add_params, conv_params, eca_params, resample_geometry};
 pub use reader::{AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, Model, Scalars};
 #[cfg(feature = "std")]
 pub use writer::{reseal, write_blob, write_blob_mixed, LayerRecord};

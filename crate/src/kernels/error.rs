@@ -209,8 +209,9 @@ pub enum KernelError {
         /// The one the operation needs.
         expected: super::Precision,
     },
-    /// An int16 tensor where the kernels run int8 only (the streamed schedule's rows: the
-    /// int16 kernels run whole tensors).
+    /// An int16 tensor where the kernels run int8 only: a build without feature `int16` (a
+    /// board build that links no int16 kernel), or the streamed schedule's rows (the int16
+    /// kernels run whole tensors).
     Int16Unsupported {
         /// The backend.
         backend: &'static str,
@@ -291,7 +292,7 @@ impl fmt::Display for KernelError {
             KernelError::Int16Unsupported { backend } => write!(
                 f,
                 "the model has int16 activations, which the {backend} kernels do not run \
-                 (the int16 kernels run the tensor schedule)"
+                 (the int16 kernels need feature int16 and run the tensor schedule)"
             ),
             KernelError::TooManyChannels { found, max } => {
                 write!(f, "{found} channels, at most {max} supported")

@@ -24,10 +24,14 @@
 //! * **Max-pooling and upsampling** (int16 in and out, one quantization): the int8
 //!   definitions on the int16 values.
 //!
-//! These are plain loops (no `unsafe`, no intrinsics): the host runs them for every backend,
-//! and a board build (no `std`) refuses an int16 model when it is prepared. The convolution
-//! gathers each output pixel's patch once and takes one exact dot product per output channel
-//! (int32 blocks added in int64), which LLVM vectorises.
+//! These are plain loops (no `unsafe`, no intrinsics), for every backend and target. A
+//! convolution has two forms giving the same bytes, both sums being exact: with `std`
+//! ([`WideConv::run`]) it gathers each output pixel's patch once and takes one exact dot
+//! product per output channel (int32 blocks added in int64), which LLVM vectorises; without
+//! ([`WideConv::run_direct`], no heap) it sums tap by tap. A backend may run its own
+//! ([`Backend::wide_conv`](super::Backend::wide_conv)): the Cortex-M's `SMLAD` and Helium
+//! kernels (`optimized/wide_dsp.rs`), which the conformance suite checks against
+//! `run_direct`.
 
 use super::error::{check_len, check_rescale, Buffer, KernelError, RescaleOf};
 use super::{

@@ -155,6 +155,28 @@ fn auto_keeps_to_its_budget() {
             int16,
             c.promoted.iter().map(|p| p.tensors.len()).sum::<usize>()
         );
+        // `inspect` lists the same int16 tensors (what a firmware build plans for), and the
+        // input frame's precision and bytes.
+        let r = quantize_tool::inspect::inspect(&q.blob).unwrap();
+        let want: Vec<usize> = (0..graph.tensor_count())
+            .filter(|&t| m.precision(t) == Precision::Int16)
+            .collect();
+        assert_eq!(r.int16_tensors, want);
+        assert_eq!(r.input_precision, m.precision(0).to_string());
+        assert_eq!(
+            r.input_frame_bytes,
+            graph.input_shape().len() * m.precision(0).bytes()
+        );
+        let mut text = Vec::new();
+        quantize_tool::inspect::write_report(&mut text, &r).unwrap();
+        let text = String::from_utf8(text).unwrap();
+        let line = text.lines().find_map(|l| {
+            l.strip_prefix("int16 tensors (a firmware's FW_INT16; 0 is the input): ")
+        });
+        let listed: Vec<usize> = line
+            .map(|l| l.split(',').map(|t| t.parse().unwrap()).collect())
+            .unwrap_or_default();
+        assert_eq!(listed, want, "{text}");
     }
     let e = quantize_model_with(
         &model,

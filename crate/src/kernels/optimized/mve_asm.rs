@@ -576,13 +576,7 @@ pub fn eca_sums16(input: &[i8], c: usize, c0: usize, pixels: usize) -> Option<[i
 /// of the 16x8 convolution passes): the int16 form of [`Mve::dot2x2`], eight lanes a load,
 /// for `wide_dsp`'s int16-input convolutions.
 #[inline(always)]
-pub(crate) fn dot2x2_s16(
-    n: usize,
-    x0: &[i16],
-    x1: &[i16],
-    w0: &[i16],
-    w1: &[i16],
-) -> [[i32; 2]; 2] {
+pub fn dot2x2_s16(n: usize, x0: &[i16], x1: &[i16], w0: &[i16], w1: &[i16]) -> [[i32; 2]; 2] {
     if n == 0 {
         return [[0; 2]; 2];
     }

@@ -225,8 +225,9 @@ pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
 }
 
 /// Most int16 values of the input rows one output row reads that [`conv8`] widens (on the
-/// stack: 16 KiB).
-pub(crate) const ROWS_MAX: usize = 8192;
+/// stack: 32 KiB; ECA-GraspNet C = 16 at 112 x 112 takes 16,128 in its 9 x 9 transposed
+/// convolution). A larger layer runs [`WideConv::run_direct`].
+pub(crate) const ROWS_MAX: usize = 16384;
 
 /// Whether [`conv8`] computes `p`: an int8 input whose rows one output row reads fit
 /// [`ROWS_MAX`], widened weights within [`CHANNEL_WEIGHTS_MAX`].
