@@ -4,7 +4,8 @@
 //! The first input byte picks the mode:
 //! - even: the rest of the input is parsed as is (framing, magic, version, CRC);
 //! - odd: bits 1..=3 pick one of eight valid built-in blobs ([`bases`]: the six [`SPECS`], then
-//!   two of them with every tensor int16;
+//!   two of them with every tensor int16, or, with bit 5 ([`MIXED_BIT`]) set too, with int8
+//!   and int16 tensors mixed ([`base_mixed`]);
 //!   ECA-GraspNet and GR-ConvNet3 at C = 1 and 2, 4 x 4 and 8 x 8; GG-CNN at 12 x 12 and
 //!   GG-CNN2 at 8 x 8, with their pooling, upsampling and dilated records), and the rest is a
 //!   list of
@@ -169,8 +170,9 @@ pub fn base(spec: NetSpec, seed: u64) -> Vec<u8> {
 }
 
 /// Built-in blobs: one per [`SPECS`] entry, then the first two specs with every tensor int16
-/// (format version 3, [`base_int16`]).
-pub const BASES: usize = SPECS.len() + 2;
+/// (format version 3, [`base_int16`]), then the first two with int8 and int16 tensors mixed
+/// ([`base_mixed`]).
+pub const BASES: usize = SPECS.len() + 4;
 
 /// The built-in blobs ([`BASES`]).
 pub fn bases() -> &'static [Vec<u8>; BASES] {
@@ -179,8 +181,10 @@ pub fn bases() -> &'static [Vec<u8>; BASES] {
         core::array::from_fn(|i| {
             if i < SPECS.len() {
                 base(SPECS[i], i as u64 + 1)
-            } else {
+            } else if i < SPECS.len() + 2 {
                 base_int16(SPECS[i - SPECS.len()], i as u64 + 1)
+            } else {
+                base_mixed(SPECS[i - SPECS.len() - 2], i as u64 + 1)
             }
         })
     })
@@ -254,6 +258,121 @@ pub fn base_int16(spec: NetSpec, seed: u64) -> Vec<u8> {
     let precisions = vec![Precision::Int16; g.tensor_count()];
     eca_grasp::blob::write_blob_mixed(spec, &quants, &precisions, &records, "fuzz base int16")
         .expect("valid int16 base")
+}
+
+/// A valid blob for `spec` whose tensors are int8 or int16 at random (format version 3): each
+/// convolution's and addition's output drawn, the input too; an ECA, pooling or upsampling
+/// keeps its input's precision, and the four heads take the first head's. Each record follows
+/// its tensors: a convolution's bias is int32 for an int8 input and int64 for an int16 one,
+/// its clamps its output's range; an addition's left shift is 15 with an int16 input and 20
+/// otherwise; int16 zero points are 0.
+pub fn base_mixed(spec: NetSpec, seed: u64) -> Vec<u8> {
+    use eca_grasp::kernels::Precision;
+    let g = Graph::new(spec).expect("spec");
+    let mut rng = Mix::new(seed ^ 0x816);
+    let n = g.tensor_count();
+    let mut p = vec![Precision::Int8; n];
+    p[0] = if rng.range(0, 1) == 1 {
+        Precision::Int16
+    } else {
+        Precision::Int8
+    };
+    for (i, node) in g.nodes().iter().enumerate() {
+        p[i + 1] = match node.op {
+            Op::Eca { .. } | Op::MaxPool { .. } | Op::Upsample { .. } => p[node.inputs[0]],
+            _ => {
+                if rng.range(0, 1) == 1 {
+                    Precision::Int16
+                } else {
+                    Precision::Int8
+                }
+            }
+        };
+    }
+    let heads = g.outputs();
+    for &t in &heads[1..] {
+        p[t] = p[heads[0]];
+    }
+    let wide = |t: usize| p[t] == Precision::Int16;
+    let mut quants: Vec<TensorQuant> = (0..n)
+        .map(|t| TensorQuant {
+            scale: rng.range(1, 1000) as f32 * if wide(t) { 1e-6 } else { 1e-4 },
+            zero_point: if wide(t) {
+                0
+            } else {
+                rng.range(-128, 127) as i32
+            },
+        })
+        .collect();
+    for (i, node) in g.nodes().iter().enumerate() {
+        if matches!(node.op, Op::MaxPool { .. } | Op::Upsample { .. }) {
+            quants[i + 1] = quants[node.inputs[0]];
+        }
+    }
+    let records: Vec<LayerRecord> = g
+        .nodes()
+        .iter()
+        .enumerate()
+        .map(|(i, node)| match node.op {
+            Op::Conv { spec: cs, relu, .. } => {
+                let w: Vec<i8> = (0..cs.weight_len())
+                    .map(|_| rng.range(-127, 127) as i8)
+                    .collect();
+                let r: Vec<Rescale> = (0..cs.out_c)
+                    .map(|_| Rescale::new(rng.rescale().multiplier, rng.range(-14, -6) as i32))
+                    .collect();
+                let (m, s) = (
+                    r.iter().map(|r| r.multiplier).collect::<Vec<_>>(),
+                    r.iter().map(|r| r.shift).collect::<Vec<_>>(),
+                );
+                let out = p[i + 1];
+                let zp = quants[i + 1].zero_point;
+                let lo = if relu { zp } else { out.min() };
+                if wide(node.inputs[0]) {
+                    let bias: Vec<i64> = (0..cs.out_c)
+                        .map(|_| rng.range(-5_000_000, 5_000_000))
+                        .collect();
+                    LayerRecord::conv_wide(&cs, &w, &bias, &m, &s, lo, out.max())
+                } else {
+                    let bias: Vec<i32> = (0..cs.out_c)
+                        .map(|_| rng.range(-50_000, 50_000) as i32)
+                        .collect();
+                    let mut rec = LayerRecord::conv(&cs, &w, &bias, &m, &s, 0, 0);
+                    rec.scalars = vec![lo, out.max()];
+                    rec
+                }
+            }
+            Op::Eca { k, .. } => {
+                let w: Vec<i8> = (0..k).map(|_| rng.range(-127, 127) as i8).collect();
+                let table: Vec<u16> = (0..256).map(|j| (j * 256) as u16).collect();
+                let s = EcaScalars {
+                    input_zero_point: quants[node.inputs[0]].zero_point,
+                    output_zero_point: quants[i + 1].zero_point,
+                    index: rng.rescale(),
+                    output: Rescale::new(rng.rescale().multiplier, -16),
+                };
+                LayerRecord::eca(&w, &table, &s.to_words())
+            }
+            Op::Add => {
+                let ls = if wide(node.inputs[0]) || wide(node.inputs[1]) {
+                    15
+                } else {
+                    ADD_LEFT_SHIFT
+                };
+                let mut s = vec![ls];
+                for _ in 0..3 {
+                    let r = rng.rescale();
+                    s.extend([r.multiplier, r.shift.min(0)]);
+                }
+                LayerRecord::add(&s)
+            }
+            Op::MaxPool { .. } | Op::Upsample { .. } => {
+                LayerRecord::resample(eca_grasp::blob::LayerOp::of(&node.op))
+            }
+        })
+        .collect();
+    eca_grasp::blob::write_blob_mixed(spec, &quants, &p, &records, "fuzz base mixed")
+        .expect("valid mixed base")
 }
 
 /// Decoding for maps of a few pixels: up to four peaks anywhere, any quality.
@@ -338,7 +457,8 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) {
     let fail = |what: &str, e: &dyn std::fmt::Display| -> ! {
         panic!("{what} failed on a blob that parsed ({spec:?}): {e}")
     };
-    let mut buf = vec![0u8; plan_mixed(g, &model.wide_tensors()).bytes() + 16];
+    let arena_len = plan_mixed(g, &model.wide_tensors()).bytes() + 16;
+    let mut buf = vec![0u8; arena_len];
     let mut runner =
         Runner::new(*model, align_arena(&mut buf)).unwrap_or_else(|e| fail("Runner::new", &e));
     runner.input_mut().copy_from_slice(frame);
@@ -367,6 +487,22 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) {
             Err(e) => fail("StreamRunner::new (expected its Int16 refusal)", &e),
             Ok(_) => panic!("the streamed schedule accepted an int16 model ({spec:?})"),
         }
+        // The boards' 16x8 kernels (the SMLAD ones, in their portable form) give its bytes.
+        use eca_grasp::kernels::optimized::SmladTiles;
+        let p = eca_grasp::prepare::Prepared::for_backend::<SmladTiles>(*model)
+            .unwrap_or_else(|e| fail("Prepared::for_backend::<SmladTiles>", &e));
+        let mut bbuf = vec![0u8; arena_len];
+        let mut board = Runner::from_prepared(p, align_arena(&mut bbuf))
+            .unwrap_or_else(|e| fail("Runner::from_prepared", &e));
+        board.input_mut().copy_from_slice(frame);
+        board
+            .run_with::<SmladTiles>(|_, _| {})
+            .unwrap_or_else(|e| fail("Runner::run_with::<SmladTiles>", &e));
+        assert_eq!(
+            board.maps_crc32(),
+            runner.maps_crc32(),
+            "the boards' 16x8 kernels differ"
+        );
         for gr in &grasps {
             for v in [gr.row, gr.col, gr.angle, gr.length, gr.width, gr.quality] {
                 assert!(v.is_finite(), "non-finite grasp {gr:?}");
@@ -388,6 +524,19 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) {
     }
 }
 
+/// The mode bit that turns the int16 bases 6 and 7 into the mixed 8 and 9 (bits 3 and 4 pick
+/// the frame; the committed seeds of the other bases leave it clear).
+pub const MIXED_BIT: u8 = 0x20;
+
+/// The mode byte of base `b` ([`bases`]).
+pub const fn base_mode(b: usize) -> u8 {
+    if b >= SPECS.len() + 2 {
+        (2 * (b - 2) + 1) as u8 | MIXED_BIT
+    } else {
+        (2 * b + 1) as u8
+    }
+}
+
 /// The blob an input describes (see the module docs), and the frame kind and seed it picks.
 pub fn forge(data: &[u8]) -> Option<(Vec<u8>, u8, u64)> {
     let (&mode, rest) = data.split_first()?;
@@ -396,7 +545,14 @@ pub fn forge(data: &[u8]) -> Option<(Vec<u8>, u8, u64)> {
     if mode & 1 == 0 {
         return Some((rest.to_vec(), kind, seed));
     }
-    let mut b = bases()[((mode as usize >> 1) & 7) % BASES].clone();
+    let i = (mode as usize >> 1) & 7;
+    // The int16 bases, or with bit 5 set the mixed ones after them.
+    let i = if i >= SPECS.len() && mode & MIXED_BIT != 0 {
+        i + 2
+    } else {
+        i
+    };
+    let mut b = bases()[i % BASES].clone();
     for p in rest.chunks_exact(3) {
         let off = u16::from_le_bytes([p[0], p[1]]) as usize;
         if off < b.len() {

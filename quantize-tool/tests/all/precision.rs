@@ -282,18 +282,44 @@ fn forged_precisions_are_refused_with_typed_errors() {
     );
 }
 
-/// What parses runs: byte mutations of an int16 blob either are refused by the reader or
-/// run on the tensor schedule (never a panic); the streamed schedule refuses every mixed
-/// blob with its typed error.
+/// What parses runs: byte mutations of an int16 blob and of a mixed one either are refused by
+/// the reader or run on the tensor schedule (never a panic), with the same bytes on the
+/// boards' kernels (`SmladTiles`: the Cortex-M 16x8 convolutions in their portable form) as
+/// on the host's; the streamed schedule refuses every mixed blob with its typed error.
 #[test]
 fn mutated_int16_blobs_that_parse_run() {
+    use eca_grasp::kernels::optimized::SmladTiles;
     let spec = NetSpec::new(Arch::EcaGraspNet, 4, 2, 16, 16);
     let (model, inputs) = model_and_inputs(spec, 3);
     let b16 = blob(&model, &inputs, PrecisionMode::Int16);
+    let graph = *model.graph();
+    let base = quantize_tool::precision::arena_bytes(&graph, &[]);
+    let mixed = quantize_model_with(
+        &model,
+        &inputs,
+        Method::MinMax,
+        PrecisionMode::Auto,
+        Some(base + base / 2),
+        "t",
+    )
+    .unwrap()
+    .blob;
+    let m = Model::from_bytes(&mixed).unwrap();
+    let int16 = (0..graph.tensor_count())
+        .filter(|&t| m.precision(t) == Precision::Int16)
+        .count();
+    assert!(
+        int16 > 0 && int16 < graph.tensor_count(),
+        "the auto blob is not mixed: {int16} int16 tensors"
+    );
     let mut rng = Rng::new(0x1616);
     let (mut parsed, mut ran) = (0, 0);
-    for _ in 0..400 {
-        let mut b = b16.clone();
+    for i in 0..600 {
+        let mut b = if i % 2 == 0 {
+            b16.clone()
+        } else {
+            mixed.clone()
+        };
         for _ in 0..rng.range(1, 3) {
             let at = rng.range(0, b.len() as i64 - 5) as usize;
             b[at] = rng.next_u64() as u8;
@@ -311,6 +337,19 @@ fn mutated_int16_blobs_that_parse_run() {
         if r.run().is_ok() {
             ran += 1;
             let _ = r.detect::<4>(&eca_grasp::grasp::DecodeConfig::DEFAULT);
+            let crc = r.maps_crc32();
+            let mut arena = vec![0u8; 1 << 22];
+            let arena = eca_grasp::arena::align_arena(&mut arena);
+            let p = eca_grasp::prepare::Prepared::for_backend::<SmladTiles>(m)
+                .expect("a parsed blob prepares for the boards' kernels");
+            let mut board = Runner::from_prepared(p, arena).unwrap();
+            board.input_mut().copy_from_slice(&vec![3i8; frame_len]);
+            board.run_with::<SmladTiles>(|_, _| {}).unwrap();
+            assert_eq!(
+                board.maps_crc32(),
+                crc,
+                "the boards' kernels gave other maps"
+            );
         }
     }
     assert!(parsed > 50, "only {parsed} mutated blobs parsed");

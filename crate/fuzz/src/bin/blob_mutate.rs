@@ -85,7 +85,7 @@ fn write_seeds(dir: &std::path::Path) {
     use eca_grasp::graph::Op;
     std::fs::create_dir_all(dir).expect("seed folder");
     for (b, blob) in eca_grasp_fuzz::bases().iter().enumerate() {
-        let mode = (2 * b + 1) as u8;
+        let mode = eca_grasp_fuzz::base_mode(b);
         let m = Model::from_bytes(blob).expect("base parses");
         let g = m.graph();
         let mut seeds: Vec<(String, Vec<u8>)> = vec![
