@@ -49,7 +49,9 @@ case "$CPU" in
     *) echo "FAIL: CPU=$CPU (cortex-m7 or cortex-m55)" >&2; exit 1 ;;
 esac
 ELF_NAME=eca-grasp-firmware
-FW_TARGET="$FW/target"  # the firmware's own target dir, whatever the caller's CARGO_TARGET_DIR
+# The firmware's own target dir, whatever the caller's CARGO_TARGET_DIR (LAYER_BENCH_TARGET: another,
+# e.g. to run beside run-qemu.sh, which builds in this one).
+FW_TARGET="${LAYER_BENCH_TARGET:-$FW/target}"
 PRECISION="${PRECISION:-int8}"
 case "$PRECISION" in int8 | int16) ;; *) echo "FAIL: PRECISION=$PRECISION (int8 or int16)" >&2; exit 1 ;; esac
 WORK="$FW_TARGET/layer-bench-$CPU-$PRECISION"

@@ -246,9 +246,12 @@ pub const MACS: u64 = {
 const INPUT_ZERO_POINT: i32 = -3;
 const OUTPUT_ZERO_POINT: i32 = 5;
 
-static INPUT: ConstStaticCell<[i8; IN_LEN]> = ConstStaticCell::new([0; IN_LEN]);
-static OUTPUT: ConstStaticCell<[i8; OUT_LEN]> = ConstStaticCell::new([0; OUT_LEN]);
-static EXPECTED: ConstStaticCell<[i8; OUT_LEN]> = ConstStaticCell::new([0; OUT_LEN]);
+/// The int8 form's buffers (empty in a 16x8 build, whose own are below).
+const IN8: usize = if WIDE { 0 } else { IN_LEN };
+const OUT8: usize = if WIDE { 0 } else { OUT_LEN };
+static INPUT: ConstStaticCell<[i8; IN8]> = ConstStaticCell::new([0; IN8]);
+static OUTPUT: ConstStaticCell<[i8; OUT8]> = ConstStaticCell::new([0; OUT8]);
+static EXPECTED: ConstStaticCell<[i8; OUT8]> = ConstStaticCell::new([0; OUT8]);
 static WEIGHTS: ConstStaticCell<[i8; W_LEN]> = ConstStaticCell::new([0; W_LEN]);
 static BIAS: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
 static MULTIPLIER: ConstStaticCell<[u8; 4 * OC]> = ConstStaticCell::new([0; 4 * OC]);
@@ -259,7 +262,12 @@ const IN16: usize = if WIDE { IN_LEN } else { 0 };
 const OUT16: usize = if WIDE { 2 * OUT_LEN } else { 0 };
 const OC16: usize = if WIDE { OC } else { 0 };
 static INPUT16: ConstStaticCell<[i16; IN16]> = ConstStaticCell::new([0; IN16]);
+// The two int16 outputs in `.arena` (not initialised at boot, which QEMU's zeroed RAM makes
+// all zero, as these all-zero statics are): on the M55's map the 4 MiB SRAM, where the
+// transposed layer's 401,408 bytes fit beside nothing else (its DTCM holds 512 KiB in all).
+#[link_section = ".arena"]
 static OUTPUT16: ConstStaticCell<[u8; OUT16]> = ConstStaticCell::new([0; OUT16]);
+#[link_section = ".arena"]
 static EXPECTED16: ConstStaticCell<[u8; OUT16]> = ConstStaticCell::new([0; OUT16]);
 static BIAS64: ConstStaticCell<[u8; 8 * OC16]> = ConstStaticCell::new([0; 8 * OC16]);
 

@@ -194,8 +194,19 @@ impl Layer {
 
 /// The whole convolution of `p` ([`eligible`]; validated by the caller) from the int16
 /// input `x` into `output` (its precision's bytes): the same bytes as
-/// [`WideConv::run_direct`]. Each pair of output channels is widened once for the layer.
+/// [`WideConv::run_direct`]. A layer of few weights takes [`conv16_patches`], the others
+/// [`conv16_rows`].
 pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
+    if patches_fit(p) {
+        conv16_patches(p, x, output)
+    } else {
+        conv16_rows(p, x, output)
+    }
+}
+
+/// [`conv16`] by output rows: each pair of output channels widened once for the layer, each
+/// pixel pair's kernel rows one run each.
+pub(crate) fn conv16_rows(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
     let g = p.geometry;
     let l = Layer::new(p);
     let row_len = g.input.w * g.input.c;
@@ -207,81 +218,216 @@ pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
         if nc == 2 {
             widen(p, o + 1, &l, &mut w1[..l.per_oc]);
         }
+        let cols = Cols {
+            a: 0,
+            b: g.output.w,
+            first: 0,
+        };
         for oy in 0..g.output.h {
-            out_row(
-                p,
-                &l,
-                oy,
-                o,
-                nc,
-                [&w0, &w1],
-                x,
-                |_, iy| iy * row_len,
-                output,
-            );
+            let at = |_, iy| iy * row_len;
+            out_row(p, &l, oy, o, nc, [&w0, &w1], x, at, cols, output);
         }
         o += nc;
+    }
+}
+
+/// Most widened weights of a whole layer (`out_c * k * k * in_c`, on the stack: 12 KiB) for
+/// [`conv16_patches`]: a first layer's (ECA-GraspNet's 9 x 9 x 4 x 16 takes 5,184).
+const LAYER_WEIGHTS_MAX: usize = 6144;
+
+/// Whether [`conv16_patches`] takes `p`: a convolution (not transposed) whose weights all fit
+/// [`LAYER_WEIGHTS_MAX`] widened.
+pub(crate) fn patches_fit(p: &WideConv<'_>) -> bool {
+    let spec = &p.geometry.spec;
+    !spec.transposed && spec.out_c * spec.k * spec.k * spec.in_c <= LAYER_WEIGHTS_MAX
+}
+
+/// [`conv16`] for a layer of few weights (few input channels, where a kernel row's run is
+/// short): every channel's weights widened once, then pixel pair by pixel pair the two
+/// patches gathered once (`k * k * in_c` values each, zeros where a tap reads padding, which
+/// add nothing) and each channel pair one run over the whole patch.
+fn conv16_patches(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
+    let g = p.geometry;
+    let spec = g.spec;
+    let l = Layer::new(p);
+    let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
+    let (ow, oc) = (g.output.w, g.output.c);
+    let n = l.per_oc;
+    let mut w = [0i16; LAYER_WEIGHTS_MAX];
+    for o in 0..oc {
+        widen(p, o, &l, &mut w[o * n..(o + 1) * n]);
+    }
+    let mut patches = [[0i16; CHANNEL_WEIGHTS_MAX]; 2];
+    let gather = |oy: usize, ox: usize, patch: &mut [i16]| {
+        for ky in 0..spec.k {
+            let iy = (oy * spec.stride + ky * spec.dilation) as isize - spec.pad as isize;
+            for kx in 0..spec.k {
+                let ix = (ox * spec.stride + kx * spec.dilation) as isize - spec.pad as isize;
+                let dst = &mut patch[(ky * spec.k + kx) * ic..][..ic];
+                if iy >= 0 && (iy as usize) < ih && ix >= 0 && (ix as usize) < iw {
+                    dst.copy_from_slice(&x[(iy as usize * iw + ix as usize) * ic..][..ic]);
+                } else {
+                    dst.fill(0);
+                }
+            }
+        }
+    };
+    for oy in 0..g.output.h {
+        let mut ox = 0;
+        while ox < ow {
+            let np = if ox + 1 < ow { 2 } else { 1 };
+            let pixels = [ox, ox + np - 1];
+            let [pa, pb] = &mut patches;
+            gather(oy, pixels[0], &mut pa[..n]);
+            if np == 2 {
+                gather(oy, pixels[1], &mut pb[..n]);
+            }
+            let mut o = 0;
+            while o < oc {
+                let nc = if o + 1 < oc { 2 } else { 1 };
+                let mut acc = [[0i64; 2]; 2];
+                let (w0, w1) = (&w[o * n..], &w[(o + nc - 1) * n..]);
+                let xs = [0, if np == 2 { CHANNEL_WEIGHTS_MAX } else { 0 }];
+                run(np, nc, n, patches.as_flattened(), xs, w0, w1, &mut acc);
+                for c in 0..nc {
+                    let rescale = p.rescale(o + c);
+                    for (q, &opx) in pixels.iter().enumerate().take(np) {
+                        let r = multiply_by_quantized_multiplier_64(
+                            p.bias.get(o + c) + acc[c][q],
+                            rescale.multiplier,
+                            rescale.shift,
+                        );
+                        let i = (oy * ow + opx) * oc + o + c;
+                        store(output, p.output.precision, i, p.output.finish(r));
+                    }
+                }
+                o += nc;
+            }
+            ox += np;
+        }
     }
 }
 
 /// Most int16 values of the input rows one output row reads that [`conv8`] widens (on the
 /// stack: 32 KiB; ECA-GraspNet C = 16 at 112 x 112 takes 16,128 in its 9 x 9 transposed
 /// convolution). A larger layer runs [`WideConv::run_direct`].
-pub(crate) const ROWS_MAX: usize = 16384;
+pub(crate) const ROWS_MAX: usize = if cfg!(test) {
+    // Small in the unit tests, so that their shapes reach the column strips too.
+    256
+} else {
+    16384
+};
 
-/// Whether [`conv8`] computes `p`: an int8 input whose rows one output row reads fit
-/// [`ROWS_MAX`], widened weights within [`CHANNEL_WEIGHTS_MAX`].
+/// Input rows one output row reads, and input columns one output pixel reads (at most).
+fn reach(spec: &ConvSpec) -> (usize, usize) {
+    if spec.transposed {
+        let n = spec.k.div_ceil(spec.stride);
+        (n, n)
+    } else {
+        let n = (spec.k - 1) * spec.dilation + 1;
+        (n, n)
+    }
+}
+
+/// Whether [`conv8`] computes `p`: an int8 input of which one output pixel's window of input
+/// (its kernel rows, the columns it reads) fits [`ROWS_MAX`] widened, weights within
+/// [`CHANNEL_WEIGHTS_MAX`].
 pub(crate) fn eligible8(p: &WideConv<'_>) -> bool {
     let g = &p.geometry;
     let spec = &g.spec;
-    let rows = if spec.transposed {
-        spec.k.div_ceil(spec.stride)
-    } else {
-        spec.k
-    };
+    let (rows, cols) = reach(spec);
     p.input == Precision::Int8
         && spec.k * spec.k * spec.in_c <= CHANNEL_WEIGHTS_MAX
-        && rows * g.input.w * g.input.c <= ROWS_MAX
+        && rows * cols * g.input.c <= ROWS_MAX
         && (!spec.transposed || (spec.stride <= MAX_PHASES && spec.dilation == 1))
 }
 
+/// The input columns `lo..hi` that output columns `a..b` read inside the image (`lo == hi`:
+/// none).
+fn columns(ax: &AxisTaps, a: usize, b: usize) -> (usize, usize) {
+    let (mut lo, mut hi) = (usize::MAX, 0);
+    for o in a..b {
+        let (j0, j1) = ax.valid(o);
+        if j1 > j0 {
+            let first = (ax.base(o) + (j0 * ax.step()) as isize) as usize;
+            lo = lo.min(first);
+            hi = hi.max(first + (j1 - 1 - j0) * ax.step() + 1);
+        }
+    }
+    if lo == usize::MAX {
+        (0, 0)
+    } else {
+        (lo, hi)
+    }
+}
+
 /// [`conv16`] for an int8 input (the int8 recipe: int32 accumulator, gemmlowp's rescale;
-/// an int16 output): per output row, the input rows it reads are widened to int16 less the
-/// zero point once, and each pair of channels' weights once (`1 / out_w` of the row's MACs).
+/// an int16 output): per output row, in strips of output columns whose window of input fits
+/// [`ROWS_MAX`] (the whole row where it fits), the input it reads is widened to int16 less
+/// the zero point once, and each pair of channels' weights once per strip.
 pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
     let g = p.geometry;
     let l = Layer::new(p);
-    let row_len = g.input.w * g.input.c;
+    let (iw, ic, ow) = (g.input.w, g.input.c, g.output.w);
     let zp = p.input_zero_point;
+    let (rows_n, _) = reach(&g.spec);
+    // Columns of input one strip may widen, and a strip of output columns within them.
+    let cap = ROWS_MAX / (rows_n * ic);
+    let mut strip = ow;
+    while strip > 1
+        && (0..ow).step_by(strip).any(|a| {
+            let (lo, hi) = columns(&l.ax, a, (a + strip).min(ow));
+            hi - lo > cap
+        })
+    {
+        strip = strip.div_ceil(2);
+    }
     let mut rows = [0i16; ROWS_MAX];
     let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
     for oy in 0..g.output.h {
         let (jy0, jy1) = l.ay.valid(oy);
         let by = l.ay.base(oy);
-        for jy in jy0..jy1 {
-            let iy = (by + (jy * l.ay.step()) as isize) as usize;
-            let src = &x[iy * row_len..][..row_len];
-            let dst = &mut rows[(jy - jy0) * row_len..][..row_len];
-            for (d, &v) in dst.iter_mut().zip(src) {
-                *d = (i32::from(v) - zp) as i16;
+        for a in (0..ow).step_by(strip) {
+            let b = (a + strip).min(ow);
+            let (lo, hi) = columns(&l.ax, a, b);
+            let span = (hi - lo) * ic;
+            for jy in jy0..jy1 {
+                let iy = (by + (jy * l.ay.step()) as isize) as usize;
+                let src = &x[(iy * iw + lo) * ic..][..span];
+                let dst = &mut rows[(jy - jy0) * span..][..span];
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = (i32::from(v) - zp) as i16;
+                }
             }
-        }
-        let mut o = 0;
-        while o < g.output.c {
-            let nc = if o + 1 < g.output.c { 2 } else { 1 };
-            widen(p, o, &l, &mut w0[..l.per_oc]);
-            if nc == 2 {
-                widen(p, o + 1, &l, &mut w1[..l.per_oc]);
+            let mut o = 0;
+            while o < g.output.c {
+                let nc = if o + 1 < g.output.c { 2 } else { 1 };
+                widen(p, o, &l, &mut w0[..l.per_oc]);
+                if nc == 2 {
+                    widen(p, o + 1, &l, &mut w1[..l.per_oc]);
+                }
+                // Input column `ix` of kernel row `jy` is at `(jy - jy0) * span + (ix - lo) * ic`.
+                let at = |jy: usize, _| (jy - jy0) * span;
+                let cols = Cols { a, b, first: lo };
+                out_row(p, &l, oy, o, nc, [&w0, &w1], &rows, at, cols, output);
+                o += nc;
             }
-            let at = |jy: usize, _| (jy - jy0) * row_len;
-            out_row(p, &l, oy, o, nc, [&w0, &w1], &rows, at, output);
-            o += nc;
         }
     }
 }
 
-/// Output row `oy` of channels `o..o + nc` (widened weights `w`), the input rows read from
-/// `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase, input row `iy`).
+/// The output columns `a..b` an [`out_row`] call computes, and the input column its rows'
+/// offsets start at.
+#[derive(Clone, Copy)]
+struct Cols {
+    a: usize,
+    b: usize,
+    first: usize,
+}
+
+/// Output row `oy` of channels `o..o + nc` (widened weights `w`), columns `cols.a..cols.b`,
+/// the input rows read from `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase,
+/// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn out_row(
@@ -293,6 +439,7 @@ fn out_row(
     w: [&[i16]; 2],
     x: &[i16],
     row_at: impl Fn(usize, usize) -> usize,
+    cols: Cols,
     output: &mut [u8],
 ) {
     let g = p.geometry;
@@ -308,18 +455,20 @@ fn out_row(
     for fx in 0..px {
         let ntx = ax.count(fx);
         let woff = l.offsets[fy * px + fx];
-        let mut ox = fx;
-        while ox < ow {
+        // The first column of phase `fx` from `cols.a` on.
+        let mut ox = cols.a + (fx + px - cols.a % px) % px;
+        while ox < cols.b {
             let ox2 = ox + px;
             let (j0, j1) = ax.valid(ox);
-            let np = if ox2 < ow && ax.valid(ox2) == (j0, j1) {
+            let np = if ox2 < cols.b && ax.valid(ox2) == (j0, j1) {
                 2
             } else {
                 1
             };
             let pixels = [ox, if np == 2 { ox2 } else { ox }];
             // Where each pixel's first tap inside the image reads, in its row.
-            let first = pixels.map(|o| (ax.base(o) + (j0 * ax.step()) as isize) as usize);
+            let first =
+                pixels.map(|o| (ax.base(o) + (j0 * ax.step()) as isize) as usize - cols.first);
             let mut acc = [[0i64; 2]; 2];
             if j1 > j0 {
                 for jy in jy0..jy1 {
