@@ -289,11 +289,11 @@ fn conv16_patches(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
                 let (w0, w1) = (&w[o * n..], &w[(o + nc - 1) * n..]);
                 let xs = [0, if np == 2 { CHANNEL_WEIGHTS_MAX } else { 0 }];
                 run(np, nc, n, patches.as_flattened(), xs, w0, w1, &mut acc);
-                for c in 0..nc {
+                for (c, acc) in acc.iter().enumerate().take(nc) {
                     let rescale = p.rescale(o + c);
                     for (q, &opx) in pixels.iter().enumerate().take(np) {
                         let r = multiply_by_quantized_multiplier_64(
-                            p.bias.get(o + c) + acc[c][q],
+                            p.bias.get(o + c) + acc[q],
                             rescale.multiplier,
                             rescale.shift,
                         );
