@@ -1575,14 +1575,6 @@ mod tests {
             )
             .unwrap();
             assert_eq!(got, dsp, "the SMLAD kernel: {what}");
-            // Its row route too, where the layer would take the patch one.
-            if self.input == Precision::Int16 {
-                let x: &[i16] = bytemuck::cast_slice(aligned);
-                let mut rows = std::vec![0u8; len];
-                if crate::kernels::optimized::wide_dsp_rows(&p, x, &mut rows).is_some() {
-                    assert_eq!(got, rows, "the SMLAD kernel's row route: {what}");
-                }
-            }
             if crate::kernels::optimized::wide_dsp_eligible(&p) {
                 DSP_CASES.fetch_add(1, core::sync::atomic::Ordering::Relaxed);
             }

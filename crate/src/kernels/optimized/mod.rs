@@ -67,18 +67,6 @@ pub(crate) fn wide_dsp_eligible(p: &WideConv<'_>) -> bool {
     wide_dsp::eligible(p) || wide_dsp::eligible8(p)
 }
 
-/// The SMLAD kernels' row route of an int16-input convolution, whichever route
-/// [`Backend::wide_conv`] would take (so that the unit tests cover both): `None` where it does
-/// not apply.
-#[cfg(test)]
-pub(crate) fn wide_dsp_rows(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) -> Option<()> {
-    if !wide_dsp::eligible(p) {
-        return None;
-    }
-    p.validate().ok()?;
-    wide_dsp::conv16_rows(p, x, output);
-    Some(())
-}
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 mod x86;
 

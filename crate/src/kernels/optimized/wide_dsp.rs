@@ -194,19 +194,8 @@ impl Layer {
 
 /// The whole convolution of `p` ([`eligible`]; validated by the caller) from the int16
 /// input `x` into `output` (its precision's bytes): the same bytes as
-/// [`WideConv::run_direct`]. A layer of few weights takes [`conv16_patches`], the others
-/// [`conv16_rows`].
+/// [`WideConv::run_direct`]. Each pair of output channels is widened once for the layer.
 pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
-    if patches_fit(p) {
-        conv16_patches(p, x, output)
-    } else {
-        conv16_rows(p, x, output)
-    }
-}
-
-/// [`conv16`] by output rows: each pair of output channels widened once for the layer, each
-/// pixel pair's kernel rows one run each.
-pub(crate) fn conv16_rows(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
     let g = p.geometry;
     let l = Layer::new(p);
     let row_len = g.input.w * g.input.c;
@@ -228,83 +217,6 @@ pub(crate) fn conv16_rows(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
             out_row(p, &l, oy, o, nc, [&w0, &w1], x, at, cols, output);
         }
         o += nc;
-    }
-}
-
-/// Most widened weights of a whole layer (`out_c * k * k * in_c`, on the stack: 12 KiB) for
-/// [`conv16_patches`]: a first layer's (ECA-GraspNet's 9 x 9 x 4 x 16 takes 5,184).
-const LAYER_WEIGHTS_MAX: usize = 6144;
-
-/// Whether [`conv16_patches`] takes `p`: a convolution (not transposed) whose weights all fit
-/// [`LAYER_WEIGHTS_MAX`] widened.
-pub(crate) fn patches_fit(p: &WideConv<'_>) -> bool {
-    let spec = &p.geometry.spec;
-    !spec.transposed && spec.out_c * spec.k * spec.k * spec.in_c <= LAYER_WEIGHTS_MAX
-}
-
-/// [`conv16`] for a layer of few weights (few input channels, where a kernel row's run is
-/// short): every channel's weights widened once, then pixel pair by pixel pair the two
-/// patches gathered once (`k * k * in_c` values each, zeros where a tap reads padding, which
-/// add nothing) and each channel pair one run over the whole patch.
-fn conv16_patches(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
-    let g = p.geometry;
-    let spec = g.spec;
-    let l = Layer::new(p);
-    let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
-    let (ow, oc) = (g.output.w, g.output.c);
-    let n = l.per_oc;
-    let mut w = [0i16; LAYER_WEIGHTS_MAX];
-    for o in 0..oc {
-        widen(p, o, &l, &mut w[o * n..(o + 1) * n]);
-    }
-    let mut patches = [[0i16; CHANNEL_WEIGHTS_MAX]; 2];
-    let gather = |oy: usize, ox: usize, patch: &mut [i16]| {
-        for ky in 0..spec.k {
-            let iy = (oy * spec.stride + ky * spec.dilation) as isize - spec.pad as isize;
-            for kx in 0..spec.k {
-                let ix = (ox * spec.stride + kx * spec.dilation) as isize - spec.pad as isize;
-                let dst = &mut patch[(ky * spec.k + kx) * ic..][..ic];
-                if iy >= 0 && (iy as usize) < ih && ix >= 0 && (ix as usize) < iw {
-                    dst.copy_from_slice(&x[(iy as usize * iw + ix as usize) * ic..][..ic]);
-                } else {
-                    dst.fill(0);
-                }
-            }
-        }
-    };
-    for oy in 0..g.output.h {
-        let mut ox = 0;
-        while ox < ow {
-            let np = if ox + 1 < ow { 2 } else { 1 };
-            let pixels = [ox, ox + np - 1];
-            let [pa, pb] = &mut patches;
-            gather(oy, pixels[0], &mut pa[..n]);
-            if np == 2 {
-                gather(oy, pixels[1], &mut pb[..n]);
-            }
-            let mut o = 0;
-            while o < oc {
-                let nc = if o + 1 < oc { 2 } else { 1 };
-                let mut acc = [[0i64; 2]; 2];
-                let (w0, w1) = (&w[o * n..], &w[(o + nc - 1) * n..]);
-                let xs = [0, if np == 2 { CHANNEL_WEIGHTS_MAX } else { 0 }];
-                run(np, nc, n, patches.as_flattened(), xs, w0, w1, &mut acc);
-                for (c, acc) in acc.iter().enumerate().take(nc) {
-                    let rescale = p.rescale(o + c);
-                    for (q, &opx) in pixels.iter().enumerate().take(np) {
-                        let r = multiply_by_quantized_multiplier_64(
-                            p.bias.get(o + c) + acc[q],
-                            rescale.multiplier,
-                            rescale.shift,
-                        );
-                        let i = (oy * ow + opx) * oc + o + c;
-                        store(output, p.output.precision, i, p.output.finish(r));
-                    }
-                }
-                o += nc;
-            }
-            ox += np;
-        }
     }
 }
 
