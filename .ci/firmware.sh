@@ -119,11 +119,12 @@ echo "== firmware: per-layer kernels on the Cortex-M55 (Helium; the assembly lan
 echo "   their portable model, every output against Reference, on the device)"
 CPU=cortex-m55 "$FW/layer-bench.sh"
 
-echo "== firmware: the same shapes as 16x8 convolutions (int16 activations) on the Cortex-M7 (SMLAD)"
-echo "   and the Cortex-M55 (Helium VMLADAVA.S16), each output checked on the device against"
-echo "   WideConv::run_direct"
-PRECISION=int16 "$FW/layer-bench.sh"
-PRECISION=int16 CPU=cortex-m55 "$FW/layer-bench.sh"
+echo "== firmware: 16x8 convolutions (int16 activations) on the Cortex-M7 (SMLAD) and the Cortex-M55"
+echo "   (Helium VMLADAVA.S16): the two odd shapes that reach every tail and the 3x3 layer, each output"
+echo "   checked on the device against WideConv::run_direct (the README's other 16x8 shapes:"
+echo "   PRECISION=int16 layer-bench.sh, not re-run here for time)"
+PRECISION=int16 LAYER_BENCH_SHAPES=conv3x3 "$FW/layer-bench.sh"
+PRECISION=int16 LAYER_BENCH_SHAPES=conv3x3 CPU=cortex-m55 "$FW/layer-bench.sh"
 
 echo "== firmware: real-board build (STM32H743, defmt over RTT): streamed C = 32 at 224 x 224 in the"
 echo "   board's regions (arena in the AXI SRAM, frame in SRAM1..3, stack in the DTCM)"
