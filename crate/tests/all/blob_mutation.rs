@@ -345,8 +345,11 @@ fn every_parameter_word_every_boundary_value() {
 }
 
 /// Exhaustive: every byte of the header, tables and metadata set to a few values, resealed
-/// (one blob per spec, and two all-int16 blobs).
+/// (one blob per spec, and two all-int16 blobs). About 37 s of one core, so `#[ignore]`d in
+/// the default run (whose 6-minute bound on a fresh clone it would break); `.ci/run` runs it
+/// with the heavy tests (`blob_mutation:: -- --include-ignored`).
 #[test]
+#[ignore]
 fn every_structural_byte_every_value_class() {
     let mut parsed = 0u64;
     let mut accepted = 0u64;
