@@ -29,6 +29,7 @@ use cortex_m_rt::exception;
 use defmt_rtt as _; // the global defmt logger
 use eca_grasp::blob::TensorQuant;
 use eca_grasp::graph::Shape;
+use eca_grasp::kernels::Precision;
 use eca_grasp::timing::{cycles_to_micros, per_mille, CycleCounter64};
 use embedded_hal::delay::DelayNs;
 use embedded_hal::digital::{ErrorType, OutputPin};
@@ -316,10 +317,11 @@ impl<F: crate::app::FrameSource> crate::app::FrameSource for Timed<F> {
         &mut self,
         shape: Shape,
         quant: TensorQuant,
+        precision: Precision,
         input: &mut [i8],
     ) -> Result<(), F::Error> {
         mark(Stage::PreStart);
-        let r = self.0.read_frame(shape, quant, input);
+        let r = self.0.read_frame(shape, quant, precision, input);
         mark(Stage::PreEnd);
         r
     }
