@@ -220,9 +220,10 @@ pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
     }
 }
 
-/// Most int16 values of the input rows one output row reads that [`conv8`] widens (on the
-/// stack: 32 KiB; ECA-GraspNet C = 16 at 112 x 112 takes 16,128 in its 9 x 9 transposed
-/// convolution). A larger layer runs [`WideConv::run_direct`].
+/// Most int16 values of input [`conv8`] widens at a time (on the stack: 32 KiB; ECA-GraspNet
+/// C = 16 at 112 x 112 takes 16,128 for a whole row of its 9 x 9 transposed convolution). A
+/// layer whose rows exceed it runs in column strips; one where a single output pixel's window
+/// does ([`eligible8`] false), [`WideConv::run_direct`].
 pub(crate) const ROWS_MAX: usize = if cfg!(test) {
     // Small in the unit tests, so that their shapes reach the column strips too.
     256
