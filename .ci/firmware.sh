@@ -11,8 +11,11 @@ ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 FW="$ROOT/firmware-example"
 # defmt-print must speak the wire format of the defmt in firmware-example/Cargo.lock (1.x).
 DEFMT_PRINT_VERSION=1.2.0
+# Each section prints the seconds the previous one took (CI's 90 minutes are budgeted per part).
+t_sec=$(date +%s)
+section() { echo "   ($(( $(date +%s) - t_sec )) s)"; t_sec=$(date +%s); echo "== $*"; }
 
-echo "== firmware: tools"
+section "firmware: tools"
 if ! command -v qemu-system-arm >/dev/null; then
     export DEBIAN_FRONTEND=noninteractive
     apt-get update -qq
@@ -32,37 +35,37 @@ for tool in readelf cc; do
     command -v "$tool" >/dev/null || { apt-get update -qq && apt-get install -y -qq binutils gcc >/dev/null; break; }
 done
 
-echo "== firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
+section "firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
 echo "   a generated scene's raw camera frame, pre-processed on the device)"
 EXPECT_CRC=efda7f8c "$FW/run-qemu.sh"
 
-echo "== firmware: Cortex-M55 (Helium kernels) on QEMU mps3-an547, C = 16 at 112 x 112, the same app,"
+section "firmware: Cortex-M55 (Helium kernels) on QEMU mps3-an547, C = 16 at 112 x 112, the same app,"
 echo "   weights and camera frame as the M7 run, the blob packed for the M55 (quantize --pack m55):"
 echo "   maps-crc32 and grasps equal to the host's (which unpacks it)"
 EXPECT_CRC=efda7f8c CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
 
-echo "== firmware: a mixed int8/int16 blob (quantize --precision auto, default budget: 15 of 29 tensors"
+section "firmware: a mixed int8/int16 blob (quantize --precision auto, default budget: 15 of 29 tensors"
 echo "   int16, TFLite's 16x8) on the Cortex-M7 and the Cortex-M55, tensor schedule, C = 16 at 112 x 112,"
 echo "   the same camera frame: maps-crc32 and grasps equal to the host's; then the all-int16 blob on the"
 echo "   M7, its int16 input pre-processed on the device"
 EXPECT_CRC=9a23d246 PRECISION=auto "$FW/run-qemu.sh"
 EXPECT_CRC=9a23d246 PRECISION=auto CPU=cortex-m55 "$FW/run-qemu.sh"
 EXPECT_CRC=14025008 PRECISION=int16 "$FW/run-qemu.sh"
-echo "== firmware: the mixed blob given to a build planned for other int16 tensors is refused at boot"
+section "firmware: the mixed blob given to a build planned for other int16 tensors is refused at boot"
 echo "   (typed error AppError::PrecisionMismatch, exit status 8), and given to an int8 build (no int16"
 echo "   kernels linked) when it is prepared (KernelError::Int16Unsupported, exit status 4)"
 PRECISION=auto FW_INT16_BUILD=2,3 EXPECT_REFUSED=precision "$FW/run-qemu.sh"
 PRECISION=auto FW_INT16_BUILD=none EXPECT_REFUSED=int16 "$FW/run-qemu.sh"
 
-echo "== firmware: Cortex-M55, streamed C = 16 at 224 x 224, packed blob: the streamed rows of a packed"
+section "firmware: Cortex-M55, streamed C = 16 at 224 x 224, packed blob: the streamed rows of a packed"
 echo "   layer (one dot product per pixel) checked against the host"
 EXPECT_CRC=705e33e4 CPU=cortex-m55 SCHEDULE=streamed SIZE=224 "$FW/run-qemu.sh"
 
-echo "== firmware: the Cortex-M7 given the blob packed for the M55 refuses it when it prepares it"
+section "firmware: the Cortex-M7 given the blob packed for the M55 refuses it when it prepares it"
 echo "   (typed error KernelError::WeightLayout, exit status 4), before any frame"
 PACK=m55 EXPECT_REFUSED=1 "$FW/run-qemu.sh"
 
-echo "== firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
+section "firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
 echo "   pre-processed on the device, streamed C = 16 at 224 x 224: maps-crc32 and grasps"
 echo "   equal to quantize detect --rgb pcd0100r.png --depth pcd0100d.tiff"
 SHARED="${ECA_GRASP_SHARED:-$ROOT/../shared}"
@@ -75,7 +78,7 @@ else
     echo "NOT RUN: $SHARED/cornell not found (set ECA_GRASP_SHARED)"
 fi
 
-echo "== firmware: the published depth-only GG-CNN (C = 32) and GG-CNN2 (C = 16) at their 300 x 300,"
+section "firmware: the published depth-only GG-CNN (C = 32) and GG-CNN2 (C = 16) at their 300 x 300,"
 echo "   streamed on the STM32H743 memory map (arena in the 512 KiB AXI SRAM), on a real Cornell"
 echo "   depth image (pcd0100) as a raw f32 depth camera frame,"
 echo "   pre-processed on the device (depth only): maps-crc32 and grasps equal to quantize detect's"
@@ -92,14 +95,14 @@ else
     echo "NOT RUN: $SHARED/cornell or $SHARED/models/ggcnn*_cornell_depth.safetensors not found (set ECA_GRASP_SHARED)"
 fi
 
-echo "== firmware: streamed schedule on the STM32H743 memory map, shipped C = 16 at 224 x 224"
+section "firmware: streamed schedule on the STM32H743 memory map, shipped C = 16 at 224 x 224"
 EXPECT_CRC=705e33e4 SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"
 
-echo "== firmware: streamed schedule on the STM32H743 memory map, the paper's C = 32 at 224 x 224"
+section "firmware: streamed schedule on the STM32H743 memory map, the paper's C = 32 at 224 x 224"
 echo "   (seeded random weights with BatchNorm statistics from generated scenes: C = 32 is untrained)"
 EXPECT_CRC=a9055b63 SCHEDULE=streamed MEMORY=h743 SIZE=224 CHANNELS=32 "$FW/run-qemu.sh"
 
-echo "== firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
+section "firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
 (cd "$FW" && cargo fmt --check)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_CHANNELS=32 FW_SIZE=224 FW_MEMORY=h743 \
@@ -112,21 +115,21 @@ echo "== firmware: format and lints (its own workspace; needs the assets run-qem
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --target thumbv8m.main-none-eabihf \
     --features layer-bench -- -D warnings)
 
-echo "== firmware: per-layer kernels under QEMU (each checked against Reference on the device)"
+section "firmware: per-layer kernels under QEMU (each checked against Reference on the device)"
 "$FW/layer-bench.sh"
 
-echo "== firmware: per-layer kernels on the Cortex-M55 (Helium; the assembly lanes checked against"
+section "firmware: per-layer kernels on the Cortex-M55 (Helium; the assembly lanes checked against"
 echo "   their portable model, every output against Reference, on the device)"
 CPU=cortex-m55 "$FW/layer-bench.sh"
 
-echo "== firmware: 16x8 convolutions (int16 activations) on the Cortex-M7 (SMLAD) and the Cortex-M55"
+section "firmware: 16x8 convolutions (int16 activations) on the Cortex-M7 (SMLAD) and the Cortex-M55"
 echo "   (Helium VMLADAVA.S16): the two odd shapes that reach every tail and the 3x3 layer, each output"
 echo "   checked on the device against WideConv::run_direct (the README's other 16x8 shapes:"
 echo "   PRECISION=int16 layer-bench.sh, not re-run here for time)"
 PRECISION=int16 LAYER_BENCH_SHAPES=conv3x3 "$FW/layer-bench.sh"
 PRECISION=int16 LAYER_BENCH_SHAPES=conv3x3 CPU=cortex-m55 "$FW/layer-bench.sh"
 
-echo "== firmware: real-board build (STM32H743, defmt over RTT): streamed C = 32 at 224 x 224 in the"
+section "firmware: real-board build (STM32H743, defmt over RTT): streamed C = 32 at 224 x 224 in the"
 echo "   board's regions (arena in the AXI SRAM, frame in SRAM1..3, stack in the DTCM)"
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_CHANNELS=32 FW_SIZE=224 \
     cargo build --release --no-default-features --features stm32h7,streamed)
@@ -134,4 +137,5 @@ ELF="$FW/target/thumbv7em-none-eabihf/release/eca-grasp-firmware"
 "$FW/elf-sizes.sh" "$ELF"
 # Leave the QEMU build in place for a later `cargo run --release`.
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo build --release -q)
+section "firmware: done"
 echo "firmware: 1 passed, 0 failed"
