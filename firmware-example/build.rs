@@ -68,9 +68,25 @@ fn main() {
                 .unwrap_or_else(|_| panic!("FW_INT16: {s} is not a tensor index"))
         })
         .collect();
+    // FW_KEEP: the streamed plan's keep mask (`quantize inspect --stream-budget BYTES`
+    // prints it): the tensors kept whole beyond the bottleneck's, for less recomputation in
+    // a larger arena. Hex (0x...) or decimal; default 0, the smallest plan.
+    println!("cargo:rerun-if-env-changed=FW_KEEP");
+    let keep = env::var("FW_KEEP").unwrap_or_default();
+    let keep = keep.trim();
+    let keep: u64 = if keep.is_empty() {
+        0
+    } else if let Some(hex) = keep.strip_prefix("0x") {
+        u64::from_str_radix(hex, 16).unwrap_or_else(|_| panic!("FW_KEEP: {keep} is not a mask"))
+    } else {
+        keep.parse()
+            .unwrap_or_else(|_| panic!("FW_KEEP: {keep} is not a mask"))
+    };
     let spec = format!(
         "{spec}/// The int16 tensors (FW_INT16 at build time; none: an int8 blob).\n\
-         pub const INT16_TENSORS: &[usize] = &{int16:?};\n"
+         pub const INT16_TENSORS: &[usize] = &{int16:?};\n\
+         /// The streamed plan's keep mask (FW_KEEP at build time; 0: the smallest plan).\n\
+         pub const STREAM_KEEP: u64 = {keep:#x};\n"
     );
     fs::write(out.join("spec.rs"), spec).expect("writing spec.rs to OUT_DIR");
     // FW_SYSCLK_MHZ: the STM32H743's core clock (src/stm32h7.rs): 64 stays on the HSI (the

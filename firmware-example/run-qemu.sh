@@ -60,6 +60,10 @@
 #                  an Int16Unsupported error)
 #   FW_INT16_BUILD the int16 tensors to build the firmware for, in place of the blob's
 #                  (`none` for none): to check that a mismatched blob is refused
+#   STREAM_BUDGET  bytes                     (SCHEDULE=streamed only; default: none, the
+#                  smallest plan): the streamed plan that recomputes least within this arena
+#                  (`quantize inspect --stream-budget`); the firmware is built with FW_KEEP set
+#                  to its keep mask, and the host runs the same plan (`detect --stream-budget`)
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
 #                  (one more build and QEMU run)
@@ -93,6 +97,7 @@ PRECISION="${PRECISION:-int8}"
 case "$PRECISION" in int8 | int16 | auto) ;; *) echo "FAIL: PRECISION=$PRECISION (int8, int16 or auto)" >&2; exit 1 ;; esac
 [ "$PRECISION" = int8 ] || [ "$SCHEDULE" = tensors ] || { echo "FAIL: PRECISION=$PRECISION runs the tensor schedule only" >&2; exit 1; }
 [ -z "${ARENA_BUDGET:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_BUDGET is for PRECISION=auto" >&2; exit 1; }
+[ -z "${STREAM_BUDGET:-}" ] || [ "$SCHEDULE" = streamed ] || { echo "FAIL: STREAM_BUDGET is for SCHEDULE=streamed" >&2; exit 1; }
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
 if [ "$MEMORY" = full ]; then FRAME="${FRAME:-camera}"; else FRAME="${FRAME:-quantized}"; fi
 case "$FRAME" in camera | quantized) ;; *) echo "FAIL: FRAME=$FRAME (camera or quantized)" >&2; exit 1 ;; esac
@@ -139,7 +144,7 @@ if [ -z "${WEIGHTS:-}" ]; then
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK, precision $PRECISION${ARENA_BUDGET:+ (arena budget $ARENA_BUDGET)}"
+echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK, precision $PRECISION${ARENA_BUDGET:+ (arena budget $ARENA_BUDGET)}${STREAM_BUDGET:+, streamed plan within $STREAM_BUDGET bytes}"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -169,6 +174,17 @@ if [ -n "${FW_INT16_BUILD:-}" ]; then
     [ "$FW_INT16" != none ] || FW_INT16=""
 fi
 export FW_INT16
+# The streamed plan's keep mask within STREAM_BUDGET, for the firmware's plan (build.rs reads
+# FW_KEEP); the host runs the same plan.
+FW_KEEP=0x0
+if [ -n "${STREAM_BUDGET:-}" ]; then
+    "$QUANTIZE" inspect assets/model.egq --stream-budget "$STREAM_BUDGET" > "$WORK/inspect-budget.txt"
+    grep -E "^plan: schedule streamed within" "$WORK/inspect-budget.txt" || fail "inspect printed no budgeted plan"
+    FW_KEEP="$(sed -n 's/^plan: schedule streamed within .*, keep mask \(0x[0-9a-f]*\) .*/\1/p' "$WORK/inspect-budget.txt")"
+    [ -n "$FW_KEEP" ] || fail "inspect printed no keep mask for STREAM_BUDGET=$STREAM_BUDGET"
+    echo "streamed plan within $STREAM_BUDGET bytes: keep mask $FW_KEEP"
+fi
+export FW_KEEP
 if [ -n "${IMAGE:-}" ]; then
     RGB="${IMAGE}r.png"; DEPTH="${IMAGE}d.tiff"
     [ -f "$RGB" ] && [ -f "$DEPTH" ] || fail "IMAGE=$IMAGE: ${RGB} or ${DEPTH} not found"
@@ -179,7 +195,7 @@ SAVE=(--save-frame assets/frame.bin)
 [ "$FRAME" = camera ] && SAVE=(--save-camera assets/frame.bin)
 rm -f assets/frame.bin
 "$QUANTIZE" detect --blob assets/model.egq --rgb "$RGB" --depth "$DEPTH" \
-    --schedule "$SCHEDULE" "${SAVE[@]}" --json "$WORK/host-detect.json" | tee "$WORK/host-detect.txt"
+    --schedule "$SCHEDULE" ${STREAM_BUDGET:+--stream-budget "$STREAM_BUDGET"} "${SAVE[@]}" --json "$WORK/host-detect.json" | tee "$WORK/host-detect.txt"
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/host-detect.txt" | tail -n1 | cut -d' ' -f2)"
 [ -n "$HOST_CRC" ] || fail "quantize detect printed no maps-crc32"
 echo "host maps-crc32: $HOST_CRC"
@@ -261,6 +277,9 @@ fi
 FW_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$WORK/full.log" | tail -n1 | cut -d' ' -f2)"
 [ -n "$FW_CRC" ] || fail "the firmware printed no maps-crc32"
 [ "$FW_CRC" = "$HOST_CRC" ] || fail "maps-crc32 differs: firmware $FW_CRC, host $HOST_CRC"
+if [ "$SCHEDULE" = streamed ]; then
+    grep -qE "keep mask $FW_KEEP\)" "$WORK/full.log" || fail "the firmware's streamed plan does not log keep mask $FW_KEEP"
+fi
 echo "maps-crc32 matches the host: $FW_CRC (QEMU wall time $(awk -v a="$START" -v b="$END" 'BEGIN { printf "%.1f", b - a }') s)"
 # The grasps: each one the firmware logs must be the host's grasp of the same rank (row and
 # column exactly; angle, length, width as printed to 2 decimals, quality to 4).

@@ -212,11 +212,12 @@ pub fn load_streamed<E>(
     let arena_len = arena.len();
     let runner = StreamRunner::new(model, plan, arena).map_err(AppError::Run)?;
     defmt::info!(
-        "arena: {=usize} bytes planned, {=usize} bytes static (schedule streamed: {=usize} steps, {=u64} MACs executed per frame)",
+        "arena: {=usize} bytes planned, {=usize} bytes static (schedule streamed: {=usize} steps, {=u64} MACs executed per frame, keep mask {=u64:#x})",
         plan.bytes(),
         arena_len,
         plan.step_count(),
-        plan.executed_macs()
+        plan.executed_macs(),
+        plan.keep_mask()
     );
     STREAMED
         .try_init(Streamed { runner, frame })

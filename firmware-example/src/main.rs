@@ -44,7 +44,7 @@ use eca_grasp::graph::{Graph, NetSpec, MAX_TENSORS};
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 use eca_grasp::plan::{plan, plan_mixed, Plan};
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
-use eca_grasp::stream::{stream_plan, StreamPlan};
+use eca_grasp::stream::{stream_plan_keeping, StreamPlan};
 
 /// `ARCH`, `IN_CHANNELS`, `CHANNELS` and `SIZE`, fixed at build time by `FW_ARCH`,
 /// `FW_CHANNELS` and `FW_SIZE` (build.rs).
@@ -114,13 +114,20 @@ const _: () = assert!(
     "FW_INT16: the streamed schedule runs int8 blobs only"
 );
 
+// FW_KEEP plans the streamed schedule; the tensor schedule keeps every tensor anyway.
+#[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
+const _: () = assert!(
+    spec::STREAM_KEEP == 0,
+    "FW_KEEP is the streamed plan's keep mask: build with --features streamed"
+);
+
 /// The streamed schedule of [`GRAPH`] (feature `streamed`), computed at compile time. In
 /// `.data` (copied from flash at boot), so that on the STM32H743 the step table the runner
 /// reads at every step is in the zero-wait-state DTCM with the stack (13,672 bytes for
 /// ECA-GraspNet C = 16 at 224 x 224).
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
 #[link_section = ".data.stream_plan"]
-static STREAM_PLAN: StreamPlan = match stream_plan(&GRAPH) {
+static STREAM_PLAN: StreamPlan = match stream_plan_keeping(&GRAPH, spec::STREAM_KEEP) {
     Ok(p) => p,
     Err(_) => panic!("GRAPH has no streamed schedule"),
 };
@@ -130,7 +137,7 @@ static STREAM_PLAN: StreamPlan = match stream_plan(&GRAPH) {
 pub const ARENA_BYTES: usize = PLAN.bytes();
 /// Bytes of the activation arena.
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
-pub const ARENA_BYTES: usize = match stream_plan(&GRAPH) {
+pub const ARENA_BYTES: usize = match stream_plan_keeping(&GRAPH, spec::STREAM_KEEP) {
     Ok(p) => p.bytes(),
     Err(_) => panic!("GRAPH has no streamed schedule"),
 };

@@ -1,6 +1,7 @@
 //! One full frame of ECA-GraspNet C = 32 at 224 x 224: the int8 runtime against the f32
 //! reference in the same run, with the ratio printed, and the int8 runtime's two schedules
-//! (tensors and streamed, the same blob and frame) side by side, with their ratio. Random
+//! (tensors, streamed, and streamed within the tensor arena: the plan that keeps the tensors
+//! the smallest one recomputes; the same blob and frame) side by side, with their ratios. Random
 //! (seeded) weights calibrated on two random inputs: the cost of a frame does not depend on
 //! the weights' values.
 //!
@@ -48,16 +49,21 @@ fn frame(c: &mut Criterion) {
     .unwrap();
     let mut engine = Int8Engine::new(&blob).unwrap();
     let mut streamed = Int8Engine::with_schedule(&blob, Schedule::Streamed).unwrap();
+    // The streamed plan within the tensor schedule's arena: it keeps the tensors the
+    // smallest plan recomputes (the skips, the ECA inputs).
+    let mut kept =
+        Int8Engine::with_stream_budget(&blob, Schedule::Streamed, Some(engine.arena_bytes()))
+            .unwrap();
     let frame = engine.quantize_frame(&inputs[0]).unwrap();
-    // The two schedules give the same bytes (checked here too: a bench of a wrong result is
-    // no bench).
-    assert_eq!(
-        engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap().maps,
-        streamed
-            .run_raw::<Optimized>(&frame, |_, _| {})
-            .unwrap()
-            .maps,
-    );
+    // The schedules give the same bytes (checked here too: a bench of a wrong result is no
+    // bench).
+    let maps = engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap().maps;
+    for other in [&mut streamed, &mut kept] {
+        assert_eq!(
+            other.run_raw::<Optimized>(&frame, |_, _| {}).unwrap().maps,
+            maps
+        );
+    }
 
     let name = format!("{arch:?} C={channels} {size}x{size}");
     if !quick {
@@ -73,6 +79,9 @@ fn frame(c: &mut Criterion) {
         });
         group.bench_function("int8 optimized, streamed", |b| {
             b.iter(|| streamed.run_raw::<Optimized>(&frame, |_, _| {}).unwrap())
+        });
+        group.bench_function("int8 optimized, streamed within the tensor arena", |b| {
+            b.iter(|| kept.run_raw::<Optimized>(&frame, |_, _| {}).unwrap())
         });
         group.finish();
     }
@@ -106,25 +115,38 @@ fn frame(c: &mut Criterion) {
         ref_s * 1e3,
         f32_s / int8_s
     );
-    // The schedules side by side: alternating frames, so that both see the same load.
-    let (mut t, mut s) = (Vec::new(), Vec::new());
+    // The schedules side by side: alternating frames, so that all see the same load.
+    let (mut t, mut s, mut k) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..7 {
-        let start = Instant::now();
-        engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap();
-        t.push(start.elapsed().as_secs_f64());
-        let start = Instant::now();
-        streamed.run_raw::<Optimized>(&frame, |_, _| {}).unwrap();
-        s.push(start.elapsed().as_secs_f64());
+        for (engine, times) in [
+            (&mut engine, &mut t),
+            (&mut streamed, &mut s),
+            (&mut kept, &mut k),
+        ] {
+            let start = Instant::now();
+            engine.run_raw::<Optimized>(&frame, |_, _| {}).unwrap();
+            times.push(start.elapsed().as_secs_f64());
+        }
     }
-    t.sort_by(f64::total_cmp);
-    s.sort_by(f64::total_cmp);
-    let cost = Schedule::Streamed.cost(&graph).unwrap();
+    for v in [&mut t, &mut s, &mut k] {
+        v.sort_by(f64::total_cmp);
+    }
+    let ratio = |e: &Int8Engine<'_>| {
+        let p = e.stream_plan().unwrap();
+        p.executed_macs() as f64 / p.graph_macs() as f64
+    };
     println!(
-        "schedules {name}, medians of 7 alternating frames: tensors {:.1} ms | streamed {:.1} ms ({:.2}x the MACs) | streamed/tensors = {:.2}x",
+        "schedules {name}, medians of 7 alternating frames: tensors {:.1} ms | streamed {:.1} ms ({:.2}x the MACs, arena {} bytes) | streamed/tensors = {:.2}x | streamed within the tensor arena {:.1} ms ({:.2}x the MACs, arena {} bytes, keep mask {:#x}) | its streamed/tensors = {:.2}x",
         t[3] * 1e3,
         s[3] * 1e3,
-        cost.macs_ratio(),
-        s[3] / t[3]
+        ratio(&streamed),
+        streamed.arena_bytes(),
+        s[3] / t[3],
+        k[3] * 1e3,
+        ratio(&kept),
+        kept.arena_bytes(),
+        kept.stream_plan().unwrap().keep_mask(),
+        k[3] / t[3]
     );
 }
 

@@ -49,7 +49,7 @@ pub enum Command {
     /// (default) or Jacquard-format (--format jacquard) folder.
     Eval(EvalArgs),
     /// Run the int8 runtime on one camera frame (or a raw quantized input) and print the grasps.
-    Detect(DetectArgs),
+    Detect(Box<DetectArgs>),
     /// Print a blob's header, per-layer table, sizes and arena plan.
     Inspect(InspectArgs),
     /// Write generated scenes to a folder: Cornell format (r.png, d.tiff, cpos.txt, cneg.txt),
@@ -352,6 +352,10 @@ pub struct DetectArgs {
     /// one that ran) [default: tensors, the faster one on the host].
     #[arg(long, value_enum)]
     pub schedule: Option<ScheduleArg>,
+    /// With --schedule streamed: the plan that recomputes least within this many arena
+    /// bytes (it keeps more tensors whole; the same maps) [default: the smallest plan].
+    #[arg(long, value_name = "BYTES")]
+    pub stream_budget: Option<usize>,
     /// Write the four output maps here (atomically): raw bytes, planar pos, cos, sin,
     /// width, each H x W row-major (the layout --maps-raw reads); int8, or int16
     /// little-endian for int16 heads.
@@ -377,6 +381,10 @@ pub struct DetectArgs {
 pub struct InspectArgs {
     /// The model blob (.egq).
     pub blob: PathBuf,
+    /// Also plan the streamed schedule within this many arena bytes: the plan that
+    /// recomputes least, and its keep mask (a firmware's FW_KEEP).
+    #[arg(long, value_name = "BYTES")]
+    pub stream_budget: Option<usize>,
 }
 
 /// Arguments of `quantize synth`.
@@ -513,7 +521,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             to_stdout(|w| eval::write_summary(w, &report))
         }
         Some(Command::Detect(a)) => {
-            let cfg = DetectConfig::from_args(a)?;
+            let cfg = DetectConfig::from_args(*a)?;
             let result = detect::run(&cfg)?;
             detect::write_outputs(&cfg, &result)?;
             to_stdout(|w| detect::write_result(w, &result))
@@ -549,7 +557,10 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             })
         }
         Some(Command::Inspect(a)) => {
-            let report = inspect::inspect_file(&a.blob)?;
+            let mut report = inspect::inspect_file(&a.blob)?;
+            if let Some(b) = a.stream_budget {
+                report = report.with_stream_budget(b);
+            }
             to_stdout(|w| inspect::write_report(w, &report))
         }
         Some(Command::Synth(a)) => {
@@ -777,6 +788,9 @@ impl DetectConfig {
         if !(1..=MAX_GRASPS).contains(&a.grasps) {
             bail!("--grasps must be in 1..={MAX_GRASPS}, got {}", a.grasps);
         }
+        if a.stream_budget.is_some() && a.schedule != Some(ScheduleArg::Streamed) {
+            bail!("--stream-budget needs --schedule streamed (it sizes the streamed plan)");
+        }
         let cfg = DetectConfig {
             blob: a.blob,
             source,
@@ -787,6 +801,7 @@ impl DetectConfig {
             scale: a.scale,
             max_grasps: a.grasps,
             schedule: a.schedule.map(Schedule::from),
+            stream_budget: a.stream_budget,
             save_maps: a.save_maps,
             json: a.json,
             compare_maps: a.compare_maps,

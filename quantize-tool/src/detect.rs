@@ -80,6 +80,9 @@ pub struct DetectConfig {
     /// Execution schedule; `None`: the host default ([`Schedule::HOST_DEFAULT`], the tensor
     /// schedule).
     pub schedule: Option<Schedule>,
+    /// With the streamed schedule: its plan within this many arena bytes
+    /// ([`Int8Engine::with_stream_budget`]); `None`: the smallest plan.
+    pub stream_budget: Option<usize>,
     /// Where to write the four int8 output maps (`--save-maps`, [`maps_bytes`]).
     pub save_maps: Option<PathBuf>,
     /// Where to write the result as JSON (`--json`, [`DetectJson`]).
@@ -369,6 +372,10 @@ pub struct DetectResult {
     pub schedule_default: bool,
     /// Arena bytes of that schedule (0 when the network was not run).
     pub arena_bytes: usize,
+    /// The streamed plan's executed MACs over the graph's and the tensors it keeps beyond
+    /// the bottleneck's ([`eca_grasp::stream::StreamPlan::keep_mask`]); `None` with the
+    /// tensor schedule.
+    pub stream_plan: Option<(f64, u64)>,
     /// With `--compare-maps`: the other engine's maps against these.
     pub compare: Option<MapsComparison>,
 }
@@ -601,7 +608,8 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         return run_maps(cfg, &model, path);
     }
     let schedule = Schedule::choose(cfg.schedule);
-    let mut engine = Int8Engine::with_schedule(&blob, schedule).with_context(not_usable)?;
+    let mut engine = Int8Engine::with_stream_budget(&blob, schedule, cfg.stream_budget)
+        .with_context(not_usable)?;
     let graph = *engine.model().graph();
     let spec = graph.spec();
     let in_shape = graph.input_shape();
@@ -750,6 +758,12 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         schedule: Some(schedule),
         schedule_default: cfg.schedule.is_none(),
         arena_bytes: engine.arena_bytes(),
+        stream_plan: engine.stream_plan().map(|p| {
+            (
+                p.executed_macs() as f64 / p.graph_macs().max(1) as f64,
+                p.keep_mask(),
+            )
+        }),
         compare,
     })
 }
@@ -803,6 +817,7 @@ fn run_maps(
         schedule: None,
         schedule_default: false,
         arena_bytes: 0,
+        stream_plan: None,
         compare: None,
     })
 }
@@ -851,12 +866,18 @@ pub fn write_result(w: &mut impl std::io::Write, r: &DetectResult) -> std::io::R
         r.blob.display(),
     )?;
     match r.schedule {
-        Some(schedule) => writeln!(
-            w,
-            "schedule {schedule} ({}arena {} bytes)",
-            if r.schedule_default { "default; " } else { "" },
-            r.arena_bytes
-        )?,
+        Some(schedule) => {
+            write!(
+                w,
+                "schedule {schedule} ({}arena {} bytes",
+                if r.schedule_default { "default; " } else { "" },
+                r.arena_bytes
+            )?;
+            if let Some((ratio, keep)) = r.stream_plan {
+                write!(w, ", {ratio:.2}x the graph's MACs, keep mask {keep:#x}")?;
+            }
+            writeln!(w, ")")?
+        }
         None => writeln!(w, "network not run")?,
     }
     writeln!(w, "input: {}", r.source)?;

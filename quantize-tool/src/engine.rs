@@ -16,7 +16,7 @@ use eca_grasp::grasp::{DecodeConfig, Grasp};
 use eca_grasp::kernels::{Backend, Precision};
 use eca_grasp::quant::QuantParams;
 use eca_grasp::runner::Runner;
-use eca_grasp::stream::{stream_plan, StreamPlan, StreamRunner};
+use eca_grasp::stream::{stream_plan, stream_plan_within, StreamPlan, StreamRunner};
 
 use crate::cornell::Prepared;
 use crate::schedule::Schedule;
@@ -139,6 +139,22 @@ impl<'b> Int8Engine<'b> {
     /// `schedule`. With [`Schedule::Streamed`], fails where the blob's graph has no streamed
     /// plan, and [`Int8Engine::run_raw`] / [`Int8Engine::run`] never call their observer.
     pub fn with_schedule(blob: &'b [u8], schedule: Schedule) -> Result<Self> {
+        Self::with_stream_budget(blob, schedule, None)
+    }
+
+    /// [`Int8Engine::with_schedule`]; with [`Schedule::Streamed`] and a `stream_budget`, the
+    /// streamed plan that executes the fewest MACs in at most that many arena bytes
+    /// ([`stream_plan_within`]: it keeps more tensors whole instead of recomputing them; the
+    /// same maps). `None`: the smallest plan ([`stream_plan`], the boards' default). A budget
+    /// with the tensor schedule is an error.
+    pub fn with_stream_budget(
+        blob: &'b [u8],
+        schedule: Schedule,
+        stream_budget: Option<usize>,
+    ) -> Result<Self> {
+        if stream_budget.is_some() && schedule != Schedule::Streamed {
+            bail!("a streamed-plan budget needs the streamed schedule (--schedule streamed)");
+        }
         // The reader validates everything the runtime relies on, tensor scales included
         // (`SCALE_MIN..=SCALE_MAX`: every figure derived from them stays finite).
         let model = Model::from_bytes(blob)?;
@@ -156,7 +172,11 @@ impl<'b> Int8Engine<'b> {
                 "the streamed schedule runs int8 blobs only; this blob has int16 tensors (use --schedule tensors)"
             ),
             Schedule::Streamed => {
-                let sp = stream_plan(model.graph()).map_err(|e| {
+                let sp = match stream_budget {
+                    None => stream_plan(model.graph()),
+                    Some(b) => stream_plan_within(model.graph(), b),
+                }
+                .map_err(|e| {
                     anyhow::anyhow!(
                         "the streamed schedule is unavailable for {:?}: {e}",
                         model.spec()
@@ -185,6 +205,11 @@ impl<'b> Int8Engine<'b> {
         } else {
             Schedule::Tensors
         }
+    }
+
+    /// The streamed plan in use (`None` with the tensor schedule).
+    pub fn stream_plan(&self) -> Option<&StreamPlan> {
+        self.stream.as_deref()
     }
 
     /// Arena bytes the schedule needs (the owned buffer has 16 more, for alignment).

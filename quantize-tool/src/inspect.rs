@@ -70,11 +70,19 @@ pub struct SchedulePlan {
     pub macs_ratio: Option<f64>,
     /// Why the schedule is unavailable for this graph (`None` when it is available).
     pub unavailable: Option<String>,
+    /// The streamed plan's budget (`--stream-budget`; `None`: the smallest plan, or the
+    /// tensor schedule).
+    pub budget: Option<usize>,
+    /// The tensors the streamed plan keeps whole beyond the bottleneck's, as a mask (bit
+    /// `t`: tensor `t`; a firmware's `FW_KEEP`); `None` for the tensor schedule or when
+    /// unavailable.
+    pub keep_mask: Option<u64>,
 }
 
 impl SchedulePlan {
     /// The figures of `schedule` for `graph`.
     pub fn of(schedule: Schedule, graph: &eca_grasp::graph::Graph) -> Self {
+        let keep_mask = (schedule == Schedule::Streamed).then_some(0);
         match schedule.cost(graph) {
             Ok(c) => SchedulePlan {
                 schedule,
@@ -82,14 +90,39 @@ impl SchedulePlan {
                 executed_macs: Some(c.executed_macs),
                 macs_ratio: Some(c.macs_ratio()),
                 unavailable: None,
+                budget: None,
+                keep_mask,
             },
-            Err(e) => SchedulePlan {
-                schedule,
-                arena_bytes: None,
-                executed_macs: None,
-                macs_ratio: None,
-                unavailable: Some(e.to_string()),
+            Err(e) => Self::unavailable(schedule, None, e),
+        }
+    }
+
+    /// The streamed plan of `graph` within `budget` arena bytes
+    /// ([`eca_grasp::stream::stream_plan_within`]).
+    pub fn streamed_within(graph: &eca_grasp::graph::Graph, budget: usize) -> Self {
+        match eca_grasp::stream::stream_plan_within(graph, budget) {
+            Ok(p) => SchedulePlan {
+                schedule: Schedule::Streamed,
+                arena_bytes: Some(p.bytes()),
+                executed_macs: Some(p.executed_macs()),
+                macs_ratio: Some(p.executed_macs() as f64 / p.graph_macs().max(1) as f64),
+                unavailable: None,
+                budget: Some(budget),
+                keep_mask: Some(p.keep_mask()),
             },
+            Err(e) => Self::unavailable(Schedule::Streamed, Some(budget), e),
+        }
+    }
+
+    fn unavailable(schedule: Schedule, budget: Option<usize>, e: impl std::fmt::Display) -> Self {
+        SchedulePlan {
+            schedule,
+            arena_bytes: None,
+            executed_macs: None,
+            macs_ratio: None,
+            unavailable: Some(e.to_string()),
+            budget,
+            keep_mask: None,
         }
     }
 }
@@ -142,8 +175,20 @@ pub struct InspectReport {
     /// Bytes of the quantized input frame (in the tensor arena; the streamed schedule reads
     /// it from the caller, outside its arena).
     pub input_frame_bytes: usize,
-    /// Per execution schedule, in [`Schedule::ALL`] order (tensors first).
+    /// Per execution schedule, in [`Schedule::ALL`] order (tensors first), then, with
+    /// `--stream-budget`, the streamed plan within that budget
+    /// ([`InspectReport::with_stream_budget`]).
     pub schedules: Vec<SchedulePlan>,
+}
+
+impl InspectReport {
+    /// Adds the streamed plan within `budget` arena bytes to [`InspectReport::schedules`].
+    pub fn with_stream_budget(mut self, budget: usize) -> Self {
+        let graph = eca_grasp::graph::Graph::new(self.spec).expect("the blob's spec");
+        self.schedules
+            .push(SchedulePlan::streamed_within(&graph, budget));
+        self
+    }
 }
 
 fn shape_str(s: Shape) -> String {
@@ -404,18 +449,28 @@ pub fn write_report(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::
 pub fn write_plans(w: &mut impl std::io::Write, r: &InspectReport) -> std::io::Result<()> {
     for p in &r.schedules {
         match (p.arena_bytes, p.executed_macs, &p.unavailable) {
-            (Some(bytes), Some(macs), None) => writeln!(
-                w,
-                "plan: schedule {}, arena {bytes} bytes, executed {macs} MACs ({:.2}x the graph's)",
-                p.schedule,
-                p.macs_ratio.unwrap_or(1.0)
-            )?,
-            (_, _, why) => writeln!(
-                w,
-                "plan: schedule {}, unavailable: {}",
-                p.schedule,
-                why.as_deref().unwrap_or("no plan")
-            )?,
+            (Some(bytes), Some(macs), None) => {
+                write!(w, "plan: schedule {}", p.schedule)?;
+                if let Some(b) = p.budget {
+                    write!(w, " within {b} bytes")?;
+                }
+                write!(
+                    w,
+                    ", arena {bytes} bytes, executed {macs} MACs ({:.2}x the graph's)",
+                    p.macs_ratio.unwrap_or(1.0)
+                )?;
+                if let (Some(_), Some(keep)) = (p.budget, p.keep_mask) {
+                    write!(w, ", keep mask {keep:#x} (a firmware's FW_KEEP)")?;
+                }
+                writeln!(w)?
+            }
+            (_, _, why) => {
+                write!(w, "plan: schedule {}", p.schedule)?;
+                if let Some(b) = p.budget {
+                    write!(w, " within {b} bytes")?;
+                }
+                writeln!(w, ", unavailable: {}", why.as_deref().unwrap_or("no plan"))?
+            }
         }
     }
     if r.schedules
@@ -500,6 +555,8 @@ mod tests {
             executed_macs: None,
             macs_ratio: None,
             unavailable: Some("more than 24 streamed steps".to_string()),
+            budget: None,
+            keep_mask: None,
         };
         let text = plans_text(&r);
         let lines: Vec<&str> = text.lines().collect();
@@ -508,5 +565,47 @@ mod tests {
             lines[1],
             "plan: schedule streamed, unavailable: more than 24 streamed steps"
         );
+    }
+
+    /// `--stream-budget`: a third plan line, the budgeted streamed plan and its keep mask,
+    /// which replans to the same figures.
+    #[test]
+    fn a_stream_budget_adds_its_plan_and_keep_mask() {
+        let r = inspect(&small_blob()).unwrap();
+        let graph = Graph::new(r.spec).unwrap();
+        let base = eca_grasp::stream::stream_plan(&graph).unwrap();
+        for budget in [0, r.arena_bytes] {
+            let rb = r.clone().with_stream_budget(budget);
+            assert_eq!(rb.schedules.len(), 3);
+            let p = &rb.schedules[2];
+            let keep = p.keep_mask.unwrap();
+            let replanned = eca_grasp::stream::stream_plan_keeping(&graph, keep).unwrap();
+            assert_eq!(p.arena_bytes, Some(replanned.bytes()));
+            assert_eq!(p.executed_macs, Some(replanned.executed_macs()));
+            if budget == 0 {
+                assert_eq!(
+                    (keep, replanned),
+                    (0, base),
+                    "a budget under the smallest plan"
+                );
+            } else {
+                assert!(replanned.bytes() <= budget);
+                assert_eq!(
+                    replanned.executed_macs(),
+                    graph.macs(),
+                    "the tensor arena keeps all"
+                );
+                assert_ne!(keep, 0);
+            }
+            let text = plans_text(&rb);
+            assert!(
+                text.lines().any(|l| l.starts_with(&format!(
+                    "plan: schedule streamed within {budget} bytes, arena {} bytes",
+                    replanned.bytes()
+                )) && l
+                    .ends_with(&format!(", keep mask {keep:#x} (a firmware's FW_KEEP)"))),
+                "{text}"
+            );
+        }
     }
 }

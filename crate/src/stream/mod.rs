@@ -30,6 +30,10 @@
 //!   trunk through the residual blocks (one buffer: each block's addition writes its output
 //!   over its input, which is legal row by row because the block's first convolution has
 //!   already read the rows it overwrites; the planner's simulation checks it).
+//!   [`stream_plan_keeping`] keeps more tensors (a mask), for less recomputation in more
+//!   arena, and [`stream_plan_within`] picks the mask for an arena budget: ECA-GraspNet C = 32
+//!   at 224 executes 1.40x its MACs in 523,904 bytes, 1.13x in 1,232,896 and 1.00x in
+//!   4,014,080 (the tensor schedule's arena).
 //! * **Steps.** In graph order, each kept tensor is produced by a streamed pass over the
 //!   nodes it depends on, back to the input frame or an earlier kept tensor, and recomputing
 //!   everything else (the skips `e1`, `e2` are recomputed from the frame, not kept). ECA
@@ -65,6 +69,8 @@ mod plan;
 mod run;
 mod step;
 
-pub use plan::{stream_plan, StreamError, StreamPlan, MAX_STEPS};
+pub use plan::{
+    stream_plan, stream_plan_keeping, stream_plan_within, StreamError, StreamPlan, MAX_STEPS,
+};
 pub use run::{Detection, StreamRunner};
 pub use step::{Step, StepKind};

@@ -62,6 +62,9 @@ pub struct StreamPlan {
     n_steps: usize,
     /// Per tensor: kept whole across steps.
     kept: [bool; MAX_TENSORS],
+    /// The tensors kept beyond the bottleneck's ([`stream_plan_keeping`]'s mask, the bits
+    /// that took effect).
+    keep: u64,
     /// Per kept tensor: arena offset (aliased tensors share their root's).
     whole_offset: [usize; MAX_TENSORS],
     /// Per kept tensor: the tensor whose buffer holds it.
@@ -134,8 +137,9 @@ const fn is_eca(g: &Graph, n: usize) -> bool {
 
 /// The tensors kept whole across steps: those at the graph's lowest resolution (its
 /// bottleneck) that outlive the next node: read by a later node too, read by an ECA (which
-/// needs the whole tensor), written by an ECA, or read at another resolution.
-const fn kept_tensors(g: &Graph) -> [bool; MAX_TENSORS] {
+/// needs the whole tensor), written by an ECA, or read at another resolution; and those of
+/// mask `extra` ([`extra_mask`]).
+const fn kept_tensors(g: &Graph, extra: u64) -> [bool; MAX_TENSORS] {
     let mut kept = [false; MAX_TENSORS];
     let mut p_min = usize::MAX;
     let mut t = 1;
@@ -158,7 +162,20 @@ const fn kept_tensors(g: &Graph) -> [bool; MAX_TENSORS] {
             }
             kept[t] = keep;
         }
+        if extra_mask(g, extra) & (1u64 << t) != 0 {
+            kept[t] = true;
+        }
         t += 1;
+    }
+    // An ECA whose input is kept runs whole, so its output is kept too (in place where the
+    // input dies there: the planner aliases it). Rows of a kept tensor are never recomputed,
+    // and a sums pass only sums rows it computes.
+    let mut n = 0;
+    while n < g.len() {
+        if is_eca(g, n) && kept[g.node(n).inputs[0]] {
+            kept[n + 1] = true;
+        }
+        n += 1;
     }
     kept
 }
@@ -506,13 +523,41 @@ const fn alias_input(g: &Graph, kept: &[bool; MAX_TENSORS], t: TensorId) -> usiz
 }
 
 /// Computes the streamed plan of `graph`; const-evaluable, so firmware sizes its arena at
-/// compile time with [`StreamPlan::bytes`].
+/// compile time with [`StreamPlan::bytes`]. The smallest arena: only the bottleneck's tensors
+/// are kept whole, everything else is recomputed ([`stream_plan_keeping`] and
+/// [`stream_plan_within`] trade arena bytes for less recomputation).
 pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
+    stream_plan_keeping(graph, 0)
+}
+
+/// The bits of `keep` that name a tensor [`stream_plan_keeping`] can keep: a node's output
+/// that is not an output map.
+const fn extra_mask(g: &Graph, keep: u64) -> u64 {
+    let mut m = 0u64;
+    let mut t = 1;
+    while t <= g.len() && t < 64 {
+        if keep & (1u64 << t) != 0 && !is_output(g, t) {
+            m |= 1u64 << t;
+        }
+        t += 1;
+    }
+    m
+}
+
+/// [`stream_plan`], also keeping whole every tensor of mask `keep` (bit `t`: tensor `t`, a
+/// node's output; bits of the input frame, of the output maps and past the graph are
+/// ignored): a kept tensor is computed once, in a step of its own, and read whole by the
+/// later steps instead of being recomputed, and an ECA whose input is kept runs whole
+/// instead of needing a sums pass. More arena, fewer executed MACs; keeping every tensor
+/// that outlives the next node executes exactly the graph's MACs. Const-evaluable: the
+/// firmware plans with the mask the host chose ([`stream_plan_within`], `quantize inspect
+/// --stream-budget`). The four maps are the same bytes whatever the mask.
+pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan, StreamError> {
     let g = graph;
     if let Err(e) = check_monotone(g) {
         return Err(e);
     }
-    let kept = kept_tensors(g);
+    let kept = kept_tensors(g, keep);
     let built = build_steps(g, &kept);
     if built.overflow {
         return Err(StreamError::TooManySteps);
@@ -775,6 +820,7 @@ pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
         steps,
         n_steps,
         kept,
+        keep: extra_mask(g, keep),
         whole_offset: [0; MAX_TENSORS],
         whole_root,
         gates_offset: [0; MAX_NODES],
@@ -872,6 +918,11 @@ impl StreamPlan {
     pub fn steps(&self) -> &[Step] {
         &self.steps[..self.n_steps]
     }
+    /// The tensors this plan keeps whole beyond the bottleneck's: the mask given to
+    /// [`stream_plan_keeping`], less the bits it ignores (0 for [`stream_plan`]).
+    pub const fn keep_mask(&self) -> u64 {
+        self.keep
+    }
     /// True when tensor `t` is kept whole across steps.
     pub const fn is_kept(&self, t: TensorId) -> bool {
         t < MAX_TENSORS && self.kept[t]
@@ -954,6 +1005,42 @@ impl StreamPlan {
         match (rows * 100).checked_div(h) {
             Some(v) => v,
             None => 0,
+        }
+    }
+}
+
+/// The streamed plan of `graph` that executes the fewest MACs in at most `budget` arena
+/// bytes, found greedily: starting from [`stream_plan`]'s, it keeps one more tensor at a
+/// time ([`stream_plan_keeping`]), the one that saves the most executed MACs per arena byte
+/// added while the plan stays within `budget`, until no tensor saves any. A budget below
+/// [`stream_plan`]'s bytes gives [`stream_plan`]'s plan (the smallest there is); a budget of
+/// the tensor schedule's arena typically ends at the graph's MACs. Not `const` (it plans up
+/// to a few hundred times; about three plans' worth of stack): the host runs it and a
+/// firmware plans with its [`StreamPlan::keep_mask`].
+pub fn stream_plan_within(graph: &Graph, budget: usize) -> Result<StreamPlan, StreamError> {
+    let mut cur = stream_plan(graph)?;
+    loop {
+        let mut best: Option<(f64, StreamPlan)> = None;
+        let mut t = 1;
+        while t <= graph.len() && t < 64 {
+            let bit = 1u64 << t;
+            if cur.keep & bit == 0 && extra_mask(graph, bit) != 0 {
+                if let Ok(p) = stream_plan_keeping(graph, cur.keep | bit) {
+                    if p.bytes <= budget && p.executed_macs < cur.executed_macs {
+                        let saved = (cur.executed_macs - p.executed_macs) as f64;
+                        let added = p.bytes.saturating_sub(cur.bytes).max(1) as f64;
+                        let score = saved / added;
+                        if best.as_ref().is_none_or(|(b, _)| score > *b) {
+                            best = Some((score, p));
+                        }
+                    }
+                }
+            }
+            t += 1;
+        }
+        match best {
+            Some((_, p)) => cur = p,
+            None => return Ok(cur),
         }
     }
 }

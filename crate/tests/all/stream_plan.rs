@@ -286,3 +286,119 @@ fn streamed_arenas_meet_the_decoding_bounds() {
         );
     }
 }
+
+/// Plans that keep more tensors whole (`stream_plan_keeping`, `stream_plan_within`): the same
+/// maps and grasps as the tensor schedule, on random blobs of the four networks at small sizes
+/// and random keep masks; fewer executed MACs for more arena.
+#[test]
+fn plans_that_keep_more_tensors_give_the_same_maps() {
+    use eca_grasp::rng::Rng;
+    use eca_grasp::runner::Runner;
+    use eca_grasp::stream::{stream_plan_keeping, stream_plan_within, StreamRunner};
+    let mut rng = Rng::new(21);
+    for (k, (arch, in_c, c, side)) in [
+        (Arch::EcaGraspNet, 4, 8, 32),
+        (Arch::GrConvNet3, 4, 8, 32),
+        (Arch::GgCnn, 1, 8, 24),
+        (Arch::GgCnn2, 1, 8, 16),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let spec = NetSpec::new(arch, in_c, c, side, side);
+        let blob = random_blob(spec, 40 + k as u64);
+        let model = Model::from_bytes(&blob).unwrap();
+        let g = model.graph();
+        let input = frame(&model, 0, 9 + k as u64);
+        let mut tbuf = vec![0u8; plan(g).bytes() + 16];
+        let mut runner = Runner::new(model, eca_grasp::arena::align_arena(&mut tbuf)).unwrap();
+        runner.input_mut().copy_from_slice(&input);
+        runner.run().unwrap();
+        let crc = runner.maps_crc32();
+        let base = stream_plan(g).unwrap();
+        // Every tensor read by another node than the next, or by an ECA.
+        let all = (1..=g.len())
+            .filter(|&t| {
+                (0..g.len()).any(|n| {
+                    g.node(n).inputs().contains(&t)
+                        && (n != t || matches!(g.node(n).op, eca_grasp::graph::Op::Eca { .. }))
+                })
+            })
+            .fold(0u64, |m, t| m | 1 << t);
+        let mut masks = vec![0, all];
+        masks.extend((0..6).map(|_| rng.next_u64() & all));
+        let mut plans: Vec<StreamPlan> = masks
+            .iter()
+            .map(|&m| stream_plan_keeping(g, m).unwrap())
+            .collect();
+        // A mask past the step table is a typed error, not a plan.
+        let every = (1..=g.len()).fold(0u64, |m, t| m | 1 << t);
+        match stream_plan_keeping(g, every) {
+            Ok(p) => plans.push(p),
+            Err(e) => assert_eq!(e, eca_grasp::stream::StreamError::TooManySteps, "{arch}"),
+        }
+        for budget in [
+            0,
+            base.bytes() * 2,
+            base.bytes() * 4,
+            plan(g).bytes(),
+            usize::MAX,
+        ] {
+            let p = stream_plan_within(g, budget).unwrap();
+            assert!(
+                p.bytes() <= budget.max(base.bytes()),
+                "{arch}: budget {budget}"
+            );
+            assert!(p.executed_macs() <= base.executed_macs(), "{arch}");
+            assert_eq!(
+                stream_plan_keeping(g, p.keep_mask()).unwrap(),
+                p,
+                "{arch}: its mask replans it"
+            );
+            plans.push(p);
+        }
+        assert_eq!(plans[0], base, "{arch}: an empty mask is the default plan");
+        assert_eq!(base.keep_mask(), 0);
+        // Keeping everything recomputes nothing.
+        assert_eq!(plans[1].executed_macs(), g.macs(), "{arch}: keep all");
+        for p in &plans {
+            let mut sbuf = vec![0u8; p.bytes() + 16];
+            let mut s =
+                StreamRunner::new(model, p, eca_grasp::arena::align_arena(&mut sbuf)).unwrap();
+            let det = s
+                .run_detect::<4>(&input, &crate::blob_common::TINY_DECODE)
+                .unwrap();
+            assert_eq!(
+                det.maps_crc32,
+                crc,
+                "{arch}: keep mask {:#x} gives other maps",
+                p.keep_mask()
+            );
+        }
+    }
+}
+
+/// What the budgeted planner finds for the paper's network (the figures of the stream
+/// module's docs and the README), and that the H743's 512 KiB keeps the default plan.
+#[test]
+fn paper_network_within_budgets() {
+    use eca_grasp::stream::stream_plan_within;
+    for (budget, bytes, macs_permille) in [
+        (524_288, 523_904, 1401),
+        (1_310_720, 1_232_896, 1134),
+        (4_014_080, 4_014_080, 1000),
+    ] {
+        let p = stream_plan_within(&PAPER, budget).unwrap();
+        let permille = (p.executed_macs() * 1000 + p.graph_macs() / 2) / p.graph_macs();
+        println!(
+            "budget {budget}: {} bytes, {permille} per mille of the MACs, keep {:#x}",
+            p.bytes(),
+            p.keep_mask()
+        );
+        assert_eq!(
+            (p.bytes(), permille),
+            (bytes, macs_permille),
+            "budget {budget}"
+        );
+    }
+}

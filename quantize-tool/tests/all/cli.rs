@@ -701,6 +701,18 @@ fn inspect_prints_one_plan_line_per_schedule() {
     let plans = plan_lines(&text);
     assert_eq!(plans.len(), 2, "{text}");
     let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224)).unwrap();
+    // --stream-budget adds the budgeted plan and its keep mask.
+    let o = quantize(&[&"inspect", &blob, &"--stream-budget", &"1048576"]);
+    assert!(o.status.success(), "inspect failed: {}", stderr(&o));
+    let within = eca_grasp::stream::stream_plan_within(&graph, 1 << 20).unwrap();
+    let line = format!(
+        "plan: schedule streamed within 1048576 bytes, arena {} bytes, executed {} MACs ({:.2}x the graph's), keep mask {:#x} (a firmware's FW_KEEP)",
+        within.bytes(),
+        within.executed_macs(),
+        within.executed_macs() as f64 / graph.macs() as f64,
+        within.keep_mask()
+    );
+    assert!(stdout(&o).lines().any(|l| l == line), "{}", stdout(&o));
     let sp = eca_grasp::stream::stream_plan(&graph).unwrap();
     let (ts, ta, tm, tr) = &plans[0];
     assert_eq!(ts, "tensors");
@@ -786,6 +798,58 @@ fn detect_gives_the_same_maps_and_grasps_with_both_schedules() {
     assert!(!grasps.is_empty(), "no grasp in {tensors}");
     assert_eq!(grasp_lines(&streamed), grasps);
     assert_eq!(grasp_lines(&default), grasps);
+    // The streamed plan within a budget (here 1 MiB: it keeps three tensors) gives the same
+    // maps and grasps, and says its plan; a budget without the streamed schedule is refused.
+    let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224)).unwrap();
+    let within = eca_grasp::stream::stream_plan_within(&graph, 1 << 20).unwrap();
+    assert_ne!(within.keep_mask(), 0);
+    for budgeted in [
+        &[
+            &"--schedule" as &dyn AsRef<std::ffi::OsStr>,
+            &"streamed",
+            &"--stream-budget",
+            &"1048576",
+        ][..],
+        &[
+            &"--stream-budget" as &dyn AsRef<std::ffi::OsStr>,
+            &"1048576",
+        ][..],
+    ] {
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"detect",
+            &"--blob",
+            &blob,
+            &"--rgb",
+            &rgb,
+            &"--depth",
+            &depth,
+            &"--grasps",
+            &"8",
+        ];
+        args.extend_from_slice(budgeted);
+        let o = quantize(&args);
+        if budgeted.len() == 2 {
+            assert!(!o.status.success());
+            assert_eq!(
+                stderr(&o).trim(),
+                "error: --stream-budget needs --schedule streamed (it sizes the streamed plan)"
+            );
+            continue;
+        }
+        assert!(o.status.success(), "detect failed: {}", stderr(&o));
+        let text = stdout(&o);
+        assert!(
+            text.contains(&format!(
+                "schedule streamed (arena {} bytes, {:.2}x the graph's MACs, keep mask {:#x})",
+                within.bytes(),
+                within.executed_macs() as f64 / graph.macs() as f64,
+                within.keep_mask()
+            )),
+            "{text}"
+        );
+        assert_eq!(crc_line(&text), crc);
+        assert_eq!(grasp_lines(&text), grasps);
+    }
     let frame = std::fs::read(&ft).unwrap();
     assert_eq!(frame.len(), 4 * 224 * 224);
     assert_eq!(std::fs::read(&fs).unwrap(), frame);
