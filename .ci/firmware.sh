@@ -66,11 +66,12 @@ echo "   (typed error KernelError::WeightLayout, exit status 4), before any fram
 PACK=m55 EXPECT_REFUSED=1 "$FW/run-qemu.sh"
 
 section "firmware: a real Cornell image (pcd0100) as a raw RGB888 + f32 depth camera frame,"
-echo "   pre-processed on the device, streamed C = 16 at 224 x 224: maps-crc32 and grasps"
-echo "   equal to quantize detect --rgb pcd0100r.png --depth pcd0100d.tiff"
+echo "   pre-processed on the device, streamed C = 16 at 224 x 224 on the plan within 1,310,720"
+echo "   arena bytes (FW_KEEP: tensors kept whole instead of recomputed): maps-crc32 and grasps"
+echo "   equal to quantize detect --rgb pcd0100r.png --depth pcd0100d.tiff (the smallest plan's)"
 SHARED="${ECA_GRASP_SHARED:-$ROOT/../shared}"
 if [ -f "$SHARED/cornell/01/pcd0100r.png" ]; then
-    EXPECT_CRC=c18532a8 SCHEDULE=streamed SIZE=224 IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
+    EXPECT_CRC=c18532a8 SCHEDULE=streamed SIZE=224 STREAM_BUDGET=1310720 IMAGE="$SHARED/cornell/01/pcd0100" "$FW/run-qemu.sh"
 elif [ -n "${CI:-}" ]; then
     echo "FAIL: $SHARED/cornell/01/pcd0100r.png not found; CI must have the shared data" >&2
     exit 1

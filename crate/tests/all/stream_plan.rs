@@ -383,22 +383,25 @@ fn plans_that_keep_more_tensors_give_the_same_maps() {
 #[test]
 fn paper_network_within_budgets() {
     use eca_grasp::stream::stream_plan_within;
-    for (budget, bytes, macs_permille) in [
-        (524_288, 523_904, 1401),
-        (1_310_720, 1_232_896, 1134),
-        (4_014_080, 4_014_080, 1000),
+    let c16 = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, 224, 224)).unwrap();
+    for (g, budget, bytes, macs_permille, keep) in [
+        (&PAPER, 524_288, 523_904, 1401, 0),
+        (&PAPER, 1_310_720, 1_232_896, 1134, 0x10_0004),
+        (&PAPER, 4_014_080, 4_014_080, 1000, 0x34_0006),
+        (&c16, 1_310_720, 1_204_224, 1099, 0x34_0004),
     ] {
-        let p = stream_plan_within(&PAPER, budget).unwrap();
+        let p = stream_plan_within(g, budget).unwrap();
         let permille = (p.executed_macs() * 1000 + p.graph_macs() / 2) / p.graph_macs();
+        let c = g.spec().channels;
         println!(
-            "budget {budget}: {} bytes, {permille} per mille of the MACs, keep {:#x}",
+            "C={c} budget {budget}: {} bytes, {permille} per mille of the MACs, keep {:#x}",
             p.bytes(),
             p.keep_mask()
         );
         assert_eq!(
-            (p.bytes(), permille),
-            (bytes, macs_permille),
-            "budget {budget}"
+            (p.bytes(), permille, p.keep_mask()),
+            (bytes, macs_permille, keep),
+            "C={c} budget {budget}"
         );
     }
 }
