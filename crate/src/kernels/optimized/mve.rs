@@ -36,6 +36,8 @@
 //! instructions (16-lane predicated chunks included), so that the tiling, pairing, padding and
 //! tails are tested against the reference kernels on the host.
 
+use core::ops::Range;
+
 use super::phase::Axis;
 use crate::kernels::{ConvParams, Rows, WeightLayout};
 
@@ -202,17 +204,17 @@ struct RowPlan {
     cols: usize,
 }
 
-fn row_plan(p: &ConvParams<'_>, oy: usize) -> RowPlan {
-    let g = p.geometry;
+fn row_plan(p: &ConvParams<'_>, oy: usize, px: Range<usize>) -> RowPlan {
     let (ay, ax) = axes(p);
     let ry = ay.reach(oy);
     let mut lo = isize::MAX;
     let mut hi = isize::MIN;
     // `reach(ox + s)` is `reach(ox)` one input column on (the same phase, the same taps), so
-    // the first column read is read by one of the first `s` pixels (of those with taps) and
-    // the last one by one of the last `s`: O(s) per row, not O(width).
-    let (w, s) = (g.output.w, ax.phases());
-    for ox in (0..w.min(s)).chain(w.saturating_sub(s).max(s.min(w))..w) {
+    // the first column pixels `px` read is read by one of their first `s` (of those with
+    // taps) and the last one by one of their last `s`: O(s) per row, not O(width).
+    let (a, b, s) = (px.start, px.end, ax.phases());
+    let head = a..b.min(a + s);
+    for ox in head.clone().chain(b.saturating_sub(s).max(head.end)..b) {
         let r = ax.reach(ox);
         if r.taps > 0 {
             lo = lo.min(r.start);
@@ -246,15 +248,56 @@ pub fn fits(p: &ConvParams<'_>) -> bool {
         return false;
     }
     let (ay, ax) = axes(p);
-    let strip = strip_len(p);
     let phase_w = ay.max_taps() * ax.max_taps() * g.input.c;
-    strip <= STRIP_CAPACITY && (!g.spec.transposed || phase_w <= PHASE_WEIGHTS_CAPACITY)
+    strip_pixels(p) > 0 && (!g.spec.transposed || phase_w <= PHASE_WEIGHTS_CAPACITY)
 }
 
-/// Bytes of the strip of layer `p` (its widest row's: `cols * J_y * in_c`).
-fn strip_len(p: &ConvParams<'_>) -> usize {
+/// Bytes of the strip of layer `p` for output pixels `px` of a row (`cols * J_y * in_c`).
+fn strip_len(p: &ConvParams<'_>, px: Range<usize>) -> usize {
     let (ay, _) = axes(p);
-    row_plan(p, 0).cols * ay.max_taps() * p.geometry.input.c
+    row_plan(p, 0, px).cols * ay.max_taps() * p.geometry.input.c
+}
+
+/// Whether the pixels of a row of `p` read consecutive input columns in order, so that a
+/// run of them can have a strip of its own (a *column strip*): a convolution, or a stride-1
+/// transposed one packed as columns (the convolution with flipped taps it equals). A strided
+/// transposed convolution's phases interleave, so its strip is the whole row's.
+fn splits_columns(p: &ConvParams<'_>) -> bool {
+    let s = p.geometry.spec;
+    !s.transposed || (p.layout == WeightLayout::Columns && s.stride == 1)
+}
+
+/// Output pixels per strip: the whole row where its strip fits [`STRIP_CAPACITY`]; else,
+/// where [`splits_columns`], the most consecutive pixels whose strip fits (the row is then
+/// computed in column strips: ECA-GraspNet's 9 x 9 layer at C = 32, 224 x 224, reads 66,816
+/// bytes a row); 0 where not one pixel's fits.
+fn strip_pixels(p: &ConvParams<'_>) -> usize {
+    let ow = p.geometry.output.w;
+    if strip_len(p, 0..ow) <= STRIP_CAPACITY {
+        return ow;
+    }
+    if !splits_columns(p) {
+        return 0;
+    }
+    // The strip grows with the pixels it holds: the largest count that fits.
+    let (mut lo, mut hi) = (0, ow);
+    while lo < hi {
+        let mid = (lo + hi).div_ceil(2);
+        if strip_len(p, 0..mid) <= STRIP_CAPACITY {
+            lo = mid;
+        } else {
+            hi = mid - 1;
+        }
+    }
+    lo
+}
+
+/// The column strips of a row of `p`: consecutive output pixel ranges of at most
+/// [`strip_pixels`] pixels (one range, the whole row, where its strip fits).
+fn strips(p: &ConvParams<'_>) -> impl Iterator<Item = Range<usize>> {
+    let ow = p.geometry.output.w;
+    let n = strip_pixels(p).max(1);
+    (0..ow.div_ceil(n)).map(move |i| i * n..(i * n + n).min(ow))
 }
 
 /// Output row `oy` of the validated (transposed) convolution `p` from input rows `input`,
@@ -269,7 +312,7 @@ pub fn conv_row<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: 
     if !fits(p) {
         return false;
     }
-    match strip_len(p) {
+    match strip_len(p, 0..strip_pixels(p)) {
         n if n <= 4 * 1024 => conv_row_sized::<L, { 4 * 1024 }>(p, input, oy, row),
         n if n <= 16 * 1024 => conv_row_sized::<L, { 16 * 1024 }>(p, input, oy, row),
         n if n <= 36 * 1024 => conv_row_sized::<L, { 36 * 1024 }>(p, input, oy, row),
@@ -309,12 +352,28 @@ fn conv_row_with<L: Lanes>(
     strip: &mut [i8],
     phase_w: &mut [i8],
 ) {
+    for px in strips(p) {
+        strip_with::<L>(p, input, oy, row, strip, phase_w, px);
+    }
+}
+
+/// Pixels `px` of output row `oy` (a column strip of [`strips`]; the whole row for a strided
+/// transposed convolution) into `row`.
+fn strip_with<L: Lanes>(
+    p: &ConvParams<'_>,
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    strip: &mut [i8],
+    phase_w: &mut [i8],
+    px: Range<usize>,
+) {
     let g = p.geometry;
     let (k, ic, iw, ih) = (g.spec.k, g.input.c, g.input.w, g.input.h);
-    let (ow, oc) = (g.output.w, g.output.c);
+    let oc = g.output.c;
     let (ay, ax) = axes(p);
     let zp = p.input_zero_point as i8;
-    let plan = row_plan(p, oy);
+    let plan = row_plan(p, oy, px.clone());
     let stage = Stage {
         zero_point: p.output.zero_point,
         min: p.output.min,
@@ -398,9 +457,10 @@ fn conv_row_with<L: Lanes>(
                     k * ic,
                 )
             };
-            let mut ox = first_px;
-            while ox < ow {
-                let ox2 = if ox + step < ow { ox + step } else { ox };
+            // (A strided transposed convolution's strip is the whole row: `px` starts at 0.)
+            let mut ox = px.start + first_px;
+            while ox < px.end {
+                let ox2 = if ox + step < px.end { ox + step } else { ox };
                 let mut acc = [0i32; 4];
                 if run > 0 && plan.taps_y > 0 {
                     let s0 = (ax.reach(ox).start - plan.lo) as usize * ic;
@@ -543,6 +603,21 @@ fn row_columns<L: Lanes>(
     row: &mut [i8],
     strip: &mut [i8],
 ) {
+    for px in strips(p) {
+        strip_columns::<L>(p, w, input, oy, row, strip, px);
+    }
+}
+
+/// Pixels `px` of output row `oy` (a column strip of [`strips`]) with column-major weights.
+fn strip_columns<L: Lanes>(
+    p: &ConvParams<'_>,
+    w: &[i8],
+    input: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+    strip: &mut [i8],
+    px: Range<usize>,
+) {
     let g = p.geometry;
     let (k, ic, oc) = (g.spec.k, g.input.c, g.output.c);
     let kk = k * k * ic;
@@ -552,11 +627,11 @@ fn row_columns<L: Lanes>(
         min: p.output.min,
         max: p.output.max,
     };
-    let (ow, iw, ih) = (g.output.w, g.input.w, g.input.h);
+    let (iw, ih) = (g.input.w, g.input.h);
     let col_bytes = k * ic;
     let data = input.data();
     let (_, ax) = axes(p);
-    let plan = row_plan(p, oy);
+    let plan = row_plan(p, oy, px.clone());
     // The column-major strip of this row: [col][ky][in_c].
     for j in 0..k {
         let iy = plan.y0 + j as isize;
@@ -584,9 +659,9 @@ fn row_columns<L: Lanes>(
         // Output pixel ox starts at strip column reach(ox).start - lo (ox * s - pad for a
         // convolution).
         let base = |ox: usize| (ax.reach(ox).start - plan.lo) as usize * col_bytes;
-        let mut ox = 0;
-        while ox < ow {
-            let ox2 = if ox + 1 < ow { ox + 1 } else { ox };
+        let mut ox = px.start;
+        while ox < px.end {
+            let ox2 = if ox + 1 < px.end { ox + 1 } else { ox };
             let (s0, s1) = (base(ox), base(ox2));
             let mut acc = [0i32; 4];
             L::dot2x2(
@@ -723,7 +798,7 @@ mod tests {
             assert_eq!(whole, want, "{spec:?} on {h} x {w}, whole tensor");
         } else {
             assert!(
-                spec.transposed,
+                spec.transposed || spec.out_c * spec.k * spec.k * spec.in_c > WEIGHT_CACHE_CAPACITY,
                 "{spec:?}: the whole-tensor path refused a convolution"
             );
         }
@@ -824,7 +899,7 @@ mod tests {
                                     hi = hi.max(r.start + r.taps as isize);
                                 }
                             }
-                            let plan = row_plan(&p, 0);
+                            let plan = row_plan(&p, 0, 0..p.geometry.output.w);
                             let cols = if hi > lo { (hi - lo) as usize } else { 0 };
                             assert_eq!(plan.cols, cols, "{spec:?} w {w}");
                             if cols > 0 {
@@ -877,6 +952,58 @@ mod tests {
         check(conv(4, 16, 9, 1, 4, false), 10, 9, 3);
         check(conv(64, 32, 4, 2, 1, true), 5, 6, 4);
         check(conv(16, 1, 2, 1, 0, false), 5, 5, 5);
+    }
+
+    /// Rows whose strip exceeds [`STRIP_CAPACITY`] run in column strips (ECA-GraspNet's 9 x 9
+    /// layer at C = 32 and 224 x 224 reads 66,816 bytes a row): the same bytes as the
+    /// reference, OHWI and packed as columns, row by row and whole-tensor; a strided
+    /// transposed convolution's phases do not split, so it declines such a row.
+    #[test]
+    fn rows_wider_than_the_strip_run_in_column_strips() {
+        for (spec, h, w, seed) in [
+            (conv(32, 32, 9, 1, 4, false), 10, 224, 7),
+            (conv(64, 48, 4, 2, 1, false), 6, 420, 8),
+            (conv(24, 8, 3, 1, 1, false), 4, 1000, 9),
+        ] {
+            let geometry = ConvGeometry::new(spec, Shape::new(spec.in_c, h, w)).unwrap();
+            let weights = std::vec![1i8; geometry.weight_len()];
+            let words = le(&std::vec![0; spec.out_c]);
+            let p = ConvParams {
+                geometry,
+                weights: &weights,
+                layout: crate::kernels::WeightLayout::Ohwi,
+                bias: I32s::new(&words).unwrap(),
+                multiplier: I32s::new(&words).unwrap(),
+                shift: I32s::new(&words).unwrap(),
+                input_zero_point: 0,
+                output: OutputStage::none(0),
+            };
+            let ow = geometry.output.w;
+            assert!(strip_len(&p, 0..ow) > STRIP_CAPACITY, "{spec:?}: the row's strip fits");
+            let n = strip_pixels(&p);
+            assert!(n > 1 && n < ow, "{spec:?}: {n} pixels a strip");
+            assert!(strip_len(&p, 0..n) <= STRIP_CAPACITY);
+            assert!(strip_len(&p, 0..n + 1) > STRIP_CAPACITY, "the largest strip that fits");
+            let covered: std::vec::Vec<usize> = strips(&p).flatten().collect();
+            assert_eq!(covered, (0..ow).collect::<std::vec::Vec<_>>());
+            check(spec, h, w, seed);
+        }
+        let spec = conv(32, 16, 4, 2, 1, true);
+        let geometry = ConvGeometry::new(spec, Shape::new(32, 3, 1000)).unwrap();
+        let weights = std::vec![1i8; geometry.weight_len()];
+        let words = le(&[0; 16]);
+        let p = ConvParams {
+            geometry,
+            weights: &weights,
+            layout: crate::kernels::WeightLayout::Ohwi,
+            bias: I32s::new(&words).unwrap(),
+            multiplier: I32s::new(&words).unwrap(),
+            shift: I32s::new(&words).unwrap(),
+            input_zero_point: 0,
+            output: OutputStage::none(0),
+        };
+        assert!(strip_len(&p, 0..geometry.output.w) > STRIP_CAPACITY);
+        assert!(!fits(&p), "a strided transposed row that does not fit is declined");
     }
 
     proptest! {
