@@ -40,7 +40,15 @@ impl Packing {
     /// The layout this packing gives convolution `p`.
     pub fn layout_for(self, p: &ConvParams<'_>) -> WeightLayout {
         match self {
-            Packing::M55 if WeightLayout::Columns.allowed_for(&p.geometry.spec) && mve::fits(p) => {
+            // Whether the Helium rows run it once packed (a stride-1 transposed layer whose
+            // row exceeds the strip runs in column strips only as columns).
+            Packing::M55
+                if WeightLayout::Columns.allowed_for(&p.geometry.spec)
+                    && mve::fits(&ConvParams {
+                        layout: WeightLayout::Columns,
+                        ..*p
+                    }) =>
+            {
                 WeightLayout::Columns
             }
             _ => WeightLayout::Ohwi,

@@ -83,6 +83,22 @@ fn packed_blobs_compute_the_portable_bytes() {
     }
 }
 
+/// The paper's network (C = 32 at 224) packs every layer columns allow, its 9 x 9 stride-1
+/// transposed layer included: a row of it reads more than the Helium strip holds (66,816
+/// bytes), so it runs in column strips, which the Helium rows do only with columns.
+#[test]
+fn the_paper_network_packs_every_layer_columns_allow() {
+    let spec = NetSpec::new(Arch::EcaGraspNet, 4, 32, 224, 224);
+    let blob = random_blob(spec, 5);
+    let (packed, n) = pack(&blob, Packing::M55).unwrap();
+    let model = Model::from_bytes(&packed).unwrap();
+    let allowed = model
+        .layers()
+        .filter(|l| matches!(l.params(), LayerParams::Conv(c) if WeightLayout::Columns.allowed_for(&c.spec)))
+        .count();
+    assert_eq!((n, allowed), (16, 16));
+}
+
 /// The board configurations that do not read columns refuse a packed blob when they prepare
 /// it, with a typed error naming the layer, the layout and the backend; the portable blob
 /// prepares on all of them.

@@ -979,11 +979,17 @@ mod tests {
                 output: OutputStage::none(0),
             };
             let ow = geometry.output.w;
-            assert!(strip_len(&p, 0..ow) > STRIP_CAPACITY, "{spec:?}: the row's strip fits");
+            assert!(
+                strip_len(&p, 0..ow) > STRIP_CAPACITY,
+                "{spec:?}: the row's strip fits"
+            );
             let n = strip_pixels(&p);
             assert!(n > 1 && n < ow, "{spec:?}: {n} pixels a strip");
             assert!(strip_len(&p, 0..n) <= STRIP_CAPACITY);
-            assert!(strip_len(&p, 0..n + 1) > STRIP_CAPACITY, "the largest strip that fits");
+            assert!(
+                strip_len(&p, 0..n + 1) > STRIP_CAPACITY,
+                "the largest strip that fits"
+            );
             let covered: std::vec::Vec<usize> = strips(&p).flatten().collect();
             assert_eq!(covered, (0..ow).collect::<std::vec::Vec<_>>());
             check(spec, h, w, seed);
@@ -1003,7 +1009,10 @@ mod tests {
             output: OutputStage::none(0),
         };
         assert!(strip_len(&p, 0..geometry.output.w) > STRIP_CAPACITY);
-        assert!(!fits(&p), "a strided transposed row that does not fit is declined");
+        assert!(
+            !fits(&p),
+            "a strided transposed row that does not fit is declined"
+        );
     }
 
     proptest! {
