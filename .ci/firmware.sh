@@ -35,14 +35,19 @@ for tool in readelf cc; do
     command -v "$tool" >/dev/null || { apt-get update -qq && apt-get install -y -qq binutils gcc >/dev/null; break; }
 done
 
+# The runs check the maps and grasps against the host; the instruction-count runs behind
+# the README's figures (three more builds and boots a run) are made for the first run and the
+# paper's network only (FIGURES=1), which also checks issue 21's bound of 15 G per frame.
+export FIGURES=0
+
 section "firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
 echo "   a generated scene's raw camera frame, pre-processed on the device)"
-EXPECT_CRC=efda7f8c "$FW/run-qemu.sh"
+FIGURES=1 EXPECT_CRC=efda7f8c "$FW/run-qemu.sh"
 
 section "firmware: Cortex-M55 (Helium kernels) on QEMU mps3-an547, C = 16 at 112 x 112, the same app,"
 echo "   weights and camera frame as the M7 run, the blob packed for the M55 (quantize --pack m55):"
 echo "   maps-crc32 and grasps equal to the host's (which unpacks it)"
-EXPECT_CRC=efda7f8c CPU=cortex-m55 FIRMWARE_DETAIL=1 "$FW/run-qemu.sh"
+EXPECT_CRC=efda7f8c CPU=cortex-m55 "$FW/run-qemu.sh"
 
 section "firmware: a mixed int8/int16 blob (quantize --precision auto, default budget: 15 of 29 tensors"
 echo "   int16, TFLite's 16x8) on the Cortex-M7 and the Cortex-M55, tensor schedule, C = 16 at 112 x 112,"
@@ -100,8 +105,9 @@ section "firmware: streamed schedule on the STM32H743 memory map, shipped C = 16
 EXPECT_CRC=705e33e4 SCHEDULE=streamed MEMORY=h743 SIZE=224 "$FW/run-qemu.sh"
 
 section "firmware: streamed schedule on the STM32H743 memory map, the paper's C = 32 at 224 x 224"
-echo "   (seeded random weights with BatchNorm statistics from generated scenes: C = 32 is untrained)"
-EXPECT_CRC=a9055b63 SCHEDULE=streamed MEMORY=h743 SIZE=224 CHANNELS=32 "$FW/run-qemu.sh"
+echo "   (seeded random weights with BatchNorm statistics from generated scenes: C = 32 is untrained);"
+echo "   at most 15 G instructions per frame, network and decoding (issue 21)"
+FIGURES=1 MAX_FRAME_INSNS=15000000000 EXPECT_CRC=a9055b63 SCHEDULE=streamed MEMORY=h743 SIZE=224 CHANNELS=32 "$FW/run-qemu.sh"
 
 section "firmware: format and lints (its own workspace; needs the assets run-qemu.sh made)"
 (cd "$FW" && cargo fmt --check)
