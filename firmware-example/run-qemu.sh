@@ -64,6 +64,11 @@
 #                  smallest plan): the streamed plan that recomputes least within this arena
 #                  (`quantize inspect --stream-budget`); the firmware is built with FW_KEEP set
 #                  to its keep mask, and the host runs the same plan (`detect --stream-budget`)
+#   FIGURES=0      skip the instruction-count runs behind the figures (the skip-inference and
+#                  skip-frame builds and boots; FIRMWARE_DETAIL's too): the run checks the maps
+#                  and grasps only (default 1)
+#   MAX_FRAME_INSNS  fail when the frame (network + decoding) takes more instructions
+#                  (needs the figures)
 #   QEMU_TIMEOUT   seconds per QEMU run      (default: 300)
 #   FIRMWARE_DETAIL=1  also split the frame's instructions into network and grasp decoding
 #                  (one more build and QEMU run)
@@ -338,7 +343,12 @@ ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
 grep -E 'arena:|ram:' "$WORK/full.log" | sed 's/^/  /' || true
 MACS="$(grep -oE '[0-9]+ MACs per frame' "$WORK/full.log" | head -n1 | cut -d' ' -f1)"
 
-if [ -n "$PLUGIN" ]; then
+FIGURES="${FIGURES:-1}"
+[ -z "${MAX_FRAME_INSNS:-}" ] || [ "$FIGURES" = 1 ] || fail "MAX_FRAME_INSNS needs the figures (FIGURES=1)"
+[ -z "${MAX_FRAME_INSNS:-}" ] || [ -n "$PLUGIN" ] || fail "MAX_FRAME_INSNS needs the instruction-count plugin"
+if [ "$FIGURES" != 1 ]; then
+    echo "instruction-count runs skipped (FIGURES=$FIGURES)"
+elif [ -n "$PLUGIN" ]; then
     STATUS=0
     qemu_run skip skip-inference || STATUS=$?
     [ "$STATUS" -eq 0 ] || { cat "$WORK/skip.log"; fail "skip-inference firmware exited with status $STATUS"; }
@@ -347,6 +357,10 @@ if [ -n "$PLUGIN" ]; then
         FRAME_I=$((FULL_I - SKIP_I))
         echo "instructions: $FULL_I whole run, $SKIP_I without inference => $FRAME_I per frame (network + grasp decoding)"
         echo "instructions per MAC: $(ratio "$FRAME_I" "$MACS") ($MACS MACs per frame; QEMU counts instructions exactly and has no cycle model)"
+        if [ -n "${MAX_FRAME_INSNS:-}" ]; then
+            [ "$FRAME_I" -le "$MAX_FRAME_INSNS" ] || fail "the frame took $FRAME_I instructions, more than MAX_FRAME_INSNS=$MAX_FRAME_INSNS"
+            echo "within MAX_FRAME_INSNS=$MAX_FRAME_INSNS"
+        fi
         STATUS=0
         qemu_run noframe skip-inference,skip-frame || STATUS=$?
         [ "$STATUS" -eq 0 ] || { cat "$WORK/noframe.log"; fail "skip-frame firmware exited with status $STATUS"; }
@@ -367,6 +381,7 @@ if [ -n "$PLUGIN" ]; then
             echo "  network: $NET_I instructions ($(ratio "$NET_I" "$MACS") per MAC); grasp decoding: $((FRAME_I - NET_I))"
         fi
     else
+        [ -z "${MAX_FRAME_INSNS:-}" ] || fail "no instruction count to check MAX_FRAME_INSNS against"
         echo "note: the plugin printed no instruction count; skipped"
     fi
     # Leave the normal build as the last one, so a plain `cargo run --release` needs no rebuild.
