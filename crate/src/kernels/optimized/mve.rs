@@ -247,9 +247,14 @@ pub fn fits(p: &ConvParams<'_>) -> bool {
     if g.spec.dilation != 1 {
         return false;
     }
+    phase_weights_fit(p) && strip_pixels(p).0 > 0
+}
+
+/// Whether a transposed convolution's phase weights fit their buffer (true otherwise).
+fn phase_weights_fit(p: &ConvParams<'_>) -> bool {
+    let g = p.geometry;
     let (ay, ax) = axes(p);
-    let phase_w = ay.max_taps() * ax.max_taps() * g.input.c;
-    strip_pixels(p) > 0 && (!g.spec.transposed || phase_w <= PHASE_WEIGHTS_CAPACITY)
+    !g.spec.transposed || ay.max_taps() * ax.max_taps() * g.input.c <= PHASE_WEIGHTS_CAPACITY
 }
 
 /// Bytes of the strip of layer `p` for output pixels `px` of a row (`cols * J_y * in_c`).
@@ -270,14 +275,15 @@ fn splits_columns(p: &ConvParams<'_>) -> bool {
 /// Output pixels per strip: the whole row where its strip fits [`STRIP_CAPACITY`]; else,
 /// where [`splits_columns`], the most consecutive pixels whose strip fits (the row is then
 /// computed in column strips: ECA-GraspNet's 9 x 9 layer at C = 32, 224 x 224, reads 66,816
-/// bytes a row); 0 where not one pixel's fits.
-fn strip_pixels(p: &ConvParams<'_>) -> usize {
+/// bytes a row); 0 where not one pixel's fits. With the bytes of such a strip.
+fn strip_pixels(p: &ConvParams<'_>) -> (usize, usize) {
     let ow = p.geometry.output.w;
-    if strip_len(p, 0..ow) <= STRIP_CAPACITY {
-        return ow;
+    let whole = strip_len(p, 0..ow);
+    if whole <= STRIP_CAPACITY {
+        return (ow, whole);
     }
     if !splits_columns(p) {
-        return 0;
+        return (0, 0);
     }
     // The strip grows with the pixels it holds: the largest count that fits.
     let (mut lo, mut hi) = (0, ow);
@@ -289,14 +295,13 @@ fn strip_pixels(p: &ConvParams<'_>) -> usize {
             hi = mid - 1;
         }
     }
-    lo
+    (lo, strip_len(p, 0..lo))
 }
 
-/// The column strips of a row of `p`: consecutive output pixel ranges of at most
-/// [`strip_pixels`] pixels (one range, the whole row, where its strip fits).
-fn strips(p: &ConvParams<'_>) -> impl Iterator<Item = Range<usize>> {
-    let ow = p.geometry.output.w;
-    let n = strip_pixels(p).max(1);
+/// The column strips of a row of `ow` pixels: consecutive pixel ranges of at most `n`
+/// ([`strip_pixels`]; one range, the whole row, where its strip fits).
+fn strips(ow: usize, n: usize) -> impl Iterator<Item = Range<usize>> {
+    let n = n.max(1);
     (0..ow.div_ceil(n)).map(move |i| i * n..(i * n + n).min(ow))
 }
 
@@ -309,14 +314,18 @@ fn strips(p: &ConvParams<'_>) -> impl Iterator<Item = Range<usize>> {
 /// every row cost 6 % of the 224 x 224 streamed network.
 #[inline(never)]
 pub fn conv_row<L: Lanes>(p: &ConvParams<'_>, input: &Rows<'_>, oy: usize, row: &mut [i8]) -> bool {
-    if !fits(p) {
+    if p.geometry.spec.dilation != 1 || !phase_weights_fit(p) {
         return false;
     }
-    match strip_len(p, 0..strip_pixels(p)) {
-        n if n <= 4 * 1024 => conv_row_sized::<L, { 4 * 1024 }>(p, input, oy, row),
-        n if n <= 16 * 1024 => conv_row_sized::<L, { 16 * 1024 }>(p, input, oy, row),
-        n if n <= 36 * 1024 => conv_row_sized::<L, { 36 * 1024 }>(p, input, oy, row),
-        _ => conv_row_sized::<L, STRIP_CAPACITY>(p, input, oy, row),
+    let (n, len) = strip_pixels(p);
+    if n == 0 {
+        return false;
+    }
+    match len {
+        b if b <= 4 * 1024 => conv_row_sized::<L, { 4 * 1024 }>(p, input, oy, row, n),
+        b if b <= 16 * 1024 => conv_row_sized::<L, { 16 * 1024 }>(p, input, oy, row, n),
+        b if b <= 36 * 1024 => conv_row_sized::<L, { 36 * 1024 }>(p, input, oy, row, n),
+        _ => conv_row_sized::<L, STRIP_CAPACITY>(p, input, oy, row, n),
     }
     true
 }
@@ -329,21 +338,22 @@ fn conv_row_sized<L: Lanes, const N: usize>(
     input: &Rows<'_>,
     oy: usize,
     row: &mut [i8],
+    n: usize,
 ) {
     let mut strip = [0i8; N];
     // Weights packed as columns: one dot product per pixel.
     if p.layout == WeightLayout::Columns {
-        row_columns::<L>(p, p.weights, input, oy, row, &mut strip);
+        row_columns::<L>(p, p.weights, input, oy, row, &mut strip, n);
     } else if p.geometry.spec.transposed {
         let mut phase_w = [0i8; 2 * PHASE_WEIGHTS_CAPACITY];
-        conv_row_with::<L>(p, input, oy, row, &mut strip, &mut phase_w);
+        conv_row_with::<L>(p, input, oy, row, &mut strip, &mut phase_w, n);
     } else {
-        conv_row_with::<L>(p, input, oy, row, &mut strip, &mut []);
+        conv_row_with::<L>(p, input, oy, row, &mut strip, &mut [], n);
     }
 }
 
 /// [`conv_row`] with caller-provided buffers (`strip` and `phase_w` at least as large as
-/// [`fits`] requires).
+/// [`fits`] requires), in column strips of `n` pixels ([`strip_pixels`]).
 fn conv_row_with<L: Lanes>(
     p: &ConvParams<'_>,
     input: &Rows<'_>,
@@ -351,8 +361,9 @@ fn conv_row_with<L: Lanes>(
     row: &mut [i8],
     strip: &mut [i8],
     phase_w: &mut [i8],
+    n: usize,
 ) {
-    for px in strips(p) {
+    for px in strips(p.geometry.output.w, n) {
         strip_with::<L>(p, input, oy, row, strip, phase_w, px);
     }
 }
@@ -585,8 +596,9 @@ fn tensor_columns<L: Lanes>(p: &ConvParams<'_>, w: &[i8], input: &Rows<'_>, outp
     let g = p.geometry;
     let row_len = g.output.w * g.output.c;
     let mut strip = [0i8; STRIP_CAPACITY];
+    let (n, _) = strip_pixels(p);
     for (oy, row) in output.chunks_mut(row_len).enumerate() {
-        row_columns::<L>(p, w, input, oy, row, &mut strip);
+        row_columns::<L>(p, w, input, oy, row, &mut strip, n);
     }
 }
 
@@ -594,7 +606,8 @@ fn tensor_columns<L: Lanes>(p: &ConvParams<'_>, w: &[i8], input: &Rows<'_>, outp
 /// convolution with flipped taps it equals) with column-major weights `w`
 /// ([`WeightLayout::Columns`]): the row's column-major strip (`[col][row][in_c]`, the `k`
 /// input rows and every column the row's pixels read, in input order, zero point outside the
-/// image), then one dot product of `k * k * in_c` values per output pixel.
+/// image), then one dot product of `k * k * in_c` values per output pixel; in column strips of
+/// `n` pixels ([`strip_pixels`]) where the whole row's strip exceeds [`STRIP_CAPACITY`].
 fn row_columns<L: Lanes>(
     p: &ConvParams<'_>,
     w: &[i8],
@@ -602,8 +615,9 @@ fn row_columns<L: Lanes>(
     oy: usize,
     row: &mut [i8],
     strip: &mut [i8],
+    n: usize,
 ) {
-    for px in strips(p) {
+    for px in strips(p.geometry.output.w, n) {
         strip_columns::<L>(p, w, input, oy, row, strip, px);
     }
 }
@@ -983,14 +997,15 @@ mod tests {
                 strip_len(&p, 0..ow) > STRIP_CAPACITY,
                 "{spec:?}: the row's strip fits"
             );
-            let n = strip_pixels(&p);
+            let (n, len) = strip_pixels(&p);
             assert!(n > 1 && n < ow, "{spec:?}: {n} pixels a strip");
-            assert!(strip_len(&p, 0..n) <= STRIP_CAPACITY);
+            assert_eq!(strip_len(&p, 0..n), len);
+            assert!(len <= STRIP_CAPACITY);
             assert!(
                 strip_len(&p, 0..n + 1) > STRIP_CAPACITY,
                 "the largest strip that fits"
             );
-            let covered: std::vec::Vec<usize> = strips(&p).flatten().collect();
+            let covered: std::vec::Vec<usize> = strips(ow, n).flatten().collect();
             assert_eq!(covered, (0..ow).collect::<std::vec::Vec<_>>());
             check(spec, h, w, seed);
         }
