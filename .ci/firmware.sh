@@ -39,6 +39,8 @@ done
 # the README's figures (three more builds and boots a run) are made for the first run and the
 # paper's network only (FIGURES=1), which also checks issue 21's bound of 15 G per frame.
 export FIGURES=0
+# CI runs the heavy tests beside this step (.ci/run): room for a slower QEMU.
+export QEMU_TIMEOUT="${QEMU_TIMEOUT:-600}"
 
 section "firmware: QEMU run, checked against the host (tensor schedule, C = 16 at 112 x 112;"
 echo "   a generated scene's raw camera frame, pre-processed on the device)"
