@@ -939,16 +939,7 @@ mod tests {
             let weights = std::vec![1i8; geometry.weight_len()];
             let words = le(&[0; 8]);
             let mult = le(&[1 << 30; 8]);
-            let p = ConvParams {
-                geometry,
-                weights: &weights,
-                layout: crate::kernels::WeightLayout::Ohwi,
-                bias: I32s::new(&words).unwrap(),
-                multiplier: I32s::new(&mult).unwrap(),
-                shift: I32s::new(&words).unwrap(),
-                input_zero_point: 0,
-                output: OutputStage::none(0),
-            };
+            let p = plain_params(geometry, &weights, &words, &mult);
             assert!(!fits(&p));
             let input = std::vec![3i8; geometry.input_len()];
             let rows = Rows::whole(&input, 9 * 16, 9).unwrap();
@@ -956,6 +947,26 @@ mod tests {
             assert!(!conv_row::<Model>(&p, &rows, 0, &mut out[..9 * 8]));
             assert!(!conv_tensor::<Model>(&p, &rows, &mut out));
             assert!(out.iter().all(|&v| v == 0x55), "nothing written");
+        }
+    }
+
+    /// OHWI parameters of `geometry` with the bias and shifts of `words` and the multipliers of
+    /// `mult` (little-endian int32s), zero points 0, no clamp.
+    fn plain_params<'a>(
+        geometry: ConvGeometry,
+        weights: &'a [i8],
+        words: &'a [u8],
+        mult: &'a [u8],
+    ) -> ConvParams<'a> {
+        ConvParams {
+            geometry,
+            weights,
+            layout: crate::kernels::WeightLayout::Ohwi,
+            bias: I32s::new(words).unwrap(),
+            multiplier: I32s::new(mult).unwrap(),
+            shift: I32s::new(words).unwrap(),
+            input_zero_point: 0,
+            output: OutputStage::none(0),
         }
     }
 
@@ -982,16 +993,7 @@ mod tests {
             let geometry = ConvGeometry::new(spec, Shape::new(spec.in_c, h, w)).unwrap();
             let weights = std::vec![1i8; geometry.weight_len()];
             let words = le(&std::vec![0; spec.out_c]);
-            let p = ConvParams {
-                geometry,
-                weights: &weights,
-                layout: crate::kernels::WeightLayout::Ohwi,
-                bias: I32s::new(&words).unwrap(),
-                multiplier: I32s::new(&words).unwrap(),
-                shift: I32s::new(&words).unwrap(),
-                input_zero_point: 0,
-                output: OutputStage::none(0),
-            };
+            let p = plain_params(geometry, &weights, &words, &words);
             let ow = geometry.output.w;
             assert!(
                 strip_len(&p, 0..ow) > STRIP_CAPACITY,
@@ -1013,16 +1015,7 @@ mod tests {
         let geometry = ConvGeometry::new(spec, Shape::new(32, 3, 1000)).unwrap();
         let weights = std::vec![1i8; geometry.weight_len()];
         let words = le(&[0; 16]);
-        let p = ConvParams {
-            geometry,
-            weights: &weights,
-            layout: crate::kernels::WeightLayout::Ohwi,
-            bias: I32s::new(&words).unwrap(),
-            multiplier: I32s::new(&words).unwrap(),
-            shift: I32s::new(&words).unwrap(),
-            input_zero_point: 0,
-            output: OutputStage::none(0),
-        };
+        let p = plain_params(geometry, &weights, &words, &words);
         assert!(strip_len(&p, 0..geometry.output.w) > STRIP_CAPACITY);
         assert!(
             !fits(&p),
