@@ -129,7 +129,7 @@ const _: () = assert!(
 #[link_section = ".data.stream_plan"]
 static STREAM_PLAN: StreamPlan = match stream_plan_keeping(&GRAPH, spec::STREAM_KEEP) {
     Ok(p) => p,
-    Err(_) => panic!("GRAPH has no streamed schedule"),
+    Err(_) => panic!("GRAPH has no streamed schedule with FW_KEEP's mask"),
 };
 
 /// Bytes of the activation arena.
@@ -139,7 +139,7 @@ pub const ARENA_BYTES: usize = PLAN.bytes();
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
 pub const ARENA_BYTES: usize = match stream_plan_keeping(&GRAPH, spec::STREAM_KEEP) {
     Ok(p) => p.bytes(),
-    Err(_) => panic!("GRAPH has no streamed schedule"),
+    Err(_) => panic!("GRAPH has no streamed schedule with FW_KEEP's mask"),
 };
 
 /// Bytes of the input frame buffer (the streamed schedule reads the frame outside the

@@ -182,11 +182,14 @@ pub struct InspectReport {
 }
 
 impl InspectReport {
-    /// Adds the streamed plan within `budget` arena bytes to [`InspectReport::schedules`].
+    /// Adds the streamed plan within `budget` arena bytes to [`InspectReport::schedules`]
+    /// (unavailable, with the reason, for a spec that has no graph).
     pub fn with_stream_budget(mut self, budget: usize) -> Self {
-        let graph = eca_grasp::graph::Graph::new(self.spec).expect("the blob's spec");
-        self.schedules
-            .push(SchedulePlan::streamed_within(&graph, budget));
+        let plan = match eca_grasp::graph::Graph::new(self.spec) {
+            Ok(graph) => SchedulePlan::streamed_within(&graph, budget),
+            Err(e) => SchedulePlan::unavailable(Schedule::Streamed, Some(budget), e),
+        };
+        self.schedules.push(plan);
         self
     }
 }
