@@ -126,26 +126,25 @@ pub(crate) fn run_node<B: Backend>(
             add_ranges::<B>(arena, p, io.out.clone(), a, io.b.clone()).map_err(|e| e.at(n))
         }
         #[cfg(feature = "int16")]
-        NodeKernel::Wide(w) => run_wide::<B>(w, n, arena, io, extent),
+        NodeKernel::Wide(w) => run_wide::<B>(w, n, arena, frame, io, extent),
     }
 }
 
-/// Runs a node with an int16 tensor on whole tensors ([`crate::kernels::wide`]; the tensor
-/// schedule only: the streamed schedule refuses such a model before it runs).
+/// Runs a node with an int16 tensor ([`crate::kernels::wide`]) on whole tensors or, for the
+/// streamed schedule, one output row (its inputs' rows as bytes: two a value for int16).
 #[cfg(feature = "int16")]
 fn run_wide<B: Backend>(
     w: &crate::kernels::wide::WideKernel<'_>,
     n: usize,
     arena: &mut [u8],
+    frame: &[i8],
     io: &NodeIo,
     extent: Extent,
 ) -> Result<(), RunError> {
     use crate::kernels::wide::{maxpool16_in_place, resample16, WideKernel};
     let err = |error| RunError::Kernel { node: n, error };
-    if extent != Extent::Whole {
-        return Err(err(KernelError::Int16Unsupported {
-            backend: "streamed rows",
-        }));
+    if let Extent::Row(y) = extent {
+        return wide_row::<B>(w, n, arena, frame, io, y);
     }
     let a = arena_range(&io.a, n)?;
     match w {
@@ -189,6 +188,72 @@ fn run_wide<B: Backend>(
             }
             let [out, inp] = carve(arena, [io.out.clone(), a])?;
             resample16(g, inp, out).map_err(err)
+        }
+    }
+}
+
+/// Output row `y` of a node with an int16 tensor (the streamed schedule's rows):
+/// convolutions and resampling from the window of input rows `io.a` holds (the frame or a
+/// ring), ECA scaling its row by the gates in `io.gates` ([`finish_gates`]), additions of
+/// one row.
+#[cfg(feature = "int16")]
+fn wide_row<B: Backend>(
+    w: &crate::kernels::wide::WideKernel<'_>,
+    n: usize,
+    arena: &mut [u8],
+    frame: &[i8],
+    io: &NodeIo,
+    y: usize,
+) -> Result<(), RunError> {
+    use crate::kernels::wide::{resample16_row, WideKernel};
+    let err = |error| RunError::Kernel { node: n, error };
+    match w {
+        WideKernel::Conv(c) => {
+            let g = c.geometry;
+            let row_len = g.input.w * g.input.c * c.input.bytes();
+            windowed(arena, frame, &io.a, &io.out, row_len, |rows, out| {
+                B::wide_conv_row(c, rows, y, bytemuck::cast_slice_mut(out))
+            })
+            .map_err(|e| e.at(n))
+        }
+        WideKernel::Resample(g) => {
+            let row_len = 2 * g.input.w * g.input.c;
+            windowed(arena, frame, &io.a, &io.out, row_len, |rows, out| {
+                resample16_row(g, rows, y, bytemuck::cast_slice_mut(out))
+            })
+            .map_err(|e| e.at(n))
+        }
+        WideKernel::Eca { params, shape } => {
+            let a = arena_range(&io.a, n)?;
+            if a != io.out {
+                let [out, inp] = carve(arena, [io.out.clone(), a])?;
+                if out.len() != inp.len() {
+                    return Err(err(KernelError::Length {
+                        buffer: crate::kernels::Buffer::Output,
+                        found: out.len(),
+                        expected: inp.len(),
+                    }));
+                }
+                out.copy_from_slice(inp);
+            }
+            let [data, gates] = carve(arena, [io.out.clone(), io.gates.clone()])?;
+            let gates = gates_of(gates, shape.c)?;
+            params.scale_row(gates, data).map_err(err)
+        }
+        WideKernel::Add { params, .. } => {
+            let len = io.out.len() / params.output.precision.bytes();
+            let b = io.b.clone();
+            let a = arena_range(&io.a, n)?;
+            if io.out == a {
+                let [acc, other] = carve(arena, [a, b])?;
+                params.run(len, acc, other, None).map_err(err)
+            } else if io.out == b {
+                let [acc, other] = carve(arena, [b, a])?;
+                params.swapped().run(len, acc, other, None).map_err(err)
+            } else {
+                let [out, x, y] = carve(arena, [io.out.clone(), a, b])?;
+                params.run(len, x, y, Some(out)).map_err(err)
+            }
         }
     }
 }
@@ -282,6 +347,51 @@ pub(crate) fn sum_row<B: Backend>(
     Ok(())
 }
 
+/// [`sum_row`] for an int16 ECA input: int64 sums ([`crate::kernels::wide::wide_channel_sums`]).
+#[cfg(feature = "int16")]
+pub(crate) fn sum_row16(
+    arena: &mut [u8],
+    sums: Range<usize>,
+    row: Range<usize>,
+    c: usize,
+) -> Result<(), RunError> {
+    let [sums, row] = carve(arena, [sums, row])?;
+    crate::kernels::wide::wide_channel_sums(sums64_of(sums, c)?, row);
+    Ok(())
+}
+
+/// Without feature `int16` an int16 ECA input cannot occur (such a model is refused when it
+/// is prepared); this says so if it ever did.
+#[cfg(not(feature = "int16"))]
+pub(crate) fn sum_row16(
+    _arena: &mut [u8],
+    _sums: Range<usize>,
+    _row: Range<usize>,
+    _c: usize,
+) -> Result<(), RunError> {
+    Err(RunError::Kernel {
+        node: 0,
+        error: KernelError::Int16Unsupported {
+            backend: "this build (feature `int16` is off)",
+        },
+    })
+}
+
+/// `c` int64 sums in arena bytes.
+#[cfg(feature = "int16")]
+fn sums64_of(b: &mut [u8], c: usize) -> Result<&mut [i64], RunError> {
+    let address_mod_16 = b.as_ptr() as usize % 16;
+    let all: &mut [i64] = bytemuck::try_cast_slice_mut(b)
+        .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
+    let len = all.len();
+    all.get_mut(..c)
+        .ok_or(RunError::Arena(ArenaError::OutOfBounds {
+            start: 0,
+            end: 8 * c,
+            len: 8 * len,
+        }))
+}
+
 /// Turns ECA node `n`'s channel sums into its gates, in place
 /// ([`crate::kernels::EcaParams::sums_to_gates`]).
 pub(crate) fn finish_gates(
@@ -290,6 +400,16 @@ pub(crate) fn finish_gates(
     arena: &mut [u8],
     gates: Range<usize>,
 ) -> Result<(), RunError> {
+    #[cfg(feature = "int16")]
+    if let NodeKernel::Wide(crate::kernels::wide::WideKernel::Eca { params, shape }) = k {
+        // int64 sums in, int32 gates out over their first half.
+        let [buf] = carve(arena, [gates])?;
+        let mut g = [0i32; crate::kernels::ECA_MAX_CHANNELS];
+        let c = shape.c.min(g.len());
+        params.gates_of_sums(*shape, sums64_of(buf, c)?, &mut g);
+        gates_of(buf, c)?.copy_from_slice(&g[..c]);
+        return Ok(());
+    }
     let NodeKernel::Eca { params, shape } = k else {
         return Err(RunError::Layer { node: n });
     };

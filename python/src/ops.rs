@@ -83,6 +83,7 @@ pub fn quantize(o: &QuantizeOptions) -> Result<Vec<u8>> {
         // The bindings quantize to int8 (`quantize --precision` is the CLI's).
         precision: quantize_tool::cli::PrecisionArg::Int8,
         arena_budget: None,
+        arena_schedule: None,
     };
     let cfg = pipeline::QuantizeConfig::from_args(args)?;
     let model = eval::load_float_model(&cfg.weights, cfg.arch, cfg.size)?;

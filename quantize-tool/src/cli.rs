@@ -223,15 +223,20 @@ pub struct QuantizeArgs {
     pub pack: PackArg,
     /// Activation precision: `int8` everywhere; `int16` everywhere, the input frame included
     /// (TFLite's 16x8: int8 weights, symmetric int16 activations); `auto`: the tensors whose
-    /// int16 removes the most output error, promoted while the tensor schedule's arena stays
-    /// within `--arena-budget`. Int16 blobs run on the tensor schedule, on the host and the
-    /// boards (the streamed schedule refuses them with a typed error).
+    /// int16 removes the most output error, promoted while the arena of `--arena-schedule`
+    /// stays within `--arena-budget`. Int16 and mixed blobs run on both schedules, on the
+    /// host and the boards.
     #[arg(long, value_enum, default_value_t = PrecisionArg::Int8)]
     pub precision: PrecisionArg,
     /// Arena budget in bytes of `--precision auto` [default: 1.5 x the all-int8 tensor
-    /// schedule's arena].
+    /// schedule's arena; with `--arena-schedule streamed`, the all-int8 streamed arena].
     #[arg(long, value_name = "BYTES")]
     pub arena_budget: Option<usize>,
+    /// The schedule whose arena `--arena-budget` bounds (`--precision auto`): `tensors`, or
+    /// `streamed` (the smallest streamed plan, int16 rows at two bytes a value) [default:
+    /// tensors].
+    #[arg(long, value_enum, value_name = "SCHEDULE")]
+    pub arena_schedule: Option<ScheduleArg>,
 }
 
 /// `--precision`.
@@ -927,6 +932,12 @@ impl QuantizeConfig {
                     bail!("--arena-budget applies to --precision auto only")
                 }
                 (b, _) => b,
+            },
+            arena_schedule: match (a.arena_schedule, a.precision) {
+                (Some(_), p) if p != PrecisionArg::Auto => {
+                    bail!("--arena-schedule applies to --precision auto only")
+                }
+                (s, _) => s.map(Schedule::from).unwrap_or(Schedule::Tensors),
             },
         })
     }

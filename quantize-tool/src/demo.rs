@@ -134,6 +134,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         pack: eca_grasp::blob::Packing::Portable,
         precision: crate::precision::PrecisionMode::Int8,
         arena_budget: None,
+        arena_schedule: crate::schedule::Schedule::Tensors,
     };
     let (blob, qreport) = pipeline::quantize_loaded(&qcfg, &model)?;
     let quantize_s = t0.elapsed();

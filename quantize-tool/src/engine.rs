@@ -16,7 +16,7 @@ use eca_grasp::grasp::{DecodeConfig, Grasp};
 use eca_grasp::kernels::{Backend, Precision};
 use eca_grasp::quant::QuantParams;
 use eca_grasp::runner::Runner;
-use eca_grasp::stream::{stream_plan, stream_plan_within, StreamPlan, StreamRunner};
+use eca_grasp::stream::{stream_plan_mixed, stream_plan_mixed_within, StreamPlan, StreamRunner};
 
 use crate::cornell::Prepared;
 use crate::schedule::Schedule;
@@ -144,8 +144,8 @@ impl<'b> Int8Engine<'b> {
 
     /// [`Int8Engine::with_schedule`]; with [`Schedule::Streamed`] and a `stream_budget`, the
     /// streamed plan that executes the fewest MACs in at most that many arena bytes
-    /// ([`stream_plan_within`]: it keeps more tensors whole instead of recomputing them; the
-    /// same maps). `None`: the smallest plan ([`stream_plan`], the boards' default). A budget
+    /// ([`stream_plan_mixed_within`]: it keeps more tensors whole instead of recomputing them; the
+    /// same maps). `None`: the smallest plan ([`stream_plan_mixed`], the boards' default). A budget
     /// with the tensor schedule is an error.
     pub fn with_stream_budget(
         blob: &'b [u8],
@@ -168,13 +168,12 @@ impl<'b> Int8Engine<'b> {
                         .collect::<Vec<_>>(),
                 ),
             ),
-            Schedule::Streamed if !model.is_int8() => bail!(
-                "the streamed schedule runs int8 blobs only; this blob has int16 tensors (use --schedule tensors)"
-            ),
             Schedule::Streamed => {
+                // Sized for the blob's int16 tensors (none for an int8 blob).
+                let wide = model.wide_mask();
                 let sp = match stream_budget {
-                    None => stream_plan(model.graph()),
-                    Some(b) => stream_plan_within(model.graph(), b),
+                    None => stream_plan_mixed(model.graph(), 0, wide),
+                    Some(b) => stream_plan_mixed_within(model.graph(), wide, b),
                 }
                 .map_err(|e| {
                     anyhow::anyhow!(

@@ -80,10 +80,10 @@ pub struct SchedulePlan {
 }
 
 impl SchedulePlan {
-    /// The figures of `schedule` for `graph`.
-    pub fn of(schedule: Schedule, graph: &eca_grasp::graph::Graph) -> Self {
+    /// The figures of `schedule` for `graph`, the tensors of mask `wide` int16.
+    pub fn of(schedule: Schedule, graph: &eca_grasp::graph::Graph, wide: u64) -> Self {
         let keep_mask = (schedule == Schedule::Streamed).then_some(0);
-        match schedule.cost(graph) {
+        match schedule.cost_mixed(graph, wide) {
             Ok(c) => SchedulePlan {
                 schedule,
                 arena_bytes: Some(c.arena_bytes),
@@ -97,10 +97,10 @@ impl SchedulePlan {
         }
     }
 
-    /// The streamed plan of `graph` within `budget` arena bytes
-    /// ([`eca_grasp::stream::stream_plan_within`]).
-    pub fn streamed_within(graph: &eca_grasp::graph::Graph, budget: usize) -> Self {
-        match eca_grasp::stream::stream_plan_within(graph, budget) {
+    /// The streamed plan of `graph` (the tensors of mask `wide` int16) within `budget` arena
+    /// bytes ([`eca_grasp::stream::stream_plan_mixed_within`]).
+    pub fn streamed_within(graph: &eca_grasp::graph::Graph, wide: u64, budget: usize) -> Self {
+        match eca_grasp::stream::stream_plan_mixed_within(graph, wide, budget) {
             Ok(p) => SchedulePlan {
                 schedule: Schedule::Streamed,
                 arena_bytes: Some(p.bytes()),
@@ -185,12 +185,25 @@ impl InspectReport {
     /// Adds the streamed plan within `budget` arena bytes to [`InspectReport::schedules`]
     /// (unavailable, with the reason, for a spec that has no graph).
     pub fn with_stream_budget(mut self, budget: usize) -> Self {
-        let plan = match eca_grasp::graph::Graph::new(self.spec) {
-            Ok(graph) => SchedulePlan::streamed_within(&graph, budget),
-            Err(e) => SchedulePlan::unavailable(Schedule::Streamed, Some(budget), e),
-        };
-        self.schedules.push(plan);
+        self.schedules.push(self.budgeted_plan(budget));
         self
+    }
+
+    /// The int16 tensors as a mask (bit `t`: tensor `t`).
+    pub fn wide_mask(&self) -> u64 {
+        self.int16_tensors
+            .iter()
+            .filter(|&&t| t < 64)
+            .fold(0, |m, &t| m | 1u64 << t)
+    }
+
+    /// The streamed plan within `budget` (unavailable, with the reason, for a spec that has
+    /// no graph).
+    fn budgeted_plan(&self, budget: usize) -> SchedulePlan {
+        match eca_grasp::graph::Graph::new(self.spec) {
+            Ok(graph) => SchedulePlan::streamed_within(&graph, self.wide_mask(), budget),
+            Err(e) => SchedulePlan::unavailable(Schedule::Streamed, Some(budget), e),
+        }
     }
 }
 
@@ -302,7 +315,7 @@ pub fn inspect(bytes: &[u8]) -> Result<InspectReport, BlobError> {
         input_frame_bytes: graph.input_shape().len() * model.precision(0).bytes(),
         schedules: Schedule::ALL
             .iter()
-            .map(|&s| SchedulePlan::of(s, &graph))
+            .map(|&s| SchedulePlan::of(s, &graph, model.wide_mask()))
             .collect(),
     })
 }

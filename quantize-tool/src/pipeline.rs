@@ -66,8 +66,50 @@ pub struct QuantizeConfig {
     pub pack: Packing,
     /// Activation precision (`--precision`).
     pub precision: PrecisionMode,
-    /// Arena budget of `--precision auto` (`None`: 1.5 x the all-int8 tensor arena).
+    /// Arena budget of `--precision auto` (`None`: the default of `arena_schedule`,
+    /// [`AutoBudget::bytes_for`]).
     pub arena_budget: Option<usize>,
+    /// The schedule whose arena `arena_budget` bounds (`--arena-schedule`).
+    pub arena_schedule: crate::schedule::Schedule,
+}
+
+/// The arena budget of `--precision auto`: bytes of one schedule's arena.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AutoBudget {
+    /// The schedule whose arena is bounded: the tensor schedule's ([`eca_grasp::plan`]) or
+    /// the smallest streamed plan's ([`eca_grasp::stream::stream_plan_mixed`]).
+    pub schedule: crate::schedule::Schedule,
+    /// The bound; `None`: the schedule's default ([`AutoBudget::bytes_for`]).
+    pub bytes: Option<usize>,
+}
+
+impl AutoBudget {
+    /// The bound for `graph`: the given bytes, or by default 1.5 x the all-int8 tensor
+    /// arena for the tensor schedule and the all-int8 streamed arena itself for the
+    /// streamed one (the budget issue 23 names: int16 where it costs no RAM a board running
+    /// the int8 model does not already have).
+    pub fn bytes_for(&self, graph: &eca_grasp::graph::Graph) -> Result<usize> {
+        use crate::schedule::Schedule;
+        if let Some(b) = self.bytes {
+            return Ok(b);
+        }
+        Ok(match self.schedule {
+            Schedule::Tensors => plan(graph).bytes() / 2 * 3,
+            Schedule::Streamed => {
+                crate::precision::schedule_arena_bytes(Schedule::Streamed, graph, &[])?
+            }
+        })
+    }
+}
+
+impl From<Option<usize>> for AutoBudget {
+    /// A budget of the tensor schedule's arena.
+    fn from(bytes: Option<usize>) -> Self {
+        AutoBudget {
+            schedule: crate::schedule::Schedule::Tensors,
+            bytes,
+        }
+    }
 }
 
 /// One line of the per-layer report.
@@ -172,15 +214,17 @@ pub struct Quantized {
 }
 
 /// [`quantize_model`] with an activation precision ([`PrecisionMode`]; `budget` for
-/// `auto`, default 1.5 x the all-int8 tensor arena).
+/// `auto`: an [`AutoBudget`], or an `Option<usize>` of tensor-schedule bytes, default
+/// 1.5 x the all-int8 tensor arena).
 pub fn quantize_model_with(
     model: &FloatModel,
     inputs: &[Tensor],
     method: Method,
     mode: PrecisionMode,
-    budget: Option<usize>,
+    budget: impl Into<AutoBudget>,
     metadata: &str,
 ) -> Result<Quantized> {
+    let budget: AutoBudget = budget.into();
     use eca_grasp::kernels::Precision;
     let graph = *model.graph();
     let obs = calibrate(model, inputs)?;
@@ -188,8 +232,15 @@ pub fn quantize_model_with(
         PrecisionMode::Int8 => (vec![Precision::Int8; graph.tensor_count()], None),
         PrecisionMode::Int16 => (crate::precision::all_int16(&graph), None),
         PrecisionMode::Auto => {
-            let budget = budget.unwrap_or(plan(&graph).bytes() / 2 * 3);
-            let (p, c) = crate::precision::choose_auto(model, &obs, method, inputs, budget, 8)?;
+            let bytes = budget.bytes_for(&graph)?;
+            let (p, c) = crate::precision::choose_auto(
+                model,
+                &obs,
+                method,
+                inputs,
+                (budget.schedule, bytes),
+                8,
+            )?;
             (p, Some(c))
         }
     };
@@ -433,7 +484,10 @@ pub fn quantize_loaded(
                 &inputs,
                 cfg.method,
                 cfg.precision,
-                cfg.arena_budget,
+                AutoBudget {
+                    schedule: cfg.arena_schedule,
+                    bytes: cfg.arena_budget,
+                },
                 &metadata,
             )?;
             (
@@ -470,6 +524,7 @@ pub fn quantize_loaded(
         streamed_arena_bytes: crate::inspect::SchedulePlan::of(
             crate::schedule::Schedule::Streamed,
             &graph,
+            crate::precision::wide_mask(&precisions),
         )
         .arena_bytes,
         keep_all_bytes: keep_all_bytes(&graph),

@@ -12,7 +12,9 @@
 //! inputs, and its *output error* (the mean over the four heads of the squared error of the
 //! dequantized map against the float map, over the float map's mean square) is compared with
 //! the all-int8 blob's. Groups are then promoted in order of the error each removes per arena
-//! byte it adds, while the tensor schedule's arena ([`plan_mixed`]) stays within the budget.
+//! byte it adds, while the arena of the budget's schedule stays within the budget: the tensor
+//! schedule's ([`plan_mixed`]) or the smallest streamed plan's ([`stream_plan_mixed`]), both
+//! counting int16 tensors at two bytes a value.
 
 use anyhow::{bail, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
@@ -26,6 +28,8 @@ use crate::blob_build::build_blob_mixed;
 use crate::calibrate::{Method, Observer};
 use crate::engine::Int8Engine;
 use crate::naming::tensor_name;
+use crate::schedule::Schedule;
+use eca_grasp::stream::stream_plan_mixed;
 
 /// `--precision`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -121,6 +125,32 @@ pub fn qparams_for(
     qp
 }
 
+/// The int16 tensors of `precisions` as a mask (bit `t`: tensor `t`).
+pub fn wide_mask(precisions: &[Precision]) -> u64 {
+    precisions
+        .iter()
+        .enumerate()
+        .take(64)
+        .filter(|(_, p)| **p == Precision::Int16)
+        .fold(0, |m, (t, _)| m | 1u64 << t)
+}
+
+/// The arena of `schedule` for `precisions` (empty: all int8): the tensor schedule's
+/// ([`arena_bytes`]) or the smallest streamed plan's ([`stream_plan_mixed`]; a graph without
+/// one is an error).
+pub fn schedule_arena_bytes(
+    schedule: Schedule,
+    graph: &Graph,
+    precisions: &[Precision],
+) -> Result<usize> {
+    match schedule {
+        Schedule::Tensors => Ok(arena_bytes(graph, precisions)),
+        Schedule::Streamed => Ok(stream_plan_mixed(graph, 0, wide_mask(precisions))
+            .map_err(|e| anyhow::anyhow!("no streamed plan for this graph: {e}"))?
+            .bytes()),
+    }
+}
+
 /// The tensor schedule's arena for `precisions` (empty: all int8).
 pub fn arena_bytes(graph: &Graph, precisions: &[Precision]) -> usize {
     if !precisions.contains(&Precision::Int16) {
@@ -177,7 +207,7 @@ pub struct Promotion {
     pub tensors: Vec<String>,
     /// Output error with only this group int16, against the all-int8 error.
     pub output_error: f64,
-    /// Arena bytes the promotion added (tensor schedule), in the order promoted.
+    /// Arena bytes the promotion added (the budget's schedule), in the order promoted.
     pub arena_cost: usize,
 }
 
@@ -186,6 +216,8 @@ pub struct Promotion {
 pub struct AutoChoice {
     /// The arena budget.
     pub budget: usize,
+    /// The schedule whose arena the budget bounds (`--arena-schedule`).
+    pub schedule: Schedule,
     /// The all-int8 output error.
     pub int8_output_error: f64,
     /// The promoted groups, in order.
@@ -196,22 +228,23 @@ pub struct AutoChoice {
     pub arena_bytes: usize,
 }
 
-/// `auto`: the precisions of the greedy promotion under `budget` arena bytes (module docs),
-/// measured on `inputs` (at most `max_inputs` of them).
+/// `auto`: the precisions of the greedy promotion under `budget` arena bytes of `schedule`
+/// (module docs), measured on `inputs` (at most `max_inputs` of them).
 pub fn choose_auto(
     model: &FloatModel,
     obs: &Observer,
     method: Method,
     inputs: &[Tensor],
-    budget: usize,
+    (schedule, budget): (Schedule, usize),
     max_inputs: usize,
 ) -> Result<(Vec<Precision>, AutoChoice)> {
     let graph = *model.graph();
     let n = graph.tensor_count();
-    let base_bytes = arena_bytes(&graph, &[]);
+    let arena = |p: &[Precision]| schedule_arena_bytes(schedule, &graph, p);
+    let base_bytes = arena(&[])?;
     if budget < base_bytes {
         bail!(
-            "--arena-budget {budget} is below the all-int8 arena of {base_bytes} bytes (tensor schedule)"
+            "--arena-budget {budget} is below the all-int8 arena of {base_bytes} bytes ({schedule} schedule)"
         );
     }
     let inputs = &inputs[..inputs.len().min(max_inputs.max(1))];
@@ -245,7 +278,7 @@ pub fn choose_auto(
     for &r in &roots {
         let p = promote(&[r]);
         let e = output_error(&blob_for(model, obs, method, &p, "")?, inputs, &floats)?;
-        let cost = arena_bytes(&graph, &p).saturating_sub(base_bytes);
+        let cost = arena(&p)?.saturating_sub(base_bytes);
         tried.push((r, e, cost));
     }
     // Most error removed per byte first (a free promotion first of all).
@@ -262,7 +295,7 @@ pub fn choose_auto(
         }
         let mut next = chosen.clone();
         next.push(r);
-        let b = arena_bytes(&graph, &promote(&next));
+        let b = arena(&promote(&next))?;
         if b <= budget {
             promoted.push(Promotion {
                 tensors: (0..n)
@@ -286,6 +319,7 @@ pub fn choose_auto(
         precisions,
         AutoChoice {
             budget,
+            schedule,
             int8_output_error: e0,
             promoted,
             output_error: error,

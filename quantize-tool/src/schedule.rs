@@ -3,8 +3,9 @@
 //! host runs by default ([`Schedule::HOST_DEFAULT`]).
 
 use eca_grasp::graph::Graph;
-use eca_grasp::plan::plan;
-use eca_grasp::stream::{stream_plan, StreamError};
+use eca_grasp::graph::MAX_TENSORS;
+use eca_grasp::plan::{plan, plan_mixed};
+use eca_grasp::stream::{stream_plan_mixed, StreamError};
 use serde::Serialize;
 
 /// The execution schedule of the int8 runtime.
@@ -56,17 +57,32 @@ impl Schedule {
         }
     }
 
-    /// The arena and MACs of this schedule for `graph`; the streamed schedule fails where
-    /// the graph has no streamed plan.
+    /// The arena and MACs of this schedule for `graph` with every tensor int8; the
+    /// streamed schedule fails where the graph has no streamed plan.
     pub fn cost(self, graph: &Graph) -> Result<ScheduleCost, StreamError> {
+        self.cost_mixed(graph, 0)
+    }
+
+    /// [`Schedule::cost`] with the tensors of mask `wide` int16 (bit `t`: tensor `t`, as
+    /// [`eca_grasp::blob::Model::wide_mask`] gives it): both plans count them at two bytes a
+    /// value (the streamed one is its smallest plan, [`stream_plan_mixed`]).
+    pub fn cost_mixed(self, graph: &Graph, wide: u64) -> Result<ScheduleCost, StreamError> {
         Ok(match self {
             Schedule::Tensors => ScheduleCost {
-                arena_bytes: plan(graph).bytes(),
+                arena_bytes: if wide == 0 {
+                    plan(graph).bytes()
+                } else {
+                    let mut w = [false; MAX_TENSORS];
+                    for (t, v) in w.iter_mut().enumerate().take(64) {
+                        *v = wide >> t & 1 == 1;
+                    }
+                    plan_mixed(graph, &w).bytes()
+                },
                 executed_macs: graph.macs(),
                 graph_macs: graph.macs(),
             },
             Schedule::Streamed => {
-                let sp = stream_plan(graph)?;
+                let sp = stream_plan_mixed(graph, 0, wide)?;
                 ScheduleCost {
                     arena_bytes: sp.bytes(),
                     executed_macs: sp.executed_macs(),

@@ -550,6 +550,13 @@ impl<'a> Model<'a> {
         }
         w
     }
+    /// The int16 tensors as a mask (bit `t`: tensor `t`), what
+    /// [`crate::stream::stream_plan_mixed`] sizes a streamed plan from.
+    pub fn wide_mask(&self) -> u64 {
+        (0..self.graph.tensor_count().min(64))
+            .filter(|&t| self.precision(t) == Precision::Int16)
+            .fold(0, |m, t| m | (1u64 << t))
+    }
     /// True when every tensor is int8 (every blob before format version 3).
     pub fn is_int8(&self) -> bool {
         (0..self.graph.tensor_count()).all(|t| self.precision(t) == Precision::Int8)

@@ -94,6 +94,19 @@ pub trait Backend {
         p.run(input, output)
     }
 
+    /// Output row `oy` of a [`WideConv`] from the input rows of `input` (a ring or the whole
+    /// input, rows of the input's precision as bytes) into `row` (the output's precision):
+    /// the streamed schedule's 16x8 rows. Every backend gives [`WideConv::run_row_direct`]'s
+    /// bytes, which is the default.
+    fn wide_conv_row(
+        p: &WideConv<'_>,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [u8],
+    ) -> Result<(), KernelError> {
+        p.run_row_direct(input, oy, row)
+    }
+
     /// Element-wise `a + b` ([`AddParams`]).
     fn add(p: &AddParams, a: &[i8], b: &[i8], output: &mut [i8]) -> Result<(), KernelError>;
 

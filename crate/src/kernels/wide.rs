@@ -35,7 +35,7 @@
 
 use super::error::{check_len, check_rescale, Buffer, KernelError, RescaleOf};
 use super::{
-    ConvGeometry, EcaScalars, Precision, Resample, ResampleGeometry, WeightLayout,
+    ConvGeometry, EcaScalars, Precision, Resample, ResampleGeometry, Rows, WeightLayout,
     ECA_MAX_CHANNELS, ECA_TABLE_LEN,
 };
 use crate::graph::Shape;
@@ -472,24 +472,84 @@ impl WideConv<'_> {
         self.validate()?;
         self.check_buffers(input.len(), output.len())?;
         let g = self.geometry;
+        let row = g.input.w * g.input.c * self.input.bytes();
+        let input_row = |iy: usize| &input[iy * row..][..row];
         for oy in 0..g.output.h {
-            for ox in 0..g.output.w {
-                let at = (oy * g.output.w + ox) * g.output.c;
-                match self.input {
-                    Precision::Int8 => self.pixel_direct::<1>(input, oy, ox, output, at),
-                    Precision::Int16 => self.pixel_direct::<2>(input, oy, ox, output, at),
-                }
-            }
+            self.row_direct(input_row, oy, output, oy * g.output.w * g.output.c);
         }
         Ok(())
+    }
+
+    /// Output row `oy` of the convolution into `output` (that row's values in the output's
+    /// precision) from the input rows of `rows` (a ring or the whole input, each row
+    /// `in_w * in_c` values in the input's precision, as bytes; row `iy` at
+    /// [`Rows::row`]`(iy)`): the values [`WideConv::run_direct`] gives that row. What the
+    /// streamed schedule runs on a board.
+    pub fn run_row_direct(
+        &self,
+        rows: Rows<'_>,
+        oy: usize,
+        output: &mut [u8],
+    ) -> Result<(), KernelError> {
+        self.validate()?;
+        self.check_row(&rows, oy, output.len())?;
+        let ring = bytemuck::cast_slice::<i8, u8>(rows.data());
+        let input_row = |iy: usize| &ring[rows.start(iy)..][..rows.row_len()];
+        self.row_direct(input_row, oy, output, 0);
+        Ok(())
+    }
+
+    /// Checks a row call's view and output bytes: rows of `in_w * in_c` values of the
+    /// input's precision, `out_w * out_c` of the output's, `oy` inside the output, and at
+    /// least as many rows as one output row reads ([`super::row_span`]).
+    pub fn check_row(&self, rows: &Rows<'_>, oy: usize, output: usize) -> Result<(), KernelError> {
+        let g = &self.geometry;
+        let row_in = g.input.w * g.input.c * self.input.bytes();
+        check_len(Buffer::Input, rows.row_len(), row_in)?;
+        let row_out = g.output.w * g.output.c * self.output.precision.bytes();
+        check_len(Buffer::Output, output, row_out)?;
+        if oy >= g.output.h {
+            return Err(KernelError::Row {
+                row: oy,
+                rows: g.output.h,
+            });
+        }
+        let need = super::row_span(g.spec).min(g.input.h);
+        if rows.slots() < need {
+            return Err(KernelError::RingTooShort {
+                slots: rows.slots(),
+                need,
+            });
+        }
+        Ok(())
+    }
+
+    /// Row `oy` of the output into `output` from value `at` on, input row `iy` read from
+    /// `input_row(iy)`.
+    #[inline(always)]
+    fn row_direct<'x>(
+        &self,
+        input_row: impl Fn(usize) -> &'x [u8] + Copy,
+        oy: usize,
+        output: &mut [u8],
+        at: usize,
+    ) {
+        let g = self.geometry;
+        for ox in 0..g.output.w {
+            let at = at + ox * g.output.c;
+            match self.input {
+                Precision::Int8 => self.pixel_direct::<1, _>(input_row, oy, ox, output, at),
+                Precision::Int16 => self.pixel_direct::<2, _>(input_row, oy, ox, output, at),
+            }
+        }
     }
 
     /// Output pixel `(oy, ox)`'s channels into `output` from value `at` on, for an input of
     /// `B` bytes a value (its precision's; the caller matched it).
     #[inline(always)]
-    fn pixel_direct<const B: usize>(
+    fn pixel_direct<'x, const B: usize, R: Fn(usize) -> &'x [u8]>(
         &self,
-        input: &[u8],
+        input_row: R,
         oy: usize,
         ox: usize,
         output: &mut [u8],
@@ -509,7 +569,7 @@ impl WideConv<'_> {
                     let Some(ix) = tap_source(spec, ox, kx, iw) else {
                         continue;
                     };
-                    let x = &input[(iy * iw + ix) * ic * B..][..ic * B];
+                    let x = &input_row(iy)[ix * ic * B..][..ic * B];
                     let w = &self.weights[self.layout.index(spec, o, ky, kx, 0)..][..ic];
                     for (xb, wb) in x.chunks(TAP_BLOCK * B).zip(w.chunks(TAP_BLOCK)) {
                         let mut s = 0i32;
@@ -764,14 +824,20 @@ impl WideEca<'_> {
 
     /// The gates of every channel of `data` (`shape`, int16), into `gates[..shape.c]`.
     fn gates(&self, shape: Shape, data: &[u8], gates: &mut [i32]) {
-        let (c_n, pixels) = (shape.c, shape.h * shape.w);
+        let mut sums = [0i64; ECA_MAX_CHANNELS];
+        wide_channel_sums(&mut sums[..shape.c], data);
+        self.gates_of_sums(shape, &sums, gates);
+    }
+
+    /// The gates of every channel from the channel sums of the whole input (`shape`; what
+    /// [`wide_channel_sums`] adds up over its rows), into `gates[..shape.c]`: the streamed
+    /// schedule's row-wise ECA, which sums the rows as they pass, then scales them
+    /// ([`WideEca::scale_row`]) with the same gates as [`WideEca::run_in_place`]'s.
+    pub fn gates_of_sums(&self, shape: Shape, sums: &[i64], gates: &mut [i32]) {
+        let (c_n, pixels) = (shape.c.min(ECA_MAX_CHANNELS), shape.h * shape.w);
         let mut means = [0i32; ECA_MAX_CHANNELS];
         let n = pixels as i64;
-        for (c, m) in means.iter_mut().enumerate().take(c_n) {
-            let mut sum = 0i64;
-            for px in 0..pixels {
-                sum += value(data, Precision::Int16, px * c_n + c) as i64;
-            }
+        for (m, &sum) in means.iter_mut().zip(sums).take(c_n) {
             // round(sum / n), ties away from zero
             *m = if n == 0 {
                 0
@@ -816,16 +882,54 @@ impl WideEca<'_> {
         check_bytes(Buffer::Input, data.len(), shape.len(), Precision::Int16)?;
         let mut gates = [0i32; ECA_MAX_CHANNELS];
         self.gates(shape, data, &mut gates);
-        let s = &self.scalars;
         for i in 0..shape.len() {
             let q = value(data, Precision::Int16, i);
-            let v = s
-                .output_zero_point
-                .saturating_add(s.output.apply(q * gates[i % shape.c]))
-                .clamp(i16::MIN as i32, i16::MAX as i32);
-            store(data, Precision::Int16, i, v);
+            store(data, Precision::Int16, i, self.scaled(q, gates[i % shape.c]));
         }
         Ok(())
+    }
+
+    /// One output value from its input value `q` and its channel's gate.
+    #[inline(always)]
+    fn scaled(&self, q: i32, gate: i32) -> i32 {
+        let s = &self.scalars;
+        s.output_zero_point
+            .saturating_add(s.output.apply(q * gate))
+            .clamp(i16::MIN as i32, i16::MAX as i32)
+    }
+
+    /// Scales `data` (whole pixels of `gates.len()` channels, int16 bytes; one row of the
+    /// streamed schedule's) in place by the channels' gates ([`WideEca::gates_of_sums`]):
+    /// the values [`WideEca::run_in_place`] gives those pixels.
+    pub fn scale_row(&self, gates: &[i32], data: &mut [u8]) -> Result<(), KernelError> {
+        let c = gates.len();
+        if c == 0 || data.len() % (2 * c) != 0 {
+            return Err(KernelError::Length {
+                buffer: Buffer::Input,
+                found: data.len(),
+                expected: data.len().next_multiple_of(2 * c.max(1)),
+            });
+        }
+        for i in 0..data.len() / 2 {
+            let q = value(data, Precision::Int16, i);
+            store(data, Precision::Int16, i, self.scaled(q, gates[i % c]));
+        }
+        Ok(())
+    }
+}
+
+/// Adds the values of `data` (whole pixels of `sums.len()` channels, int16 bytes) to each
+/// channel's int64 sum (an ECA's input, row by row in the streamed schedule, whole in the
+/// tensor one). A trailing partial pixel is ignored (the callers pass whole rows).
+pub fn wide_channel_sums(sums: &mut [i64], data: &[u8]) {
+    let c = sums.len();
+    if c == 0 {
+        return;
+    }
+    for pixel in data.chunks_exact(2 * c) {
+        for (s, v) in sums.iter_mut().zip(pixel.chunks_exact(2)) {
+            *s += i64::from(i16::from_le_bytes([v[0], v[1]]));
+        }
     }
 }
 
@@ -851,6 +955,45 @@ pub fn resample16(
                 let v = resampled(g, oy, ox, at);
                 store(output, Precision::Int16, (oy * g.output.w + ox) * c + ch, v);
             }
+        }
+    }
+    Ok(())
+}
+
+/// Output row `oy` of a max-pooling or bilinear upsampling of an int16 tensor, from the
+/// input rows of `rows` (int16 bytes, rows of `in_w * in_c` values; a ring or the whole
+/// input) into `output` (one output row): the values [`resample16`] gives that row.
+pub fn resample16_row(
+    g: &ResampleGeometry,
+    rows: Rows<'_>,
+    oy: usize,
+    output: &mut [u8],
+) -> Result<(), KernelError> {
+    g.validate(g.input_len(), g.output_len())?;
+    let (c, iw, ow) = (g.input.c, g.input.w, g.output.w);
+    check_len(Buffer::Input, rows.row_len(), 2 * iw * c)?;
+    check_len(Buffer::Output, output.len(), 2 * ow * g.output.c)?;
+    if oy >= g.output.h {
+        return Err(KernelError::Row {
+            row: oy,
+            rows: g.output.h,
+        });
+    }
+    let need = g.row_span().min(g.input.h);
+    if rows.slots() < need {
+        return Err(KernelError::RingTooShort {
+            slots: rows.slots(),
+            need,
+        });
+    }
+    let ring = bytemuck::cast_slice::<i8, u8>(rows.data());
+    for ox in 0..ow {
+        for ch in 0..c {
+            let at = |y: usize, x: usize| {
+                value(&ring[rows.start(y)..][..rows.row_len()], Precision::Int16, x * c + ch)
+            };
+            let v = resampled(g, oy, ox, at);
+            store(output, Precision::Int16, ox * c + ch, v);
         }
     }
     Ok(())

@@ -70,7 +70,8 @@ mod run;
 mod step;
 
 pub use plan::{
-    stream_plan, stream_plan_keeping, stream_plan_within, StreamError, StreamPlan, MAX_STEPS,
+    stream_plan, stream_plan_keeping, stream_plan_mixed, stream_plan_mixed_within,
+    stream_plan_within, StreamError, StreamPlan, MAX_STEPS,
 };
 pub use run::{Detection, StreamRunner};
 pub use step::{Step, StepKind};

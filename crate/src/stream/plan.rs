@@ -27,10 +27,11 @@ pub enum StreamError {
     },
     /// The four output maps differ in shape.
     Outputs,
-    /// The model has an int16 tensor: the streamed schedule runs int8 models (the tensor
-    /// schedule runs both).
-    Int16 {
-        /// The first int16 tensor.
+    /// Tensor `tensor` has another precision in the model than in the plan (a plan for an
+    /// int16 tensor is [`stream_plan_mixed`]'s with the model's
+    /// [`crate::blob::Model::wide_mask`]).
+    PrecisionMismatch {
+        /// The first tensor whose precisions differ.
         tensor: usize,
     },
 }
@@ -43,9 +44,9 @@ impl fmt::Display for StreamError {
                 write!(f, "node {node} reads rows out of order")
             }
             StreamError::Outputs => write!(f, "the output maps differ in shape"),
-            StreamError::Int16 { tensor } => write!(
+            StreamError::PrecisionMismatch { tensor } => write!(
                 f,
-                "tensor {tensor} is int16; the streamed schedule runs int8 models only (use the tensor schedule)"
+                "tensor {tensor} has another precision in the model than in the streamed plan (plan with the model's int16 tensors)"
             ),
         }
     }
@@ -65,6 +66,8 @@ pub struct StreamPlan {
     /// The tensors kept beyond the bottleneck's ([`stream_plan_keeping`]'s mask, the bits
     /// that took effect).
     keep: u64,
+    /// The int16 tensors (bit `t`: tensor `t`).
+    wide: u64,
     /// Per kept tensor: arena offset (aliased tensors share their root's).
     whole_offset: [usize; MAX_TENSORS],
     /// Per kept tensor: the tensor whose buffer holds it.
@@ -78,6 +81,8 @@ pub struct StreamPlan {
     rows_decoded: bool,
     out_h: usize,
     out_w: usize,
+    /// Bytes a value of the output maps.
+    head_bytes: usize,
     decode_offset: usize,
     decode_bytes: usize,
     bytes: usize,
@@ -93,9 +98,30 @@ const fn pixels(g: &Graph, t: TensorId) -> usize {
     s.h * s.w
 }
 
-const fn row_bytes(g: &Graph, t: TensorId) -> usize {
+/// Bytes a value of tensor `t` takes: 2 where bit `t` of `wide` is set (int16), else 1.
+const fn value_bytes(wide: u64, t: TensorId) -> usize {
+    if t < 64 && wide & (1u64 << t) != 0 {
+        2
+    } else {
+        1
+    }
+}
+
+/// Bytes of one row of tensor `t`.
+const fn row_bytes(g: &Graph, wide: u64, t: TensorId) -> usize {
     let s = g.shape(t);
-    s.w * s.c
+    s.w * s.c * value_bytes(wide, t)
+}
+
+/// Bytes of the whole tensor `t`.
+const fn tensor_bytes(g: &Graph, wide: u64, t: TensorId) -> usize {
+    g.shape(t).len() * value_bytes(wide, t)
+}
+
+/// Bytes of ECA node `e`'s sums and gates: int32 per channel, int64 sums for an int16
+/// input (whose row sums of a large tensor overflow an int32).
+const fn gates_bytes(g: &Graph, wide: u64, e: usize) -> usize {
+    4 * value_bytes(wide, g.node(e).inputs[0]) * g.node(e).out_shape.c
 }
 
 const fn is_output(g: &Graph, t: TensorId) -> bool {
@@ -297,7 +323,7 @@ const fn is_sink_write(g: &Graph, s: &Step, t: TensorId) -> bool {
 
 /// Ring groups of step `s`: every member output has its own ring, except that an ECA or
 /// addition writes over the ring of an input that nothing else in the step reads.
-const fn assign_rings(g: &Graph, s: &mut Step) {
+const fn assign_rings(g: &Graph, wide: u64, s: &mut Step) {
     let mut n = 0;
     while n < g.len() {
         let t = n + 1;
@@ -308,7 +334,8 @@ const fn assign_rings(g: &Graph, s: &mut Step) {
                 let mut j = 0;
                 while j < node.n_inputs {
                     let u = node.inputs[j];
-                    if u > 0 && s.is_member(u - 1) && s.ring_root[u] != NONE {
+                    let same = value_bytes(wide, u) == value_bytes(wide, t);
+                    if u > 0 && same && s.is_member(u - 1) && s.ring_root[u] != NONE {
                         let mut readers = 0;
                         let mut c = 0;
                         while c < g.len() {
@@ -372,7 +399,7 @@ struct Sim {
 /// Runs step `s`'s pull order without data: sizes its rings, counts rows, and checks that an
 /// in-place store (into `alias_src`) and the staging pinned over `host` overwrite only rows
 /// nobody reads any more.
-const fn simulate(g: &Graph, s: &mut Step, alias_src: usize, host: usize) -> Sim {
+const fn simulate(g: &Graph, wide: u64, s: &mut Step, alias_src: usize, host: usize) -> Sim {
     let mut sim = Sim {
         alias_ok: true,
         pin_ok: true,
@@ -425,10 +452,10 @@ const fn simulate(g: &Graph, s: &mut Step, alias_src: usize, host: usize) -> Sim
             if host != NONE {
                 // This output row lands on host rows `..= last / row_bytes`: they must be
                 // dead.
-                let w = g.shape(t).w;
+                let w = g.shape(t).w * value_bytes(wide, t);
                 let last = (4 * r + head_index(g, t)) * w + w - 1;
                 let tl = tail(g, s, &c, host, NONE);
-                if tl != usize::MAX && tl <= last / row_bytes(g, host) {
+                if tl != usize::MAX && tl <= last / row_bytes(g, wide, host) {
                     sim.pin_ok = false;
                 }
             }
@@ -497,7 +524,7 @@ const fn check_monotone(g: &Graph) -> Result<(), StreamError> {
 
 /// The kept tensor whose buffer kept tensor `t` shares (in-place ECA or addition into an
 /// input that dies there), or `t` itself.
-const fn alias_input(g: &Graph, kept: &[bool; MAX_TENSORS], t: TensorId) -> usize {
+const fn alias_input(g: &Graph, wide: u64, kept: &[bool; MAX_TENSORS], t: TensorId) -> usize {
     let n = t - 1;
     if !is_elementwise(g, n) {
         return NONE;
@@ -509,7 +536,8 @@ const fn alias_input(g: &Graph, kept: &[bool; MAX_TENSORS], t: TensorId) -> usiz
         if u > 0 && kept[u] {
             let su = g.shape(u);
             let st = g.shape(t);
-            if su.c == st.c && su.h == st.h && su.w == st.w {
+            let same = value_bytes(wide, u) == value_bytes(wide, t);
+            if same && su.c == st.c && su.h == st.h && su.w == st.w {
                 if let Some(last) = g.last_use(u) {
                     if last == n {
                         return u;
@@ -528,6 +556,16 @@ const fn alias_input(g: &Graph, kept: &[bool; MAX_TENSORS], t: TensorId) -> usiz
 /// [`stream_plan_within`] trade arena bytes for less recomputation).
 pub const fn stream_plan(graph: &Graph) -> Result<StreamPlan, StreamError> {
     stream_plan_keeping(graph, 0)
+}
+
+/// Bit `t` for every tensor `t` of the graph (the input frame included).
+const fn tensor_mask(g: &Graph) -> u64 {
+    let n = g.len() + 1;
+    if n >= 64 {
+        u64::MAX
+    } else {
+        (1u64 << n) - 1
+    }
 }
 
 /// The bits of `keep` that name a tensor [`stream_plan_keeping`] can keep: a node's output
@@ -553,9 +591,33 @@ const fn extra_mask(g: &Graph, keep: u64) -> u64 {
 /// firmware plans with the mask the host chose ([`stream_plan_within`], `quantize inspect
 /// --stream-budget`). The four maps are the same bytes whatever the mask.
 pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan, StreamError> {
+    stream_plan_mixed(graph, keep, 0)
+}
+
+/// [`stream_plan_keeping`] for a model whose tensors of mask `wide` are int16 (bit `t`:
+/// tensor `t`, as [`crate::blob::Model::wide_mask`] gives it): their rings, kept buffers,
+/// staging and ECA sums take two bytes a value (int64 sums), a tensor is written in place
+/// only over one of its own precision, and the four output maps must share one precision
+/// ([`StreamError::Outputs`] otherwise). Bits past the graph are ignored. With `wide = 0`
+/// it is [`stream_plan_keeping`].
+pub const fn stream_plan_mixed(
+    graph: &Graph,
+    keep: u64,
+    wide: u64,
+) -> Result<StreamPlan, StreamError> {
     let g = graph;
     if let Err(e) = check_monotone(g) {
         return Err(e);
+    }
+    let wide = wide & tensor_mask(g);
+    let heads = g.outputs();
+    let head_bytes = value_bytes(wide, heads[0]);
+    let mut m = 1;
+    while m < 4 {
+        if value_bytes(wide, heads[m]) != head_bytes {
+            return Err(StreamError::Outputs);
+        }
+        m += 1;
     }
     let kept = kept_tensors(g, keep);
     let built = build_steps(g, &kept);
@@ -584,7 +646,8 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
             let mut c = 0;
             while c < g.len() {
                 if steps[final_step].is_member(c) && reads_tensor(g, c, t) {
-                    let better = host == NONE || g.shape(t).len() > g.shape(host).len();
+                    let better = host == NONE
+                        || tensor_bytes(g, wide, t) > tensor_bytes(g, wide, host);
                     if better {
                         host = t;
                     }
@@ -595,8 +658,8 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
         t += 1;
     }
     let out = g.output_shape();
-    let staging_bytes = 4 * out.h * out.w;
-    if host != NONE && g.shape(host).len() < staging_bytes {
+    let staging_bytes = 4 * out.h * out.w * head_bytes;
+    if host != NONE && tensor_bytes(g, wide, host) < staging_bytes {
         host = NONE;
     }
     let mut pin = host != NONE;
@@ -608,19 +671,19 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
         match st.kind {
             StepKind::WholeEca { node } => {
                 let t = node + 1;
-                let u = alias_input(g, &kept, t);
+                let u = alias_input(g, wide, &kept, t);
                 if u != NONE {
                     whole_root[t] = whole_root[u];
                 }
             }
             _ => {
-                assign_rings(g, st);
+                assign_rings(g, wide, st);
                 let alias = match st.kind {
-                    StepKind::Store { tensor } => alias_input(g, &kept, tensor),
+                    StepKind::Store { tensor } => alias_input(g, wide, &kept, tensor),
                     _ => NONE,
                 };
                 let h = if s == final_step && pin { host } else { NONE };
-                let sim = simulate(g, st, alias, h);
+                let sim = simulate(g, wide, st, alias, h);
                 if let StepKind::Store { tensor } = st.kind {
                     if alias != NONE && sim.alias_ok {
                         whole_root[tensor] = whole_root[alias];
@@ -677,11 +740,11 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
     t = 1;
     while t <= g.len() {
         if kept[t] && whole_root[t] == t && first[t] != NONE {
-            let mut size = g.shape(t).len();
+            let mut size = tensor_bytes(g, wide, t);
             let mut tt = t + 1;
             while tt <= g.len() {
-                if kept[tt] && whole_root[tt] == t && g.shape(tt).len() > size {
-                    size = g.shape(tt).len();
+                if kept[tt] && whole_root[tt] == t && tensor_bytes(g, wide, tt) > size {
+                    size = tensor_bytes(g, wide, tt);
                 }
                 tt += 1;
             }
@@ -720,7 +783,7 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
             }
             if f != NONE {
                 bufs[count] = Buf {
-                    size: 4 * g.node(e).out_shape.c,
+                    size: gates_bytes(g, wide, e),
                     first: f,
                     last: l,
                     offset: 0,
@@ -739,7 +802,7 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
         while t <= g.len() {
             if steps[s].ring_root[t] == t {
                 bufs[count] = Buf {
-                    size: steps[s].ring_slots[t] * row_bytes(g, t),
+                    size: steps[s].ring_slots[t] * row_bytes(g, wide, t),
                     first: s,
                     last: s,
                     offset: 0,
@@ -754,15 +817,23 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
     // Two ways to end the frame; the planner keeps the one of fewer bytes.
     // Rows decoded: one staged row per head and the streaming decoder's scratch, both live
     // during the final step.
-    let dec_bytes = crate::grasp::stream_scratch_bytes::<i8>(
-        out.h,
-        out.w,
-        &crate::grasp::DecodeConfig::DEFAULT,
-    );
+    let dec_bytes = if head_bytes == 2 {
+        crate::grasp::stream_scratch_bytes::<i16>(
+            out.h,
+            out.w,
+            &crate::grasp::DecodeConfig::DEFAULT,
+        )
+    } else {
+        crate::grasp::stream_scratch_bytes::<i8>(
+            out.h,
+            out.w,
+            &crate::grasp::DecodeConfig::DEFAULT,
+        )
+    };
     let row_base = count;
     let mut row_bufs = bufs;
     row_bufs[count] = Buf {
-        size: 4 * out.w,
+        size: 4 * out.w * head_bytes,
         first: final_step,
         last: final_step,
         offset: 0,
@@ -821,6 +892,7 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
         n_steps,
         kept,
         keep: extra_mask(g, keep),
+        wide,
         whole_offset: [0; MAX_TENSORS],
         whole_root,
         gates_offset: [0; MAX_NODES],
@@ -829,6 +901,7 @@ pub const fn stream_plan_keeping(graph: &Graph, keep: u64) -> Result<StreamPlan,
         rows_decoded,
         out_h: out.h,
         out_w: out.w,
+        head_bytes,
         decode_offset: 0,
         decode_bytes: dec_bytes,
         bytes: best_bytes,
@@ -923,6 +996,14 @@ impl StreamPlan {
     pub const fn keep_mask(&self) -> u64 {
         self.keep
     }
+    /// The int16 tensors the plan was sized for (bit `t`: tensor `t`; 0 for an int8 model).
+    pub const fn wide_mask(&self) -> u64 {
+        self.wide
+    }
+    /// Bytes a value of tensor `t` takes in this plan (2 for an int16 tensor, else 1).
+    pub const fn value_bytes(&self, t: TensorId) -> usize {
+        value_bytes(self.wide, t)
+    }
     /// True when tensor `t` is kept whole across steps.
     pub const fn is_kept(&self, t: TensorId) -> bool {
         t < MAX_TENSORS && self.kept[t]
@@ -942,7 +1023,8 @@ impl StreamPlan {
             None
         }
     }
-    /// Arena offset of ECA node `n`'s int32 channel sums, then gates (one per channel).
+    /// Arena offset of ECA node `n`'s channel sums, then gates (one int32 per channel; the
+    /// sums of an int16 input are int64).
     pub const fn gates_offset(&self, n: usize) -> usize {
         if n < MAX_NODES {
             self.gates_offset[n]
@@ -950,7 +1032,8 @@ impl StreamPlan {
             0
         }
     }
-    /// Arena offset of the output staging: row `y` of head `m` at `offset + (4 y + m) * w`.
+    /// Arena offset of the output staging: row `y` of head `m` at `offset + (4 y + m) * w`
+    /// values ([`StreamPlan::head_bytes`] each).
     pub const fn staging_offset(&self) -> usize {
         self.staging_offset
     }
@@ -966,15 +1049,19 @@ impl StreamPlan {
     pub const fn rows_decoded(&self) -> bool {
         self.rows_decoded
     }
-    /// Arena bytes of the output staging (`4 w` when [`StreamPlan::rows_decoded`], else
-    /// `4 h w`).
+    /// Arena bytes of the output staging (`4 w` values when [`StreamPlan::rows_decoded`],
+    /// else `4 h w`).
     pub const fn staging_bytes(&self) -> usize {
-        let (h, w) = (self.out_h, self.out_w);
+        let (h, w) = (self.out_h, self.out_w * self.head_bytes());
         if self.rows_decoded {
             4 * w
         } else {
             4 * h * w
         }
+    }
+    /// Bytes a value of the output maps takes (2 for int16 heads).
+    pub const fn head_bytes(&self) -> usize {
+        self.head_bytes
     }
     /// Arena range of the grasp-decoding scratch: the streaming decoder's
     /// ([`crate::grasp::GraspStream`]) with [`crate::grasp::DecodeConfig::DEFAULT`], its f32
@@ -1018,14 +1105,24 @@ impl StreamPlan {
 /// to a few hundred times; about three plans' worth of stack): the host runs it and a
 /// firmware plans with its [`StreamPlan::keep_mask`].
 pub fn stream_plan_within(graph: &Graph, budget: usize) -> Result<StreamPlan, StreamError> {
-    let mut cur = stream_plan(graph)?;
+    stream_plan_mixed_within(graph, 0, budget)
+}
+
+/// [`stream_plan_within`] for a model whose tensors of mask `wide` are int16
+/// ([`stream_plan_mixed`]).
+pub fn stream_plan_mixed_within(
+    graph: &Graph,
+    wide: u64,
+    budget: usize,
+) -> Result<StreamPlan, StreamError> {
+    let mut cur = stream_plan_mixed(graph, 0, wide)?;
     loop {
         let mut best: Option<(f64, StreamPlan)> = None;
         let mut t = 1;
         while t <= graph.len() && t < 64 {
             let bit = 1u64 << t;
             if cur.keep & bit == 0 && extra_mask(graph, bit) != 0 {
-                if let Ok(p) = stream_plan_keeping(graph, cur.keep | bit) {
+                if let Ok(p) = stream_plan_mixed(graph, cur.keep | bit, wide) {
                     if p.bytes <= budget && p.executed_macs < cur.executed_macs {
                         let saved = (cur.executed_macs - p.executed_macs) as f64;
                         let added = p.bytes.saturating_sub(cur.bytes).max(1) as f64;

@@ -12,7 +12,7 @@ use crate::blob::{Model, TensorQuant};
 use crate::exec::{finish_gates, run_node, sum_row, Extent, NodeIo, Src};
 use crate::graph::{Graph, Op, TensorId};
 use crate::grasp::{stream_scratch_len, DecodeConfig, Grasp, GraspStream, RowQuant};
-use crate::kernels::{Active, Backend, Precision};
+use crate::kernels::{Active, Backend};
 use crate::plan::ALIGN;
 use crate::prepare::Prepared;
 use crate::runner::RunError;
@@ -66,10 +66,11 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                 plan: plan.spec(),
             });
         }
-        if let Some(tensor) =
-            (0..model.graph().tensor_count()).find(|&t| model.precision(t) != Precision::Int8)
-        {
-            return Err(RunError::Stream(StreamError::Int16 { tensor }));
+        let diff = model.wide_mask() ^ plan.wide_mask();
+        if diff != 0 {
+            return Err(RunError::Stream(StreamError::PrecisionMismatch {
+                tensor: diff.trailing_zeros() as usize,
+            }));
         }
         let address_mod_16 = arena.as_ptr() as usize % ALIGN;
         if address_mod_16 != 0 {
@@ -180,6 +181,20 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         &mut self,
         input: &[i8],
         config: &DecodeConfig,
+        tap: impl FnMut(usize, [&[i8]; 4]),
+    ) -> Result<Detection<N>, RunError> {
+        #[cfg(feature = "int16")]
+        if self.plan.head_bytes() == 2 {
+            return self.detect_as::<i16, B, N>(input, config, tap);
+        }
+        self.detect_as::<i8, B, N>(input, config, tap)
+    }
+
+    /// [`StreamRunner::run_detect_tapped`] for heads of sample type `T` (int8, or int16).
+    fn detect_as<T: HeadSample, B: Backend, const N: usize>(
+        &mut self,
+        input: &[i8],
+        config: &DecodeConfig,
         mut tap: impl FnMut(usize, [&[i8]; 4]),
     ) -> Result<Detection<N>, RunError> {
         let graph = *self.prepared.model().graph();
@@ -190,8 +205,8 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         let float_bytes = 4 * stream_scratch_len(shape.h, shape.w, config);
         let state = {
             let [dec] = carve(self.arena, [dr.clone()])?;
-            let (floats, raw) = decoder_scratch(dec, float_bytes)?;
-            GraspStream::<i8, N>::new_int8(shape.h, shape.w, config, quant, floats, raw)?.suspend()
+            let (floats, raw) = decoder_scratch::<T>(dec, float_bytes)?;
+            T::decoder::<N>(shape.h, shape.w, config, quant, floats, raw)?.suspend()
         };
         let mut state = Some(state);
         let mut crcs: [crc32fast::Hasher; 4] = core::array::from_fn(|_| crc32fast::Hasher::new());
@@ -209,18 +224,18 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
             for (h, r) in crcs.iter_mut().zip([&*q, &*c, &*s, &*w]) {
                 h.update(r);
             }
-            let (floats, raw) = decoder_scratch(dec, float_bytes)?;
+            let (floats, raw) = decoder_scratch::<T>(dec, float_bytes)?;
             let st = state.take().ok_or(RunError::Layer { node: graph.len() })?;
             let mut gs = GraspStream::resume(st, floats, raw)?;
-            let [q, c, s, w] = [&*q, &*c, &*s, &*w].map(bytemuck::cast_slice::<u8, i8>);
-            tap(y, [q, c, s, w]);
-            gs.push_row(y, q, c, s, w)?;
+            tap(y, [&*q, &*c, &*s, &*w].map(bytemuck::cast_slice::<u8, i8>));
+            let [q, c, s, w] = [&*q, &*c, &*s, &*w].map(T::row);
+            gs.push_row(y, q?, c?, s?, w?)?;
             state = Some(gs.suspend());
             Ok(())
         })?;
         let st = state.ok_or(RunError::Layer { node: graph.len() })?;
         let [dec] = carve(self.arena, [dr])?;
-        let (floats, raw) = decoder_scratch(dec, float_bytes)?;
+        let (floats, raw) = decoder_scratch::<T>(dec, float_bytes)?;
         let grasps = GraspStream::resume(st, floats, raw)?.finish()?;
         let [mut all, c, s, w] = crcs;
         for h in [c, s, w] {
@@ -241,7 +256,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         sink: &mut RowSink<'_, E>,
     ) -> Result<(), E> {
         let graph = *self.prepared.model().graph();
-        let expected = graph.input_shape().len();
+        let expected = graph.input_shape().len() * self.plan.value_bytes(0);
         if input.len() != expected {
             return Err(RunError::Input {
                 found: input.len(),
@@ -281,7 +296,12 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                                 let row_r = self.row_range(&graph, step, n + 1, row);
                                 let c = graph.node(eca).out_shape.c;
                                 let sums = self.gates_range(&graph, eca);
-                                sum_row::<B>(self.arena, sums, row_r, c)?;
+                                if self.plan.value_bytes(n + 1) == 2 {
+                                    crate::exec::sum_row16(self.arena, sums, row_r, c)
+                                        .map_err(|e| e.at(eca))?;
+                                } else {
+                                    sum_row::<B>(self.arena, sums, row_r, c)?;
+                                }
                             }
                         }
                         while rows_now
@@ -307,28 +327,32 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         Ok(())
     }
 
+    /// ECA node `eca`'s sums and gates: int32 a channel, int64 sums for an int16 input.
     fn gates_range(&self, graph: &Graph, eca: usize) -> Range<usize> {
         let o = self.plan.gates_offset(eca);
-        o..o + 4 * graph.node(eca).out_shape.c
+        let b = self.plan.value_bytes(graph.node(eca).inputs[0]);
+        o..o + 4 * b * graph.node(eca).out_shape.c
     }
 
     /// Where tensor `t`'s rows are in `step`.
     fn src(&self, graph: &Graph, step: &Step, t: TensorId) -> Src {
         let s = graph.shape(t);
-        let row = s.w * s.c;
+        let b = self.plan.value_bytes(t);
+        let row = s.w * s.c * b;
         if t == 0 {
             Src::Frame
         } else if let Some((off, slots)) = step.ring(t) {
             Src::Arena(off..off + slots * row, slots)
         } else {
-            Src::Arena(self.plan.whole_range(t, s.len()), s.h)
+            Src::Arena(self.plan.whole_range(t, s.len() * b), s.h)
         }
     }
 
     /// Arena range of row `r` of tensor `t` in `step` (rings, kept tensors, output maps).
     fn row_range(&self, graph: &Graph, step: &Step, t: TensorId, r: usize) -> Range<usize> {
         let s = graph.shape(t);
-        let len = s.w * s.c;
+        let b = self.plan.value_bytes(t);
+        let len = s.w * s.c * b;
         let outs = graph.outputs();
         if step.kind() == StepKind::Outputs && step.ring(t).is_none() {
             if let Some(m) = outs.iter().position(|&o| o == t) {
@@ -337,7 +361,7 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
                 } else {
                     4 * r + m
                 };
-                let start = self.plan.staging_offset() + slot * s.w;
+                let start = self.plan.staging_offset() + slot * s.w * b;
                 return start..start + len;
             }
         }
@@ -406,9 +430,10 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
     fn whole_eca<B: Backend>(&mut self, graph: &Graph, n: usize) -> Result<(), RunError> {
         let shape = graph.node(n).out_shape;
         let u = graph.node(n).inputs[0];
+        let (bo, bu) = (self.plan.value_bytes(n + 1), self.plan.value_bytes(u));
         let io = NodeIo::unary(
-            self.plan.whole_range(n + 1, shape.len()),
-            Src::Arena(self.plan.whole_range(u, shape.len()), shape.h),
+            self.plan.whole_range(n + 1, shape.len() * bo),
+            Src::Arena(self.plan.whole_range(u, shape.len() * bu), shape.h),
         );
         run_node::<B>(
             self.prepared.kernel(n)?,
@@ -433,15 +458,71 @@ pub struct Detection<const N: usize> {
 }
 
 /// The streaming decoder's scratch in the plan's decoding range: `float_bytes` of f32, then
-/// the int8 rings.
-fn decoder_scratch(
+/// the rings of `T` (the heads' samples).
+fn decoder_scratch<T: HeadSample>(
     dec: &mut [u8],
     float_bytes: usize,
-) -> Result<(&mut [f32], &mut [i8]), RunError> {
+) -> Result<(&mut [f32], &mut [T]), RunError> {
     let at = float_bytes.min(dec.len());
     let (f, raw) = dec.split_at_mut(at);
-    let address_mod_16 = f.as_ptr() as usize % 16;
-    let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f)
-        .map_err(|_| RunError::Arena(ArenaError::Misaligned { address_mod_16 }))?;
-    Ok((floats, bytemuck::cast_slice_mut(raw)))
+    let misaligned = |b: &[u8]| {
+        RunError::Arena(ArenaError::Misaligned {
+            address_mod_16: b.as_ptr() as usize % 16,
+        })
+    };
+    let e = misaligned(f);
+    let floats: &mut [f32] = bytemuck::try_cast_slice_mut(f).map_err(|_| e)?;
+    let whole = raw.len() - raw.len() % core::mem::size_of::<T>();
+    let raw = &mut raw[..whole];
+    let e = misaligned(raw);
+    Ok((floats, bytemuck::try_cast_slice_mut(raw).map_err(|_| e)?))
+}
+
+/// A head sample the streamed schedule decodes: int8, or int16 (feature `int16`).
+trait HeadSample: crate::grasp::StreamSample + bytemuck::Pod {
+    /// A decoder of this sample type.
+    fn decoder<'a, const N: usize>(
+        h: usize,
+        w: usize,
+        config: &DecodeConfig,
+        quant: [RowQuant; 4],
+        floats: &'a mut [f32],
+        raw: &'a mut [Self],
+    ) -> Result<GraspStream<'a, Self, N>, crate::grasp::StreamError>;
+
+    /// A staged row's bytes as samples.
+    fn row(bytes: &[u8]) -> Result<&[Self], RunError> {
+        bytemuck::try_cast_slice(bytes).map_err(|_| {
+            RunError::Arena(ArenaError::Misaligned {
+                address_mod_16: bytes.as_ptr() as usize % 16,
+            })
+        })
+    }
+}
+
+impl HeadSample for i8 {
+    fn decoder<'a, const N: usize>(
+        h: usize,
+        w: usize,
+        config: &DecodeConfig,
+        quant: [RowQuant; 4],
+        floats: &'a mut [f32],
+        raw: &'a mut [i8],
+    ) -> Result<GraspStream<'a, i8, N>, crate::grasp::StreamError> {
+        GraspStream::new_int8(h, w, config, quant, floats, raw)
+    }
+}
+
+#[cfg(feature = "int16")]
+impl HeadSample for i16 {
+    fn decoder<'a, const N: usize>(
+        h: usize,
+        w: usize,
+        config: &DecodeConfig,
+        quant: [RowQuant; 4],
+        floats: &'a mut [f32],
+        raw: &'a mut [i16],
+    ) -> Result<GraspStream<'a, i16, N>, crate::grasp::StreamError> {
+        GraspStream::new_int16(h, w, config, quant, floats, raw)
+    }
 }

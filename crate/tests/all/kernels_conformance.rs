@@ -677,6 +677,77 @@ fn wide_conv_conforms<B: Backend>(seed: u64) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// Input rows output row `oy` of `spec` reads (`n` input rows).
+fn rows_read(spec: &ConvSpec, oy: usize, n: usize) -> Vec<usize> {
+    let (s, pad) = (spec.stride as isize, spec.pad as isize);
+    let mut rows: Vec<usize> = (0..spec.k as isize)
+        .filter_map(|ky| {
+            let t = if spec.transposed {
+                let t = oy as isize + pad - ky;
+                if t % s != 0 {
+                    return None;
+                }
+                t / s
+            } else {
+                oy as isize * s + ky * spec.dilation as isize - pad
+            };
+            (t >= 0 && (t as usize) < n).then_some(t as usize)
+        })
+        .collect();
+    rows.sort_unstable();
+    rows.dedup();
+    rows
+}
+
+/// `B::wide_conv_row` gives, row by row, [`WideConv::run_direct`]'s bytes: each output row
+/// from a ring of a random number of slots (at least the row span) holding only the rows
+/// that output row reads, every other slot garbage.
+fn wide_conv_row_conforms<B: Backend>(seed: u64) -> Result<(), TestCaseError> {
+    let Some(p) = WideProblem::new(seed) else {
+        return Ok(());
+    };
+    let conv = p.conv();
+    if conv.validate().is_err() {
+        return Ok(());
+    }
+    let g = conv.geometry;
+    let bytes = p.input_bytes();
+    let in_row = g.input.w * g.input.c * p.input.bytes();
+    let out_row = g.output.w * g.output.c * conv.output.precision.bytes();
+    let mut want = vec![0u8; g.output.h * out_row];
+    conv.run_direct(&bytes, &mut want).unwrap();
+    let mut rng = Rng::new(seed ^ 0x5eed);
+    let span = row_span(p.spec).min(g.input.h);
+    let slots = (span + rng.below(3)).min(g.input.h).max(1);
+    for oy in 0..g.output.h {
+        // 2-aligned, as the arena's rings are.
+        let mut ring = vec![0u16; (slots * in_row).div_ceil(2)];
+        let ring_bytes = &mut bytemuck::cast_slice_mut::<u16, u8>(&mut ring)[..slots * in_row];
+        for b in ring_bytes.iter_mut() {
+            *b = rng.below(256) as u8;
+        }
+        for iy in rows_read(&p.spec, oy, g.input.h) {
+            let at = (iy % slots) * in_row;
+            ring_bytes[at..at + in_row].copy_from_slice(&bytes[iy * in_row..][..in_row]);
+        }
+        let view = Rows::ring(bytemuck::cast_slice(ring_bytes), in_row, slots).unwrap();
+        let mut got = vec![0u8; out_row];
+        B::wide_conv_row(&conv, view, oy, &mut got).unwrap();
+        prop_assert_eq!(
+            &got[..],
+            &want[oy * out_row..][..out_row],
+            "{:?} {} -> {}, row {} of {}, {} slots",
+            p.spec,
+            p.input,
+            conv.output.precision,
+            oy,
+            g.output.h,
+            slots
+        );
+    }
+    Ok(())
+}
+
 /// Instantiates the whole conformance suite for one backend: every backend must pass it.
 /// `$here` says whether the backend runs on this machine (a backend that would silently fall
 /// back to another one is skipped: its `runs_here` test reports `NOT RUN`, or fails under CI).
@@ -735,6 +806,10 @@ macro_rules! backend_conformance {
                 #[test]
                 fn wide_conv(seed in any::<u64>()) {
                     if here() { wide_conv_conforms::<$backend>(seed)?; }
+                }
+                #[test]
+                fn wide_conv_row(seed in any::<u64>()) {
+                    if here() { wide_conv_row_conforms::<$backend>(seed)?; }
                 }
             }
 
@@ -830,6 +905,12 @@ mod reference {
         #[test]
         fn eca_in_place_equals_eca(p in eca_problem()) {
             eca_in_place_equals::<Reference>(&p, &run_eca::<Reference>(&p))?;
+        }
+        /// The reference's 16x8 rows ([`WideConv::run_row_direct`]) against its whole
+        /// tensor, from rings holding only the rows each output row reads.
+        #[test]
+        fn wide_conv_rows_equal_whole_tensor(seed in any::<u64>()) {
+            wide_conv_row_conforms::<Reference>(seed)?;
         }
         /// The TFLite-recipe addition ([`AddParams::from_quant`]) against the float sum of
         /// the dequantized inputs, requantized: within one output step (the recipe rounds

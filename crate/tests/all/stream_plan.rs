@@ -405,3 +405,86 @@ fn paper_network_within_budgets() {
         );
     }
 }
+
+/// The streamed schedule on models with int16 tensors (`stream_plan_mixed`): random mixed and
+/// all-int16 blobs of the four networks at small sizes, with random keep masks, give the
+/// tensor schedule's maps (`maps-crc32` over the heads' bytes) and grasps; the plan sizes
+/// int16 tensors at two bytes a value, so a mixed plan is never smaller than the int8 one
+/// and an all-int16 one holds at least twice the int8 plan's tensor rows.
+#[test]
+fn mixed_precision_plans_give_the_tensor_schedules_maps() {
+    use crate::blob_common::{grasp_bits, random_blob_mixed, TINY_DECODE};
+    use eca_grasp::plan::plan_mixed;
+    use eca_grasp::rng::Rng;
+    use eca_grasp::runner::Runner;
+    use eca_grasp::stream::{stream_plan_mixed, stream_plan_mixed_within, StreamRunner};
+    let mut rng = Rng::new(23);
+    for (k, (arch, in_c, c, side)) in [
+        (Arch::EcaGraspNet, 4, 8, 32),
+        (Arch::GrConvNet3, 4, 8, 32),
+        (Arch::GgCnn, 1, 8, 24),
+        (Arch::GgCnn2, 1, 8, 16),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let spec = NetSpec::new(arch, in_c, c, side, side);
+        for mask in [u64::MAX, rng.next_u64(), rng.next_u64(), 1] {
+            let blob = random_blob_mixed(spec, 60 + k as u64, mask);
+            let model = Model::from_bytes(&blob).unwrap();
+            let g = model.graph();
+            let wide = model.wide_mask();
+            assert_ne!(wide, 0, "{arch}: a mixed model");
+            let input = frame(&model, 0, 3 + k as u64);
+            let mut tbuf = vec![0u8; plan_mixed(g, &model.wide_tensors()).bytes() + 16];
+            let mut runner =
+                Runner::new(model, eca_grasp::arena::align_arena(&mut tbuf)).unwrap();
+            runner.input_mut().copy_from_slice(&input);
+            runner.run().unwrap();
+            let crc = runner.maps_crc32();
+            let grasps = runner.detect::<4>(&TINY_DECODE).unwrap();
+            let int8 = stream_plan(g).unwrap();
+            let base = stream_plan_mixed(g, 0, wide).unwrap();
+            assert_eq!(base.wide_mask(), wide);
+            assert!(base.bytes() >= int8.bytes(), "{arch} {wide:#x}");
+            let mut plans = vec![base];
+            for keep in [rng.next_u64(), rng.next_u64()] {
+                match stream_plan_mixed(g, keep, wide) {
+                    Ok(p) => plans.push(p),
+                    Err(e) => assert_eq!(e, eca_grasp::stream::StreamError::TooManySteps),
+                }
+            }
+            let within = stream_plan_mixed_within(g, wide, base.bytes() * 3).unwrap();
+            assert!(within.bytes() <= base.bytes() * 3);
+            assert_eq!(
+                stream_plan_mixed(g, within.keep_mask(), wide).unwrap(),
+                within,
+                "{arch}: its mask replans it"
+            );
+            plans.push(within);
+            for p in &plans {
+                let mut sbuf = vec![0u8; p.bytes() + 16];
+                let mut s =
+                    StreamRunner::new(model, p, eca_grasp::arena::align_arena(&mut sbuf))
+                        .unwrap();
+                let det = s.run_detect::<4>(&input, &TINY_DECODE).unwrap();
+                assert_eq!(
+                    det.maps_crc32,
+                    crc,
+                    "{arch}: int16 {wide:#x}, keep {:#x} gives other maps",
+                    p.keep_mask()
+                );
+                assert_eq!(grasp_bits(&det.grasps), grasp_bits(&grasps), "{arch}");
+                // The rows a sink sees are the maps' bytes.
+                let mut rows = Vec::new();
+                s.run_rows(&input, |_, [q, _, _, _]| {
+                    rows.extend_from_slice(q);
+                    Ok::<(), eca_grasp::runner::RunError>(())
+                })
+                .unwrap();
+                let q = runner.output(eca_grasp::graph::Head::Pos);
+                assert_eq!(rows, q, "{arch}: quality rows");
+            }
+        }
+    }
+}

@@ -1,7 +1,8 @@
 //! Int16 activations (issue 23): `--precision int8|int16|auto` on random-weight models of all
 //! four architectures calibrated on generated scenes; the version-3 blob's precision rules
-//! refused with their typed errors; forged mixed blobs that parse run; the streamed schedule
-//! refuses int16 with its typed error.
+//! refused with their typed errors; forged mixed blobs that parse run, on both schedules;
+//! the streamed schedule gives the tensor schedule's maps for int16 and mixed blobs, and an
+//! int8 streamed plan refuses them with its typed error.
 
 use eca_grasp::blob::{reseal, BlobError, Model, HEADER_LEN, TENSOR_QUANT_LEN};
 use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
@@ -9,7 +10,7 @@ use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
 use eca_grasp::kernels::{KernelError, Precision};
 use eca_grasp::rng::Rng;
 use eca_grasp::runner::{RunError, Runner};
-use eca_grasp::stream::{stream_plan, StreamError, StreamRunner};
+use eca_grasp::stream::{stream_plan, stream_plan_mixed, StreamError, StreamRunner};
 use quantize_tool::calibrate::Method;
 use quantize_tool::engine::Int8Engine;
 use quantize_tool::pipeline::quantize_model_with;
@@ -285,7 +286,8 @@ fn forged_precisions_are_refused_with_typed_errors() {
 /// What parses runs: byte mutations of an int16 blob and of a mixed one either are refused by
 /// the reader or run on the tensor schedule (never a panic), with the same bytes on the
 /// boards' kernels (`SmladTiles`: the Cortex-M 16x8 convolutions in their portable form) as
-/// on the host's; the streamed schedule refuses every mixed blob with its typed error.
+/// on the host's, and the same on the streamed schedule planned for their int16 tensors
+/// (host and boards' kernels); an int8 streamed plan refuses them with its typed error.
 #[test]
 fn mutated_int16_blobs_that_parse_run() {
     use eca_grasp::kernels::optimized::SmladTiles;
@@ -313,7 +315,7 @@ fn mutated_int16_blobs_that_parse_run() {
         "the auto blob is not mixed: {int16} int16 tensors"
     );
     let mut rng = Rng::new(0x1616);
-    let (mut parsed, mut ran) = (0, 0);
+    let (mut parsed, mut ran, mut streamed) = (0, 0, 0);
     for i in 0..600 {
         let mut b = if i % 2 == 0 {
             b16.clone()
@@ -350,21 +352,67 @@ fn mutated_int16_blobs_that_parse_run() {
                 crc,
                 "the boards' kernels gave other maps"
             );
+            let frame = vec![3i8; frame_len];
+            let sp = stream_plan_mixed(m.graph(), 0, m.wide_mask()).expect("a streamed plan");
+            let mut sbuf = vec![0u8; sp.bytes() + 16];
+            let mut s = StreamRunner::new(m, &sp, eca_grasp::arena::align_arena(&mut sbuf))
+                .expect("the mixed plan binds");
+            let cfg = eca_grasp::grasp::DecodeConfig::DEFAULT;
+            let host = s.run_detect::<4>(&frame, &cfg).expect("streamed run");
+            assert_eq!(host.maps_crc32, crc, "the streamed schedule gave other maps");
+            let boards = s
+                .run_detect_with::<SmladTiles, 4>(&frame, &cfg)
+                .expect("streamed run, boards' kernels");
+            assert_eq!(boards.maps_crc32, crc, "streamed, boards' kernels");
+            streamed += 1;
         }
     }
     assert!(parsed > 50, "only {parsed} mutated blobs parsed");
     assert_eq!(ran, parsed, "a parsed int16 blob failed to run");
+    assert_eq!(streamed, ran, "every blob that ran ran streamed");
     let m = Model::from_bytes(&b16).unwrap();
     let sp = stream_plan(m.graph()).unwrap();
     let mut arena = vec![0u8; sp.bytes() + 16];
     let arena = eca_grasp::arena::align_arena(&mut arena);
     assert!(matches!(
         StreamRunner::new(m, &sp, arena).err(),
-        Some(RunError::Stream(StreamError::Int16 { tensor: 0 }))
+        Some(RunError::Stream(StreamError::PrecisionMismatch { tensor: 0 }))
     ));
-    let e = match Int8Engine::with_schedule(&b16, Schedule::Streamed) {
-        Ok(_) => panic!("the streamed schedule ran an int16 blob"),
-        Err(e) => e,
-    };
-    assert!(e.to_string().contains("int8 blobs only"), "{e}");
+}
+
+/// The streamed schedule on int16 and `auto` blobs of the four networks (random float
+/// weights calibrated on generated scenes, so every ECA gate and addition carries signal):
+/// the smallest streamed plan and one within twice its arena give the tensor schedule's maps
+/// and grasps, and the smallest plan of an all-int16 blob is larger than the int8 one.
+#[test]
+fn streamed_int16_and_auto_blobs_give_the_tensor_schedules_maps() {
+    for (k, spec) in specs().into_iter().enumerate() {
+        let (model, inputs) = model_and_inputs(spec, 30 + k as u64);
+        let graph = *model.graph();
+        let int8_streamed = stream_plan(&graph).unwrap().bytes();
+        for mode in [PrecisionMode::Int16, PrecisionMode::Auto] {
+            let b = blob(&model, &inputs, mode);
+            let mut tensors = Int8Engine::with_schedule(&b, Schedule::Tensors).unwrap();
+            let mut smallest = Int8Engine::with_schedule(&b, Schedule::Streamed).unwrap();
+            let budget = 2 * smallest.arena_bytes();
+            let mut within =
+                Int8Engine::with_stream_budget(&b, Schedule::Streamed, Some(budget)).unwrap();
+            assert!(within.arena_bytes() <= budget);
+            if mode == PrecisionMode::Int16 {
+                assert!(
+                    smallest.arena_bytes() > int8_streamed,
+                    "{spec:?}: int16 arena {} vs int8 {int8_streamed}",
+                    smallest.arena_bytes()
+                );
+            }
+            for x in &inputs {
+                let want = tensors.run(x, |_, _| {}).unwrap();
+                for e in [&mut smallest, &mut within] {
+                    let got = e.run(x, |_, _| {}).unwrap();
+                    assert!(got.maps == want.maps, "{spec:?} {mode}: other maps");
+                    assert_eq!(got.grasps, want.grasps, "{spec:?} {mode}");
+                }
+            }
+        }
+    }
 }

@@ -50,6 +50,7 @@ fn blob_sizes_are_the_readme_figures() {
             pack: eca_grasp::blob::Packing::Portable,
             precision: quantize_tool::precision::PrecisionMode::Int8,
             arena_budget: None,
+            arena_schedule: quantize_tool::schedule::Schedule::Tensors,
         };
         let report = pipeline::run(&cfg).expect("quantize");
         let on_disk = std::fs::metadata(&cfg.out).unwrap().len() as usize;

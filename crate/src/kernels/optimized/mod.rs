@@ -570,6 +570,33 @@ macro_rules! optimized_backend {
                 p.run(input, output)
             }
 
+            fn wide_conv_row(
+                p: &WideConv<'_>,
+                input: Rows<'_>,
+                oy: usize,
+                row: &mut [u8],
+            ) -> Result<(), KernelError> {
+                // The `SMLAD` kernels' rows (on every mode: a row is too short for the host's
+                // gathering kernel to pay, and their sums are exact, so the bytes are the
+                // reference's).
+                let ring = bytemuck::cast_slice::<i8, u8>(input.data());
+                if wide_dsp::eligible(p) {
+                    if let Ok(x) = bytemuck::try_cast_slice::<u8, i16>(ring) {
+                        p.validate()?;
+                        p.check_row(&input, oy, row.len())?;
+                        wide_dsp::conv16_row(p, x, input.slots(), oy, row);
+                        return Ok(());
+                    }
+                }
+                if wide_dsp::eligible8(p) {
+                    p.validate()?;
+                    p.check_row(&input, oy, row.len())?;
+                    wide_dsp::conv8_row(p, input.data(), input.slots(), oy, row);
+                    return Ok(());
+                }
+                p.run_row_direct(input, oy, row)
+            }
+
             fn conv_row_prepared(
                 k: &ConvKernel<'_>,
                 input: Rows<'_>,

@@ -214,8 +214,34 @@ pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
         };
         for oy in 0..g.output.h {
             let at = |_, iy| iy * row_len;
-            out_row(p, &l, oy, o, nc, [&w0, &w1], x, at, cols, output);
+            out_row(p, &l, oy, oy, o, nc, [&w0, &w1], x, at, cols, output);
         }
+        o += nc;
+    }
+}
+
+/// Output row `oy` of [`conv16`] into `output` (one row), the input rows in the ring `x`
+/// of `slots` rows (row `iy` at `(iy % slots) * in_w * in_c`): the streamed schedule's
+/// 16x8 rows. Each pair of channels is widened once per row.
+pub(crate) fn conv16_row(p: &WideConv<'_>, x: &[i16], slots: usize, oy: usize, output: &mut [u8]) {
+    let g = p.geometry;
+    let l = Layer::new(p);
+    let row_len = g.input.w * g.input.c;
+    let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
+    let cols = Cols {
+        a: 0,
+        b: g.output.w,
+        first: 0,
+    };
+    let at = |_, iy: usize| (iy % slots) * row_len;
+    let mut o = 0;
+    while o < g.output.c {
+        let nc = if o + 1 < g.output.c { 2 } else { 1 };
+        widen(p, o, &l, &mut w0[..l.per_oc]);
+        if nc == 2 {
+            widen(p, o + 1, &l, &mut w1[..l.per_oc]);
+        }
+        out_row(p, &l, oy, 0, o, nc, [&w0, &w1], x, at, cols, output);
         o += nc;
     }
 }
@@ -279,9 +305,30 @@ fn columns(ax: &AxisTaps, a: usize, b: usize) -> (usize, usize) {
 /// [`ROWS_MAX`] (the whole row where it fits), the input it reads is widened to int16 less
 /// the zero point once, and each pair of channels' weights once per strip.
 pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
+    let row_len = p.geometry.input.w * p.geometry.input.c;
+    conv8_rows(p, x, |iy| iy * row_len, 0..p.geometry.output.h, true, output);
+}
+
+/// Output row `oy` of [`conv8`] into `output` (one row), the input rows in the ring `x` of
+/// `slots` rows: the streamed schedule's int8-to-int16 rows.
+pub(crate) fn conv8_row(p: &WideConv<'_>, x: &[i8], slots: usize, oy: usize, output: &mut [u8]) {
+    let row_len = p.geometry.input.w * p.geometry.input.c;
+    conv8_rows(p, x, |iy| (iy % slots) * row_len, oy..oy + 1, false, output);
+}
+
+/// Output rows `oys` of [`conv8`], input row `iy` at `x[row_start(iy)..]`, into `output`:
+/// the whole output (`whole`) or the one row `oys` holds.
+fn conv8_rows(
+    p: &WideConv<'_>,
+    x: &[i8],
+    row_start: impl Fn(usize) -> usize,
+    oys: core::ops::Range<usize>,
+    whole: bool,
+    output: &mut [u8],
+) {
     let g = p.geometry;
     let l = Layer::new(p);
-    let (iw, ic, ow) = (g.input.w, g.input.c, g.output.w);
+    let (ic, ow) = (g.input.c, g.output.w);
     let zp = p.input_zero_point;
     let (rows_n, _) = reach(&g.spec);
     // Columns of input one strip may widen, and a strip of output columns within them.
@@ -297,7 +344,8 @@ pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
     }
     let mut rows = [0i16; ROWS_MAX];
     let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
-    for oy in 0..g.output.h {
+    for oy in oys {
+        let out_y = if whole { oy } else { 0 };
         let (jy0, jy1) = l.ay.valid(oy);
         let by = l.ay.base(oy);
         for a in (0..ow).step_by(strip) {
@@ -306,7 +354,7 @@ pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
             let span = (hi - lo) * ic;
             for jy in jy0..jy1 {
                 let iy = (by + (jy * l.ay.step()) as isize) as usize;
-                let src = &x[(iy * iw + lo) * ic..][..span];
+                let src = &x[row_start(iy) + lo * ic..][..span];
                 let dst = &mut rows[(jy - jy0) * span..][..span];
                 for (d, &v) in dst.iter_mut().zip(src) {
                     *d = (i32::from(v) - zp) as i16;
@@ -322,7 +370,7 @@ pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
                 // Input column `ix` of kernel row `jy` is at `(jy - jy0) * span + (ix - lo) * ic`.
                 let at = |jy: usize, _| (jy - jy0) * span;
                 let cols = Cols { a, b, first: lo };
-                out_row(p, &l, oy, o, nc, [&w0, &w1], &rows, at, cols, output);
+                out_row(p, &l, oy, out_y, o, nc, [&w0, &w1], &rows, at, cols, output);
                 o += nc;
             }
         }
@@ -340,13 +388,15 @@ struct Cols {
 
 /// Output row `oy` of channels `o..o + nc` (widened weights `w`), columns `cols.a..cols.b`,
 /// the input rows read from `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase,
-/// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that.
+/// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that; written as
+/// row `out_y` of `output`.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn out_row(
     p: &WideConv<'_>,
     l: &Layer,
     oy: usize,
+    out_y: usize,
     o: usize,
     nc: usize,
     w: [&[i16]; 2],
@@ -415,7 +465,7 @@ fn out_row(
                             rescale[c].shift,
                         ),
                     };
-                    let i = (oy * ow + opx) * oc + o + c;
+                    let i = (out_y * ow + opx) * oc + o + c;
                     store(output, p.output.precision, i, p.output.finish(r));
                 }
             }

@@ -12,7 +12,7 @@ use eca_grasp::kernels::{EcaScalars, ResampleGeometry, ADD_LEFT_SHIFT};
 use eca_grasp::plan::{plan, plan_mixed};
 use eca_grasp::quant::{Rescale, MULTIPLIER_MIN, SHIFT_MAX, SHIFT_MIN};
 use eca_grasp::runner::Runner;
-use eca_grasp::stream::{stream_plan, StreamRunner};
+use eca_grasp::stream::{stream_plan, stream_plan_mixed, StreamRunner};
 
 /// The workspace's one deterministic generator (reproducible blobs).
 pub use eca_grasp::rng::Rng;
@@ -160,7 +160,9 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) -> u32 {
 
 /// [`run_both`] for a model with an int16 tensor: the tensor schedule runs it (its arena
 /// from [`plan_mixed`]), every dequantized output is finite and the grasps decode; the
-/// streamed schedule refuses it with [`StreamError::Int16`].
+/// streamed schedule planned for its int16 tensors (`stream_plan_mixed`, the smallest plan
+/// and the one keeping every tensor it can) gives the same maps and grasps, and an int8
+/// plan is refused with [`StreamError::PrecisionMismatch`].
 pub fn run_int16(model: &Model<'_>, frame: &[i8]) -> u32 {
     let g = model.graph();
     let spec = model.spec();
@@ -190,16 +192,44 @@ pub fn run_int16(model: &Model<'_>, frame: &[i8]) -> u32 {
             assert!(v.is_finite(), "non-finite grasp {gr:?} ({spec:?})");
         }
     }
+    let crc = runner.maps_crc32();
     let sp = stream_plan(g).unwrap_or_else(|e| fail("stream_plan", &e));
     let mut sbuf = vec![0u8; sp.bytes() + 16];
     match StreamRunner::new(*model, &sp, align_arena(&mut sbuf)) {
-        Err(eca_grasp::runner::RunError::Stream(eca_grasp::stream::StreamError::Int16 {
-            ..
-        })) => {}
-        Err(e) => fail("StreamRunner::new (expected its Int16 refusal)", &e),
-        Ok(_) => panic!("the streamed schedule accepted an int16 model ({spec:?})"),
+        Err(eca_grasp::runner::RunError::Stream(
+            eca_grasp::stream::StreamError::PrecisionMismatch { tensor },
+        )) => assert_eq!(
+            tensor,
+            model.wide_mask().trailing_zeros() as usize,
+            "the first int16 tensor"
+        ),
+        Err(e) => fail("StreamRunner::new (expected its PrecisionMismatch refusal)", &e),
+        Ok(_) => panic!("an int8 streamed plan accepted an int16 model ({spec:?})"),
     }
-    runner.maps_crc32()
+    for keep in [0, u64::MAX] {
+        let sp = match stream_plan_mixed(g, keep, model.wide_mask()) {
+            Ok(p) => p,
+            // Keeping every tensor may need more steps than the table holds.
+            Err(eca_grasp::stream::StreamError::TooManySteps) if keep != 0 => continue,
+            Err(e) => fail("stream_plan_mixed", &e),
+        };
+        let mut sbuf = vec![0u8; sp.bytes() + 16];
+        let mut streamed = StreamRunner::new(*model, &sp, align_arena(&mut sbuf))
+            .unwrap_or_else(|e| fail("StreamRunner::new (mixed plan)", &e));
+        let det = streamed
+            .run_detect::<4>(frame, &TINY_DECODE)
+            .unwrap_or_else(|e| fail("StreamRunner::run_detect (mixed plan)", &e));
+        assert_eq!(
+            det.maps_crc32, crc,
+            "schedules differ on a mixed model ({spec:?}, keep {keep:#x})"
+        );
+        assert_eq!(
+            grasp_bits(&det.grasps),
+            grasp_bits(&grasps),
+            "schedules decode a mixed model differently ({spec:?})"
+        );
+    }
+    crc
 }
 
 /// Every field of every grasp, as bits (equal bits: the same grasps, -0.0 and NaN included).
