@@ -46,8 +46,8 @@
 #                  blob's weight packing (`quantize --pack`); the host unpacks it for its run
 #   PRECISION      int8 | int16 | auto       (default: int8): the blob's activation precision
 #                  (`quantize --precision`); the firmware is built with FW_INT16 set to the
-#                  blob's int16 tensors (`quantize inspect`), so its arena is planned for them.
-#                  The tensor schedule only: the streamed one runs int8 blobs.
+#                  blob's int16 tensors (`quantize inspect`), so its arena is planned for them
+#                  (either schedule: the streamed plan sizes its int16 rows at two bytes).
 #   ARENA_BUDGET   bytes                     (PRECISION=auto only; default: the quantizer's,
 #                  1.5 x the all-int8 tensor arena)
 #   EXPECT_REFUSED=1  the firmware must refuse the blob when it prepares it (a blob packed for
@@ -100,7 +100,6 @@ case "$PACK" in portable | m55) ;; *) echo "FAIL: PACK=$PACK (portable or m55)" 
 case "$SCHEDULE" in tensors | streamed) ;; *) echo "FAIL: SCHEDULE=$SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
 PRECISION="${PRECISION:-int8}"
 case "$PRECISION" in int8 | int16 | auto) ;; *) echo "FAIL: PRECISION=$PRECISION (int8, int16 or auto)" >&2; exit 1 ;; esac
-[ "$PRECISION" = int8 ] || [ "$SCHEDULE" = tensors ] || { echo "FAIL: PRECISION=$PRECISION runs the tensor schedule only" >&2; exit 1; }
 [ -z "${ARENA_BUDGET:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_BUDGET is for PRECISION=auto" >&2; exit 1; }
 [ -z "${STREAM_BUDGET:-}" ] || [ "$SCHEDULE" = streamed ] || { echo "FAIL: STREAM_BUDGET is for SCHEDULE=streamed" >&2; exit 1; }
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
@@ -334,9 +333,10 @@ if [ "$CPU" = cortex-m7 ]; then
 fi
 
 step "figures"
-FULL_ELF="$WORK/$ELF_NAME-full.elf"
-[ "$SCHEDULE" = streamed ] && FULL_ELF="$WORK/$ELF_NAME-streamed.elf"
-[ -n "$FW_INT16" ] && FULL_ELF="$WORK/$ELF_NAME-int16.elf"
+FULL_FEATURES=""
+[ "$SCHEDULE" = streamed ] && FULL_FEATURES=streamed
+[ -n "$FW_INT16" ] && FULL_FEATURES="${FULL_FEATURES:+$FULL_FEATURES,}int16"
+FULL_ELF="$WORK/$ELF_NAME-${FULL_FEATURES:-full}.elf"
 "$FW/elf-sizes.sh" "$FULL_ELF"
 echo "  of which the blob $(stat -c %s "$FW/assets/model.egq") bytes and the frame $(stat -c %s "$FW/assets/frame.bin") bytes (section .assets, $FRAME frame)"
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.3f", a / b }'; }
@@ -385,6 +385,6 @@ elif [ -n "$PLUGIN" ]; then
         echo "note: the plugin printed no instruction count; skipped"
     fi
     # Leave the normal build as the last one, so a plain `cargo run --release` needs no rebuild.
-    if [ "$SCHEDULE" = streamed ]; then fw_build streamed >/dev/null; else fw_build "${FW_INT16:+int16}" >/dev/null; fi
+    fw_build "$FULL_FEATURES" >/dev/null
 fi
 echo "firmware OK"

@@ -51,7 +51,7 @@ use eca_grasp::preprocess::{
 };
 use eca_grasp::quant::QuantParams;
 use eca_grasp::runner::{RunError, Runner};
-use eca_grasp::stream::{stream_plan, Detection, StreamPlan, StreamRunner};
+use eca_grasp::stream::{stream_plan_mixed, Detection, StreamPlan, StreamRunner};
 
 /// A status code: [`EG_OK`] (0) or one of the `EG_ERR_*` codes. [`eg_status_str`] gives
 /// its text.
@@ -624,11 +624,19 @@ pub unsafe extern "C" fn eg_model_release(model: *mut eg_model) -> eg_status {
     })())
 }
 
+/// The streamed plan of `model`, sized for its int16 tensors (`Err`: it has none).
+fn streamed_plan(model: &Model<'_>) -> Result<StreamPlan, eg_status> {
+    stream_plan_mixed(model.graph(), 0, model.wide_mask()).map_err(|_| EG_ERR_NO_STREAMED_SCHEDULE)
+}
+
 /// Bytes of the streamed schedule's arena for `model` (`Err`: it has none).
 fn streamed_bytes(model: &Model<'_>) -> Result<usize, eg_status> {
-    stream_plan(model.graph())
-        .map(|p| p.bytes())
-        .map_err(|_| EG_ERR_NO_STREAMED_SCHEDULE)
+    streamed_plan(model).map(|p| p.bytes())
+}
+
+/// Bytes of the input frame of `model` (two a value for an int16 input).
+fn input_bytes(model: &Model<'_>) -> usize {
+    model.graph().input_shape().len() * model.precision(0).bytes()
 }
 
 /// Fills `info` with what the blob in `model` holds (network, sizes, the tensor schedule's
@@ -707,7 +715,7 @@ pub unsafe extern "C" fn eg_arena_size(
         }
         let (arena, input) = match schedule {
             EG_SCHEDULE_TENSORS => (plan(m.graph()).bytes(), 0),
-            EG_SCHEDULE_STREAMED => (streamed_bytes(&m)?, m.graph().input_shape().len()),
+            EG_SCHEDULE_STREAMED => (streamed_bytes(&m)?, input_bytes(&m)),
             _ => return Err(EG_ERR_ARGUMENT),
         };
         // SAFETY: `arena_bytes` is non-null (checked), a writable `size_t` (the caller's
@@ -794,11 +802,11 @@ pub unsafe extern "C" fn eg_runner_init(
                 arena_len,
             }
         } else {
-            let plan = stream_plan(m.graph()).map_err(|_| EG_ERR_NO_STREAMED_SCHEDULE)?;
+            let plan = streamed_plan(&m)?;
             if arena_len < plan.bytes() {
                 return Err(EG_ERR_ARENA_TOO_SMALL);
             }
-            let need = m.graph().input_shape().len();
+            let need = input_bytes(&m);
             check_extent(input, input_len)?;
             if input_len < need {
                 return Err(EG_ERR_INPUT_SIZE);

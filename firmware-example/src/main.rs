@@ -44,7 +44,7 @@ use eca_grasp::graph::{Graph, NetSpec, MAX_TENSORS};
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 use eca_grasp::plan::{plan, plan_mixed, Plan};
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
-use eca_grasp::stream::{stream_plan_keeping, StreamPlan};
+use eca_grasp::stream::{stream_plan_mixed, StreamPlan};
 
 /// `ARCH`, `IN_CHANNELS`, `CHANNELS` and `SIZE`, fixed at build time by `FW_ARCH`,
 /// `FW_CHANNELS` and `FW_SIZE` (build.rs).
@@ -107,12 +107,19 @@ const _: () = assert!(
     "FW_INT16 names int16 tensors: build with --features int16"
 );
 
-// The streamed schedule runs int8 models only.
+/// [`INT16`] as the streamed planner's mask (bit `t`: tensor `t`).
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
-const _: () = assert!(
-    spec::INT16_TENSORS.is_empty(),
-    "FW_INT16: the streamed schedule runs int8 blobs only"
-);
+const WIDE: u64 = {
+    let mut m = 0u64;
+    let mut t = 0;
+    while t < MAX_TENSORS && t < 64 {
+        if INT16[t] {
+            m |= 1 << t;
+        }
+        t += 1;
+    }
+    m
+};
 
 // FW_KEEP plans the streamed schedule; the tensor schedule keeps every tensor anyway.
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
@@ -121,13 +128,14 @@ const _: () = assert!(
     "FW_KEEP is the streamed plan's keep mask: build with --features streamed"
 );
 
-/// The streamed schedule of [`GRAPH`] (feature `streamed`), computed at compile time. In
+/// The streamed schedule of [`GRAPH`] (feature `streamed`; two bytes a value for the
+/// [`INT16`] tensors), computed at compile time. In
 /// `.data` (copied from flash at boot), so that on the STM32H743 the step table the runner
 /// reads at every step is in the zero-wait-state DTCM with the stack (13,672 bytes for
 /// ECA-GraspNet C = 16 at 224 x 224).
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
 #[link_section = ".data.stream_plan"]
-static STREAM_PLAN: StreamPlan = match stream_plan_keeping(&GRAPH, spec::STREAM_KEEP) {
+static STREAM_PLAN: StreamPlan = match stream_plan_mixed(&GRAPH, spec::STREAM_KEEP, WIDE) {
     Ok(p) => p,
     Err(_) => panic!("GRAPH has no streamed schedule with FW_KEEP's mask"),
 };
@@ -137,15 +145,16 @@ static STREAM_PLAN: StreamPlan = match stream_plan_keeping(&GRAPH, spec::STREAM_
 pub const ARENA_BYTES: usize = PLAN.bytes();
 /// Bytes of the activation arena.
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
-pub const ARENA_BYTES: usize = match stream_plan_keeping(&GRAPH, spec::STREAM_KEEP) {
+pub const ARENA_BYTES: usize = match stream_plan_mixed(&GRAPH, spec::STREAM_KEEP, WIDE) {
     Ok(p) => p.bytes(),
     Err(_) => panic!("GRAPH has no streamed schedule with FW_KEEP's mask"),
 };
 
 /// Bytes of the input frame buffer (the streamed schedule reads the frame outside the
-/// arena; the tensor schedule keeps it in the arena and needs none).
+/// arena; the tensor schedule keeps it in the arena and needs none): two a value for an
+/// int16 input.
 #[cfg(all(not(feature = "layer-bench"), feature = "streamed"))]
-pub const FRAME_BYTES: usize = GRAPH.input_shape().len();
+pub const FRAME_BYTES: usize = GRAPH.input_shape().len() * if INT16[0] { 2 } else { 1 };
 /// Bytes of the input frame buffer (none: the tensor schedule's input is in the arena).
 #[cfg(all(not(feature = "layer-bench"), not(feature = "streamed")))]
 pub const FRAME_BYTES: usize = 0;

@@ -479,14 +479,29 @@ pub fn run_both(model: &Model<'_>, frame: &[i8]) {
     let sp = cached_stream_plan(g).unwrap_or_else(|e| fail("stream_plan", &e));
     let mut sbuf = vec![0u8; sp.bytes() + 16];
     if !model.is_int8() {
-        // The streamed schedule runs int8 models: an int16 one is its typed refusal.
+        // An int8 streamed plan refuses an int16 model with its typed error ...
         match StreamRunner::new(*model, &sp, align_arena(&mut sbuf)) {
-            Err(eca_grasp::runner::RunError::Stream(eca_grasp::stream::StreamError::Int16 {
-                ..
-            })) => {}
-            Err(e) => fail("StreamRunner::new (expected its Int16 refusal)", &e),
-            Ok(_) => panic!("the streamed schedule accepted an int16 model ({spec:?})"),
+            Err(eca_grasp::runner::RunError::Stream(
+                eca_grasp::stream::StreamError::PrecisionMismatch { .. },
+            )) => {}
+            Err(e) => fail("StreamRunner::new (expected its PrecisionMismatch refusal)", &e),
+            Ok(_) => panic!("an int8 streamed plan accepted an int16 model ({spec:?})"),
         }
+        // ... and the plan of its int16 tensors runs it to the tensor schedule's maps, on
+        // the host's kernels and the boards'.
+        let mp = eca_grasp::stream::stream_plan_mixed(g, 0, model.wide_mask())
+            .unwrap_or_else(|e| fail("stream_plan_mixed", &e));
+        let mut mbuf = vec![0u8; mp.bytes() + 16];
+        let mut streamed = StreamRunner::new(*model, &mp, align_arena(&mut mbuf))
+            .unwrap_or_else(|e| fail("StreamRunner::new (mixed plan)", &e));
+        let det = streamed
+            .run_detect::<4>(frame, &TINY_DECODE)
+            .unwrap_or_else(|e| fail("StreamRunner::run_detect (mixed plan)", &e));
+        assert_eq!(det.maps_crc32, runner.maps_crc32(), "schedules differ (mixed)");
+        let det = streamed
+            .run_detect_with::<eca_grasp::kernels::optimized::SmladTiles, 4>(frame, &TINY_DECODE)
+            .unwrap_or_else(|e| fail("StreamRunner::run_detect_with (mixed plan)", &e));
+        assert_eq!(det.maps_crc32, runner.maps_crc32(), "schedules differ (mixed, boards)");
         // The boards' 16x8 kernels (the SMLAD ones, in their portable form) give its bytes.
         use eca_grasp::kernels::optimized::SmladTiles;
         let p = eca_grasp::prepare::Prepared::for_backend::<SmladTiles>(*model)

@@ -15,6 +15,7 @@ use quantize_tool::calibrate::{calibrate, DEFAULT_METHOD};
 use quantize_tool::cornell::{self, Prepared};
 use quantize_tool::eval::load_float_model;
 use quantize_tool::precision::{all_int16, arena_bytes, blob_for, choose_auto};
+use quantize_tool::schedule::Schedule;
 
 /// One network's stated figures.
 struct Net {
@@ -119,8 +120,15 @@ fn run(auto: bool) {
         let obs = calibrate(&model, &inputs).expect("calibrate");
         let (precisions, label) = if auto {
             let budget = arena_bytes(&graph, &[]) / 2 * 3;
-            let (p, c) = choose_auto(&model, &obs, DEFAULT_METHOD, &inputs, budget, AUTO_INPUTS)
-                .expect("auto");
+            let (p, c) = choose_auto(
+                &model,
+                &obs,
+                DEFAULT_METHOD,
+                &inputs,
+                (Schedule::Tensors, budget),
+                AUTO_INPUTS,
+            )
+            .expect("auto");
             assert!(c.arena_bytes <= budget);
             (p, "auto")
         } else {
@@ -273,5 +281,59 @@ fn error_sources_on_cornell() {
             net.name
         );
         assert_eq!((agree_w, agree_in), stated, "{}", net.name);
+    }
+}
+
+/// `auto` with its budget on the streamed schedule's arena (`--arena-schedule streamed`):
+/// the budget at 1, 1.25, 1.5 and 2 times the all-int8 smallest streamed arena. Exploratory:
+/// prints the figures.
+#[test]
+#[ignore]
+fn auto_within_the_streamed_arena_on_cornell() {
+    use quantize_tool::precision::schedule_arena_bytes;
+    let Some(shared) = shared_dir("int16_cornell streamed auto") else {
+        return;
+    };
+    for net in NETS {
+        let weights = if net.shared {
+            shared.join(net.weights)
+        } else {
+            workspace_root().join(net.weights)
+        };
+        let model = load_float_model(&weights, None, net.size).expect("load the model");
+        let graph = *model.graph();
+        let prep = prepared(&shared, net.channels, net.size);
+        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
+        let obs = calibrate(&model, &inputs).expect("calibrate");
+        let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).unwrap();
+        let all16 = schedule_arena_bytes(Schedule::Streamed, &graph, &all_int16(&graph)).unwrap();
+        eprintln!("{}: int8 streamed arena {base}, all-int16 streamed arena {all16}", net.name);
+        for (num, den) in [(1, 1), (5, 4), (3, 2), (2, 1)] {
+            let budget = base * num / den;
+            let (p, c) = choose_auto(
+                &model,
+                &obs,
+                DEFAULT_METHOD,
+                &inputs,
+                (Schedule::Streamed, budget),
+                AUTO_INPUTS,
+            )
+            .expect("auto");
+            let blob = blob_for(&model, &obs, DEFAULT_METHOD, &p, "x").expect("quantize");
+            let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
+            let wide = p
+                .iter()
+                .filter(|&&p| p == eca_grasp::kernels::Precision::Int16)
+                .count();
+            eprintln!(
+                "{} streamed budget {budget} ({num}/{den}): arena {}, {wide} of {} int16, correct {}/50 (float {}), agree {}/50",
+                net.name,
+                c.arena_bytes,
+                graph.tensor_count(),
+                cmp.int8_correct,
+                cmp.float_correct,
+                cmp.agree
+            );
+        }
     }
 }
