@@ -635,7 +635,7 @@ fn streamed_bytes(model: &Model<'_>) -> Result<usize, eg_status> {
 }
 
 /// Bytes of the input frame of `model` (two a value for an int16 input).
-fn input_bytes(model: &Model<'_>) -> usize {
+fn frame_bytes(model: &Model<'_>) -> usize {
     model.graph().input_shape().len() * model.precision(0).bytes()
 }
 
@@ -715,7 +715,7 @@ pub unsafe extern "C" fn eg_arena_size(
         }
         let (arena, input) = match schedule {
             EG_SCHEDULE_TENSORS => (plan(m.graph()).bytes(), 0),
-            EG_SCHEDULE_STREAMED => (streamed_bytes(&m)?, input_bytes(&m)),
+            EG_SCHEDULE_STREAMED => (streamed_bytes(&m)?, frame_bytes(&m)),
             _ => return Err(EG_ERR_ARGUMENT),
         };
         // SAFETY: `arena_bytes` is non-null (checked), a writable `size_t` (the caller's
@@ -806,7 +806,7 @@ pub unsafe extern "C" fn eg_runner_init(
             if arena_len < plan.bytes() {
                 return Err(EG_ERR_ARENA_TOO_SMALL);
             }
-            let need = input_bytes(&m);
+            let need = frame_bytes(&m);
             check_extent(input, input_len)?;
             if input_len < need {
                 return Err(EG_ERR_INPUT_SIZE);

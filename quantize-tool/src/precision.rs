@@ -228,25 +228,33 @@ pub struct AutoChoice {
     pub arena_bytes: usize,
 }
 
-/// `auto`: the precisions of the greedy promotion under `budget` arena bytes of `schedule`
-/// (module docs), measured on `inputs` (at most `max_inputs` of them).
-pub fn choose_auto(
+/// What `auto` measures once per model, whatever the budget: the all-int8 blob's output
+/// error and each precision group's alone ([`measure_groups`]); [`choose_within`] then picks
+/// the groups for one budget.
+#[derive(Clone, Debug)]
+pub struct GroupErrors {
+    /// The all-int8 output error.
+    pub int8: f64,
+    /// Per group (its representative tensor, [`groups`]): the output error with only that
+    /// group int16.
+    pub alone: Vec<(usize, f64)>,
+    /// The float head maps of the measured inputs, for the final blob's error.
+    floats: Vec<[Vec<f32>; 4]>,
+    /// The measured inputs.
+    inputs: Vec<Tensor>,
+}
+
+/// `auto`'s measurements (module docs) on `inputs` (at most `max_inputs` of them): the
+/// blob of every group alone, run on each input against the float model.
+pub fn measure_groups(
     model: &FloatModel,
     obs: &Observer,
     method: Method,
     inputs: &[Tensor],
-    (schedule, budget): (Schedule, usize),
     max_inputs: usize,
-) -> Result<(Vec<Precision>, AutoChoice)> {
+) -> Result<GroupErrors> {
     let graph = *model.graph();
     let n = graph.tensor_count();
-    let arena = |p: &[Precision]| schedule_arena_bytes(schedule, &graph, p);
-    let base_bytes = arena(&[])?;
-    if budget < base_bytes {
-        bail!(
-            "--arena-budget {budget} is below the all-int8 arena of {base_bytes} bytes ({schedule} schedule)"
-        );
-    }
     let inputs = &inputs[..inputs.len().min(max_inputs.max(1))];
     let outs = graph.outputs();
     let floats: Vec<[Vec<f32>; 4]> = inputs
@@ -262,23 +270,81 @@ pub fn choose_auto(
     let mut roots: Vec<usize> = g.clone();
     roots.sort_unstable();
     roots.dedup();
-    let promote = |set: &[usize]| -> Vec<Precision> {
-        (0..n)
-            .map(|t| {
-                if set.contains(&g[t]) {
-                    Precision::Int16
-                } else {
-                    Precision::Int8
-                }
-            })
-            .collect()
-    };
-    // Each group alone: the error it removes.
-    let mut tried = Vec::new();
+    let mut alone = Vec::new();
     for &r in &roots {
-        let p = promote(&[r]);
+        let p = promote(&g, &[r]);
         let e = output_error(&blob_for(model, obs, method, &p, "")?, inputs, &floats)?;
-        let cost = arena(&p)?.saturating_sub(base_bytes);
+        alone.push((r, e));
+    }
+    Ok(GroupErrors {
+        int8: e0,
+        alone,
+        floats,
+        inputs: inputs.to_vec(),
+    })
+}
+
+/// Every tensor of the groups `set` (representatives) int16, the others int8.
+fn promote(g: &[usize], set: &[usize]) -> Vec<Precision> {
+    g.iter()
+        .map(|r| {
+            if set.contains(r) {
+                Precision::Int16
+            } else {
+                Precision::Int8
+            }
+        })
+        .collect()
+}
+
+/// `auto`: the precisions of the greedy promotion under `budget` arena bytes of `schedule`
+/// (module docs), measured on `inputs` (at most `max_inputs` of them).
+pub fn choose_auto(
+    model: &FloatModel,
+    obs: &Observer,
+    method: Method,
+    inputs: &[Tensor],
+    (schedule, budget): (Schedule, usize),
+    max_inputs: usize,
+) -> Result<(Vec<Precision>, AutoChoice)> {
+    let graph = *model.graph();
+    // The budget is checked before the (long) measurements.
+    let base_bytes = schedule_arena_bytes(schedule, &graph, &[])?;
+    check_budget(schedule, budget, base_bytes)?;
+    let measured = measure_groups(model, obs, method, inputs, max_inputs)?;
+    choose_within(model, obs, method, &measured, (schedule, budget))
+}
+
+fn check_budget(schedule: Schedule, budget: usize, base_bytes: usize) -> Result<()> {
+    if budget < base_bytes {
+        bail!(
+            "--arena-budget {budget} is below the all-int8 arena of {base_bytes} bytes ({schedule} schedule)"
+        );
+    }
+    Ok(())
+}
+
+/// The greedy promotion of [`choose_auto`] under `budget` arena bytes of `schedule`, from
+/// measurements already taken ([`measure_groups`]): groups in order of the output error each
+/// removes alone per arena byte it adds (a free promotion first), each kept if the arena
+/// stays within the budget; groups that remove no error are left int8.
+pub fn choose_within(
+    model: &FloatModel,
+    obs: &Observer,
+    method: Method,
+    measured: &GroupErrors,
+    (schedule, budget): (Schedule, usize),
+) -> Result<(Vec<Precision>, AutoChoice)> {
+    let graph = *model.graph();
+    let n = graph.tensor_count();
+    let arena = |p: &[Precision]| schedule_arena_bytes(schedule, &graph, p);
+    let base_bytes = arena(&[])?;
+    check_budget(schedule, budget, base_bytes)?;
+    let g = groups(&graph);
+    let e0 = measured.int8;
+    let mut tried = Vec::new();
+    for &(r, e) in &measured.alone {
+        let cost = arena(&promote(&g, &[r]))?.saturating_sub(base_bytes);
         tried.push((r, e, cost));
     }
     // Most error removed per byte first (a free promotion first of all).
@@ -295,7 +361,7 @@ pub fn choose_auto(
         }
         let mut next = chosen.clone();
         next.push(r);
-        let b = arena(&promote(&next))?;
+        let b = arena(&promote(&g, &next))?;
         if b <= budget {
             promoted.push(Promotion {
                 tensors: (0..n)
@@ -309,11 +375,11 @@ pub fn choose_auto(
             bytes = b;
         }
     }
-    let precisions = promote(&chosen);
+    let precisions = promote(&g, &chosen);
     let error = output_error(
         &blob_for(model, obs, method, &precisions, "")?,
-        inputs,
-        &floats,
+        &measured.inputs,
+        &measured.floats,
     )?;
     Ok((
         precisions,

@@ -488,3 +488,32 @@ fn mixed_precision_plans_give_the_tensor_schedules_maps() {
         }
     }
 }
+
+/// The streamed arenas of ECA-GraspNet C = 16 with every tensor int16, as the README states
+/// them: 161,920 B at 112 x 112 (the firmware's all-int16 run; 92,288 B int8) and 523,904 B
+/// at 224 x 224 (284,928 B int8), against 1,003,520 B and 4,014,080 B for the tensor
+/// schedule. Two bytes a value double only the rows and the bottleneck, so the streamed
+/// all-int16 arena is well under twice the int8 one.
+#[test]
+fn all_int16_streamed_arenas_are_the_stated_ones() {
+    use eca_grasp::plan::plan_mixed;
+    use eca_grasp::stream::stream_plan_mixed;
+    for (side, int8, int16, tensors16) in [
+        (112, 92_288, 161_920, 1_003_520),
+        (224, 284_928, 523_904, 4_014_080),
+    ] {
+        let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 16, side, side)).unwrap();
+        let all = (0..g.tensor_count()).fold(0u64, |m, t| m | 1 << t);
+        assert_eq!(stream_plan(&g).unwrap().bytes(), int8, "{side}: int8");
+        let p = stream_plan_mixed(&g, 0, all).unwrap();
+        assert_eq!(p.bytes(), int16, "{side}: int16");
+        assert_eq!(p.head_bytes(), 2);
+        assert_eq!(
+            plan_mixed(&g, &[true; eca_grasp::graph::MAX_TENSORS]).bytes(),
+            tensors16,
+            "{side}: int16 tensors"
+        );
+        // The executed MACs do not depend on the precision.
+        assert_eq!(p.executed_macs(), stream_plan(&g).unwrap().executed_macs());
+    }
+}

@@ -285,12 +285,12 @@ fn error_sources_on_cornell() {
 }
 
 /// `auto` with its budget on the streamed schedule's arena (`--arena-schedule streamed`):
-/// the budget at 1, 1.25, 1.5 and 2 times the all-int8 smallest streamed arena. Exploratory:
-/// prints the figures.
+/// the budget at 1, 1.25, 1.5 and 2 times the all-int8 smallest streamed arena, from one set
+/// of measurements per network. Exploratory: prints the figures.
 #[test]
 #[ignore]
 fn auto_within_the_streamed_arena_on_cornell() {
-    use quantize_tool::precision::schedule_arena_bytes;
+    use quantize_tool::precision::{choose_within, measure_groups, schedule_arena_bytes};
     let Some(shared) = shared_dir("int16_cornell streamed auto") else {
         return;
     };
@@ -308,15 +308,16 @@ fn auto_within_the_streamed_arena_on_cornell() {
         let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).unwrap();
         let all16 = schedule_arena_bytes(Schedule::Streamed, &graph, &all_int16(&graph)).unwrap();
         eprintln!("{}: int8 streamed arena {base}, all-int16 streamed arena {all16}", net.name);
-        for (num, den) in [(1, 1), (5, 4), (3, 2), (2, 1)] {
+        let measured =
+            measure_groups(&model, &obs, DEFAULT_METHOD, &inputs, AUTO_INPUTS).expect("measure");
+        for (num, den) in [(1, 1), (5, 4), (3, 2), (7, 4), (2, 1)] {
             let budget = base * num / den;
-            let (p, c) = choose_auto(
+            let (p, c) = choose_within(
                 &model,
                 &obs,
                 DEFAULT_METHOD,
-                &inputs,
+                &measured,
                 (Schedule::Streamed, budget),
-                AUTO_INPUTS,
             )
             .expect("auto");
             let blob = blob_for(&model, &obs, DEFAULT_METHOD, &p, "x").expect("quantize");
