@@ -122,6 +122,7 @@ section "firmware: format and lints (its own workspace; needs the assets run-qem
     cargo clippy --release -q --features streamed -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --features layer-bench -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_INT16=0,2,3 cargo clippy --release -q --features int16 -- -D warnings)
+(cd "$FW" && CARGO_TARGET_DIR="$FW/target" FW_INT16=0,2,3 cargo clippy --release -q --features int16,streamed -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" LAYER_BENCH_PRECISION=int16 \
     cargo clippy --release -q --features layer-bench -- -D warnings)
 (cd "$FW" && CARGO_TARGET_DIR="$FW/target" cargo clippy --release -q --target thumbv8m.main-none-eabihf -- -D warnings)

@@ -112,7 +112,9 @@ const _: () = assert!(
 const WIDE: u64 = {
     let mut m = 0u64;
     let mut t = 0;
-    while t < MAX_TENSORS && t < 64 {
+    // The planner's masks are u64: every tensor has its bit.
+    assert!(MAX_TENSORS <= 64);
+    while t < MAX_TENSORS {
         if INT16[t] {
             m |= 1 << t;
         }

@@ -988,6 +988,35 @@ mod tests {
     }
 
     #[test]
+    fn arena_schedule_is_for_auto_and_defaults_to_tensors() {
+        let cfg = |args: &[&str]| {
+            let mut all = vec![
+                "quantize",
+                "--weights",
+                "w",
+                "--calib-synthetic",
+                "2",
+                "--out",
+                "o.egq",
+                "--size",
+                "32",
+            ];
+            all.extend_from_slice(args);
+            let cli = Cli::try_parse_from(all).unwrap();
+            QuantizeConfig::from_args(cli.quantize)
+        };
+        let c = cfg(&["--precision", "auto"]).unwrap();
+        assert_eq!(c.arena_schedule, Schedule::Tensors);
+        let c = cfg(&["--precision", "auto", "--arena-schedule", "streamed"]).unwrap();
+        assert_eq!(c.arena_schedule, Schedule::Streamed);
+        let e = cfg(&["--arena-schedule", "streamed"]).err().unwrap();
+        assert_eq!(
+            e.to_string(),
+            "--arena-schedule applies to --precision auto only"
+        );
+    }
+
+    #[test]
     fn the_documented_scene_limit_is_the_enforced_one() {
         assert_eq!(crate::synth::MAX_SCENES, 1000);
     }

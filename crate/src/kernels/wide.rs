@@ -884,7 +884,12 @@ impl WideEca<'_> {
         self.gates(shape, data, &mut gates);
         for i in 0..shape.len() {
             let q = value(data, Precision::Int16, i);
-            store(data, Precision::Int16, i, self.scaled(q, gates[i % shape.c]));
+            store(
+                data,
+                Precision::Int16,
+                i,
+                self.scaled(q, gates[i % shape.c]),
+            );
         }
         Ok(())
     }
@@ -903,7 +908,7 @@ impl WideEca<'_> {
     /// the values [`WideEca::run_in_place`] gives those pixels.
     pub fn scale_row(&self, gates: &[i32], data: &mut [u8]) -> Result<(), KernelError> {
         let c = gates.len();
-        if c == 0 || data.len() % (2 * c) != 0 {
+        if c == 0 || !data.len().is_multiple_of(2 * c) {
             return Err(KernelError::Length {
                 buffer: Buffer::Input,
                 found: data.len(),
@@ -990,7 +995,11 @@ pub fn resample16_row(
     for ox in 0..ow {
         for ch in 0..c {
             let at = |y: usize, x: usize| {
-                value(&ring[rows.start(y)..][..rows.row_len()], Precision::Int16, x * c + ch)
+                value(
+                    &ring[rows.start(y)..][..rows.row_len()],
+                    Precision::Int16,
+                    x * c + ch,
+                )
             };
             let v = resampled(g, oy, ox, at);
             store(output, Precision::Int16, ox * c + ch, v);

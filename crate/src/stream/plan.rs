@@ -646,8 +646,8 @@ pub const fn stream_plan_mixed(
             let mut c = 0;
             while c < g.len() {
                 if steps[final_step].is_member(c) && reads_tensor(g, c, t) {
-                    let better = host == NONE
-                        || tensor_bytes(g, wide, t) > tensor_bytes(g, wide, host);
+                    let better =
+                        host == NONE || tensor_bytes(g, wide, t) > tensor_bytes(g, wide, host);
                     if better {
                         host = t;
                     }
@@ -824,11 +824,7 @@ pub const fn stream_plan_mixed(
             &crate::grasp::DecodeConfig::DEFAULT,
         )
     } else {
-        crate::grasp::stream_scratch_bytes::<i8>(
-            out.h,
-            out.w,
-            &crate::grasp::DecodeConfig::DEFAULT,
-        )
+        crate::grasp::stream_scratch_bytes::<i8>(out.h, out.w, &crate::grasp::DecodeConfig::DEFAULT)
     };
     let row_base = count;
     let mut row_bufs = bufs;

@@ -437,8 +437,7 @@ fn mixed_precision_plans_give_the_tensor_schedules_maps() {
             assert_ne!(wide, 0, "{arch}: a mixed model");
             let input = frame(&model, 0, 3 + k as u64);
             let mut tbuf = vec![0u8; plan_mixed(g, &model.wide_tensors()).bytes() + 16];
-            let mut runner =
-                Runner::new(model, eca_grasp::arena::align_arena(&mut tbuf)).unwrap();
+            let mut runner = Runner::new(model, eca_grasp::arena::align_arena(&mut tbuf)).unwrap();
             runner.input_mut().copy_from_slice(&input);
             runner.run().unwrap();
             let crc = runner.maps_crc32();
@@ -465,8 +464,7 @@ fn mixed_precision_plans_give_the_tensor_schedules_maps() {
             for p in &plans {
                 let mut sbuf = vec![0u8; p.bytes() + 16];
                 let mut s =
-                    StreamRunner::new(model, p, eca_grasp::arena::align_arena(&mut sbuf))
-                        .unwrap();
+                    StreamRunner::new(model, p, eca_grasp::arena::align_arena(&mut sbuf)).unwrap();
                 let det = s.run_detect::<4>(&input, &TINY_DECODE).unwrap();
                 assert_eq!(
                     det.maps_crc32,

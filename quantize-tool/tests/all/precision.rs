@@ -193,6 +193,71 @@ fn auto_keeps_to_its_budget() {
     assert!(e.contains("below the all-int8 arena"), "{e}");
 }
 
+/// `auto` with its budget on the streamed arena (`--arena-schedule streamed`): the chosen
+/// blob's smallest streamed plan stays within the budget, the default budget is the all-int8
+/// streamed arena itself, `inspect` reports the mixed blob's streamed arena, and a budget
+/// below the int8 streamed arena is refused naming the schedule.
+#[test]
+fn auto_keeps_to_a_streamed_budget() {
+    use eca_grasp::stream::stream_plan_mixed;
+    use quantize_tool::pipeline::AutoBudget;
+    let spec = specs()[0];
+    let (model, inputs) = model_and_inputs(spec, 8);
+    let graph = *model.graph();
+    let base = stream_plan(&graph).unwrap().bytes();
+    let all16 = quantize_tool::precision::schedule_arena_bytes(
+        Schedule::Streamed,
+        &graph,
+        &all_int16(&graph),
+    )
+    .unwrap();
+    assert!(all16 > base);
+    for bytes in [None, Some(base + base / 4), Some(all16)] {
+        let budget = AutoBudget {
+            schedule: Schedule::Streamed,
+            bytes,
+        };
+        assert_eq!(budget.bytes_for(&graph).unwrap(), bytes.unwrap_or(base));
+        let q = quantize_model_with(
+            &model,
+            &inputs,
+            Method::MinMax,
+            PrecisionMode::Auto,
+            budget,
+            "t",
+        )
+        .unwrap();
+        let c = q.auto.expect("auto's report");
+        assert_eq!(c.schedule, Schedule::Streamed);
+        let m = Model::from_bytes(&q.blob).unwrap();
+        let streamed = stream_plan_mixed(&graph, 0, m.wide_mask()).unwrap().bytes();
+        assert_eq!(c.arena_bytes, streamed);
+        assert!(streamed <= bytes.unwrap_or(base), "{streamed}");
+        let r = quantize_tool::inspect::inspect(&q.blob).unwrap();
+        let plan = r
+            .schedules
+            .iter()
+            .find(|p| p.schedule == Schedule::Streamed)
+            .unwrap();
+        assert_eq!(plan.arena_bytes, Some(streamed), "inspect's streamed arena");
+    }
+    let e = quantize_model_with(
+        &model,
+        &inputs,
+        Method::MinMax,
+        PrecisionMode::Auto,
+        AutoBudget {
+            schedule: Schedule::Streamed,
+            bytes: Some(base - 1),
+        },
+        "t",
+    )
+    .err()
+    .map(|e| e.to_string())
+    .unwrap_or_default();
+    assert!(e.contains("(streamed schedule)"), "{e}");
+}
+
 /// Entry `t`'s byte `b` of the tensor table.
 fn entry(t: usize, b: usize) -> usize {
     HEADER_LEN + TENSOR_QUANT_LEN * t + b
@@ -359,7 +424,10 @@ fn mutated_int16_blobs_that_parse_run() {
                 .expect("the mixed plan binds");
             let cfg = eca_grasp::grasp::DecodeConfig::DEFAULT;
             let host = s.run_detect::<4>(&frame, &cfg).expect("streamed run");
-            assert_eq!(host.maps_crc32, crc, "the streamed schedule gave other maps");
+            assert_eq!(
+                host.maps_crc32, crc,
+                "the streamed schedule gave other maps"
+            );
             let boards = s
                 .run_detect_with::<SmladTiles, 4>(&frame, &cfg)
                 .expect("streamed run, boards' kernels");
@@ -376,7 +444,9 @@ fn mutated_int16_blobs_that_parse_run() {
     let arena = eca_grasp::arena::align_arena(&mut arena);
     assert!(matches!(
         StreamRunner::new(m, &sp, arena).err(),
-        Some(RunError::Stream(StreamError::PrecisionMismatch { tensor: 0 }))
+        Some(RunError::Stream(StreamError::PrecisionMismatch {
+            tensor: 0
+        }))
     ));
 }
 

@@ -307,7 +307,10 @@ fn auto_within_the_streamed_arena_on_cornell() {
         let obs = calibrate(&model, &inputs).expect("calibrate");
         let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).unwrap();
         let all16 = schedule_arena_bytes(Schedule::Streamed, &graph, &all_int16(&graph)).unwrap();
-        eprintln!("{}: int8 streamed arena {base}, all-int16 streamed arena {all16}", net.name);
+        eprintln!(
+            "{}: int8 streamed arena {base}, all-int16 streamed arena {all16}",
+            net.name
+        );
         let measured =
             measure_groups(&model, &obs, DEFAULT_METHOD, &inputs, AUTO_INPUTS).expect("measure");
         for (num, den) in [(1, 1), (5, 4), (3, 2), (7, 4), (2, 1)] {

@@ -306,7 +306,14 @@ fn columns(ax: &AxisTaps, a: usize, b: usize) -> (usize, usize) {
 /// the zero point once, and each pair of channels' weights once per strip.
 pub(crate) fn conv8(p: &WideConv<'_>, x: &[i8], output: &mut [u8]) {
     let row_len = p.geometry.input.w * p.geometry.input.c;
-    conv8_rows(p, x, |iy| iy * row_len, 0..p.geometry.output.h, true, output);
+    conv8_rows(
+        p,
+        x,
+        |iy| iy * row_len,
+        0..p.geometry.output.h,
+        true,
+        output,
+    );
 }
 
 /// Output row `oy` of [`conv8`] into `output` (one row), the input rows in the ring `x` of

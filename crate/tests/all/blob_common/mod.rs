@@ -203,7 +203,10 @@ pub fn run_int16(model: &Model<'_>, frame: &[i8]) -> u32 {
             model.wide_mask().trailing_zeros() as usize,
             "the first int16 tensor"
         ),
-        Err(e) => fail("StreamRunner::new (expected its PrecisionMismatch refusal)", &e),
+        Err(e) => fail(
+            "StreamRunner::new (expected its PrecisionMismatch refusal)",
+            &e,
+        ),
         Ok(_) => panic!("an int8 streamed plan accepted an int16 model ({spec:?})"),
     }
     for keep in [0, u64::MAX] {
