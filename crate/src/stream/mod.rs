@@ -60,9 +60,11 @@
 //!   the staging live. Either way [`StreamRunner::run_detect`] gives the same grasps and
 //!   `maps-crc32`, and [`StreamRunner::run_rows`] hands the rows to a caller's sink.
 //!
-//! Every output value is computed by the same int8 kernels ([`crate::kernels::Backend`]'s
-//! row entry points) on the same values, so the four maps are byte-identical to the tensor
-//! schedule's; only the order and the storage change.
+//! Every output value is computed by the same kernels ([`crate::kernels::Backend`]'s row
+//! entry points; for int16 tensors the 16x8 row kernels of [`crate::kernels::wide`]) on the
+//! same values, so the four maps are byte-identical to the tensor schedule's; only the order
+//! and the storage change. A model with int16 tensors runs on the plan of
+//! [`stream_plan_mixed`], which sizes them at two bytes a value.
 
 mod cursor;
 mod plan;

@@ -109,10 +109,11 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
         self.prepared.quant(t)
     }
 
-    /// Runs the graph on `input` (the quantized NHWC frame, [`Graph::input_shape`]'s length)
-    /// with the compile-time [`Active`] backend, handing `sink` each output row as `(y,
-    /// [quality, cos 2θ, sin 2θ, width])` (int8, `w` values each, with the output tensors'
-    /// quantization), `y = 0, 1, .., h - 1` in order. The rows are not kept: a caller that
+    /// Runs the graph on `input` (the quantized NHWC frame, [`Graph::input_shape`]'s length;
+    /// for an int16 input its little-endian bytes, twice that) with the compile-time
+    /// [`Active`] backend, handing `sink` each output row as `(y, [quality, cos 2θ, sin 2θ,
+    /// width])` (int8, `w` values each, with the output tensors' quantization; for int16
+    /// heads the rows' little-endian bytes, `2 w`), `y = 0, 1, .., h - 1` in order. The rows are not kept: a caller that
     /// wants the maps copies them. An error of the sink ends the run and is returned.
     ///
     /// ```
@@ -451,8 +452,8 @@ impl<'m, 'p, 'a> StreamRunner<'m, 'p, 'a> {
 pub struct Detection<const N: usize> {
     /// The grasps, best first (at most `min(N, num_peaks)`).
     pub grasps: heapless::Vec<Grasp, N>,
-    /// CRC-32/ISO-HDLC of the four int8 output maps in [`crate::graph::Head::ALL`] order,
-    /// each row-major: the same figure as [`crate::runner::Runner::maps_crc32`] for the
+    /// CRC-32/ISO-HDLC of the four output maps' bytes (int8, or int16 little-endian) in
+    /// [`crate::graph::Head::ALL`] order, each row-major: the same figure as [`crate::runner::Runner::maps_crc32`] for the
     /// same outputs, computed as the rows pass (the maps are not kept).
     pub maps_crc32: u32,
 }
