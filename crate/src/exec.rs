@@ -153,33 +153,11 @@ fn run_wide<B: Backend>(
             B::wide_conv(c, inp, out).map_err(err)
         }
         WideKernel::Eca { params, shape } => {
-            if a != io.out {
-                let [out, inp] = carve(arena, [io.out.clone(), a])?;
-                if out.len() != inp.len() {
-                    return Err(err(KernelError::Length {
-                        buffer: crate::kernels::Buffer::Output,
-                        found: out.len(),
-                        expected: inp.len(),
-                    }));
-                }
-                out.copy_from_slice(inp);
-            }
+            copy_to_output(arena, &io.out, a, n)?;
             let [data] = carve(arena, [io.out.clone()])?;
             params.run_in_place(*shape, data).map_err(err)
         }
-        WideKernel::Add { params, len } => {
-            let b = io.b.clone();
-            if io.out == a {
-                let [acc, other] = carve(arena, [a, b])?;
-                params.run(*len, acc, other, None).map_err(err)
-            } else if io.out == b {
-                let [acc, other] = carve(arena, [b, a])?;
-                params.swapped().run(*len, acc, other, None).map_err(err)
-            } else {
-                let [out, x, y] = carve(arena, [io.out.clone(), a, b])?;
-                params.run(*len, x, y, Some(out)).map_err(err)
-            }
-        }
+        WideKernel::Add { params, len } => wide_add(params, *len, arena, io, a, n),
         WideKernel::Resample(g) => {
             if a == io.out {
                 // In place (a pooling the plan laid over its input).
@@ -224,37 +202,69 @@ fn wide_row<B: Backend>(
             .map_err(|e| e.at(n))
         }
         WideKernel::Eca { params, shape } => {
-            let a = arena_range(&io.a, n)?;
-            if a != io.out {
-                let [out, inp] = carve(arena, [io.out.clone(), a])?;
-                if out.len() != inp.len() {
-                    return Err(err(KernelError::Length {
-                        buffer: crate::kernels::Buffer::Output,
-                        found: out.len(),
-                        expected: inp.len(),
-                    }));
-                }
-                out.copy_from_slice(inp);
-            }
+            copy_to_output(arena, &io.out, arena_range(&io.a, n)?, n)?;
             let [data, gates] = carve(arena, [io.out.clone(), io.gates.clone()])?;
             let gates = gates_of(gates, shape.c)?;
             params.scale_row(gates, data).map_err(err)
         }
         WideKernel::Add { params, .. } => {
+            // One row: the output row's values.
             let len = io.out.len() / params.output.precision.bytes();
-            let b = io.b.clone();
-            let a = arena_range(&io.a, n)?;
-            if io.out == a {
-                let [acc, other] = carve(arena, [a, b])?;
-                params.run(len, acc, other, None).map_err(err)
-            } else if io.out == b {
-                let [acc, other] = carve(arena, [b, a])?;
-                params.swapped().run(len, acc, other, None).map_err(err)
-            } else {
-                let [out, x, y] = carve(arena, [io.out.clone(), a, b])?;
-                params.run(len, x, y, Some(out)).map_err(err)
-            }
+            wide_add(params, len, arena, io, arena_range(&io.a, n)?, n)
         }
+    }
+}
+
+/// Copies input range `a` of node `n` over its output range `out` (an int16 ECA scales its
+/// output in place; nothing to do when the plan put them together). Ranges of other lengths
+/// are a [`KernelError::Length`].
+#[cfg(feature = "int16")]
+fn copy_to_output(
+    arena: &mut [u8],
+    out: &Range<usize>,
+    a: Range<usize>,
+    n: usize,
+) -> Result<(), RunError> {
+    if a == *out {
+        return Ok(());
+    }
+    let [out, inp] = carve(arena, [out.clone(), a])?;
+    if out.len() != inp.len() {
+        return Err(RunError::Kernel {
+            node: n,
+            error: KernelError::Length {
+                buffer: crate::kernels::Buffer::Output,
+                found: out.len(),
+                expected: inp.len(),
+            },
+        });
+    }
+    out.copy_from_slice(inp);
+    Ok(())
+}
+
+/// Node `n`'s int16 addition of `len` values over arena ranges (`a`, `io.b` into `io.out`),
+/// in place when the output is one input's range (over `b` with the roles swapped).
+#[cfg(feature = "int16")]
+fn wide_add(
+    params: &crate::kernels::wide::WideAdd,
+    len: usize,
+    arena: &mut [u8],
+    io: &NodeIo,
+    a: Range<usize>,
+    n: usize,
+) -> Result<(), RunError> {
+    let err = |error| RunError::Kernel { node: n, error };
+    let b = io.b.clone();
+    if io.out == a {
+        let [acc, other] = carve(arena, [a, b])?;
+        params.run(len, acc, other, None).map_err(err)
+    } else if io.out == b {
+        let [acc, other] = carve(arena, [b, a])?;
+        params.swapped().run(len, acc, other, None).map_err(err)
+    } else {
+        let [out, x, y] = carve(arena, [io.out.clone(), a, b])?;
+        params.run(len, x, y, Some(out)).map_err(err)
     }
 }
 

@@ -196,44 +196,46 @@ impl Layer {
 /// input `x` into `output` (its precision's bytes): the same bytes as
 /// [`WideConv::run_direct`]. Each pair of output channels is widened once for the layer.
 pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
-    let g = p.geometry;
-    let l = Layer::new(p);
-    let row_len = g.input.w * g.input.c;
-    let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
-    let mut o = 0;
-    while o < g.output.c {
-        let nc = if o + 1 < g.output.c { 2 } else { 1 };
-        widen(p, o, &l, &mut w0[..l.per_oc]);
-        if nc == 2 {
-            widen(p, o + 1, &l, &mut w1[..l.per_oc]);
-        }
-        let cols = Cols {
-            a: 0,
-            b: g.output.w,
-            first: 0,
-        };
-        for oy in 0..g.output.h {
-            let at = |_, iy| iy * row_len;
-            out_row(p, &l, oy, oy, o, nc, [&w0, &w1], x, at, cols, output);
-        }
-        o += nc;
-    }
+    let row_len = p.geometry.input.w * p.geometry.input.c;
+    conv16_rows(p, x, |iy| iy * row_len, 0..p.geometry.output.h, true, output);
 }
 
 /// Output row `oy` of [`conv16`] into `output` (one row), the input rows in the ring `x`
 /// of `slots` rows (row `iy` at `(iy % slots) * in_w * in_c`): the streamed schedule's
 /// 16x8 rows. Each pair of channels is widened once per row.
 pub(crate) fn conv16_row(p: &WideConv<'_>, x: &[i16], slots: usize, oy: usize, output: &mut [u8]) {
+    let row_len = p.geometry.input.w * p.geometry.input.c;
+    conv16_rows(p, x, |iy| (iy % slots) * row_len, oy..oy + 1, false, output);
+}
+
+/// Row `y` of `output` (the whole output of `p`, or one row at `y = 0`).
+#[inline(always)]
+fn output_row<'o>(p: &WideConv<'_>, output: &'o mut [u8], y: usize) -> &'o mut [u8] {
+    let g = p.geometry;
+    let bytes = g.output.w * g.output.c * p.output.precision.bytes();
+    &mut output[y * bytes..][..bytes]
+}
+
+/// Output rows `oys` of [`conv16`], input row `iy` at `x[row_start(iy)..]`, into `output`:
+/// the whole output (`whole`) or the one row `oys` holds. Each pair of output channels is
+/// widened once per call.
+#[inline(always)]
+fn conv16_rows(
+    p: &WideConv<'_>,
+    x: &[i16],
+    row_start: impl Fn(usize) -> usize + Copy,
+    oys: core::ops::Range<usize>,
+    whole: bool,
+    output: &mut [u8],
+) {
     let g = p.geometry;
     let l = Layer::new(p);
-    let row_len = g.input.w * g.input.c;
     let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
     let cols = Cols {
         a: 0,
         b: g.output.w,
         first: 0,
     };
-    let at = |_, iy: usize| (iy % slots) * row_len;
     let mut o = 0;
     while o < g.output.c {
         let nc = if o + 1 < g.output.c { 2 } else { 1 };
@@ -241,7 +243,11 @@ pub(crate) fn conv16_row(p: &WideConv<'_>, x: &[i16], slots: usize, oy: usize, o
         if nc == 2 {
             widen(p, o + 1, &l, &mut w1[..l.per_oc]);
         }
-        out_row(p, &l, oy, 0, o, nc, [&w0, &w1], x, at, cols, output);
+        for oy in oys.clone() {
+            let at = |_, iy| row_start(iy);
+            let row = output_row(p, output, if whole { oy } else { 0 });
+            out_row(p, &l, oy, o, nc, [&w0, &w1], x, at, cols, row);
+        }
         o += nc;
     }
 }
@@ -325,6 +331,7 @@ pub(crate) fn conv8_row(p: &WideConv<'_>, x: &[i8], slots: usize, oy: usize, out
 
 /// Output rows `oys` of [`conv8`], input row `iy` at `x[row_start(iy)..]`, into `output`:
 /// the whole output (`whole`) or the one row `oys` holds.
+#[inline(always)]
 fn conv8_rows(
     p: &WideConv<'_>,
     x: &[i8],
@@ -377,7 +384,8 @@ fn conv8_rows(
                 // Input column `ix` of kernel row `jy` is at `(jy - jy0) * span + (ix - lo) * ic`.
                 let at = |jy: usize, _| (jy - jy0) * span;
                 let cols = Cols { a, b, first: lo };
-                out_row(p, &l, oy, out_y, o, nc, [&w0, &w1], &rows, at, cols, output);
+                let row = output_row(p, output, out_y);
+                out_row(p, &l, oy, o, nc, [&w0, &w1], &rows, at, cols, row);
                 o += nc;
             }
         }
@@ -395,26 +403,25 @@ struct Cols {
 
 /// Output row `oy` of channels `o..o + nc` (widened weights `w`), columns `cols.a..cols.b`,
 /// the input rows read from `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase,
-/// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that; written as
-/// row `out_y` of `output`.
+/// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that; written into
+/// `row` (that output row's bytes).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn out_row(
     p: &WideConv<'_>,
     l: &Layer,
     oy: usize,
-    out_y: usize,
     o: usize,
     nc: usize,
     w: [&[i16]; 2],
     x: &[i16],
     row_at: impl Fn(usize, usize) -> usize,
     cols: Cols,
-    output: &mut [u8],
+    row: &mut [u8],
 ) {
     let g = p.geometry;
     let ic = g.input.c;
-    let (ow, oc) = (g.output.w, g.output.c);
+    let oc = g.output.c;
     let (ay, ax) = (&l.ay, &l.ax);
     let px = ax.phases();
     let bias = [p.bias.get(o), p.bias.get(o + nc - 1)];
@@ -472,8 +479,8 @@ fn out_row(
                             rescale[c].shift,
                         ),
                     };
-                    let i = (out_y * ow + opx) * oc + o + c;
-                    store(output, p.output.precision, i, p.output.finish(r));
+                    let i = opx * oc + o + c;
+                    store(row, p.output.precision, i, p.output.finish(r));
                 }
             }
             ox += np * px;
