@@ -157,7 +157,11 @@ fn check(net: &Net) {
     let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
     let obs = calibrate(&model, &inputs).expect("calibrate");
     let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).unwrap();
-    assert_eq!(base, net.int8_arena, "{}: the int8 streamed arena", net.name);
+    assert_eq!(
+        base, net.int8_arena,
+        "{}: the int8 streamed arena",
+        net.name
+    );
     let measured =
         measure_groups(&model, &obs, DEFAULT_METHOD, &inputs, AUTO_INPUTS).expect("measure");
     for (k, b) in net.budgets.iter().enumerate() {
@@ -170,8 +174,8 @@ fn check(net: &Net) {
             (Schedule::Streamed, budget),
         )
         .expect("auto");
-        let blob = blob_for(&model, &obs, DEFAULT_METHOD, &p, "int16_streamed_cornell")
-            .expect("quantize");
+        let blob =
+            blob_for(&model, &obs, DEFAULT_METHOD, &p, "int16_streamed_cornell").expect("quantize");
         let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
         let int16 = p
             .iter()
@@ -201,7 +205,11 @@ fn check(net: &Net) {
         let meets = cmp.agree >= AUTO_MIN_AGREE && cmp.int8_correct >= net.float_correct;
         // The last budget listed is the first that meets the bounds (or the largest tried).
         if k + 1 < net.budgets.len() {
-            assert!(!meets, "{}: a smaller budget already meets the bounds", net.name);
+            assert!(
+                !meets,
+                "{}: a smaller budget already meets the bounds",
+                net.name
+            );
         }
     }
 }

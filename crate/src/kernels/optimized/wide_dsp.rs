@@ -197,7 +197,14 @@ impl Layer {
 /// [`WideConv::run_direct`]. Each pair of output channels is widened once for the layer.
 pub(crate) fn conv16(p: &WideConv<'_>, x: &[i16], output: &mut [u8]) {
     let row_len = p.geometry.input.w * p.geometry.input.c;
-    conv16_rows(p, x, |iy| iy * row_len, 0..p.geometry.output.h, true, output);
+    conv16_rows(
+        p,
+        x,
+        |iy| iy * row_len,
+        0..p.geometry.output.h,
+        true,
+        output,
+    );
 }
 
 /// Output row `oy` of [`conv16`] into `output` (one row), the input rows in the ring `x`
