@@ -515,3 +515,19 @@ fn all_int16_streamed_arenas_are_the_stated_ones() {
         assert_eq!(p.executed_macs(), stream_plan(&g).unwrap().executed_macs());
     }
 }
+
+/// A mask that makes the four output maps of two precisions has no streamed plan: the
+/// decoder reads the heads alike (`StreamError::Outputs`); one precision for all four plans.
+#[test]
+fn heads_of_two_precisions_have_no_mixed_plan() {
+    use eca_grasp::stream::{stream_plan_mixed, StreamError};
+    let g = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 8, 32, 32)).unwrap();
+    let heads = g.outputs();
+    assert_eq!(
+        stream_plan_mixed(&g, 0, 1 << heads[0]),
+        Err(StreamError::Outputs)
+    );
+    let all_heads = heads.iter().fold(0u64, |m, &t| m | 1 << t);
+    let p = stream_plan_mixed(&g, 0, all_heads).unwrap();
+    assert_eq!(p.head_bytes(), 2);
+}
