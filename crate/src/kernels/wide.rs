@@ -62,26 +62,70 @@ pub const WIDE_ADD_LEFT_SHIFT: i32 = 15;
 /// `|x| < 2^47` (what the blob reader proves) this is TFLite's value; the result saturates to
 /// int32 where TFLite's would not fit.
 pub const fn multiply_by_quantized_multiplier_64(x: i64, multiplier: i32, shift: i32) -> i32 {
-    let reduced = if multiplier < 0x7FFF_0000 {
-        ((multiplier as i64) + (1 << 15)) >> 16
-    } else {
-        0x7FFF
-    };
-    let total = 15 - shift;
-    let total = if total < 1 {
-        1
-    } else if total > 62 {
-        62
-    } else {
-        total
-    } as u32;
-    let r = x.wrapping_mul(reduced).wrapping_add(1i64 << (total - 1)) >> total;
-    if r > i32::MAX as i64 {
-        i32::MAX
-    } else if r < i32::MIN as i64 {
-        i32::MIN
-    } else {
-        r as i32
+    Rescale64::new(multiplier, shift).apply(x)
+}
+
+/// [`multiply_by_quantized_multiplier_64`] with its multiplier and shift prepared once (the
+/// Q15 multiplier and the total shift), as a kernel keeps it for a channel's outputs: the
+/// same value for every `x`.
+#[derive(Clone, Copy, Debug)]
+pub struct Rescale64 {
+    reduced: i64,
+    total: u32,
+}
+
+impl Rescale64 {
+    /// The prepared form of `(multiplier, shift)`.
+    pub const fn new(multiplier: i32, shift: i32) -> Self {
+        let reduced = if multiplier < 0x7FFF_0000 {
+            ((multiplier as i64) + (1 << 15)) >> 16
+        } else {
+            0x7FFF
+        };
+        let total = 15 - shift;
+        let total = if total < 1 {
+            1
+        } else if total > 62 {
+            62
+        } else {
+            total
+        } as u32;
+        Rescale64 { reduced, total }
+    }
+
+    /// `multiply_by_quantized_multiplier_64(x, multiplier, shift)`.
+    #[inline(always)]
+    pub const fn apply(self, x: i64) -> i32 {
+        let r = self.unsaturated(x);
+        if r > i32::MAX as i64 {
+            i32::MAX
+        } else if r < i32::MIN as i64 {
+            i32::MIN
+        } else {
+            r as i32
+        }
+    }
+
+    /// The rescaled value before its saturation to int32.
+    #[inline(always)]
+    const fn unsaturated(self, x: i64) -> i64 {
+        x.wrapping_mul(self.reduced)
+            .wrapping_add(1i64 << (self.total - 1))
+            >> self.total
+    }
+
+    /// `stage.finish(self.apply(x))` in one comparison each way: the int32 saturation is
+    /// implied by the stage's range, which lies within int32 (`min <= max` or not).
+    #[inline(always)]
+    pub const fn finish(self, stage: &WideStage, x: i64) -> i32 {
+        let v = self.unsaturated(x) + stage.zero_point as i64;
+        if v < stage.min as i64 {
+            stage.min
+        } else if v > stage.max as i64 {
+            stage.max
+        } else {
+            v as i32
+        }
     }
 }
 

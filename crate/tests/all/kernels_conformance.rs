@@ -677,6 +677,87 @@ fn wide_conv_conforms<B: Backend>(seed: u64) -> Result<(), TestCaseError> {
     Ok(())
 }
 
+/// `B::wide_conv` and `B::wide_conv_row` give [`WideConv::run_direct`]'s bytes where the
+/// sums leave int32: every input `-32768` and every weight `-128` (each product `2^22`),
+/// 576 to 648 products an output, so that a kernel summing a pixel in one int32 wraps. The
+/// multiplier scales the sums into the int16 range, so that the outputs are not all clamped.
+fn wide_conv_extremes<B: Backend>() {
+    let cases = [
+        (false, 3, 1, 1, 64, 4, 5),
+        (true, 4, 2, 1, 144, 2, 4),
+        (false, 9, 1, 4, 8, 3, 10),
+        (false, 3, 2, 1, 64, 3, 6),
+    ];
+    for (transposed, k, stride, pad, in_c, out_c, n) in cases {
+        let spec = ConvSpec {
+            transposed,
+            in_c,
+            out_c,
+            k,
+            stride,
+            pad,
+            out_pad: 0,
+            dilation: 1,
+        };
+        let shape = Shape::new(in_c, n, n);
+        let geometry = ConvGeometry::new(spec, shape).unwrap();
+        let p = WideProblem {
+            spec,
+            shape,
+            layout: WeightLayout::Ohwi,
+            input: Precision::Int16,
+            input_zero_point: 0,
+            output: WideStage::none(Precision::Int16, 0),
+            weights: vec![-128; geometry.weight_len()],
+            bias: (0..out_c)
+                .flat_map(|c| (c as i64 * 1000).to_le_bytes())
+                .collect(),
+            multiplier: (0..out_c)
+                .flat_map(|_| (1i32 << 30).to_le_bytes())
+                .collect(),
+            shift: (0..out_c).flat_map(|_| (-16i32).to_le_bytes()).collect(),
+            x: vec![-32768; geometry.input_len()],
+        };
+        let conv = p.conv();
+        conv.validate().unwrap();
+        let input = p.input_bytes();
+        let len = geometry.output_len() * 2;
+        let mut want = vec![0u8; len];
+        // (`run_direct` takes any alignment; the backends' whole-tensor entry realigns.)
+        conv.run_direct(&input, &mut want).unwrap();
+        let values: Vec<i16> = want
+            .chunks(2)
+            .map(|b| i16::from_le_bytes([b[0], b[1]]))
+            .collect();
+        assert!(
+            // A sum of 2^31 gives 2^31 / 2 / 2^16 = 16384.
+            values.iter().any(|&v| v > 16384 && v < i16::MAX),
+            "{spec:?}: the sums above 2^31 reach the output unclamped"
+        );
+        let mut got = vec![0u8; len];
+        B::wide_conv(&conv, &input, &mut got).unwrap();
+        assert_eq!(got, want, "{} wide_conv {spec:?}", B::NAME);
+        let (in_row, out_row) = (n * in_c * 2, geometry.output.w * out_c * 2);
+        // 2-aligned, as the arena's rings are (`input_bytes` is a copy: realign it).
+        let words: Vec<u16> = input
+            .chunks(2)
+            .map(|b| u16::from_le_bytes([b[0], b[1]]))
+            .collect();
+        let aligned: &[u8] = bytemuck::cast_slice(&words);
+        for oy in 0..geometry.output.h {
+            let view = Rows::whole(bytemuck::cast_slice(aligned), in_row, n).unwrap();
+            let mut row = vec![0u8; out_row];
+            B::wide_conv_row(&conv, view, oy, &mut row).unwrap();
+            assert_eq!(
+                row,
+                want[oy * out_row..][..out_row],
+                "{} row {oy} {spec:?}",
+                B::NAME
+            );
+        }
+    }
+}
+
 /// Input rows output row `oy` of `spec` reads (`n` input rows).
 fn rows_read(spec: &ConvSpec, oy: usize, n: usize) -> Vec<usize> {
     let (s, pad) = (spec.stride as isize, spec.pad as isize);
@@ -810,6 +891,13 @@ macro_rules! backend_conformance {
                 #[test]
                 fn wide_conv_row(seed in any::<u64>()) {
                     if here() { wide_conv_row_conforms::<$backend>(seed)?; }
+                }
+            }
+
+            #[test]
+            fn wide_conv_sums_beyond_int32() {
+                if here() {
+                    wide_conv_extremes::<$backend>();
                 }
             }
 

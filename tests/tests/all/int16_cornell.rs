@@ -182,6 +182,56 @@ fn auto_on_cornell() {
     run(true);
 }
 
+/// `sd0` with every convolution's and ECA's weights on the blob's int8 grid (per output
+/// channel, symmetric, `max |w| / 127`; ECA's one scale), each code `round(w / scale)` by
+/// `round` (nearest, or another rounding of the same grid), the rest as they are.
+fn weights_on_int8_grid(
+    graph: &eca_grasp::graph::Graph,
+    sd0: &eca_grasp::float_ref::StateDict,
+    round: &mut dyn FnMut(f32) -> f32,
+) -> eca_grasp::float_ref::StateDict {
+    use eca_grasp::graph::Op;
+    let mut sd = sd0.clone();
+    let mut fake_quant = |data: &mut [f32], groups: Vec<Vec<usize>>| {
+        for g in groups {
+            let m = g.iter().fold(0f32, |m, &i| m.max(data[i].abs()));
+            let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+            for i in g {
+                data[i] = round(data[i] / s).clamp(-127.0, 127.0) * s;
+            }
+        }
+    };
+    for n in graph.nodes() {
+        match n.op {
+            Op::Conv { name, spec, .. } => {
+                let e = sd.get_mut(&format!("{name}.weight")).expect("conv weight");
+                let kk = spec.k * spec.k;
+                let of = |i: usize| {
+                    if spec.transposed {
+                        (i / kk) % spec.out_c
+                    } else {
+                        i / (kk * spec.in_c)
+                    }
+                };
+                let mut groups = vec![Vec::new(); spec.out_c];
+                for i in 0..e.data.len() {
+                    groups[of(i)].push(i);
+                }
+                fake_quant(&mut e.data, groups);
+            }
+            Op::Eca { name, .. } => {
+                let e = sd
+                    .get_mut(&format!("{name}.conv.weight"))
+                    .expect("eca weight");
+                let n = e.data.len();
+                fake_quant(&mut e.data, vec![(0..n).collect()]);
+            }
+            _ => {}
+        }
+    }
+    sd
+}
+
 /// What limits int16: the float reference with one error source at a time, against the float
 /// reference. (a) Only the weights int8 (per output channel, symmetric, as the blob stores
 /// them; quantizing before or after the BatchNorm fold gives the same codes), activations
@@ -191,7 +241,6 @@ fn auto_on_cornell() {
 #[ignore]
 fn error_sources_on_cornell() {
     use eca_grasp::float_ref::FloatModel;
-    use eca_grasp::graph::Op;
     use quantize_tool::eval::{decode_float, top1_agree};
     // (weights only, input only): agreeing images, as the README states them.
     const STATED: [(usize, usize); 4] = [(50, 50), (50, 49), (50, 49), (48, 49)];
@@ -207,44 +256,7 @@ fn error_sources_on_cornell() {
         let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
         let model = load_float_model(&path, None, net.size).expect("load the model");
         let graph = *model.graph();
-        let mut sd = sd0.clone();
-        let fake_quant = |data: &mut [f32], groups: Vec<Vec<usize>>| {
-            for g in groups {
-                let m = g.iter().fold(0f32, |m, &i| m.max(data[i].abs()));
-                let s = if m > 0.0 { m / 127.0 } else { 1.0 };
-                for i in g {
-                    data[i] = (data[i] / s).round().clamp(-127.0, 127.0) * s;
-                }
-            }
-        };
-        for n in graph.nodes() {
-            match n.op {
-                Op::Conv { name, spec, .. } => {
-                    let e = sd.get_mut(&format!("{name}.weight")).expect("conv weight");
-                    let kk = spec.k * spec.k;
-                    let of = |i: usize| {
-                        if spec.transposed {
-                            (i / kk) % spec.out_c
-                        } else {
-                            i / (kk * spec.in_c)
-                        }
-                    };
-                    let mut groups = vec![Vec::new(); spec.out_c];
-                    for i in 0..e.data.len() {
-                        groups[of(i)].push(i);
-                    }
-                    fake_quant(&mut e.data, groups);
-                }
-                Op::Eca { name, .. } => {
-                    let e = sd
-                        .get_mut(&format!("{name}.conv.weight"))
-                        .expect("eca weight");
-                    let n = e.data.len();
-                    fake_quant(&mut e.data, vec![(0..n).collect()]);
-                }
-                _ => {}
-            }
-        }
+        let sd = weights_on_int8_grid(&graph, &sd0, &mut |v| v.round());
         let weights_int8 = FloatModel::new(graph, &sd).expect("fake-quantized model");
         let prep = prepared(&shared, net.channels, net.size);
         let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
@@ -281,5 +293,84 @@ fn error_sources_on_cornell() {
             net.name
         );
         assert_eq!((agree_w, agree_in), stated, "{}", net.name);
+    }
+}
+
+/// How much of GG-CNN2's last 0.04 of agreement is its weights' rounding: the float reference
+/// with its weights on the int8 grid (activations float), rounded to nearest (the blob's
+/// codes) and by [`ROUNDINGS`] seeded stochastic roundings of the same grid (each code
+/// rounded up with the probability of its fraction: another int8 weight set of the same
+/// scales, as close to the float weights). For each network it prints the images that any
+/// rounding moves and in how many of the roundings.
+#[test]
+#[ignore]
+fn weight_roundings_on_cornell() {
+    use eca_grasp::float_ref::FloatModel;
+    use eca_grasp::rng::Rng;
+    use quantize_tool::eval::{decode_float, top1_agree};
+    const ROUNDINGS: usize = 12;
+    // (nearest, fewest and most agreeing images over the stochastic roundings), as the
+    // README states them.
+    const STATED: [(usize, usize, usize); 4] =
+        [(50, 46, 50), (50, 48, 50), (50, 46, 49), (48, 44, 49)];
+    let Some(shared) = shared_dir("int16_cornell weight roundings") else {
+        return;
+    };
+    let samples = cornell::discover(&shared.join("cornell")).unwrap();
+    for (net, stated) in NETS.iter().zip(STATED) {
+        let path = if net.shared {
+            shared.join(net.weights)
+        } else {
+            workspace_root().join(net.weights)
+        };
+        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
+        let model = load_float_model(&path, None, net.size).expect("load the model");
+        let graph = *model.graph();
+        let prep = prepared(&shared, net.channels, net.size);
+        let float: Vec<_> = prep
+            .iter()
+            .map(|p| decode_float(&model.forward(&p.input).unwrap()).unwrap())
+            .collect();
+        let agreeing = |sd: &eca_grasp::float_ref::StateDict| -> Vec<bool> {
+            let m = FloatModel::new(graph, sd).expect("a model on the int8 grid");
+            prep.iter()
+                .zip(&float)
+                .map(|(p, f)| top1_agree(f, &decode_float(&m.forward(&p.input).unwrap()).unwrap()))
+                .collect()
+        };
+        let nearest = agreeing(&weights_on_int8_grid(&graph, &sd0, &mut |v| v.round()));
+        let mut rng = Rng::new(0x5eed_0023);
+        let mut counts = vec![0usize; prep.len()];
+        let mut totals = Vec::new();
+        for _ in 0..ROUNDINGS {
+            let mut stochastic = |v: f32| {
+                let f = v.floor();
+                if (rng.unit() as f32) < v - f {
+                    f + 1.0
+                } else {
+                    f
+                }
+            };
+            let a = agreeing(&weights_on_int8_grid(&graph, &sd0, &mut stochastic));
+            totals.push(a.iter().filter(|&&x| x).count());
+            for (c, x) in counts.iter_mut().zip(a) {
+                *c += x as usize;
+            }
+        }
+        for (i, s) in samples.iter().enumerate() {
+            if counts[i] < ROUNDINGS || !nearest[i] {
+                eprintln!(
+                    "{}: {} agrees with nearest rounding: {}, in {}/{ROUNDINGS} stochastic roundings",
+                    net.name, s.stem, nearest[i], counts[i]
+                );
+            }
+        }
+        let nearest = nearest.iter().filter(|&&x| x).count();
+        eprintln!(
+            "{}: nearest {nearest}/50; stochastic roundings {totals:?}",
+            net.name
+        );
+        let (lo, hi) = (totals.iter().min().unwrap(), totals.iter().max().unwrap());
+        assert_eq!((nearest, *lo, *hi), stated, "{}", net.name);
     }
 }

@@ -511,7 +511,7 @@ fn widen_pair_quads(a: &[i8], b: &[i8], dst: &mut [i16]) {
 /// values, if any) in straight-line assembly; elsewhere the same loads and `SMLAD`s in Rust,
 /// the half group last. A wrapping sum does not depend on the order of its terms.
 #[inline(always)]
-fn dot2x2_packed(n: usize, x0: &[i16], x1: &[i16], w: &[i16]) -> [[i32; 2]; 2] {
+pub(super) fn dot2x2_packed(n: usize, x0: &[i16], x1: &[i16], w: &[i16]) -> [[i32; 2]; 2] {
     let (x0, x1, w) = (&x0[..n], &x1[..n], &w[..2 * n]);
     let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
     let groups = n / 8;
@@ -655,6 +655,57 @@ fn dot2x1_packed(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
         a1 = smlad(a1, p, pair(w, 2 * k + 2));
     }
     [a0, a1]
+}
+
+/// [`dot2x1_packed`] for `n` a multiple of 4 and `w` 4-aligned (the 16x8 kernels' runs,
+/// `wide_dsp`): on DSP targets one assembly loop, per four values two word loads of `x`, two
+/// `LDRD`s of both channels' words and four `SMLAD`s, 10 instructions per 8 MACs with `SUBS`
+/// + `BNE` (the Rust loop takes about 22).
+#[inline(always)]
+pub(super) fn dot2x1_packed4(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
+    let (x, w) = (&x[..n], &w[..2 * n]);
+    #[cfg(eca_grasp_dsp)]
+    {
+        let (mut a0, mut a1) = (0i32, 0i32);
+        let groups = n / 4;
+        debug_assert_eq!(n % 4, 0);
+        debug_assert_eq!(w.as_ptr() as usize % 4, 0);
+        if groups > 0 {
+            // SAFETY: the loop reads `2 * groups` words (`4 * groups = n` int16 values) from
+            // `x`, a slice of `n` values, and `4 * groups` words (`2 n` values) from `w`, a
+            // slice of `2 n` values: every load is in bounds. `LDR` needs no alignment
+            // (Armv7-M allows unaligned word loads); `w` is 4-aligned, as `LDRD` requires
+            // (checked by the caller, `align_words`). The block only reads memory, writes no
+            // stack and clobbers the flags (not marked `preserves_flags`).
+            unsafe {
+                core::arch::asm!(
+                    "2:",
+                    "ldr {p}, [{x}], #4",
+                    "ldrd {c0}, {c1}, [{w}], #8",
+                    "smlad {a0}, {p}, {c0}, {a0}",
+                    "smlad {a1}, {p}, {c1}, {a1}",
+                    "ldr {p}, [{x}], #4",
+                    "ldrd {c0}, {c1}, [{w}], #8",
+                    "smlad {a0}, {p}, {c0}, {a0}",
+                    "smlad {a1}, {p}, {c1}, {a1}",
+                    "subs {k}, {k}, #1",
+                    "bne 2b",
+                    x = inout(reg) x.as_ptr() => _,
+                    w = inout(reg) w.as_ptr() => _,
+                    k = inout(reg) groups => _,
+                    a0 = inout(reg) a0,
+                    a1 = inout(reg) a1,
+                    p = out(reg) _,
+                    c0 = out(reg) _,
+                    c1 = out(reg) _,
+                    options(readonly, nostack),
+                );
+            }
+        }
+        [a0, a1]
+    }
+    #[cfg(not(eca_grasp_dsp))]
+    dot2x1_packed(n, x, w)
 }
 
 /// `buf` from its first 4-aligned element on (it skips at most one `i16`), so that the words

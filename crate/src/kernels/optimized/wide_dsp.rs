@@ -21,12 +21,12 @@
 
 use super::arm::dot2x1;
 #[cfg(not(eca_grasp_mve))]
-use super::arm::dot2x2;
+use super::arm::{align_words, dot2x1_packed4, dot2x2, dot2x2_packed};
 /// On Helium, the 2 x 2 dot products take eight int16 lanes a load.
 #[cfg(eca_grasp_mve)]
 use super::mve_asm::dot2x2_s16 as dot2x2;
 use crate::graph::ConvSpec;
-use crate::kernels::wide::{multiply_by_quantized_multiplier_64, store, WideConv, TAP_BLOCK};
+use crate::kernels::wide::{store, Rescale64, WideConv, TAP_BLOCK};
 use crate::kernels::Precision;
 
 /// Most weights of one output channel (`k * k * in_c`) the kernel widens: two channels'
@@ -237,7 +237,7 @@ fn conv16_rows(
 ) {
     let g = p.geometry;
     let l = Layer::new(p);
-    let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
+    let mut wbuf = [0i16; WEIGHT_BUF];
     let cols = Cols {
         a: 0,
         b: g.output.w,
@@ -246,14 +246,11 @@ fn conv16_rows(
     let mut o = 0;
     while o < g.output.c {
         let nc = if o + 1 < g.output.c { 2 } else { 1 };
-        widen(p, o, &l, &mut w0[..l.per_oc]);
-        if nc == 2 {
-            widen(p, o + 1, &l, &mut w1[..l.per_oc]);
-        }
+        let w = widen_pair(p, o, nc, &l, &mut wbuf);
         for oy in oys.clone() {
             let at = |_, iy| row_start(iy);
             let row = output_row(p, output, if whole { oy } else { 0 });
-            out_row(p, &l, oy, o, nc, [&w0, &w1], x, at, cols, row);
+            out_row(p, &l, oy, o, nc, w, x, at, cols, row);
         }
         o += nc;
     }
@@ -364,7 +361,7 @@ fn conv8_rows(
         strip = strip.div_ceil(2);
     }
     let mut rows = [0i16; ROWS_MAX];
-    let (mut w0, mut w1) = ([0i16; CHANNEL_WEIGHTS_MAX], [0i16; CHANNEL_WEIGHTS_MAX]);
+    let mut wbuf = [0i16; WEIGHT_BUF];
     for oy in oys {
         let out_y = if whole { oy } else { 0 };
         let (jy0, jy1) = l.ay.valid(oy);
@@ -384,15 +381,12 @@ fn conv8_rows(
             let mut o = 0;
             while o < g.output.c {
                 let nc = if o + 1 < g.output.c { 2 } else { 1 };
-                widen(p, o, &l, &mut w0[..l.per_oc]);
-                if nc == 2 {
-                    widen(p, o + 1, &l, &mut w1[..l.per_oc]);
-                }
+                let w = widen_pair(p, o, nc, &l, &mut wbuf);
                 // Input column `ix` of kernel row `jy` is at `(jy - jy0) * span + (ix - lo) * ic`.
                 let at = |jy: usize, _| (jy - jy0) * span;
                 let cols = Cols { a, b, first: lo };
                 let row = output_row(p, output, out_y);
-                out_row(p, &l, oy, o, nc, [&w0, &w1], &rows, at, cols, row);
+                out_row(p, &l, oy, o, nc, w, &rows, at, cols, row);
                 o += nc;
             }
         }
@@ -408,7 +402,7 @@ struct Cols {
     first: usize,
 }
 
-/// Output row `oy` of channels `o..o + nc` (widened weights `w`), columns `cols.a..cols.b`,
+/// Output row `oy` of channels `o..o + nc` (their widened weights `w`), columns `cols.a..cols.b`,
 /// the input rows read from `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase,
 /// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that; written into
 /// `row` (that output row's bytes).
@@ -420,7 +414,7 @@ fn out_row(
     oy: usize,
     o: usize,
     nc: usize,
-    w: [&[i16]; 2],
+    w: PairWeights<'_>,
     x: &[i16],
     row_at: impl Fn(usize, usize) -> usize,
     cols: Cols,
@@ -433,6 +427,7 @@ fn out_row(
     let px = ax.phases();
     let bias = [p.bias.get(o), p.bias.get(o + nc - 1)];
     let rescale = [p.rescale(o), p.rescale(o + nc - 1)];
+    let rescale64 = rescale.map(|r| Rescale64::new(r.multiplier, r.shift));
     let fy = ay.phase(oy);
     let (jy0, jy1) = ay.valid(oy);
     let by = ay.base(oy);
@@ -463,13 +458,13 @@ fn out_row(
                     if ax.step() == 1 {
                         // One run: every tap of the row inside the image.
                         let n = (j1 - j0) * ic;
-                        run(np, nc, n, x, xs, &w[0][ws..], &w[1][ws..], &mut acc);
+                        run(np, nc, n, x, xs, w, ws, &mut acc);
                     } else {
                         // Dilated: a run per tap.
                         for j in 0..j1 - j0 {
                             let xj = xs.map(|s| s + j * ax.step() * ic);
                             let wj = ws + j * ic;
-                            run(np, nc, ic, x, xj, &w[0][wj..], &w[1][wj..], &mut acc);
+                            run(np, nc, ic, x, xj, w, wj, &mut acc);
                         }
                     }
                 }
@@ -477,17 +472,13 @@ fn out_row(
             for c in 0..nc {
                 for (q, &opx) in pixels.iter().enumerate().take(np) {
                     let a = bias[c] + acc[c][q];
-                    let r = match p.input {
+                    let v = match p.input {
                         // The int8 recipe: wrapping int32, gemmlowp's rounding.
-                        Precision::Int8 => rescale[c].apply(a as i32),
-                        Precision::Int16 => multiply_by_quantized_multiplier_64(
-                            a,
-                            rescale[c].multiplier,
-                            rescale[c].shift,
-                        ),
+                        Precision::Int8 => p.output.finish(rescale[c].apply(a as i32)),
+                        Precision::Int16 => rescale64[c].finish(&p.output, a),
                     };
                     let i = opx * oc + o + c;
-                    store(row, p.output.precision, i, p.output.finish(r));
+                    store(row, p.output.precision, i, v);
                 }
             }
             ox += np * px;
@@ -496,8 +487,8 @@ fn out_row(
 }
 
 /// Adds to `acc[c][q]` the dot products of the `n` input values from `xs[q]` (pixel `q` of
-/// `np`) with the `n` weights of channel `c` of `nc` (`w0`, `w1`), in int32 blocks of at
-/// most [`TAP_BLOCK`] values.
+/// `np`) with the `n` weights of channel `c` of `nc` from weight `ws` of `w` on, in int32
+/// blocks of at most [`TAP_BLOCK`] values.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn run(
@@ -506,10 +497,38 @@ fn run(
     n: usize,
     x: &[i16],
     xs: [usize; 2],
-    w0: &[i16],
-    w1: &[i16],
+    w: PairWeights<'_>,
+    ws: usize,
     acc: &mut [[i64; 2]; 2],
 ) {
+    #[cfg(not(eca_grasp_mve))]
+    if let PairWeights::Packed(w) = w {
+        // Two channels, the run a multiple of 4 from an even weight (`in_c % 4 == 0`), and
+        // so is every block: `TAP_BLOCK` is a multiple of 4.
+        let mut s = 0;
+        while s < n {
+            let len = (n - s).min(TAP_BLOCK);
+            let (x0, x1) = (&x[xs[0] + s..], &x[xs[1] + s..]);
+            let v = &w[2 * (ws + s)..];
+            if np == 2 {
+                let d = dot2x2_packed(len, x0, x1, v);
+                for (a, d) in acc.iter_mut().zip(d) {
+                    a[0] += i64::from(d[0]);
+                    a[1] += i64::from(d[1]);
+                }
+            } else {
+                let d = dot2x1_packed4(len, x0, v);
+                acc[0][0] += i64::from(d[0]);
+                acc[1][0] += i64::from(d[1]);
+            }
+            s += len;
+        }
+        return;
+    }
+    let PairWeights::Apart([w0, w1]) = w else {
+        return;
+    };
+    let (w0, w1) = (&w0[ws..], &w1[ws..]);
     let mut s = 0;
     while s < n {
         let len = (n - s).min(TAP_BLOCK);
@@ -558,9 +577,55 @@ fn run(
     }
 }
 
-/// Channel `o`'s weights as int16 into `w`: per phase `(fy, fx)` (row-major), `[jy][jx][i]`
-/// over its taps in input order.
-fn widen(p: &WideConv<'_>, o: usize, l: &Layer, w: &mut [i16]) {
+/// Int16 values of the weight buffer: two channels' widened weights, and one more so that
+/// the packed form can start 4-aligned.
+const WEIGHT_BUF: usize = 2 * CHANNEL_WEIGHTS_MAX + 2;
+
+/// Two output channels' widened weights, as [`out_row`] reads them.
+#[derive(Clone, Copy)]
+enum PairWeights<'a> {
+    /// Each channel's on its own ([`widen`]'s order); the second is the first again when
+    /// only one channel is left.
+    Apart([&'a [i16]; 2]),
+    /// Both channels interleaved by pairs of values, 4-aligned ([`dot2x2_packed`]'s order):
+    /// two channels whose input channels are a multiple of 4, except on Helium.
+    #[cfg_attr(eca_grasp_mve, allow(dead_code))]
+    Packed(&'a [i16]),
+}
+
+/// Channels `o..o + nc` of `p` widened into `buf` ([`WEIGHT_BUF`] values): packed where
+/// [`PairWeights::Packed`] applies, apart otherwise.
+fn widen_pair<'b>(
+    p: &WideConv<'_>,
+    o: usize,
+    nc: usize,
+    l: &Layer,
+    buf: &'b mut [i16],
+) -> PairWeights<'b> {
+    let per_oc = l.per_oc;
+    #[cfg(not(eca_grasp_mve))]
+    if nc == 2 && p.geometry.spec.in_c.is_multiple_of(4) {
+        let buf = align_words(buf);
+        // Value `at` of channel `c`: pair `at / 2` at `4 (at / 2) + 2 c`.
+        for c in 0..2 {
+            widen(p, o + c, l, |at| 4 * (at / 2) + 2 * c + at % 2, buf);
+        }
+        return PairWeights::Packed(&buf[..2 * per_oc]);
+    }
+    let (a, b) = buf.split_at_mut(per_oc);
+    widen(p, o, l, |at| at, a);
+    let a: &[i16] = a;
+    if nc == 2 {
+        widen(p, o + 1, l, |at| at, b);
+        PairWeights::Apart([a, &b[..per_oc]])
+    } else {
+        PairWeights::Apart([a, a])
+    }
+}
+
+/// Channel `o`'s weights as int16 into `w`, value `at` at `w[place(at)]`: per phase `(fy,
+/// fx)` (row-major), `[jy][jx][i]` over its taps in input order.
+fn widen(p: &WideConv<'_>, o: usize, l: &Layer, place: impl Fn(usize) -> usize, w: &mut [i16]) {
     let (ay, ax) = (&l.ay, &l.ax);
     let spec = &p.geometry.spec;
     let ic = spec.in_c;
@@ -572,10 +637,10 @@ fn widen(p: &WideConv<'_>, o: usize, l: &Layer, w: &mut [i16]) {
                 for jx in 0..ax.count(fx) {
                     let kx = ax.kernel_index(fx, jx);
                     let src = &p.weights[p.layout.index(spec, o, ky, kx, 0)..][..ic];
-                    for (d, &v) in w[at..at + ic].iter_mut().zip(src) {
-                        *d = i16::from(v);
+                    for &v in src {
+                        w[place(at)] = i16::from(v);
+                        at += 1;
                     }
-                    at += ic;
                 }
             }
         }
