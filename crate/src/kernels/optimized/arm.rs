@@ -501,6 +501,70 @@ fn widen_pair_quads(a: &[i8], b: &[i8], dst: &mut [i16]) {
     }
 }
 
+/// Two channels' runs of int8 weights `a` and `b` (whole quads, equal lengths) widened into
+/// `dst` (`2 len` values, 4-aligned) in their own order, interleaved by pairs as
+/// [`dot2x2_packed`] reads them against an int16 input in its own order (the 16x8 kernels,
+/// `wide_dsp`): per quad `[a0, a1, b0, b1, a2, a3, b2, b3]`. On DSP targets one assembly
+/// loop: per quad two word loads, four `SXTB16`, four `PKHBT` / `PKHTB` and two `STRD`, 14
+/// instructions per 8 values with `SUBS` + `BNE`.
+#[inline(always)]
+pub(super) fn widen_pair_natural(a: &[i8], b: &[i8], dst: &mut [i16]) {
+    let quads = a.len() / 4;
+    let (a, b, dst) = (&a[..4 * quads], &b[..4 * quads], &mut dst[..8 * quads]);
+    #[cfg(eca_grasp_dsp)]
+    if quads > 0 {
+        debug_assert_eq!(dst.as_ptr() as usize % 4, 0);
+        // SAFETY: the loop reads `quads` words from `a` and from `b` (their `4 quads` bytes;
+        // `LDR` allows unaligned access) and writes `4 quads` words to `dst` (its `8 quads`
+        // int16 values), which is 4-aligned as `STRD` requires (checked by the caller,
+        // `align_words`; every run starts a multiple of 4 values in). It writes no stack and
+        // clobbers the flags (not marked `preserves_flags`).
+        unsafe {
+            core::arch::asm!(
+                "2:",
+                "ldr {x}, [{a}], #4",
+                "ldr {y}, [{b}], #4",
+                "sxtb16 {xe}, {x}",
+                "sxtb16 {x}, {x}, ror #8",
+                "sxtb16 {ye}, {y}",
+                "sxtb16 {y}, {y}, ror #8",
+                "pkhbt {t}, {xe}, {x}, lsl #16",
+                "pkhtb {xe}, {x}, {xe}, asr #16",
+                "pkhbt {u}, {ye}, {y}, lsl #16",
+                "pkhtb {ye}, {y}, {ye}, asr #16",
+                "strd {t}, {u}, [{d}], #8",
+                "strd {xe}, {ye}, [{d}], #8",
+                "subs {k}, {k}, #1",
+                "bne 2b",
+                a = inout(reg) a.as_ptr() => _,
+                b = inout(reg) b.as_ptr() => _,
+                d = inout(reg) dst.as_mut_ptr() => _,
+                k = inout(reg) quads => _,
+                x = out(reg) _,
+                y = out(reg) _,
+                xe = out(reg) _,
+                ye = out(reg) _,
+                t = out(reg) _,
+                u = out(reg) _,
+                options(nostack),
+            );
+        }
+    }
+    #[cfg(not(eca_grasp_dsp))]
+    for ((a, b), d) in a
+        .chunks_exact(4)
+        .zip(b.chunks_exact(4))
+        .zip(dst.chunks_exact_mut(8))
+    {
+        for (i, &v) in [a[0], a[1], b[0], b[1], a[2], a[3], b[2], b[3]]
+            .iter()
+            .enumerate()
+        {
+            d[i] = i16::from(v);
+        }
+    }
+}
+
 /// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n` int16 values
 /// (`n` a multiple of 4), the weights of the two channels interleaved by pairs (`w` holds
 /// `2 n` values, 4-aligned), wrapping.

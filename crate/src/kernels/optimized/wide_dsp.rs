@@ -21,7 +21,7 @@
 
 use super::arm::dot2x1;
 #[cfg(not(eca_grasp_mve))]
-use super::arm::{align_words, dot2x1_packed4, dot2x2, dot2x2_packed};
+use super::arm::{align_words, dot2x1_packed4, dot2x2, dot2x2_packed, widen_pair_natural};
 /// On Helium, the 2 x 2 dot products take eight int16 lanes a load.
 #[cfg(eca_grasp_mve)]
 use super::mve_asm::dot2x2_s16 as dot2x2;
@@ -606,43 +606,56 @@ fn widen_pair<'b>(
     #[cfg(not(eca_grasp_mve))]
     if nc == 2 && p.geometry.spec.in_c.is_multiple_of(4) {
         let buf = align_words(buf);
-        // Value `at` of channel `c`: pair `at / 2` at `4 (at / 2) + 2 c`.
-        for c in 0..2 {
-            widen(p, o + c, l, |at| 4 * (at / 2) + 2 * c + at % 2, buf);
-        }
+        // Each tap's run of `in_c` values, both channels', in `widen`'s order: value `at` of
+        // channel `c` at `4 (at / 2) + 2 c + at % 2`.
+        let mut at = 0;
+        taps(l, |ky, kx| {
+            let ic = p.geometry.spec.in_c;
+            let run = |c| &p.weights[p.layout.index(&p.geometry.spec, c, ky, kx, 0)..][..ic];
+            widen_pair_natural(run(o), run(o + 1), &mut buf[2 * at..2 * (at + ic)]);
+            at += ic;
+        });
         return PairWeights::Packed(&buf[..2 * per_oc]);
     }
     let (a, b) = buf.split_at_mut(per_oc);
-    widen(p, o, l, |at| at, a);
+    widen(p, o, l, a);
     let a: &[i16] = a;
     if nc == 2 {
-        widen(p, o + 1, l, |at| at, b);
+        widen(p, o + 1, l, b);
         PairWeights::Apart([a, &b[..per_oc]])
     } else {
         PairWeights::Apart([a, a])
     }
 }
 
-/// Channel `o`'s weights as int16 into `w`, value `at` at `w[place(at)]`: per phase `(fy,
-/// fx)` (row-major), `[jy][jx][i]` over its taps in input order.
-fn widen(p: &WideConv<'_>, o: usize, l: &Layer, place: impl Fn(usize) -> usize, w: &mut [i16]) {
+/// Calls `f(ky, kx)` for each tap of the layer in [`widen`]'s order: per phase `(fy, fx)`
+/// (row-major), `[jy][jx]` over its taps in input order.
+#[inline(always)]
+fn taps(l: &Layer, mut f: impl FnMut(usize, usize)) {
     let (ay, ax) = (&l.ay, &l.ax);
-    let spec = &p.geometry.spec;
-    let ic = spec.in_c;
-    let mut at = 0;
     for fy in 0..ay.phases() {
         for fx in 0..ax.phases() {
             for jy in 0..ay.count(fy) {
                 let ky = ay.kernel_index(fy, jy);
                 for jx in 0..ax.count(fx) {
-                    let kx = ax.kernel_index(fx, jx);
-                    let src = &p.weights[p.layout.index(spec, o, ky, kx, 0)..][..ic];
-                    for &v in src {
-                        w[place(at)] = i16::from(v);
-                        at += 1;
-                    }
+                    f(ky, ax.kernel_index(fx, jx));
                 }
             }
         }
     }
+}
+
+/// Channel `o`'s weights as int16 into `w`: per phase `(fy, fx)` (row-major), `[jy][jx][i]`
+/// over its taps in input order.
+fn widen(p: &WideConv<'_>, o: usize, l: &Layer, w: &mut [i16]) {
+    let spec = &p.geometry.spec;
+    let ic = spec.in_c;
+    let mut at = 0;
+    taps(l, |ky, kx| {
+        let src = &p.weights[p.layout.index(spec, o, ky, kx, 0)..][..ic];
+        for (d, &v) in w[at..at + ic].iter_mut().zip(src) {
+            *d = i16::from(v);
+        }
+        at += ic;
+    });
 }
