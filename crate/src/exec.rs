@@ -150,7 +150,7 @@ fn run_wide<B: Backend>(
     match w {
         WideKernel::Conv(c) => {
             let [out, inp] = carve(arena, [io.out.clone(), a])?;
-            B::wide_conv(c, inp, out).map_err(err)
+            B::wide_conv_checked(c, inp, out).map_err(err)
         }
         WideKernel::Eca { params, shape } => {
             copy_to_output(arena, &io.out, a, n)?;
@@ -190,7 +190,7 @@ fn wide_row<B: Backend>(
             let g = c.geometry;
             let row_len = g.input.w * g.input.c * c.input.bytes();
             windowed(arena, frame, &io.a, &io.out, row_len, |rows, out| {
-                B::wide_conv_row(c, rows, y, bytemuck::cast_slice_mut(out))
+                B::wide_conv_row_checked(c, rows, y, bytemuck::cast_slice_mut(out))
             })
             .map_err(|e| e.at(n))
         }

@@ -6,7 +6,9 @@
 
 use super::{BlobError, ConvLayer, EcaLayer, LayerParams, Model, TensorQuant};
 use crate::graph::Op;
-use crate::kernels::wide::{ConvBias, WideAdd, WideConv, WideEca, WideKernel, WideStage};
+use crate::kernels::wide::{
+    CheckedWideConv, ConvBias, WideAdd, WideConv, WideEca, WideKernel, WideStage,
+};
 use crate::kernels::{
     AddParams, Buffer, ConvGeometry, ConvParams, EcaParams, EcaScalars, KernelError, OutputStage,
     Precision, ResampleGeometry,
@@ -116,25 +118,27 @@ pub(crate) fn wide_kernel<'m>(model: &Model<'m>, i: usize) -> Result<WideKernel<
         }
     };
     match (node.op, layer.params()) {
-        (Op::Conv { spec, .. }, LayerParams::Conv(c)) => Ok(WideKernel::Conv(WideConv {
-            geometry: ConvGeometry::new(spec, graph.shape(a))?,
-            weights: c.weights,
-            layout: c.layout,
-            bias: match pa {
-                Precision::Int8 => ConvBias::Int32(c.bias),
-                Precision::Int16 => ConvBias::Int64(c.bias64),
-            },
-            multiplier: c.multiplier,
-            shift: c.shift,
-            input: pa,
-            input_zero_point: quant(model, a).zero_point,
-            output: WideStage {
-                precision: po,
-                zero_point: quant(model, out).zero_point,
-                min: c.scalars.get_or_zero(0),
-                max: c.scalars.get_or_zero(1),
-            },
-        })),
+        (Op::Conv { spec, .. }, LayerParams::Conv(c)) => {
+            Ok(WideKernel::Conv(CheckedWideConv::new(WideConv {
+                geometry: ConvGeometry::new(spec, graph.shape(a))?,
+                weights: c.weights,
+                layout: c.layout,
+                bias: match pa {
+                    Precision::Int8 => ConvBias::Int32(c.bias),
+                    Precision::Int16 => ConvBias::Int64(c.bias64),
+                },
+                multiplier: c.multiplier,
+                shift: c.shift,
+                input: pa,
+                input_zero_point: quant(model, a).zero_point,
+                output: WideStage {
+                    precision: po,
+                    zero_point: quant(model, out).zero_point,
+                    min: c.scalars.get_or_zero(0),
+                    max: c.scalars.get_or_zero(1),
+                },
+            })?))
+        }
         (Op::Eca { .. }, LayerParams::Eca(e)) => {
             same()?;
             let p = eca_params(&e);
@@ -175,7 +179,8 @@ pub(crate) fn wide_kernel<'m>(model: &Model<'m>, i: usize) -> Result<WideKernel<
 /// Checks node `i`'s int16 kernel as the runners will run it.
 fn validate_wide(model: &Model<'_>, i: usize) -> Result<(), KernelError> {
     match wide_kernel(model, i)? {
-        WideKernel::Conv(c) => c.validate(),
+        // Checked when it was built.
+        WideKernel::Conv(_) => Ok(()),
         WideKernel::Eca { params, shape } => params.validate(shape),
         WideKernel::Add { params, .. } => params.validate(),
         WideKernel::Resample(g) => g.validate(g.input_len(), g.output_len()),

@@ -1,7 +1,7 @@
 //! The [`Backend`] trait every set of int8 kernels implements, and [`Active`], the one the
 //! runtime uses.
 
-use super::wide::WideConv;
+use super::wide::{CheckedWideConv, WideConv};
 use super::{
     max_pool_in_place, resample_row, AddParams, ConvKernel, ConvParams, EcaParams, KernelError,
     Optimized, ResampleGeometry, Rows,
@@ -89,17 +89,39 @@ pub trait Backend {
 
     /// A (transposed) convolution with an int16 input or output, TFLite's 16x8 scheme
     /// ([`WideConv`]; `input` and `output` hold their precisions' bytes): every backend
-    /// gives [`WideConv::run_direct`]'s bytes. The default is [`WideConv::run`].
+    /// gives [`WideConv::run_direct`]'s bytes. Checks `p`, then runs
+    /// [`Backend::wide_conv_checked`].
     fn wide_conv(p: &WideConv<'_>, input: &[u8], output: &mut [u8]) -> Result<(), KernelError> {
+        Self::wide_conv_checked(&CheckedWideConv::new(*p)?, input, output)
+    }
+
+    /// [`Backend::wide_conv`] of parameters checked once ([`CheckedWideConv`], what a
+    /// prepared model holds): only the buffers are checked. The default is [`WideConv::run`].
+    fn wide_conv_checked(
+        p: &CheckedWideConv<'_>,
+        input: &[u8],
+        output: &mut [u8],
+    ) -> Result<(), KernelError> {
         p.run(input, output)
     }
 
     /// Output row `oy` of a [`WideConv`] from the input rows of `input` (a ring or the whole
     /// input, rows of the input's precision as bytes) into `row` (the output's precision):
     /// the streamed schedule's 16x8 rows. Every backend gives [`WideConv::run_row_direct`]'s
-    /// bytes, which is the default.
+    /// bytes. Checks `p`, then runs [`Backend::wide_conv_row_checked`].
     fn wide_conv_row(
         p: &WideConv<'_>,
+        input: Rows<'_>,
+        oy: usize,
+        row: &mut [u8],
+    ) -> Result<(), KernelError> {
+        Self::wide_conv_row_checked(&CheckedWideConv::new(*p)?, input, oy, row)
+    }
+
+    /// [`Backend::wide_conv_row`] of parameters checked once ([`CheckedWideConv`]): only the
+    /// row view and the row are checked. The default is [`WideConv::run_row_direct`].
+    fn wide_conv_row_checked(
+        p: &CheckedWideConv<'_>,
         input: Rows<'_>,
         oy: usize,
         row: &mut [u8],

@@ -1115,11 +1115,35 @@ fn resampled(g: &ResampleGeometry, oy: usize, ox: usize, at: impl Fn(usize, usiz
     }
 }
 
+/// A [`WideConv`] that [`WideConv::validate`] accepted: what a prepared model holds
+/// ([`WideKernel::Conv`]), so that the node executor's calls, a row or a whole tensor, check
+/// only their buffers ([`Backend::wide_conv_checked`](super::Backend::wide_conv_checked),
+/// [`Backend::wide_conv_row_checked`](super::Backend::wide_conv_row_checked)) and never the
+/// parameters again. It reads as the [`WideConv`] it holds.
+#[derive(Clone, Copy, Debug)]
+pub struct CheckedWideConv<'a>(WideConv<'a>);
+
+impl<'a> CheckedWideConv<'a> {
+    /// `p`, once [`WideConv::validate`] accepts it.
+    pub fn new(p: WideConv<'a>) -> Result<Self, KernelError> {
+        p.validate()?;
+        Ok(CheckedWideConv(p))
+    }
+}
+
+impl<'a> core::ops::Deref for CheckedWideConv<'a> {
+    type Target = WideConv<'a>;
+
+    fn deref(&self) -> &WideConv<'a> {
+        &self.0
+    }
+}
+
 /// One node's kernel when one of its tensors is int16.
 #[derive(Clone, Copy, Debug)]
 pub enum WideKernel<'m> {
-    /// A (transposed) convolution.
-    Conv(WideConv<'m>),
+    /// A (transposed) convolution, its parameters checked.
+    Conv(CheckedWideConv<'m>),
     /// ECA over a tensor of `shape` (in place).
     Eca {
         /// The parameters.

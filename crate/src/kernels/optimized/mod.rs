@@ -40,7 +40,7 @@
 //! addition). A Cortex-M3 or M0 (no DSP extension) runs the dot-product micro-kernel instead.
 
 use super::reference::check_add;
-use super::wide::WideConv;
+use super::wide::CheckedWideConv;
 use super::{
     AddParams, Backend, ConvKernel, ConvParams, EcaParams, KernelError, Reference,
     ResampleGeometry, Route, Rows, WeightLayout, ECA_MAX_CHANNELS,
@@ -63,7 +63,7 @@ mod upsample;
 mod wide_dsp;
 /// Whether the SMLAD kernels compute a 16x8 convolution (for the unit tests' counts).
 #[cfg(test)]
-pub(crate) fn wide_dsp_eligible(p: &WideConv<'_>) -> bool {
+pub(crate) fn wide_dsp_eligible(p: &super::wide::WideConv<'_>) -> bool {
     wide_dsp::eligible(p) || wide_dsp::eligible8(p)
 }
 
@@ -546,8 +546,8 @@ macro_rules! optimized_backend {
                 Ok(())
             }
 
-            fn wide_conv(
-                p: &WideConv<'_>,
+            fn wide_conv_checked(
+                p: &CheckedWideConv<'_>,
                 input: &[u8],
                 output: &mut [u8],
             ) -> Result<(), KernelError> {
@@ -556,22 +556,20 @@ macro_rules! optimized_backend {
                 if $mode.smlad() && wide_dsp::eligible(p) {
                     if let Ok(x) = bytemuck::try_cast_slice::<u8, i16>(input) {
                         p.check_buffers(input.len(), output.len())?;
-                        p.validate()?;
                         wide_dsp::conv16(p, x, output);
                         return Ok(());
                     }
                 }
                 if $mode.smlad() && wide_dsp::eligible8(p) {
                     p.check_buffers(input.len(), output.len())?;
-                    p.validate()?;
                     wide_dsp::conv8(p, bytemuck::cast_slice(input), output);
                     return Ok(());
                 }
                 p.run(input, output)
             }
 
-            fn wide_conv_row(
-                p: &WideConv<'_>,
+            fn wide_conv_row_checked(
+                p: &CheckedWideConv<'_>,
                 input: Rows<'_>,
                 oy: usize,
                 row: &mut [u8],
@@ -582,14 +580,12 @@ macro_rules! optimized_backend {
                 let ring = bytemuck::cast_slice::<i8, u8>(input.data());
                 if wide_dsp::eligible(p) {
                     if let Ok(x) = bytemuck::try_cast_slice::<u8, i16>(ring) {
-                        p.validate()?;
                         p.check_row(&input, oy, row.len())?;
                         wide_dsp::conv16_row(p, x, input.slots(), oy, row);
                         return Ok(());
                     }
                 }
                 if wide_dsp::eligible8(p) {
-                    p.validate()?;
                     p.check_row(&input, oy, row.len())?;
                     wide_dsp::conv8_row(p, input.data(), input.slots(), oy, row);
                     return Ok(());
