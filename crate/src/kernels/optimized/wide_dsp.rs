@@ -42,8 +42,15 @@ const MAX_PHASES: usize = 4;
 pub(crate) fn eligible(p: &WideConv<'_>) -> bool {
     let spec = &p.geometry.spec;
     p.input == Precision::Int16
+        && fits_plan(p)
         && spec.k * spec.k * spec.in_c <= CHANNEL_WEIGHTS_MAX
         && (!spec.transposed || (spec.stride <= MAX_PHASES && spec.dilation == 1))
+}
+
+/// Whether a [`ColPlan`] holds `p`'s columns: input and output widths within `u16`.
+fn fits_plan(p: &WideConv<'_>) -> bool {
+    let g = &p.geometry;
+    g.input.w <= u16::MAX as usize && g.output.w <= u16::MAX as usize
 }
 
 /// One axis of a convolution: which taps an output reads, in the order of the input
@@ -225,7 +232,7 @@ fn output_row<'o>(p: &WideConv<'_>, output: &'o mut [u8], y: usize) -> &'o mut [
 
 /// Output rows `oys` of [`conv16`], input row `iy` at `x[row_start(iy)..]`, into `output`:
 /// the whole output (`whole`) or the one row `oys` holds. Each pair of output channels is
-/// widened once per call.
+/// widened once per call (per strip of [`MAX_COLS`] output columns).
 #[inline(always)]
 fn conv16_rows(
     p: &WideConv<'_>,
@@ -238,21 +245,24 @@ fn conv16_rows(
     let g = p.geometry;
     let l = Layer::new(p);
     let mut wbuf = [0i16; WEIGHT_BUF];
-    let cols = Cols {
-        a: 0,
-        b: g.output.w,
-        first: 0,
-    };
-    let mut o = 0;
-    while o < g.output.c {
-        let nc = if o + 1 < g.output.c { 2 } else { 1 };
-        let w = widen_pair(p, o, nc, &l, &mut wbuf);
-        for oy in oys.clone() {
-            let at = |_, iy| row_start(iy);
-            let row = output_row(p, output, if whole { oy } else { 0 });
-            out_row(p, &l, oy, o, nc, w, x, at, cols, row);
+    for a in (0..g.output.w).step_by(MAX_COLS) {
+        let cols = Cols {
+            a,
+            b: (a + MAX_COLS).min(g.output.w),
+            first: 0,
+        };
+        let plan = ColPlan::new(&l, cols);
+        let mut o = 0;
+        while o < g.output.c {
+            let nc = if o + 1 < g.output.c { 2 } else { 1 };
+            let w = widen_pair(p, o, nc, &l, &mut wbuf);
+            for oy in oys.clone() {
+                let at = |_, iy| row_start(iy);
+                let row = output_row(p, output, if whole { oy } else { 0 });
+                out_row(p, &l, oy, o, nc, w, x, at, &plan, row);
+            }
+            o += nc;
         }
-        o += nc;
     }
 }
 
@@ -286,6 +296,7 @@ pub(crate) fn eligible8(p: &WideConv<'_>) -> bool {
     let spec = &g.spec;
     let (rows, cols) = reach(spec);
     p.input == Precision::Int8
+        && fits_plan(p)
         && spec.k * spec.k * spec.in_c <= CHANNEL_WEIGHTS_MAX
         && rows * cols * g.input.c <= ROWS_MAX
         && (!spec.transposed || (spec.stride <= MAX_PHASES && spec.dilation == 1))
@@ -352,8 +363,9 @@ fn conv8_rows(
     // Columns of input one strip may widen, and a strip of output columns within them.
     let cap = ROWS_MAX / (rows_n * ic);
     let mut strip = ow;
-    while strip > 1
-        && (0..ow).step_by(strip).any(|a| {
+    while strip > MAX_COLS
+        || strip > 1
+            && (0..ow).step_by(strip).any(|a| {
             let (lo, hi) = columns(&l.ax, a, (a + strip).min(ow));
             hi - lo > cap
         })
@@ -378,15 +390,15 @@ fn conv8_rows(
                     *d = (i32::from(v) - zp) as i16;
                 }
             }
+            let plan = ColPlan::new(&l, Cols { a, b, first: lo });
             let mut o = 0;
             while o < g.output.c {
                 let nc = if o + 1 < g.output.c { 2 } else { 1 };
                 let w = widen_pair(p, o, nc, &l, &mut wbuf);
                 // Input column `ix` of kernel row `jy` is at `(jy - jy0) * span + (ix - lo) * ic`.
                 let at = |jy: usize, _| (jy - jy0) * span;
-                let cols = Cols { a, b, first: lo };
                 let row = output_row(p, output, out_y);
-                out_row(p, &l, oy, o, nc, w, &rows, at, cols, row);
+                out_row(p, &l, oy, o, nc, w, &rows, at, &plan, row);
                 o += nc;
             }
         }
@@ -402,10 +414,97 @@ struct Cols {
     first: usize,
 }
 
-/// Output row `oy` of channels `o..o + nc` (their widened weights `w`), columns `cols.a..cols.b`,
-/// the input rows read from `x` at `row_at(jy, iy)` (kernel row `jy` of the row's phase,
-/// input row `iy`), input column `ix` at `(ix - cols.first) * in_c` after that; written into
-/// `row` (that output row's bytes).
+/// Most output columns one [`ColPlan`] holds: a wider output row runs in strips of this
+/// many (every layer of the four networks fits: GG-CNN's rows are 300 wide).
+const MAX_COLS: usize = if cfg!(test) {
+    // Small in the unit tests, so that their shapes run in strips too.
+    5
+} else {
+    304
+};
+
+/// Most kernel rows of one output row's phase (a kernel of `k <= 48`: [`eligible`] bounds
+/// `k * k * in_c` by [`CHANNEL_WEIGHTS_MAX`]).
+const MAX_TAPS: usize = 48;
+
+/// One output pixel, or two of the same phase and taps ([`out_row`] computes them together),
+/// of a strip of output columns: what every output row and channel pair of the strip reads
+/// the same way.
+#[derive(Clone, Copy, Default)]
+struct Col {
+    /// The (first) pixel's column; the second is `ox + phases`.
+    ox: u16,
+    /// Where each pixel's first tap inside the image reads: its input column, from the
+    /// strip's first.
+    first: [u16; 2],
+    /// The taps `j0..j1` inside the image.
+    j0: u8,
+    j1: u8,
+    /// The pixels' phase.
+    fx: u8,
+    /// Pixels: 1 or 2.
+    np: u8,
+}
+
+/// The [`Col`]s of output columns `cols.a..cols.b` (at most [`MAX_COLS`]), by phase, in
+/// [`out_row`]'s order: made once per strip, read by every output row and channel pair.
+struct ColPlan {
+    cols: [Col; MAX_COLS],
+    n: usize,
+}
+
+impl ColPlan {
+    fn new(l: &Layer, cols: Cols) -> Self {
+        let ax = &l.ax;
+        let px = ax.phases();
+        let mut plan = ColPlan {
+            cols: [Col::default(); MAX_COLS],
+            n: 0,
+        };
+        for fx in 0..px {
+            // The first column of phase `fx` from `cols.a` on.
+            let mut ox = cols.a + (fx + px - cols.a % px) % px;
+            while ox < cols.b {
+                let ox2 = ox + px;
+                let (j0, j1) = ax.valid(ox);
+                let np = if ox2 < cols.b && ax.valid(ox2) == (j0, j1) {
+                    2
+                } else {
+                    1
+                };
+                let pixels = [ox, if np == 2 { ox2 } else { ox }];
+                let first = pixels.map(|o| {
+                    if j1 > j0 {
+                        ((ax.base(o) + (j0 * ax.step()) as isize) as usize - cols.first) as u16
+                    } else {
+                        0
+                    }
+                });
+                plan.cols[plan.n] = Col {
+                    ox: ox as u16,
+                    first,
+                    j0: j0 as u8,
+                    j1: j1 as u8,
+                    fx: fx as u8,
+                    np: np as u8,
+                };
+                plan.n += 1;
+                ox += np * px;
+            }
+        }
+        plan
+    }
+
+    fn cols(&self) -> &[Col] {
+        &self.cols[..self.n]
+    }
+}
+
+/// Output row `oy` of channels `o..o + nc` (their widened weights `w`), the columns of
+/// `plan`, the input rows read from `x` at `row_at(jy, iy)` (kernel row `jy` of the row's
+/// phase, input row `iy`), input column `ix` at `(ix - first) * in_c` after that (`first`
+/// the strip's, [`Cols::first`]);
+/// written into `row` (that output row's bytes).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn out_row(
@@ -417,7 +516,7 @@ fn out_row(
     w: PairWeights<'_>,
     x: &[i16],
     row_at: impl Fn(usize, usize) -> usize,
-    cols: Cols,
+    plan: &ColPlan,
     row: &mut [u8],
 ) {
     let g = p.geometry;
@@ -431,57 +530,51 @@ fn out_row(
     let fy = ay.phase(oy);
     let (jy0, jy1) = ay.valid(oy);
     let by = ay.base(oy);
-    for fx in 0..px {
+    // Each kernel row's input row offset, once for the output row.
+    let mut rows_at = [0usize; MAX_TAPS];
+    for jy in jy0..jy1 {
+        let iy = (by + (jy * ay.step()) as isize) as usize;
+        rows_at[jy - jy0] = row_at(jy, iy);
+    }
+    let rows_at = &rows_at[..jy1 - jy0];
+    for col in plan.cols() {
+        let (np, fx) = (col.np as usize, col.fx as usize);
+        let (j0, j1) = (col.j0 as usize, col.j1 as usize);
         let ntx = ax.count(fx);
         let woff = l.offsets[fy * px + fx];
-        // The first column of phase `fx` from `cols.a` on.
-        let mut ox = cols.a + (fx + px - cols.a % px) % px;
-        while ox < cols.b {
-            let ox2 = ox + px;
-            let (j0, j1) = ax.valid(ox);
-            let np = if ox2 < cols.b && ax.valid(ox2) == (j0, j1) {
-                2
-            } else {
-                1
-            };
-            let pixels = [ox, if np == 2 { ox2 } else { ox }];
-            // Where each pixel's first tap inside the image reads, in its row.
-            let first =
-                pixels.map(|o| (ax.base(o) + (j0 * ax.step()) as isize) as usize - cols.first);
-            let mut acc = [[0i64; 2]; 2];
-            if j1 > j0 {
-                for jy in jy0..jy1 {
-                    let iy = (by + (jy * ay.step()) as isize) as usize;
-                    let ws = woff + (jy * ntx + j0) * ic;
-                    let row = row_at(jy, iy);
-                    let xs = first.map(|ix| row + ix * ic);
-                    if ax.step() == 1 {
-                        // One run: every tap of the row inside the image.
-                        let n = (j1 - j0) * ic;
-                        run(np, nc, n, x, xs, w, ws, &mut acc);
-                    } else {
-                        // Dilated: a run per tap.
-                        for j in 0..j1 - j0 {
-                            let xj = xs.map(|s| s + j * ax.step() * ic);
-                            let wj = ws + j * ic;
-                            run(np, nc, ic, x, xj, w, wj, &mut acc);
-                        }
+        let first = col.first.map(|f| f as usize * ic);
+        let mut acc = [[0i64; 2]; 2];
+        if j1 > j0 {
+            for (jr, &at) in rows_at.iter().enumerate() {
+                let ws = woff + ((jy0 + jr) * ntx + j0) * ic;
+                let xs = first.map(|f| at + f);
+                if ax.step() == 1 {
+                    // One run: every tap of the row inside the image.
+                    let n = (j1 - j0) * ic;
+                    run(np, nc, n, x, xs, w, ws, &mut acc);
+                } else {
+                    // Dilated: a run per tap.
+                    for j in 0..j1 - j0 {
+                        let xj = xs.map(|s| s + j * ax.step() * ic);
+                        let wj = ws + j * ic;
+                        run(np, nc, ic, x, xj, w, wj, &mut acc);
                     }
                 }
             }
-            for c in 0..nc {
-                for (q, &opx) in pixels.iter().enumerate().take(np) {
-                    let a = bias[c] + acc[c][q];
-                    let v = match p.input {
-                        // The int8 recipe: wrapping int32, gemmlowp's rounding.
-                        Precision::Int8 => p.output.finish(rescale[c].apply(a as i32)),
-                        Precision::Int16 => rescale64[c].finish(&p.output, a),
-                    };
-                    let i = opx * oc + o + c;
-                    store(row, p.output.precision, i, v);
-                }
+        }
+        let ox = col.ox as usize;
+        let pixels = [ox, ox + px];
+        for c in 0..nc {
+            for (q, &opx) in pixels.iter().enumerate().take(np) {
+                let a = bias[c] + acc[c][q];
+                let v = match p.input {
+                    // The int8 recipe: wrapping int32, gemmlowp's rounding.
+                    Precision::Int8 => p.output.finish(rescale[c].apply(a as i32)),
+                    Precision::Int16 => rescale64[c].finish(&p.output, a),
+                };
+                let i = opx * oc + o + c;
+                store(row, p.output.precision, i, v);
             }
-            ox += np * px;
         }
     }
 }
