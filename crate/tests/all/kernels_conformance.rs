@@ -679,7 +679,8 @@ fn wide_conv_conforms<B: Backend>(seed: u64) -> Result<(), TestCaseError> {
 
 /// `B::wide_conv` and `B::wide_conv_row` give [`WideConv::run_direct`]'s bytes where the
 /// sums leave int32: every input `-32768` and every weight `-128` (each product `2^22`),
-/// 576 to 648 products an output, so that a kernel summing a pixel in one int32 wraps. The
+/// 508 to 648 products an output, so that a kernel summing a pixel in one int32 wraps, or
+/// just does not. The
 /// multiplier scales the sums into the int16 range, so that the outputs are not all clamped.
 fn wide_conv_extremes<B: Backend>() {
     let cases = [
@@ -687,6 +688,10 @@ fn wide_conv_extremes<B: Backend>() {
         (true, 4, 2, 1, 144, 2, 4),
         (false, 9, 1, 4, 8, 3, 10),
         (false, 3, 2, 1, 64, 3, 6),
+        // One tap: 508 products (an int32 holds their sum, 2^31 - 2^24) and 512 (2^31: it
+        // wraps).
+        (false, 1, 1, 0, 508, 2, 3),
+        (false, 1, 1, 0, 512, 2, 3),
     ];
     for (transposed, k, stride, pad, in_c, out_c, n) in cases {
         let spec = ConvSpec {
@@ -730,8 +735,8 @@ fn wide_conv_extremes<B: Backend>() {
             .map(|b| i16::from_le_bytes([b[0], b[1]]))
             .collect();
         assert!(
-            // A sum of 2^31 gives 2^31 / 2 / 2^16 = 16384.
-            values.iter().any(|&v| v > 16384 && v < i16::MAX),
+            // A sum of 2^30 gives 2^30 / 2 / 2^16 = 8192.
+            values.iter().any(|&v| v > 8192 && v < i16::MAX),
             "{spec:?}: the sums above 2^31 reach the output unclamped"
         );
         let mut got = vec![0u8; len];

@@ -366,9 +366,9 @@ fn conv8_rows(
     while strip > MAX_COLS
         || strip > 1
             && (0..ow).step_by(strip).any(|a| {
-            let (lo, hi) = columns(&l.ax, a, (a + strip).min(ow));
-            hi - lo > cap
-        })
+                let (lo, hi) = columns(&l.ax, a, (a + strip).min(ow));
+                hi - lo > cap
+            })
     {
         strip = strip.div_ceil(2);
     }
