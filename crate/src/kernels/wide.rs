@@ -138,6 +138,26 @@ pub fn value(bytes: &[u8], p: Precision, i: usize) -> i32 {
     }
 }
 
+/// The value of `W` bytes (1: int8, 2: int16 little-endian) at the start of `v`.
+#[inline(always)]
+fn get<const W: usize>(v: &[u8]) -> i32 {
+    if W == 1 {
+        v[0] as i8 as i32
+    } else {
+        i16::from_le_bytes([v[0], v[1]]) as i32
+    }
+}
+
+/// Stores `x` (already in range) as the value of `W` bytes at the start of `v`.
+#[inline(always)]
+fn put<const W: usize>(v: &mut [u8], x: i32) {
+    if W == 1 {
+        v[0] = x as i8 as u8;
+    } else {
+        v[..2].copy_from_slice(&(x as i16).to_le_bytes());
+    }
+}
+
 /// Stores `v` (already in `p`'s range) as value `i`.
 #[inline(always)]
 pub(crate) fn store(bytes: &mut [u8], p: Precision, i: usize, v: i32) {
@@ -799,11 +819,7 @@ impl WideAdd {
         match out {
             Some(out) => {
                 check_bytes(Buffer::Output, out.len(), n, self.output.precision)?;
-                for i in 0..n {
-                    let v =
-                        self.element(value(a, self.a_precision, i), value(b, self.b_precision, i));
-                    store(out, self.output.precision, i, v);
-                }
+                self.each(n, a, b, Some(out));
             }
             None => {
                 if self.a_precision != self.output.precision {
@@ -813,14 +829,58 @@ impl WideAdd {
                         expected: self.a_precision,
                     });
                 }
-                for i in 0..n {
-                    let v =
-                        self.element(value(a, self.a_precision, i), value(b, self.b_precision, i));
-                    store(a, self.output.precision, i, v);
-                }
+                self.each(n, a, b, None);
             }
         }
         Ok(())
+    }
+
+    /// [`WideAdd::run`]'s loop, checked buffers: one loop per combination of the three
+    /// precisions, so that no value's load or store chooses its width.
+    fn each(&self, n: usize, a: &mut [u8], b: &[u8], out: Option<&mut [u8]>) {
+        use Precision::{Int16 as W, Int8 as N};
+        let p = (self.a_precision, self.b_precision, self.output.precision);
+        match p {
+            (N, N, N) => self.lanes::<1, 1, 1>(n, a, b, out),
+            (N, N, W) => self.lanes::<1, 1, 2>(n, a, b, out),
+            (N, W, N) => self.lanes::<1, 2, 1>(n, a, b, out),
+            (N, W, W) => self.lanes::<1, 2, 2>(n, a, b, out),
+            (W, N, N) => self.lanes::<2, 1, 1>(n, a, b, out),
+            (W, N, W) => self.lanes::<2, 1, 2>(n, a, b, out),
+            (W, W, N) => self.lanes::<2, 2, 1>(n, a, b, out),
+            (W, W, W) => self.lanes::<2, 2, 2>(n, a, b, out),
+        }
+    }
+
+    /// `out[i] = element(a[i], b[i])` (into `a` without `out`), values of `A`, `B` and `O`
+    /// bytes.
+    #[inline(always)]
+    fn lanes<const A: usize, const B: usize, const O: usize>(
+        &self,
+        n: usize,
+        a: &mut [u8],
+        b: &[u8],
+        out: Option<&mut [u8]>,
+    ) {
+        let (a, b) = (&mut a[..n * A], &b[..n * B]);
+        match out {
+            Some(out) => {
+                let out = &mut out[..n * O];
+                for ((o, x), y) in out
+                    .chunks_exact_mut(O)
+                    .zip(a.chunks_exact(A))
+                    .zip(b.chunks_exact(B))
+                {
+                    put::<O>(o, self.element(get::<A>(x), get::<B>(y)));
+                }
+            }
+            None => {
+                for (x, y) in a.chunks_exact_mut(A).zip(b.chunks_exact(B)) {
+                    let v = self.element(get::<A>(x), get::<B>(y));
+                    put::<O>(x, v);
+                }
+            }
+        }
     }
 
     /// The same addition with the roles of `a` and `b` exchanged (`b + a` gives the same
@@ -1462,6 +1522,58 @@ mod tests {
             .validate(),
             Err(KernelError::LeftShift { found: 16 })
         );
+    }
+
+    /// `WideAdd::run` gives `element` of each pair of values, for every combination of the
+    /// three precisions, into an output and in place.
+    #[test]
+    fn wide_add_runs_its_element_for_every_precision() {
+        use crate::quant::QuantParams;
+        let mut rng = Rng::new(11);
+        let n = 37;
+        for pa in Precision::ALL {
+            for pb in Precision::ALL {
+                for po in Precision::ALL {
+                    let q = |p: Precision, scale: f32, zp: i32| {
+                        let zp = if p == Precision::Int16 { 0 } else { zp };
+                        let scale = if p == Precision::Int16 {
+                            scale / 200.0
+                        } else {
+                            scale
+                        };
+                        (QuantParams::new(scale, zp), p)
+                    };
+                    let p = WideAdd::from_quant(q(pa, 0.02, -3), q(pb, 0.03, 5), q(po, 0.04, 2));
+                    assert_eq!(p.validate(), Ok(()));
+                    let values = |pr: Precision, rng: &mut Rng| -> Vec<i32> {
+                        (0..n)
+                            .map(|_| rng.range(pr.min() as i64, pr.max() as i64) as i32)
+                            .collect()
+                    };
+                    let (va, vb) = (values(pa, &mut rng), values(pb, &mut rng));
+                    let bytes = |v: &[i32], pr: Precision| {
+                        let mut b = std::vec![0u8; v.len() * pr.bytes()];
+                        for (i, &x) in v.iter().enumerate() {
+                            store(&mut b, pr, i, x);
+                        }
+                        b
+                    };
+                    let (mut a, b) = (bytes(&va, pa), bytes(&vb, pb));
+                    let want: Vec<i32> = (0..n).map(|i| p.element(va[i], vb[i])).collect();
+                    let mut out = std::vec![0u8; n * po.bytes()];
+                    p.run(n, &mut a, &b, Some(&mut out)).unwrap();
+                    let got: Vec<i32> = (0..n).map(|i| value(&out, po, i)).collect();
+                    assert_eq!(got, want, "{pa} + {pb} -> {po}");
+                    if pa == po {
+                        p.run(n, &mut a, &b, None).unwrap();
+                        let got: Vec<i32> = (0..n).map(|i| value(&a, po, i)).collect();
+                        assert_eq!(got, want, "{pa} + {pb} -> {po} in place");
+                    } else {
+                        assert!(p.run(n, &mut a, &b, None).is_err());
+                    }
+                }
+            }
+        }
     }
 
     /// ECA on int16 values against its real definition: the gate of each channel is within
