@@ -507,6 +507,8 @@ fn widen_pair_quads(a: &[i8], b: &[i8], dst: &mut [i16]) {
 /// `wide_dsp`): per quad `[a0, a1, b0, b1, a2, a3, b2, b3]`. On DSP targets one assembly
 /// loop: per quad two word loads, four `SXTB16`, four `PKHBT` / `PKHTB` and two `STRD`, 14
 /// instructions per 8 values with `SUBS` + `BNE`.
+// Only the 16x8 kernels (`wide_dsp`, feature `int16`, not on Helium) call it.
+#[cfg_attr(any(not(feature = "int16"), eca_grasp_mve), allow(dead_code))]
 #[inline(always)]
 pub(super) fn widen_pair_natural(a: &[i8], b: &[i8], dst: &mut [i16]) {
     let quads = a.len() / 4;
@@ -725,6 +727,8 @@ fn dot2x1_packed(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
 /// `wide_dsp`): on DSP targets one assembly loop, per four values two word loads of `x`, two
 /// `LDRD`s of both channels' words and four `SMLAD`s, 10 instructions per 8 MACs with `SUBS`
 /// + `BNE` (the Rust loop takes about 22).
+// Only the 16x8 kernels (`wide_dsp`, feature `int16`, not on Helium) call it.
+#[cfg_attr(any(not(feature = "int16"), eca_grasp_mve), allow(dead_code))]
 #[inline(always)]
 pub(super) fn dot2x1_packed4(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
     let (x, w) = (&x[..n], &w[..2 * n]);
