@@ -82,6 +82,17 @@ const AUTO_MIN_AGREE: usize = 49;
 /// Calibration inputs `auto` measures each group's output error on (the CLI's figure).
 const AUTO_INPUTS: usize = 8;
 
+impl Net {
+    /// The weights' file: in `shared` or in the repository.
+    fn weights_in(&self, shared: &Path) -> std::path::PathBuf {
+        if self.shared {
+            shared.join(self.weights)
+        } else {
+            workspace_root().join(self.weights)
+        }
+    }
+}
+
 fn prepared(shared: &Path, channels: usize, size: usize) -> Vec<Prepared> {
     let samples = cornell::discover(&shared.join("cornell")).expect("discover Cornell samples");
     assert_eq!(samples.len(), 50, "../shared/cornell holds the 50 images");
@@ -108,11 +119,7 @@ fn run(auto: bool) {
     };
     let mut missed = Vec::new();
     for net in NETS {
-        let weights = if net.shared {
-            shared.join(net.weights)
-        } else {
-            workspace_root().join(net.weights)
-        };
+        let weights = net.weights_in(&shared);
         let model = load_float_model(&weights, None, net.size).expect("load the model");
         let graph = *model.graph();
         let prep = prepared(&shared, net.channels, net.size);
@@ -248,11 +255,7 @@ fn error_sources_on_cornell() {
         return;
     };
     for (net, stated) in NETS.iter().zip(STATED) {
-        let path = if net.shared {
-            shared.join(net.weights)
-        } else {
-            workspace_root().join(net.weights)
-        };
+        let path = net.weights_in(&shared);
         let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
         let model = load_float_model(&path, None, net.size).expect("load the model");
         let graph = *model.graph();
@@ -318,11 +321,7 @@ fn weight_roundings_on_cornell() {
     };
     let samples = cornell::discover(&shared.join("cornell")).unwrap();
     for (net, stated) in NETS.iter().zip(STATED) {
-        let path = if net.shared {
-            shared.join(net.weights)
-        } else {
-            workspace_root().join(net.weights)
-        };
+        let path = net.weights_in(&shared);
         let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
         let model = load_float_model(&path, None, net.size).expect("load the model");
         let graph = *model.graph();
