@@ -373,3 +373,210 @@ fn weight_roundings_on_cornell() {
         assert_eq!((nearest, *lo, *hi), stated, "{}", net.name);
     }
 }
+
+/// Per input channel and tap, the mean over the output pixels of the input value that tap
+/// reads (zero where it reads padding), index `i * k * k + t`: with these, a convolution's
+/// mean output per channel is exactly `bias + sum_i,t w[o, i, t] * m[i * k * k + t]`.
+fn tap_means(
+    spec: &eca_grasp::graph::ConvSpec,
+    x: &eca_grasp::float_ref::Tensor,
+    out: eca_grasp::graph::Shape,
+) -> Vec<f64> {
+    let (k, s, p, d) = (
+        spec.k as isize,
+        spec.stride as isize,
+        spec.pad as isize,
+        spec.dilation as isize,
+    );
+    let (ih, iw) = (x.shape.h as isize, x.shape.w as isize);
+    let (oh, ow) = (out.h as isize, out.w as isize);
+    let mut m = vec![0f64; spec.in_c * (k * k) as usize];
+    for i in 0..spec.in_c {
+        let plane = x.plane(i);
+        for ky in 0..k {
+            for kx in 0..k {
+                let mut sum = 0f64;
+                if spec.transposed {
+                    for iy in 0..ih {
+                        let oy = iy * s - p + ky;
+                        if !(0..oh).contains(&oy) {
+                            continue;
+                        }
+                        for ix in 0..iw {
+                            let ox = ix * s - p + kx;
+                            if (0..ow).contains(&ox) {
+                                sum += plane[(iy * iw + ix) as usize] as f64;
+                            }
+                        }
+                    }
+                } else {
+                    for oy in 0..oh {
+                        let iy = oy * s - p + ky * d;
+                        if !(0..ih).contains(&iy) {
+                            continue;
+                        }
+                        for ox in 0..ow {
+                            let ix = ox * s - p + kx * d;
+                            if (0..iw).contains(&ix) {
+                                sum += plane[(iy * iw + ix) as usize] as f64;
+                            }
+                        }
+                    }
+                }
+                m[i * (k * k) as usize + (ky * k + kx) as usize] = sum / (oh * ow) as f64;
+            }
+        }
+    }
+    m
+}
+
+/// Bias correction (Nagel et al. 2019, "empirical"): `sd_q` (weights on the int8 grid) with
+/// each convolution's bias moved by the mean output change its weights' rounding causes on
+/// the float model's activations of `inputs`, so that every channel's mean output is the float
+/// model's again.
+fn bias_corrected(
+    model: &eca_grasp::float_ref::FloatModel,
+    sd_q: &eca_grasp::float_ref::StateDict,
+    inputs: &[eca_grasp::float_ref::Tensor],
+) -> eca_grasp::float_ref::StateDict {
+    use eca_grasp::float_ref::FloatModel;
+    use eca_grasp::graph::Op;
+    let graph = *model.graph();
+    let model_q = FloatModel::new(graph, sd_q).expect("model on the int8 grid");
+    let mut sums: Vec<Vec<f64>> = graph
+        .nodes()
+        .iter()
+        .map(|n| match n.op {
+            Op::Conv { spec, .. } => vec![0.0; spec.in_c * spec.k * spec.k],
+            _ => Vec::new(),
+        })
+        .collect();
+    for x in inputs {
+        let all = model.forward_all(x).expect("forward");
+        for (i, n) in graph.nodes().iter().enumerate() {
+            if let Op::Conv { spec, .. } = n.op {
+                for (a, b) in
+                    sums[i]
+                        .iter_mut()
+                        .zip(tap_means(&spec, &all[n.inputs[0]], n.out_shape))
+                {
+                    *a += b / inputs.len() as f64;
+                }
+            }
+        }
+    }
+    let mut sd = sd_q.clone();
+    for (i, n) in graph.nodes().iter().enumerate() {
+        if let Op::Conv { name, bn, spec, .. } = n.op {
+            let (wf, _) = model.conv_params(i).unwrap();
+            let (wq, _) = model_q.conv_params(i).unwrap();
+            let kk = spec.k * spec.k;
+            let mut delta = vec![0f64; spec.out_c];
+            for (j, (f, q)) in wf.iter().zip(wq).enumerate() {
+                let (o, i_c, t) = if spec.transposed {
+                    ((j / kk) % spec.out_c, j / (kk * spec.out_c), j % kk)
+                } else {
+                    (j / (kk * spec.in_c), (j / kk) % spec.in_c, j % kk)
+                };
+                delta[o] += (*f as f64 - *q as f64) * sums[i][i_c * kk + t];
+            }
+            let key = match bn {
+                Some(bn) => format!("{bn}.bias"),
+                None => format!("{name}.bias"),
+            };
+            let e = sd.get_mut(&key).expect("bias");
+            for (b, d) in e.data.iter_mut().zip(delta) {
+                *b += d as f32;
+            }
+        }
+    }
+    sd
+}
+
+/// Whether bias correction lifts the int8 weights' agreement: the float reference with its
+/// weights on the int8 grid (nearest, the blob's codes; activations float), without and with
+/// [`bias_corrected`] (calibrated on the 50 images, as the README's tables are), against the
+/// float reference. For every image the rounding moves it prints the float model's two best
+/// grasps' qualities and the rank, among the float grasps, of the one the rounded model picks.
+#[test]
+#[ignore]
+fn bias_correction_on_cornell() {
+    use eca_grasp::float_ref::FloatModel;
+    use quantize_tool::eval::{decode_float, top1_agree};
+    // (nearest, bias-corrected): agreeing images, as the README states them.
+    const STATED: [(usize, usize); 4] = [(50, 50), (50, 50), (50, 50), (48, 46)];
+    let Some(shared) = shared_dir("int16_cornell bias correction") else {
+        return;
+    };
+    let samples = cornell::discover(&shared.join("cornell")).unwrap();
+    for (net, stated) in NETS.iter().zip(STATED) {
+        let path = net.weights_in(&shared);
+        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
+        let model = load_float_model(&path, None, net.size).expect("load the model");
+        let graph = *model.graph();
+        let prep = prepared(&shared, net.channels, net.size);
+        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
+        let float: Vec<_> = inputs
+            .iter()
+            .map(|x| decode_float(&model.forward(x).unwrap()).unwrap())
+            .collect();
+        let agree = |sd: &eca_grasp::float_ref::StateDict, what: &str| -> usize {
+            let m = FloatModel::new(graph, sd).expect("model");
+            let mut n = 0;
+            for ((x, f), s) in inputs.iter().zip(&float).zip(&samples) {
+                let g = decode_float(&m.forward(x).unwrap()).unwrap();
+                if top1_agree(f, &g) {
+                    n += 1;
+                    continue;
+                }
+                let show = |a: Option<&eca_grasp::grasp::Grasp>| {
+                    a.map_or("none".to_string(), |a| {
+                        format!(
+                            "(row {:.0}, col {:.0}, {:.1} deg, length {:.1}, width {:.1}, quality {:.4})",
+                            a.row,
+                            a.col,
+                            a.angle.to_degrees(),
+                            a.length,
+                            a.width,
+                            a.quality
+                        )
+                    })
+                };
+                // The float model's raw angles (atan2(sin, cos) / 2, degrees) within 6 pixels
+                // (3 sigma of the angle smoothing) of its grasp: their range shows whether the
+                // smoothing window straddles the +-90 degree wrap.
+                let range = f.first().map(|a| {
+                    let out = model.forward(x).unwrap();
+                    let sh = out.cos.shape;
+                    let (r0, c0) = (a.row as isize, a.col as isize);
+                    let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+                    for r in (r0 - 6).max(0)..(r0 + 7).min(sh.h as isize) {
+                        for c in (c0 - 6).max(0)..(c0 + 7).min(sh.w as isize) {
+                            let i = r as usize * sh.w + c as usize;
+                            let v = out.sin.data[i].atan2(out.cos.data[i]).to_degrees() / 2.0;
+                            lo = lo.min(v);
+                            hi = hi.max(v);
+                        }
+                    }
+                    (lo, hi)
+                });
+                eprintln!(
+                    "{}: {what} moves {}: float {} -> {}; float raw angles near it {range:.1?}",
+                    net.name,
+                    s.stem,
+                    show(f.first()),
+                    show(g.first())
+                );
+            }
+            n
+        };
+        let sd_q = weights_on_int8_grid(&graph, &sd0, &mut |v| v.round());
+        let nearest = agree(&sd_q, "nearest");
+        let corrected = agree(&bias_corrected(&model, &sd_q, &inputs), "bias-corrected");
+        eprintln!(
+            "{}: nearest {nearest}/50, bias-corrected {corrected}/50",
+            net.name
+        );
+        assert_eq!((nearest, corrected), stated, "{}", net.name);
+    }
+}
