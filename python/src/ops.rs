@@ -84,6 +84,8 @@ pub fn quantize(o: &QuantizeOptions) -> Result<Vec<u8>> {
         precision: quantize_tool::cli::PrecisionArg::Int8,
         arena_budget: None,
         arena_schedule: None,
+        // The nearest codes (`quantize --weight-rounding gptq` is the CLI's).
+        weight_rounding: quantize_tool::cli::WeightRoundingArg::Nearest,
     };
     let cfg = pipeline::QuantizeConfig::from_args(args)?;
     let model = eval::load_float_model(&cfg.weights, cfg.arch, cfg.size)?;

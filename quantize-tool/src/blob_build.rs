@@ -80,12 +80,35 @@ pub fn quantize_conv_weights(
     Ok((q, scales))
 }
 
-/// Builds the blob of `model` with tensor parameters `qp` (one per tensor), every tensor int8.
-pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Result<Vec<u8>> {
-    build_blob_mixed(model, qp, &[], metadata)
+/// Int8 weight codes chosen other than by [`quantize_conv_weights`]'s nearest rounding (e.g.
+/// [`crate::gptq::codes`]): per node, a convolution's OHWI codes and per-channel scales.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ConvCodes {
+    nodes: Vec<Option<(Vec<i8>, Vec<f32>)>>,
 }
 
-/// [`build_blob`] with a precision per tensor (`precisions` empty: all int8). A convolution
+impl ConvCodes {
+    /// Codes per node (`None`: the nearest codes).
+    pub fn new(nodes: Vec<Option<(Vec<i8>, Vec<f32>)>>) -> Self {
+        ConvCodes { nodes }
+    }
+
+    /// The codes and scales of node `node`, if chosen.
+    pub fn get(&self, node: usize) -> Option<(&[i8], &[f32])> {
+        self.nodes
+            .get(node)?
+            .as_ref()
+            .map(|(q, s)| (&q[..], &s[..]))
+    }
+}
+
+/// Builds the blob of `model` with tensor parameters `qp` (one per tensor), every tensor int8.
+pub fn build_blob(model: &FloatModel, qp: &[QuantParams], metadata: &str) -> Result<Vec<u8>> {
+    build_blob_mixed(model, qp, &[], None, metadata)
+}
+
+/// [`build_blob`] with a precision per tensor (`precisions` empty: all int8) and, where
+/// `codes` gives them, the convolutions' int8 codes (else the nearest). A convolution
 /// reading an int16 tensor gets an int64 bias; an addition touching one TFLite's 16-bit
 /// recipe ([`WideAdd::from_quant`]); an int16 ECA [`EcaQuant::new_int16`]; an int16 output
 /// the int16 clamp.
@@ -93,6 +116,7 @@ pub fn build_blob_mixed(
     model: &FloatModel,
     qp: &[QuantParams],
     precisions: &[Precision],
+    codes: Option<&ConvCodes>,
     metadata: &str,
 ) -> Result<Vec<u8>> {
     let graph = model.graph();
@@ -124,7 +148,13 @@ pub fn build_blob_mixed(
                 let (w, b) = model
                     .conv_params(i)
                     .with_context(|| format!("{name}: no parameters"))?;
-                let (wq, ws) = quantize_conv_weights(graph, i, w)?;
+                let (wq, ws) = match codes.and_then(|c| c.get(i)) {
+                    Some((q, s)) if q.len() == w.len() && s.len() == spec.out_c => {
+                        (q.to_vec(), s.to_vec())
+                    }
+                    Some(_) => bail!("{name}: the given weight codes do not fit the layer"),
+                    None => quantize_conv_weights(graph, i, w)?,
+                };
                 let mut bias = Vec::with_capacity(spec.out_c);
                 let mut mult = Vec::with_capacity(spec.out_c);
                 let mut shift = Vec::with_capacity(spec.out_c);

@@ -22,6 +22,7 @@ use eca_grasp::float_ref::{FloatModel, Tensor};
 use eca_grasp::graph::{Graph, Op, TensorId};
 use eca_grasp::quant::QuantParams;
 
+use crate::blob_build::ConvCodes;
 use crate::naming::tensor_name;
 
 /// How activation ranges are chosen.
@@ -59,6 +60,8 @@ pub struct Observer {
     max: Vec<f32>,
     samples: Vec<Vec<f32>>,
     inputs: usize,
+    /// Weight codes chosen on the same calibration images (`--weight-rounding gptq`).
+    codes: Option<ConvCodes>,
 }
 
 impl Observer {
@@ -69,7 +72,21 @@ impl Observer {
             max: vec![f32::NEG_INFINITY; tensors],
             samples: vec![Vec::new(); tensors],
             inputs: 0,
+            codes: None,
         }
+    }
+
+    /// The observer with the convolutions' int8 codes chosen on the same calibration images
+    /// (e.g. [`crate::gptq::codes`]), which the blobs built from it ([`crate::precision::blob_for`])
+    /// use instead of the nearest codes.
+    pub fn with_weight_codes(mut self, codes: ConvCodes) -> Self {
+        self.codes = Some(codes);
+        self
+    }
+
+    /// The weight codes of [`Observer::with_weight_codes`], if any.
+    pub fn weight_codes(&self) -> Option<&ConvCodes> {
+        self.codes.as_ref()
     }
 
     /// Records tensor `t` of one input.

@@ -237,6 +237,30 @@ pub struct QuantizeArgs {
     /// tensors].
     #[arg(long, value_enum, value_name = "SCHEDULE")]
     pub arena_schedule: Option<ScheduleArg>,
+    /// How the convolutions' weights get their int8 codes (the same per-channel grid either
+    /// way): `nearest`, or `gptq`, GPTQ's codes chosen on the calibration images so that each
+    /// layer's outputs on them move least (a pass over the calibration set and a factorisation
+    /// per layer more; not with `--ranges`).
+    #[arg(long, value_enum, default_value_t = WeightRoundingArg::Nearest)]
+    pub weight_rounding: WeightRoundingArg,
+}
+
+/// `--weight-rounding`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum WeightRoundingArg {
+    /// Each weight to its nearest code.
+    Nearest,
+    /// GPTQ on the calibration images.
+    Gptq,
+}
+
+impl From<WeightRoundingArg> for crate::pipeline::WeightRounding {
+    fn from(a: WeightRoundingArg) -> Self {
+        match a {
+            WeightRoundingArg::Nearest => Self::Nearest,
+            WeightRoundingArg::Gptq => Self::Gptq,
+        }
+    }
 }
 
 /// `--precision`.
@@ -939,6 +963,7 @@ impl QuantizeConfig {
                 }
                 (s, _) => s.map(Schedule::from).unwrap_or(Schedule::Tensors),
             },
+            weight_rounding: a.weight_rounding.into(),
         })
     }
 }

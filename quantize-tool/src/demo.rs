@@ -135,6 +135,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         precision: crate::precision::PrecisionMode::Int8,
         arena_budget: None,
         arena_schedule: crate::schedule::Schedule::Tensors,
+        weight_rounding: crate::pipeline::WeightRounding::Nearest,
     };
     let (blob, qreport) = pipeline::quantize_loaded(&qcfg, &model)?;
     let quantize_s = t0.elapsed();

@@ -14,6 +14,7 @@ pub mod engine;
 pub mod eval;
 pub mod export;
 pub mod fsutil;
+pub mod gptq;
 pub mod inspect;
 pub mod jacquard;
 pub mod listen;

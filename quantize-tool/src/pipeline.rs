@@ -10,7 +10,7 @@ use eca_grasp::plan::{keep_all_bytes, plan};
 use eca_grasp::quant::QuantParams;
 use serde::Serialize;
 
-use crate::blob_build::build_blob;
+use crate::blob_build::{build_blob, build_blob_mixed};
 use crate::calibrate::Method;
 use crate::calibrate::{calibrate, tensor_qparams};
 use crate::eval::load_float_model;
@@ -71,6 +71,29 @@ pub struct QuantizeConfig {
     pub arena_budget: Option<usize>,
     /// The schedule whose arena `arena_budget` bounds (`--arena-schedule`).
     pub arena_schedule: crate::schedule::Schedule,
+    /// How the convolutions' weights get their int8 codes (`--weight-rounding`).
+    pub weight_rounding: WeightRounding,
+}
+
+/// How the convolutions' weights get their int8 codes, on the blob's grid (per output
+/// channel, symmetric, `max |w| / 127`) either way.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WeightRounding {
+    /// Each weight to its nearest code.
+    #[default]
+    Nearest,
+    /// GPTQ on the calibration images ([`crate::gptq`]).
+    Gptq,
+}
+
+impl WeightRounding {
+    /// The option's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightRounding::Nearest => "nearest",
+            WeightRounding::Gptq => "gptq",
+        }
+    }
 }
 
 /// The arena budget of `--precision auto`: bytes of one schedule's arena.
@@ -159,6 +182,8 @@ pub struct QuantizeReport {
     pub packed_layers: usize,
     /// `--precision`.
     pub precision: String,
+    /// `--weight-rounding` (`nearest` or `gptq`).
+    pub weight_rounding: String,
     /// Tensors stored as int16.
     pub int16_tensors: usize,
     /// What `--precision auto` chose (the promoted groups, their output error and arena cost).
@@ -224,10 +249,34 @@ pub fn quantize_model_with(
     budget: impl Into<AutoBudget>,
     metadata: &str,
 ) -> Result<Quantized> {
+    quantize_model_rounded(
+        model,
+        inputs,
+        method,
+        mode,
+        budget,
+        WeightRounding::Nearest,
+        metadata,
+    )
+}
+
+/// [`quantize_model_with`] with the weights' codes chosen by `rounding`.
+pub fn quantize_model_rounded(
+    model: &FloatModel,
+    inputs: &[Tensor],
+    method: Method,
+    mode: PrecisionMode,
+    budget: impl Into<AutoBudget>,
+    rounding: WeightRounding,
+    metadata: &str,
+) -> Result<Quantized> {
     let budget: AutoBudget = budget.into();
     use eca_grasp::kernels::Precision;
     let graph = *model.graph();
-    let obs = calibrate(model, inputs)?;
+    let mut obs = calibrate(model, inputs)?;
+    if rounding == WeightRounding::Gptq {
+        obs = obs.with_weight_codes(crate::gptq::codes(model, inputs)?);
+    }
     let (precisions, auto) = match mode {
         PrecisionMode::Int8 => (vec![Precision::Int8; graph.tensor_count()], None),
         PrecisionMode::Int16 => (crate::precision::all_int16(&graph), None),
@@ -245,13 +294,14 @@ pub fn quantize_model_with(
         }
     };
     let qp8 = tensor_qparams(&obs, &graph, method);
+    let codes = obs.weight_codes();
     let (blob, int8_blob) = if precisions.contains(&Precision::Int16) {
         (
             crate::precision::blob_for(model, &obs, method, &precisions, metadata)?,
-            Some(build_blob(model, &qp8, metadata)?),
+            Some(build_blob_mixed(model, &qp8, &[], codes, metadata)?),
         )
     } else {
-        (build_blob(model, &qp8, metadata)?, None)
+        (build_blob_mixed(model, &qp8, &[], codes, metadata)?, None)
     };
     let layers = layer_reports(model, &blob, int8_blob.as_deref(), inputs)?;
     Ok(Quantized {
@@ -454,6 +504,12 @@ pub fn quantize_loaded(
                     cfg.precision
                 );
             }
+            if cfg.weight_rounding != WeightRounding::Nearest {
+                anyhow::bail!(
+                    "--weight-rounding {} chooses the codes on calibration images: it needs --calib or --calib-synthetic, not --ranges",
+                    cfg.weight_rounding.name()
+                );
+            }
             let qp = crate::ranges::read_ranges(file, &graph)?;
             let ranges_bytes = fsutil::read_bounded(file, crate::ranges::MAX_FILE)?;
             let metadata = format!(
@@ -479,7 +535,10 @@ pub fn quantize_loaded(
             if cfg.precision != PrecisionMode::Int8 {
                 metadata.push_str(&format!("; precision={}", cfg.precision));
             }
-            let q = quantize_model_with(
+            if cfg.weight_rounding != WeightRounding::Nearest {
+                metadata.push_str(&format!("; weight-rounding={}", cfg.weight_rounding.name()));
+            }
+            let q = quantize_model_rounded(
                 model,
                 &inputs,
                 cfg.method,
@@ -488,6 +547,7 @@ pub fn quantize_loaded(
                     schedule: cfg.arena_schedule,
                     bytes: cfg.arena_budget,
                 },
+                cfg.weight_rounding,
                 &metadata,
             )?;
             (
@@ -515,6 +575,7 @@ pub fn quantize_loaded(
         packing: cfg.pack.name().to_string(),
         packed_layers,
         precision: cfg.precision.to_string(),
+        weight_rounding: cfg.weight_rounding.name().to_string(),
         int16_tensors: precisions
             .iter()
             .filter(|p| **p == eca_grasp::kernels::Precision::Int16)

@@ -163,7 +163,8 @@ pub fn arena_bytes(graph: &Graph, precisions: &[Precision]) -> usize {
     plan_mixed(graph, &wide).bytes()
 }
 
-/// The blob of `model` for `precisions` (calibration `obs`, `method`).
+/// The blob of `model` for `precisions` (calibration `obs`, with its weight codes if it
+/// carries any, [`Observer::weight_codes`]; `method`).
 pub fn blob_for(
     model: &FloatModel,
     obs: &Observer,
@@ -172,7 +173,7 @@ pub fn blob_for(
     metadata: &str,
 ) -> Result<Vec<u8>> {
     let qp = qparams_for(obs, model.graph(), method, precisions);
-    build_blob_mixed(model, &qp, precisions, metadata)
+    build_blob_mixed(model, &qp, precisions, obs.weight_codes(), metadata)
 }
 
 /// The output error of `blob` on `inputs` against `floats` (their float head maps, CHW):

@@ -4,6 +4,7 @@
 mod cli;
 mod common;
 mod demo;
+mod gptq;
 mod jacquard;
 mod listen;
 mod precision;

@@ -264,6 +264,25 @@ fn ranges_replace_calibration() {
         assert!(err.contains(other) && err.contains("--ranges"), "{err}");
         assert!(!out.exists());
     }
+    // GPTQ chooses the codes on calibration images, which `--ranges` has none of
+    let o = quantize(&[
+        &"--weights",
+        &w,
+        &"--ranges",
+        &r,
+        &"--weight-rounding",
+        &"gptq",
+        &"--out",
+        &out,
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.contains("--weight-rounding gptq") && err.contains("--ranges"),
+        "{err}"
+    );
+    assert!(!out.exists());
     // the output must not overwrite the ranges file
     let o = quantize(&[&"--weights", &w, &"--ranges", &r, &"--out", &r]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));

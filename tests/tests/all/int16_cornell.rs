@@ -18,21 +18,21 @@ use quantize_tool::precision::{all_int16, arena_bytes, blob_for, choose_auto};
 use quantize_tool::schedule::Schedule;
 
 /// One network's stated figures.
-struct Net {
-    name: &'static str,
+pub(crate) struct Net {
+    pub(crate) name: &'static str,
     /// The weights: in `../shared` (`shared`) or in the repository.
     weights: &'static str,
     shared: bool,
-    channels: usize,
-    size: usize,
-    float_correct: usize,
+    pub(crate) channels: usize,
+    pub(crate) size: usize,
+    pub(crate) float_correct: usize,
     /// `--precision int16`: (correct, agreeing images) of 50.
     int16: (usize, usize),
     /// `--precision auto` with the default budget: (correct, agreeing images, int16 tensors).
     auto: (usize, usize, usize),
 }
 
-const NETS: [Net; 4] = [
+pub(crate) const NETS: [Net; 4] = [
     Net {
         name: "ECA-GraspNet C=16",
         weights: "models/eca-graspnet-c16.safetensors",
@@ -84,7 +84,7 @@ const AUTO_INPUTS: usize = 8;
 
 impl Net {
     /// The weights' file: in `shared` or in the repository.
-    fn weights_in(&self, shared: &Path) -> std::path::PathBuf {
+    pub(crate) fn weights_in(&self, shared: &Path) -> std::path::PathBuf {
         if self.shared {
             shared.join(self.weights)
         } else {
@@ -93,7 +93,7 @@ impl Net {
     }
 }
 
-fn prepared(shared: &Path, channels: usize, size: usize) -> Vec<Prepared> {
+pub(crate) fn prepared(shared: &Path, channels: usize, size: usize) -> Vec<Prepared> {
     let samples = cornell::discover(&shared.join("cornell")).expect("discover Cornell samples");
     assert_eq!(samples.len(), 50, "../shared/cornell holds the 50 images");
     samples
@@ -578,5 +578,83 @@ fn bias_correction_on_cornell() {
             net.name
         );
         assert_eq!((nearest, corrected), stated, "{}", net.name);
+    }
+}
+
+/// `sd0` with every convolution's weights on the int8 grid at the codes `quantize
+/// --weight-rounding gptq` chooses on `inputs` ([`quantize_tool::gptq::codes`]; unfolded from
+/// the BatchNorm the model folds), ECA's rounded to nearest, the rest as they are.
+fn gptq_weights(
+    model: &eca_grasp::float_ref::FloatModel,
+    sd0: &eca_grasp::float_ref::StateDict,
+    inputs: &[eca_grasp::float_ref::Tensor],
+) -> eca_grasp::float_ref::StateDict {
+    use eca_grasp::graph::Op;
+    let graph = *model.graph();
+    let codes = quantize_tool::gptq::codes(model, inputs).expect("GPTQ codes");
+    let mut sd = weights_on_int8_grid(&graph, sd0, &mut |v| v.round());
+    for (i, n) in graph.nodes().iter().enumerate() {
+        let Op::Conv { name, bn, spec, .. } = n.op else {
+            continue;
+        };
+        let (q, scales) = codes.get(i).expect("codes of a convolution");
+        // The BatchNorm scale the model folds into output channel o.
+        let fold = |o: usize| -> f64 {
+            bn.map_or(1.0, |bn| {
+                let f = |k: &str| sd0.get(&format!("{bn}.{k}")).unwrap().data[o] as f64;
+                f("weight") / (f("running_var") + eca_grasp::float_ref::BN_EPS).sqrt()
+            })
+        };
+        let (k, kk) = (spec.k, spec.k * spec.k);
+        let w = &mut sd.get_mut(&format!("{name}.weight")).unwrap().data;
+        for (j, v) in w.iter_mut().enumerate() {
+            let (o, i_c, t) = if spec.transposed {
+                ((j / kk) % spec.out_c, j / (kk * spec.out_c), j % kk)
+            } else {
+                (j / (kk * spec.in_c), (j / kk) % spec.in_c, j % kk)
+            };
+            let code = q[((o * k + t / k) * k + t % k) * spec.in_c + i_c] as f64;
+            *v = (code * scales[o] as f64 / fold(o)) as f32;
+        }
+    }
+    sd
+}
+
+/// Whether GPTQ's choice of codes on the same int8 grid (`--weight-rounding gptq`, chosen on
+/// the 50 images) lifts the int8 weights' agreement (activations float), against nearest
+/// rounding.
+#[test]
+#[ignore]
+fn gptq_weights_on_cornell() {
+    use eca_grasp::float_ref::FloatModel;
+    use quantize_tool::eval::{decode_float, top1_agree};
+    // (nearest, GPTQ): agreeing images, as the README states them.
+    const STATED: [(usize, usize); 4] = [(50, 50), (50, 50), (50, 49), (48, 49)];
+    let Some(shared) = shared_dir("int16_cornell gptq") else {
+        return;
+    };
+    for (net, stated) in NETS.iter().zip(STATED) {
+        let path = net.weights_in(&shared);
+        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
+        let model = load_float_model(&path, None, net.size).expect("load the model");
+        let graph = *model.graph();
+        let prep = prepared(&shared, net.channels, net.size);
+        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
+        let float: Vec<_> = inputs
+            .iter()
+            .map(|x| decode_float(&model.forward(x).unwrap()).unwrap())
+            .collect();
+        let agree = |sd: &eca_grasp::float_ref::StateDict| -> usize {
+            let m = FloatModel::new(graph, sd).expect("model");
+            inputs
+                .iter()
+                .zip(&float)
+                .filter(|(x, f)| top1_agree(f, &decode_float(&m.forward(x).unwrap()).unwrap()))
+                .count()
+        };
+        let nearest = agree(&weights_on_int8_grid(&graph, &sd0, &mut |v| v.round()));
+        let gptq = agree(&gptq_weights(&model, &sd0, &inputs));
+        eprintln!("{}: nearest {nearest}/50, GPTQ {gptq}/50", net.name);
+        assert_eq!((nearest, gptq), stated, "{}", net.name);
     }
 }

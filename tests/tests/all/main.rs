@@ -8,6 +8,7 @@ mod golden_decode;
 mod golden_eca;
 mod golden_float;
 mod golden_ggcnn;
+mod gptq_cornell;
 mod int16_cornell;
 mod int16_streamed_cornell;
 mod int8_cornell;

@@ -51,6 +51,7 @@ fn blob_sizes_are_the_readme_figures() {
             precision: quantize_tool::precision::PrecisionMode::Int8,
             arena_budget: None,
             arena_schedule: quantize_tool::schedule::Schedule::Tensors,
+            weight_rounding: quantize_tool::pipeline::WeightRounding::Nearest,
         };
         let report = pipeline::run(&cfg).expect("quantize");
         let on_disk = std::fs::metadata(&cfg.out).unwrap().len() as usize;
