@@ -13,21 +13,7 @@ use quantize_tool::pipeline::{quantize_model_rounded, WeightRounding};
 use quantize_tool::precision::{output_error, PrecisionMode};
 use quantize_tool::schedule::Schedule;
 
-use crate::common::{quantize, stderr};
-
-fn model_and_inputs(spec: NetSpec, seed: u64) -> (FloatModel, Vec<Tensor>) {
-    let graph = Graph::new(spec).unwrap();
-    let model = FloatModel::new(graph, &StateDict::random(&graph, seed)).unwrap();
-    let inputs = (0..3)
-        .map(|i| {
-            let scene = quantize_tool::synth::scene(seed, i);
-            quantize_tool::synth::scene_input(&scene, spec.in_channels, spec.height)
-                .unwrap()
-                .input
-        })
-        .collect();
-    (model, inputs)
-}
+use crate::common::{model_and_inputs, quantize, stderr};
 
 fn blob(m: &FloatModel, x: &[Tensor], mode: PrecisionMode, r: WeightRounding) -> Vec<u8> {
     quantize_model_rounded(m, x, Method::MinMax, mode, None, r, "t")

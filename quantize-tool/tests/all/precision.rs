@@ -5,7 +5,7 @@
 //! int8 streamed plan refuses them with its typed error.
 
 use eca_grasp::blob::{reseal, BlobError, Model, HEADER_LEN, TENSOR_QUANT_LEN};
-use eca_grasp::float_ref::{FloatModel, StateDict, Tensor};
+use eca_grasp::float_ref::{FloatModel, Tensor};
 use eca_grasp::graph::{Arch, Graph, NetSpec, Op};
 use eca_grasp::kernels::{KernelError, Precision};
 use eca_grasp::rng::Rng;
@@ -17,6 +17,8 @@ use quantize_tool::pipeline::quantize_model_with;
 use quantize_tool::precision::{all_int16, groups, output_error, PrecisionMode};
 use quantize_tool::schedule::Schedule;
 
+use crate::common::model_and_inputs;
+
 fn specs() -> [NetSpec; 4] {
     [
         NetSpec::new(Arch::EcaGraspNet, 4, 4, 32, 32),
@@ -24,20 +26,6 @@ fn specs() -> [NetSpec; 4] {
         NetSpec::new(Arch::GgCnn, 1, 4, 36, 36),
         NetSpec::new(Arch::GgCnn2, 1, 4, 32, 32),
     ]
-}
-
-fn model_and_inputs(spec: NetSpec, seed: u64) -> (FloatModel, Vec<Tensor>) {
-    let graph = Graph::new(spec).unwrap();
-    let model = FloatModel::new(graph, &StateDict::random(&graph, seed)).unwrap();
-    let inputs = (0..3)
-        .map(|i| {
-            let scene = quantize_tool::synth::scene(seed, i);
-            quantize_tool::synth::scene_input(&scene, spec.in_channels, spec.height)
-                .unwrap()
-                .input
-        })
-        .collect();
-    (model, inputs)
 }
 
 fn blob(model: &FloatModel, inputs: &[Tensor], mode: PrecisionMode) -> Vec<u8> {

@@ -4,7 +4,7 @@
 //! within the int8 streamed arena (issue 23's budget, then larger ones until its bounds
 //! hold), scored against the float reference. Every figure is the README's.
 //!
-//! `#[ignore]`d (17 minutes in release here; CI does not run it): `cargo test --release -p
+//! `#[ignore]`d (992 s in release here; CI does not run it): `cargo test --release -p
 //! eca-grasp-tests --test all -- --ignored gptq_cornell:: --nocapture`.
 
 use eca_grasp::kernels::Precision;

@@ -299,6 +299,59 @@ fn error_sources_on_cornell() {
     }
 }
 
+/// One network's float reference on the 50 images, for the studies that change one thing
+/// of it: its state dict, model, inputs and top-1 grasps.
+struct FloatStudy {
+    sd0: eca_grasp::float_ref::StateDict,
+    model: eca_grasp::float_ref::FloatModel,
+    inputs: Vec<eca_grasp::float_ref::Tensor>,
+    float: Vec<Vec<eca_grasp::grasp::Grasp>>,
+}
+
+impl FloatStudy {
+    fn new(net: &Net, shared: &Path) -> Self {
+        let path = net.weights_in(shared);
+        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
+        let model = load_float_model(&path, None, net.size).expect("load the model");
+        let inputs: Vec<_> = prepared(shared, net.channels, net.size)
+            .into_iter()
+            .map(|p| p.input)
+            .collect();
+        let float = inputs
+            .iter()
+            .map(|x| quantize_tool::eval::decode_float(&model.forward(x).unwrap()).unwrap())
+            .collect();
+        FloatStudy {
+            sd0,
+            model,
+            inputs,
+            float,
+        }
+    }
+
+    fn graph(&self) -> eca_grasp::graph::Graph {
+        *self.model.graph()
+    }
+
+    /// The top-1 grasps of the float model of `sd` on each image.
+    fn grasps(&self, sd: &eca_grasp::float_ref::StateDict) -> Vec<Vec<eca_grasp::grasp::Grasp>> {
+        let m = eca_grasp::float_ref::FloatModel::new(self.graph(), sd).expect("model");
+        self.inputs
+            .iter()
+            .map(|x| quantize_tool::eval::decode_float(&m.forward(x).unwrap()).unwrap())
+            .collect()
+    }
+
+    /// For each image, whether the float model of `sd` picks the float model's top-1 grasp.
+    fn agreeing(&self, sd: &eca_grasp::float_ref::StateDict) -> Vec<bool> {
+        self.grasps(sd)
+            .iter()
+            .zip(&self.float)
+            .map(|(g, f)| quantize_tool::eval::top1_agree(f, g))
+            .collect()
+    }
+}
+
 /// How much of GG-CNN2's last 0.04 of agreement is its weights' rounding: the float reference
 /// with its weights on the int8 grid (activations float), rounded to nearest (the blob's
 /// codes) and by [`ROUNDINGS`] seeded stochastic roundings of the same grid (each code
@@ -308,9 +361,7 @@ fn error_sources_on_cornell() {
 #[test]
 #[ignore]
 fn weight_roundings_on_cornell() {
-    use eca_grasp::float_ref::FloatModel;
     use eca_grasp::rng::Rng;
-    use quantize_tool::eval::{decode_float, top1_agree};
     const ROUNDINGS: usize = 12;
     // (nearest, fewest and most agreeing images over the stochastic roundings), as the
     // README states them.
@@ -321,25 +372,12 @@ fn weight_roundings_on_cornell() {
     };
     let samples = cornell::discover(&shared.join("cornell")).unwrap();
     for (net, stated) in NETS.iter().zip(STATED) {
-        let path = net.weights_in(&shared);
-        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
-        let model = load_float_model(&path, None, net.size).expect("load the model");
-        let graph = *model.graph();
-        let prep = prepared(&shared, net.channels, net.size);
-        let float: Vec<_> = prep
-            .iter()
-            .map(|p| decode_float(&model.forward(&p.input).unwrap()).unwrap())
-            .collect();
-        let agreeing = |sd: &eca_grasp::float_ref::StateDict| -> Vec<bool> {
-            let m = FloatModel::new(graph, sd).expect("a model on the int8 grid");
-            prep.iter()
-                .zip(&float)
-                .map(|(p, f)| top1_agree(f, &decode_float(&m.forward(&p.input).unwrap()).unwrap()))
-                .collect()
-        };
-        let nearest = agreeing(&weights_on_int8_grid(&graph, &sd0, &mut |v| v.round()));
+        let st = FloatStudy::new(net, &shared);
+        let (graph, sd0) = (st.graph(), &st.sd0);
+        let agreeing = |sd: &eca_grasp::float_ref::StateDict| st.agreeing(sd);
+        let nearest = agreeing(&weights_on_int8_grid(&graph, sd0, &mut |v| v.round()));
         let mut rng = Rng::new(0x5eed_0023);
-        let mut counts = vec![0usize; prep.len()];
+        let mut counts = vec![0usize; st.inputs.len()];
         let mut totals = Vec::new();
         for _ in 0..ROUNDINGS {
             let mut stochastic = |v: f32| {
@@ -350,7 +388,7 @@ fn weight_roundings_on_cornell() {
                     f
                 }
             };
-            let a = agreeing(&weights_on_int8_grid(&graph, &sd0, &mut stochastic));
+            let a = agreeing(&weights_on_int8_grid(&graph, sd0, &mut stochastic));
             totals.push(a.iter().filter(|&&x| x).count());
             for (c, x) in counts.iter_mut().zip(a) {
                 *c += x as usize;
@@ -496,13 +534,11 @@ fn bias_corrected(
 /// Whether bias correction lifts the int8 weights' agreement: the float reference with its
 /// weights on the int8 grid (nearest, the blob's codes; activations float), without and with
 /// [`bias_corrected`] (calibrated on the 50 images, as the README's tables are), against the
-/// float reference. For every image the rounding moves it prints the float model's two best
-/// grasps' qualities and the rank, among the float grasps, of the one the rounded model picks.
+/// float reference. For every image a rounding moves it prints both grasps and the range of
+/// the float model's raw angles around its grasp.
 #[test]
 #[ignore]
 fn bias_correction_on_cornell() {
-    use eca_grasp::float_ref::FloatModel;
-    use quantize_tool::eval::{decode_float, top1_agree};
     // (nearest, bias-corrected): agreeing images, as the README states them.
     const STATED: [(usize, usize); 4] = [(50, 50), (50, 50), (50, 50), (48, 46)];
     let Some(shared) = shared_dir("int16_cornell bias correction") else {
@@ -510,75 +546,73 @@ fn bias_correction_on_cornell() {
     };
     let samples = cornell::discover(&shared.join("cornell")).unwrap();
     for (net, stated) in NETS.iter().zip(STATED) {
-        let path = net.weights_in(&shared);
-        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
-        let model = load_float_model(&path, None, net.size).expect("load the model");
-        let graph = *model.graph();
-        let prep = prepared(&shared, net.channels, net.size);
-        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
-        let float: Vec<_> = inputs
-            .iter()
-            .map(|x| decode_float(&model.forward(x).unwrap()).unwrap())
-            .collect();
+        let st = FloatStudy::new(net, &shared);
         let agree = |sd: &eca_grasp::float_ref::StateDict, what: &str| -> usize {
-            let m = FloatModel::new(graph, sd).expect("model");
-            let mut n = 0;
-            for ((x, f), s) in inputs.iter().zip(&float).zip(&samples) {
-                let g = decode_float(&m.forward(x).unwrap()).unwrap();
-                if top1_agree(f, &g) {
-                    n += 1;
-                    continue;
-                }
-                let show = |a: Option<&eca_grasp::grasp::Grasp>| {
-                    a.map_or("none".to_string(), |a| {
-                        format!(
-                            "(row {:.0}, col {:.0}, {:.1} deg, length {:.1}, width {:.1}, quality {:.4})",
-                            a.row,
-                            a.col,
-                            a.angle.to_degrees(),
-                            a.length,
-                            a.width,
-                            a.quality
-                        )
-                    })
-                };
-                // The float model's raw angles (atan2(sin, cos) / 2, degrees) within 6 pixels
-                // (3 sigma of the angle smoothing) of its grasp: their range shows whether the
-                // smoothing window straddles the +-90 degree wrap.
-                let range = f.first().map(|a| {
-                    let out = model.forward(x).unwrap();
-                    let sh = out.cos.shape;
-                    let (r0, c0) = (a.row as isize, a.col as isize);
-                    let (mut lo, mut hi) = (f32::MAX, f32::MIN);
-                    for r in (r0 - 6).max(0)..(r0 + 7).min(sh.h as isize) {
-                        for c in (c0 - 6).max(0)..(c0 + 7).min(sh.w as isize) {
-                            let i = r as usize * sh.w + c as usize;
-                            let v = out.sin.data[i].atan2(out.cos.data[i]).to_degrees() / 2.0;
-                            lo = lo.min(v);
-                            hi = hi.max(v);
-                        }
-                    }
-                    (lo, hi)
-                });
+            let grasps = st.grasps(sd);
+            let agreeing = st.agreeing(sd);
+            for (i, s) in samples.iter().enumerate().filter(|(i, _)| !agreeing[*i]) {
+                let (f, g) = (st.float[i].first(), grasps[i].first());
                 eprintln!(
-                    "{}: {what} moves {}: float {} -> {}; float raw angles near it {range:.1?}",
+                    "{}: {what} moves {}: float {} -> {}; float raw angles near it {:.1?}",
                     net.name,
                     s.stem,
-                    show(f.first()),
-                    show(g.first())
+                    show(f),
+                    show(g),
+                    f.map(|a| raw_angle_range(&st.model, &st.inputs[i], a))
                 );
             }
-            n
+            agreeing.iter().filter(|&&a| a).count()
         };
-        let sd_q = weights_on_int8_grid(&graph, &sd0, &mut |v| v.round());
+        let sd_q = weights_on_int8_grid(&st.graph(), &st.sd0, &mut |v| v.round());
         let nearest = agree(&sd_q, "nearest");
-        let corrected = agree(&bias_corrected(&model, &sd_q, &inputs), "bias-corrected");
+        let corrected = agree(
+            &bias_corrected(&st.model, &sd_q, &st.inputs),
+            "bias-corrected",
+        );
         eprintln!(
             "{}: nearest {nearest}/50, bias-corrected {corrected}/50",
             net.name
         );
         assert_eq!((nearest, corrected), stated, "{}", net.name);
     }
+}
+
+/// A grasp in one line.
+fn show(a: Option<&eca_grasp::grasp::Grasp>) -> String {
+    a.map_or("none".to_string(), |a| {
+        format!(
+            "(row {:.0}, col {:.0}, {:.1} deg, length {:.1}, width {:.1}, quality {:.4})",
+            a.row,
+            a.col,
+            a.angle.to_degrees(),
+            a.length,
+            a.width,
+            a.quality
+        )
+    })
+}
+
+/// The range of the float model's raw angles (`atan2(sin, cos) / 2`, degrees) within 6 pixels
+/// (3 sigma of the angle smoothing) of grasp `a`: whether the smoothing window straddles the
+/// +-90 degree wrap.
+fn raw_angle_range(
+    model: &eca_grasp::float_ref::FloatModel,
+    x: &eca_grasp::float_ref::Tensor,
+    a: &eca_grasp::grasp::Grasp,
+) -> (f32, f32) {
+    let out = model.forward(x).unwrap();
+    let sh = out.cos.shape;
+    let (r0, c0) = (a.row as isize, a.col as isize);
+    let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+    for r in (r0 - 6).max(0)..(r0 + 7).min(sh.h as isize) {
+        for c in (c0 - 6).max(0)..(c0 + 7).min(sh.w as isize) {
+            let i = r as usize * sh.w + c as usize;
+            let v = out.sin.data[i].atan2(out.cos.data[i]).to_degrees() / 2.0;
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    }
+    (lo, hi)
 }
 
 /// `sd0` with every convolution's weights on the int8 grid at the codes `quantize
@@ -626,34 +660,20 @@ fn gptq_weights(
 #[test]
 #[ignore]
 fn gptq_weights_on_cornell() {
-    use eca_grasp::float_ref::FloatModel;
-    use quantize_tool::eval::{decode_float, top1_agree};
     // (nearest, GPTQ): agreeing images, as the README states them.
     const STATED: [(usize, usize); 4] = [(50, 50), (50, 50), (50, 49), (48, 49)];
     let Some(shared) = shared_dir("int16_cornell gptq") else {
         return;
     };
     for (net, stated) in NETS.iter().zip(STATED) {
-        let path = net.weights_in(&shared);
-        let sd0 = quantize_tool::weights::load_state_dict(&path).expect("weights");
-        let model = load_float_model(&path, None, net.size).expect("load the model");
-        let graph = *model.graph();
-        let prep = prepared(&shared, net.channels, net.size);
-        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
-        let float: Vec<_> = inputs
-            .iter()
-            .map(|x| decode_float(&model.forward(x).unwrap()).unwrap())
-            .collect();
-        let agree = |sd: &eca_grasp::float_ref::StateDict| -> usize {
-            let m = FloatModel::new(graph, sd).expect("model");
-            inputs
-                .iter()
-                .zip(&float)
-                .filter(|(x, f)| top1_agree(f, &decode_float(&m.forward(x).unwrap()).unwrap()))
-                .count()
-        };
-        let nearest = agree(&weights_on_int8_grid(&graph, &sd0, &mut |v| v.round()));
-        let gptq = agree(&gptq_weights(&model, &sd0, &inputs));
+        let st = FloatStudy::new(net, &shared);
+        let count = |a: Vec<bool>| a.iter().filter(|&&x| x).count();
+        let nearest = count(
+            st.agreeing(&weights_on_int8_grid(&st.graph(), &st.sd0, &mut |v| {
+                v.round()
+            })),
+        );
+        let gptq = count(st.agreeing(&gptq_weights(&st.model, &st.sd0, &st.inputs)));
         eprintln!("{}: nearest {nearest}/50, GPTQ {gptq}/50", net.name);
         assert_eq!((nearest, gptq), stated, "{}", net.name);
     }
