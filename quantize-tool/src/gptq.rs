@@ -27,6 +27,10 @@ use crate::naming::tensor_name;
 const PATCHES_PER_INPUT: usize = 2_000;
 /// GPTQ's damping: this fraction of the mean of `H`'s diagonal is added to the diagonal.
 const DAMP: f64 = 0.01;
+/// The most inputs per output (`in_c * k * k`) a layer may have: `H` is `d x d` f64 (128 MiB
+/// at this bound) and its factorisation takes `d^3` operations. The paper's C = 32 network's
+/// largest is 2,592.
+pub const MAX_INPUTS_PER_OUTPUT: usize = 4096;
 
 /// The sum of `x x^T` (upper triangle, row-major `d x d`) over the patches seen, and their
 /// count.
@@ -308,6 +312,17 @@ pub fn codes(model: &FloatModel, inputs: &[Tensor]) -> Result<ConvCodes> {
         bail!("GPTQ needs calibration images");
     }
     let graph = *model.graph();
+    for (i, n) in graph.nodes().iter().enumerate() {
+        if let Op::Conv { spec, .. } = n.op {
+            let d = spec.in_c * spec.k * spec.k;
+            if d > MAX_INPUTS_PER_OUTPUT {
+                bail!(
+                    "{}: {d} inputs per output (in_c x k x k) is more than GPTQ's {MAX_INPUTS_PER_OUTPUT}; use --weight-rounding nearest",
+                    tensor_name(&graph, i + 1)
+                );
+            }
+        }
+    }
     let moments = moments(model, inputs)?;
     let nodes = (0..graph.len())
         .into_par_iter()
@@ -409,6 +424,22 @@ mod tests {
                 "{arch:?}: GPTQ {total_g:e} against nearest {total_n:e}"
             );
         }
+    }
+
+    /// A layer beyond GPTQ's size bound is refused with one line naming it, before any
+    /// memory is taken for it.
+    #[test]
+    fn layers_beyond_the_bound_are_refused() {
+        // GG-CNN2 C = 96: its second dilated convolution reads 192 channels x 5 x 5 = 4,800.
+        let graph = Graph::new(NetSpec::new(Arch::GgCnn2, 1, 96, 8, 8)).unwrap();
+        let model = FloatModel::new(graph, &StateDict::random(&graph, 1)).unwrap();
+        let x = Tensor::random(graph.input_shape(), 1, -1.0, 1.0);
+        let e = codes(&model, &[x]).unwrap_err().to_string();
+        assert!(
+            e.contains("features.12") && e.contains("4800 inputs") && e.contains("nearest"),
+            "{e}"
+        );
+        assert_eq!(e.lines().count(), 1, "{e}");
     }
 
     /// The patch of a transposed convolution holds exactly the input values its phase's
