@@ -240,7 +240,9 @@ pub struct QuantizeArgs {
     /// How the convolutions' weights get their int8 codes (the same per-channel grid either
     /// way): `nearest`, or `gptq`, GPTQ's codes chosen on the calibration images so that each
     /// layer's outputs on them move least (a pass over the calibration set and a factorisation
-    /// per layer more; not with `--ranges`).
+    /// per layer more; not with `--ranges`), or `gptq-sequential`, the layers in order, each
+    /// on the inputs the earlier layers' codes give, towards the float model's outputs (the
+    /// calibration images' tensors of two models held at once).
     #[arg(long, value_enum, default_value_t = WeightRoundingArg::Nearest)]
     pub weight_rounding: WeightRoundingArg,
 }
@@ -252,6 +254,8 @@ pub enum WeightRoundingArg {
     Nearest,
     /// GPTQ on the calibration images.
     Gptq,
+    /// Sequential GPTQ on the calibration images.
+    GptqSequential,
 }
 
 impl From<WeightRoundingArg> for crate::pipeline::WeightRounding {
@@ -259,6 +263,7 @@ impl From<WeightRoundingArg> for crate::pipeline::WeightRounding {
         match a {
             WeightRoundingArg::Nearest => Self::Nearest,
             WeightRoundingArg::Gptq => Self::Gptq,
+            WeightRoundingArg::GptqSequential => Self::GptqSequential,
         }
     }
 }

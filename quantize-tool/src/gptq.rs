@@ -16,7 +16,7 @@
 
 use anyhow::{bail, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
-use eca_grasp::graph::{ConvSpec, Graph, Op, Shape, TensorId};
+use eca_grasp::graph::{ConvSpec, Graph, Op, Shape};
 use rayon::prelude::*;
 
 use crate::blob_build::{quantize_conv_weights, ConvCodes};
@@ -48,13 +48,6 @@ impl Moment {
             h: vec![0.0; d * d],
             n: 0,
         }
-    }
-
-    fn add(&mut self, other: &Moment) {
-        for (a, b) in self.h.iter_mut().zip(&other.h) {
-            *a += b;
-        }
-        self.n += other.n;
     }
 }
 
@@ -101,75 +94,94 @@ fn patch(spec: &ConvSpec, x: &Tensor, (oy, ox): (usize, usize), v: &mut [f64]) {
 /// Adds the sampled patches of one input image's tensor `x` (the input of convolution
 /// `spec` with output `out`) to `m`; `image` sets the sampling grid's phase.
 fn add_patches(spec: &ConvSpec, x: &Tensor, out: Shape, image: usize, m: &mut Moment) {
+    add_patch_pairs(spec, x, None, out, image, m, None);
+}
+
+/// [`add_patches`], and with `float` (the float model's tensor in place of `x`) the cross
+/// moment `e += x (f - x)^T` (full `d x d`, row-major) of the same patches. The patches are
+/// gathered first; then the rows of the sums are added in parallel, each over the patches
+/// in their order (the same sums as one patch after the other, whatever the threads).
+fn add_patch_pairs(
+    spec: &ConvSpec,
+    x: &Tensor,
+    float: Option<&Tensor>,
+    out: Shape,
+    image: usize,
+    m: &mut Moment,
+    e: Option<&mut [f64]>,
+) {
     let step = ((out.h * out.w) as f64 / PATCHES_PER_INPUT as f64)
         .sqrt()
         .ceil()
         .max(1.0) as usize;
     let d = m.d;
-    let mut v = vec![0f64; d];
+    let mut pixels = Vec::new();
     for oy in (image % step..out.h).step_by(step) {
         for ox in ((image / step) % step..out.w).step_by(step) {
-            patch(spec, x, (oy, ox), &mut v);
-            for a in 0..d {
+            pixels.push((oy, ox));
+        }
+    }
+    let mut xs = vec![0f64; pixels.len() * d];
+    for (v, &p) in xs.chunks_exact_mut(d).zip(&pixels) {
+        patch(spec, x, p, v);
+    }
+    if let (Some(f), Some(e)) = (float, e) {
+        let mut fs = vec![0f64; pixels.len() * d];
+        for ((v, &p), xv) in fs.chunks_exact_mut(d).zip(&pixels).zip(xs.chunks_exact(d)) {
+            patch(spec, f, p, v);
+            for (f, x) in v.iter_mut().zip(xv) {
+                *f -= x;
+            }
+        }
+        e.par_chunks_mut(d).enumerate().for_each(|(a, row)| {
+            for (v, vf) in xs.chunks_exact(d).zip(fs.chunks_exact(d)) {
                 let va = v[a];
                 if va == 0.0 {
                     continue;
                 }
-                let row = &mut m.h[a * d..(a + 1) * d];
-                for b in a..d {
-                    row[b] += va * v[b];
+                for (r, f) in row.iter_mut().zip(vf) {
+                    *r += va * f;
                 }
             }
-            m.n += 1;
-        }
+        });
     }
+    m.h.par_chunks_mut(d).enumerate().for_each(|(a, row)| {
+        for v in xs.chunks_exact(d) {
+            let va = v[a];
+            if va == 0.0 {
+                continue;
+            }
+            for b in a..d {
+                row[b] += va * v[b];
+            }
+        }
+    });
+    m.n += pixels.len();
 }
 
 /// The second moments of every convolution's input patches over `inputs` (float model),
-/// `None` for other nodes.
+/// `None` for other nodes. Each layer's sum runs over the images in their order (the layers
+/// in parallel), so that the codes, and the blob, do not depend on the threads.
 fn moments(model: &FloatModel, inputs: &[Tensor]) -> Result<Vec<Option<Moment>>> {
     let graph = *model.graph();
-    let empty = || -> Vec<Option<Moment>> {
-        graph
-            .nodes()
-            .iter()
-            .map(|n| match n.op {
-                Op::Conv { spec, .. } => Some(Moment::new(spec.in_c * spec.k * spec.k)),
-                _ => None,
-            })
-            .collect()
-    };
-    // The convolutions reading each tensor.
-    let mut readers: Vec<Vec<usize>> = vec![Vec::new(); graph.tensor_count()];
-    for (i, n) in graph.nodes().iter().enumerate() {
-        if matches!(n.op, Op::Conv { .. }) {
-            readers[n.inputs[0]].push(i);
-        }
-    }
-    let per_image = |(image, x): (usize, &Tensor)| -> Result<Vec<Option<Moment>>> {
-        let mut m = empty();
-        model.forward_with(x, |t: TensorId, tensor| {
-            for &i in &readers[t] {
-                let n = graph.node(i);
-                if let (Op::Conv { spec, .. }, Some(m)) = (n.op, m[i].as_mut()) {
-                    add_patches(&spec, tensor, n.out_shape, image, m);
-                }
-            }
-        })?;
-        Ok(m)
-    };
-    inputs
-        .par_iter()
-        .enumerate()
-        .map(per_image)
-        .try_reduce(empty, |mut a, b| {
-            for (x, y) in a.iter_mut().zip(&b) {
-                if let (Some(x), Some(y)) = (x.as_mut(), y.as_ref()) {
-                    x.add(y);
-                }
-            }
-            Ok(a)
+    let mut m: Vec<Option<Moment>> = graph
+        .nodes()
+        .iter()
+        .map(|n| match n.op {
+            Op::Conv { spec, .. } => Some(Moment::new(spec.in_c * spec.k * spec.k)),
+            _ => None,
         })
+        .collect();
+    for (image, x) in inputs.iter().enumerate() {
+        let all = model.forward_all(x)?;
+        m.par_iter_mut().enumerate().for_each(|(i, m)| {
+            let n = graph.node(i);
+            if let (Op::Conv { spec, .. }, Some(m)) = (n.op, m.as_mut()) {
+                add_patches(&spec, &all[n.inputs[0]], n.out_shape, image, m);
+            }
+        });
+    }
+    Ok(m)
 }
 
 /// The lower Cholesky factor of the symmetric `d x d` matrix `a` (row-major), `None` when it
@@ -191,6 +203,21 @@ fn cholesky(a: &[f64], d: usize) -> Option<Vec<f64>> {
         }
     }
     Some(l)
+}
+
+/// The solution `x` of `L L^T x = b`, `l` lower triangular (row-major `d x d`).
+fn solve_cholesky(l: &[f64], d: usize, b: &[f64]) -> Vec<f64> {
+    let mut y = vec![0f64; d];
+    for i in 0..d {
+        let s: f64 = (0..i).map(|k| l[i * d + k] * y[k]).sum();
+        y[i] = (b[i] - s) / l[i * d + i];
+    }
+    let mut x = vec![0f64; d];
+    for i in (0..d).rev() {
+        let s: f64 = (i + 1..d).map(|k| l[k * d + i] * x[k]).sum();
+        x[i] = (y[i] - s) / l[i * d + i];
+    }
+    x
 }
 
 /// GPTQ's factor: the upper triangular `U` with `U^T U = H^-1` (row-major), from the damped
@@ -234,6 +261,7 @@ fn conv_codes(
     weight: &[f32],
     scales: &[f32],
     m: &Moment,
+    e: Option<&[f64]>,
 ) -> Result<Vec<i8>> {
     let Op::Conv { spec, .. } = graph.node(node).op else {
         bail!("node {node} is not a convolution");
@@ -286,12 +314,41 @@ fn conv_codes(
         let (i, t) = (a / (k * k), a % (k * k));
         (o * k * k + t) * i_n + i
     };
+    // With the cross moment `e` (sequential GPTQ), each channel's target is the weight
+    // vector whose outputs on the layer's inputs in the quantized model come nearest to the
+    // float model's outputs: `w + H^-1 e w / n` (the damped `H`; `e = 0` gives `w`).
+    let target_factor = match e {
+        Some(_) => match cholesky(&h, d) {
+            Some(l) => Some(l),
+            None => bail!(
+                "{}: the calibration patches' second moment is not positive definite (GPTQ)",
+                tensor_name(graph, node + 1)
+            ),
+        },
+        None => None,
+    };
     let mut q = vec![0i8; weight.len()];
     let mut w = vec![0f64; d];
+    let mut wa = vec![0f64; d];
     for o in 0..o_n {
         let s = scales[o] as f64;
+        for (a, v) in wa.iter_mut().enumerate() {
+            *v = weight[src(o, a)] as f64;
+        }
+        if let (Some(e), Some(l)) = (e, &target_factor) {
+            let t: Vec<f64> = (0..d)
+                .map(|a| {
+                    let row = &e[a * d..(a + 1) * d];
+                    row.iter().zip(&wa).map(|(x, y)| x * y).sum::<f64>() / m.n as f64
+                })
+                .collect();
+            let delta = solve_cholesky(l, d, &t);
+            for (v, dv) in wa.iter_mut().zip(delta) {
+                *v += dv;
+            }
+        }
         for (j, &a) in perm.iter().enumerate() {
-            w[j] = weight[src(o, a)] as f64;
+            w[j] = wa[a];
         }
         for j in 0..d {
             let c = (w[j] / s).round().clamp(-127.0, 127.0);
@@ -305,6 +362,22 @@ fn conv_codes(
     Ok(q)
 }
 
+/// Refuses, with one line naming it, a layer beyond [`MAX_INPUTS_PER_OUTPUT`].
+fn check_bound(graph: &Graph) -> Result<()> {
+    for (i, n) in graph.nodes().iter().enumerate() {
+        if let Op::Conv { spec, .. } = n.op {
+            let d = spec.in_c * spec.k * spec.k;
+            if d > MAX_INPUTS_PER_OUTPUT {
+                bail!(
+                    "{}: {d} inputs per output (in_c x k x k) is more than GPTQ's {MAX_INPUTS_PER_OUTPUT}; use --weight-rounding nearest",
+                    tensor_name(graph, i + 1)
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
 /// GPTQ's int8 codes for every convolution of `model`, chosen on the float model's
 /// activations of `inputs` (module docs); the scales are [`quantize_conv_weights`]'s.
 pub fn codes(model: &FloatModel, inputs: &[Tensor]) -> Result<ConvCodes> {
@@ -312,17 +385,7 @@ pub fn codes(model: &FloatModel, inputs: &[Tensor]) -> Result<ConvCodes> {
         bail!("GPTQ needs calibration images");
     }
     let graph = *model.graph();
-    for (i, n) in graph.nodes().iter().enumerate() {
-        if let Op::Conv { spec, .. } = n.op {
-            let d = spec.in_c * spec.k * spec.k;
-            if d > MAX_INPUTS_PER_OUTPUT {
-                bail!(
-                    "{}: {d} inputs per output (in_c x k x k) is more than GPTQ's {MAX_INPUTS_PER_OUTPUT}; use --weight-rounding nearest",
-                    tensor_name(&graph, i + 1)
-                );
-            }
-        }
-    }
+    check_bound(&graph)?;
     let moments = moments(model, inputs)?;
     let nodes = (0..graph.len())
         .into_par_iter()
@@ -334,10 +397,121 @@ pub fn codes(model: &FloatModel, inputs: &[Tensor]) -> Result<ConvCodes> {
                 bail!("node {i}: no convolution parameters");
             };
             let (_, scales) = quantize_conv_weights(&graph, i, w)?;
-            let q = conv_codes(&graph, i, w, &scales, m)?;
+            let q = conv_codes(&graph, i, w, &scales, m, None)?;
             Ok(Some((q, scales)))
         })
         .collect::<Result<Vec<_>>>()?;
+    Ok(ConvCodes::new(nodes))
+}
+
+/// The most bytes [`codes_sequential`] may hold in tensors (8 GiB).
+pub const MAX_SEQUENTIAL_BYTES: usize = 8 << 30;
+
+/// The most values one forward pass holds at once: while each node runs, the tensors made
+/// so far that it or a later node reads, its output, the input and the heads.
+fn peak_live_values(graph: &Graph) -> usize {
+    let outputs = graph.outputs();
+    (0..graph.len())
+        .map(|i| {
+            (0..=i + 1)
+                .filter(|&t| {
+                    t == 0 || outputs.contains(&t) || graph.last_use(t).is_some_and(|u| u >= i)
+                })
+                .map(|t| graph.shape(t).len())
+                .sum::<usize>()
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+/// The folded weight (PyTorch layout) of OHWI codes `q` with per-channel `scales`.
+fn dequantized(spec: &ConvSpec, q: &[i8], scales: &[f32]) -> Vec<f32> {
+    let (k, kk) = (spec.k, spec.k * spec.k);
+    (0..q.len())
+        .map(|j| {
+            let (o, i, t) = if spec.transposed {
+                ((j / kk) % spec.out_c, j / (kk * spec.out_c), j % kk)
+            } else {
+                (j / (kk * spec.in_c), (j / kk) % spec.in_c, j % kk)
+            };
+            (q[((o * k + t / k) * k + t % k) * spec.in_c + i] as f64 * scales[o] as f64) as f32
+        })
+        .collect()
+}
+
+/// Sequential GPTQ: the convolutions in graph order, each on its inputs in the model whose
+/// earlier convolutions already run their codes (activations float), its target the float
+/// model's outputs (`w + H^-1 E[x (f - x)^T] w` rounded as [`codes`] rounds `w`: `x` the
+/// layer's input patches in that model, `f` the float model's). Later layers so correct
+/// what the earlier ones' codes moved. Every image's live tensors of both models are kept,
+/// node after node.
+pub fn codes_sequential(model: &FloatModel, inputs: &[Tensor]) -> Result<ConvCodes> {
+    if inputs.is_empty() {
+        bail!("GPTQ needs calibration images");
+    }
+    let graph = *model.graph();
+    check_bound(&graph)?;
+    let outputs = graph.outputs();
+    let held = 2 * 4 * peak_live_values(&graph) as u128 * inputs.len() as u128;
+    if held > MAX_SEQUENTIAL_BYTES as u128 {
+        bail!(
+            "sequential GPTQ holds every calibration image's live tensors of two models: {} MiB for {} images, more than its {} MiB; use fewer images or --weight-rounding gptq",
+            held >> 20,
+            inputs.len(),
+            MAX_SEQUENTIAL_BYTES >> 20
+        );
+    }
+    let mut quant = model.clone();
+    // Per image, per tensor: (float model's, quantized model's).
+    let mut live: Vec<Vec<Option<(Tensor, Tensor)>>> = inputs
+        .iter()
+        .map(|x| {
+            let mut v = vec![None; graph.tensor_count()];
+            v[0] = Some((x.clone(), x.clone()));
+            v
+        })
+        .collect();
+    let mut nodes = Vec::with_capacity(graph.len());
+    for (i, n) in graph.nodes().iter().enumerate() {
+        let mut chosen = None;
+        if let Op::Conv { spec, .. } = n.op {
+            let d = spec.in_c * spec.k * spec.k;
+            let mut m = Moment::new(d);
+            let mut e = vec![0f64; d * d];
+            // In image order, so that the sums do not depend on the threads.
+            for (image, t) in live.iter().enumerate() {
+                let (f, x) = t[n.inputs[0]].as_ref().expect("a live input");
+                add_patch_pairs(&spec, x, Some(f), n.out_shape, image, &mut m, Some(&mut e));
+            }
+            let Some((w, _)) = model.conv_params(i) else {
+                bail!("node {i}: no convolution parameters");
+            };
+            let (_, scales) = quantize_conv_weights(&graph, i, w)?;
+            let q = conv_codes(&graph, i, w, &scales, &m, Some(&e))?;
+            quant.set_conv_weight(i, &dequantized(&spec, &q, &scales))?;
+            chosen = Some((q, scales));
+        }
+        nodes.push(chosen);
+        live.par_iter_mut().try_for_each(|t| -> Result<()> {
+            let (f, x) = {
+                let ins: Vec<&(Tensor, Tensor)> = n
+                    .inputs()
+                    .iter()
+                    .map(|&u| t[u].as_ref().expect("a live input"))
+                    .collect();
+                let fs: Vec<&Tensor> = ins.iter().map(|p| &p.0).collect();
+                let xs: Vec<&Tensor> = ins.iter().map(|p| &p.1).collect();
+                (model.forward_node(i, &fs)?, quant.forward_node(i, &xs)?)
+            };
+            t[i + 1] = Some((f, x));
+            for &u in n.inputs() {
+                if u != 0 && graph.last_use(u) == Some(i) && !outputs.contains(&u) {
+                    t[u] = None;
+                }
+            }
+            Ok(())
+        })?;
+    }
     Ok(ConvCodes::new(nodes))
 }
 
@@ -424,6 +598,121 @@ mod tests {
                 "{arch:?}: GPTQ {total_g:e} against nearest {total_n:e}"
             );
         }
+    }
+
+    /// The squared difference of the four heads of `model` with `codes`' weights from
+    /// `model`'s own, summed over `inputs`.
+    fn network_error(model: &FloatModel, codes: &ConvCodes, inputs: &[Tensor]) -> f64 {
+        let graph = *model.graph();
+        let mut q = model.clone();
+        for (i, n) in graph.nodes().iter().enumerate() {
+            if let (Op::Conv { spec, .. }, Some((c, s))) = (n.op, codes.get(i)) {
+                q.set_conv_weight(i, &dequantized(&spec, c, s)).unwrap();
+            }
+        }
+        let mut e = 0.0;
+        for x in inputs {
+            let (a, b) = (model.forward(x).unwrap(), q.forward(x).unwrap());
+            for (u, v) in [
+                (&a.pos, &b.pos),
+                (&a.cos, &b.cos),
+                (&a.sin, &b.sin),
+                (&a.width, &b.width),
+            ] {
+                e += u
+                    .data
+                    .iter()
+                    .zip(&v.data)
+                    .map(|(x, y)| ((x - y) as f64).powi(2))
+                    .sum::<f64>();
+            }
+        }
+        e
+    }
+
+    /// Sequential GPTQ, whose layers correct what the earlier layers' codes moved, brings
+    /// the network's outputs on its calibration images nearer the float model's than
+    /// GPTQ layer by layer does, and that nearer than the nearest codes; on the same grid.
+    #[test]
+    fn sequential_codes_move_the_network_least() {
+        for arch in [Arch::EcaGraspNet, Arch::GgCnn2, Arch::GrConvNet3] {
+            let graph = Graph::new(NetSpec::new(arch, 4, 8, 32, 32)).unwrap();
+            let model = FloatModel::new(graph, &StateDict::random(&graph, 7)).unwrap();
+            let inputs: Vec<Tensor> = (0..4)
+                .map(|s| Tensor::random(graph.input_shape(), s, -1.0, 1.0))
+                .collect();
+            let nearest = ConvCodes::new(
+                (0..graph.len())
+                    .map(|i| {
+                        model
+                            .conv_params(i)
+                            .map(|(w, _)| quantize_conv_weights(&graph, i, w).unwrap())
+                    })
+                    .collect(),
+            );
+            let per_layer = codes(&model, &inputs).unwrap();
+            let seq = codes_sequential(&model, &inputs).unwrap();
+            for i in 0..graph.len() {
+                assert_eq!(
+                    seq.get(i).map(|c| c.1),
+                    per_layer.get(i).map(|c| c.1),
+                    "grid"
+                );
+            }
+            let (en, ep, es) = (
+                network_error(&model, &nearest, &inputs),
+                network_error(&model, &per_layer, &inputs),
+                network_error(&model, &seq, &inputs),
+            );
+            eprintln!("{arch:?}: nearest {en:e}, GPTQ {ep:e}, sequential {es:e}");
+            assert!(
+                es < ep && ep < en,
+                "{arch:?}: nearest {en:e}, GPTQ {ep:e}, sequential {es:e}"
+            );
+        }
+    }
+
+    /// A calibration set whose tensors would not fit [`MAX_SEQUENTIAL_BYTES`] is refused
+    /// with one line before any forward pass; the peak it counts is at least the largest
+    /// node's input and output.
+    #[test]
+    fn sequential_gptq_refuses_what_it_cannot_hold() {
+        let graph = Graph::new(NetSpec::new(Arch::GgCnn2, 1, 8, 32, 32)).unwrap();
+        let model = FloatModel::new(graph, &StateDict::random(&graph, 5)).unwrap();
+        let peak = peak_live_values(&graph);
+        for n in graph.nodes() {
+            let io: usize = n.inputs().iter().map(|&t| graph.shape(t).len()).sum();
+            assert!(peak >= io + n.out_shape.len(), "{}", n.label);
+        }
+        let images = MAX_SEQUENTIAL_BYTES / (8 * peak) + 1;
+        let inputs = vec![Tensor::zeros(graph.input_shape()); images];
+        let err = codes_sequential(&model, &inputs).unwrap_err().to_string();
+        assert!(
+            err.contains("sequential GPTQ") && err.contains(&format!("{images} images")),
+            "{err}"
+        );
+        assert!(!err.contains('\n'));
+    }
+
+    /// The codes do not depend on the threads: one thread and the default pool give the same.
+    #[test]
+    fn codes_are_the_same_on_any_number_of_threads() {
+        let graph = Graph::new(NetSpec::new(Arch::GgCnn2, 1, 8, 32, 32)).unwrap();
+        let model = FloatModel::new(graph, &StateDict::random(&graph, 5)).unwrap();
+        let inputs: Vec<Tensor> = (0..6)
+            .map(|s| Tensor::random(graph.input_shape(), s, -1.0, 1.0))
+            .collect();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| codes(&model, &inputs).unwrap());
+        let many = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap()
+            .install(|| codes(&model, &inputs).unwrap());
+        assert_eq!(one, many);
     }
 
     /// A layer beyond GPTQ's size bound is refused with one line naming it, before any

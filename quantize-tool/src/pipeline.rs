@@ -82,8 +82,12 @@ pub enum WeightRounding {
     /// Each weight to its nearest code.
     #[default]
     Nearest,
-    /// GPTQ on the calibration images ([`crate::gptq`]).
+    /// GPTQ on the calibration images ([`crate::gptq`]), each layer on the float model's
+    /// activations.
     Gptq,
+    /// Sequential GPTQ ([`crate::gptq::codes_sequential`]): each layer on the activations of
+    /// the model whose earlier layers run their codes, towards the float model's outputs.
+    GptqSequential,
 }
 
 impl WeightRounding {
@@ -92,6 +96,7 @@ impl WeightRounding {
         match self {
             WeightRounding::Nearest => "nearest",
             WeightRounding::Gptq => "gptq",
+            WeightRounding::GptqSequential => "gptq-sequential",
         }
     }
 }
@@ -274,8 +279,12 @@ pub fn quantize_model_rounded(
     use eca_grasp::kernels::Precision;
     let graph = *model.graph();
     let mut obs = calibrate(model, inputs)?;
-    if rounding == WeightRounding::Gptq {
-        obs = obs.with_weight_codes(crate::gptq::codes(model, inputs)?);
+    match rounding {
+        WeightRounding::Nearest => {}
+        WeightRounding::Gptq => obs = obs.with_weight_codes(crate::gptq::codes(model, inputs)?),
+        WeightRounding::GptqSequential => {
+            obs = obs.with_weight_codes(crate::gptq::codes_sequential(model, inputs)?)
+        }
     }
     let (precisions, auto) = match mode {
         PrecisionMode::Int8 => (vec![Precision::Int8; graph.tensor_count()], None),

@@ -137,6 +137,28 @@ pub enum ForwardError {
         /// The input shape.
         input: Shape,
     },
+    /// The graph has no node of this index.
+    NoNode {
+        /// The index asked for.
+        node: usize,
+        /// The graph's number of nodes.
+        nodes: usize,
+    },
+    /// [`FloatModel::forward_node`] was given another number of tensors than the node's
+    /// inputs.
+    InputCount {
+        /// The node.
+        node: usize,
+        /// Its inputs.
+        expected: usize,
+        /// Tensors given.
+        found: usize,
+    },
+    /// [`FloatModel::set_conv_weight`] on a node that is not a convolution.
+    NotConvolution {
+        /// The node.
+        node: usize,
+    },
 }
 
 impl fmt::Display for ForwardError {
@@ -161,6 +183,17 @@ impl fmt::Display for ForwardError {
             ),
             ForwardError::EmptyOutput { input } => {
                 write!(f, "convolution of a {input} input has an empty output")
+            }
+            ForwardError::NoNode { node, nodes } => {
+                write!(f, "node {node} is past the graph's {nodes} nodes")
+            }
+            ForwardError::InputCount {
+                node,
+                expected,
+                found,
+            } => write!(f, "node {node} takes {expected} inputs, given {found}"),
+            ForwardError::NotConvolution { node } => {
+                write!(f, "node {node} is not a convolution")
             }
         }
     }
@@ -400,21 +433,7 @@ impl FloatModel {
                             .data
                     }
                 };
-                match &self.params[i] {
-                    NodeParams::Conv { plan, .. } => plan.run(get(node.inputs[0])),
-                    NodeParams::Eca { weight } => {
-                        ops::eca(get(node.inputs[0]), node.out_shape, weight)
-                    }
-                    NodeParams::Add => ops::add(get(node.inputs[0]), get(node.inputs[1])),
-                    NodeParams::MaxPool { k } => {
-                        ops::max_pool(get(node.inputs[0]), g.shape(node.inputs[0]), *k)
-                    }
-                    NodeParams::Upsample => ops::upsample_bilinear(
-                        get(node.inputs[0]),
-                        g.shape(node.inputs[0]),
-                        node.out_shape,
-                    ),
-                }
+                self.run_node(i, get)
             };
             let t = Tensor {
                 shape: node.out_shape,
@@ -435,6 +454,100 @@ impl FloatModel {
             sin: take(2),
             width: take(3),
         })
+    }
+
+    /// Node `i`'s output values from its inputs' values (`get` of each input tensor).
+    fn run_node<'a>(&self, i: usize, get: impl Fn(TensorId) -> &'a [f32]) -> Vec<f32> {
+        let (g, node) = (&self.graph, self.graph.node(i));
+        match &self.params[i] {
+            NodeParams::Conv { plan, .. } => plan.run(get(node.inputs[0])),
+            NodeParams::Eca { weight } => ops::eca(get(node.inputs[0]), node.out_shape, weight),
+            NodeParams::Add => ops::add(get(node.inputs[0]), get(node.inputs[1])),
+            NodeParams::MaxPool { k } => {
+                ops::max_pool(get(node.inputs[0]), g.shape(node.inputs[0]), *k)
+            }
+            NodeParams::Upsample => {
+                ops::upsample_bilinear(get(node.inputs[0]), g.shape(node.inputs[0]), node.out_shape)
+            }
+        }
+    }
+
+    /// Runs node `node` (an index into [`Graph::nodes`]) alone on `inputs`, one tensor per
+    /// input of the node, each of the shape the graph gives it: the same values as the
+    /// node's output in [`FloatModel::forward`].
+    pub fn forward_node(&self, node: usize, inputs: &[&Tensor]) -> Result<Tensor, ForwardError> {
+        let n = self.graph.nodes().get(node).ok_or(ForwardError::NoNode {
+            node,
+            nodes: self.graph.len(),
+        })?;
+        if inputs.len() != n.inputs().len() {
+            return Err(ForwardError::InputCount {
+                node,
+                expected: n.inputs().len(),
+                found: inputs.len(),
+            });
+        }
+        for (&t, x) in n.inputs().iter().zip(inputs) {
+            if x.shape != self.graph.shape(t) {
+                return Err(ForwardError::InputShape {
+                    expected: self.graph.shape(t),
+                    found: x.shape,
+                });
+            }
+            if x.data.len() != x.shape.len() {
+                return Err(ForwardError::DataLength {
+                    shape: x.shape,
+                    len: x.data.len(),
+                });
+            }
+        }
+        let data = self.run_node(node, |t| {
+            let k = n.inputs().iter().position(|&u| u == t).expect("an input");
+            &inputs[k].data[..]
+        });
+        Ok(Tensor {
+            shape: n.out_shape,
+            data,
+        })
+    }
+
+    /// Replaces convolution `node`'s folded weight (PyTorch layout, as
+    /// [`FloatModel::conv_params`] gives it, the same number of elements) by `weight`; its
+    /// bias stays. For studies of other weights on the same model, such as quantized ones.
+    pub fn set_conv_weight(&mut self, node: usize, weight: &[f32]) -> Result<(), ForwardError> {
+        let nodes = self.graph.len();
+        let Some(n) = self.graph.nodes().get(node) else {
+            return Err(ForwardError::NoNode { node, nodes });
+        };
+        let (
+            Op::Conv { spec, relu, .. },
+            NodeParams::Conv {
+                weight: w,
+                bias,
+                plan,
+            },
+        ) = (n.op, &mut self.params[node])
+        else {
+            return Err(ForwardError::NotConvolution { node });
+        };
+        if weight.len() != w.len() {
+            return Err(ForwardError::ParamLength {
+                what: "weight",
+                expected: w.len(),
+                found: weight.len(),
+            });
+        }
+        w.copy_from_slice(weight);
+        let (dense, spread) = ops::undilate(&spec, w);
+        *plan = ops::ConvPlan::new(
+            &dense,
+            self.graph.shape(n.inputs[0]),
+            n.out_shape,
+            &spread,
+            bias,
+            relu,
+        );
+        Ok(())
     }
 
     /// Runs the network and returns every tensor, indexed by [`TensorId`] (0 is a copy of
@@ -493,7 +606,9 @@ pub fn conv2d(
         .out_hw(s.h, s.w)
         .ok_or(ForwardError::EmptyOutput { input: s })?;
     let out_shape = Shape::new(spec.out_c, oh, ow);
-    let plan = ops::ConvPlan::new(spec, s, out_shape, weight, bias, relu);
+    // A dilated kernel runs as the dense one with zeros between its taps, as in the model.
+    let (dense, spread) = ops::undilate(spec, weight);
+    let plan = ops::ConvPlan::new(&dense, s, out_shape, &spread, bias, relu);
     Ok(Tensor {
         shape: out_shape,
         data: plan.run(&input.data),

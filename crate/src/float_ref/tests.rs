@@ -80,7 +80,7 @@ fn random_vec(rng: &mut Rng, n: usize) -> Vec<f32> {
 fn conv_matches_naive_on_random_shapes() {
     let mut rng = Rng::new(11);
     let mut cases = 0;
-    for _ in 0..60 {
+    for _ in 0..90 {
         let k = 1 + rng.below(5);
         let stride = 1 + rng.below(3);
         let pad = rng.below(k);
@@ -92,7 +92,7 @@ fn conv_matches_naive_on_random_shapes() {
             stride,
             pad,
             out_pad: 0,
-            dilation: 1,
+            dilation: 1 + rng.below(3),
         };
         let (h, w) = (1 + rng.below(13), 1 + rng.below(13));
         if spec.out_hw(h, w).is_none() {
@@ -570,4 +570,80 @@ fn state_dict_check_and_infer() {
         Err(ParamError::UnknownArch { .. })
     ));
     assert_eq!(bad.problems(&g).len(), 1);
+}
+
+/// `forward_node` on the tensors of a forward pass gives that pass's next tensors exactly,
+/// on every node of a graph with every op; wrong calls are refused.
+#[test]
+fn forward_node_repeats_the_forward_pass() {
+    for arch in [Arch::EcaGraspNet, Arch::GrConvNet3, Arch::GgCnn2] {
+        let g = Graph::new(NetSpec::new(arch, 4, 8, 32, 32)).unwrap();
+        let m = FloatModel::new(g, &StateDict::random(&g, 3)).unwrap();
+        let all = m
+            .forward_all(&Tensor::random(g.input_shape(), 9, -1.0, 1.0))
+            .unwrap();
+        for (i, n) in g.nodes().iter().enumerate() {
+            let ins: std::vec::Vec<&Tensor> = n.inputs().iter().map(|&t| &all[t]).collect();
+            assert_eq!(
+                m.forward_node(i, &ins).unwrap(),
+                all[i + 1],
+                "{arch:?} node {i}"
+            );
+        }
+        let x = &all[0];
+        assert_eq!(
+            m.forward_node(g.len(), &[x]),
+            Err(ForwardError::NoNode {
+                node: g.len(),
+                nodes: g.len()
+            })
+        );
+        assert_eq!(
+            m.forward_node(0, &[x, x]),
+            Err(ForwardError::InputCount {
+                node: 0,
+                expected: 1,
+                found: 2
+            })
+        );
+        let small = Tensor::zeros(Shape::new(x.shape.c, 2, 2));
+        assert!(matches!(
+            m.forward_node(0, &[&small]),
+            Err(ForwardError::InputShape { .. })
+        ));
+    }
+}
+
+/// `set_conv_weight` changes what the convolution computes to the given weight (checked
+/// against `conv2d` on it), keeps the bias, and refuses other nodes and lengths.
+#[test]
+fn set_conv_weight_runs_the_new_weight() {
+    let g = Graph::new(NetSpec::new(Arch::GgCnn2, 1, 8, 32, 32)).unwrap();
+    let mut m = FloatModel::new(g, &StateDict::random(&g, 4)).unwrap();
+    let x = Tensor::random(g.input_shape(), 2, -1.0, 1.0);
+    let mut rng = Rng::new(11);
+    for (i, n) in g.nodes().iter().enumerate() {
+        let Op::Conv { spec, relu, .. } = n.op else {
+            assert_eq!(
+                m.set_conv_weight(i, &[]),
+                Err(ForwardError::NotConvolution { node: i })
+            );
+            continue;
+        };
+        let (w, b) = m.conv_params(i).unwrap();
+        let (len, b) = (w.len(), b.to_vec());
+        assert!(matches!(
+            m.set_conv_weight(i, &std::vec![0.0; len + 1]),
+            Err(ForwardError::ParamLength { .. })
+        ));
+        let w2 = random_vec(&mut rng, len);
+        m.set_conv_weight(i, &w2).unwrap();
+        assert_eq!(m.conv_params(i).unwrap(), (&w2[..], &b[..]));
+        let input = Tensor::random(g.shape(n.inputs[0]), i as u64, -1.0, 1.0);
+        let got = m.forward_node(i, &[&input]).unwrap();
+        let want = conv2d(&spec, &input, &w2, &b, relu).unwrap();
+        assert!(max_abs(&got.data, &want.data) < KERNEL_TOL, "node {i}");
+    }
+    // The whole model now runs the new weights.
+    assert!(m.forward(&x).is_ok());
 }

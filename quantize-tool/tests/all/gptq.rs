@@ -1,4 +1,4 @@
-//! `--weight-rounding gptq`: GPTQ's int8 weight codes on the blob's grid. Its blobs keep the
+//! `--weight-rounding gptq|gptq-sequential`: GPTQ's int8 weight codes on the blob's grid. Its blobs keep the
 //! nearest blobs' scales, biases and multipliers, differ only in convolution codes, run to the same maps on
 //! both schedules, and with int16 activations lower the output error on their calibration
 //! images; the CLI records
@@ -46,9 +46,14 @@ fn gptq_blobs_keep_the_grid_run_on_both_schedules_and_lower_the_error() {
                 [0, 1, 2, 3].map(|h| all[outs[h]].data.clone())
             })
             .collect();
-        for mode in [PrecisionMode::Int8, PrecisionMode::Int16] {
+        for (mode, rounding) in [
+            (PrecisionMode::Int8, WeightRounding::Gptq),
+            (PrecisionMode::Int16, WeightRounding::Gptq),
+            (PrecisionMode::Int8, WeightRounding::GptqSequential),
+            (PrecisionMode::Int16, WeightRounding::GptqSequential),
+        ] {
             let near = blob(&model, &inputs, mode, WeightRounding::Nearest);
-            let gptq = blob(&model, &inputs, mode, WeightRounding::Gptq);
+            let gptq = blob(&model, &inputs, mode, rounding);
             let (a, b) = (
                 Model::from_bytes(&near).unwrap(),
                 Model::from_bytes(&gptq).unwrap(),
@@ -64,26 +69,29 @@ fn gptq_blobs_keep_the_grid_run_on_both_schedules_and_lower_the_error() {
                     changed += (la.weights() != lb.weights()) as usize;
                 }
             }
-            assert!(changed > 0, "{spec:?} {mode}: GPTQ changed no code");
+            assert!(changed > 0, "{spec:?} {mode} {rounding:?}: no code changed");
             let mut tensors = Int8Engine::with_schedule(&gptq, Schedule::Tensors).unwrap();
             let mut streamed = Int8Engine::with_schedule(&gptq, Schedule::Streamed).unwrap();
             for x in &inputs {
                 let want = tensors.run(x, |_, _| {}).unwrap();
                 let got = streamed.run(x, |_, _| {}).unwrap();
-                assert!(got.maps == want.maps, "{spec:?} {mode}: other maps");
+                assert!(
+                    got.maps == want.maps,
+                    "{spec:?} {mode} {rounding:?}: other maps"
+                );
             }
             let (en, eg) = (
                 output_error(&near, &inputs, &floats).unwrap(),
                 output_error(&gptq, &inputs, &floats).unwrap(),
             );
-            eprintln!("{spec:?} {mode}: output error nearest {en:e}, GPTQ {eg:e}");
+            eprintln!("{spec:?} {mode}: output error nearest {en:e}, {rounding:?} {eg:e}");
             // With int16 activations the weights' error is what is left; with int8 ones the
             // activations' rounding can outweigh what GPTQ saves (GG-CNN here: 2.1e-4
             // against 1.6e-4), so only int16 is held to it.
             if mode == PrecisionMode::Int16 {
                 assert!(
                     eg < en,
-                    "{spec:?} {mode}: GPTQ {eg:e} against nearest {en:e}"
+                    "{spec:?} {mode}: {rounding:?} {eg:e} against nearest {en:e}"
                 );
             }
         }
@@ -99,7 +107,7 @@ fn the_cli_records_the_weight_rounding() {
     let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 4, 32, 32)).unwrap();
     quantize_tool::weights::save_state_dict(&StateDict::random(&graph, 3), &w).unwrap();
     let mut blobs = Vec::new();
-    for r in ["nearest", "gptq"] {
+    for r in ["nearest", "gptq", "gptq-sequential"] {
         let out = dir.path().join(format!("{r}.egq"));
         let o = quantize(&[
             &"--weights",
@@ -121,8 +129,12 @@ fn the_cli_records_the_weight_rounding() {
         assert_eq!(report["weight_rounding"], r);
         let bytes = std::fs::read(&out).unwrap();
         let meta = Model::from_bytes(&bytes).unwrap().metadata().to_string();
-        assert_eq!(meta.contains("weight-rounding=gptq"), r == "gptq", "{meta}");
+        let named = meta
+            .split("; ")
+            .any(|f| f == format!("weight-rounding={r}"));
+        assert_eq!(named, r != "nearest", "{meta}");
         blobs.push(bytes);
     }
     assert_ne!(blobs[0], blobs[1]);
+    assert_ne!(blobs[1], blobs[2]);
 }

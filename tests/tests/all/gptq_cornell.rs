@@ -4,8 +4,10 @@
 //! within the int8 streamed arena (issue 23's budget, then larger ones until its bounds
 //! hold), scored against the float reference. Every figure is the README's.
 //!
-//! `#[ignore]`d (992 s in release here; CI does not run it): `cargo test --release -p
-//! eca-grasp-tests --test all -- --ignored gptq_cornell:: --nocapture`.
+//! Then sequential GPTQ's codes (`--weight-rounding gptq-sequential`), int8 and int16.
+//!
+//! `#[ignore]`d (992 s and 330 s in release here; CI does not run them): `cargo test
+//! --release -p eca-grasp-tests --test all -- --ignored gptq_cornell:: --nocapture`.
 
 use eca_grasp::kernels::Precision;
 use eca_grasp_tests::{compare_int8, shared_dir};
@@ -62,6 +64,15 @@ const STATED: [Stated; 4] = [
             (2, 1, 14, 588_000, 23, 49),
         ],
     },
+];
+
+/// With sequential GPTQ's codes (`--weight-rounding gptq-sequential`), in the order of
+/// [`NETS`]: (correct, agreeing) of int8 and of int16, as the README states them.
+const STATED_SEQUENTIAL: [((usize, usize), (usize, usize)); 4] = [
+    ((44, 49), (44, 50)),
+    ((41, 49), (41, 50)),
+    ((34, 46), (32, 49)),
+    ((24, 48), (23, 49)),
 ];
 
 /// The issue's bound for `auto`: at least 0.98 (49 of 50) and the float model's accuracy.
@@ -147,5 +158,49 @@ fn gptq_on_cornell() {
             "{}",
             net.name
         );
+    }
+}
+
+/// Sequential GPTQ's codes on the four networks, int8 and int16 (`auto` not tried): the
+/// README's figures. `GPTQ_NET` as above.
+#[test]
+#[ignore]
+fn sequential_gptq_on_cornell() {
+    let Some(shared) = shared_dir("gptq_cornell sequential") else {
+        return;
+    };
+    let only = std::env::var("GPTQ_NET").ok();
+    for (net, stated) in NETS.iter().zip(STATED_SEQUENTIAL) {
+        if only.as_deref().is_some_and(|o| !net.name.contains(o)) {
+            continue;
+        }
+        let weights = net.weights_in(&shared);
+        let model = load_float_model(&weights, None, net.size).expect("load the model");
+        let graph = *model.graph();
+        let prep = prepared(&shared, net.channels, net.size);
+        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
+        let t = std::time::Instant::now();
+        let codes = quantize_tool::gptq::codes_sequential(&model, &inputs).expect("gptq");
+        eprintln!(
+            "{}: sequential GPTQ codes in {:.1} s",
+            net.name,
+            t.elapsed().as_secs_f64()
+        );
+        let obs = calibrate(&model, &inputs)
+            .expect("calibrate")
+            .with_weight_codes(codes);
+        let run = |what: &str, p: &[Precision]| {
+            let blob = blob_for(&model, &obs, DEFAULT_METHOD, p, "gptq_cornell").expect("blob");
+            let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
+            assert_eq!(cmp.float_correct, net.float_correct, "{}", net.name);
+            eprintln!(
+                "{} sequential GPTQ {what}: {}/50 correct (float {}), agreement {}/50",
+                net.name, cmp.int8_correct, cmp.float_correct, cmp.agree
+            );
+            (cmp.int8_correct, cmp.agree)
+        };
+        let int8 = run("int8", &vec![Precision::Int8; graph.tensor_count()]);
+        let int16 = run("int16", &all_int16(&graph));
+        assert_eq!((int8, int16), stated, "{}", net.name);
     }
 }

@@ -342,6 +342,28 @@ impl FloatStudy {
             .collect()
     }
 
+    /// The signal-to-error ratio (dB) of the four heads of the float model of `sd` against
+    /// the float model's, over the images.
+    fn heads_sqnr_db(&self, sd: &eca_grasp::float_ref::StateDict) -> f64 {
+        let m = eca_grasp::float_ref::FloatModel::new(self.graph(), sd).expect("model");
+        let (mut signal, mut noise) = (0f64, 0f64);
+        for x in &self.inputs {
+            let (a, b) = (self.model.forward(x).unwrap(), m.forward(x).unwrap());
+            for (u, v) in [
+                (a.pos, b.pos),
+                (a.cos, b.cos),
+                (a.sin, b.sin),
+                (a.width, b.width),
+            ] {
+                for (p, q) in u.data.iter().zip(&v.data) {
+                    signal += (*p as f64).powi(2);
+                    noise += ((p - q) as f64).powi(2);
+                }
+            }
+        }
+        10.0 * (signal / noise).log10()
+    }
+
     /// For each image, whether the float model of `sd` picks the float model's top-1 grasp.
     fn agreeing(&self, sd: &eca_grasp::float_ref::StateDict) -> Vec<bool> {
         self.grasps(sd)
@@ -615,17 +637,16 @@ fn raw_angle_range(
     (lo, hi)
 }
 
-/// `sd0` with every convolution's weights on the int8 grid at the codes `quantize
-/// --weight-rounding gptq` chooses on `inputs` ([`quantize_tool::gptq::codes`]; unfolded from
-/// the BatchNorm the model folds), ECA's rounded to nearest, the rest as they are.
+/// `sd0` with every convolution's weights on the int8 grid at `codes` (those `quantize
+/// --weight-rounding gptq` chooses, [`quantize_tool::gptq::codes`]; unfolded from the
+/// BatchNorm the model folds), ECA's rounded to nearest, the rest as they are.
 fn gptq_weights(
     model: &eca_grasp::float_ref::FloatModel,
     sd0: &eca_grasp::float_ref::StateDict,
-    inputs: &[eca_grasp::float_ref::Tensor],
+    codes: &quantize_tool::blob_build::ConvCodes,
 ) -> eca_grasp::float_ref::StateDict {
     use eca_grasp::graph::Op;
     let graph = *model.graph();
-    let codes = quantize_tool::gptq::codes(model, inputs).expect("GPTQ codes");
     let mut sd = weights_on_int8_grid(&graph, sd0, &mut |v| v.round());
     for (i, n) in graph.nodes().iter().enumerate() {
         let Op::Conv { name, bn, spec, .. } = n.op else {
@@ -656,16 +677,25 @@ fn gptq_weights(
 
 /// Whether GPTQ's choice of codes on the same int8 grid (`--weight-rounding gptq`, chosen on
 /// the 50 images) lifts the int8 weights' agreement (activations float), against nearest
-/// rounding.
+/// rounding, and sequential GPTQ's (`--weight-rounding gptq-sequential`); with the four
+/// heads' signal-to-error ratio against the float model's over the 50 images.
 #[test]
 #[ignore]
 fn gptq_weights_on_cornell() {
-    // (nearest, GPTQ): agreeing images, as the README states them.
-    const STATED: [(usize, usize); 4] = [(50, 50), (50, 50), (50, 49), (48, 49)];
+    // (nearest, GPTQ, sequential GPTQ): agreeing images, and the heads' SQNR in dB, as the
+    // README states them (to 0.01 dB).
+    const STATED: [(usize, usize, usize); 4] =
+        [(50, 50, 50), (50, 50, 50), (50, 49, 49), (48, 49, 49)];
+    const SQNR_DB: [[f64; 3]; 4] = [
+        [42.21, 51.64, 51.79],
+        [51.97, 61.42, 62.37],
+        [44.19, 49.94, 48.78],
+        [41.97, 51.96, 53.35],
+    ];
     let Some(shared) = shared_dir("int16_cornell gptq") else {
         return;
     };
-    for (net, stated) in NETS.iter().zip(STATED) {
+    for ((net, stated), sqnr) in NETS.iter().zip(STATED).zip(SQNR_DB) {
         let st = FloatStudy::new(net, &shared);
         let count = |a: Vec<bool>| a.iter().filter(|&&x| x).count();
         let nearest = count(
@@ -673,8 +703,25 @@ fn gptq_weights_on_cornell() {
                 v.round()
             })),
         );
-        let gptq = count(st.agreeing(&gptq_weights(&st.model, &st.sd0, &st.inputs)));
-        eprintln!("{}: nearest {nearest}/50, GPTQ {gptq}/50", net.name);
-        assert_eq!((nearest, gptq), stated, "{}", net.name);
+        let near_sd = weights_on_int8_grid(&st.graph(), &st.sd0, &mut |v| v.round());
+        let codes = quantize_tool::gptq::codes(&st.model, &st.inputs).expect("GPTQ codes");
+        let gptq_sd = gptq_weights(&st.model, &st.sd0, &codes);
+        let gptq = count(st.agreeing(&gptq_sd));
+        let seq = quantize_tool::gptq::codes_sequential(&st.model, &st.inputs).expect("codes");
+        let seq_sd = gptq_weights(&st.model, &st.sd0, &seq);
+        let sequential = count(st.agreeing(&seq_sd));
+        let db = [&near_sd, &gptq_sd, &seq_sd].map(|sd| st.heads_sqnr_db(sd));
+        eprintln!(
+            "{}: nearest {nearest}/50, GPTQ {gptq}/50, sequential GPTQ {sequential}/50; heads' SQNR {:.2} / {:.2} / {:.2} dB",
+            net.name, db[0], db[1], db[2]
+        );
+        assert_eq!((nearest, gptq, sequential), stated, "{}", net.name);
+        for (got, want) in db.iter().zip(sqnr) {
+            assert!(
+                (got - want).abs() < 0.006,
+                "{}: {db:?} against {sqnr:?}",
+                net.name
+            );
+        }
     }
 }
