@@ -228,10 +228,11 @@ pub struct QuantizeArgs {
     /// host and the boards.
     #[arg(long, value_enum, default_value_t = PrecisionArg::Int8)]
     pub precision: PrecisionArg,
-    /// Arena budget in bytes of `--precision auto` [default: 1.5 x the all-int8 tensor
-    /// schedule's arena; with `--arena-schedule streamed`, the all-int8 streamed arena].
-    #[arg(long, value_name = "BYTES")]
-    pub arena_budget: Option<usize>,
+    /// Arena budget of `--precision auto`: bytes, or a multiple of the all-int8 arena of
+    /// `--arena-schedule` such as `2x` or `1.5x` [default: 1.5x for the tensor schedule; with
+    /// `--arena-schedule streamed`, 1x, the all-int8 streamed arena].
+    #[arg(long, value_name = "BYTES|Nx")]
+    pub arena_budget: Option<crate::pipeline::BudgetSize>,
     /// The schedule whose arena `--arena-budget` bounds (`--precision auto`): `tensors`, or
     /// `streamed` (the smallest streamed plan, int16 rows at two bytes a value) [default:
     /// tensors].

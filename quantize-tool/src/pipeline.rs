@@ -68,7 +68,7 @@ pub struct QuantizeConfig {
     pub precision: PrecisionMode,
     /// Arena budget of `--precision auto` (`None`: the default of `arena_schedule`,
     /// [`AutoBudget::bytes_for`]).
-    pub arena_budget: Option<usize>,
+    pub arena_budget: Option<BudgetSize>,
     /// The schedule whose arena `arena_budget` bounds (`--arena-schedule`).
     pub arena_schedule: crate::schedule::Schedule,
     /// How the convolutions' weights get their int8 codes (`--weight-rounding`).
@@ -101,6 +101,67 @@ impl WeightRounding {
     }
 }
 
+/// The size of `--arena-budget`: bytes, or a multiple of the all-int8 arena of the
+/// schedule it bounds (`2x`, `1.5x`), which suits every network at once.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BudgetSize {
+    /// This many bytes.
+    Bytes(usize),
+    /// This many hundredths of the schedule's all-int8 arena (`2x`: 200).
+    Hundredths(usize),
+}
+
+/// The largest multiple `--arena-budget` takes (`100x`).
+const MAX_BUDGET_HUNDREDTHS: usize = 10_000;
+
+impl std::str::FromStr for BudgetSize {
+    type Err = String;
+
+    /// `BYTES` (decimal digits) or `Nx` with at most two decimals (`2x`, `1.25x`), from
+    /// `1x` to `100x`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || {
+            format!("`{s}` is neither a number of bytes nor a multiple of the all-int8 arena such as 2x or 1.5x (1x to 100x)")
+        };
+        let Some(f) = s.strip_suffix(['x', 'X']) else {
+            return s.parse().map(BudgetSize::Bytes).map_err(|_| bad());
+        };
+        let (whole, frac) = match f.split_once('.') {
+            Some((_, "")) => return Err(bad()),
+            Some(p) => p,
+            None => (f, ""),
+        };
+        let digits =
+            |t: &str| !t.is_empty() && t.len() <= 5 && t.bytes().all(|b| b.is_ascii_digit());
+        if !digits(whole) || !(frac.is_empty() || (frac.len() <= 2 && digits(frac))) {
+            return Err(bad());
+        }
+        let frac_h = match frac.len() {
+            0 => 0,
+            1 => frac.parse::<usize>().map_err(|_| bad())? * 10,
+            _ => frac.parse::<usize>().map_err(|_| bad())?,
+        };
+        let h = whole.parse::<usize>().map_err(|_| bad())? * 100 + frac_h;
+        if !(100..=MAX_BUDGET_HUNDREDTHS).contains(&h) {
+            return Err(bad());
+        }
+        Ok(BudgetSize::Hundredths(h))
+    }
+}
+
+impl std::fmt::Display for BudgetSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            BudgetSize::Bytes(b) => write!(f, "{b}"),
+            BudgetSize::Hundredths(h) if h % 100 == 0 => write!(f, "{}x", h / 100),
+            BudgetSize::Hundredths(h) => {
+                let s = format!("{}.{:02}", h / 100, h % 100);
+                write!(f, "{}x", s.trim_end_matches('0'))
+            }
+        }
+    }
+}
+
 /// The arena budget of `--precision auto`: bytes of one schedule's arena.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct AutoBudget {
@@ -108,25 +169,29 @@ pub struct AutoBudget {
     /// the smallest streamed plan's ([`eca_grasp::stream::stream_plan_mixed`]).
     pub schedule: crate::schedule::Schedule,
     /// The bound; `None`: the schedule's default ([`AutoBudget::bytes_for`]).
-    pub bytes: Option<usize>,
+    pub bytes: Option<BudgetSize>,
 }
 
 impl AutoBudget {
-    /// The bound for `graph`: the given bytes, or by default 1.5 x the all-int8 tensor
-    /// arena for the tensor schedule and the all-int8 streamed arena itself for the
-    /// streamed one (the budget issue 23 names: int16 where it costs no RAM a board running
-    /// the int8 model does not already have).
+    /// The bound for `graph`: the given bytes, the given multiple of the schedule's
+    /// all-int8 arena, or by default 1.5 x the all-int8 tensor arena for the tensor schedule
+    /// and the all-int8 streamed arena itself for the streamed one (the budget issue 23
+    /// names: int16 where it costs no RAM a board running the int8 model does not already
+    /// have).
     pub fn bytes_for(&self, graph: &eca_grasp::graph::Graph) -> Result<usize> {
         use crate::schedule::Schedule;
-        if let Some(b) = self.bytes {
-            return Ok(b);
-        }
-        Ok(match self.schedule {
-            Schedule::Tensors => plan(graph).bytes() / 2 * 3,
-            Schedule::Streamed => {
-                crate::precision::schedule_arena_bytes(Schedule::Streamed, graph, &[])?
-            }
-        })
+        let hundredths = match self.bytes {
+            Some(BudgetSize::Bytes(b)) => return Ok(b),
+            Some(BudgetSize::Hundredths(h)) => h,
+            None if self.schedule == Schedule::Tensors => return Ok(plan(graph).bytes() / 2 * 3),
+            None => 100,
+        };
+        let base = crate::precision::schedule_arena_bytes(self.schedule, graph, &[])?;
+        base.checked_mul(hundredths)
+            .map(|b| b / 100)
+            .ok_or_else(|| {
+                anyhow::anyhow!("--arena-budget {hundredths}/100 x {base} bytes overflows")
+            })
     }
 }
 
@@ -135,7 +200,7 @@ impl From<Option<usize>> for AutoBudget {
     fn from(bytes: Option<usize>) -> Self {
         AutoBudget {
             schedule: crate::schedule::Schedule::Tensors,
-            bytes,
+            bytes: bytes.map(BudgetSize::Bytes),
         }
     }
 }
@@ -667,4 +732,53 @@ pub fn write_report(w: &mut impl std::io::Write, r: &QuantizeReport) -> std::io:
         )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::BudgetSize;
+
+    /// `--arena-budget` reads bytes and multiples from 1x to 100x with two decimals at most,
+    /// prints them back the same way, and refuses anything else with one line.
+    #[test]
+    fn budget_sizes_parse_and_print() {
+        for (s, want) in [
+            ("123456", BudgetSize::Bytes(123_456)),
+            ("2x", BudgetSize::Hundredths(200)),
+            ("1.5x", BudgetSize::Hundredths(150)),
+            ("1.25X", BudgetSize::Hundredths(125)),
+            ("1x", BudgetSize::Hundredths(100)),
+            ("100x", BudgetSize::Hundredths(10_000)),
+        ] {
+            assert_eq!(s.parse::<BudgetSize>(), Ok(want), "{s}");
+        }
+        for (v, shown) in [
+            (BudgetSize::Bytes(7), "7"),
+            (BudgetSize::Hundredths(200), "2x"),
+            (BudgetSize::Hundredths(150), "1.5x"),
+            (BudgetSize::Hundredths(125), "1.25x"),
+        ] {
+            assert_eq!(v.to_string(), shown);
+            assert_eq!(shown.parse::<BudgetSize>(), Ok(v));
+        }
+        for bad in [
+            "",
+            "x",
+            "0.5x",
+            "0x",
+            "101x",
+            "1.255x",
+            "1.x",
+            ".5x",
+            "-2x",
+            "2xx",
+            "1e6",
+            "-1",
+            "2 x",
+            "99999999999999999999999",
+        ] {
+            let e = bad.parse::<BudgetSize>().unwrap_err();
+            assert!(e.contains("2x") && !e.contains('\n'), "{bad}: {e}");
+        }
+    }
 }

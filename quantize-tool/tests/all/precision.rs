@@ -188,7 +188,7 @@ fn auto_keeps_to_its_budget() {
 #[test]
 fn auto_keeps_to_a_streamed_budget() {
     use eca_grasp::stream::stream_plan_mixed;
-    use quantize_tool::pipeline::AutoBudget;
+    use quantize_tool::pipeline::{AutoBudget, BudgetSize};
     let spec = specs()[0];
     let (model, inputs) = model_and_inputs(spec, 8);
     let graph = *model.graph();
@@ -200,12 +200,19 @@ fn auto_keeps_to_a_streamed_budget() {
     )
     .unwrap();
     assert!(all16 > base);
-    for bytes in [None, Some(base + base / 4), Some(all16)] {
+    // Bytes, and multiples of the int8 streamed arena (`--arena-budget 1.25x`, `2x`).
+    for (size, bytes) in [
+        (None, base),
+        (Some(BudgetSize::Bytes(base + base / 4)), base + base / 4),
+        (Some(BudgetSize::Bytes(all16)), all16),
+        (Some(BudgetSize::Hundredths(125)), base * 125 / 100),
+        (Some(BudgetSize::Hundredths(200)), 2 * base),
+    ] {
         let budget = AutoBudget {
             schedule: Schedule::Streamed,
-            bytes,
+            bytes: size,
         };
-        assert_eq!(budget.bytes_for(&graph).unwrap(), bytes.unwrap_or(base));
+        assert_eq!(budget.bytes_for(&graph).unwrap(), bytes);
         let q = quantize_model_with(
             &model,
             &inputs,
@@ -220,7 +227,7 @@ fn auto_keeps_to_a_streamed_budget() {
         let m = Model::from_bytes(&q.blob).unwrap();
         let streamed = stream_plan_mixed(&graph, 0, m.wide_mask()).unwrap().bytes();
         assert_eq!(c.arena_bytes, streamed);
-        assert!(streamed <= bytes.unwrap_or(base), "{streamed}");
+        assert!(streamed <= bytes, "{streamed}");
         let r = quantize_tool::inspect::inspect(&q.blob).unwrap();
         let plan = r
             .schedules
@@ -236,7 +243,7 @@ fn auto_keeps_to_a_streamed_budget() {
         PrecisionMode::Auto,
         AutoBudget {
             schedule: Schedule::Streamed,
-            bytes: Some(base - 1),
+            bytes: Some(BudgetSize::Bytes(base - 1)),
         },
         "t",
     )
@@ -473,4 +480,54 @@ fn streamed_int16_and_auto_blobs_give_the_tensor_schedules_maps() {
             }
         }
     }
+}
+
+/// `--arena-budget 2x --arena-schedule streamed` gives the blob of `--arena-budget` at twice
+/// the int8 streamed arena in bytes; a multiple below 1x is refused with one line.
+#[test]
+fn the_cli_takes_a_budget_as_a_multiple() {
+    use eca_grasp::float_ref::StateDict;
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path().join("w.safetensors");
+    let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 4, 32, 32)).unwrap();
+    quantize_tool::weights::save_state_dict(&StateDict::random(&graph, 3), &w).unwrap();
+    let base = stream_plan(&graph).unwrap().bytes();
+    let mut blobs = Vec::new();
+    for budget in ["2x".to_string(), (2 * base).to_string()] {
+        let out = dir.path().join(format!("{budget}.egq"));
+        let o = crate::common::quantize(&[
+            &"--weights",
+            &w,
+            &"--calib-synthetic",
+            &"2",
+            &"--size",
+            &"32",
+            &"--precision",
+            &"auto",
+            &"--arena-schedule",
+            &"streamed",
+            &"--arena-budget",
+            &budget,
+            &"--out",
+            &out,
+        ]);
+        assert!(o.status.success(), "{}", crate::common::stderr(&o));
+        blobs.push(std::fs::read(&out).unwrap());
+    }
+    assert_eq!(blobs[0], blobs[1]);
+    let o = crate::common::quantize(&[
+        &"--weights",
+        &w,
+        &"--calib-synthetic",
+        &"2",
+        &"--precision",
+        &"auto",
+        &"--arena-budget",
+        &"0.5x",
+        &"--out",
+        &dir.path().join("half.egq"),
+    ]);
+    let err = crate::common::stderr(&o);
+    assert!(!o.status.success() && err.contains("0.5x"), "{err}");
+    assert!(!dir.path().join("half.egq").exists());
 }

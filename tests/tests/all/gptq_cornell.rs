@@ -4,9 +4,11 @@
 //! within the int8 streamed arena (issue 23's budget, then larger ones until its bounds
 //! hold), scored against the float reference. Every figure is the README's.
 //!
-//! Then sequential GPTQ's codes (`--weight-rounding gptq-sequential`), int8 and int16.
+//! Then sequential GPTQ's codes (`--weight-rounding gptq-sequential`), int8 and int16, and
+//! one setting for the four networks: GPTQ with `auto` within twice the int8 streamed arena
+//! (`--arena-budget 2x`).
 //!
-//! `#[ignore]`d (992 s and 330 s in release here; CI does not run them): `cargo test
+//! `#[ignore]`d (992 s, 330 s and about 400 s in release here; CI does not run them): `cargo test
 //! --release -p eca-grasp-tests --test all -- --ignored gptq_cornell:: --nocapture`.
 
 use eca_grasp::kernels::Precision;
@@ -203,4 +205,71 @@ fn sequential_gptq_on_cornell() {
         let int16 = run("int16", &all_int16(&graph));
         assert_eq!((int8, int16), stated, "{}", net.name);
     }
+}
+
+/// One setting for the four networks: GPTQ's codes and `auto` within twice the int8 streamed
+/// arena (the least budget at which GG-CNN2 meets the issue's bounds, above): (int16
+/// tensors, streamed arena, correct, agreeing) per network in the order of [`NETS`], as the
+/// README states them, and each meets both of the issue's `auto` bounds.
+const STATED_TWICE: [(usize, usize, usize, usize); 4] = [
+    (17, 436_992, 44, 50),
+    (14, 408_160, 41, 49),
+    (10, 207_936, 32, 49),
+    (14, 588_000, 23, 49),
+];
+
+/// `GPTQ_NET` as above.
+#[test]
+#[ignore]
+fn gptq_auto_within_twice_the_streamed_arena() {
+    let Some(shared) = shared_dir("gptq_cornell twice") else {
+        return;
+    };
+    let only = std::env::var("GPTQ_NET").ok();
+    let mut all_meet = true;
+    for (net, stated) in NETS.iter().zip(STATED_TWICE) {
+        if only.as_deref().is_some_and(|o| !net.name.contains(o)) {
+            continue;
+        }
+        let weights = net.weights_in(&shared);
+        let model = load_float_model(&weights, None, net.size).expect("load the model");
+        let graph = *model.graph();
+        let prep = prepared(&shared, net.channels, net.size);
+        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
+        let codes = quantize_tool::gptq::codes(&model, &inputs).expect("gptq");
+        let obs = calibrate(&model, &inputs)
+            .expect("calibrate")
+            .with_weight_codes(codes);
+        let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).expect("arena");
+        let measured =
+            measure_groups(&model, &obs, DEFAULT_METHOD, &inputs, AUTO_INPUTS).expect("measure");
+        let (p, c) = choose_within(
+            &model,
+            &obs,
+            DEFAULT_METHOD,
+            &measured,
+            (Schedule::Streamed, 2 * base),
+        )
+        .expect("auto");
+        assert!(c.arena_bytes <= 2 * base);
+        let wide = p.iter().filter(|&&x| x == Precision::Int16).count();
+        let blob = blob_for(&model, &obs, DEFAULT_METHOD, &p, "gptq_cornell").expect("blob");
+        let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
+        assert_eq!(cmp.float_correct, net.float_correct, "{}", net.name);
+        eprintln!(
+            "{} GPTQ auto within 2 x {base} B: {wide} int16 tensors, arena {}: {}/50 correct (float {}), agreement {}/50",
+            net.name, c.arena_bytes, cmp.int8_correct, cmp.float_correct, cmp.agree
+        );
+        all_meet &= cmp.agree >= AUTO_MIN_AGREE && cmp.int8_correct >= net.float_correct;
+        assert_eq!(
+            (wide, c.arena_bytes, cmp.int8_correct, cmp.agree),
+            stated,
+            "{}",
+            net.name
+        );
+    }
+    assert!(
+        all_meet,
+        "a network misses the issue's bounds at twice the arena"
+    );
 }
