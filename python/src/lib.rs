@@ -107,11 +107,14 @@ fn array_data<T: numpy::Element + Copy>(
 /// written). Calibration is `calib_dir` (a Cornell-format folder) or `calib_synthetic`
 /// generated scenes of set `seed`, exactly one of the two; `size` (a multiple of 4), `arch`
 /// (`eca-graspnet`, `grconvnet3`, `ggcnn`, `ggcnn2`), `method` (`minmax`, `percentile`,
-/// `mse`), `percentile` and `pack` (`portable`, `m55`) are the CLI's options of those names,
-/// with its defaults.
+/// `mse`), `percentile`, `pack` (`portable`, `m55`), `precision` (`int8`, `int16`, `auto`),
+/// `arena_budget` (bytes as an int, or a str such as `"2x"`: a multiple of the all-int8
+/// arena), `arena_schedule` (`tensors`, `streamed`) and `weight_rounding` (`nearest`, `gptq`,
+/// `gptq-sequential`) are the CLI's options of those names, with its defaults.
 #[pyfunction]
 #[pyo3(signature = (weights_path, calib_dir=None, *, calib_synthetic=None, seed=1, size=None,
-    arch=None, method="mse", percentile=99.99, pack="portable"))]
+    arch=None, method="mse", percentile=99.99, pack="portable", precision="int8",
+    arena_budget=None, arena_schedule=None, weight_rounding="nearest"))]
 #[allow(clippy::too_many_arguments)]
 fn quantize<'py>(
     py: Python<'py>,
@@ -124,7 +127,20 @@ fn quantize<'py>(
     method: &str,
     percentile: f64,
     pack: &str,
+    precision: &str,
+    arena_budget: Option<Bound<'py, PyAny>>,
+    arena_schedule: Option<String>,
+    weight_rounding: &str,
 ) -> PyResult<Bound<'py, PyBytes>> {
+    let arena_budget = match arena_budget {
+        None => None,
+        Some(b) => Some(match b.extract::<u64>() {
+            Ok(n) => n.to_string(),
+            Err(_) => b.extract::<String>().map_err(|_| {
+                bad("arena_budget is bytes (an int) or a str such as \"2x\"".to_string())
+            })?,
+        }),
+    };
     let opts = ops::QuantizeOptions {
         weights: weights_path,
         calib: calib_dir,
@@ -135,6 +151,10 @@ fn quantize<'py>(
         method: method.to_string(),
         percentile,
         pack: pack.to_string(),
+        precision: precision.to_string(),
+        arena_budget,
+        arena_schedule,
+        weight_rounding: weight_rounding.to_string(),
     };
     let blob = py.detach(|| ops::quantize(&opts)).map_err(py_err)?;
     Ok(PyBytes::new(py, &blob))

@@ -12,7 +12,10 @@ use eca_grasp::graph::Graph;
 use eca_grasp::grasp::Grasp;
 use eca_grasp::preprocess::Crop;
 use eca_grasp::quant::QuantParams;
-use quantize_tool::cli::{ArchArg, EvalArgs, FormatArg, MethodArg, PackArg, QuantizeArgs};
+use quantize_tool::cli::{
+    ArchArg, EvalArgs, FormatArg, MethodArg, PackArg, PrecisionArg, QuantizeArgs, ScheduleArg,
+    WeightRoundingArg,
+};
 use quantize_tool::cornell::{self, DepthImage, Prepared, RawImages, RgbImage};
 use quantize_tool::engine::{check_finite, Int8Engine, MAX_GRASPS};
 use quantize_tool::schedule::Schedule;
@@ -56,6 +59,14 @@ pub struct QuantizeOptions {
     pub percentile: f64,
     /// `--pack` (its command-line spelling).
     pub pack: String,
+    /// `--precision` (its command-line spelling).
+    pub precision: String,
+    /// `--arena-budget` (bytes or a multiple such as `2x`), `None`: the CLI's default.
+    pub arena_budget: Option<String>,
+    /// `--arena-schedule` (its command-line spelling), `None`: the CLI's default.
+    pub arena_schedule: Option<String>,
+    /// `--weight-rounding` (its command-line spelling).
+    pub weight_rounding: String,
 }
 
 /// The blob `quantize` would write for `o` (byte for byte: the blob's metadata names no
@@ -80,12 +91,21 @@ pub fn quantize(o: &QuantizeOptions) -> Result<Vec<u8>> {
         method: parse_value::<MethodArg>("method", &o.method)?,
         percentile: o.percentile,
         pack: parse_value::<PackArg>("pack", &o.pack)?,
-        // The bindings quantize to int8 (`quantize --precision` is the CLI's).
-        precision: quantize_tool::cli::PrecisionArg::Int8,
-        arena_budget: None,
-        arena_schedule: None,
-        // The nearest codes (`quantize --weight-rounding gptq` is the CLI's).
-        weight_rounding: quantize_tool::cli::WeightRoundingArg::Nearest,
+        precision: parse_value::<PrecisionArg>("precision", &o.precision)?,
+        arena_budget: o
+            .arena_budget
+            .as_deref()
+            .map(|b| {
+                b.parse()
+                    .map_err(|e| anyhow::anyhow!("invalid value '{b}' for '--arena-budget': {e}"))
+            })
+            .transpose()?,
+        arena_schedule: o
+            .arena_schedule
+            .as_deref()
+            .map(|a| parse_value::<ScheduleArg>("arena-schedule", a))
+            .transpose()?,
+        weight_rounding: parse_value::<WeightRoundingArg>("weight-rounding", &o.weight_rounding)?,
     };
     let cfg = pipeline::QuantizeConfig::from_args(args)?;
     let model = eval::load_float_model(&cfg.weights, cfg.arch, cfg.size)?;

@@ -111,6 +111,38 @@ def test_quantize_gives_the_cli_blob(work, blob):
     assert out.read_bytes() == blob
 
 
+def test_quantize_takes_the_precision_options_of_the_cli(work):
+    # One setting of the README (GPTQ codes, auto within twice the int8 streamed arena), and
+    # a budget in bytes: the CLI's bytes, with the options spelt as on its command line.
+    opts = dict(precision="auto", arena_schedule="streamed", arena_budget="2x",
+                weight_rounding="gptq")
+    got = eca_grasp.quantize(str(WEIGHTS), calib_synthetic=2, size=SIZE, **opts)
+    out = work / "cli-auto.egq"
+    cli("--weights", WEIGHTS, "--calib-synthetic", 2, "--size", SIZE, "--precision", "auto",
+        "--arena-schedule", "streamed", "--arena-budget", "2x", "--weight-rounding", "gptq",
+        "--out", out)
+    assert out.read_bytes() == got
+    assert got != eca_grasp.quantize(str(WEIGHTS), calib_synthetic=2, size=SIZE)
+    int16 = eca_grasp.quantize(str(WEIGHTS), calib_synthetic=2, size=SIZE, precision="int16",
+                               weight_rounding="gptq-sequential")
+    out = work / "cli-int16.egq"
+    cli("--weights", WEIGHTS, "--calib-synthetic", 2, "--size", SIZE, "--precision", "int16",
+        "--weight-rounding", "gptq-sequential", "--out", out)
+    assert out.read_bytes() == int16
+    big = eca_grasp.quantize(str(WEIGHTS), calib_synthetic=2, size=SIZE, precision="auto",
+                             arena_budget=10**9)
+    out = work / "cli-big.egq"
+    cli("--weights", WEIGHTS, "--calib-synthetic", 2, "--size", SIZE, "--precision", "auto",
+        "--arena-budget", 10**9, "--out", out)
+    assert out.read_bytes() == big
+    for bad in (dict(precision="int4"), dict(weight_rounding="best"),
+                dict(precision="auto", arena_budget="0.5x"),
+                dict(precision="auto", arena_budget=1.5),
+                dict(precision="auto", arena_schedule="rows"),
+                dict(arena_budget="2x")):
+        raises_error(eca_grasp.quantize, str(WEIGHTS), calib_synthetic=2, size=SIZE, **bad)
+
+
 def test_run_gives_the_maps_crc32_of_detect(work, blob, blob_file, scenes):
     rgb, depth = load_scene(scenes)
     model = eca_grasp.Model(blob)

@@ -13,6 +13,10 @@
 //!
 //! Every convolution, transposed ones included (their patch of an output pixel is the taps of
 //! its phase; the others read zeros). ECA's one 1-D kernel keeps the nearest codes.
+//!
+//! [`codes`] takes every layer's `H` from the float model; [`codes_sequential`]
+//! (`--weight-rounding gptq-sequential`) rounds the layers in graph order, each on the
+//! inputs the earlier layers' codes give, towards the float model's outputs.
 
 use anyhow::{bail, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
