@@ -138,3 +138,40 @@ fn the_cli_records_the_weight_rounding() {
     assert_ne!(blobs[0], blobs[1]);
     assert_ne!(blobs[1], blobs[2]);
 }
+
+/// The GPTQ blobs are the same bytes on one thread and on four (`RAYON_NUM_THREADS`): the
+/// blob depends on the weights, the images and the options only.
+#[test]
+fn gptq_blobs_do_not_depend_on_the_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path().join("w.safetensors");
+    let graph = Graph::new(NetSpec::new(Arch::GgCnn2, 1, 4, 32, 32)).unwrap();
+    quantize_tool::weights::save_state_dict(&StateDict::random(&graph, 9), &w).unwrap();
+    for r in ["gptq", "gptq-sequential"] {
+        let blobs: Vec<Vec<u8>> = ["1", "4"]
+            .iter()
+            .map(|threads| {
+                let out = dir.path().join(format!("{r}-{threads}.egq"));
+                let o = std::process::Command::new(env!("CARGO_BIN_EXE_quantize"))
+                    .env("RAYON_NUM_THREADS", threads)
+                    .args([
+                        "--calib-synthetic",
+                        "3",
+                        "--size",
+                        "32",
+                        "--precision",
+                        "int16",
+                    ])
+                    .args(["--arch", "ggcnn2", "--weight-rounding", r, "--weights"])
+                    .arg(&w)
+                    .arg("--out")
+                    .arg(&out)
+                    .output()
+                    .unwrap();
+                assert!(o.status.success(), "{}", stderr(&o));
+                std::fs::read(&out).unwrap()
+            })
+            .collect();
+        assert!(blobs[0] == blobs[1], "{r}: other bytes on 1 and 4 threads");
+    }
+}
