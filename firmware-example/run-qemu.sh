@@ -53,6 +53,8 @@
 #                  all-int8 streamed arena)
 #   ARENA_SCHEDULE tensors | streamed        (PRECISION=auto only; default: tensors): the
 #                  schedule whose arena the budget bounds (`quantize --arena-schedule`)
+#   WEIGHT_ROUNDING nearest | gptq | gptq-sequential  (default: nearest): the weights' int8
+#                  codes (`quantize --weight-rounding`)
 #   EXPECT_REFUSED=1  the firmware must refuse the blob when it prepares it (a blob packed for
 #                  another target: exit status 4 and a WeightLayout error in its log) instead
 #                  of running it; EXPECT_REFUSED=precision: refuse it at boot because its
@@ -106,6 +108,8 @@ case "$PRECISION" in int8 | int16 | auto) ;; *) echo "FAIL: PRECISION=$PRECISION
 [ -z "${ARENA_BUDGET:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_BUDGET is for PRECISION=auto" >&2; exit 1; }
 [ -z "${ARENA_SCHEDULE:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_SCHEDULE is for PRECISION=auto" >&2; exit 1; }
 case "${ARENA_SCHEDULE:-tensors}" in tensors | streamed) ;; *) echo "FAIL: ARENA_SCHEDULE=$ARENA_SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
+WEIGHT_ROUNDING="${WEIGHT_ROUNDING:-nearest}"
+case "$WEIGHT_ROUNDING" in nearest | gptq | gptq-sequential) ;; *) echo "FAIL: WEIGHT_ROUNDING=$WEIGHT_ROUNDING (nearest, gptq or gptq-sequential)" >&2; exit 1 ;; esac
 [ -z "${STREAM_BUDGET:-}" ] || [ "$SCHEDULE" = streamed ] || { echo "FAIL: STREAM_BUDGET is for SCHEDULE=streamed" >&2; exit 1; }
 case "$MEMORY" in full | h743) ;; *) echo "FAIL: MEMORY=$MEMORY (full or h743)" >&2; exit 1 ;; esac
 if [ "$MEMORY" = full ]; then FRAME="${FRAME:-camera}"; else FRAME="${FRAME:-quantized}"; fi
@@ -153,7 +157,7 @@ if [ -z "${WEIGHTS:-}" ]; then
     fi
 fi
 [ -f "$WEIGHTS" ] || fail "weights $WEIGHTS not found"
-echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK, precision $PRECISION${ARENA_BUDGET:+ (arena budget $ARENA_BUDGET)}${ARENA_SCHEDULE:+ (budget on the $ARENA_SCHEDULE arena)}${STREAM_BUDGET:+, streamed plan within $STREAM_BUDGET bytes}"
+echo "configuration: $ARCH_NAME C=$CHANNELS ${SIZE}x$SIZE on $CPU ($MACHINE), schedule $SCHEDULE, memory map $MEMORY, frame $FRAME, weights packed $PACK, precision $PRECISION${ARENA_BUDGET:+ (arena budget $ARENA_BUDGET)}${ARENA_SCHEDULE:+ (budget on the $ARENA_SCHEDULE arena)}, weight rounding $WEIGHT_ROUNDING${STREAM_BUDGET:+, streamed plan within $STREAM_BUDGET bytes}"
 
 step "host tool and assets"
 (cd "$ROOT" && cargo build --release -p quantize-tool)
@@ -167,7 +171,7 @@ rm -rf "$REL_WORK/synth"
 "$QUANTIZE" synth --out "$REL_WORK/synth" --count 4 --seed 7
 "$QUANTIZE" --weights "$WEIGHTS" --calib "${CALIB:-$REL_WORK/synth}" --size "$SIZE" \
     --pack "$PACK" --precision "$PRECISION" ${ARENA_BUDGET:+--arena-budget "$ARENA_BUDGET"} \
-    ${ARENA_SCHEDULE:+--arena-schedule "$ARENA_SCHEDULE"} \
+    ${ARENA_SCHEDULE:+--arena-schedule "$ARENA_SCHEDULE"} --weight-rounding "$WEIGHT_ROUNDING" \
     --out assets/model.egq
 # The blob's int16 tensors, for the firmware's arena plan (build.rs reads FW_INT16).
 "$QUANTIZE" inspect assets/model.egq > "$WORK/inspect.txt"
