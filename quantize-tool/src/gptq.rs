@@ -455,6 +455,16 @@ pub fn codes_sequential(model: &FloatModel, inputs: &[Tensor]) -> Result<ConvCod
     }
     let graph = *model.graph();
     check_bound(&graph)?;
+    for x in inputs {
+        if x.shape != graph.input_shape() || x.data.len() != x.shape.len() {
+            bail!(
+                "a calibration input of shape {} ({} values) for a model taking {}",
+                x.shape,
+                x.data.len(),
+                graph.input_shape()
+            );
+        }
+    }
     let outputs = graph.outputs();
     let held = 2 * 4 * peak_live_values(&graph) as u128 * inputs.len() as u128;
     if held > MAX_SEQUENTIAL_BYTES as u128 {
@@ -696,6 +706,10 @@ mod tests {
             "{err}"
         );
         assert!(!err.contains('\n'));
+        // An input of another shape is refused, not read out of bounds.
+        let small = Tensor::zeros(Shape::new(1, 16, 16));
+        let err = codes_sequential(&model, &[small]).unwrap_err().to_string();
+        assert!(err.contains("calibration input of shape"), "{err}");
     }
 
     /// The codes do not depend on the threads: one thread and the default pool give the same.
