@@ -428,8 +428,9 @@ fn peak_live_values(graph: &Graph) -> usize {
         .unwrap_or(0)
 }
 
-/// The folded weight (PyTorch layout) of OHWI codes `q` with per-channel `scales`.
-fn dequantized(spec: &ConvSpec, q: &[i8], scales: &[f32]) -> Vec<f32> {
+/// A weight in PyTorch layout from the OHWI codes `q` of convolution `spec` (the blob's
+/// order, [`ConvCodes`]'): element `(o, i, ky, kx)` is `value(o, code)`.
+pub fn from_codes(spec: &ConvSpec, q: &[i8], value: impl Fn(usize, i8) -> f32) -> Vec<f32> {
     let (k, kk) = (spec.k, spec.k * spec.k);
     (0..q.len())
         .map(|j| {
@@ -438,9 +439,14 @@ fn dequantized(spec: &ConvSpec, q: &[i8], scales: &[f32]) -> Vec<f32> {
             } else {
                 (j / (kk * spec.in_c), (j / kk) % spec.in_c, j % kk)
             };
-            (q[((o * k + t / k) * k + t % k) * spec.in_c + i] as f64 * scales[o] as f64) as f32
+            value(o, q[((o * k + t / k) * k + t % k) * spec.in_c + i])
         })
         .collect()
+}
+
+/// The folded weight (PyTorch layout) of OHWI codes `q` with per-channel `scales`.
+fn dequantized(spec: &ConvSpec, q: &[i8], scales: &[f32]) -> Vec<f32> {
+    from_codes(spec, q, |o, c| (c as f64 * scales[o] as f64) as f32)
 }
 
 /// Sequential GPTQ: the convolutions in graph order, each on its inputs in the model whose

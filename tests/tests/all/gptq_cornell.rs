@@ -11,16 +11,20 @@
 //! `#[ignore]`d (992 s for the first, 468 s for the last, in release here; CI does not run them): `cargo test
 //! --release -p eca-grasp-tests --test all -- --ignored gptq_cornell:: --nocapture`.
 
+use eca_grasp::float_ref::{FloatModel, Tensor};
+use eca_grasp::graph::Graph;
 use eca_grasp::kernels::Precision;
 use eca_grasp_tests::{compare_int8, shared_dir};
-use quantize_tool::calibrate::{calibrate, DEFAULT_METHOD};
+use quantize_tool::blob_build::ConvCodes;
+use quantize_tool::calibrate::{calibrate, Observer, DEFAULT_METHOD};
+use quantize_tool::cornell::Prepared;
 use quantize_tool::eval::load_float_model;
 use quantize_tool::precision::{
-    all_int16, blob_for, choose_within, measure_groups, schedule_arena_bytes,
+    all_int16, blob_for, choose_within, measure_groups, schedule_arena_bytes, GroupErrors,
 };
 use quantize_tool::schedule::Schedule;
 
-use crate::int16_cornell::{prepared, NETS};
+use crate::int16_cornell::{prepared, Net, NETS};
 
 /// Calibration inputs `auto` measures each group's output error on (the CLI's figure).
 const AUTO_INPUTS: usize = 8;
@@ -80,6 +84,100 @@ const STATED_SEQUENTIAL: [((usize, usize), (usize, usize)); 4] = [
 /// The bound for `auto`: at least 0.98 (49 of 50) and the float model's accuracy.
 const AUTO_MIN_AGREE: usize = 49;
 
+/// The networks `GPTQ_NET` (a part of the name; unset: all) selects, with their stated
+/// figures.
+fn selected<T>(stated: impl IntoIterator<Item = T>) -> impl Iterator<Item = (&'static Net, T)> {
+    let only = std::env::var("GPTQ_NET").ok();
+    NETS.iter()
+        .zip(stated)
+        .filter(move |(net, _)| only.as_deref().is_none_or(|o| net.name.contains(o)))
+}
+
+/// One network on the 50 images with the weight codes of `rounding` (`what` names it): the
+/// float model, the prepared images and the calibration that carries the codes.
+struct CodesStudy {
+    model: FloatModel,
+    prep: Vec<Prepared>,
+    inputs: Vec<Tensor>,
+    obs: Observer,
+    what: &'static str,
+}
+
+impl CodesStudy {
+    fn new(
+        net: &Net,
+        shared: &std::path::Path,
+        what: &'static str,
+        rounding: fn(&FloatModel, &[Tensor]) -> anyhow::Result<ConvCodes>,
+    ) -> Self {
+        let model =
+            load_float_model(&net.weights_in(shared), None, net.size).expect("load the model");
+        let prep = prepared(shared, net.channels, net.size);
+        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
+        let t = std::time::Instant::now();
+        let codes = rounding(&model, &inputs).expect("weight codes");
+        eprintln!(
+            "{}: {what} codes in {:.1} s",
+            net.name,
+            t.elapsed().as_secs_f64()
+        );
+        let obs = calibrate(&model, &inputs)
+            .expect("calibrate")
+            .with_weight_codes(codes);
+        CodesStudy {
+            model,
+            prep,
+            inputs,
+            obs,
+            what,
+        }
+    }
+
+    fn graph(&self) -> Graph {
+        *self.model.graph()
+    }
+
+    /// The blob of precisions `p` against the float model: (correct, agreeing) of 50.
+    fn score(&self, net: &Net, label: &str, p: &[Precision]) -> (usize, usize) {
+        let blob =
+            blob_for(&self.model, &self.obs, DEFAULT_METHOD, p, "gptq_cornell").expect("blob");
+        let cmp = compare_int8(&self.model, &blob, &self.prep).expect("compare with float");
+        assert_eq!(cmp.float_correct, net.float_correct, "{}", net.name);
+        eprintln!(
+            "{} {} {label}: {}/50 correct (float {}), agreement {}/50",
+            net.name, self.what, cmp.int8_correct, cmp.float_correct, cmp.agree
+        );
+        (cmp.int8_correct, cmp.agree)
+    }
+
+    /// `auto` within `budget` bytes of the streamed arena: its precisions, int16 tensors and
+    /// arena, from `measured`.
+    fn auto_within(&self, measured: &GroupErrors, budget: usize) -> (Vec<Precision>, usize, usize) {
+        let (p, c) = choose_within(
+            &self.model,
+            &self.obs,
+            DEFAULT_METHOD,
+            measured,
+            (Schedule::Streamed, budget),
+        )
+        .expect("auto");
+        assert!(c.arena_bytes <= budget);
+        let wide = p.iter().filter(|&&x| x == Precision::Int16).count();
+        (p, wide, c.arena_bytes)
+    }
+
+    fn measure(&self) -> GroupErrors {
+        measure_groups(
+            &self.model,
+            &self.obs,
+            DEFAULT_METHOD,
+            &self.inputs,
+            AUTO_INPUTS,
+        )
+        .expect("measure")
+    }
+}
+
 /// `GPTQ_NET=GG-CNN2` (a part of the name) runs one network.
 #[test]
 #[ignore]
@@ -87,62 +185,20 @@ fn gptq_on_cornell() {
     let Some(shared) = shared_dir("gptq_cornell") else {
         return;
     };
-    let only = std::env::var("GPTQ_NET").ok();
-    for (net, stated) in NETS.iter().zip(&STATED) {
-        if only.as_deref().is_some_and(|o| !net.name.contains(o)) {
-            continue;
-        }
-        let weights = net.weights_in(&shared);
-        let model = load_float_model(&weights, None, net.size).expect("load the model");
-        let graph = *model.graph();
-        let prep = prepared(&shared, net.channels, net.size);
-        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
-        let t = std::time::Instant::now();
-        let codes = quantize_tool::gptq::codes(&model, &inputs).expect("gptq");
-        eprintln!(
-            "{}: GPTQ codes in {:.1} s",
-            net.name,
-            t.elapsed().as_secs_f64()
-        );
-        let obs = calibrate(&model, &inputs)
-            .expect("calibrate")
-            .with_weight_codes(codes);
-        let run = |what: &str, p: &[Precision]| {
-            let blob = blob_for(&model, &obs, DEFAULT_METHOD, p, "gptq_cornell").expect("blob");
-            let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
-            assert_eq!(cmp.float_correct, net.float_correct, "{}", net.name);
-            eprintln!(
-                "{} GPTQ {what}: {}/50 correct (float {}), agreement {}/50",
-                net.name, cmp.int8_correct, cmp.float_correct, cmp.agree
-            );
-            (cmp.int8_correct, cmp.agree)
-        };
-        let int8 = run("int8", &vec![Precision::Int8; graph.tensor_count()]);
-        let int16 = run("int16", &all_int16(&graph));
+    for (net, stated) in selected(&STATED) {
+        let st = CodesStudy::new(net, &shared, "GPTQ", quantize_tool::gptq::codes);
+        let graph = st.graph();
+        let int8 = st.score(net, "int8", &vec![Precision::Int8; graph.tensor_count()]);
+        let int16 = st.score(net, "int16", &all_int16(&graph));
         let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).expect("arena");
-        let measured =
-            measure_groups(&model, &obs, DEFAULT_METHOD, &inputs, AUTO_INPUTS).expect("measure");
+        let measured = st.measure();
         let mut auto = Vec::new();
         for (num, den) in [(1, 1), (5, 4), (3, 2), (7, 4), (2, 1)] {
-            let budget = base * num / den;
-            let (p, c) = choose_within(
-                &model,
-                &obs,
-                DEFAULT_METHOD,
-                &measured,
-                (Schedule::Streamed, budget),
-            )
-            .expect("auto");
-            assert!(c.arena_bytes <= budget);
-            let wide = p.iter().filter(|&&x| x == Precision::Int16).count();
-            let (correct, agree) = run(
-                &format!(
-                    "auto within {num}/{den} x {base} B: {wide} int16 tensors, arena {}",
-                    c.arena_bytes
-                ),
-                &p,
-            );
-            auto.push((num, den, wide, c.arena_bytes, correct, agree));
+            let (p, wide, arena) = st.auto_within(&measured, base * num / den);
+            let label =
+                format!("auto within {num}/{den} x {base} B: {wide} int16 tensors, arena {arena}");
+            let (correct, agree) = st.score(net, &label, &p);
+            auto.push((num, den, wide, arena, correct, agree));
             if agree >= AUTO_MIN_AGREE && correct >= net.float_correct {
                 break;
             }
@@ -171,38 +227,16 @@ fn sequential_gptq_on_cornell() {
     let Some(shared) = shared_dir("gptq_cornell sequential") else {
         return;
     };
-    let only = std::env::var("GPTQ_NET").ok();
-    for (net, stated) in NETS.iter().zip(STATED_SEQUENTIAL) {
-        if only.as_deref().is_some_and(|o| !net.name.contains(o)) {
-            continue;
-        }
-        let weights = net.weights_in(&shared);
-        let model = load_float_model(&weights, None, net.size).expect("load the model");
-        let graph = *model.graph();
-        let prep = prepared(&shared, net.channels, net.size);
-        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
-        let t = std::time::Instant::now();
-        let codes = quantize_tool::gptq::codes_sequential(&model, &inputs).expect("gptq");
-        eprintln!(
-            "{}: sequential GPTQ codes in {:.1} s",
-            net.name,
-            t.elapsed().as_secs_f64()
+    for (net, stated) in selected(STATED_SEQUENTIAL) {
+        let st = CodesStudy::new(
+            net,
+            &shared,
+            "sequential GPTQ",
+            quantize_tool::gptq::codes_sequential,
         );
-        let obs = calibrate(&model, &inputs)
-            .expect("calibrate")
-            .with_weight_codes(codes);
-        let run = |what: &str, p: &[Precision]| {
-            let blob = blob_for(&model, &obs, DEFAULT_METHOD, p, "gptq_cornell").expect("blob");
-            let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
-            assert_eq!(cmp.float_correct, net.float_correct, "{}", net.name);
-            eprintln!(
-                "{} sequential GPTQ {what}: {}/50 correct (float {}), agreement {}/50",
-                net.name, cmp.int8_correct, cmp.float_correct, cmp.agree
-            );
-            (cmp.int8_correct, cmp.agree)
-        };
-        let int8 = run("int8", &vec![Precision::Int8; graph.tensor_count()]);
-        let int16 = run("int16", &all_int16(&graph));
+        let graph = st.graph();
+        let int8 = st.score(net, "int8", &vec![Precision::Int8; graph.tensor_count()]);
+        let int16 = st.score(net, "int16", &all_int16(&graph));
         assert_eq!((int8, int16), stated, "{}", net.name);
     }
 }
@@ -225,48 +259,15 @@ fn gptq_auto_within_twice_the_streamed_arena() {
     let Some(shared) = shared_dir("gptq_cornell twice") else {
         return;
     };
-    let only = std::env::var("GPTQ_NET").ok();
     let mut all_meet = true;
-    for (net, stated) in NETS.iter().zip(STATED_TWICE) {
-        if only.as_deref().is_some_and(|o| !net.name.contains(o)) {
-            continue;
-        }
-        let weights = net.weights_in(&shared);
-        let model = load_float_model(&weights, None, net.size).expect("load the model");
-        let graph = *model.graph();
-        let prep = prepared(&shared, net.channels, net.size);
-        let inputs: Vec<_> = prep.iter().map(|p| p.input.clone()).collect();
-        let codes = quantize_tool::gptq::codes(&model, &inputs).expect("gptq");
-        let obs = calibrate(&model, &inputs)
-            .expect("calibrate")
-            .with_weight_codes(codes);
-        let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).expect("arena");
-        let measured =
-            measure_groups(&model, &obs, DEFAULT_METHOD, &inputs, AUTO_INPUTS).expect("measure");
-        let (p, c) = choose_within(
-            &model,
-            &obs,
-            DEFAULT_METHOD,
-            &measured,
-            (Schedule::Streamed, 2 * base),
-        )
-        .expect("auto");
-        assert!(c.arena_bytes <= 2 * base);
-        let wide = p.iter().filter(|&&x| x == Precision::Int16).count();
-        let blob = blob_for(&model, &obs, DEFAULT_METHOD, &p, "gptq_cornell").expect("blob");
-        let cmp = compare_int8(&model, &blob, &prep).expect("compare with float");
-        assert_eq!(cmp.float_correct, net.float_correct, "{}", net.name);
-        eprintln!(
-            "{} GPTQ auto within 2 x {base} B: {wide} int16 tensors, arena {}: {}/50 correct (float {}), agreement {}/50",
-            net.name, c.arena_bytes, cmp.int8_correct, cmp.float_correct, cmp.agree
-        );
-        all_meet &= cmp.agree >= AUTO_MIN_AGREE && cmp.int8_correct >= net.float_correct;
-        assert_eq!(
-            (wide, c.arena_bytes, cmp.int8_correct, cmp.agree),
-            stated,
-            "{}",
-            net.name
-        );
+    for (net, stated) in selected(STATED_TWICE) {
+        let st = CodesStudy::new(net, &shared, "GPTQ", quantize_tool::gptq::codes);
+        let base = schedule_arena_bytes(Schedule::Streamed, &st.graph(), &[]).expect("arena");
+        let (p, wide, arena) = st.auto_within(&st.measure(), 2 * base);
+        let label = format!("auto within 2 x {base} B: {wide} int16 tensors, arena {arena}");
+        let (correct, agree) = st.score(net, &label, &p);
+        all_meet &= agree >= AUTO_MIN_AGREE && correct >= net.float_correct;
+        assert_eq!((wide, arena, correct, agree), stated, "{}", net.name);
     }
     assert!(
         all_meet,

@@ -660,17 +660,10 @@ fn gptq_weights(
                 f("weight") / (f("running_var") + eca_grasp::float_ref::BN_EPS).sqrt()
             })
         };
-        let (k, kk) = (spec.k, spec.k * spec.k);
-        let w = &mut sd.get_mut(&format!("{name}.weight")).unwrap().data;
-        for (j, v) in w.iter_mut().enumerate() {
-            let (o, i_c, t) = if spec.transposed {
-                ((j / kk) % spec.out_c, j / (kk * spec.out_c), j % kk)
-            } else {
-                (j / (kk * spec.in_c), (j / kk) % spec.in_c, j % kk)
-            };
-            let code = q[((o * k + t / k) * k + t % k) * spec.in_c + i_c] as f64;
-            *v = (code * scales[o] as f64 / fold(o)) as f32;
-        }
+        sd.get_mut(&format!("{name}.weight")).unwrap().data =
+            quantize_tool::gptq::from_codes(&spec, q, |o, c| {
+                (c as f64 * scales[o] as f64 / fold(o)) as f32
+            });
     }
     sd
 }
