@@ -6,10 +6,14 @@ What is checked (each check prints ok/FAIL and the measured number):
   1. 2 processes (torchrun --nproc-per-node 2, gloo) give the same final weights as 1 plain
      process with the same global batch and seed. In float64 (--float64, which takes float32
      rounding out of the picture): max abs difference over every state_dict tensor < TOL64.
-     In float32 (the default): < TOL32 over all tensors except the 14 conv biases that feed a
+     In float32 (the default), over all tensors except the 14 conv biases that feed a
      BatchNorm and those BNs' running means (their gradient is zero up to rounding; Adam moves
      them by rounding noise, which differs even between 1 and 2 threads in one process: the
-     test prints both), and < TOL32 over every tensor with --freeze-pre-bn-biases.
+     test prints both): the relative L2 difference < TOL32_REL and every element < TOL32_MAX
+     (Adam also turns the rounding noise of any element whose gradient nearly cancels into
+     steps of up to lr, so single elements differ by more than rounding, and by how much
+     depends on the CPU's kernels); with --freeze-pre-bn-biases every element of every tensor
+     < TOL32. A float32 run with the broken sampler must exceed 10 x TOL32_REL.
   2. Resume equals an uninterrupted run: 3 of 8 steps (stopping inside an epoch), then --resume
      to 8; with the same world size (1 -> 1) and with another (2 -> 1, 1 -> 2). float64, < TOL64.
      Also: 2 data-loader workers (--workers 2) give the weights of none.
@@ -40,6 +44,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 TRAIN = os.path.join(HERE, "train.py")
 TOL64 = 1e-7   # --float64: max abs difference of any weight or buffer between runs that must agree
 TOL32 = 1e-4   # float32 (measured: a few 1e-6 to 6e-5, as much as 1 vs 2 threads in ONE process)
+TOL32_REL = 1e-3  # float32 without --freeze-pre-bn-biases: ||a - b|| / ||a|| over the tensors compared
+                  # (measured 5.8e-05 on an AVX-512 EPYC, whose max element differed by 2.4e-4)
+TOL32_MAX = 2e-3  # ... and any one element: a ninth of the 8 steps' summed lr (0.018), Adam's reach
 NEG_MIN = 1e-3  # a run that must differ has to differ by at least this much
 STEMS = [100, 101, 102, 103, 104] + list(range(106, 114))
 DIST_ENV = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "GROUP_RANK", "ROLE_RANK",
@@ -155,6 +162,22 @@ def max_diff(a, b, skip=()):
     return d, ds
 
 
+def rel_l2(a, b, skip=()):
+    """(||a - b|| / ||a|| over all floating tensors not in skip, elements differing by > TOL32)."""
+    sa, _ = a
+    sb, _ = b
+    num = den = 0.0
+    over = 0
+    for k in sa:
+        if k in skip or not sa[k].is_floating_point():
+            continue
+        x, d = sa[k].double(), sa[k].double() - sb[k].double()
+        num += float((d * d).sum())
+        den += float((x * x).sum())
+        over += int((d.abs() > TOL32).sum())
+    return math.sqrt(num / den), over
+
+
 def main():
     tmp = tempfile.mkdtemp(prefix="test_ddp_")
     t_all = time.time()
@@ -213,15 +236,22 @@ def main():
         run(tmp, "one", [])
         ref32 = weights(tmp, "one")
         run(tmp, "two", [], nproc=2)
-        d, dn = max_diff(ref32, weights(tmp, "two"), noisy)
-        check(d < TOL32, "float32: 2 processes == 1 process: max abs diff %.3g over all tensors but the 28 "
-              "below (< %g)" % (d, TOL32))
+        two32 = weights(tmp, "two")
+        d, dn = max_diff(ref32, two32, noisy)
+        r, over = rel_l2(ref32, two32, noisy)
+        check(r < TOL32_REL and d < TOL32_MAX,
+              "float32: 2 processes == 1 process over all tensors but the 28 below: relative L2 diff %.3g "
+              "(< %g), max abs diff %.3g (< %g; %d elements over %g)" % (r, TOL32_REL, d, TOL32_MAX, over, TOL32))
         run(tmp, "one_t1", ["--threads", "1", "--no-eval"])
         d1, dn1 = max_diff(ref32, weights(tmp, "one_t1"), noisy)
         print("     the 14 conv biases that feed a BatchNorm and those 14 BN running means: 2 procs vs 1 differ\n"
               "     by %.3g there; 1 process with 1 thread vs 2 threads differs by %.3g there and %.3g elsewhere:\n"
               "     Adam's steps on the rounding noise of a zero gradient (see --freeze-pre-bn-biases)"
               % (dn, dn1, d1))
+        run(tmp, "broken32", ["--debug-break-sampler", "--no-eval"], nproc=2)
+        r, _ = rel_l2(ref32, weights(tmp, "broken32"), noisy)
+        check(r > 10 * TOL32_REL, "negative: float32, 2 procs with a broken sampler: relative L2 diff %.3g "
+              "(> %g)" % (r, 10 * TOL32_REL))
         FZ = ["--freeze-pre-bn-biases"]
         run(tmp, "onef", FZ + ["--no-eval"])
         run(tmp, "twof", FZ + ["--no-eval"], nproc=2)
