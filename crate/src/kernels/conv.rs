@@ -190,10 +190,11 @@ pub enum Route {
     /// No route chosen: the backend decides per call (the reference backend, or a kernel
     /// built without a backend).
     Generic,
-    /// The host's rows (`std`): per-thread int16 buffers, AVX2 where the CPU has it, long rows
-    /// split across threads; whole tensors with rows in parallel.
+    /// The host's rows (`std`): per-thread int16 buffers, AVX2 where the CPU has it; whole
+    /// tensors with rows in parallel.
     HostRows,
-    /// AVX-512 VNNI (x86_64 with `std`, detected at prepare time).
+    /// AVX-512 VNNI (x86_64 with `std`, detected at prepare time): whole tensors padded once
+    /// with rows in parallel, a streamed row on a padded window of the rows it reads.
     Vnni,
     /// Helium: int8 strips and `VMLADAVA` (Cortex-M55).
     Helium,

@@ -1,10 +1,7 @@
 //! The host's (`std`) single output rows of [`Backend::conv_row`](crate::kernels::Backend::conv_row),
-//! what the streamed schedule runs: the int16 tiles (with AVX2 on an x86_64 CPU that has it),
-//! buffers that persist per thread instead of being allocated per row, and a row long
-//! enough split into pixel ranges computed in parallel on rayon's pool.
-//!
-//! A pixel's value is one dot product over the same int16 values whichever range (or tile)
-//! holds it, so the split gives the bytes of the serial row.
+//! what the streamed schedule runs off the AVX-512 VNNI layers: the int16 tiles (with AVX2 on
+//! an x86_64 CPU that has it), with buffers that persist per thread instead of being allocated
+//! per row.
 
 use core::cell::RefCell;
 use core::ops::Range;
@@ -17,9 +14,9 @@ use crate::kernels::{ConvParams, Route, Rows};
 /// prepares it ([`HostPack::new`], from its `prepare_conv`), held by the layer's
 /// [`ConvKernel`](crate::kernels::ConvKernel): no call or row packs them again.
 pub(crate) struct HostPack {
-    /// The int16 tiles' weights, widened ([`Route::HostRows`], and the rows of a
-    /// [`Route::Vnni`] layer in the streamed schedule).
-    pub(super) widened: Widened,
+    /// The int16 tiles' weights, widened ([`Route::HostRows`]; a [`Route::Vnni`] layer's
+    /// rows, in either schedule, run the VNNI kernel on its own pack).
+    pub(super) widened: Option<Widened>,
     /// The AVX-512 VNNI kernel's packed weights ([`Route::Vnni`]).
     #[cfg(target_arch = "x86_64")]
     pub(super) vnni: Option<super::x86::Packed>,
@@ -34,7 +31,7 @@ impl HostPack {
             return None;
         }
         Some(HostPack {
-            widened: Widened::new(p),
+            widened: (route == Route::HostRows).then(|| Widened::new(p)),
             #[cfg(target_arch = "x86_64")]
             vnni: (route == Route::Vnni).then(|| super::x86::pack(p)),
         })
@@ -46,7 +43,7 @@ impl HostPack {
         let vnni = self.vnni.as_ref().map_or(0, super::x86::Packed::bytes);
         #[cfg(not(target_arch = "x86_64"))]
         let vnni = 0;
-        self.widened.bytes() + vnni
+        self.widened.as_ref().map_or(0, Widened::bytes) + vnni
     }
 }
 
@@ -57,23 +54,21 @@ impl core::fmt::Debug for HostPack {
         #[cfg(not(target_arch = "x86_64"))]
         let vnni = false;
         f.debug_struct("HostPack")
-            .field("row_variants", &self.widened.variants())
+            .field(
+                "row_variants",
+                &self.widened.as_ref().map(Widened::variants),
+            )
             .field("vnni", &vnni)
             .field("bytes", &self.bytes())
             .finish()
     }
 }
 
-/// Fewest MACs for which a row is split across threads: below it, rayon's hand-over costs
-/// more than the second core saves.
-const MIN_PIECE_MACS: usize = 1 << 17;
-
-/// Per-thread int16 buffers (input tile, weight block) and an output row.
+/// Per-thread int16 buffers (input tile, weight block).
 #[derive(Default)]
 struct Scratch {
     x: Vec<i16>,
     w: Vec<i16>,
-    out: Vec<i8>,
 }
 
 std::thread_local! {
@@ -89,8 +84,9 @@ fn at_least<T: Copy + Default>(v: &mut Vec<T>, n: usize) -> &mut [T] {
 }
 
 /// Output row `oy` of a validated convolution (`row`: `out_w * out_c` values), with the
-/// `SMLAD` micro-kernel or the dot-product one; `packed`: the dot-product kernel's weights
-/// widened at prepare time (else widened here).
+/// `SMLAD` micro-kernel or the dot-product one, on the calling thread (a row split across
+/// two threads was slower: see the README's host speed section); `packed`: the dot-product
+/// kernel's weights widened at prepare time (else widened here).
 pub(super) fn conv_row(
     p: &ConvParams<'_>,
     rows: &Rows<'_>,
@@ -100,39 +96,14 @@ pub(super) fn conv_row(
     packed: Option<&Widened>,
 ) {
     let g = p.geometry;
-    let (ow, oc) = (g.output.w, g.output.c);
-    if ow == 0 || oc == 0 {
+    if g.output.w == 0 || g.output.c == 0 {
         return;
     }
-    // MACs of the row (a transposed convolution reads about 1 / s^2 of the taps per pixel).
-    let s = if g.spec.transposed { g.spec.stride } else { 1 };
-    let macs = ow * oc * (g.spec.k * g.spec.k).div_ceil(s * s) * g.input.c;
-    let pieces = rayon::current_num_threads()
-        .min(macs / MIN_PIECE_MACS)
-        .min(ow)
-        .max(1);
-    if pieces == 1 {
-        SCRATCH.with(|s| {
-            let s = &mut *s.borrow_mut();
-            pixels(p, rows, oy, row, 0..ow, s, smlad, packed);
-        });
-        return;
-    }
-    use rayon::prelude::*;
-    let per = ow.div_ceil(pieces);
-    row.par_chunks_mut(per * oc)
-        .enumerate()
-        .for_each(|(i, chunk)| {
-            let px = i * per..(i * per + per).min(ow);
-            SCRATCH.with(|s| {
-                let s = &mut *s.borrow_mut();
-                let mut out = core::mem::take(&mut s.out);
-                let full = at_least(&mut out, ow * oc);
-                pixels(p, rows, oy, full, px.clone(), s, smlad, packed);
-                chunk.copy_from_slice(&full[px.start * oc..px.end * oc]);
-                s.out = out;
-            });
-        });
+    // Taken out of the thread's slot while in use (a caller's rayon thread waiting for other
+    // work may run another row's call meanwhile).
+    let mut s = SCRATCH.with(|s| core::mem::take(&mut *s.borrow_mut()));
+    pixels(p, rows, oy, row, 0..g.output.w, &mut s, smlad, packed);
+    SCRATCH.with(|slot| *slot.borrow_mut() = s);
 }
 
 /// Pixels `px` of row `oy` into `row` (the whole row), one tile, buffers from `s`.
@@ -174,16 +145,11 @@ mod tests {
     use crate::quant::I32s;
     use crate::rng::Rng;
 
-    /// Rows long enough to be split across the threads of a 3-thread pool, through a ring of
-    /// the rows one output row reads, against the reference's whole tensor: a plain, a
-    /// strided, a dilated and a transposed convolution, with the dot-product micro-kernel and
-    /// the `SMLAD` one.
+    /// Long rows against the reference's whole tensor: a plain, a strided, a dilated and a
+    /// transposed convolution, with the dot-product micro-kernel (weights widened at prepare
+    /// time and per row) and the `SMLAD` one.
     #[test]
-    fn split_rows_equal_the_reference() {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(3)
-            .build()
-            .unwrap();
+    fn rows_equal_the_reference() {
         let specs = [
             (false, 3, 1, 1, 1, 0),
             (false, 4, 2, 1, 1, 0),
@@ -232,11 +198,6 @@ mod tests {
                 },
             };
             let ol = g.output.w * g.output.c;
-            let s = if transposed { stride } else { 1 };
-            assert!(
-                ol * (k * k).div_ceil(s * s) * in_c >= 3 * MIN_PIECE_MACS,
-                "{spec:?}"
-            );
             let mut want = vec![0i8; g.output_len()];
             Reference::conv(&p, &input, &mut want).unwrap();
             let rows = Rows::whole(&input, g.input.w * in_c, g.input.h).unwrap();
@@ -248,11 +209,9 @@ mod tests {
             );
             for (smlad, packed) in [(false, None), (false, Some(&widened)), (true, None)] {
                 let mut got = vec![0x55i8; g.output_len()];
-                pool.install(|| {
-                    for (oy, row) in got.chunks_mut(ol).enumerate() {
-                        conv_row(&p, &rows, oy, row, smlad, packed);
-                    }
-                });
+                for (oy, row) in got.chunks_mut(ol).enumerate() {
+                    conv_row(&p, &rows, oy, row, smlad, packed);
+                }
                 let packed = packed.is_some();
                 assert_eq!(got, want, "{spec:?} smlad {smlad} packed {packed}");
             }

@@ -23,8 +23,9 @@
 //!   consecutive and each pixel is still one dot product of contiguous runs (the `SMLAD`
 //!   micro-kernel unchanged). The AVX-512 VNNI kernel and the Helium driver are dense-only
 //!   and decline dilated layers, which then take the int16 tiles.
-//! * With the `std` feature, output rows are split across threads with rayon; every row is
-//!   computed by the same code either way, so results are bit-identical.
+//! * With the `std` feature, the tensor schedule's output rows are computed in parallel with
+//!   rayon (the streamed schedule's rows one at a time, each on its calling thread); every
+//!   row is computed by the same code either way, so results are bit-identical.
 //! * The addition precomputes both inputs' rescaled terms for all 256 int8 values (two
 //!   1 KiB tables on the stack), leaving one requantization per element.
 //! * ECA sums channels in blocks of [`ECA_BLOCK`] over contiguous pixels.
@@ -269,7 +270,7 @@ fn host_conv(
     use rayon::prelude::*;
     let tile = g.output.w;
     let smlad = mode.smlad();
-    let widened = pack.map(|k| &k.widened).filter(|_| !smlad);
+    let widened = pack.and_then(|k| k.widened.as_ref()).filter(|_| !smlad);
     // Widened weights are read where they were packed: no weight buffer then.
     let (xl, wl) = (
         conv::tile_len(p, tile, smlad),
@@ -405,9 +406,8 @@ fn plain_row(p: &ConvParams<'_>, rows: &Rows<'_>, oy: usize, row: &mut [i8], rou
 }
 
 /// One output row of a prepared convolution along `route` ([`Backend::conv_row_prepared`]):
-/// serial, except [`Route::HostRows`] and [`Route::Vnni`] (`std`): `host::conv_row`, with
-/// per-thread int16 buffers on the heap and a long row split into pixel ranges across
-/// threads.
+/// [`Route::HostRows`] and [`Route::Vnni`] (`std`) take `host::conv_row`, with per-thread
+/// int16 buffers on the heap.
 fn one_row(
     p: &ConvParams<'_>,
     route: Route,
@@ -608,9 +608,17 @@ macro_rules! optimized_backend {
                 }
                 #[cfg(feature = "std")]
                 if matches!(route, Route::HostRows | Route::Vnni) {
-                    // The streamed schedule's rows of a VNNI layer take the int16 tiles too,
-                    // with the weights widened at prepare time.
-                    let widened = k.host_pack(Self::NAME).map(|h| &h.widened);
+                    // The streamed schedule's rows of a VNNI layer: the VNNI tiles on a window
+                    // of the rows, with the weights packed at prepare time.
+                    #[cfg(target_arch = "x86_64")]
+                    if route == Route::Vnni {
+                        if let Some(vnni) = k.host_pack(Self::NAME).and_then(|h| h.vnni.as_ref()) {
+                            x86::conv_rows(k.params(), vnni, &input, oy, row);
+                            return Ok(());
+                        }
+                    }
+                    // Else the int16 tiles, with the weights widened at prepare time.
+                    let widened = k.host_pack(Self::NAME).and_then(|h| h.widened.as_ref());
                     host::conv_row(k.params(), &input, oy, row, $mode.smlad(), widened);
                     return Ok(());
                 }

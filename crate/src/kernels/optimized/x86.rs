@@ -29,7 +29,9 @@
 //! ic / 4` groups of four bytes are contiguous both in the padded input (HWC) and in the packed
 //! weights. A register tile is [`PIXELS`] output pixels of one output row and phase times 32
 //! output channels (16 zmm accumulators): per group, two weight vectors are loaded and each
-//! pixel's four input bytes broadcast once. Rows are split across threads with rayon.
+//! pixel's four input bytes broadcast once. A whole tensor is padded once and its rows split
+//! across threads with rayon; a streamed row ([`conv_rows`]) pads only the input rows it reads
+//! (a window of `Jy` rows, kept per thread) and runs the same tiles on them.
 //!
 //! # Safety
 //!
@@ -113,22 +115,70 @@ impl Packed {
     }
 }
 
-/// One call's state: the padded input and the layer's packed weights.
+/// One call's state: the padded input (of the whole tensor, or of the window of one output
+/// row) and the layer's packed weights.
 struct Prepared<'a> {
     p: &'a ConvParams<'a>,
     ay: Axis,
     ax: Axis,
     /// Padded input, `u = q + 128`, border `zp + 128`.
-    x: Vec<u8>,
+    x: &'a [u8],
     /// Bytes per padded pixel (`in_c` rounded up to 4).
     c4: usize,
     /// Bytes per padded row.
     rs: usize,
-    /// Padding before the first input row / column.
+    /// Row of `x` that holds input row 0 (may lie outside `x`: a window of one output row
+    /// holds that row's inputs only) / padding before the first input column.
     pad_y: isize,
     pad_x: isize,
     /// The layer's packed weights.
     k: &'a Packed,
+}
+
+/// The padded input's layout for layer `p`: both axes, bytes per padded pixel and row, the
+/// padding before the first input row and column, and the padded rows of the whole tensor.
+struct Padding {
+    ay: Axis,
+    ax: Axis,
+    c4: usize,
+    rs: usize,
+    pad_y: isize,
+    pad_x: isize,
+    rows: usize,
+}
+
+impl Padding {
+    fn of(p: &ConvParams<'_>) -> Self {
+        let g = p.geometry;
+        let (ay, ax) = axes(p);
+        let (ylo, yhi) = extent(&ay, g.output.h);
+        let (xlo, xhi) = extent(&ax, g.output.w);
+        let pw = (xhi.max(g.input.w as isize) - xlo) as usize;
+        let c4 = g.input.c.div_ceil(4) * 4;
+        Padding {
+            ay,
+            ax,
+            c4,
+            rs: pw * c4,
+            pad_y: -ylo,
+            pad_x: -xlo,
+            rows: (yhi.max(g.input.h as isize) - ylo) as usize,
+        }
+    }
+
+    /// Writes input row `src` (`None`: a padding row) as one padded row `dst` (`rs` bytes).
+    fn fill_row(&self, p: &ConvParams<'_>, src: Option<&[i8]>, dst: &mut [u8]) {
+        let border = (p.input_zero_point + 128) as u8;
+        dst.fill(border);
+        let Some(src) = src else { return };
+        let ic = p.geometry.input.c;
+        for (ix, q) in src.chunks_exact(ic).enumerate() {
+            let d = (ix + self.pad_x as usize) * self.c4;
+            for (d, &q) in dst[d..d + ic].iter_mut().zip(q) {
+                *d = (q as u8) ^ 0x80;
+            }
+        }
+    }
 }
 
 /// Input coordinates an axis reads: `(lo, hi)` over all outputs with taps (`lo..hi`).
@@ -219,42 +269,19 @@ pub(crate) fn pack(p: &ConvParams<'_>) -> Packed {
     }
 }
 
-/// The padded input of one call, with the layer's packed weights `k`.
-fn prepare<'a>(p: &'a ConvParams<'a>, k: &'a Packed, input: &[i8]) -> Prepared<'a> {
+/// The padded input of a whole tensor (`input`, validated for `p`).
+fn pad_tensor(p: &ConvParams<'_>, pad: &Padding, input: &[i8]) -> Vec<u8> {
     let g = p.geometry;
-    let (ay, ax) = axes(p);
-    let ic = g.input.c;
-    let (ih, iw) = (g.input.h, g.input.w);
-    let (ylo, yhi) = extent(&ay, g.output.h);
-    let (xlo, xhi) = extent(&ax, g.output.w);
-    let (pad_y, pad_x) = (-ylo, -xlo);
-    let ph = (yhi.max(ih as isize) - ylo) as usize;
-    let pw = (xhi.max(iw as isize) - xlo) as usize;
-    let c4 = ic.div_ceil(4) * 4;
-    let rs = pw * c4;
-    let zp = p.input_zero_point;
-    let border = (zp + 128) as u8;
-    let mut x = vec![border; ph * rs];
-    for iy in 0..ih {
-        for ix in 0..iw {
-            let d = (iy + pad_y as usize) * rs + (ix + pad_x as usize) * c4;
-            let s = (iy * iw + ix) * ic;
-            for (d, &q) in x[d..d + ic].iter_mut().zip(&input[s..s + ic]) {
-                *d = (q as u8) ^ 0x80;
-            }
-        }
+    let row = g.input.w * g.input.c;
+    let mut x = vec![0u8; pad.rows * pad.rs];
+    for (y, dst) in x.chunks_exact_mut(pad.rs).enumerate() {
+        let iy = y as isize - pad.pad_y;
+        let src = (0..g.input.h as isize)
+            .contains(&iy)
+            .then(|| &input[iy as usize * row..][..row]);
+        pad.fill_row(p, src, dst);
     }
-    Prepared {
-        p,
-        ay,
-        ax,
-        x,
-        c4,
-        rs,
-        pad_y,
-        pad_x,
-        k,
-    }
+    x
 }
 
 /// Runs a validated dense (transposed) convolution; the caller checked [`available`] (and
@@ -286,7 +313,19 @@ pub(super) fn conv(
             &own
         }
     };
-    let pr = prepare(p, packed, input);
+    let pad = Padding::of(p);
+    let x = pad_tensor(p, &pad, input);
+    let pr = Prepared {
+        p,
+        ay: pad.ay,
+        ax: pad.ax,
+        x: &x,
+        c4: pad.c4,
+        rs: pad.rs,
+        pad_y: pad.pad_y,
+        pad_x: pad.pad_x,
+        k: packed,
+    };
     let run = |(oy, row): (usize, &mut [i8])| {
         // SAFETY: `available()` was checked above, so the CPU supports the target features
         // `conv_row` is compiled for.
@@ -298,6 +337,66 @@ pub(super) fn conv(
     } else {
         output.chunks_mut(row_len).enumerate().for_each(run);
     }
+}
+
+std::thread_local! {
+    /// The padded window of one output row ([`conv_rows`]), kept per thread.
+    static WINDOW: core::cell::RefCell<Vec<u8>> = const { core::cell::RefCell::new(Vec::new()) };
+}
+
+/// Output row `oy` of validated dense layer `p` from the input rows of ring `rows` (the
+/// streamed schedule's row), with the weights `k` packed when the layer was prepared: the
+/// rows the output row reads are padded into a window (kept per thread, so no row allocates
+/// once it has grown), then the tensor kernel's tiles run on it, on the calling thread (a
+/// row split across two threads was slower: see the README's host speed section). The
+/// caller checked [`available`] and the ring (`check_row`).
+pub(super) fn conv_rows(
+    p: &ConvParams<'_>,
+    k: &Packed,
+    rows: &Rows<'_>,
+    oy: usize,
+    row: &mut [i8],
+) {
+    let g = p.geometry;
+    debug_assert_eq!(g.spec.dilation, 1, "the VNNI kernel is dense-only");
+    let (ow, oc) = (g.output.w, g.output.c);
+    if ow == 0 || oc == 0 {
+        return;
+    }
+    assert!(
+        available(),
+        "AVX-512 VNNI kernel called on a CPU without it"
+    );
+    let pad = Padding::of(p);
+    let ry = pad.ay.reach(oy);
+    // Taken out of the thread's slot while in use (a caller's rayon thread waiting for other
+    // work may run another row's call meanwhile, which then grows a window of its own).
+    let mut x = WINDOW.with(|w| core::mem::take(&mut *w.borrow_mut()));
+    x.clear();
+    x.resize(ry.taps * pad.rs, 0);
+    for (r, dst) in x.chunks_exact_mut(pad.rs).enumerate() {
+        let iy = ry.start + r as isize;
+        let src = (0..g.input.h as isize)
+            .contains(&iy)
+            .then(|| rows.row(iy as usize));
+        pad.fill_row(p, src, dst);
+    }
+    let pr = Prepared {
+        p,
+        ay: pad.ay,
+        ax: pad.ax,
+        x: &x,
+        c4: pad.c4,
+        rs: pad.rs,
+        // The window's row 0 is input row `ry.start`.
+        pad_y: -ry.start,
+        pad_x: pad.pad_x,
+        k,
+    };
+    // SAFETY: `available()` was checked above, so the CPU supports the target features
+    // `conv_row` is compiled for.
+    unsafe { conv_row(&pr, oy, row) }
+    WINDOW.with(|w| *w.borrow_mut() = x);
 }
 
 /// Output row `oy` (`out_w * out_c` values).
@@ -673,7 +772,92 @@ fn tiles_row_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::OutputStage;
+    use crate::graph::{ConvSpec, Shape};
+    use crate::kernels::{Backend, ConvGeometry, OutputStage, Reference};
+    use crate::quant::I32s;
+
+    /// [`conv_rows`] through a ring of the rows one output row reads (the other slots hold
+    /// other rows' values) against the reference's whole tensor: plain, strided and
+    /// transposed convolutions (stride 2 and 3, whose first and last rows read fewer input
+    /// rows than the window holds), with output channels not a multiple of 16 and input
+    /// channels not of 4.
+    #[test]
+    fn window_rows_equal_the_reference() {
+        if !available() {
+            return;
+        }
+        let specs = [
+            (false, 3, 1, 1, 0, 13, 20),
+            (false, 4, 2, 1, 0, 16, 33),
+            (false, 9, 1, 4, 0, 3, 16),
+            (true, 4, 2, 1, 1, 24, 20),
+            (true, 9, 3, 3, 2, 8, 17),
+        ];
+        let mut rng = crate::rng::Rng::new(0x5EED_0F01);
+        for (transposed, k, stride, pad, out_pad, in_c, out_c) in specs {
+            let spec = ConvSpec {
+                transposed,
+                in_c,
+                out_c,
+                k,
+                stride,
+                pad,
+                out_pad,
+                dilation: 1,
+            };
+            let g = ConvGeometry::new(spec, Shape::new(in_c, 9, 37)).unwrap();
+            let input: Vec<i8> = (0..g.input_len()).map(|_| rng.i8()).collect();
+            let weights: Vec<i8> = (0..g.weight_len()).map(|_| rng.i8()).collect();
+            let bias: Vec<i32> = (0..out_c)
+                .map(|_| (rng.next_u64() % 40001) as i32 - 20000)
+                .collect();
+            let mult: Vec<i32> = (0..out_c)
+                .map(|_| (1 << 30) + (rng.next_u64() % (1 << 29)) as i32)
+                .collect();
+            let shift: Vec<i32> = (0..out_c)
+                .map(|_| -9 - (rng.next_u64() % 3) as i32)
+                .collect();
+            let [bias, mult, shift] = [&bias, &mult, &shift].map(|v| bytemuck::cast_slice(v));
+            let p = ConvParams {
+                geometry: g,
+                weights: &weights,
+                layout: crate::kernels::WeightLayout::Ohwi,
+                bias: I32s::new(bias).unwrap(),
+                multiplier: I32s::new(mult).unwrap(),
+                shift: I32s::new(shift).unwrap(),
+                input_zero_point: -7,
+                output: OutputStage {
+                    zero_point: 4,
+                    min: -128,
+                    max: 127,
+                },
+            };
+            let mut want = vec![0i8; g.output_len()];
+            Reference::conv(&p, &input, &mut want).unwrap();
+            let packed = pack(&p);
+            let (ay, _) = axes(&p);
+            let rl = g.input.w * in_c;
+            let slots = ay.max_taps() + 1;
+            let ol = g.output.w * out_c;
+            let mut got = vec![0x55i8; g.output_len()];
+            let mut ring = vec![0i8; slots * rl];
+            for (oy, row) in got.chunks_mut(ol).enumerate() {
+                // Other rows' values everywhere, then the rows this output row reads.
+                for v in ring.iter_mut() {
+                    *v = rng.i8();
+                }
+                let r = ay.reach(oy);
+                for iy in r.start.max(0)..(r.start + r.taps as isize).min(g.input.h as isize) {
+                    let iy = iy as usize;
+                    let at = (iy % slots) * rl;
+                    ring[at..at + rl].copy_from_slice(&input[iy * rl..][..rl]);
+                }
+                let rows = Rows::ring(&ring, rl, slots).unwrap();
+                conv_rows(&p, &packed, &rows, oy, row);
+            }
+            assert_eq!(got, want, "{spec:?}");
+        }
+    }
 
     /// The vector output stage against the scalar one on edge and pseudo-random accumulators,
     /// multipliers (incl. negative and `i32::MIN`), every accepted shift and random stages.
