@@ -567,9 +567,9 @@ pub(super) fn widen_pair_natural(a: &[i8], b: &[i8], dst: &mut [i16]) {
     }
 }
 
-/// `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n` int16 values
-/// (`n` a multiple of 4), the weights of the two channels interleaved by pairs (`w` holds
-/// `2 n` values, 4-aligned), wrapping.
+/// `init` plus `[[dot(x0, w0), dot(x1, w0)], [dot(x0, w1), dot(x1, w1)]]` over runs of `n`
+/// int16 values (`n` a multiple of 4), the weights of the two channels interleaved by pairs
+/// (`w` holds `2 n` values, 4-aligned), wrapping: a caller chains runs through `init`.
 ///
 /// The bulk (`n / 8` groups of eight values): on DSP targets one assembly loop, per pair of
 /// values one word load of each pixel, one `LDRD` of both channels' words and four `SMLAD`s:
@@ -577,9 +577,15 @@ pub(super) fn widen_pair_natural(a: &[i8], b: &[i8], dst: &mut [i16]) {
 /// values, if any) in straight-line assembly; elsewhere the same loads and `SMLAD`s in Rust,
 /// the half group last. A wrapping sum does not depend on the order of its terms.
 #[inline(always)]
-pub(super) fn dot2x2_packed(n: usize, x0: &[i16], x1: &[i16], w: &[i16]) -> [[i32; 2]; 2] {
+pub(super) fn dot2x2_packed(
+    n: usize,
+    x0: &[i16],
+    x1: &[i16],
+    w: &[i16],
+    init: [[i32; 2]; 2],
+) -> [[i32; 2]; 2] {
     let (x0, x1, w) = (&x0[..n], &x1[..n], &w[..2 * n]);
-    let (mut a00, mut a01, mut a10, mut a11) = (0i32, 0i32, 0i32, 0i32);
+    let [[mut a00, mut a01], [mut a10, mut a11]] = init;
     let groups = n / 8;
     // On DSP targets a half group (4 values: `n` is a multiple of 4) first, in assembly.
     #[cfg(eca_grasp_dsp)]
@@ -709,12 +715,12 @@ pub(super) fn dot2x2_packed(n: usize, x0: &[i16], x1: &[i16], w: &[i16]) -> [[i3
     [[a00, a01], [a10, a11]]
 }
 
-/// `[dot(x, w0), dot(x, w1)]` over a run of `n` int16 values (`n` even), the weights
-/// interleaved by pairs as in [`dot2x2_packed`], wrapping.
+/// `init` plus `[dot(x, w0), dot(x, w1)]` over a run of `n` int16 values (`n` even), the
+/// weights interleaved by pairs as in [`dot2x2_packed`], wrapping.
 #[inline(always)]
-fn dot2x1_packed(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
+fn dot2x1_packed(n: usize, x: &[i16], w: &[i16], init: [i32; 2]) -> [i32; 2] {
     let (x, w) = (&x[..n], &w[..2 * n]);
-    let (mut a0, mut a1) = (0i32, 0i32);
+    let [mut a0, mut a1] = init;
     for k in (0..n).step_by(2) {
         let p = pair(x, k);
         a0 = smlad(a0, p, pair(w, 2 * k));
@@ -730,11 +736,11 @@ fn dot2x1_packed(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
 // Only the 16x8 kernels (`wide_dsp`, feature `int16`, not on Helium) call it.
 #[cfg_attr(any(not(feature = "int16"), eca_grasp_mve), allow(dead_code))]
 #[inline(always)]
-pub(super) fn dot2x1_packed4(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
+pub(super) fn dot2x1_packed4(n: usize, x: &[i16], w: &[i16], init: [i32; 2]) -> [i32; 2] {
     let (x, w) = (&x[..n], &w[..2 * n]);
     #[cfg(eca_grasp_dsp)]
     {
-        let (mut a0, mut a1) = (0i32, 0i32);
+        let [mut a0, mut a1] = init;
         let groups = n / 4;
         debug_assert_eq!(n % 4, 0);
         debug_assert_eq!(w.as_ptr() as usize % 4, 0);
@@ -773,7 +779,7 @@ pub(super) fn dot2x1_packed4(n: usize, x: &[i16], w: &[i16]) -> [i32; 2] {
         [a0, a1]
     }
     #[cfg(not(eca_grasp_dsp))]
-    dot2x1_packed(n, x, w)
+    dot2x1_packed(n, x, w, init)
 }
 
 /// `buf` from its first 4-aligned element on (it skips at most one `i16`), so that the words
@@ -818,7 +824,7 @@ pub(super) fn block2_packed(
                 let mut acc = [bias, bias];
                 if n > 0 {
                     let xo2 = tc.pos(ax.reach(oy).start) * col_len;
-                    let d = dot2x2_packed(n, &xbuf[xo..], &xbuf[xo2..], &wbuf[wo..]);
+                    let d = dot2x2_packed(n, &xbuf[xo..], &xbuf[xo2..], &wbuf[wo..], [[0; 2]; 2]);
                     for c in 0..2 {
                         for q in 0..2 {
                             acc[q][c] = acc[q][c].wrapping_add(d[c][q]);
@@ -830,7 +836,7 @@ pub(super) fn block2_packed(
             } else {
                 let mut acc = bias;
                 if n > 0 {
-                    let d = dot2x1_packed(n, &xbuf[xo..], &wbuf[wo..]);
+                    let d = dot2x1_packed(n, &xbuf[xo..], &wbuf[wo..], [0; 2]);
                     acc = [acc[0].wrapping_add(d[0]), acc[1].wrapping_add(d[1])];
                 }
                 store(row, ox * oc + ob, acc, &rq);

@@ -521,7 +521,6 @@ fn out_row(
 ) {
     let g = p.geometry;
     let ic = g.input.c;
-    let oc = g.output.c;
     let (ay, ax) = (&l.ay, &l.ax);
     let px = ax.phases();
     let bias = [p.bias.get(o), p.bias.get(o + nc - 1)];
@@ -544,6 +543,29 @@ fn out_row(
         let woff = l.offsets[fy * px + fx];
         let first = col.first.map(|f| f as usize * ic);
         let mut acc = [[0i64; 2]; 2];
+        #[cfg(not(eca_grasp_mve))]
+        if j1 > j0 && ax.step() == 1 && rows_at.len() * (j1 - j0) * ic <= CHAIN_VALUES {
+            if let PairWeights::Packed(w) = w {
+                // All the col's runs in one chain of int32 sums (at most `CHAIN_VALUES`
+                // values: exact), widened to int64 once.
+                let n = (j1 - j0) * ic;
+                let mut a = [[0i32; 2]; 2];
+                for (jr, &at) in rows_at.iter().enumerate() {
+                    let ws = 2 * (woff + ((jy0 + jr) * ntx + j0) * ic);
+                    let x0 = &x[at + first[0]..];
+                    if np == 2 {
+                        a = dot2x2_packed(n, x0, &x[at + first[1]..], &w[ws..], a);
+                    } else {
+                        let d = dot2x1_packed4(n, x0, &w[ws..], [a[0][0], a[1][0]]);
+                        a[0][0] = d[0];
+                        a[1][0] = d[1];
+                    }
+                }
+                acc = a.map(|c| c.map(i64::from));
+                store_col(p, col, px, nc, o, &bias, &rescale, &rescale64, acc, row);
+                continue;
+            }
+        }
         if j1 > j0 {
             for (jr, &at) in rows_at.iter().enumerate() {
                 let ws = woff + ((jy0 + jr) * ntx + j0) * ic;
@@ -562,19 +584,45 @@ fn out_row(
                 }
             }
         }
-        let ox = col.ox as usize;
-        let pixels = [ox, ox + px];
-        for c in 0..nc {
-            for (q, &opx) in pixels.iter().enumerate().take(np) {
-                let a = bias[c] + acc[c][q];
-                let v = match p.input {
-                    // The int8 recipe: wrapping int32, gemmlowp's rounding.
-                    Precision::Int8 => p.output.finish(rescale[c].apply(a as i32)),
-                    Precision::Int16 => rescale64[c].finish(&p.output, a),
-                };
-                let i = opx * oc + o + c;
-                store(row, p.output.precision, i, v);
-            }
+        store_col(p, col, px, nc, o, &bias, &rescale, &rescale64, acc, row);
+    }
+}
+
+/// Most values one chain of runs sums in an int32 ([`out_row`]): `|x * w| <= 2^15 * 2^7`,
+/// so 511 products stay within `2^31 - 2^22` and the wrapping `SMLAD` sum is the exact one
+/// (`TAP_BLOCK`, half of it, keeps a block's sum within `2^30`).
+#[cfg(not(eca_grasp_mve))]
+const CHAIN_VALUES: usize = 511;
+
+/// Requantizes and stores the outputs of `col` (its `np` pixels, `px` columns apart) for
+/// the `nc` channels from `o` on whose sums without bias are `acc[c][q]`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn store_col(
+    p: &WideConv<'_>,
+    col: &Col,
+    px: usize,
+    nc: usize,
+    o: usize,
+    bias: &[i64; 2],
+    rescale: &[crate::quant::Rescale; 2],
+    rescale64: &[Rescale64; 2],
+    acc: [[i64; 2]; 2],
+    row: &mut [u8],
+) {
+    let oc = p.geometry.output.c;
+    let ox = col.ox as usize;
+    let pixels = [ox, ox + px];
+    for c in 0..nc {
+        for (q, &opx) in pixels.iter().enumerate().take(col.np as usize) {
+            let a = bias[c] + acc[c][q];
+            let v = match p.input {
+                // The int8 recipe: wrapping int32, gemmlowp's rounding.
+                Precision::Int8 => p.output.finish(rescale[c].apply(a as i32)),
+                Precision::Int16 => rescale64[c].finish(&p.output, a),
+            };
+            let i = opx * oc + o + c;
+            store(row, p.output.precision, i, v);
         }
     }
 }
@@ -604,13 +652,13 @@ fn run(
             let (x0, x1) = (&x[xs[0] + s..], &x[xs[1] + s..]);
             let v = &w[2 * (ws + s)..];
             if np == 2 {
-                let d = dot2x2_packed(len, x0, x1, v);
+                let d = dot2x2_packed(len, x0, x1, v, [[0; 2]; 2]);
                 for (a, d) in acc.iter_mut().zip(d) {
                     a[0] += i64::from(d[0]);
                     a[1] += i64::from(d[1]);
                 }
             } else {
-                let d = dot2x1_packed4(len, x0, v);
+                let d = dot2x1_packed4(len, x0, v, [0; 2]);
                 acc[0][0] += i64::from(d[0]);
                 acc[1][0] += i64::from(d[1]);
             }
