@@ -139,10 +139,10 @@ fn pixels(
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_layer::TestLayer;
     use super::*;
     use crate::graph::{ConvSpec, Shape};
-    use crate::kernels::{Backend, ConvGeometry, OutputStage, Reference};
-    use crate::quant::I32s;
+    use crate::kernels::{Backend, Reference};
     use crate::rng::Rng;
 
     /// Long rows against the reference's whole tensor: a plain, a strided, a dilated and a
@@ -169,38 +169,12 @@ mod tests {
                 out_pad,
                 dilation,
             };
-            let input_shape = Shape::new(in_c, 7, 161);
-            let g = ConvGeometry::new(spec, input_shape).unwrap();
-            let input: Vec<i8> = (0..g.input_len()).map(|_| rng.i8()).collect();
-            let weights: Vec<i8> = (0..g.weight_len()).map(|_| rng.i8()).collect();
-            let bias: Vec<i32> = (0..out_c)
-                .map(|_| (rng.next_u64() % 4001) as i32 - 2000)
-                .collect();
-            let mult: Vec<i32> = (0..out_c)
-                .map(|_| (1 << 30) + (rng.next_u64() % (1 << 29)) as i32)
-                .collect();
-            let shift: Vec<i32> = (0..out_c)
-                .map(|_| -9 - (rng.next_u64() % 3) as i32)
-                .collect();
-            let [bias, mult, shift] = [&bias, &mult, &shift].map(|v| bytemuck::cast_slice(v));
-            let p = ConvParams {
-                geometry: g,
-                weights: &weights,
-                layout: crate::kernels::WeightLayout::Ohwi,
-                bias: I32s::new(bias).unwrap(),
-                multiplier: I32s::new(mult).unwrap(),
-                shift: I32s::new(shift).unwrap(),
-                input_zero_point: 3,
-                output: OutputStage {
-                    zero_point: -5,
-                    min: -128,
-                    max: 127,
-                },
-            };
+            let layer = TestLayer::new(spec, Shape::new(in_c, 7, 161), &mut rng, 2000, 3, -5);
+            let (g, input, p) = (layer.geometry, &layer.input, layer.params());
             let ol = g.output.w * g.output.c;
             let mut want = vec![0i8; g.output_len()];
-            Reference::conv(&p, &input, &mut want).unwrap();
-            let rows = Rows::whole(&input, g.input.w * in_c, g.input.h).unwrap();
+            Reference::conv(&p, input, &mut want).unwrap();
+            let rows = Rows::whole(input, g.input.w * in_c, g.input.h).unwrap();
             // The weights widened once (the prepared layer's) and widened per row.
             let widened = Widened::new(&p);
             assert!(

@@ -60,6 +60,8 @@ pub mod mve;
 #[cfg(eca_grasp_mve)]
 pub mod mve_asm;
 mod phase;
+#[cfg(all(test, feature = "std"))]
+mod test_layer;
 mod upsample;
 mod wide_dsp;
 /// Whether the SMLAD kernels compute a 16x8 convolution (for the unit tests' counts).

@@ -166,6 +166,28 @@ impl Padding {
         }
     }
 
+    /// The state of one call over the padded input `x`, whose row 0 holds input row `first`
+    /// (the tensor's padding rows are before it: `-pad_y`).
+    fn prepared<'a>(
+        &self,
+        p: &'a ConvParams<'a>,
+        x: &'a [u8],
+        first: isize,
+        k: &'a Packed,
+    ) -> Prepared<'a> {
+        Prepared {
+            p,
+            ay: self.ay,
+            ax: self.ax,
+            x,
+            c4: self.c4,
+            rs: self.rs,
+            pad_y: -first,
+            pad_x: self.pad_x,
+            k,
+        }
+    }
+
     /// Writes input row `src` (`None`: a padding row) as one padded row `dst` (`rs` bytes).
     fn fill_row(&self, p: &ConvParams<'_>, src: Option<&[i8]>, dst: &mut [u8]) {
         let border = (p.input_zero_point + 128) as u8;
@@ -315,17 +337,7 @@ pub(super) fn conv(
     };
     let pad = Padding::of(p);
     let x = pad_tensor(p, &pad, input);
-    let pr = Prepared {
-        p,
-        ay: pad.ay,
-        ax: pad.ax,
-        x: &x,
-        c4: pad.c4,
-        rs: pad.rs,
-        pad_y: pad.pad_y,
-        pad_x: pad.pad_x,
-        k: packed,
-    };
+    let pr = pad.prepared(p, &x, -pad.pad_y, packed);
     let run = |(oy, row): (usize, &mut [i8])| {
         // SAFETY: `available()` was checked above, so the CPU supports the target features
         // `conv_row` is compiled for.
@@ -381,18 +393,8 @@ pub(super) fn conv_rows(
             .then(|| rows.row(iy as usize));
         pad.fill_row(p, src, dst);
     }
-    let pr = Prepared {
-        p,
-        ay: pad.ay,
-        ax: pad.ax,
-        x: &x,
-        c4: pad.c4,
-        rs: pad.rs,
-        // The window's row 0 is input row `ry.start`.
-        pad_y: -ry.start,
-        pad_x: pad.pad_x,
-        k,
-    };
+    // The window's row 0 is input row `ry.start`.
+    let pr = pad.prepared(p, &x, ry.start, k);
     // SAFETY: `available()` was checked above, so the CPU supports the target features
     // `conv_row` is compiled for.
     unsafe { conv_row(&pr, oy, row) }
@@ -771,10 +773,10 @@ fn tiles_row_avx2(
 
 #[cfg(test)]
 mod tests {
+    use super::super::test_layer::TestLayer;
     use super::*;
     use crate::graph::{ConvSpec, Shape};
-    use crate::kernels::{Backend, ConvGeometry, OutputStage, Reference};
-    use crate::quant::I32s;
+    use crate::kernels::{Backend, OutputStage, Reference};
 
     /// [`conv_rows`] through a ring of the rows one output row reads (the other slots hold
     /// other rows' values) against the reference's whole tensor: plain, strided and
@@ -805,35 +807,10 @@ mod tests {
                 out_pad,
                 dilation: 1,
             };
-            let g = ConvGeometry::new(spec, Shape::new(in_c, 9, 37)).unwrap();
-            let input: Vec<i8> = (0..g.input_len()).map(|_| rng.i8()).collect();
-            let weights: Vec<i8> = (0..g.weight_len()).map(|_| rng.i8()).collect();
-            let bias: Vec<i32> = (0..out_c)
-                .map(|_| (rng.next_u64() % 40001) as i32 - 20000)
-                .collect();
-            let mult: Vec<i32> = (0..out_c)
-                .map(|_| (1 << 30) + (rng.next_u64() % (1 << 29)) as i32)
-                .collect();
-            let shift: Vec<i32> = (0..out_c)
-                .map(|_| -9 - (rng.next_u64() % 3) as i32)
-                .collect();
-            let [bias, mult, shift] = [&bias, &mult, &shift].map(|v| bytemuck::cast_slice(v));
-            let p = ConvParams {
-                geometry: g,
-                weights: &weights,
-                layout: crate::kernels::WeightLayout::Ohwi,
-                bias: I32s::new(bias).unwrap(),
-                multiplier: I32s::new(mult).unwrap(),
-                shift: I32s::new(shift).unwrap(),
-                input_zero_point: -7,
-                output: OutputStage {
-                    zero_point: 4,
-                    min: -128,
-                    max: 127,
-                },
-            };
+            let layer = TestLayer::new(spec, Shape::new(in_c, 9, 37), &mut rng, 20000, -7, 4);
+            let (g, input, p) = (layer.geometry, &layer.input, layer.params());
             let mut want = vec![0i8; g.output_len()];
-            Reference::conv(&p, &input, &mut want).unwrap();
+            Reference::conv(&p, input, &mut want).unwrap();
             let packed = pack(&p);
             let (ay, _) = axes(&p);
             let rl = g.input.w * in_c;
