@@ -12,6 +12,8 @@
 #   LITERT16_IMAGES (10) images: GR-ConvNet3 and GG-CNN every map byte-identical, ECA-GraspNet
 #   (and GG-CNN2 with LITERT16_ALL=1) every top-1 grasp agreeing; Vela puts every operator of
 #   the first three on the NPU.
+#   the same for the four networks' mixed blobs (`--precision auto`), whose TFLite form has a
+#   QUANTIZE at each int8/int16 boundary.
 # Needs ../shared (or $ECA_GRASP_SHARED); without it: NOT RUN locally, a failure under CI.
 # A missing interpreter is a failure (litert_check.py exits 2). Runs from anywhere.
 set -euo pipefail
@@ -78,4 +80,18 @@ echo "   (GG-CNN2 not: its RESIZE_BILINEARs stay on the CPU, as in its int8 file
 "$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" --config ethos-u55-256 --require-npu-only \
     --output-dir "$WORK/vela16" --json "$WORK/vela16.json" \
     "$WORK/grconvnet3-int16.tflite" "$WORK/ggcnn-int16.tflite" "$WORK/eca-graspnet-c16-int16.tflite"
+# Mixed blobs (`--precision auto`, the default budget: 1.5 times the int8 tensor arena), the
+# format-4 blobs whose TFLite form converts each int8 tensor into or out of a 16x8 operator by a
+# QUANTIZE, on the same images.
+echo "== litert: mixed int8/int16 models (--precision auto), $N16 images: GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2) top-1 agreement on all"
+PRECISION=auto check grconvnet3-auto "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" --images "$N16" --exact
+PRECISION=auto check ggcnn-auto "$SHARED/models/ggcnn_cornell_depth.safetensors" --images "$N16" --exact
+PRECISION=auto check eca-graspnet-c16-auto models/eca-graspnet-c16.safetensors --images "$N16" --min-agree "$N16"
+if [ -n "${LITERT16_ALL:-}" ]; then
+    PRECISION=auto check ggcnn2-auto "$SHARED/models/ggcnn2_cornell_depth.safetensors" --images "$N16" --min-agree "$N16"
+fi
+echo "== litert: the mixed models compiled by Vela for the Ethos-U55-256: every operator (the QUANTIZEs too) on the NPU"
+"$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" --config ethos-u55-256 --require-npu-only \
+    --output-dir "$WORK/vela-auto" --json "$WORK/vela-auto.json" \
+    "$WORK/grconvnet3-auto.tflite" "$WORK/ggcnn-auto.tflite" "$WORK/eca-graspnet-c16-auto.tflite"
 echo "== litert: OK in $(( $(date +%s) - t_all )) s"

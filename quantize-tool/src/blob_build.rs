@@ -165,6 +165,10 @@ pub fn build_blob_mixed(
                     );
                 }
                 let (p_in, p_out) = (prec(node.inputs[0]), prec(i + 1));
+                // TFLite's 16x8 sums for every convolution with an int16 tensor (the blob's
+                // format: a convolution from int8 to int16 as a TFLite QUANTIZE + CONV_2D).
+                let wide_sums =
+                    eca_grasp::blob::conv_sums_wide(eca_grasp::blob::FORMAT_VERSION, p_in, p_out);
                 let mut bias64 = Vec::with_capacity(spec.out_c);
                 for o in 0..spec.out_c {
                     let acc_scale = q_in.scale as f64 * ws[o] as f64;
@@ -174,9 +178,7 @@ pub fn build_blob_mixed(
                     let lim = (1i64 << 40) as f64;
                     bias64.push(bq.clamp(-lim, lim) as i64);
                     let r = Rescale::from_real(acc_scale / q_out.scale as f64);
-                    if p_in == Precision::Int16
-                        && r.shift > eca_grasp::kernels::wide::WIDE_SHIFT_MAX
-                    {
+                    if wide_sums && r.shift > eca_grasp::kernels::wide::WIDE_SHIFT_MAX {
                         bail!(
                             "{}: its requantization factor {:e} is too large for the 16x8 kernels (shift {} > 7)",
                             tensor_name(graph, i + 1),
@@ -192,24 +194,11 @@ pub fn build_blob_mixed(
                 } else {
                     p_out.min()
                 };
-                match (p_in, p_out) {
-                    (Precision::Int8, Precision::Int8) => {
-                        LayerRecord::conv(&spec, &wq, &bias, &mult, &shift, act_min as i8, 127)
-                    }
-                    (Precision::Int8, _) => {
-                        let mut r = LayerRecord::conv(&spec, &wq, &bias, &mult, &shift, 0, 0);
-                        r.scalars = vec![act_min, p_out.max()];
-                        r
-                    }
-                    (Precision::Int16, _) => LayerRecord::conv_wide(
-                        &spec,
-                        &wq,
-                        &bias64,
-                        &mult,
-                        &shift,
-                        act_min,
-                        p_out.max(),
-                    ),
+                if wide_sums {
+                    LayerRecord::conv_wide(&spec, &wq, &bias64, &mult, &shift, act_min, p_out.max())
+                } else {
+                    // int8 in and out.
+                    LayerRecord::conv(&spec, &wq, &bias, &mult, &shift, act_min as i8, 127)
                 }
             }
             Op::Eca { name, .. } => {

@@ -15,7 +15,8 @@ Per image:
 
 A 16x8 model (`quantize --precision int16`, then `export`) takes and gives int16: the frame
 and the maps are then two bytes a value (little-endian), as `detect` reads and writes them
-for an int16 blob, and the differences are in int16 steps.
+for an int16 blob, and the differences are in int16 steps. A mixed model (`--precision
+auto`) takes its input tensor's type and gives its heads' (each its own width).
 
 Prints a per-network summary (images with byte-identical maps, per-map max |difference|,
 pixels that differ, top-1 agreement) and exits 1 when a requirement given on the command
@@ -82,8 +83,8 @@ def run_litert(frame_path, maps_path):
             raise RuntimeError(f"the model has no output named {h}")
         planes.append(it.get_tensor(by_name[h]["index"]).reshape(-1))
     planes = np.concatenate(planes)
-    if planes.dtype not in (np.int8, np.int16) or planes.dtype != inp["dtype"]:
-        raise RuntimeError(f"outputs of type {planes.dtype} for an input of type {inp['dtype']}")
+    if planes.dtype not in (np.int8, np.int16):
+        raise RuntimeError(f"outputs of type {planes.dtype}, not int8 or int16")
     planes.tofile(maps_path)
 
 

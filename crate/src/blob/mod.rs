@@ -94,7 +94,7 @@
 //! | offset | size | type | field |
 //! |---|---|---|---|
 //! | 0 | 8 | `[u8; 8]` | magic [`MAGIC`] = `b"ECAGRASP"` |
-//! | 8 | 2 | `u16` | format version, 1, 2 or [`FORMAT_VERSION`] = 3 (version 1 is version 2 with every weight-layout code 0; version 2 is version 3 with every tensor int8, its entries' zero points `i32`) |
+//! | 8 | 2 | `u16` | format version, 1, 2, 3 or [`FORMAT_VERSION`] = 4 (version 1 is version 2 with every weight-layout code 0; version 2 is version 3 with every tensor int8, its entries' zero points `i32`; version 3 is version 4 but for a convolution from an int8 to an int16 tensor, which there keeps the int8 recipe: [`conv_sums_wide`]) |
 //! | 10 | 1 | `u8` | architecture, [`Arch::code`](crate::graph::Arch::code) (1 = eca-graspnet, 2 = grconvnet3, 3 = ggcnn, 4 = ggcnn2) |
 //! | 11 | 1 | `u8` | reserved, 0 |
 //! | 12 | 4 | `u32` | `total_len`: length of the whole file in bytes, CRC trailer included |
@@ -123,10 +123,12 @@
 //!
 //! The reader checks what the graph fixes: the four heads share one precision, an ECA,
 //! pooling or upsampling output has its input's precision
-//! ([`BlobError::PrecisionMismatch`]). A convolution reading an int16 tensor stores its bias
-//! as `i64` (section 1 is `8 out_c` bytes), its shifts are at most 7 and each channel's
-//! accumulator is provably below `2^47` (`|bias| + 32768 sum |w|`); an addition with an
-//! int16 input has a left shift of at most 15. Every node touching an int16 tensor is checked
+//! ([`BlobError::PrecisionMismatch`]). A convolution with TFLite's 16x8 sums
+//! ([`conv_sums_wide`]: an int16 input, or from version 4 an int8 input and an int16
+//! output) stores its bias as `i64` (section 1 is `8 out_c` bytes), its shifts are at most 7
+//! and each channel's accumulator is provably below `2^47` (`|bias| + 32768 sum |w|`, or
+//! `255 sum |w|` for an int8 input); an addition with an int16 input has a left shift of at
+//! most 15. Every node touching an int16 tensor is checked
 //! by the int16 kernels' own validation ([`crate::kernels::wide`]).
 //!
 //! ## Layer record (80 bytes)
@@ -221,18 +223,37 @@ pub(crate) use params::wide_kernel;
 pub(crate) use params::{add_params, conv_params, eca_params, resample_geometry};
 pub use reader::{AddLayer, ConvLayer, EcaLayer, LayerParams, LayerView, Model, Scalars};
 #[cfg(feature = "std")]
-pub use writer::{reseal, write_blob, write_blob_mixed, LayerRecord};
+pub use writer::{reseal, write_blob, write_blob_format, write_blob_mixed, LayerRecord};
 
 use crate::graph::Op;
+use crate::kernels::Precision;
 use core::fmt;
 
 /// The eight magic bytes every blob starts with.
 pub const MAGIC: [u8; 8] = *b"ECAGRASP";
 /// The newest format version this reader reads (it reads every version from 1: a version-1
 /// blob is a version-2 blob whose layers all hold OHWI weights, a version-2 blob a version-3
-/// blob whose tensors are all int8). The writer writes version 3 for a blob with an int16
-/// tensor and version 2 otherwise, so an all-int8 blob's bytes are those of before.
-pub const FORMAT_VERSION: u16 = 3;
+/// blob whose tensors are all int8, a version-3 blob a version-4 blob whose convolutions
+/// from int8 to int16 keep the int8 recipe). The writer writes version 4 for a blob with an
+/// int16 tensor and version 2 otherwise, so an all-int8 blob's bytes are those of before.
+pub const FORMAT_VERSION: u16 = 4;
+
+/// The first version whose convolutions from an int8 to an int16 tensor compute TFLite's 16x8
+/// sums ([`conv_sums_wide`]).
+pub const WIDE_SUMS_VERSION: u16 = 4;
+
+/// Whether a convolution from an `input` to an `output` tensor of a blob of format `version`
+/// computes TFLite's 16x8 sums: an int64 bias (section 1 of `8 out_c` bytes), an int64
+/// accumulator and TFLite's 64-bit requantization
+/// ([`multiply_by_quantized_multiplier_64`](crate::kernels::wide::multiply_by_quantized_multiplier_64)),
+/// as a TFLite 16x8 `CONV_2D` does after a `QUANTIZE` of an int8 input to int16 at its own
+/// scale. That is every convolution reading an int16 tensor, and from version 4 every one
+/// writing an int16 tensor; the others keep the int8 recipe (an int32 bias, gemmlowp's
+/// rounding), as a version-3 blob's convolutions from int8 to int16 did.
+pub const fn conv_sums_wide(version: u16, input: Precision, output: Precision) -> bool {
+    matches!(input, Precision::Int16)
+        || (version >= WIDE_SUMS_VERSION && matches!(output, Precision::Int16))
+}
 /// The version the writer gives a blob whose tensors are all int8.
 pub const INT8_FORMAT_VERSION: u16 = 2;
 /// Length of the fixed header.

@@ -62,7 +62,7 @@ impl Packing {
 pub fn pack(blob: &[u8], packing: Packing) -> Result<(Vec<u8>, usize), BlobError> {
     let model = Model::from_bytes(blob)?;
     let mut out = blob.to_vec();
-    // Layout codes need version 2; a version-3 blob (int16 tensors) stays version 3.
+    // Layout codes need version 2; a blob of version 3 or 4 (int16 tensors) keeps its version.
     let version =
         u16::from_le_bytes([blob[h::VERSION], blob[h::VERSION + 1]]).max(INT8_FORMAT_VERSION);
     out[h::VERSION..h::VERSION + 2].copy_from_slice(&version.to_le_bytes());

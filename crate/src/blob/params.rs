@@ -11,7 +11,7 @@ use crate::kernels::wide::{
 };
 use crate::kernels::{
     AddParams, Buffer, ConvGeometry, ConvParams, EcaParams, EcaScalars, KernelError, OutputStage,
-    Precision, ResampleGeometry,
+    ResampleGeometry,
 };
 use crate::quant::Rescale;
 
@@ -123,9 +123,10 @@ pub(crate) fn wide_kernel<'m>(model: &Model<'m>, i: usize) -> Result<WideKernel<
                 geometry: ConvGeometry::new(spec, graph.shape(a))?,
                 weights: c.weights,
                 layout: c.layout,
-                bias: match pa {
-                    Precision::Int8 => ConvBias::Int32(c.bias),
-                    Precision::Int16 => ConvBias::Int64(c.bias64),
+                bias: if model.conv_sums_wide(i) {
+                    ConvBias::Int64(c.bias64)
+                } else {
+                    ConvBias::Int32(c.bias)
                 },
                 multiplier: c.multiplier,
                 shift: c.shift,

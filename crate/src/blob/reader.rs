@@ -74,10 +74,11 @@ pub struct ConvLayer<'a> {
     pub weights: &'a [i8],
     /// The order of `weights` (format version 2; always OHWI in version 1).
     pub layout: WeightLayout,
-    /// Bias per output channel, for an int8 input (empty for an int16 one).
+    /// Bias per output channel, for the int8 recipe (empty where `bias64` is not).
     pub bias: I32s<'a>,
-    /// Bias per output channel, for an int16 input (format version 3; empty for an int8
-    /// one).
+    /// Bias per output channel, for TFLite's 16x8 sums (format version 3 on; an int16 input,
+    /// or from version 4 an int16 output: [`conv_sums_wide`](super::conv_sums_wide); empty
+    /// where `bias` is not).
     pub bias64: I64s<'a>,
     /// Q31 requantization multiplier per output channel (0 or in [2^30, 2^31)).
     pub multiplier: I32s<'a>,
@@ -157,8 +158,9 @@ pub struct LayerView<'a> {
     node_op: Op,
     relu: bool,
     layout: WeightLayout,
-    /// A convolution whose input tensor is int16 (its bias section holds int64s).
-    wide_input: bool,
+    /// A convolution with TFLite's 16x8 sums ([`conv_sums_wide`](super::conv_sums_wide): its
+    /// bias section holds int64s).
+    wide_sums: bool,
     scalars: Scalars,
     sections: [&'a [u8]; MAX_SECTIONS],
     n_sections: usize,
@@ -209,12 +211,12 @@ impl<'a> LayerView<'a> {
                 relu,
                 weights: self.weights(),
                 layout: self.layout,
-                bias: if self.wide_input {
+                bias: if self.wide_sums {
                     I32s::default()
                 } else {
                     I32s::truncating(self.section(1))
                 },
-                bias64: if self.wide_input {
+                bias64: if self.wide_sums {
                     I64s::truncating(self.section(1))
                 } else {
                     I64s::default()
@@ -299,13 +301,13 @@ fn expected_geometry(node: &Node) -> [(&'static str, usize, u32); 6] {
 }
 
 /// Exact byte lengths of a node's sections.
-fn expected_section_lens(node: &Node, wide_input: bool) -> [u64; MAX_SECTIONS] {
+fn expected_section_lens(node: &Node, wide_sums: bool) -> [u64; MAX_SECTIONS] {
     match node.op {
         Op::Conv { spec, .. } => {
             let oc = spec.out_c as u64;
             [
                 oc * (spec.k as u64) * (spec.k as u64) * (spec.in_c as u64),
-                if wide_input { 8 * oc } else { 4 * oc },
+                if wide_sums { 8 * oc } else { 4 * oc },
                 4 * oc,
                 4 * oc,
             ]
@@ -529,6 +531,22 @@ impl<'a> Model<'a> {
     pub const fn metadata(&self) -> &'a str {
         self.metadata
     }
+    /// The format version of the blob (1 to [`FORMAT_VERSION`]).
+    pub fn format_version(&self) -> u16 {
+        u16_at(self.bytes, h::VERSION)
+    }
+    /// Whether convolution node `i` computes TFLite's 16x8 sums (an int64 bias, the 64-bit
+    /// requantization: [`conv_sums_wide`](super::conv_sums_wide) of its tensors' precisions).
+    pub fn conv_sums_wide(&self, i: usize) -> bool {
+        self.graph.nodes().get(i).is_some_and(|node| {
+            matches!(node.op, Op::Conv { .. })
+                && super::conv_sums_wide(
+                    self.format_version(),
+                    self.precision(node.inputs[0]),
+                    self.precision(i + 1),
+                )
+        })
+    }
     /// Quantization of tensor `t` (`None` past the last tensor).
     pub fn tensor_quant(&self, t: TensorId) -> Option<TensorQuant> {
         (t < self.graph.tensor_count()).then(|| read_quant(self.bytes, t))
@@ -600,8 +618,12 @@ impl<'a> Model<'a> {
                 (b[rec + r::FLAGS] & r::LAYOUT_MASK) >> r::LAYOUT_SHIFT,
             )
             .unwrap_or(WeightLayout::Ohwi),
-            wide_input: matches!(node.op, Op::Conv { .. })
-                && self.precision(node.inputs[0]) == Precision::Int16,
+            wide_sums: matches!(node.op, Op::Conv { .. })
+                && super::conv_sums_wide(
+                    u16_at(b, h::VERSION),
+                    self.precision(node.inputs[0]),
+                    self.precision(i + 1),
+                ),
             scalars,
             sections,
             n_sections,
@@ -779,8 +801,12 @@ fn validate_record(
             });
         }
     }
-    let wide_input = read_precision(bytes, inputs[0]) == Precision::Int16;
-    let want_lens = expected_section_lens(node, wide_input);
+    let wide_sums = super::conv_sums_wide(
+        version,
+        read_precision(bytes, inputs[0]),
+        read_precision(bytes, i + 1),
+    );
+    let want_lens = expected_section_lens(node, wide_sums);
     for (j, &want_len) in want_lens.iter().enumerate().take(n_sections) {
         let (off, len) = section_entry(bytes, rec, j);
         if !(off as usize).is_multiple_of(SECTION_ALIGN) {

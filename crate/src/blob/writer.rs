@@ -53,8 +53,9 @@ impl LayerRecord {
         }
     }
 
-    /// A convolution record reading an int16 tensor (format version 3): int64 bias, and the
-    /// output clamp in the output's precision (int8 or int16).
+    /// A convolution record with TFLite's 16x8 sums (format version 3 on: an int16 input, or
+    /// from version 4 an int16 output, [`conv_sums_wide`](super::conv_sums_wide)): int64
+    /// bias, and the output clamp in the output's precision (int8 or int16).
     pub fn conv_wide(
         spec: &ConvSpec,
         weights: &[i8],
@@ -129,9 +130,31 @@ pub fn write_blob(
 }
 
 /// [`write_blob`] with a precision per tensor (`precisions` empty: all int8). A blob with an
-/// int16 tensor is written as format version 3; an all-int8 one as version 2, byte for byte
-/// what [`write_blob`] writes.
+/// int16 tensor is written as format version [`FORMAT_VERSION`] (4: its convolutions from
+/// int8 to int16 are records of [`LayerRecord::conv_wide`]); an all-int8 one as version 2,
+/// byte for byte what [`write_blob`] writes.
 pub fn write_blob_mixed(
+    spec: NetSpec,
+    tensor_quants: &[TensorQuant],
+    precisions: &[Precision],
+    records: &[LayerRecord],
+    metadata: &str,
+) -> Result<Vec<u8>, BlobError> {
+    let version = if precisions.contains(&Precision::Int16) {
+        FORMAT_VERSION
+    } else {
+        INT8_FORMAT_VERSION
+    };
+    write_blob_format(version, spec, tensor_quants, precisions, records, metadata)
+}
+
+/// [`write_blob_mixed`] in format `version`: [`INT8_FORMAT_VERSION`] (every tensor int8) up
+/// to [`FORMAT_VERSION`]; from version 3 the tensor table holds the precisions, and the
+/// records must be those of that version (in version 3 a convolution from int8 to int16
+/// keeps an int32 bias: [`conv_sums_wide`](super::conv_sums_wide)). The blob is read back
+/// with [`Model::from_bytes`] before it is returned.
+pub fn write_blob_format(
+    version: u16,
     spec: NetSpec,
     tensor_quants: &[TensorQuant],
     precisions: &[Precision],
@@ -146,7 +169,15 @@ pub fn write_blob_mixed(
             graph.tensor_count(),
         ));
     }
-    let wide = precisions.contains(&Precision::Int16);
+    let wide = version >= 3;
+    if !(INT8_FORMAT_VERSION..=FORMAT_VERSION).contains(&version)
+        || (!wide && precisions.contains(&Precision::Int16))
+    {
+        return Err(BlobError::UnsupportedVersion {
+            found: version,
+            expected: FORMAT_VERSION,
+        });
+    }
     let n = graph.len();
     if records.len() != n {
         return Err(writer_input("number of layer records", records.len(), n));
@@ -197,11 +228,6 @@ pub fn write_blob_mixed(
 
     // Header.
     put(&mut out, h::MAGIC, &MAGIC);
-    let version = if wide {
-        FORMAT_VERSION
-    } else {
-        INT8_FORMAT_VERSION
-    };
     put(&mut out, h::VERSION, &version.to_le_bytes());
     out[h::ARCH] = spec.arch.code();
     put(&mut out, h::TOTAL_LEN, &(total as u32).to_le_bytes());
@@ -226,11 +252,11 @@ pub fn write_blob_mixed(
         let off = HEADER_LEN + TENSOR_QUANT_LEN * t;
         put(&mut out, off, &q.scale.to_le_bytes());
         if wide {
-            // Version 3: i16 zero point, precision, reserved (an out-of-range zero point is
+            // Version 3 on: i16 zero point, precision, reserved (an out-of-range zero point is
             // written saturated, and the reader refuses it).
             let zp = q.zero_point.clamp(i16::MIN as i32, i16::MAX as i32) as i16;
             put(&mut out, off + 4, &zp.to_le_bytes());
-            out[off + 6] = precisions[t].code();
+            out[off + 6] = precisions.get(t).copied().unwrap_or_default().code();
         } else {
             put(&mut out, off + 4, &q.zero_point.to_le_bytes());
         }

@@ -7,13 +7,17 @@
 //!
 //! # Arithmetic
 //!
-//! * **Convolution**, input int8: the int8 recipe (int32 bias and accumulator, gemmlowp's
-//!   [`Rescale::apply`]); input int16: `acc = bias + sum x * w` in int64 with an int64 bias,
-//!   then [`multiply_by_quantized_multiplier_64`] (TFLite's `MultiplyByQuantizedMultiplier`
-//!   for an int64 accumulator: the multiplier rounded to 16 bits, one rounding shift). Either
-//!   way `out = clamp(zero_point + r, min, max)` in the output's precision. The blob reader
-//!   proves `|acc| < 2^47` (TFLite's stated bound) from the weights and the bias of each
-//!   channel, and a shift of at most 7.
+//! * **Convolution**, with an int64 bias ([`ConvBias::Int64`], TFLite's 16x8 sums: every
+//!   int16 input, and an int8 input with an int16 output from blob format 4): `acc = bias +
+//!   sum (x - zp) * w` in int64, then [`multiply_by_quantized_multiplier_64`] (TFLite's
+//!   `MultiplyByQuantizedMultiplier` for an int64 accumulator: the multiplier rounded to 16
+//!   bits, one rounding shift); an int8 input is then what TFLite's 16x8 `CONV_2D` computes
+//!   after a `QUANTIZE` of it to int16 at its own scale (`x - zp`, exact). With an int32 bias
+//!   ([`ConvBias::Int32`], an int8 input only: a format-3 blob's convolutions from int8 to
+//!   int16): the int8 recipe (int32 accumulator, gemmlowp's [`Rescale::apply`]). Either way
+//!   `out = clamp(zero_point + r, min, max)` in the output's precision. For the 16x8 sums the
+//!   blob reader proves `|acc| < 2^47` (TFLite's stated bound) from the weights and the bias
+//!   of each channel, and a shift of at most 7.
 //! * **Addition**: TFLite's ADD recipe, `rescale_out(rescale_a((a - a_zp) << ls) +
 //!   rescale_b((b - b_zp) << ls))`, with `ls` at most 15 when an input is int16 (TFLite's
 //!   16-bit ADD uses 15, its 8-bit one 20), clamped to the output's precision.
@@ -257,12 +261,13 @@ impl WideStage {
     }
 }
 
-/// A convolution's per-channel bias: int32 for an int8 input, int64 for an int16 one.
+/// A convolution's per-channel bias, whose width chooses the arithmetic (see the
+/// [module docs](self)).
 #[derive(Clone, Copy, Debug)]
 pub enum ConvBias<'a> {
-    /// int8 input.
+    /// The int8 recipe (an int8 input only): int32 sums, gemmlowp's rounding.
     Int32(I32s<'a>),
-    /// int16 input.
+    /// TFLite's 16x8 sums (any input): int64 sums, the 64-bit requantization.
     Int64(I64s<'a>),
 }
 
@@ -289,12 +294,9 @@ impl ConvBias<'_> {
         }
     }
 
-    /// The precision of input this bias is for.
-    pub const fn input(&self) -> Precision {
-        match self {
-            ConvBias::Int32(_) => Precision::Int8,
-            ConvBias::Int64(_) => Precision::Int16,
-        }
+    /// True for TFLite's 16x8 sums (an int64 bias), false for the int8 recipe.
+    pub const fn wide_sums(&self) -> bool {
+        matches!(self, ConvBias::Int64(_))
     }
 }
 
@@ -327,9 +329,10 @@ impl WideConv<'_> {
         Rescale::new(self.multiplier.get(c), self.shift.get(c))
     }
 
-    /// Checks every parameter: geometry, lengths, the bias width against the input, zero
-    /// points, clamp, rescales and, for an int16 input, the shift bound and each channel's
-    /// accumulator bound (`|bias| + 32768 * sum |w| < 2^47`).
+    /// Checks every parameter: geometry, lengths, the bias width against the input (an
+    /// int16 input takes TFLite's 16x8 sums only), zero points, clamp, rescales and, for the
+    /// 16x8 sums, the shift bound and each channel's accumulator bound (`|bias| + X * sum |w|
+    /// < 2^47`, `X` the largest `|x - zp|`: 32768 for an int16 input, 255 for an int8 one).
     pub fn validate(&self) -> Result<(), KernelError> {
         let g = &self.geometry;
         let checked = ConvGeometry::new(g.spec, g.input)?;
@@ -347,10 +350,11 @@ impl WideConv<'_> {
             });
         }
         let oc = g.spec.out_c;
-        if self.bias.input() != self.input {
+        let wide = self.bias.wide_sums();
+        if self.input == Precision::Int16 && !wide {
             return Err(KernelError::BiasWidth {
                 input: self.input,
-                found: self.bias.input(),
+                found: Precision::Int8,
             });
         }
         check_len(Buffer::Bias, self.bias.len(), oc)?;
@@ -362,7 +366,7 @@ impl WideConv<'_> {
         for c in 0..oc {
             let r = self.rescale(c);
             check_rescale(RescaleOf::Channel(c), r)?;
-            if self.input == Precision::Int16 {
+            if wide {
                 if r.shift > WIDE_SHIFT_MAX {
                     return Err(KernelError::Shift {
                         of: RescaleOf::Channel(c),
@@ -371,7 +375,11 @@ impl WideConv<'_> {
                 }
                 let w = &self.weights[c * per_channel..(c + 1) * per_channel];
                 let sum: i64 = w.iter().map(|&v| (v as i64).abs()).sum();
-                let bound = self.bias.get(c).unsigned_abs() as u128 + 32768u128 * sum as u128;
+                let reach: u128 = match self.input {
+                    Precision::Int8 => 255,
+                    Precision::Int16 => 32768,
+                };
+                let bound = self.bias.get(c).unsigned_abs() as u128 + reach * sum as u128;
                 if bound >= WIDE_ACC_LIMIT as u128 {
                     return Err(KernelError::Accumulator { channel: c });
                 }
@@ -397,6 +405,7 @@ impl WideConv<'_> {
             self.output.precision,
         )?;
         let spec = g.spec;
+        let wide = self.bias.wide_sums();
         let (k, s, pad) = (spec.k, spec.stride, spec.pad as isize);
         let (ih, iw, ic) = (g.input.h, g.input.w, g.input.c);
         let (ow, oc) = (g.output.w, g.output.c);
@@ -487,14 +496,15 @@ impl WideConv<'_> {
                     let w = &weights[(oy % phases) * phases + px];
                     for (o, &(bias, rescale)) in channels.iter().enumerate() {
                         let a = dot16(&patch, &w[o * n..][..n]) + bias;
-                        let r = match self.input {
-                            // The int8 recipe: wrapping int32, gemmlowp's rounding.
-                            Precision::Int8 => rescale.apply(a as i32),
-                            Precision::Int16 => multiply_by_quantized_multiplier_64(
+                        let r = if wide {
+                            multiply_by_quantized_multiplier_64(
                                 a,
                                 rescale.multiplier,
                                 rescale.shift,
-                            ),
+                            )
+                        } else {
+                            // The int8 recipe: wrapping int32, gemmlowp's rounding.
+                            rescale.apply(a as i32)
                         };
                         store(
                             row,
@@ -650,12 +660,11 @@ impl WideConv<'_> {
                 }
             }
             let rescale = self.rescale(o);
-            let r = match self.input {
+            let r = if self.bias.wide_sums() {
+                multiply_by_quantized_multiplier_64(acc, rescale.multiplier, rescale.shift)
+            } else {
                 // The int8 recipe: wrapping int32, gemmlowp's rounding.
-                Precision::Int8 => rescale.apply(acc as i32),
-                Precision::Int16 => {
-                    multiply_by_quantized_multiplier_64(acc, rescale.multiplier, rescale.shift)
-                }
+                rescale.apply(acc as i32)
             };
             store(output, self.output.precision, at + o, self.output.finish(r));
         }
@@ -1735,7 +1744,7 @@ mod tests {
         acc
     }
 
-    /// [`exact_acc`] plus the bias, requantized as the input's precision says, stored in the
+    /// [`exact_acc`] plus the bias, requantized as the bias's width says, stored in the
     /// output's precision.
     fn exact_conv(p: &WideConv<'_>, input: &[u8]) -> Vec<u8> {
         let oc = p.geometry.output.c;
@@ -1743,11 +1752,10 @@ mod tests {
         for (j, a) in exact_acc(p, input).into_iter().enumerate() {
             let o = j % oc;
             let a = a + p.bias.get(o);
-            let r = match p.input {
-                Precision::Int8 => p.rescale(o).apply(a as i32),
-                Precision::Int16 => {
-                    multiply_by_quantized_multiplier_64(a, p.multiplier.get(o), p.shift.get(o))
-                }
+            let r = if p.bias.wide_sums() {
+                multiply_by_quantized_multiplier_64(a, p.multiplier.get(o), p.shift.get(o))
+            } else {
+                p.rescale(o).apply(a as i32)
             };
             store(&mut out, p.output.precision, j, p.output.finish(r));
         }
@@ -1806,13 +1814,14 @@ mod tests {
                     }
                     for (o, a) in acc.iter().enumerate() {
                         let a = a + p.bias.get(o);
-                        let r = match p.input {
-                            Precision::Int8 => p.rescale(o).apply(a as i32),
-                            Precision::Int16 => multiply_by_quantized_multiplier_64(
+                        let r = if p.bias.wide_sums() {
+                            multiply_by_quantized_multiplier_64(
                                 a,
                                 p.multiplier.get(o),
                                 p.shift.get(o),
-                            ),
+                            )
+                        } else {
+                            p.rescale(o).apply(a as i32)
                         };
                         store(row, p.output.precision, ox * oc + o, p.output.finish(r));
                     }
@@ -1838,6 +1847,9 @@ mod tests {
         geometry: ConvGeometry,
         layout: WeightLayout,
         input: Precision,
+        /// TFLite's 16x8 sums (an int64 bias; always for an int16 input), else the int8
+        /// recipe.
+        wide_sums: bool,
         input_zero_point: i32,
         output: WideStage,
         /// Input values (in `input`'s range).
@@ -1852,20 +1864,20 @@ mod tests {
         /// Runs [`WideConv::run`], checks that its bytes are [`exact_conv`]'s,
         /// [`per_tap_run`]'s and [`WideConv::run_direct`]'s, and returns the exact accumulators (before the bias).
         fn check(&self) -> Vec<i64> {
-            let bias = match self.input {
-                Precision::Int8 => {
-                    i32_le_bytes(&self.bias.iter().map(|&b| b as i32).collect::<Vec<_>>())
-                }
-                Precision::Int16 => i64_le_bytes(&self.bias),
+            let bias = if self.wide_sums {
+                i64_le_bytes(&self.bias)
+            } else {
+                i32_le_bytes(&self.bias.iter().map(|&b| b as i32).collect::<Vec<_>>())
             };
             let (mult, shift) = (i32_le_bytes(&self.multiplier), i32_le_bytes(&self.shift));
             let p = WideConv {
                 geometry: self.geometry,
                 weights: &self.weights,
                 layout: self.layout,
-                bias: match self.input {
-                    Precision::Int8 => ConvBias::Int32(I32s::new(&bias).unwrap()),
-                    Precision::Int16 => ConvBias::Int64(I64s::new(&bias).unwrap()),
+                bias: if self.wide_sums {
+                    ConvBias::Int64(I64s::new(&bias).unwrap())
+                } else {
+                    ConvBias::Int32(I32s::new(&bias).unwrap())
                 },
                 multiplier: I32s::new(&mult).unwrap(),
                 shift: I32s::new(&shift).unwrap(),
@@ -1975,10 +1987,10 @@ mod tests {
                         let taps = (k * k * spec.in_c) as f64 / (stride * stride) as f64;
                         let typical = taps.sqrt() * 74.0 * (input.max() as f64 / 2.0 + 1.0);
                         let target = (out.max() as f64 + 1.0) / 8.0;
-                        let top = match input {
-                            Precision::Int8 => 30,
-                            Precision::Int16 => WIDE_SHIFT_MAX,
-                        };
+                        // An int8 input takes either arithmetic (format 3's int8 recipe, or
+                        // the 16x8 sums of format 4).
+                        let wide_sums = input == Precision::Int16 || rng.below(2) == 0;
+                        let top = if wide_sums { WIDE_SHIFT_MAX } else { 30 };
                         let shift: Vec<i32> = (0..spec.out_c)
                             .map(|_| {
                                 let s = (target / typical).log2().round() as i32;
@@ -1999,6 +2011,7 @@ mod tests {
                             geometry,
                             layout,
                             input,
+                            wide_sums,
                             input_zero_point,
                             output: WideStage::with_relu(out, output_zero_point, rng.below(2) == 0),
                             x,
@@ -2066,6 +2079,7 @@ mod tests {
                     geometry,
                     layout: WeightLayout::Ohwi,
                     input: Precision::Int16,
+                    wide_sums: true,
                     input_zero_point: 0,
                     output: WideStage::none(out, 0),
                     x,

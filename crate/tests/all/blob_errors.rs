@@ -215,9 +215,9 @@ fn every_variant_is_produced_precisely() {
         },
     );
     check(
-        e.raw(|b, _| set_u16(b, h::VERSION, 4)),
+        e.raw(|b, _| set_u16(b, h::VERSION, FORMAT_VERSION + 1)),
         BlobError::UnsupportedVersion {
-            found: 4,
+            found: FORMAT_VERSION + 1,
             expected: FORMAT_VERSION,
         },
     );

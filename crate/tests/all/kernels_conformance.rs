@@ -538,6 +538,9 @@ struct WideProblem {
     shape: Shape,
     layout: WeightLayout,
     input: Precision,
+    /// TFLite's 16x8 sums (an int64 bias: every int16 input, and half the int8 ones, as a
+    /// format-4 blob's convolutions from int8 to int16), else the int8 recipe.
+    wide_sums: bool,
     input_zero_point: i32,
     output: WideStage,
     weights: Vec<i8>,
@@ -588,14 +591,16 @@ impl WideProblem {
         let taps = (k * k * spec.in_c) as f64 / (stride * stride) as f64;
         let typical = taps.sqrt() * 74.0 * (input.max() as f64 / 2.0 + 1.0);
         let target = (out.max() as f64 + 1.0) / 8.0;
-        let top = if input == Precision::Int16 { 7 } else { 30 };
+        let wide_sums = input == Precision::Int16 || rng.below(2) == 0;
+        let top = if wide_sums { 7 } else { 30 };
         let mut bias = Vec::new();
         let (mut multiplier, mut shift) = (Vec::new(), Vec::new());
         for _ in 0..spec.out_c {
             let b = rng.range(-2 * typical as i64, 2 * typical as i64);
-            match input {
-                Precision::Int8 => bias.extend_from_slice(&(b as i32).to_le_bytes()),
-                Precision::Int16 => bias.extend_from_slice(&b.to_le_bytes()),
+            if wide_sums {
+                bias.extend_from_slice(&b.to_le_bytes());
+            } else {
+                bias.extend_from_slice(&(b as i32).to_le_bytes());
             }
             let sh = ((target / typical).log2().round() as i32 + rng.range(-1, 1) as i32)
                 .clamp(-31, top);
@@ -608,6 +613,7 @@ impl WideProblem {
             shape,
             layout,
             input,
+            wide_sums,
             input_zero_point,
             output: WideStage::with_relu(out, out_zp, rng.below(2) == 0),
             weights,
@@ -623,9 +629,10 @@ impl WideProblem {
             geometry: ConvGeometry::new(self.spec, self.shape).unwrap(),
             weights: &self.weights,
             layout: self.layout,
-            bias: match self.input {
-                Precision::Int8 => ConvBias::Int32(I32s::new(&self.bias).unwrap()),
-                Precision::Int16 => ConvBias::Int64(I64s::new(&self.bias).unwrap()),
+            bias: if self.wide_sums {
+                ConvBias::Int64(I64s::new(&self.bias).unwrap())
+            } else {
+                ConvBias::Int32(I32s::new(&self.bias).unwrap())
             },
             multiplier: I32s::new(&self.multiplier).unwrap(),
             shift: I32s::new(&self.shift).unwrap(),
@@ -711,6 +718,7 @@ fn wide_conv_extremes<B: Backend>() {
             shape,
             layout: WeightLayout::Ohwi,
             input: Precision::Int16,
+            wide_sums: true,
             input_zero_point: 0,
             output: WideStage::none(Precision::Int16, 0),
             weights: vec![-128; geometry.weight_len()],

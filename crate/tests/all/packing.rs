@@ -148,7 +148,7 @@ fn version_1_blobs_are_read_unchanged() {
             u16::from_le_bytes([blob[header::VERSION], blob[header::VERSION + 1]]),
             INT8_FORMAT_VERSION
         );
-        assert_eq!((INT8_FORMAT_VERSION, FORMAT_VERSION), (2, 3));
+        assert_eq!((INT8_FORMAT_VERSION, FORMAT_VERSION), (2, 4));
         let mut v1 = blob.clone();
         v1[header::VERSION..header::VERSION + 2].copy_from_slice(&1u16.to_le_bytes());
         reseal(&mut v1);

@@ -6,8 +6,19 @@
 //! recipe (`pot_scale_int16` off), ECA with int16 `MEAN` / `CONV_2D` / `LOGISTIC` (output
 //! 1/32768) / `MUL`. Its convolutions, transposed convolutions, additions and poolings
 //! compute the runtime's 16x8 kernels' numbers; ECA and the upsampling their own, as in
-//! int8. A mixed int8/int16 blob is refused (TFLite's 16x8 operators take and give int16
-//! only).
+//! int8.
+//!
+//! A mixed blob (`quantize --precision auto`, format 4) lowers node by node: a node touching
+//! an int16 tensor becomes TFLite's 16x8 operator (which takes and gives int16 only), each
+//! int8 tensor it reads is first converted by a `QUANTIZE` to int16 at the same scale (zero
+//! point 0: `q - zp`, exact), and an int8 output is written by the 16x8 operator as int16 at
+//! the output's scale (zero point 0) and converted by a `QUANTIZE` to the int8 tensor (scale
+//! ratio 1: `clamp(r + zp)`, exact). These are the runtime's numbers: a format-4 convolution
+//! from int8 to int16 computes TFLite's 16x8 sums on `q - zp`
+//! ([`conv_sums_wide`](eca_grasp::blob::conv_sums_wide)), and an addition touching an int16
+//! tensor TFLite's 16-bit ADD; a fused RELU clamps the int16 result at 0 and the int8 one at
+//! `zp`, the same values. A version-3 mixed blob, whose convolutions from int8 to int16 keep
+//! the int8 recipe, has no such form and is refused.
 //!
 //! Every stored number of the blob reappears in the file: the int8 weights (OHWI, the
 //! blob's own layout), the int32 biases, every activation tensor's scale and zero point.
@@ -29,6 +40,7 @@
 //! | ECA | `MEAN` (axes 1, 2), `RESHAPE`, `CONV_2D` across the channels (1 x k), `RESHAPE`, `LOGISTIC`, `MUL` |
 //! | MaxPool2d | `MAX_POOL_2D` |
 //! | Upsample (bilinear, align_corners) | `RESIZE_BILINEAR` (`align_corners = true`) |
+//! | an int8 tensor into, or out of, a node on int16 | `QUANTIZE` (scale ratio 1) |
 //!
 //! ECA is the one op whose TFLite form computes other numbers than the blob's kernel: the
 //! runtime keeps the channel means with 4 fraction bits and a Q16 gate table, TFLite has an
@@ -40,7 +52,9 @@ use anyhow::{anyhow, bail, Result};
 
 use eca_grasp::blob::{LayerParams, Model, TensorQuant};
 use eca_grasp::graph::{ConvSpec, Op, TensorId};
-use eca_grasp::kernels::{eca_sigmoid_table, AddParams, ECA_MEAN_FRAC_BITS, ECA_TABLE_LEN};
+use eca_grasp::kernels::{
+    eca_sigmoid_table, AddParams, Precision, ECA_MEAN_FRAC_BITS, ECA_TABLE_LEN,
+};
 use eca_grasp::quant::{quantize_multiplier, QuantParams, Rescale, U16s};
 
 use super::model::{Activation, DType, OpKind, Padding, Quant, Tensor, TfModel};
@@ -122,8 +136,13 @@ fn i32_bytes(v: &[i32]) -> Vec<u8> {
 struct Lowering<'m> {
     model: &'m Model<'m>,
     tf: TfModel,
-    /// The activations' type: int8, or int16 for a 16x8 model (every tensor int16).
+    /// The activations' type of the node being lowered: int16 for a node touching an int16
+    /// tensor (TFLite's 16x8 operators), else int8.
     dtype: DType,
+    /// For each graph tensor, the TFLite tensor holding it.
+    tensor_of: Vec<i32>,
+    /// For each int8 graph tensor that a 16x8 operator reads, its int16 copy (`QUANTIZE`).
+    wide_copy: Vec<Option<i32>>,
 }
 
 /// A convolution's biases: int32 (int8 input) or int64 (int16 input, 16x8).
@@ -170,6 +189,70 @@ impl Lowering<'_> {
             scale: 1.0,
             zero_point: 0,
         })
+    }
+
+    /// Graph tensor `t`'s TFLite type.
+    fn dtype_of(&self, t: TensorId) -> DType {
+        match self.model.precision(t) {
+            Precision::Int8 => DType::Int8,
+            Precision::Int16 => DType::Int16,
+        }
+    }
+
+    /// Tensor `t`'s quantization as the current node's operators see it: an int8 tensor
+    /// read or written by a 16x8 operator is int16 there, at its scale with zero point 0.
+    fn op_quant(&self, t: TensorId) -> TensorQuant {
+        let q = self.quant(t);
+        if self.dtype == DType::Int16 && self.dtype_of(t) == DType::Int8 {
+            TensorQuant {
+                scale: q.scale,
+                zero_point: 0,
+            }
+        } else {
+            q
+        }
+    }
+
+    /// The TFLite tensor the current node reads for graph tensor `t`: itself, or for an int8
+    /// tensor read by a 16x8 operator its int16 copy `<name>/as_int16` (one `QUANTIZE` per
+    /// tensor, made on first use).
+    fn operand(&mut self, t: TensorId, shape: [usize; 3]) -> i32 {
+        if self.dtype != DType::Int16 || self.dtype_of(t) == DType::Int16 {
+            return self.tensor_of[t];
+        }
+        if let Some(w) = self.wide_copy[t] {
+            return w;
+        }
+        let name = format!("{}/as_int16", self.tf.tensors[self.tensor_of[t] as usize].name);
+        let q = self.op_quant(t);
+        let w = self.act(name, shape, q);
+        self.tf
+            .op(OpKind::Quantize, vec![self.tensor_of[t]], vec![w]);
+        self.wide_copy[t] = Some(w);
+        w
+    }
+
+    /// The TFLite tensor of graph tensor `t`, written by the current node's last operator as
+    /// `out`: `out` itself, or for an int8 tensor written by a 16x8 operator the int8 tensor
+    /// a `QUANTIZE` of `out` gives (`out` renamed `<name>/int16`).
+    fn result(&mut self, t: TensorId, out: i32) -> i32 {
+        if self.dtype != DType::Int16 || self.dtype_of(t) == DType::Int16 {
+            return out;
+        }
+        let wide = &mut self.tf.tensors[out as usize];
+        let name = std::mem::replace(&mut wide.name, String::new());
+        wide.name = format!("{name}/int16");
+        let shape = wide.shape.clone();
+        let q = self.quant(t);
+        let narrow = self.tf.push(Tensor {
+            name,
+            shape,
+            dtype: DType::Int8,
+            data: None,
+            quant: Some(Quant::tensor(q.scale, q.zero_point)),
+        });
+        self.tf.op(OpKind::Quantize, vec![out], vec![narrow]);
+        narrow
     }
 
     fn act(&mut self, name: String, shape: [usize; 3], q: TensorQuant) -> i32 {
@@ -322,62 +405,54 @@ fn activation(act_min: i32, act_max: i32, zp: i32, dtype: DType, node: &str) -> 
     }
 }
 
-/// The activations' type of `model`'s TFLite form: int8, or int16 when every tensor is int16
-/// (TFLite's 16x8 operators take and give int16 only, so a mixed blob has no such form).
-fn activation_type(model: &Model<'_>) -> Result<DType> {
-    use eca_grasp::kernels::Precision;
-    if model.is_int8() {
-        return Ok(DType::Int8);
-    }
-    let n = model.graph().tensor_count();
-    let wide = (0..n)
-        .filter(|&t| model.precision(t as TensorId) == Precision::Int16)
-        .count();
-    if wide != n {
-        bail!(
-            "{wide} of its {n} tensors are int16: a mixed int8/int16 blob has no TFLite form (TFLite's 16x8 operators take and give int16 only); quantize with --precision int16 (every tensor) or int8"
-        );
-    }
-    Ok(DType::Int16)
-}
-
 /// Lowers a validated blob to TFLite.
 pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
-    let dtype = activation_type(model)?;
+    let graph = *model.graph();
+    let n_tensors = graph.tensor_count();
     let mut l = Lowering {
         model,
         tf: TfModel {
             description: description.to_string(),
             ..Default::default()
         },
-        dtype,
+        dtype: DType::Int8,
+        tensor_of: Vec::with_capacity(n_tensors),
+        wide_copy: vec![None; n_tensors],
     };
-    let graph = *model.graph();
     let in_shape = graph.input_shape();
     let q0 = l.quant(0);
+    l.dtype = l.dtype_of(0);
     let input = l.act("input".into(), [in_shape.h, in_shape.w, in_shape.c], q0);
     l.tf.inputs = vec![input];
-    let mut tensor_of = vec![input];
+    l.tensor_of.push(input);
     let mut filter_scales = Vec::with_capacity(graph.len());
     for (i, node) in graph.nodes().iter().enumerate() {
         let layer = model
             .layer(i)
             .ok_or_else(|| anyhow!("node {i}: no layer record"))?;
+        let wide = model.node_is_wide(i);
+        l.dtype = if wide { DType::Int16 } else { DType::Int8 };
+        let dtype = l.dtype;
         let src = node.inputs[0];
-        let x = tensor_of[src];
         let s_in = graph.shape(src);
         let s_out = node.out_shape;
-        let (qi, qo) = (l.quant(src), l.quant(i + 1));
+        let x = l.operand(src, [s_in.h, s_in.w, s_in.c]);
+        // The scales are the tensors'; an int8 tensor that a 16x8 operator reads or writes
+        // has zero point 0 there.
+        let (qi, qo) = (l.op_quant(src), l.op_quant(i + 1));
+        let out_dtype = l.dtype_of(i + 1);
         let name = node.label.to_string();
         let mut scales_here = None;
         let out = match (node.op, layer.params()) {
             (Op::Conv { spec, .. }, LayerParams::Conv(c)) => {
-                let (lo, hi) = if dtype == DType::Int16 {
+                let (lo, hi) = if wide {
                     (c.scalars.get_or_zero(0), c.scalars.get_or_zero(1))
                 } else {
                     (i32::from(c.act_min), i32::from(c.act_max))
                 };
-                let act = activation(lo, hi, qo.zero_point, dtype, &name)?;
+                // The clamp in the output's own type and zero point; the same activation on
+                // the 16x8 operator's int16 result gives the same values after the QUANTIZE.
+                let act = activation(lo, hi, l.quant(i + 1).zero_point, out_dtype, &name)?;
                 let mut scales = Vec::with_capacity(spec.out_c);
                 for o in 0..spec.out_c {
                     let r = Rescale::new(c.multiplier.get(o), c.shift.get(o));
@@ -390,9 +465,16 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
                     })?;
                     scales.push(s);
                 }
+                if wide && !model.conv_sums_wide(i) {
+                    bail!(
+                        "{name}: a format-{} blob's convolution from int8 to int16 keeps the int8 recipe, which no TFLite operator computes; quantize it again (format {} computes TFLite's 16x8 sums there)",
+                        model.format_version(),
+                        eca_grasp::blob::FORMAT_VERSION
+                    );
+                }
                 let bias32: Vec<i32> = c.bias.iter().collect();
                 let bias64: Vec<i64> = c.bias64.iter().collect();
-                let bias = if dtype == DType::Int16 {
+                let bias = if wide {
                     Bias::I64(&bias64)
                 } else {
                     Bias::I32(&bias32)
@@ -427,18 +509,21 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
             }
             (Op::Add, LayerParams::Add(a)) => {
                 let b_src = node.inputs[1];
-                let qb = l.quant(b_src);
-                // The record's scalars against TFLite's ADD recipe (its 16-bit one for int16).
-                let expect = if dtype == DType::Int16 {
-                    use eca_grasp::kernels::Precision::Int16;
+                let s_b = graph.shape(b_src);
+                let xb = l.operand(b_src, [s_b.h, s_b.w, s_b.c]);
+                let (qa, qb, qz) = (l.quant(src), l.quant(b_src), l.quant(i + 1));
+                // The record's scalars against TFLite's ADD recipe (its 16-bit one for a node
+                // touching int16, with the tensors' own scales and zero points).
+                let expect = if wide {
+                    let p = |t| model.precision(t);
                     eca_grasp::kernels::wide::WideAdd::from_quant(
-                        (qparams(qi), Int16),
-                        (qparams(qb), Int16),
-                        (qparams(qo), Int16),
+                        (qparams(qa), p(src)),
+                        (qparams(qb), p(b_src)),
+                        (qparams(qz), p(i + 1)),
                     )
                     .to_words()
                 } else {
-                    AddParams::from_quant(qparams(qi), qparams(qb), qparams(qo)).to_words()
+                    AddParams::from_quant(qparams(qa), qparams(qb), qparams(qz)).to_words()
                 };
                 let have = [
                     a.left_shift,
@@ -453,7 +538,7 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
                     bail!("{name}: the addition's parameters are not TFLite's ADD recipe for its tensors' scales");
                 }
                 let out = l.act(name, [s_out.h, s_out.w, s_out.c], qo);
-                l.tf.op(OpKind::Add, vec![x, tensor_of[b_src]], vec![out]);
+                l.tf.op(OpKind::Add, vec![x, xb], vec![out]);
                 out
             }
             (Op::Eca { .. }, LayerParams::Eca(e)) => eca(
@@ -490,13 +575,15 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
             }
             _ => bail!("node {i} ({name}): record does not match the graph"),
         };
+        debug_assert_eq!(dtype, l.dtype);
+        let out = l.result(i + 1, out);
         filter_scales.push(scales_here);
-        tensor_of.push(out);
+        l.tensor_of.push(out);
     }
-    l.tf.outputs = graph.outputs().iter().map(|&t| tensor_of[t]).collect();
+    l.tf.outputs = graph.outputs().iter().map(|&t| l.tensor_of[t]).collect();
     Ok(Lowered {
         model: l.tf,
-        tensor_of,
+        tensor_of: l.tensor_of,
         filter_scales,
     })
 }

@@ -151,6 +151,8 @@ pub enum OpKind {
         /// The axis.
         axis: i32,
     },
+    /// `QUANTIZE` of a quantized tensor to another type (int8 to int16 or back).
+    Quantize,
 }
 
 impl OpKind {
@@ -175,6 +177,7 @@ impl OpKind {
             OpKind::Pad => (B::Pad, 2),
             OpKind::StridedSlice => (B::StridedSlice, 2),
             OpKind::Concat { .. } => (B::Concatenation, 2),
+            OpKind::Quantize => (B::Quantize, 2),
         }
     }
 
@@ -193,6 +196,7 @@ impl OpKind {
             OpKind::Pad => "PAD",
             OpKind::StridedSlice => "STRIDED_SLICE",
             OpKind::Concat { .. } => "CONCATENATION",
+            OpKind::Quantize => "QUANTIZE",
         }
     }
 }
@@ -471,7 +475,7 @@ fn builtin_options(kind: &OpKind) -> Option<fb::BuiltinOptions> {
         OpKind::Mean { keep_dims } => O::ReducerOptions(Box::new(fb::ReducerOptions {
             keep_dims: *keep_dims,
         })),
-        OpKind::Logistic => return None,
+        OpKind::Logistic | OpKind::Quantize => return None,
         OpKind::Reshape { new_shape } => O::ReshapeOptions(Box::new(fb::ReshapeOptions {
             new_shape: Some(new_shape.clone()),
         })),
@@ -573,6 +577,7 @@ fn read_kind(
         (B::Pad, _) => OpKind::Pad,
         (B::StridedSlice, _) => OpKind::StridedSlice,
         (B::Concatenation, Some(R::ConcatenationOptions(o))) => OpKind::Concat { axis: o.axis()? },
+        (B::Quantize, _) => OpKind::Quantize,
         (code, _) => bail!("operator {code:?} is not one the exporter writes"),
     })
 }

@@ -40,3 +40,42 @@ pub fn model_and_inputs(spec: NetSpec, seed: u64) -> (FloatModel, Vec<Tensor>) {
         .collect();
     (model, inputs)
 }
+
+/// The version-3 form of a format-4 mixed blob: each convolution from an int8 to an int16
+/// tensor with its bias back to int32 (the int8 recipe's record, as the quantizer wrote
+/// format 3), written as version 3.
+pub fn as_version_3(blob: &[u8]) -> Vec<u8> {
+    use eca_grasp::blob::{write_blob_format, LayerRecord, Model, TensorQuant};
+    use eca_grasp::graph::Op;
+    use eca_grasp::kernels::Precision;
+    let m = Model::from_bytes(blob).unwrap();
+    let g = *m.graph();
+    let mut records = Vec::new();
+    for i in 0..g.len() {
+        let v = m.layer(i).unwrap();
+        let mut sections: Vec<Vec<u8>> = v.sections().iter().map(|s| s.to_vec()).collect();
+        let node = g.node(i);
+        if matches!(node.op, Op::Conv { .. })
+            && m.precision(node.inputs[0]) == Precision::Int8
+            && m.precision(i + 1) == Precision::Int16
+        {
+            sections[1] = sections[1]
+                .chunks_exact(8)
+                .flat_map(|b| {
+                    let v = i64::from_le_bytes(b.try_into().unwrap());
+                    i32::try_from(v).unwrap().to_le_bytes()
+                })
+                .collect();
+        }
+        records.push(LayerRecord {
+            op: v.op(),
+            scalars: v.scalars().to_vec(),
+            sections,
+        });
+    }
+    let quants: Vec<TensorQuant> = (0..g.tensor_count())
+        .map(|t| m.tensor_quant(t).unwrap())
+        .collect();
+    let precisions: Vec<Precision> = (0..g.tensor_count()).map(|t| m.precision(t)).collect();
+    write_blob_format(3, g.spec(), &quants, &precisions, &records, m.metadata()).unwrap()
+}

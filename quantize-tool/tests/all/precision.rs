@@ -45,7 +45,7 @@ fn float_heads(model: &FloatModel, inputs: &[Tensor]) -> Vec<[Vec<f32>; 4]> {
         .collect()
 }
 
-/// The int16 blob is format version 3 with every tensor int16, runs on the
+/// The int16 blob is format version 4 with every tensor int16, runs on the
 /// tensor schedule, and its output maps are closer to the float model's than the int8
 /// blob's, on all four architectures; the int8 blob is version 2 as before.
 #[test]
@@ -55,7 +55,7 @@ fn int16_blobs_run_and_beat_int8_on_every_architecture() {
         let b8 = blob(&model, &inputs, PrecisionMode::Int8);
         let b16 = blob(&model, &inputs, PrecisionMode::Int16);
         assert_eq!(u16::from_le_bytes([b8[8], b8[9]]), 2, "{spec:?}");
-        assert_eq!(u16::from_le_bytes([b16[8], b16[9]]), 3, "{spec:?}");
+        assert_eq!(u16::from_le_bytes([b16[8], b16[9]]), 4, "{spec:?}");
         let m = Model::from_bytes(&b16).unwrap();
         let n = m.graph().tensor_count();
         assert!(
@@ -258,10 +258,11 @@ fn entry(t: usize, b: usize) -> usize {
     HEADER_LEN + TENSOR_QUANT_LEN * t + b
 }
 
-/// Every precision rule of format version 3 has its typed error: an unknown code, heads of
-/// two precisions, an ECA (or pooling) that changes precision, an int16
+/// Every precision rule of format versions 3 and 4 has its typed error: an unknown code,
+/// heads of two precisions, an ECA (or pooling) that changes precision, an int16
 /// zero point other than 0, a wide addition's left shift above 15, and a convolution whose
-/// bias width no longer matches its input.
+/// bias width no longer matches its tensors' precisions (in version 3; the same forgery is a
+/// valid format-4 blob, which runs).
 #[test]
 fn forged_precisions_are_refused_with_typed_errors() {
     let spec = specs()[0];
@@ -327,9 +328,30 @@ fn forged_precisions_are_refused_with_typed_errors() {
             error: KernelError::LeftShift { found: 16 }
         })
     );
-    // Node 1 reads tensor 1 (int16, int64 bias); declare tensor 1 int8 and node 1's bias
-    // section is twice the length an int8 input's would be.
-    let e = forge(&|b| b[entry(1, 6)] = 0);
+    // Node 1 reads tensor 1 (int16, int64 bias) and writes tensor 2 (int16). Declared int8
+    // (zero point 0; node 0's clamp made int8's), tensor 1 makes node 1 a convolution from int8 to int16: in format 4
+    // that keeps TFLite's 16x8 sums, its int64 bias, and the forged blob parses and runs; in
+    // version 3 it takes the int8 recipe, and its bias section is twice the length an int32
+    // bias would be.
+    // Node 0, which writes tensor 1, clamps in int8 then.
+    let clamp_max =
+        eca_grasp::blob::layer_table_offset(graph.len()) + eca_grasp::blob::record::SCALARS + 4;
+    let narrow = |b: &mut Vec<u8>| {
+        b[entry(1, 6)] = 0;
+        b[clamp_max..clamp_max + 4].copy_from_slice(&127i32.to_le_bytes());
+    };
+    let mut m = b16.clone();
+    narrow(&mut m);
+    reseal(&mut m);
+    let parsed = Model::from_bytes(&m).expect("a format-4 convolution from int8 to int16");
+    assert!(parsed.conv_sums_wide(1));
+    let mut arena = vec![0u8; 1 << 22];
+    let mut r = Runner::new(parsed, eca_grasp::arena::align_arena(&mut arena)).unwrap();
+    r.run().expect("the forged blob that parses runs");
+    let e = forge(&|b| {
+        narrow(b);
+        b[8..10].copy_from_slice(&3u16.to_le_bytes());
+    });
     assert!(
         matches!(
             e,
@@ -531,3 +553,66 @@ fn the_cli_takes_a_budget_as_a_multiple() {
     assert!(!o.status.success() && err.contains("0.5x"), "{err}");
     assert!(!dir.path().join("half.egq").exists());
 }
+
+/// A version-3 mixed blob reads as it did: the format-4 blob of a mixed model rebuilt as
+/// version 3 (`as_version_3`) is, byte for byte, the blob the quantizer wrote at 4681c33
+/// (before format 4; its CRC-32 pinned from there), and gives the maps it gave there (their
+/// CRC pinned from there), on all three inputs; its convolutions from int8 to int16 keep the
+/// int8 recipe. The format-4 blob computes TFLite's 16x8 sums there instead, and its maps
+/// differ on at least one input.
+#[test]
+fn version_3_mixed_blobs_keep_the_int8_recipe() {
+    let spec = NetSpec::new(Arch::EcaGraspNet, 4, 2, 16, 16);
+    let (model, inputs) = model_and_inputs(spec, 3);
+    let graph = *model.graph();
+    let base = quantize_tool::precision::arena_bytes(&graph, &[]);
+    let v4 = quantize_model_with(
+        &model,
+        &inputs,
+        Method::MinMax,
+        PrecisionMode::Auto,
+        Some(base + base / 2),
+        "t",
+    )
+    .unwrap()
+    .blob;
+    assert_eq!(u16::from_le_bytes([v4[8], v4[9]]), 4);
+    let m = Model::from_bytes(&v4).unwrap();
+    let boundaries = (0..graph.len())
+        .filter(|&i| {
+            matches!(graph.node(i).op, Op::Conv { .. })
+                && m.precision(graph.node(i).inputs[0]) == Precision::Int8
+                && m.precision(i + 1) == Precision::Int16
+        })
+        .count();
+    assert!(boundaries > 0, "no convolution from int8 to int16");
+    let v3 = crate::common::as_version_3(&v4);
+    assert_eq!(
+        (v3.len(), eca_grasp::blob::crc32(&v3)),
+        (V3_BLOB.0, V3_BLOB.1),
+        "not the version-3 blob of 4681c33"
+    );
+    let mut e3 = Int8Engine::with_schedule(&v3, Schedule::Tensors).unwrap();
+    let mut e4 = Int8Engine::with_schedule(&v4, Schedule::Tensors).unwrap();
+    let mut differ = 0;
+    for (x, &want) in inputs.iter().zip(&V3_MAPS) {
+        let a = e3.run(x, |_, _| {}).unwrap().maps_crc32();
+        assert_eq!(
+            a, want,
+            "the version-3 blob's maps are not those of 4681c33"
+        );
+        let b = e4.run(x, |_, _| {}).unwrap().maps_crc32();
+        differ += usize::from(a != b);
+    }
+    assert!(
+        differ > 0,
+        "the format-4 blob gave the version-3 maps on every input"
+    );
+}
+
+/// The blob `version_3_mixed_blobs_keep_the_int8_recipe` rebuilds, as the quantizer wrote it
+/// at 4681c33 (format 3): length and CRC-32 of its bytes.
+const V3_BLOB: (usize, u32) = (13160, 0x2144_df1c);
+
+/// That blob's maps at 4681c33 (`Int8Frame::maps_crc32`), on the three inputs.
+const V3_MAPS: [u32; 3] = [0x39d1_b76b, 0xcfe1_245d, 0x7211_51e9];

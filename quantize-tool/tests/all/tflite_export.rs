@@ -403,19 +403,192 @@ fn all_int16_blobs_export_as_16x8_models() {
     }
 }
 
-/// A mixed int8/int16 blob has no 16x8 form (TFLite's 16x8 operators take and give int16
-/// only): refused with a one-line error.
+/// A mixed blob of each architecture (`--precision auto` within 1.5 times the int8 tensor
+/// arena, random weights, generated scenes) exports node by node, checked here with code of
+/// its own on the read-back file: every graph tensor keeps its precision, scale and zero
+/// point; every operator but `QUANTIZE` takes and gives one activation type (TFLite's 16x8
+/// operators int16 only), int16 at zero point 0; each int8 tensor that a node on int16
+/// reads has one int16 copy `<label>/as_int16` at its scale (zero point 0) made by a `QUANTIZE`
+/// of it, and each int8 output of such a node is a `QUANTIZE` of `<label>/int16` at its scale
+/// (zero point 0); a convolution on int16 has the blob's int64 biases, one from int8 to int16
+/// among them. (That LiteRT computes the runtime's maps on such files is .ci/litert.sh's.)
 #[test]
-fn mixed_blobs_are_refused() {
+fn mixed_blobs_export_with_a_quantize_at_each_boundary() {
     use eca_grasp::kernels::Precision;
-    let mixed = blob_with_precisions(NetSpec::new(Arch::GrConvNet3, 4, 4, 32, 32), 4, |g| {
-        let mut p = vec![Precision::Int8; g.tensor_count()];
-        p[3] = Precision::Int16;
-        p
-    });
-    let msg = format!("{:#}", export_bytes(&mixed).unwrap_err());
+    use quantize_tool::precision::PrecisionMode;
+    for (arch, n, c, size) in [
+        (Arch::EcaGraspNet, 4, 8, 32),
+        (Arch::GrConvNet3, 4, 8, 32),
+        (Arch::GgCnn, 1, 8, 48),
+        (Arch::GgCnn2, 1, 4, 32),
+    ] {
+        let spec = NetSpec::new(arch, n, c, size, size);
+        let (model, inputs) = crate::common::model_and_inputs(spec, 5);
+        let graph = *model.graph();
+        let base = quantize_tool::precision::arena_bytes(&graph, &[]);
+        let blob = quantize_tool::pipeline::quantize_model_with(
+            &model,
+            &inputs,
+            DEFAULT_METHOD,
+            PrecisionMode::Auto,
+            Some(base + base / 2),
+            "mixed export test",
+        )
+        .unwrap()
+        .blob;
+        let m = Model::from_bytes(&blob).unwrap();
+        let prec = |t: usize| m.precision(t);
+        let int16 = (0..graph.tensor_count())
+            .filter(|&t| prec(t) == Precision::Int16)
+            .count();
+        assert!(
+            int16 > 0 && int16 < graph.tensor_count(),
+            "{arch:?}: not mixed ({int16} int16 tensors)"
+        );
+        let (bytes, _) = export_bytes(&blob).unwrap();
+        let back = TfModel::from_bytes(&bytes).unwrap();
+        let dtype = |p: Precision| match p {
+            Precision::Int8 => DType::Int8,
+            Precision::Int16 => DType::Int16,
+        };
+        let label = |t: usize| {
+            if t == 0 {
+                "input"
+            } else {
+                graph.node(t - 1).label
+            }
+        };
+        let index_of = |name: &str| {
+            back.tensors
+                .iter()
+                .position(|t| t.name == name)
+                .unwrap_or_else(|| panic!("{arch:?}: no tensor {name}")) as i32
+        };
+        // Every graph tensor: its precision, scale and zero point.
+        for t in 0..graph.tensor_count() {
+            let tt = tensor(&back, label(t));
+            let q = m.tensor_quant(t).unwrap();
+            let tq = tt.quant.as_ref().unwrap();
+            assert_eq!(tt.dtype, dtype(prec(t)), "{arch:?} {}", label(t));
+            assert_eq!(
+                (tq.scale.as_slice(), tq.zero_point.as_slice()),
+                (&[q.scale][..], &[i64::from(q.zero_point)][..]),
+                "{arch:?} {}",
+                label(t)
+            );
+        }
+        // One activation type per operator but QUANTIZE; int16 at zero point 0.
+        for op in &back.operators {
+            let acts: Vec<_> = op
+                .inputs
+                .iter()
+                .chain(&op.outputs)
+                .filter(|&&i| i >= 0 && back.tensors[i as usize].data.is_none())
+                .map(|&i| &back.tensors[i as usize])
+                .collect();
+            for t in &acts {
+                if t.dtype == DType::Int16 {
+                    assert_eq!(t.quant.as_ref().unwrap().zero_point, [0], "{}", t.name);
+                }
+            }
+            if op.kind != OpKind::Quantize {
+                assert!(
+                    acts.iter().all(|t| t.dtype == acts[0].dtype),
+                    "{arch:?}: {} mixes types",
+                    op.kind.name()
+                );
+            }
+        }
+        // The conversions: exactly one per int8 tensor a node on int16 reads, and one per
+        // int8 output of such a node.
+        let mut want = 0;
+        let quantize_of = |from: i32, to: i32| {
+            back.operators
+                .iter()
+                .filter(|o| o.kind == OpKind::Quantize && o.inputs == [from] && o.outputs == [to])
+                .count()
+        };
+        let mut read_wide = vec![false; graph.tensor_count()];
+        let mut boundary_convs = 0;
+        for (i, node) in graph.nodes().iter().enumerate() {
+            if !m.node_is_wide(i) {
+                continue;
+            }
+            for &t in node.inputs() {
+                read_wide[t] |= prec(t) == Precision::Int8;
+            }
+            if prec(i + 1) == Precision::Int8 {
+                let wide = tensor(&back, &format!("{}/int16", node.label));
+                let q = m.tensor_quant(i + 1).unwrap();
+                let wq = wide.quant.as_ref().unwrap();
+                assert_eq!(wide.dtype, DType::Int16);
+                assert_eq!(
+                    (wq.scale.as_slice(), wq.zero_point.as_slice()),
+                    (&[q.scale][..], &[0i64][..])
+                );
+                let from = index_of(&format!("{}/int16", node.label));
+                assert_eq!(quantize_of(from, index_of(node.label)), 1, "{}", node.label);
+                want += 1;
+            }
+            if let Some(LayerParams::Conv(c)) = m.layer(i).map(|l| l.params()) {
+                assert!(c.bias.is_empty() && c.bias64.len() == node.out_shape.c);
+                let b: Vec<u8> = c.bias64.iter().flat_map(|b| b.to_le_bytes()).collect();
+                for t in back.tensors.iter().filter(|t| {
+                    t.name == format!("{}/bias", node.label)
+                        || (t.name.starts_with(&format!("{}/phase", node.label))
+                            && t.name.ends_with("/bias"))
+                }) {
+                    assert_eq!(t.dtype, DType::Int64, "{}", t.name);
+                    assert_eq!(t.data.as_deref(), Some(b.as_slice()), "{}", t.name);
+                }
+                boundary_convs += usize::from(prec(node.inputs[0]) == Precision::Int8);
+            }
+        }
+        for (t, _) in read_wide.iter().enumerate().filter(|(_, &r)| r) {
+            let copy = tensor(&back, &format!("{}/as_int16", label(t)));
+            let q = m.tensor_quant(t).unwrap();
+            let cq = copy.quant.as_ref().unwrap();
+            assert_eq!(copy.dtype, DType::Int16);
+            assert_eq!(
+                (cq.scale.as_slice(), cq.zero_point.as_slice()),
+                (&[q.scale][..], &[0i64][..])
+            );
+            let to = index_of(&format!("{}/as_int16", label(t)));
+            assert_eq!(quantize_of(index_of(label(t)), to), 1, "{}", label(t));
+            want += 1;
+        }
+        assert!(want > 0, "{arch:?}: no boundary");
+        assert_eq!(op_count(&back, "QUANTIZE"), want, "{arch:?}");
+        assert!(
+            boundary_convs > 0,
+            "{arch:?}: no convolution from int8 to int16"
+        );
+    }
+}
+
+/// A version-3 mixed blob (its convolutions from int8 to int16 on the int8 recipe, which no
+/// TFLite operator computes) is refused with a one-line error that says to quantize again.
+#[test]
+fn version_3_mixed_blobs_are_refused() {
+    use quantize_tool::precision::PrecisionMode;
+    let spec = NetSpec::new(Arch::GrConvNet3, 4, 4, 32, 32);
+    let (model, inputs) = crate::common::model_and_inputs(spec, 4);
+    let base = quantize_tool::precision::arena_bytes(model.graph(), &[]);
+    let v4 = quantize_tool::pipeline::quantize_model_with(
+        &model,
+        &inputs,
+        DEFAULT_METHOD,
+        PrecisionMode::Auto,
+        Some(base + base / 2),
+        "t",
+    )
+    .unwrap()
+    .blob;
+    assert!(export_bytes(&v4).is_ok());
+    let v3 = crate::common::as_version_3(&v4);
+    let msg = format!("{:#}", export_bytes(&v3).unwrap_err());
     assert!(
-        msg.contains("mixed int8/int16") && !msg.contains('\n'),
+        msg.contains("int8 recipe") && msg.contains("quantize it again") && !msg.contains('\n'),
         "{msg}"
     );
 }

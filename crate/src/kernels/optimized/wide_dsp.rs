@@ -616,10 +616,11 @@ fn store_col(
     for c in 0..nc {
         for (q, &opx) in pixels.iter().enumerate().take(col.np as usize) {
             let a = bias[c] + acc[c][q];
-            let v = match p.input {
+            let v = if p.bias.wide_sums() {
+                rescale64[c].finish(&p.output, a)
+            } else {
                 // The int8 recipe: wrapping int32, gemmlowp's rounding.
-                Precision::Int8 => p.output.finish(rescale[c].apply(a as i32)),
-                Precision::Int16 => rescale64[c].finish(&p.output, a),
+                p.output.finish(rescale[c].apply(a as i32))
             };
             let i = opx * oc + o + c;
             store(row, p.output.precision, i, v);

@@ -337,10 +337,10 @@ pub fn random_model(spec: NetSpec, seed: u64) -> RandomModel {
     }
 }
 
-/// A random model of format version 3: the tensors of `int16` (a tensor mask, bit `t`)
+/// A random model of format version 4: the tensors of `int16` (a tensor mask, bit `t`)
 /// int16 with zero point 0, widened where the graph needs one precision (an ECA, pooling or
-/// upsampling output as its input; the heads as head 0); a convolution reading an int16 tensor
-/// gets an int64 bias and a shift of at most 7, an addition touching one a left shift of at
+/// upsampling output as its input; the heads as head 0); a convolution reading or writing an
+/// int16 tensor gets an int64 bias and a shift of at most 7, an addition touching one a left shift of at
 /// most 15, every int16 output the int16 clamp.
 pub fn random_blob_mixed(spec: NetSpec, seed: u64, int16: u64) -> Vec<u8> {
     use eca_grasp::kernels::Precision;
@@ -383,7 +383,8 @@ pub fn random_blob_mixed(spec: NetSpec, seed: u64, int16: u64) -> Vec<u8> {
                 } else if relu {
                     r.scalars[0] = zp;
                 }
-                if wa {
+                // TFLite's 16x8 sums (format 4): an int16 input or output.
+                if wa || wo {
                     let bias: Vec<u8> = (0..cs.out_c)
                         .flat_map(|_| rng.range(-1 << 40, 1 << 40).to_le_bytes())
                         .collect();
