@@ -182,7 +182,7 @@ int main(int argc, char **argv) {
     fix_crc(forged, blob_len);
     EXPECT(EG_ERR_BLOB_FORMAT, eg_model_open(&m, forged, blob_len));
     memcpy(forged, blob, blob_len);
-    forged[8] = 4; /* format version 4 (this reader reads 1 to 3), CRC fixed */
+    forged[8] = 5; /* format version 5 (this reader reads 1 to 4), CRC fixed */
     fix_crc(forged, blob_len);
     EXPECT(EG_ERR_BLOB_FORMAT, eg_model_open(&m, forged, blob_len));
     memcpy(forged, blob, blob_len);

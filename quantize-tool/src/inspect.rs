@@ -52,7 +52,7 @@ pub struct LayerInfo {
     /// The order of a convolution's weights (`ohwi`, or `columns` in a blob packed for the
     /// Cortex-M55); `None` for the other ops.
     pub weight_layout: Option<String>,
-    /// The output tensor's precision (`int8`, or `int16` in a format-version-3 blob).
+    /// The output tensor's precision (`int8`, or `int16` in a blob of format version 3 or 4).
     pub out_precision: String,
 }
 
@@ -155,7 +155,7 @@ pub struct InspectReport {
     pub input_scale: f32,
     /// Input tensor zero point.
     pub input_zero_point: i32,
-    /// The input tensor's precision (`int8`, or `int16` in a format-version-3 blob).
+    /// The input tensor's precision (`int8`, or `int16` in a blob of format version 3 or 4).
     pub input_precision: String,
     /// The int16 tensors (the input is tensor 0, node `i`'s output tensor `i + 1`): what a
     /// firmware build is told to plan its arena for (`FW_INT16`).

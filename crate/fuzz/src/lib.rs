@@ -170,7 +170,7 @@ pub fn base(spec: NetSpec, seed: u64) -> Vec<u8> {
 }
 
 /// Built-in blobs: one per [`SPECS`] entry, then the first two specs with every tensor int16
-/// (format version 3, [`base_int16`]), then the first two with int8 and int16 tensors mixed
+/// (format version 4, [`base_int16`]), then the first two with int8 and int16 tensors mixed
 /// ([`base_mixed`]).
 pub const BASES: usize = SPECS.len() + 4;
 
@@ -328,7 +328,8 @@ pub fn base_mixed(spec: NetSpec, seed: u64) -> Vec<u8> {
                 let out = p[i + 1];
                 let zp = quants[i + 1].zero_point;
                 let lo = if relu { zp } else { out.min() };
-                if wide(node.inputs[0]) {
+                // TFLite's 16x8 sums (format 4): an int16 input or output.
+                if wide(node.inputs[0]) || wide(i + 1) {
                     let bias: Vec<i64> = (0..cs.out_c)
                         .map(|_| rng.range(-5_000_000, 5_000_000))
                         .collect();

@@ -223,7 +223,10 @@ impl Lowering<'_> {
         if let Some(w) = self.wide_copy[t] {
             return w;
         }
-        let name = format!("{}/as_int16", self.tf.tensors[self.tensor_of[t] as usize].name);
+        let name = format!(
+            "{}/as_int16",
+            self.tf.tensors[self.tensor_of[t] as usize].name
+        );
         let q = self.op_quant(t);
         let w = self.act(name, shape, q);
         self.tf
@@ -240,7 +243,7 @@ impl Lowering<'_> {
             return out;
         }
         let wide = &mut self.tf.tensors[out as usize];
-        let name = std::mem::replace(&mut wide.name, String::new());
+        let name = std::mem::take(&mut wide.name);
         wide.name = format!("{name}/int16");
         let shape = wide.shape.clone();
         let q = self.quant(t);

@@ -268,8 +268,8 @@ fn edited_blob(blob: &Path, name: &str, edit: impl FnOnce(&mut Vec<u8>)) -> Path
 #[test]
 fn blob_of_another_version_or_corrupt() {
     let (dir, blob) = with_blob();
-    let v4 = edited_blob(&blob, "v4.egq", |b| {
-        b[header::VERSION..header::VERSION + 2].copy_from_slice(&4u16.to_le_bytes())
+    let v5 = edited_blob(&blob, "v5.egq", |b| {
+        b[header::VERSION..header::VERSION + 2].copy_from_slice(&5u16.to_le_bytes())
     });
     let flipped = edited_blob(&blob, "flipped.egq", |b| {
         let i = b.len() / 2;
@@ -286,7 +286,7 @@ fn blob_of_another_version_or_corrupt() {
     let json = dir.path().join("eval.json");
     let size = SIZE.to_string();
     for (bad, what) in [
-        (&v4, "version 4"),
+        (&v5, "version 5"),
         (&flipped, "CRC"),
         (&truncated, "truncated"),
     ] {
