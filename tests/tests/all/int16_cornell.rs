@@ -51,7 +51,7 @@ pub(crate) const NETS: [Net; 4] = [
         size: 224,
         float_correct: 41,
         int16: (41, 50),
-        auto: (42, 49, 8),
+        auto: (40, 48, 10),
     },
     Net {
         name: "GG-CNN",

@@ -4,7 +4,8 @@
 //! default MSE method for the int8 tensors, `auto` measuring on 8 of them). Each network is
 //! checked at the budget and, where that misses the bounds (top-1 agreement
 //! of at least 0.98 and the float model's accuracy), at the smallest budget tried that meets
-//! them: 1.25, 1.5, 1.75 or 2 times the int8 streamed arena. Every figure is the README's.
+//! them (1.25, 1.5, 1.75 or 2 times the int8 streamed arena), or at 2 times where none does.
+//! Every figure is the README's.
 //!
 //! `#[ignore]`d (minutes). CI runs `eca_graspnet_within_the_streamed_arena` in its heavy step;
 //! `cargo test --release -p eca-grasp-tests --test all -- --ignored int16_streamed_cornell::
@@ -52,20 +53,22 @@ const ECA_GRASPNET: Net = Net {
     size: 224,
     float_correct: 43,
     int8_arena: 284_928,
+    // No budget tried (1, 1.25, 1.5, 1.75, 2 x) meets the bounds with the nearest codes in
+    // format 4 (1.75 x did in format 3); GPTQ's codes do within 1 x (README).
     budgets: &[
         AtBudget {
             ratio: (1, 1),
             arena: 284_928,
             int16: 12,
-            correct: 43,
+            correct: 44,
             agree: 48,
         },
         AtBudget {
-            ratio: (7, 4),
+            ratio: (2, 1),
             arena: 436_992,
             int16: 22,
             correct: 44,
-            agree: 50,
+            agree: 48,
         },
     ],
 };
@@ -79,13 +82,24 @@ const OTHERS: [Net; 3] = [
         size: 224,
         float_correct: 41,
         int8_arena: 284_928,
-        budgets: &[AtBudget {
-            ratio: (1, 1),
-            arena: 284_928,
-            int16: 3,
-            correct: 41,
-            agree: 50,
-        }],
+        // No budget tried meets the bounds with the nearest codes in format 4 (1 x did in
+        // format 3).
+        budgets: &[
+            AtBudget {
+                ratio: (1, 1),
+                arena: 284_928,
+                int16: 5,
+                correct: 41,
+                agree: 47,
+            },
+            AtBudget {
+                ratio: (2, 1),
+                arena: 408_160,
+                int16: 10,
+                correct: 41,
+                agree: 47,
+            },
+        ],
     },
     Net {
         name: "GG-CNN",
@@ -111,24 +125,14 @@ const OTHERS: [Net; 3] = [
         size: 300,
         float_correct: 22,
         int8_arena: 332_400,
-        // No budget meets the bounds: every tensor int16 (2x) agrees on 48 of 50, the
-        // int8 weights' limit (README).
-        budgets: &[
-            AtBudget {
-                ratio: (1, 1),
-                arena: 332_400,
-                int16: 4,
-                correct: 23,
-                agree: 48,
-            },
-            AtBudget {
-                ratio: (2, 1),
-                arena: 589_200,
-                int16: 17,
-                correct: 21,
-                agree: 48,
-            },
-        ],
+        // Meets the bounds within the budget in format 4 (no budget did in format 3).
+        budgets: &[AtBudget {
+            ratio: (1, 1),
+            arena: 332_400,
+            int16: 4,
+            correct: 22,
+            agree: 49,
+        }],
     },
 ];
 
