@@ -179,13 +179,13 @@ fn version_1_blobs_are_read_unchanged() {
                 offset: rec(&g, conv) + record::FLAGS
             }
         );
-        for version in [0u16, 4] {
+        for version in [0u16, FORMAT_VERSION + 1] {
             let mut b = blob.clone();
             b[header::VERSION..header::VERSION + 2].copy_from_slice(&version.to_le_bytes());
             reseal(&mut b);
             assert!(matches!(
                 Model::from_bytes(&b).unwrap_err(),
-                BlobError::UnsupportedVersion { found, expected: 3 } if found == version
+                BlobError::UnsupportedVersion { found, expected: FORMAT_VERSION } if found == version
             ));
         }
     }

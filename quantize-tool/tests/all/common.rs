@@ -79,3 +79,23 @@ pub fn as_version_3(blob: &[u8]) -> Vec<u8> {
     let precisions: Vec<Precision> = (0..g.tensor_count()).map(|t| m.precision(t)).collect();
     write_blob_format(3, g.spec(), &quants, &precisions, &records, m.metadata()).unwrap()
 }
+
+/// `--precision auto` of `model`, calibrated on `inputs` (method `method`), within 1.5 times
+/// its all-int8 tensor arena: a mixed blob (metadata `t`).
+pub fn mixed_blob(
+    model: &FloatModel,
+    inputs: &[Tensor],
+    method: quantize_tool::calibrate::Method,
+) -> Vec<u8> {
+    let base = quantize_tool::precision::arena_bytes(model.graph(), &[]);
+    quantize_tool::pipeline::quantize_model_with(
+        model,
+        inputs,
+        method,
+        quantize_tool::precision::PrecisionMode::Auto,
+        Some(base + base / 2),
+        "t",
+    )
+    .unwrap()
+    .blob
+}

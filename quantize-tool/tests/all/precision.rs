@@ -377,17 +377,7 @@ fn mutated_int16_blobs_that_parse_run() {
     let (model, inputs) = model_and_inputs(spec, 3);
     let b16 = blob(&model, &inputs, PrecisionMode::Int16);
     let graph = *model.graph();
-    let base = quantize_tool::precision::arena_bytes(&graph, &[]);
-    let mixed = quantize_model_with(
-        &model,
-        &inputs,
-        Method::MinMax,
-        PrecisionMode::Auto,
-        Some(base + base / 2),
-        "t",
-    )
-    .unwrap()
-    .blob;
+    let mixed = crate::common::mixed_blob(&model, &inputs, Method::MinMax);
     let m = Model::from_bytes(&mixed).unwrap();
     let int16 = (0..graph.tensor_count())
         .filter(|&t| m.precision(t) == Precision::Int16)
@@ -565,17 +555,7 @@ fn version_3_mixed_blobs_keep_the_int8_recipe() {
     let spec = NetSpec::new(Arch::EcaGraspNet, 4, 2, 16, 16);
     let (model, inputs) = model_and_inputs(spec, 3);
     let graph = *model.graph();
-    let base = quantize_tool::precision::arena_bytes(&graph, &[]);
-    let v4 = quantize_model_with(
-        &model,
-        &inputs,
-        Method::MinMax,
-        PrecisionMode::Auto,
-        Some(base + base / 2),
-        "t",
-    )
-    .unwrap()
-    .blob;
+    let v4 = crate::common::mixed_blob(&model, &inputs, Method::MinMax);
     assert_eq!(u16::from_le_bytes([v4[8], v4[9]]), 4);
     let m = Model::from_bytes(&v4).unwrap();
     let boundaries = (0..graph.len())

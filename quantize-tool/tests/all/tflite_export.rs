@@ -415,7 +415,6 @@ fn all_int16_blobs_export_as_16x8_models() {
 #[test]
 fn mixed_blobs_export_with_a_quantize_at_each_boundary() {
     use eca_grasp::kernels::Precision;
-    use quantize_tool::precision::PrecisionMode;
     for (arch, n, c, size) in [
         (Arch::EcaGraspNet, 4, 8, 32),
         (Arch::GrConvNet3, 4, 8, 32),
@@ -425,17 +424,7 @@ fn mixed_blobs_export_with_a_quantize_at_each_boundary() {
         let spec = NetSpec::new(arch, n, c, size, size);
         let (model, inputs) = crate::common::model_and_inputs(spec, 5);
         let graph = *model.graph();
-        let base = quantize_tool::precision::arena_bytes(&graph, &[]);
-        let blob = quantize_tool::pipeline::quantize_model_with(
-            &model,
-            &inputs,
-            DEFAULT_METHOD,
-            PrecisionMode::Auto,
-            Some(base + base / 2),
-            "mixed export test",
-        )
-        .unwrap()
-        .blob;
+        let blob = crate::common::mixed_blob(&model, &inputs, DEFAULT_METHOD);
         let m = Model::from_bytes(&blob).unwrap();
         let prec = |t: usize| m.precision(t);
         let int16 = (0..graph.tensor_count())
@@ -570,20 +559,9 @@ fn mixed_blobs_export_with_a_quantize_at_each_boundary() {
 /// TFLite operator computes) is refused with a one-line error that says to quantize again.
 #[test]
 fn version_3_mixed_blobs_are_refused() {
-    use quantize_tool::precision::PrecisionMode;
     let spec = NetSpec::new(Arch::GrConvNet3, 4, 4, 32, 32);
     let (model, inputs) = crate::common::model_and_inputs(spec, 4);
-    let base = quantize_tool::precision::arena_bytes(model.graph(), &[]);
-    let v4 = quantize_tool::pipeline::quantize_model_with(
-        &model,
-        &inputs,
-        DEFAULT_METHOD,
-        PrecisionMode::Auto,
-        Some(base + base / 2),
-        "t",
-    )
-    .unwrap()
-    .blob;
+    let v4 = crate::common::mixed_blob(&model, &inputs, DEFAULT_METHOD);
     assert!(export_bytes(&v4).is_ok());
     let v3 = crate::common::as_version_3(&v4);
     let msg = format!("{:#}", export_bytes(&v3).unwrap_err());
