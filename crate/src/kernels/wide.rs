@@ -309,7 +309,7 @@ pub struct WideConv<'a> {
     pub weights: &'a [i8],
     /// The order of `weights`.
     pub layout: WeightLayout,
-    /// Per output channel bias (its width is the input's: [`ConvBias::input`]).
+    /// Per output channel bias; its width chooses the arithmetic ([`ConvBias::wide_sums`]).
     pub bias: ConvBias<'a>,
     /// Per output channel Q31 multiplier.
     pub multiplier: I32s<'a>,
