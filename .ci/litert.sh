@@ -66,32 +66,27 @@ check ggcnn2 "$SHARED/models/ggcnn2_cornell_depth.safetensors" --min-agree 48
 # README's figures are LITERT16_IMAGES=50 LITERT16_ALL=1), the blobs calibrated on all 50 as
 # above.
 N16="${LITERT16_IMAGES:-10}"
-echo "== litert: every tensor int16 (16x8 models), $N16 images: GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2) top-1 agreement on all"
-PRECISION=int16 check grconvnet3-int16 "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" --images "$N16" --exact
-PRECISION=int16 check ggcnn-int16 "$SHARED/models/ggcnn_cornell_depth.safetensors" --images "$N16" --exact
-PRECISION=int16 check eca-graspnet-c16-int16 models/eca-graspnet-c16.safetensors --images "$N16" --min-agree "$N16"
-# GG-CNN2 (its upsampling computed by each side's own arithmetic, as in int8) with
-# LITERT16_ALL=1 only, to keep CI's time.
-if [ -n "${LITERT16_ALL:-}" ]; then
-    PRECISION=int16 check ggcnn2-int16 "$SHARED/models/ggcnn2_cornell_depth.safetensors" --images "$N16" --min-agree "$N16"
-fi
-echo "== litert: the 16x8 models compiled by Vela for the Ethos-U55-256: every operator on the NPU"
-echo "   (GG-CNN2 not: its RESIZE_BILINEARs stay on the CPU, as in its int8 file)"
-"$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" --config ethos-u55-256 --require-npu-only \
-    --output-dir "$WORK/vela16" --json "$WORK/vela16.json" \
-    "$WORK/grconvnet3-int16.tflite" "$WORK/ggcnn-int16.tflite" "$WORK/eca-graspnet-c16-int16.tflite"
-# Mixed blobs (`--precision auto`, the default budget: 1.5 times the int8 tensor arena), the
-# format-4 blobs whose TFLite form converts each int8 tensor into or out of a 16x8 operator by a
-# QUANTIZE, on the same images.
-echo "== litert: mixed int8/int16 models (--precision auto), $N16 images: GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2) top-1 agreement on all"
-PRECISION=auto check grconvnet3-auto "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" --images "$N16" --exact
-PRECISION=auto check ggcnn-auto "$SHARED/models/ggcnn_cornell_depth.safetensors" --images "$N16" --exact
-PRECISION=auto check eca-graspnet-c16-auto models/eca-graspnet-c16.safetensors --images "$N16" --min-agree "$N16"
-if [ -n "${LITERT16_ALL:-}" ]; then
-    PRECISION=auto check ggcnn2-auto "$SHARED/models/ggcnn2_cornell_depth.safetensors" --images "$N16" --min-agree "$N16"
-fi
-echo "== litert: the mixed models compiled by Vela for the Ethos-U55-256: every operator (the QUANTIZEs too) on the NPU"
-"$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" --config ethos-u55-256 --require-npu-only \
-    --output-dir "$WORK/vela-auto" --json "$WORK/vela-auto.json" \
-    "$WORK/grconvnet3-auto.tflite" "$WORK/ggcnn-auto.tflite" "$WORK/eca-graspnet-c16-auto.tflite"
+# wide_checks P: the four networks quantized with `--precision P` (int16: every tensor, a 16x8
+# model; auto: the mixed format-4 blob of the default budget, 1.5 times the int8 tensor arena,
+# whose TFLite form converts each int8 tensor into or out of a 16x8 operator by a QUANTIZE):
+# GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2, its
+# upsampling computed by each side's own arithmetic as in int8) top-1 agreement on all images;
+# then Vela for the Ethos-U55-256 must put every operator of the first three on the NPU (the
+# QUANTIZEs too; GG-CNN2's RESIZE_BILINEARs stay on the CPU, as in its int8 file).
+wide_checks() {
+    local p="$1"
+    echo "== litert: --precision $p, $N16 images: GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2) top-1 agreement on all"
+    PRECISION=$p check "grconvnet3-$p" "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" --images "$N16" --exact
+    PRECISION=$p check "ggcnn-$p" "$SHARED/models/ggcnn_cornell_depth.safetensors" --images "$N16" --exact
+    PRECISION=$p check "eca-graspnet-c16-$p" models/eca-graspnet-c16.safetensors --images "$N16" --min-agree "$N16"
+    if [ -n "${LITERT16_ALL:-}" ]; then
+        PRECISION=$p check "ggcnn2-$p" "$SHARED/models/ggcnn2_cornell_depth.safetensors" --images "$N16" --min-agree "$N16"
+    fi
+    echo "== litert: the --precision $p models compiled by Vela for the Ethos-U55-256: every operator on the NPU"
+    "$VENV/bin/python" tools/npu/vela_report.py --vela "$VENV/bin/vela" --config ethos-u55-256 --require-npu-only \
+        --output-dir "$WORK/vela-$p" --json "$WORK/vela-$p.json" \
+        "$WORK/grconvnet3-$p.tflite" "$WORK/ggcnn-$p.tflite" "$WORK/eca-graspnet-c16-$p.tflite"
+}
+wide_checks int16
+wide_checks auto
 echo "== litert: OK in $(( $(date +%s) - t_all )) s"

@@ -193,8 +193,9 @@ pub enum KernelError {
         /// The precision the bias is for.
         found: super::Precision,
     },
-    /// A 16x8 convolution channel whose accumulator can reach `2^47` (`|bias| + 32768 *
-    /// sum |w|`), beyond TFLite's 64-bit requantization.
+    /// A 16x8 convolution channel whose accumulator can reach `2^47` (`|bias| + X * sum |w|`,
+    /// `X` the largest `|x - zp|`: 32768 for an int16 input, 255 for an int8 one), beyond
+    /// TFLite's 64-bit requantization.
     Accumulator {
         /// The output channel.
         channel: usize,
@@ -281,8 +282,8 @@ impl fmt::Display for KernelError {
             ),
             KernelError::Accumulator { channel } => write!(
                 f,
-                "output channel {channel}'s 16x8 accumulator can reach 2^47 (|bias| + 32768 * \
-                 sum |w|), beyond the 64-bit requantization"
+                "output channel {channel}'s 16x8 accumulator can reach 2^47 (|bias| + \
+                 max |x - zp| * sum |w|), beyond the 64-bit requantization"
             ),
             KernelError::Precision {
                 of,

@@ -435,7 +435,6 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
             .ok_or_else(|| anyhow!("node {i}: no layer record"))?;
         let wide = model.node_is_wide(i);
         l.dtype = if wide { DType::Int16 } else { DType::Int8 };
-        let dtype = l.dtype;
         let src = node.inputs[0];
         let s_in = graph.shape(src);
         let s_out = node.out_shape;
@@ -578,7 +577,6 @@ pub fn lower(model: &Model<'_>, description: &str) -> Result<Lowered> {
             }
             _ => bail!("node {i} ({name}): record does not match the graph"),
         };
-        debug_assert_eq!(dtype, l.dtype);
         let out = l.result(i + 1, out);
         filter_scales.push(scales_here);
         l.tensor_of.push(out);
