@@ -14,7 +14,12 @@
 //! the all-int8 blob's. Groups are then promoted in order of the error each removes per arena
 //! byte it adds, while the arena of the budget's schedule stays within the budget: the tensor
 //! schedule's ([`plan_mixed`]) or the smallest streamed plan's ([`stream_plan_mixed`]), both
-//! counting int16 tensors at two bytes a value.
+//! counting int16 tensors at two bytes a value. Where every tensor int16 fits the budget too,
+//! that blob is measured as well and taken when its output error is the lower: the greedy
+//! pass skips a group whose promotion alone removes no error, though with the others int16
+//! it may (GR-ConvNet3's greedy pass stops at 17 of 26 tensors within twice its int8
+//! streamed arena, and only every tensor int16 agrees with the float model on the 50 Cornell
+//! images), so a budget that admits every tensor int16 never gets a worse measured error.
 
 use anyhow::{bail, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
@@ -201,12 +206,14 @@ pub fn output_error(blob: &[u8], inputs: &[Tensor], floats: &[[Vec<f32>; 4]]) ->
         / 4.0)
 }
 
-/// One group `auto` promoted, for the report.
+/// One group `auto` promoted, for the report (or, last, every tensor the greedy pass left
+/// int8, where `auto` took every tensor int16).
 #[derive(Clone, Debug, Serialize)]
 pub struct Promotion {
     /// The group's tensors, by name.
     pub tensors: Vec<String>,
-    /// Output error with only this group int16, against the all-int8 error.
+    /// Output error with only this group int16 (every tensor, for the last promotion of
+    /// every tensor int16), against the all-int8 error.
     pub output_error: f64,
     /// Arena bytes the promotion added (the budget's schedule), in the order promoted.
     pub arena_cost: usize,
@@ -223,6 +230,9 @@ pub struct AutoChoice {
     pub int8_output_error: f64,
     /// The promoted groups, in order.
     pub promoted: Vec<Promotion>,
+    /// The output error with every tensor int16, where that fits the budget (measured, and
+    /// chosen when lower than the greedy promotion's).
+    pub all_int16_output_error: Option<f64>,
     /// The chosen precisions' output error.
     pub output_error: f64,
     /// Its arena.
@@ -325,11 +335,11 @@ fn check_budget(schedule: Schedule, budget: usize, base_bytes: usize) -> Result<
     Ok(())
 }
 
-/// The greedy promotion of [`choose_auto`] under `budget` arena bytes of `schedule`, from
+/// The greedy pass of [`choose_within`] alone (every tensor int16 not tried), from
 /// measurements already taken ([`measure_groups`]): groups in order of the output error each
-/// removes alone per arena byte it adds (a free promotion first), each kept if the arena
-/// stays within the budget; groups that remove no error are left int8.
-pub fn choose_within(
+/// removes alone per arena byte it adds (a free promotion first), each kept if the arena of
+/// `schedule` stays within `budget`; groups that remove no error are left int8.
+pub fn greedy_within(
     model: &FloatModel,
     obs: &Observer,
     method: Method,
@@ -377,11 +387,7 @@ pub fn choose_within(
         }
     }
     let precisions = promote(&g, &chosen);
-    let error = output_error(
-        &blob_for(model, obs, method, &precisions, "")?,
-        &measured.inputs,
-        &measured.floats,
-    )?;
+    let error = measure(model, obs, method, measured, &precisions)?;
     Ok((
         precisions,
         AutoChoice {
@@ -389,8 +395,64 @@ pub fn choose_within(
             schedule,
             int8_output_error: e0,
             promoted,
+            all_int16_output_error: None,
             output_error: error,
             arena_bytes: bytes,
         },
     ))
+}
+
+/// The output error of the blob for `precisions` on `measured`'s inputs.
+fn measure(
+    model: &FloatModel,
+    obs: &Observer,
+    method: Method,
+    measured: &GroupErrors,
+    precisions: &[Precision],
+) -> Result<f64> {
+    output_error(
+        &blob_for(model, obs, method, precisions, "")?,
+        &measured.inputs,
+        &measured.floats,
+    )
+}
+
+/// The choice of [`choose_auto`] under `budget` arena bytes of `schedule`, from measurements
+/// already taken ([`measure_groups`]): the greedy pass ([`greedy_within`]), then every tensor
+/// int16 where that fits the budget and its measured output error is lower than the greedy
+/// choice's and the all-int8 one's (module docs).
+pub fn choose_within(
+    model: &FloatModel,
+    obs: &Observer,
+    method: Method,
+    measured: &GroupErrors,
+    (schedule, budget): (Schedule, usize),
+) -> Result<(Vec<Precision>, AutoChoice)> {
+    let (precisions, mut choice) = greedy_within(model, obs, method, measured, (schedule, budget))?;
+    let graph = *model.graph();
+    let all = all_int16(&graph);
+    if precisions == all {
+        return Ok((precisions, choice));
+    }
+    let all_bytes = schedule_arena_bytes(schedule, &graph, &all)?;
+    if all_bytes > budget {
+        return Ok((precisions, choice));
+    }
+    let e = measure(model, obs, method, measured, &all)?;
+    choice.all_int16_output_error = Some(e);
+    if e >= choice.output_error || e >= choice.int8_output_error {
+        return Ok((precisions, choice));
+    }
+    // The tensors the greedy pass left int8, promoted at once.
+    choice.promoted.push(Promotion {
+        tensors: (0..graph.tensor_count())
+            .filter(|&t| precisions[t] == Precision::Int8)
+            .map(|t| tensor_name(&graph, t))
+            .collect(),
+        output_error: e,
+        arena_cost: all_bytes.saturating_sub(choice.arena_bytes),
+    });
+    choice.output_error = e;
+    choice.arena_bytes = all_bytes;
+    Ok((all, choice))
 }

@@ -80,22 +80,20 @@ pub fn as_version_3(blob: &[u8]) -> Vec<u8> {
     write_blob_format(3, g.spec(), &quants, &precisions, &records, m.metadata()).unwrap()
 }
 
-/// `--precision auto` of `model`, calibrated on `inputs` (method `method`), within 1.5 times
-/// its all-int8 tensor arena: a mixed blob (metadata `t`).
+/// `auto`'s greedy pass of `model` ([`quantize_tool::precision::greedy_within`], as
+/// `--precision auto` measures it), calibrated on `inputs` (method `method`), within 1.5
+/// times its all-int8 tensor arena: a mixed blob (metadata `t`). The greedy pass alone, since
+/// on these small models every tensor int16 fits that budget and `auto` would take it.
 pub fn mixed_blob(
     model: &FloatModel,
     inputs: &[Tensor],
     method: quantize_tool::calibrate::Method,
 ) -> Vec<u8> {
-    let base = quantize_tool::precision::arena_bytes(model.graph(), &[]);
-    quantize_tool::pipeline::quantize_model_with(
-        model,
-        inputs,
-        method,
-        quantize_tool::precision::PrecisionMode::Auto,
-        Some(base + base / 2),
-        "t",
-    )
-    .unwrap()
-    .blob
+    use quantize_tool::precision::{arena_bytes, blob_for, greedy_within, measure_groups};
+    let base = arena_bytes(model.graph(), &[]);
+    let obs = quantize_tool::calibrate::calibrate(model, inputs).unwrap();
+    let measured = measure_groups(model, &obs, method, inputs, 8).unwrap();
+    let budget = (quantize_tool::schedule::Schedule::Tensors, base + base / 2);
+    let (p, _) = greedy_within(model, &obs, method, &measured, budget).unwrap();
+    blob_for(model, &obs, method, &p, "t").unwrap()
 }

@@ -181,6 +181,77 @@ fn auto_keeps_to_its_budget() {
     assert!(e.contains("below the all-int8 arena"), "{e}");
 }
 
+/// Where every tensor int16 fits the budget, `auto` measures it and takes it when its output
+/// error is below the greedy pass's: on this model the greedy pass stops at a mixed blob
+/// within 1.5 x the tensor arena, and every tensor int16, which fits there, removes more
+/// error. The report's promotions then cover every tensor, the last one the tensors the
+/// greedy pass left int8. One byte below the all-int16 arena `auto` is the greedy pass.
+#[test]
+fn auto_takes_every_tensor_int16_where_it_fits_and_removes_more() {
+    use quantize_tool::calibrate::calibrate;
+    use quantize_tool::precision::{choose_within, greedy_within, measure_groups};
+    let spec = NetSpec::new(Arch::EcaGraspNet, 4, 2, 16, 16);
+    let (model, inputs) = model_and_inputs(spec, 3);
+    let graph = *model.graph();
+    let n = graph.tensor_count();
+    let obs = calibrate(&model, &inputs).unwrap();
+    let measured = measure_groups(&model, &obs, Method::MinMax, &inputs, 8).unwrap();
+    let base = quantize_tool::precision::arena_bytes(&graph, &[]);
+    let all_bytes = quantize_tool::precision::arena_bytes(&graph, &all_int16(&graph));
+    let budget = (Schedule::Tensors, base + base / 2);
+    assert!(all_bytes <= budget.1, "{all_bytes} > {}", budget.1);
+    let (gp, gc) = greedy_within(&model, &obs, Method::MinMax, &measured, budget).unwrap();
+    let greedy16 = gp.iter().filter(|&&p| p == Precision::Int16).count();
+    assert!(greedy16 > 0 && greedy16 < n, "{greedy16} of {n}");
+    assert_eq!(gc.all_int16_output_error, None);
+    let (p, c) = choose_within(&model, &obs, Method::MinMax, &measured, budget).unwrap();
+    assert_eq!(p, all_int16(&graph));
+    let e = c
+        .all_int16_output_error
+        .expect("every tensor int16 measured");
+    assert!(e < gc.output_error && e < c.int8_output_error);
+    assert_eq!((c.output_error, c.arena_bytes), (e, all_bytes));
+    assert_eq!(c.promoted.len(), gc.promoted.len() + 1);
+    assert_eq!(
+        c.promoted.iter().map(|p| p.tensors.len()).sum::<usize>(),
+        n,
+        "the promotions name every tensor once"
+    );
+    let last = c.promoted.last().unwrap();
+    assert_eq!(last.tensors.len(), n - greedy16);
+    assert_eq!(last.arena_cost, all_bytes - gc.arena_bytes);
+    // The same error as the blob `quantize --precision int16` writes, measured apart.
+    let b16 = quantize_model_with(
+        &model,
+        &inputs,
+        Method::MinMax,
+        PrecisionMode::Int16,
+        None,
+        "t",
+    )
+    .unwrap()
+    .blob;
+    let outs = graph.outputs();
+    let floats: Vec<[Vec<f32>; 4]> = inputs
+        .iter()
+        .take(8)
+        .map(|x| {
+            let all = model.forward_all(x).unwrap();
+            eca_grasp::graph::Head::ALL.map(|h| all[outs[h as usize]].data.clone())
+        })
+        .collect();
+    assert_eq!(
+        output_error(&b16, &inputs[..floats.len()], &floats).unwrap(),
+        e
+    );
+    // Below the all-int16 arena: the greedy pass's choice.
+    let tight = (Schedule::Tensors, all_bytes - 1);
+    let (tp, tc) = choose_within(&model, &obs, Method::MinMax, &measured, tight).unwrap();
+    let (gp2, _) = greedy_within(&model, &obs, Method::MinMax, &measured, tight).unwrap();
+    assert_eq!(tp, gp2);
+    assert_eq!(tc.all_int16_output_error, None);
+}
+
 /// `auto` with its budget on the streamed arena (`--arena-schedule streamed`): the chosen
 /// blob's smallest streamed plan stays within the budget, the default budget is the all-int8
 /// streamed arena itself, `inspect` reports the mixed blob's streamed arena, and a budget

@@ -49,7 +49,8 @@ const STATED: [Stated; 4] = [
         int16: (44, 50),
         auto: &[(1, 1, 10, 284_928, 44, 50)],
     },
-    // No budget tried meets the bounds (format 4; format 3 met them within 1 x).
+    // Only 2 x meets the bounds, with every tensor int16 (format 4; format 3 met them within
+    // 1 x).
     Stated {
         int8: (41, 49),
         int16: (41, 50),
@@ -58,7 +59,7 @@ const STATED: [Stated; 4] = [
             (5, 4, 13, 294_368, 41, 48),
             (3, 2, 17, 408_160, 41, 46),
             (7, 4, 17, 408_160, 41, 46),
-            (2, 1, 17, 408_160, 41, 46),
+            (2, 1, 26, 513_408, 41, 50),
         ],
     },
     Stated {
@@ -74,7 +75,7 @@ const STATED: [Stated; 4] = [
             (5, 4, 12, 408_000, 23, 48),
             (3, 2, 12, 408_000, 23, 48),
             (7, 4, 12, 408_000, 23, 48),
-            (2, 1, 14, 588_000, 23, 49),
+            (2, 1, 17, 589_200, 23, 49),
         ],
     },
 ];
@@ -90,10 +91,6 @@ const STATED_SEQUENTIAL: [((usize, usize), (usize, usize)); 4] = [
 
 /// The bound for `auto`: at least 0.98 (49 of 50) and the float model's accuracy.
 const AUTO_MIN_AGREE: usize = 49;
-
-/// The networks whose `auto` meets the bounds at no budget tried (up to 2 x the int8
-/// streamed arena) with GPTQ's codes, as the README states.
-const NEVER_MEET: [&str; 1] = ["GR-ConvNet3"];
 
 /// The networks `GPTQ_NET` (a part of the name; unset: all) selects, with their stated
 /// figures.
@@ -220,13 +217,12 @@ fn gptq_on_cornell() {
             "{}: the figures differ from the README's",
             net.name
         );
-        // Every network but those of `NEVER_MEET` meets the issue's `auto` bounds at the last
-        // budget tried.
+        // Every network meets the issue's `auto` bounds at the last budget tried (up to 2 x
+        // the int8 streamed arena), as the README states.
         let &(.., correct, agree) = auto.last().unwrap();
-        assert_eq!(
+        assert!(
             agree >= AUTO_MIN_AGREE && correct >= net.float_correct,
-            !NEVER_MEET.contains(&net.name),
-            "{}",
+            "{}: no budget tried meets the issue's bounds",
             net.name
         );
     }
@@ -257,17 +253,14 @@ fn sequential_gptq_on_cornell() {
 /// One setting for the four networks: GPTQ's codes and `auto` within twice the int8 streamed
 /// arena (the least budget at which GG-CNN2 met the bounds in format 3): (int16
 /// tensors, streamed arena, correct, agreeing) per network in the order of [`NETS`], as the
-/// README states them. In format 3 each met both of the issue's `auto` bounds; in format 4
-/// GR-ConvNet3 does not ([`TWICE_MISSES`]).
+/// README states them. Every tensor int16 fits the budget on all four, and `auto` takes it;
+/// each meets both of the issue's `auto` bounds.
 const STATED_TWICE: [(usize, usize, usize, usize); 4] = [
-    (15, 422_656, 44, 50),
-    (17, 408_160, 41, 46),
-    (10, 207_936, 32, 49),
-    (14, 588_000, 23, 49),
+    (29, 523_904, 44, 50),
+    (26, 513_408, 41, 50),
+    (11, 212_928, 32, 49),
+    (17, 589_200, 23, 49),
 ];
-
-/// The networks that miss the issue's `auto` bounds with that setting, as the README states.
-const TWICE_MISSES: [&str; 1] = ["GR-ConvNet3"];
 
 /// `GPTQ_NET` as above.
 #[test]
@@ -276,22 +269,19 @@ fn gptq_auto_within_twice_the_streamed_arena() {
     let Some(shared) = shared_dir("gptq_cornell twice") else {
         return;
     };
-    let mut misses = Vec::new();
     for (net, stated) in selected(STATED_TWICE) {
         let st = CodesStudy::new(net, &shared, "GPTQ", quantize_tool::gptq::codes);
-        let base = schedule_arena_bytes(Schedule::Streamed, &st.graph(), &[]).expect("arena");
+        let graph = st.graph();
+        let base = schedule_arena_bytes(Schedule::Streamed, &graph, &[]).expect("arena");
         let (p, wide, arena) = st.auto_within(&st.measure(), 2 * base);
         let label = format!("auto within 2 x {base} B: {wide} int16 tensors, arena {arena}");
         let (correct, agree) = st.score(net, &label, &p);
-        if agree < AUTO_MIN_AGREE || correct < net.float_correct {
-            misses.push(net.name);
-        }
         assert_eq!((wide, arena, correct, agree), stated, "{}", net.name);
-    }
-    if std::env::var("GPTQ_NET").is_err() {
-        assert_eq!(
-            misses, TWICE_MISSES,
-            "the networks that miss the issue's bounds at twice the arena"
+        assert_eq!(p, all_int16(&graph), "{}", net.name);
+        assert!(
+            agree >= AUTO_MIN_AGREE && correct >= net.float_correct,
+            "{}: misses the issue's bounds at twice the arena",
+            net.name
         );
     }
 }

@@ -53,8 +53,9 @@ const ECA_GRASPNET: Net = Net {
     size: 224,
     float_correct: 43,
     int8_arena: 284_928,
-    // No budget tried (1, 1.25, 1.5, 1.75, 2 x) meets the bounds with the nearest codes in
-    // format 4 (1.75 x did in format 3); GPTQ's codes do within 1 x (README).
+    // With the nearest codes in format 4 only 2 x meets the bounds (1.25 to 1.75 x do not),
+    // where every tensor int16 (523,904 B, 1.84 x) fits and `auto` takes it; GPTQ's codes
+    // meet them within 1 x (README).
     budgets: &[
         AtBudget {
             ratio: (1, 1),
@@ -65,10 +66,10 @@ const ECA_GRASPNET: Net = Net {
         },
         AtBudget {
             ratio: (2, 1),
-            arena: 436_992,
-            int16: 22,
+            arena: 523_904,
+            int16: 29,
             correct: 44,
-            agree: 48,
+            agree: 50,
         },
     ],
 };
@@ -82,8 +83,8 @@ const OTHERS: [Net; 3] = [
         size: 224,
         float_correct: 41,
         int8_arena: 284_928,
-        // No budget tried meets the bounds with the nearest codes in format 4 (1 x did in
-        // format 3).
+        // With the nearest codes in format 4 only 2 x meets the bounds (1 x did in format 3),
+        // where every tensor int16 (513,408 B, 1.80 x) fits and `auto` takes it.
         budgets: &[
             AtBudget {
                 ratio: (1, 1),
@@ -94,10 +95,10 @@ const OTHERS: [Net; 3] = [
             },
             AtBudget {
                 ratio: (2, 1),
-                arena: 408_160,
-                int16: 10,
+                arena: 513_408,
+                int16: 26,
                 correct: 41,
-                agree: 47,
+                agree: 50,
             },
         ],
     },
