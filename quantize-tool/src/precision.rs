@@ -17,9 +17,10 @@
 //! counting int16 tensors at two bytes a value. Where every tensor int16 fits the budget too,
 //! that blob is measured as well and taken when its output error is the lower: the greedy
 //! pass skips a group whose promotion alone removes no error, though with the others int16
-//! it may (GR-ConvNet3's greedy pass stops at 17 of 26 tensors within twice its int8
-//! streamed arena, and only every tensor int16 agrees with the float model on the 50 Cornell
-//! images), so a budget that admits every tensor int16 never gets a worse measured error.
+//! it may (within twice its int8 streamed arena GR-ConvNet3's greedy pass stops at 10 of 26
+//! tensors, 17 with GPTQ's codes, and only every tensor int16 agrees with the float model on
+//! the 50 Cornell images), so a budget that admits every tensor int16 never gets a worse
+//! measured error.
 
 use anyhow::{bail, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
@@ -230,8 +231,8 @@ pub struct AutoChoice {
     pub int8_output_error: f64,
     /// The promoted groups, in order.
     pub promoted: Vec<Promotion>,
-    /// The output error with every tensor int16, where that fits the budget (measured, and
-    /// chosen when lower than the greedy promotion's).
+    /// The output error with every tensor int16, where that fits the budget and the greedy
+    /// pass stopped short of it (measured, and chosen when lower than the greedy pass's).
     pub all_int16_output_error: Option<f64>,
     /// The chosen precisions' output error.
     pub output_error: f64,
@@ -308,8 +309,9 @@ fn promote(g: &[usize], set: &[usize]) -> Vec<Precision> {
         .collect()
 }
 
-/// `auto`: the precisions of the greedy promotion under `budget` arena bytes of `schedule`
-/// (module docs), measured on `inputs` (at most `max_inputs` of them).
+/// `auto`: the precisions of the greedy promotion under `budget` arena bytes of `schedule`,
+/// or every tensor int16 where that fits and removes more error ([`choose_within`], module
+/// docs), measured on `inputs` (at most `max_inputs` of them).
 pub fn choose_auto(
     model: &FloatModel,
     obs: &Observer,
