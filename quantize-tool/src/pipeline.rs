@@ -362,7 +362,7 @@ pub fn quantize_model_rounded(
                 method,
                 inputs,
                 (budget.schedule, bytes),
-                8,
+                crate::precision::AUTO_INPUTS,
             )?;
             (p, Some(c))
         }

@@ -9,7 +9,7 @@
 //! # `auto`
 //!
 //! Every group is tried alone: the blob with only that group int16 runs on the calibration
-//! inputs, and its *output error* (the mean over the four heads of the squared error of the
+//! inputs (the first [`AUTO_INPUTS`] of them), and its *output error* (the mean over the four heads of the squared error of the
 //! dequantized map against the float map, over the float map's mean square) is compared with
 //! the all-int8 blob's. Groups are then promoted in order of the error each removes per arena
 //! byte it adds, while the arena of the budget's schedule stays within the budget: the tensor
@@ -17,10 +17,13 @@
 //! counting int16 tensors at two bytes a value. Where every tensor int16 fits the budget too,
 //! that blob is measured as well and taken when its output error is the lower: the greedy
 //! pass skips a group whose promotion alone removes no error, though with the others int16
-//! it may (within twice its int8 streamed arena GR-ConvNet3's greedy pass stops at 10 of 26
-//! tensors, 17 with GPTQ's codes, and only every tensor int16 agrees with the float model on
-//! the 50 Cornell images), so a budget that admits every tensor int16 never gets a worse
+//! it may (measured on 8 of the 50 Cornell images, GR-ConvNet3's greedy pass within twice its
+//! int8 streamed arena stopped at 10 of 26 tensors, and only every tensor int16 agreed with
+//! the float model on the 50), so a budget that admits every tensor int16 never gets a worse
 //! measured error.
+//!
+//! The measurements run one blob per thread ([`rayon`]); each error is summed in the inputs'
+//! order, so the choice does not depend on the threads.
 
 use anyhow::{bail, Result};
 use eca_grasp::float_ref::{FloatModel, Tensor};
@@ -36,6 +39,15 @@ use crate::engine::Int8Engine;
 use crate::naming::tensor_name;
 use crate::schedule::Schedule;
 use eca_grasp::stream::stream_plan_mixed;
+use rayon::prelude::*;
+
+/// The most calibration inputs `auto` measures on (the first ones; all of a smaller set).
+///
+/// Each input runs once per precision group, so this bounds `auto`'s time on large
+/// calibration sets. On the 50 Cornell images, measuring on all of them rather than the first
+/// 8 turns GR-ConvNet3's choice within its int8 streamed arena from 47 agreeing images into 50
+/// (README, "Int16").
+pub const AUTO_INPUTS: usize = 64;
 
 /// `--precision`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -227,6 +239,8 @@ pub struct AutoChoice {
     pub budget: usize,
     /// The schedule whose arena the budget bounds (`--arena-schedule`).
     pub schedule: Schedule,
+    /// The calibration inputs every output error was measured on ([`AUTO_INPUTS`] at most).
+    pub inputs: usize,
     /// The all-int8 output error.
     pub int8_output_error: f64,
     /// The promoted groups, in order.
@@ -270,27 +284,38 @@ pub fn measure_groups(
     let inputs = &inputs[..inputs.len().min(max_inputs.max(1))];
     let outs = graph.outputs();
     let floats: Vec<[Vec<f32>; 4]> = inputs
-        .iter()
+        .par_iter()
         .map(|x| {
             let all = model.forward_all(x)?;
             Ok(Head::ALL.map(|h| all[outs[h as usize]].data.clone()))
         })
         .collect::<Result<_>>()?;
-    let int8 = vec![Precision::Int8; n];
-    let e0 = output_error(&blob_for(model, obs, method, &int8, "")?, inputs, &floats)?;
     let g = groups(&graph);
     let mut roots: Vec<usize> = g.clone();
     roots.sort_unstable();
     roots.dedup();
-    let mut alone = Vec::new();
-    for &r in &roots {
-        let p = promote(&g, &[r]);
-        let e = output_error(&blob_for(model, obs, method, &p, "")?, inputs, &floats)?;
-        alone.push((r, e));
-    }
+    // The all-int8 blob (`None`) and each group alone, one blob per task: each error is summed
+    // in the inputs' order, so the figures do not depend on the threads.
+    let candidates: Vec<Option<usize>> = std::iter::once(None)
+        .chain(roots.iter().map(|&r| Some(r)))
+        .collect();
+    let errors: Vec<f64> = candidates
+        .par_iter()
+        .map(|c| {
+            let p = match c {
+                None => vec![Precision::Int8; n],
+                Some(r) => promote(&g, &[*r]),
+            };
+            output_error(&blob_for(model, obs, method, &p, "")?, inputs, &floats)
+        })
+        .collect::<Result<_>>()?;
     Ok(GroupErrors {
-        int8: e0,
-        alone,
+        int8: errors[0],
+        alone: roots
+            .iter()
+            .copied()
+            .zip(errors[1..].iter().copied())
+            .collect(),
         floats,
         inputs: inputs.to_vec(),
     })
@@ -395,6 +420,7 @@ pub fn greedy_within(
         AutoChoice {
             budget,
             schedule,
+            inputs: measured.inputs.len(),
             int8_output_error: e0,
             promoted,
             all_int16_output_error: None,

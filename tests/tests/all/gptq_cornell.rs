@@ -26,8 +26,8 @@ use quantize_tool::schedule::Schedule;
 
 use crate::int16_cornell::{prepared, Net, NETS};
 
-/// Calibration inputs `auto` measures each group's output error on (the CLI's figure).
-const AUTO_INPUTS: usize = 8;
+/// Calibration inputs `auto` measures each group's output error on (the CLI's bound: all 50 here).
+const AUTO_INPUTS: usize = quantize_tool::precision::AUTO_INPUTS;
 
 /// One `auto` budget's figures: the budget as `num / den` of the all-int8 streamed arena, the
 /// int16 tensors chosen, their streamed arena, correct and agreeing images of 50.
@@ -47,35 +47,26 @@ const STATED: [Stated; 4] = [
     Stated {
         int8: (42, 49),
         int16: (44, 50),
-        auto: &[(1, 1, 10, 284_928, 44, 50)],
+        auto: &[(1, 1, 14, 284_928, 44, 50)],
     },
-    // Only 2 x meets the bounds, with every tensor int16 (format 4; format 3 met them within
-    // 1 x).
     Stated {
         int8: (41, 49),
         int16: (41, 50),
-        auto: &[
-            (1, 1, 12, 284_928, 40, 47),
-            (5, 4, 13, 294_368, 41, 48),
-            (3, 2, 17, 408_160, 41, 46),
-            (7, 4, 17, 408_160, 41, 46),
-            (2, 1, 26, 513_408, 41, 50),
-        ],
+        auto: &[(1, 1, 15, 284_928, 41, 50)],
     },
     Stated {
         int8: (34, 46),
         int16: (32, 49),
-        auto: &[(1, 1, 3, 144_272, 32, 47), (5, 4, 6, 169_536, 32, 49)],
+        auto: &[(1, 1, 3, 144_272, 32, 47), (5, 4, 7, 174_528, 32, 49)],
     },
     Stated {
         int8: (23, 48),
         int16: (23, 49),
         auto: &[
             (1, 1, 3, 332_400, 23, 47),
-            (5, 4, 12, 408_000, 23, 48),
-            (3, 2, 12, 408_000, 23, 48),
-            (7, 4, 12, 408_000, 23, 48),
-            (2, 1, 17, 589_200, 23, 49),
+            (5, 4, 11, 384_000, 24, 47),
+            (3, 2, 11, 384_000, 24, 47),
+            (7, 4, 13, 570_000, 23, 49),
         ],
     },
 ];

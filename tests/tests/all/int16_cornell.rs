@@ -6,7 +6,8 @@
 //! hold, and the figures that miss them are pinned as stated there (see the README).
 //!
 //! `#[ignore]`d (minutes: the int16 kernels are the host's scalar reference); CI runs them in
-//! its heavy step. Run with `--nocapture` to see the measured figures.
+//! its heavy step, but for `auto_on_cornell` (12 minutes since `auto` measures on all 50
+//! images) and the weight studies. Run with `--nocapture` to see the measured figures.
 
 use std::path::Path;
 
@@ -41,7 +42,7 @@ pub(crate) const NETS: [Net; 4] = [
         size: 224,
         float_correct: 43,
         int16: (44, 50),
-        auto: (44, 50, 25),
+        auto: (44, 50, 26),
     },
     Net {
         name: "GR-ConvNet3",
@@ -51,7 +52,7 @@ pub(crate) const NETS: [Net; 4] = [
         size: 224,
         float_correct: 41,
         int16: (41, 50),
-        auto: (40, 48, 10),
+        auto: (42, 49, 22),
     },
     Net {
         name: "GG-CNN",
@@ -61,7 +62,7 @@ pub(crate) const NETS: [Net; 4] = [
         size: 300,
         float_correct: 32,
         int16: (31, 50),
-        auto: (32, 49, 9),
+        auto: (31, 50, 10),
     },
     Net {
         name: "GG-CNN2",
@@ -71,7 +72,7 @@ pub(crate) const NETS: [Net; 4] = [
         size: 300,
         float_correct: 22,
         int16: (21, 48),
-        auto: (22, 48, 14),
+        auto: (22, 48, 12),
     },
 ];
 
@@ -79,8 +80,8 @@ pub(crate) const NETS: [Net; 4] = [
 const INT16_MIN_AGREE: usize = 50;
 /// The bound for `auto`: at least 0.98 (49 of 50) and the float model's accuracy.
 const AUTO_MIN_AGREE: usize = 49;
-/// Calibration inputs `auto` measures each group's output error on (the CLI's figure).
-const AUTO_INPUTS: usize = 8;
+/// Calibration inputs `auto` measures each group's output error on (the CLI's bound: all 50 here).
+const AUTO_INPUTS: usize = quantize_tool::precision::AUTO_INPUTS;
 
 impl Net {
     /// The weights' file: in `shared` or in the repository.

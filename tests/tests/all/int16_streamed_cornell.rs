@@ -1,13 +1,14 @@
 //! `quantize --precision auto --arena-schedule streamed` (issue 23's budget: the all-int8
 //! smallest streamed arena) on the 50 real Cornell images of `../shared/cornell`, scored
 //! against the float reference as `int16_cornell` does (calibrated on the 50 images, the
-//! default MSE method for the int8 tensors, `auto` measuring on 8 of them). Each network is
+//! default MSE method for the int8 tensors, `auto` measuring on all 50). Each network is
 //! checked at the issue's budget and, where that misses the issue's bounds (top-1 agreement
 //! of at least 0.98 and the float model's accuracy), at the smallest budget tried that meets
-//! them (1.25, 1.5, 1.75 or 2 times the int8 streamed arena), or at 2 times where none does.
+//! them (1.25, 1.5, 1.75 or 2 times the int8 streamed arena; all four meet them within the
+//! issue's budget now).
 //! Every figure is the README's.
 //!
-//! `#[ignore]`d (minutes). CI runs `eca_graspnet_within_the_streamed_arena` in its heavy step;
+//! `#[ignore]`d (minutes). CI runs both tests in its heavy step;
 //! `cargo test --release -p eca-grasp-tests --test all -- --ignored int16_streamed_cornell::
 //! --nocapture` runs all four networks.
 
@@ -53,25 +54,15 @@ const ECA_GRASPNET: Net = Net {
     size: 224,
     float_correct: 43,
     int8_arena: 284_928,
-    // With the nearest codes in format 4 only 2 x meets the bounds (1.25 to 1.75 x do not),
-    // where every tensor int16 (523,904 B, 1.84 x) fits and `auto` takes it; GPTQ's codes
-    // meet them within 1 x (README).
-    budgets: &[
-        AtBudget {
-            ratio: (1, 1),
-            arena: 284_928,
-            int16: 12,
-            correct: 44,
-            agree: 48,
-        },
-        AtBudget {
-            ratio: (2, 1),
-            arena: 523_904,
-            int16: 29,
-            correct: 44,
-            agree: 50,
-        },
-    ],
+    // Meets the bounds within the issue's budget, `auto` measuring on all 50 images (on the
+    // first 8, at 6ee0fdd: 12 of 29 tensors, 48/50; only 2 x met the bounds).
+    budgets: &[AtBudget {
+        ratio: (1, 1),
+        arena: 284_928,
+        int16: 17,
+        correct: 44,
+        agree: 49,
+    }],
 };
 
 const OTHERS: [Net; 3] = [
@@ -83,24 +74,15 @@ const OTHERS: [Net; 3] = [
         size: 224,
         float_correct: 41,
         int8_arena: 284_928,
-        // With the nearest codes in format 4 only 2 x meets the bounds (1 x did in format 3),
-        // where every tensor int16 (513,408 B, 1.80 x) fits and `auto` takes it.
-        budgets: &[
-            AtBudget {
-                ratio: (1, 1),
-                arena: 284_928,
-                int16: 5,
-                correct: 41,
-                agree: 47,
-            },
-            AtBudget {
-                ratio: (2, 1),
-                arena: 513_408,
-                int16: 26,
-                correct: 41,
-                agree: 50,
-            },
-        ],
+        // Meets the bounds within the issue's budget, `auto` measuring on all 50 images (on
+        // the first 8: 5 of 26 tensors, 47/50; only 2 x, every tensor int16, met them).
+        budgets: &[AtBudget {
+            ratio: (1, 1),
+            arena: 284_928,
+            int16: 13,
+            correct: 41,
+            agree: 50,
+        }],
     },
     Net {
         name: "GG-CNN",
@@ -139,8 +121,8 @@ const OTHERS: [Net; 3] = [
 
 /// The issue's bound for `auto`: at least 0.98 (49 of 50).
 const AUTO_MIN_AGREE: usize = 49;
-/// Calibration inputs `auto` measures each group's output error on (the CLI's figure).
-const AUTO_INPUTS: usize = 8;
+/// Calibration inputs `auto` measures each group's output error on (the CLI's bound: all 50 here).
+const AUTO_INPUTS: usize = quantize_tool::precision::AUTO_INPUTS;
 
 fn check(net: &Net) {
     let Some(shared) = shared_dir("int16_streamed_cornell") else {
@@ -208,13 +190,15 @@ fn check(net: &Net) {
             b.ratio.1
         );
         let meets = cmp.agree >= AUTO_MIN_AGREE && cmp.int8_correct >= net.float_correct;
-        // The last budget listed is the first that meets the bounds (or the largest tried).
+        // The last budget listed is the first that meets the bounds.
         if k + 1 < net.budgets.len() {
             assert!(
                 !meets,
                 "{}: a smaller budget already meets the bounds",
                 net.name
             );
+        } else {
+            assert!(meets, "{}: no budget listed meets the bounds", net.name);
         }
     }
 }

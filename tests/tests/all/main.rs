@@ -1,6 +1,6 @@
 //! The test shim's integration tests, one binary (one link instead of one per file). The
 //! heavy ones over the 50 real images are `#[ignore]`d; CI runs them with
-//! `cargo test -p eca-grasp-tests --test all -- --ignored int8_cornell:: golden_ggcnn:: int8_determinism:: readme_blob_sizes:: int16_cornell:: int16_streamed_cornell::eca`.
+//! `cargo test -p eca-grasp-tests --test all -- --ignored int8_cornell:: golden_ggcnn:: int8_determinism:: readme_blob_sizes:: int16_cornell:: int16_streamed_cornell::` (with `--skip`s for the slowest studies: `.ci/run`).
 
 mod cornell_io;
 mod eval_cornell;
