@@ -8,7 +8,7 @@
 //! one setting for the four networks: GPTQ with `auto` within twice the int8 streamed arena
 //! (`--arena-budget 2x`).
 //!
-//! `#[ignore]`d (894 s for the first, 507 s for the last, in release here; CI does not run them): `cargo test
+//! `#[ignore]`d (720 s for the first, 539 s for the last, in release here; CI does not run them): `cargo test
 //! --release -p eca-grasp-tests --test all -- --ignored gptq_cornell:: --nocapture`.
 
 use eca_grasp::float_ref::{FloatModel, Tensor};
