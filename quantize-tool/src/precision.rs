@@ -9,9 +9,9 @@
 //! # `auto`
 //!
 //! Every group is tried alone: the blob with only that group int16 runs on the calibration
-//! inputs (the first [`AUTO_INPUTS`] of them), and its *output error* (the mean over the four heads of the squared error of the
-//! dequantized map against the float map, over the float map's mean square) is compared with
-//! the all-int8 blob's. Groups are then promoted in order of the error each removes per arena
+//! inputs (the first [`AUTO_INPUTS`] of them), and its *output error* (the mean over the four
+//! heads of the squared error of the dequantized map against the float map, over the float
+//! map's mean square) is compared with the all-int8 blob's. Groups are then promoted in order of the error each removes per arena
 //! byte it adds, while the arena of the budget's schedule stays within the budget: the tensor
 //! schedule's ([`plan_mixed`]) or the smallest streamed plan's ([`stream_plan_mixed`]), both
 //! counting int16 tensors at two bytes a value. Where every tensor int16 fits the budget too,

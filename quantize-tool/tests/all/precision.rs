@@ -667,3 +667,40 @@ const V3_BLOB: (usize, u32) = (13160, 0x2144_df1c);
 
 /// That blob's maps at 4681c33 (`Int8Frame::maps_crc32`), on the three inputs.
 const V3_MAPS: [u32; 3] = [0x39d1_b76b, 0xcfe1_245d, 0x7211_51e9];
+
+/// `auto`'s measurements run one blob per thread: on one thread and on three they give the
+/// same errors, bit for bit, and only the first `max_inputs` inputs count (the report says
+/// how many).
+#[test]
+fn auto_measures_the_same_on_any_number_of_threads() {
+    use quantize_tool::calibrate::calibrate;
+    use quantize_tool::precision::{greedy_within, measure_groups};
+    let spec = NetSpec::new(Arch::GgCnn2, 1, 4, 32, 32);
+    let (model, inputs) = model_and_inputs(spec, 3);
+    let obs = calibrate(&model, &inputs).unwrap();
+    let on = |threads: usize, max_inputs: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| measure_groups(&model, &obs, Method::MinMax, &inputs, max_inputs))
+            .unwrap()
+    };
+    let bits = |m: &quantize_tool::precision::GroupErrors| {
+        std::iter::once(m.int8)
+            .chain(m.alone.iter().map(|&(_, e)| e))
+            .map(f64::to_bits)
+            .collect::<Vec<_>>()
+    };
+    let (one, three) = (on(1, 3), on(3, 3));
+    assert!(one.alone.len() > 1);
+    assert_eq!(bits(&one), bits(&three));
+    let first_two = on(3, 2);
+    assert_ne!(bits(&first_two), bits(&three), "the third input counts");
+    let budget = (
+        Schedule::Tensors,
+        quantize_tool::precision::arena_bytes(model.graph(), &[]) * 2,
+    );
+    let (_, c) = greedy_within(&model, &obs, Method::MinMax, &first_two, budget).unwrap();
+    assert_eq!(c.inputs, 2);
+}
