@@ -225,7 +225,8 @@ pub struct QuantizeArgs {
     /// (TFLite's 16x8: int8 weights, symmetric int16 activations); `auto`: the tensors whose
     /// int16 removes the most output error (measured on the first 64 calibration inputs),
     /// promoted while the arena of `--arena-schedule` stays within `--arena-budget` (every
-    /// tensor int16 where that fits and removes more). Int16 and mixed blobs run on both schedules, on the host and the boards.
+    /// tensor int16 where that fits and removes more). Int16 and mixed blobs run on both
+    /// schedules, on the host and the boards.
     #[arg(long, value_enum, default_value_t = PrecisionArg::Int8)]
     pub precision: PrecisionArg,
     /// Arena budget of `--precision auto`: bytes, or a multiple of the all-int8 arena of

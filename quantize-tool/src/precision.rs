@@ -11,10 +11,10 @@
 //! Every group is tried alone: the blob with only that group int16 runs on the calibration
 //! inputs (the first [`AUTO_INPUTS`] of them), and its *output error* (the mean over the four
 //! heads of the squared error of the dequantized map against the float map, over the float
-//! map's mean square) is compared with the all-int8 blob's. Groups are then promoted in order of the error each removes per arena
-//! byte it adds, while the arena of the budget's schedule stays within the budget: the tensor
-//! schedule's ([`plan_mixed`]) or the smallest streamed plan's ([`stream_plan_mixed`]), both
-//! counting int16 tensors at two bytes a value. Where every tensor int16 fits the budget too,
+//! map's mean square) is compared with the all-int8 blob's. Groups are then promoted in order
+//! of the error each removes per arena byte it adds, while the arena of the budget's schedule
+//! stays within the budget: the tensor schedule's ([`plan_mixed`]) or the smallest streamed
+//! plan's ([`stream_plan_mixed`]), both counting int16 tensors at two bytes a value. Where every tensor int16 fits the budget too,
 //! that blob is measured as well and taken when its output error is the lower: the greedy
 //! pass skips a group whose promotion alone removes no error, though with the others int16
 //! it may (measured on 8 of the 50 Cornell images, GR-ConvNet3's greedy pass within twice its
