@@ -75,7 +75,7 @@ rm -rf "$ASSETS" && mkdir -p "$ASSETS"
 # The Rust firmware's default assets (firmware-example/run-qemu.sh's commands).
 (cd "$ASSETS" && "$QUANTIZE" synth --out synth --count 4 --seed 7 >/dev/null \
     && "$QUANTIZE" --weights "$ROOT/models/eca-graspnet-c16.safetensors" --calib synth --size 112 \
-        --out model.egq >/dev/null \
+        --precision int8 --out model.egq >/dev/null \
     && "$QUANTIZE" detect --blob model.egq --rgb synth/pcd0000r.png --depth synth/pcd0000d.tiff \
         --save-camera frame.bin | tee detect.txt)
 HOST_CRC="$(grep -oE 'maps-crc32: [0-9a-f]{8}' "$ASSETS/detect.txt" | tail -n1 | cut -d' ' -f2)"

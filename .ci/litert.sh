@@ -67,8 +67,9 @@ check ggcnn2 "$SHARED/models/ggcnn2_cornell_depth.safetensors" --min-agree 48
 # above.
 N16="${LITERT16_IMAGES:-10}"
 # wide_checks P: the four networks quantized with `--precision P` (int16: every tensor, a 16x8
-# model; auto: the mixed format-4 blob of the default budget, 1.5 times the int8 tensor arena,
-# whose TFLite form converts each int8 tensor into or out of a 16x8 operator by a QUANTIZE):
+# model; auto: the mixed format-4 blob of quantize's default budget, the all-int8 streamed
+# arena, whose TFLite form converts each int8 tensor into or out of a 16x8 operator by a
+# QUANTIZE):
 # GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2, its
 # upsampling computed by each side's own arithmetic as in int8) top-1 agreement on all images;
 # then Vela for the Ethos-U55-256 must put every operator of the first three on the NPU (the

@@ -48,9 +48,9 @@ RANDOM_WEIGHTS="$TARGET/release/examples/random_weights"
 echo "== vela: int8 blobs and TFLite files (ECA-GraspNet C = 32 seeded-random and the shipped C = 16, 224 x 224)"
 step weights-c32 "$RANDOM_WEIGHTS" eca-graspnet 32 224 3 "$WORK/eca-graspnet-c32-seed3.safetensors"
 step quantize-c32 "$QUANTIZE" --weights "$WORK/eca-graspnet-c32-seed3.safetensors" --calib-synthetic 8 \
-    --out "$WORK/eca-graspnet-c32.egq"
+    --precision int8 --out "$WORK/eca-graspnet-c32.egq"
 step quantize-c16 "$QUANTIZE" --weights models/eca-graspnet-c16.safetensors --calib-synthetic 8 \
-    --out "$WORK/eca-graspnet-c16.egq"
+    --precision int8 --out "$WORK/eca-graspnet-c16.egq"
 for c in c16 c32; do
     step "export-$c" "$QUANTIZE" export --blob "$WORK/eca-graspnet-$c.egq" --tflite "$WORK/eca-graspnet-$c.tflite"
 done
@@ -65,7 +65,8 @@ if [ -n "${VELA_ALL:-}" ]; then
     [ -d "$SHARED/models" ] && [ -d "$SHARED/cornell" ] || { echo "FAIL: VELA_ALL needs $SHARED/models and $SHARED/cornell" >&2; exit 1; }
     for m in grconvnet3:grconvnet3_cornell_rgbd_ch16 ggcnn:ggcnn_cornell_depth ggcnn2:ggcnn2_cornell_depth; do
         name="${m%%:*}"; weights="$SHARED/models/${m#*:}.safetensors"
-        step "quantize-$name" "$QUANTIZE" --weights "$weights" --calib "$SHARED/cornell" --out "$WORK/$name.egq"
+        step "quantize-$name" "$QUANTIZE" --weights "$weights" --calib "$SHARED/cornell" --precision int8 \
+            --out "$WORK/$name.egq"
         step "export-$name" "$QUANTIZE" export --blob "$WORK/$name.egq" --tflite "$WORK/$name.tflite"
     done
     echo "== vela: every network on the four configurations"

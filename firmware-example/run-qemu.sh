@@ -44,15 +44,18 @@
 #                  the host's and the firmware's must both equal it, not only each other
 #   PACK           portable | m55            (default: m55 on cortex-m55, else portable): the
 #                  blob's weight packing (`quantize --pack`); the host unpacks it for its run
-#   PRECISION      int8 | int16 | auto       (default: int8): the blob's activation precision
-#                  (`quantize --precision`); the firmware is built with FW_INT16 set to the
+#   PRECISION      int8 | int16 | auto       (default: int8, the baseline the instruction figures
+#                  compare with CMSIS-NN's, not the quantizer's default, auto): the blob's
+#                  activation precision (`quantize --precision`, always passed); the firmware is
+#                  built with FW_INT16 set to the
 #                  blob's int16 tensors (`quantize inspect`), so its arena is planned for them
 #                  (either schedule: the streamed plan sizes its int16 rows at two bytes).
-#   ARENA_BUDGET   bytes                     (PRECISION=auto only; default: the quantizer's,
-#                  1.5 x the all-int8 tensor arena, or with ARENA_SCHEDULE=streamed the
-#                  all-int8 streamed arena)
-#   ARENA_SCHEDULE tensors | streamed        (PRECISION=auto only; default: tensors): the
-#                  schedule whose arena the budget bounds (`quantize --arena-schedule`)
+#   ARENA_BUDGET   bytes or Nx               (PRECISION=auto only; default: the quantizer's,
+#                  the all-int8 streamed arena, or with ARENA_SCHEDULE=tensors 1.5 x the
+#                  all-int8 tensor arena)
+#   ARENA_SCHEDULE tensors | streamed        (PRECISION=auto only; default: the quantizer's,
+#                  streamed): the schedule whose arena the budget bounds (`quantize
+#                  --arena-schedule`)
 #   WEIGHT_ROUNDING nearest | gptq | gptq-sequential  (default: nearest): the weights' int8
 #                  codes (`quantize --weight-rounding`)
 #   EXPECT_REFUSED=1  the firmware must refuse the blob when it prepares it (a blob packed for
@@ -107,7 +110,7 @@ PRECISION="${PRECISION:-int8}"
 case "$PRECISION" in int8 | int16 | auto) ;; *) echo "FAIL: PRECISION=$PRECISION (int8, int16 or auto)" >&2; exit 1 ;; esac
 [ -z "${ARENA_BUDGET:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_BUDGET is for PRECISION=auto" >&2; exit 1; }
 [ -z "${ARENA_SCHEDULE:-}" ] || [ "$PRECISION" = auto ] || { echo "FAIL: ARENA_SCHEDULE is for PRECISION=auto" >&2; exit 1; }
-case "${ARENA_SCHEDULE:-tensors}" in tensors | streamed) ;; *) echo "FAIL: ARENA_SCHEDULE=$ARENA_SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
+case "${ARENA_SCHEDULE:-streamed}" in tensors | streamed) ;; *) echo "FAIL: ARENA_SCHEDULE=$ARENA_SCHEDULE (tensors or streamed)" >&2; exit 1 ;; esac
 WEIGHT_ROUNDING="${WEIGHT_ROUNDING:-nearest}"
 case "$WEIGHT_ROUNDING" in nearest | gptq | gptq-sequential) ;; *) echo "FAIL: WEIGHT_ROUNDING=$WEIGHT_ROUNDING (nearest, gptq or gptq-sequential)" >&2; exit 1 ;; esac
 [ -z "${STREAM_BUDGET:-}" ] || [ "$SCHEDULE" = streamed ] || { echo "FAIL: STREAM_BUDGET is for SCHEDULE=streamed" >&2; exit 1; }

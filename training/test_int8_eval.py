@@ -118,7 +118,7 @@ def main():
             base = os.path.join(tmp, "runs", "c", "int8")
             blob = os.path.join(tmp, "cli.egq")
             q = cli("--weights", os.path.join(base, "weights.safetensors"), "--calib", os.path.join(base, "calib"),
-                    "--size", 224, "--arch", "eca-graspnet", "--out", blob)
+                    "--size", 224, "--arch", "eca-graspnet", "--precision", "int8", "--out", blob)
             js = os.path.join(tmp, "cli.json")
             e = cli("eval", "--weights", os.path.join(base, "weights.safetensors"), "--blob", blob,
                     "--data", os.path.join(base, "val"), "--size", 224, "--json", js)
@@ -154,7 +154,8 @@ def main():
                 base2 = os.path.join(tmp, "runs", "c2", "int8")
                 blob2 = os.path.join(tmp, "cli2.egq")
                 q = cli("--weights", os.path.join(base2, "weights.safetensors"), "--calib",
-                        os.path.join(base2, "calib"), "--size", 224, "--arch", "eca-graspnet", "--out", blob2)
+                        os.path.join(base2, "calib"), "--size", 224, "--arch", "eca-graspnet", "--precision", "int8",
+                        "--out", blob2)
                 js2 = os.path.join(tmp, "cli2.json")
                 e = cli("eval", "--weights", os.path.join(base2, "weights.safetensors"), "--blob", blob2,
                         "--data", os.path.join(base2, "val"), "--size", 224, "--json", js2)

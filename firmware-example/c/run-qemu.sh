@@ -77,7 +77,7 @@ cd "$ASSETS"
 rm -rf synth
 "$QUANTIZE" synth --out synth --count 4 --seed 7 >/dev/null
 "$QUANTIZE" --weights "$ROOT/models/eca-graspnet-c16.safetensors" --calib synth --size "$SIZE" \
-    --out model.egq >quantize.log
+    --precision int8 --out model.egq >quantize.log
 rm -f frame.bin
 "$QUANTIZE" detect --blob model.egq --rgb synth/pcd0000r.png --depth synth/pcd0000d.tiff \
     --schedule "$SCHEDULE" --save-camera frame.bin --json "$WORK/host-detect.json" | tee "$WORK/host-detect.txt"

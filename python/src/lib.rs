@@ -110,7 +110,9 @@ fn array_data<T: numpy::Element + Copy>(
 /// `mse`), `percentile`, `pack` (`portable`, `m55`), `precision` (`int8`, `int16`, `auto`),
 /// `arena_budget` (bytes as an int, or a str such as `"2x"`: a multiple of the all-int8
 /// arena), `arena_schedule` (`tensors`, `streamed`) and `weight_rounding` (`nearest`, `gptq`,
-/// `gptq-sequential`) are the CLI's options of those names, with its defaults.
+/// `gptq-sequential`) are the CLI's options of those names, with its defaults but one:
+/// `precision` is `int8` unless given (the CLI's default is `auto`), since `Model` runs int8
+/// blobs.
 #[pyfunction]
 #[pyo3(signature = (weights_path, calib_dir=None, *, calib_synthetic=None, seed=1, size=None,
     arch=None, method="mse", percentile=99.99, pack="portable", precision="int8",

@@ -91,7 +91,7 @@ pub fn quantize(o: &QuantizeOptions) -> Result<Vec<u8>> {
         method: parse_value::<MethodArg>("method", &o.method)?,
         percentile: o.percentile,
         pack: parse_value::<PackArg>("pack", &o.pack)?,
-        precision: parse_value::<PrecisionArg>("precision", &o.precision)?,
+        precision: Some(parse_value::<PrecisionArg>("precision", &o.precision)?),
         arena_budget: o
             .arena_budget
             .as_deref()

@@ -107,8 +107,14 @@ def detect(blob_file, rgb_path, depth_path, work, name="detect.json"):
 def test_quantize_gives_the_cli_blob(work, blob):
     assert isinstance(blob, bytes) and len(blob) > 1000
     out = work / "cli.egq"
-    cli("--weights", WEIGHTS, "--calib-synthetic", 2, "--size", SIZE, "--out", out)
+    # The bindings' default precision is int8 (their Model runs int8 blobs); the CLI's, auto.
+    cli("--weights", WEIGHTS, "--calib-synthetic", 2, "--size", SIZE, "--precision", "int8",
+        "--out", out)
     assert out.read_bytes() == blob
+    default = work / "cli-default.egq"
+    cli("--weights", WEIGHTS, "--calib-synthetic", 2, "--size", SIZE, "--out", default)
+    assert default.read_bytes() == eca_grasp.quantize(str(WEIGHTS), calib_synthetic=2, size=SIZE,
+                                                      precision="auto")
 
 
 def test_quantize_takes_the_precision_options_of_the_cli(work):

@@ -226,17 +226,18 @@ pub struct QuantizeArgs {
     /// int16 removes the most output error (measured on the first 64 calibration inputs),
     /// promoted while the arena of `--arena-schedule` stays within `--arena-budget` (every
     /// tensor int16 where that fits and removes more). Int16 and mixed blobs run on both
-    /// schedules, on the host and the boards.
-    #[arg(long, value_enum, default_value_t = PrecisionArg::Int8)]
-    pub precision: PrecisionArg,
+    /// schedules, on the host and the boards. [default: auto, within the all-int8 streamed
+    /// arena; int8 with `--ranges`, which gives no images to measure on]
+    #[arg(long, value_enum)]
+    pub precision: Option<PrecisionArg>,
     /// Arena budget of `--precision auto`: bytes, or a multiple of the all-int8 arena of
-    /// `--arena-schedule` such as `2x` or `1.5x` [default: 1.5x for the tensor schedule; with
-    /// `--arena-schedule streamed`, 1x, the all-int8 streamed arena].
+    /// `--arena-schedule` such as `2x` or `1.5x` [default: 1x, the all-int8 streamed arena;
+    /// with `--arena-schedule tensors`, 1.5x the all-int8 tensor arena].
     #[arg(long, value_name = "BYTES|Nx")]
     pub arena_budget: Option<crate::pipeline::BudgetSize>,
-    /// The schedule whose arena `--arena-budget` bounds (`--precision auto`): `tensors`, or
-    /// `streamed` (the smallest streamed plan, int16 rows at two bytes a value) [default:
-    /// tensors].
+    /// The schedule whose arena `--arena-budget` bounds (`--precision auto`): `streamed` (the
+    /// smallest streamed plan, int16 rows at two bytes a value), or `tensors` (every tensor
+    /// whole) [default: streamed].
     #[arg(long, value_enum, value_name = "SCHEDULE")]
     pub arena_schedule: Option<ScheduleArg>,
     /// How the convolutions' weights get their int8 codes (the same per-channel grid either
@@ -468,6 +469,11 @@ pub struct DemoArgs {
     /// 300 for GG-CNN and GG-CNN2].
     #[arg(long)]
     pub size: Option<usize>,
+    /// Activation precision, as the quantize command's `--precision`: `auto` (the default)
+    /// promotes tensors to int16 while the streamed schedule's arena stays within the
+    /// all-int8 one; `int8`; `int16`.
+    #[arg(long, value_enum, default_value_t = PrecisionArg::Auto)]
+    pub precision: PrecisionArg,
 }
 
 impl MethodArg {
@@ -709,6 +715,7 @@ impl DemoConfig {
             data,
             out_dir: a.out_dir,
             size,
+            precision: a.precision.into(),
         })
     }
 
@@ -948,6 +955,15 @@ impl QuantizeConfig {
             },
         };
         let out = a.out.context("--out MODEL.egq is required")?;
+        // `auto` by default; int8 where --ranges leaves no images to measure on.
+        let precision = a.precision.unwrap_or(match calib {
+            CalibSource::Ranges(_) => PrecisionArg::Int8,
+            _ => PrecisionArg::Auto,
+        });
+        let ranges_note = match (&calib, a.precision) {
+            (CalibSource::Ranges(_), None) => " (with --ranges, the default precision is int8)",
+            _ => "",
+        };
         let arch = a.arch.map(Arch::from);
         let size = input_size(a.size, arch, &weights)?;
         Ok(QuantizeConfig {
@@ -958,18 +974,18 @@ impl QuantizeConfig {
             size,
             method: a.method.method(a.percentile)?,
             pack: a.pack.into(),
-            precision: a.precision.into(),
-            arena_budget: match (a.arena_budget, a.precision) {
+            precision: precision.into(),
+            arena_budget: match (a.arena_budget, precision) {
                 (Some(_), p) if p != PrecisionArg::Auto => {
-                    bail!("--arena-budget applies to --precision auto only")
+                    bail!("--arena-budget applies to --precision auto only{ranges_note}")
                 }
                 (b, _) => b,
             },
-            arena_schedule: match (a.arena_schedule, a.precision) {
+            arena_schedule: match (a.arena_schedule, precision) {
                 (Some(_), p) if p != PrecisionArg::Auto => {
-                    bail!("--arena-schedule applies to --precision auto only")
+                    bail!("--arena-schedule applies to --precision auto only{ranges_note}")
                 }
-                (s, _) => s.map(Schedule::from).unwrap_or(Schedule::Tensors),
+                (s, _) => s.map(Schedule::from).unwrap_or(Schedule::Streamed),
             },
             weight_rounding: a.weight_rounding.into(),
         })
@@ -979,6 +995,7 @@ impl QuantizeConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::precision::PrecisionMode;
 
     #[test]
     fn error_line_drops_repeated_causes_and_line_breaks() {
@@ -1021,7 +1038,7 @@ mod tests {
     }
 
     #[test]
-    fn arena_schedule_is_for_auto_and_defaults_to_tensors() {
+    fn precision_defaults_to_auto_within_the_streamed_arena() {
         let cfg = |args: &[&str]| {
             let mut all = vec![
                 "quantize",
@@ -1038,14 +1055,62 @@ mod tests {
             let cli = Cli::try_parse_from(all).unwrap();
             QuantizeConfig::from_args(cli.quantize)
         };
-        let c = cfg(&["--precision", "auto"]).unwrap();
-        assert_eq!(c.arena_schedule, Schedule::Tensors);
-        let c = cfg(&["--precision", "auto", "--arena-schedule", "streamed"]).unwrap();
+        // The default: auto, bounded by the streamed schedule's all-int8 arena (issue 23).
+        let c = cfg(&[]).unwrap();
+        assert_eq!(c.precision, PrecisionMode::Auto);
         assert_eq!(c.arena_schedule, Schedule::Streamed);
-        let e = cfg(&["--arena-schedule", "streamed"]).err().unwrap();
+        assert_eq!(c.arena_budget, None);
+        let c = cfg(&["--precision", "auto"]).unwrap();
+        assert_eq!(c.arena_schedule, Schedule::Streamed);
+        let c = cfg(&["--arena-schedule", "tensors"]).unwrap();
+        assert_eq!(
+            (c.precision, c.arena_schedule),
+            (PrecisionMode::Auto, Schedule::Tensors)
+        );
+        for p in ["int8", "int16"] {
+            let e = cfg(&["--precision", p, "--arena-schedule", "streamed"])
+                .err()
+                .unwrap();
+            assert_eq!(
+                e.to_string(),
+                "--arena-schedule applies to --precision auto only"
+            );
+            let e = cfg(&["--precision", p, "--arena-budget", "2x"])
+                .err()
+                .unwrap();
+            assert_eq!(
+                e.to_string(),
+                "--arena-budget applies to --precision auto only"
+            );
+        }
+    }
+
+    #[test]
+    fn ranges_default_to_int8_and_refuse_the_auto_options() {
+        let cfg = |args: &[&str]| {
+            let mut all = vec![
+                "quantize",
+                "--weights",
+                "w",
+                "--ranges",
+                "r.json",
+                "--out",
+                "o.egq",
+            ];
+            all.extend_from_slice(args);
+            let cli = Cli::try_parse_from(all).unwrap();
+            QuantizeConfig::from_args(cli.quantize)
+        };
+        assert_eq!(cfg(&[]).unwrap().precision, PrecisionMode::Int8);
+        let e = cfg(&["--arena-budget", "1x"]).err().unwrap();
         assert_eq!(
             e.to_string(),
-            "--arena-schedule applies to --precision auto only"
+            "--arena-budget applies to --precision auto only (with --ranges, the default precision is int8)"
+        );
+        // An explicit auto reaches the pipeline, which names why --ranges cannot take it.
+        assert_eq!(
+            cfg(&["--precision", "auto"]).unwrap().precision,
+            PrecisionMode::Auto
         );
     }
 

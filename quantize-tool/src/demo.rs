@@ -84,6 +84,9 @@ pub struct DemoConfig {
     pub shown: (String, Option<String>),
     /// Input size (square).
     pub size: usize,
+    /// Activation precision (`--precision`; the quantize command's default, `auto` within
+    /// the all-int8 streamed arena).
+    pub precision: crate::precision::PrecisionMode,
 }
 
 /// One evaluated data set.
@@ -132,9 +135,9 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         size: cfg.size,
         method: Method::Mse,
         pack: eca_grasp::blob::Packing::Portable,
-        precision: crate::precision::PrecisionMode::Int8,
+        precision: cfg.precision,
         arena_budget: None,
-        arena_schedule: crate::schedule::Schedule::Tensors,
+        arena_schedule: crate::schedule::Schedule::Streamed,
         weight_rounding: crate::pipeline::WeightRounding::Nearest,
     };
     let (blob, qreport) = pipeline::quantize_loaded(&qcfg, &model)?;
@@ -184,14 +187,20 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
         picture.context("no evaluation scene (need --scenes >= 2)")?;
     let background = if channels == 1 {
         let q = engine.quantize_frame(&prep.input)?;
-        overlay::input_picture(&q, graph.input_shape(), engine.quant(0))?
+        overlay::input_picture_of(
+            &q,
+            engine.model().precision(0),
+            graph.input_shape(),
+            engine.quant(0),
+        )?
     } else {
         overlay::crop_rgb(&scene.rgb, prep.crop_top, prep.crop_left, cfg.size)?
     };
     let pos_q = engine.quant(graph.outputs()[Head::Pos as usize]);
-    let quality: Vec<f32> = frame.maps[Head::Pos as usize]
+    let quality: Vec<f32> = frame
+        .values(Head::Pos)
         .iter()
-        .map(|&v| pos_q.dequantize(v))
+        .map(|&v| pos_q.scale * (v - pos_q.zero_point) as f32)
         .collect();
     let png = overlay::encode_png(&overlay::render(&Overlay {
         background: &background,
@@ -242,12 +251,34 @@ pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &str) -> std:
         "calibration {} generated scenes, method {}",
         q.calibration_images, q.method
     )?;
+    // The tensors: the input and one per node.
+    let tensors = q.layers.len() + 1;
+    let blob = match q.int16_tensors {
+        0 => "int8",
+        n if n == tensors => "int16",
+        _ => "mixed",
+    };
+    match &q.auto {
+        Some(a) => writeln!(
+            w,
+            "precision   auto: {} of {tensors} tensors int16 (16x8), the {} schedule's arena within {} bytes",
+            q.int16_tensors, a.schedule, a.budget
+        )?,
+        None => writeln!(
+            w,
+            "precision   {}: {} of {tensors} tensors int16",
+            q.precision, q.int16_tensors
+        )?,
+    }
     writeln!(w)?;
     let width = r.rows.iter().map(|row| row.data.len()).max().unwrap_or(4);
     writeln!(
         w,
         "{:<width$}  {:>16}  {:>16}  {:>9}",
-        "data", "float top-1", "int8 top-1", "agreement"
+        "data",
+        "float top-1",
+        format!("{blob} top-1"),
+        "agreement"
     )?;
     for row in &r.rows {
         let e = &row.eval;
@@ -280,12 +311,12 @@ pub fn write(w: &mut impl std::io::Write, r: &DemoReport, weights: &str) -> std:
     let frames: usize = r.rows.iter().map(|row| row.eval.images.len()).sum();
     writeln!(
         w,
-        "time        quantize {} | evaluate {} ({frames} images, float + int8) | total {}",
+        "time        quantize {} | evaluate {} ({frames} images, float + {blob}) | total {}",
         secs(r.quantize_s),
         secs(r.eval_s),
         secs(r.total_s)
     )?;
-    writeln!(w, "overlay     int8 grasps on {}", r.overlay_scene)?;
+    writeln!(w, "overlay     {blob} grasps on {}", r.overlay_scene)?;
     for f in &r.files {
         writeln!(w, "wrote {f}")?;
     }

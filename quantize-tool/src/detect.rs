@@ -717,15 +717,8 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
         Some(_) => {
             let background = match background {
                 Some(b) => b,
-                None if engine.model().precision(0) == eca_grasp::kernels::Precision::Int8 => {
-                    overlay::input_picture(&frame, in_shape, in_q)?
-                }
-                // An int16 input: the picture from its top byte (an int8 frame of 256 times
-                // the scale).
                 None => {
-                    let top: Vec<i8> = frame.chunks_exact(2).map(|b| b[1]).collect();
-                    let q8 = QuantParams::new(in_q.scale * 256.0, 0);
-                    overlay::input_picture(&top, in_shape, q8)?
+                    overlay::input_picture_of(&frame, engine.model().precision(0), in_shape, in_q)?
                 }
             };
             let quality: Option<Vec<f32>> = cfg.heatmap.then(|| {

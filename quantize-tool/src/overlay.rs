@@ -212,6 +212,24 @@ pub fn input_picture(frame: &[i8], shape: Shape, q: QuantParams) -> Result<RgbIm
     Ok(img)
 }
 
+/// [`input_picture`] of an input frame of either precision: an int16 frame (two
+/// little-endian bytes a value) pictured from its top bytes, an int8 frame of 256 times the
+/// scale, which is all the picture's 256 grey levels can show.
+pub fn input_picture_of(
+    frame: &[i8],
+    precision: eca_grasp::kernels::Precision,
+    shape: Shape,
+    q: QuantParams,
+) -> Result<RgbImage> {
+    match precision {
+        eca_grasp::kernels::Precision::Int8 => input_picture(frame, shape, q),
+        eca_grasp::kernels::Precision::Int16 => {
+            let top: Vec<i8> = frame.chunks_exact(2).map(|b| b[1]).collect();
+            input_picture(&top, shape, QuantParams::new(q.scale * 256.0, 0))
+        }
+    }
+}
+
 /// PNG bytes of a picture (to be written with [`crate::fsutil::write_atomic`]).
 pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>> {
     let mut out = std::io::Cursor::new(Vec::new());

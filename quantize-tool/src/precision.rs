@@ -53,7 +53,7 @@ pub const AUTO_INPUTS: usize = 64;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PrecisionMode {
-    /// Every tensor int8 (the default).
+    /// Every tensor int8 (the library's default; the CLI's is [`PrecisionMode::Auto`]).
     #[default]
     Int8,
     /// Every tensor int16, the input frame included.

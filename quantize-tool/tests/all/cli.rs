@@ -73,12 +73,15 @@ fn with_weights() -> (TempDir, PathBuf) {
     (dir, w)
 }
 
-/// Runs the quantize command on `weights` with 2 synthetic calibration scenes.
+/// Runs the quantize command on `weights` with 2 synthetic calibration scenes, every tensor
+/// int8 (`--precision int8`: the int8 blob most tests here read; the default is `auto`).
 fn quantize_synthetic(weights: &Path, out: &Path) -> Output {
     let size = SIZE.to_string();
     quantize(&[
         &"--weights",
         &weights,
+        &"--precision",
+        &"int8",
         &"--calib-synthetic",
         &"2",
         &"--size",
@@ -88,12 +91,15 @@ fn quantize_synthetic(weights: &Path, out: &Path) -> Output {
     ])
 }
 
-/// Runs the quantize command on `weights`, calibrated on the Cornell folder `calib`.
+/// Runs the quantize command on `weights`, calibrated on the Cornell folder `calib`, every
+/// tensor int8.
 fn quantize_calib(weights: &Path, calib: &Path, out: &Path) -> Output {
     let size = SIZE.to_string();
     quantize(&[
         &"--weights",
         &weights,
+        &"--precision",
+        &"int8",
         &"--calib",
         &calib,
         &"--size",
@@ -639,13 +645,16 @@ fn shipped_weights() -> PathBuf {
     PathBuf::from(quantize_tool::demo::DEFAULT_WEIGHTS)
 }
 
-/// The shipped model quantized at `size` (one generated calibration scene) into `dir`.
+/// The shipped model quantized at `size` (one generated calibration scene, every tensor
+/// int8) into `dir`.
 fn shipped_blob(dir: &Path, size: usize) -> PathBuf {
     let blob = dir.join(format!("c16-{size}.egq"));
     let size = size.to_string();
     let o = quantize(&[
         &"--weights",
         &shipped_weights(),
+        &"--precision",
+        &"int8",
         &"--calib-synthetic",
         &"1",
         &"--size",
@@ -2820,6 +2829,8 @@ fn packed_blob_detects_the_portable_blobs_maps() {
     let o = quantize(&[
         &"--weights",
         &w,
+        &"--precision",
+        &"int8",
         &"--calib-synthetic",
         &"2",
         &"--size",
@@ -2866,4 +2877,68 @@ fn packed_blob_detects_the_portable_blobs_maps() {
         &dir.path().join("x.egq"),
     ]);
     assert_one_line_error(&o, &["--pack"]);
+}
+
+#[test]
+fn the_default_precision_is_auto_within_the_int8_streamed_arena() {
+    let (dir, w) = with_weights();
+    let size = SIZE.to_string();
+    let run = |name: &str, extra: &[&dyn AsRef<std::ffi::OsStr>]| {
+        let out = dir.path().join(name);
+        let mut args: Vec<&dyn AsRef<std::ffi::OsStr>> = vec![
+            &"--weights",
+            &w,
+            &"--calib-synthetic",
+            &"2",
+            &"--size",
+            &size,
+        ];
+        args.extend_from_slice(extra);
+        args.push(&"--out");
+        args.push(&out);
+        let o = quantize(&args);
+        assert!(o.status.success(), "quantize failed: {}", stderr(&o));
+        let json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(report_of(&out)).unwrap()).unwrap();
+        (std::fs::read(&out).unwrap(), json)
+    };
+    let (default, json) = run("default.egq", &[]);
+    let int8_streamed = eca_grasp::stream::stream_plan(&Graph::new(spec()).unwrap())
+        .unwrap()
+        .bytes() as u64;
+    assert_eq!(json["precision"].as_str(), Some("auto"), "{json}");
+    assert_eq!(
+        json["auto"]["schedule"].as_str(),
+        Some("streamed"),
+        "{json}"
+    );
+    assert_eq!(
+        json["auto"]["budget"].as_u64(),
+        Some(int8_streamed),
+        "{json}"
+    );
+    assert!(
+        json["streamed_arena_bytes"].as_u64().unwrap() <= int8_streamed,
+        "{json}"
+    );
+    // Random weights: int16 pays somewhere, so the default blob is not the int8 one.
+    assert!(json["int16_tensors"].as_u64().unwrap() > 0, "{json}");
+    let (explicit, _) = run(
+        "explicit.egq",
+        &[
+            &"--precision",
+            &"auto",
+            &"--arena-schedule",
+            &"streamed",
+            &"--arena-budget",
+            &"1x",
+        ],
+    );
+    assert_eq!(
+        default, explicit,
+        "the default is not auto within 1x the streamed arena"
+    );
+    let (int8, json8) = run("int8.egq", &[&"--precision", &"int8"]);
+    assert_ne!(default, int8);
+    assert_eq!(json8["int16_tensors"].as_u64(), Some(0));
 }

@@ -138,7 +138,7 @@ fn demo_prints_the_table_and_writes_blob_report_and_overlay() {
     // Both schedules' arenas: the streamed one on the line below, from the same report.
     let streamed = out
         .lines()
-        .find(|l| l.contains("streamed schedule"))
+        .find(|l| l.trim_start().starts_with("arena") && l.contains("streamed schedule"))
         .unwrap_or_else(|| panic!("no streamed arena line in\n{out}"));
     let streamed_bytes: u64 = streamed
         .split_whitespace()
@@ -146,7 +146,22 @@ fn demo_prints_the_table_and_writes_blob_report_and_overlay() {
         .and_then(|w| w.parse().ok())
         .unwrap_or_else(|| panic!("{streamed:?}"));
     assert_eq!(json["streamed_arena_bytes"].as_u64(), Some(streamed_bytes));
-    assert!(streamed_bytes <= arena as u64, "{out}");
+    // The default precision: auto, its streamed arena within the all-int8 one.
+    let graph = Graph::new(NetSpec::new(Arch::EcaGraspNet, 4, 4, SIZE, SIZE)).unwrap();
+    let int8_streamed = eca_grasp::stream::stream_plan(&graph).unwrap().bytes() as u64;
+    assert_eq!(json["precision"].as_str(), Some("auto"));
+    assert_eq!(json["auto"]["schedule"].as_str(), Some("streamed"));
+    assert_eq!(json["auto"]["budget"].as_u64(), Some(int8_streamed));
+    assert!(streamed_bytes <= int8_streamed, "{out}");
+    let int16 = json["int16_tensors"].as_u64().unwrap();
+    let precision_line = format!(
+        "precision   auto: {int16} of {} tensors int16 (16x8), the streamed schedule's arena within {int8_streamed} bytes",
+        graph.tensor_count()
+    );
+    assert!(
+        out.lines().any(|l| l == precision_line),
+        "{precision_line:?} not in\n{out}"
+    );
     assert!(
         arena <= json["keep_all_bytes"].as_u64().unwrap() as usize,
         "{out}"
@@ -172,6 +187,26 @@ fn demo_prints_the_table_and_writes_blob_report_and_overlay() {
         (img.width(), img.height()),
         (OVERLAY_SCALE * (2 * s + OVERLAY_GAP), OVERLAY_SCALE * s)
     );
+}
+
+#[test]
+fn demo_precision_int8_writes_an_all_int8_blob() {
+    let (dir, w) = with_weights();
+    let out_dir = dir.path().join("out");
+    let o = demo(&w, &out_dir, &[&"--no-data", &"--precision", &"int8"]);
+    assert_ok(&o);
+    let out = stdout(&o);
+    assert!(
+        out.lines()
+            .any(|l| l.starts_with("precision   int8: 0 of ")),
+        "{out}"
+    );
+    assert!(out.contains("int8 top-1"), "{out}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("model.egq.report.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["int16_tensors"].as_u64(), Some(0));
+    assert!(json.get("auto").is_none(), "{json}");
 }
 
 #[test]

@@ -162,6 +162,8 @@ fn eval_jacquard_with_a_blob_adds_the_int8_row() {
     let o = quantize(&[
         &"--weights",
         &w,
+        &"--precision",
+        &"int8",
         &"--calib-synthetic",
         &"1",
         &"--size",

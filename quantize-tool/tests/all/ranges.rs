@@ -78,6 +78,12 @@ fn the_blob_uses_the_ranges_verbatim() {
     assert!(o.status.success(), "{}", stderr(&o));
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("ranges file (verbatim)"), "{stdout}");
+    // No images to measure `auto` on: the default precision is int8 with --ranges.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(quantize_tool::pipeline::report_path(&out)).unwrap())
+            .unwrap();
+    assert_eq!(report["precision"].as_str(), Some("int8"), "{report}");
+    assert_eq!(report["int16_tensors"].as_u64(), Some(0), "{report}");
     let bytes = std::fs::read(&out).unwrap();
     let m = Model::from_bytes(&bytes).unwrap();
     assert!(

@@ -1,10 +1,12 @@
 //! The README's blob sizes (the four-network table's "flash: blob" row), made the way the
 //! firmware runs make their blobs (`firmware-example/run-qemu.sh`: `quantize synth --count 4
-//! --seed 7`, then `quantize --weights W --calib SYNTH --size S`). A blob carries its
-//! provenance line as metadata (weights file name and checksum, calibration set, method), so
-//! its size is the model's bytes plus that line: the same recipe gives the same size, another
-//! calibration another (the demo's blob of the same model, calibrated on 8 generated scenes,
-//! is 416,008 bytes: its README block is checked by quantize-tool's demo test).
+//! --seed 7`, then `quantize --weights W --calib SYNTH --size S --precision int8`, the
+//! script's default precision). A blob carries its provenance line as metadata (weights file
+//! name and checksum, calibration set, method), so its size is the model's bytes plus that
+//! line: the same recipe gives the same size, another calibration another (the demo's blob of
+//! the same model, calibrated on 8 generated scenes, is 418,584 bytes with the default
+//! precision, `auto`, and 416,008 with `--precision int8`: its README block is checked by
+//! quantize-tool's demo test).
 
 use std::path::PathBuf;
 
