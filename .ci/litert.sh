@@ -70,16 +70,22 @@ N16="${LITERT16_IMAGES:-10}"
 # model; auto: the mixed format-4 blob of quantize's default budget, the all-int8 streamed
 # arena, whose TFLite form converts each int8 tensor into or out of a 16x8 operator by a
 # QUANTIZE):
-# GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2, its
-# upsampling computed by each side's own arithmetic as in int8) top-1 agreement on all images;
+# GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet top-1 agreement (below), and with
+# LITERT16_ALL=1 GG-CNN2 (its upsampling computed by each side's own arithmetic as in int8)
+# top-1 agreement on all images;
 # then Vela for the Ethos-U55-256 must put every operator of the first three on the NPU (the
 # QUANTIZEs too; GG-CNN2's RESIZE_BILINEARs stay on the CPU, as in its int8 file).
 wide_checks() {
     local p="$1"
-    echo "== litert: --precision $p, $N16 images: GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet (and with LITERT16_ALL=1 GG-CNN2) top-1 agreement on all"
+    # ECA-GraspNet's ECA gates compute as each side's own arithmetic, so its maps differ: the
+    # int16 model's by under one int8 step, agreeing on every image; the default mixed blob
+    # keeps its heads int8, so it takes the int8 file's requirement, 48 of every 50 images.
+    local eca_min="$N16"
+    [ "$p" = int16 ] || eca_min=$(( N16 * 48 / 50 ))
+    echo "== litert: --precision $p, $N16 images: GR-ConvNet3 and GG-CNN byte-identical, ECA-GraspNet top-1 agreement on at least $eca_min (and with LITERT16_ALL=1 GG-CNN2 on all)"
     PRECISION=$p check "grconvnet3-$p" "$SHARED/models/grconvnet3_cornell_rgbd_ch16.safetensors" --images "$N16" --exact
     PRECISION=$p check "ggcnn-$p" "$SHARED/models/ggcnn_cornell_depth.safetensors" --images "$N16" --exact
-    PRECISION=$p check "eca-graspnet-c16-$p" models/eca-graspnet-c16.safetensors --images "$N16" --min-agree "$N16"
+    PRECISION=$p check "eca-graspnet-c16-$p" models/eca-graspnet-c16.safetensors --images "$N16" --min-agree "$eca_min"
     if [ -n "${LITERT16_ALL:-}" ]; then
         PRECISION=$p check "ggcnn2-$p" "$SHARED/models/ggcnn2_cornell_depth.safetensors" --images "$N16" --min-agree "$N16"
     fi

@@ -1,4 +1,5 @@
-//! The default command: state dict -> calibration -> int8 blob, plus the per-layer report.
+//! The default command: state dict -> calibration -> blob (int8 weights; int8 activations, int16
+//! where the precision mode puts them), plus the per-layer report.
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,7 @@
 //! `quantize --precision auto --arena-schedule streamed` (issue 23's budget: the all-int8
-//! smallest streamed arena) on the 50 real Cornell images of `../shared/cornell`, scored
+//! smallest streamed arena), `quantize`'s default precision (`cli::tests::
+//! precision_defaults_to_auto_within_the_streamed_arena` pins that default), on the 50 real
+//! Cornell images of `../shared/cornell`, scored
 //! against the float reference as `int16_cornell` does (calibrated on the 50 images, the
 //! default MSE method for the int8 tensors, `auto` measuring on all 50). Each network is
 //! checked at the issue's budget and, where that misses the issue's bounds (top-1 agreement
