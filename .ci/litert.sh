@@ -12,8 +12,9 @@
 #   LITERT16_IMAGES (10) images: GR-ConvNet3 and GG-CNN every map byte-identical, ECA-GraspNet
 #   (and GG-CNN2 with LITERT16_ALL=1) every top-1 grasp agreeing; Vela puts every operator of
 #   the first three on the NPU.
-#   the same for the four networks' mixed blobs (`--precision auto`), whose TFLite form has a
-#   QUANTIZE at each int8/int16 boundary.
+#   the same for the four networks' mixed blobs (`--precision auto`, quantize's default), whose
+#   TFLite form has a QUANTIZE at each int8/int16 boundary, except that the mixed ECA-GraspNet,
+#   whose heads stay int8, takes the int8 file's 48 of every 50 images.
 # Needs ../shared (or $ECA_GRASP_SHARED); without it: NOT RUN locally, a failure under CI.
 # A missing interpreter is a failure (litert_check.py exits 2). Runs from anywhere.
 set -euo pipefail
