@@ -1037,24 +1037,19 @@ mod tests {
         assert!(!line.contains("For more information"), "{line:?}");
     }
 
+    /// The quantize command's configuration from `--weights w --out o.egq`, the `calib`
+    /// arguments and then `args`.
+    fn quantize_config(calib: &[&str], args: &[&str]) -> anyhow::Result<QuantizeConfig> {
+        let mut all = vec!["quantize", "--weights", "w", "--out", "o.egq"];
+        all.extend_from_slice(calib);
+        all.extend_from_slice(args);
+        QuantizeConfig::from_args(Cli::try_parse_from(all).unwrap().quantize)
+    }
+
     #[test]
     fn precision_defaults_to_auto_within_the_streamed_arena() {
-        let cfg = |args: &[&str]| {
-            let mut all = vec![
-                "quantize",
-                "--weights",
-                "w",
-                "--calib-synthetic",
-                "2",
-                "--out",
-                "o.egq",
-                "--size",
-                "32",
-            ];
-            all.extend_from_slice(args);
-            let cli = Cli::try_parse_from(all).unwrap();
-            QuantizeConfig::from_args(cli.quantize)
-        };
+        let cfg =
+            |args: &[&str]| quantize_config(&["--calib-synthetic", "2", "--size", "32"], args);
         // The default: auto, bounded by the streamed schedule's all-int8 arena (issue 23).
         let c = cfg(&[]).unwrap();
         assert_eq!(c.precision, PrecisionMode::Auto);
@@ -1087,20 +1082,7 @@ mod tests {
 
     #[test]
     fn ranges_default_to_int8_and_refuse_the_auto_options() {
-        let cfg = |args: &[&str]| {
-            let mut all = vec![
-                "quantize",
-                "--weights",
-                "w",
-                "--ranges",
-                "r.json",
-                "--out",
-                "o.egq",
-            ];
-            all.extend_from_slice(args);
-            let cli = Cli::try_parse_from(all).unwrap();
-            QuantizeConfig::from_args(cli.quantize)
-        };
+        let cfg = |args: &[&str]| quantize_config(&["--ranges", "r.json"], args);
         assert_eq!(cfg(&[]).unwrap().precision, PrecisionMode::Int8);
         let e = cfg(&["--arena-budget", "1x"]).err().unwrap();
         assert_eq!(

@@ -196,12 +196,7 @@ pub fn run(cfg: &DemoConfig) -> Result<DemoReport> {
     } else {
         overlay::crop_rgb(&scene.rgb, prep.crop_top, prep.crop_left, cfg.size)?
     };
-    let pos_q = engine.quant(graph.outputs()[Head::Pos as usize]);
-    let quality: Vec<f32> = frame
-        .values(Head::Pos)
-        .iter()
-        .map(|&v| pos_q.scale * (v - pos_q.zero_point) as f32)
-        .collect();
+    let quality = frame.dequantized(Head::Pos, engine.quant(graph.outputs()[Head::Pos as usize]));
     let png = overlay::encode_png(&overlay::render(&Overlay {
         background: &background,
         grasps: &frame.grasps,

@@ -575,14 +575,7 @@ pub fn decode_frame(
     let outs = graph.outputs();
     let maps: Vec<Vec<f32>> = Head::ALL
         .iter()
-        .map(|&h| {
-            let q = quant(outs[h as usize]);
-            frame
-                .values(h)
-                .iter()
-                .map(|&v| q.scale * ((v - q.zero_point) as f32))
-                .collect()
-        })
+        .map(|&h| frame.dequantized(h, quant(outs[h as usize])))
         .collect();
     let mut scratch = vec![0f32; decode_scratch_len(shape.h, shape.w)];
     let config = top_n_config(n);
@@ -722,12 +715,7 @@ pub fn run(cfg: &DetectConfig) -> Result<DetectResult> {
                 }
             };
             let quality: Option<Vec<f32>> = cfg.heatmap.then(|| {
-                let q = engine.quant(graph.outputs()[Head::Pos as usize]);
-                output
-                    .values(Head::Pos)
-                    .iter()
-                    .map(|&v| q.scale * ((v - q.zero_point) as f32))
-                    .collect()
+                output.dequantized(Head::Pos, engine.quant(graph.outputs()[Head::Pos as usize]))
             });
             let img = overlay::render(&Overlay {
                 background: &background,

@@ -109,6 +109,14 @@ impl Int8Frame {
             .collect()
     }
 
+    /// Map `head`'s values dequantized with `q` (the head's quantization parameters).
+    pub fn dequantized(&self, head: Head, q: QuantParams) -> Vec<f32> {
+        self.values(head)
+            .iter()
+            .map(|&v| q.scale * (v - q.zero_point) as f32)
+            .collect()
+    }
+
     /// CRC-32 (ISO-HDLC) of the four int8 maps concatenated in [`Head::ALL`] order: the
     /// figure the firmware prints as `maps-crc32`.
     pub fn maps_crc32(&self) -> u32 {
